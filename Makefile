@@ -1,0 +1,46 @@
+# htnlift: `make setup && make up` starts the stack; `make test` runs the tests.
+PYTHON ?= python3
+VENV   ?= .venv
+BIN    := $(VENV)/bin
+STUBS  := services/common/pb/common_pb2.py
+
+.PHONY: help setup protos up down status test clean
+.DEFAULT_GOAL := help
+
+help:
+	@echo "make setup   create $(VENV), install htnlift with its test extras, generate gRPC stubs"
+	@echo "make up      start the Zenoh router and the five services in the background (supervised)"
+	@echo "make down    stop them"
+	@echo "make status  health, pid, uptime and restarts of each service"
+	@echo "make test    run the test suite (pytest)"
+
+setup: $(VENV)/.installed $(STUBS)
+
+$(VENV)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet torch==2.13.0
+	$(BIN)/pip install --quiet -e '.[test]'
+	touch $@
+
+$(STUBS): $(wildcard protos/*.proto) $(VENV)/.installed
+	$(BIN)/python -m services.common.protogen
+
+protos: $(VENV)/.installed
+	$(BIN)/python -m services.common.protogen
+
+up: setup
+	$(BIN)/htnlift up
+
+down:
+	$(BIN)/htnlift down
+
+status:
+	$(BIN)/htnlift status
+
+test: setup
+	$(BIN)/python -m pytest -q
+
+clean:
+	-$(BIN)/htnlift down
+	rm -rf $(VENV) .htnlift services/common/pb/*_pb2*.py services/common/pb/*_pb2*.pyi

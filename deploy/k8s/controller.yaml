@@ -1,0 +1,48 @@
+# htnlift controller: Deployment and Service. gRPC on 50054, Prometheus /metrics on 9104.
+apiVersion: apps/v1
+kind: Deployment
+metadata:
+  name: controller
+  labels: {app.kubernetes.io/name: controller, app.kubernetes.io/part-of: htnlift}
+spec:
+  replicas: 1
+  selector:
+    matchLabels: {app.kubernetes.io/name: controller}
+  template:
+    metadata:
+      labels: {app.kubernetes.io/name: controller, app.kubernetes.io/part-of: htnlift}
+      annotations: {prometheus.io/scrape: "true", prometheus.io/port: "9104", prometheus.io/path: /metrics}
+    spec:
+      containers:
+        - name: controller
+          image: htnlift/controller:0.1.0
+          args: ["htnlift", "serve", "controller"]
+          env:
+            - {name: HTNLIFT_CONTROLLER__HOST, value: "0.0.0.0"}
+            - {name: HTNLIFT_BUS__CONNECT, value: "tcp/zenoh:7447"}
+            - {name: HTNLIFT_LLM__ADDRESS, value: "llm:50051"}
+            - {name: HTNLIFT_VISION__ADDRESS, value: "vision:50052"}
+            - {name: HTNLIFT_PLANNER__ADDRESS, value: "planner:50053"}
+          ports:
+            - {name: grpc, containerPort: 50054}
+            - {name: metrics, containerPort: 9104}
+          readinessProbe: {grpc: {port: 50054}, periodSeconds: 5}
+          livenessProbe: {grpc: {port: 50054}, periodSeconds: 10, failureThreshold: 3, initialDelaySeconds: 30}
+          resources:
+            requests: {cpu: "500m", memory: 1Gi}
+            limits: {memory: 1Gi}
+          volumeMounts: [{name: alfred, mountPath: /data/alfred, readOnly: true}]
+      volumes:
+        - name: alfred
+          persistentVolumeClaim: {claimName: alfred-data}
+---
+apiVersion: v1
+kind: Service
+metadata:
+  name: controller
+  labels: {app.kubernetes.io/name: controller, app.kubernetes.io/part-of: htnlift}
+spec:
+  selector: {app.kubernetes.io/name: controller}
+  ports:
+    - {name: grpc, port: 50054, targetPort: grpc}
+    - {name: metrics, port: 9104, targetPort: metrics}

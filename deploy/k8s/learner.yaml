@@ -1,0 +1,46 @@
+# htnlift learner: Deployment and Service. gRPC on 50055, Prometheus /metrics on 9105.
+apiVersion: apps/v1
+kind: Deployment
+metadata:
+  name: learner
+  labels: {app.kubernetes.io/name: learner, app.kubernetes.io/part-of: htnlift}
+spec:
+  replicas: 1
+  selector:
+    matchLabels: {app.kubernetes.io/name: learner}
+  template:
+    metadata:
+      labels: {app.kubernetes.io/name: learner, app.kubernetes.io/part-of: htnlift}
+      annotations: {prometheus.io/scrape: "true", prometheus.io/port: "9105", prometheus.io/path: /metrics}
+    spec:
+      containers:
+        - name: learner
+          image: htnlift/learner:0.1.0
+          args: ["htnlift", "serve", "learner"]
+          env:
+            - {name: HTNLIFT_LEARNER__HOST, value: "0.0.0.0"}
+            - {name: HTNLIFT_BUS__CONNECT, value: "tcp/zenoh:7447"}
+            - {name: HTNLIFT_LLM__ADDRESS, value: "llm:50051"}
+          ports:
+            - {name: grpc, containerPort: 50055}
+            - {name: metrics, containerPort: 9105}
+          readinessProbe: {grpc: {port: 50055}, periodSeconds: 5}
+          livenessProbe: {grpc: {port: 50055}, periodSeconds: 10, failureThreshold: 3, initialDelaySeconds: 30}
+          resources:
+            requests: {cpu: "2", memory: 8Gi}
+            limits: {memory: 8Gi}
+          volumeMounts: [{name: alfred, mountPath: /data/alfred, readOnly: true}]
+      volumes:
+        - name: alfred
+          persistentVolumeClaim: {claimName: alfred-data}
+---
+apiVersion: v1
+kind: Service
+metadata:
+  name: learner
+  labels: {app.kubernetes.io/name: learner, app.kubernetes.io/part-of: htnlift}
+spec:
+  selector: {app.kubernetes.io/name: learner}
+  ports:
+    - {name: grpc, port: 50055, targetPort: grpc}
+    - {name: metrics, port: 9105, targetPort: metrics}

@@ -1,0 +1,45 @@
+# htnlift llm: Deployment and Service. gRPC on 50051, Prometheus /metrics on 9101.
+apiVersion: apps/v1
+kind: Deployment
+metadata:
+  name: llm
+  labels: {app.kubernetes.io/name: llm, app.kubernetes.io/part-of: htnlift}
+spec:
+  replicas: 1
+  selector:
+    matchLabels: {app.kubernetes.io/name: llm}
+  template:
+    metadata:
+      labels: {app.kubernetes.io/name: llm, app.kubernetes.io/part-of: htnlift}
+      annotations: {prometheus.io/scrape: "true", prometheus.io/port: "9101", prometheus.io/path: /metrics}
+    spec:
+      containers:
+        - name: llm
+          image: htnlift/llm:0.1.0
+          args: ["htnlift", "serve", "llm"]
+          env:
+            - {name: HTNLIFT_LLM__HOST, value: "0.0.0.0"}
+            - {name: HTNLIFT_BUS__CONNECT, value: "tcp/zenoh:7447"}
+          ports:
+            - {name: grpc, containerPort: 50051}
+            - {name: metrics, containerPort: 9101}
+          readinessProbe: {grpc: {port: 50051}, periodSeconds: 5}
+          livenessProbe: {grpc: {port: 50051}, periodSeconds: 10, failureThreshold: 3, initialDelaySeconds: 30}
+          resources:
+            requests: {cpu: "1", memory: 3Gi}
+            limits: {memory: 3Gi}
+          volumeMounts: [{name: alfred, mountPath: /data/alfred, readOnly: true}]
+      volumes:
+        - name: alfred
+          persistentVolumeClaim: {claimName: alfred-data}
+---
+apiVersion: v1
+kind: Service
+metadata:
+  name: llm
+  labels: {app.kubernetes.io/name: llm, app.kubernetes.io/part-of: htnlift}
+spec:
+  selector: {app.kubernetes.io/name: llm}
+  ports:
+    - {name: grpc, port: 50051, targetPort: grpc}
+    - {name: metrics, port: 9101, targetPort: metrics}

@@ -1,0 +1,45 @@
+# htnlift planner: Deployment and Service. gRPC on 50053, Prometheus /metrics on 9103.
+apiVersion: apps/v1
+kind: Deployment
+metadata:
+  name: planner
+  labels: {app.kubernetes.io/name: planner, app.kubernetes.io/part-of: htnlift}
+spec:
+  replicas: 1
+  selector:
+    matchLabels: {app.kubernetes.io/name: planner}
+  template:
+    metadata:
+      labels: {app.kubernetes.io/name: planner, app.kubernetes.io/part-of: htnlift}
+      annotations: {prometheus.io/scrape: "true", prometheus.io/port: "9103", prometheus.io/path: /metrics}
+    spec:
+      containers:
+        - name: planner
+          image: htnlift/planner:0.1.0
+          args: ["htnlift", "serve", "planner"]
+          env:
+            - {name: HTNLIFT_PLANNER__HOST, value: "0.0.0.0"}
+            - {name: HTNLIFT_BUS__CONNECT, value: "tcp/zenoh:7447"}
+          ports:
+            - {name: grpc, containerPort: 50053}
+            - {name: metrics, containerPort: 9103}
+          readinessProbe: {grpc: {port: 50053}, periodSeconds: 5}
+          livenessProbe: {grpc: {port: 50053}, periodSeconds: 10, failureThreshold: 3, initialDelaySeconds: 30}
+          resources:
+            requests: {cpu: "1", memory: 2Gi}
+            limits: {memory: 2Gi}
+          volumeMounts: [{name: alfred, mountPath: /data/alfred, readOnly: true}]
+      volumes:
+        - name: alfred
+          persistentVolumeClaim: {claimName: alfred-data}
+---
+apiVersion: v1
+kind: Service
+metadata:
+  name: planner
+  labels: {app.kubernetes.io/name: planner, app.kubernetes.io/part-of: htnlift}
+spec:
+  selector: {app.kubernetes.io/name: planner}
+  ports:
+    - {name: grpc, port: 50053, targetPort: grpc}
+    - {name: metrics, port: 9103, targetPort: metrics}

@@ -1,0 +1,45 @@
+# htnlift vision: Deployment and Service. gRPC on 50052, Prometheus /metrics on 9102.
+apiVersion: apps/v1
+kind: Deployment
+metadata:
+  name: vision
+  labels: {app.kubernetes.io/name: vision, app.kubernetes.io/part-of: htnlift}
+spec:
+  replicas: 1
+  selector:
+    matchLabels: {app.kubernetes.io/name: vision}
+  template:
+    metadata:
+      labels: {app.kubernetes.io/name: vision, app.kubernetes.io/part-of: htnlift}
+      annotations: {prometheus.io/scrape: "true", prometheus.io/port: "9102", prometheus.io/path: /metrics}
+    spec:
+      containers:
+        - name: vision
+          image: htnlift/vision:0.1.0
+          args: ["htnlift", "serve", "vision"]
+          env:
+            - {name: HTNLIFT_VISION__HOST, value: "0.0.0.0"}
+            - {name: HTNLIFT_BUS__CONNECT, value: "tcp/zenoh:7447"}
+          ports:
+            - {name: grpc, containerPort: 50052}
+            - {name: metrics, containerPort: 9102}
+          readinessProbe: {grpc: {port: 50052}, periodSeconds: 5}
+          livenessProbe: {grpc: {port: 50052}, periodSeconds: 10, failureThreshold: 3, initialDelaySeconds: 30}
+          resources:
+            requests: {cpu: "1", memory: 2Gi}
+            limits: {memory: 2Gi}
+          volumeMounts: [{name: alfred, mountPath: /data/alfred, readOnly: true}]
+      volumes:
+        - name: alfred
+          persistentVolumeClaim: {claimName: alfred-data}
+---
+apiVersion: v1
+kind: Service
+metadata:
+  name: vision
+  labels: {app.kubernetes.io/name: vision, app.kubernetes.io/part-of: htnlift}
+spec:
+  selector: {app.kubernetes.io/name: vision}
+  ports:
+    - {name: grpc, port: 50052, targetPort: grpc}
+    - {name: metrics, port: 9102, targetPort: metrics}

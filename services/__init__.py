@@ -1,0 +1,1 @@
+"""htnlift: generalized HTN task learning as services over Zenoh and gRPC."""

@@ -1,0 +1,136 @@
+"""A thin Zenoh layer: a session from config, typed publish/subscribe, liveliness.
+
+Key expressions:
+  htnlift/<robot>/camera/frame         CameraFrame, controller -> vision
+  htnlift/<robot>/map/snapshot         MapSnapshot, vision -> anyone
+  htnlift/<robot>/episode/event        EpisodeEvent, controller -> anyone
+  htnlift/fleet/learner/domains        DomainVersionAnnounced, learner -> planners
+  htnlift/svc/<service>/<instance>     liveliness token of each running service process
+"fleet" and "svc" are reserved and cannot be robot names.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import socket
+from dataclasses import dataclass
+from typing import Any, Callable, TypeVar
+
+import zenoh
+
+from . import codec
+from .config import BusConfig
+
+log = logging.getLogger(__name__)
+ROOT = "htnlift"
+RESERVED_ROBOT_NAMES = {"fleet", "svc"}
+T = TypeVar("T")
+
+
+def robot_key(robot: str, *parts: str) -> str:
+    if robot in RESERVED_ROBOT_NAMES or not robot or any(c in robot for c in "/*$?#"):
+        raise ValueError(f"invalid robot name {robot!r}")
+    return "/".join((ROOT, robot, *parts))
+
+
+def camera_key(robot: str) -> str:
+    return robot_key(robot, "camera", "frame")
+
+
+def map_key(robot: str) -> str:
+    return robot_key(robot, "map", "snapshot")
+
+
+def episode_key(robot: str) -> str:
+    return robot_key(robot, "episode", "event")
+
+
+DOMAINS_KEY = f"{ROOT}/fleet/learner/domains"
+SERVICE_TOKEN_PREFIX = f"{ROOT}/svc"
+
+
+def instance_id() -> str:
+    return f"{socket.gethostname()}-{os.getpid()}"
+
+
+def zenoh_config(cfg: BusConfig, mode: str | None = None, listen: list[str] | None = None) -> zenoh.Config:
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode or cfg.mode))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(cfg.multicast_scouting))
+    endpoints = listen if listen is not None else cfg.listen
+    if endpoints:
+        conf.insert_json5("listen/endpoints", json.dumps(endpoints))
+    if cfg.connect and (mode or cfg.mode) != "router":
+        conf.insert_json5("connect/endpoints", json.dumps(cfg.connect))
+    return conf
+
+
+@dataclass(frozen=True)
+class AliveService:
+    name: str
+    instance: str
+
+
+class Bus:
+    """One Zenoh session. Callbacks run on Zenoh's threads: keep them short."""
+
+    def __init__(self, cfg: BusConfig) -> None:
+        zenoh.init_log_from_env_or("error")
+        self.cfg = cfg
+        self.session = zenoh.open(zenoh_config(cfg))
+        self._publishers: dict[str, Any] = {}
+        self._handles: list[Any] = []
+
+    def publish(self, key: str, msg: Any) -> None:
+        pub = self._publishers.get(key)
+        if pub is None:
+            pub = self._publishers[key] = self.session.declare_publisher(key)
+        pub.put(codec.encode(msg))
+
+    def subscribe(self, key: str, callback: Callable[[Any, str], None], expect: type | None = None) -> Any:
+        def on_sample(sample: zenoh.Sample) -> None:
+            try:
+                msg = codec.decode(sample.payload.to_bytes(), expect)
+            except codec.CodecError as exc:
+                log.warning("dropped undecodable message", extra={"key": str(sample.key_expr), "error": str(exc)})
+                return
+            try:
+                callback(msg, str(sample.key_expr))
+            except Exception:  # a subscriber's bug must not kill Zenoh's thread
+                log.exception("subscriber callback failed", extra={"key": str(sample.key_expr)})
+
+        sub = self.session.declare_subscriber(key, on_sample)
+        self._handles.append(sub)
+        return sub
+
+    def declare_alive(self, service: str, instance: str | None = None) -> Any:
+        token = self.session.liveliness().declare_token(f"{SERVICE_TOKEN_PREFIX}/{service}/{instance or instance_id()}")
+        self._handles.append(token)
+        return token
+
+    def alive(self, timeout_s: float = 1.0) -> list[AliveService]:
+        out = []
+        for reply in self.session.liveliness().get(f"{SERVICE_TOKEN_PREFIX}/**", timeout=timeout_s):
+            if reply.ok is None:
+                continue
+            parts = str(reply.ok.key_expr).split("/")
+            if len(parts) >= 4:
+                out.append(AliveService(parts[2], "/".join(parts[3:])))
+        return sorted(set(out), key=lambda a: (a.name, a.instance))
+
+    def close(self) -> None:
+        for handle in reversed(self._handles):
+            try:
+                handle.undeclare()
+            except Exception:  # already gone with a closing session
+                pass
+        self._handles.clear()
+        self._publishers.clear()
+        self.session.close()
+
+    def __enter__(self) -> "Bus":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()

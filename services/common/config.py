@@ -1,0 +1,193 @@
+"""Configuration: defaults in code, overridden by a YAML file, overridden by environment.
+
+File: `--config PATH` or `HTNLIFT_CONFIG`. Environment: `HTNLIFT_<KEY>` with `__` between
+nesting levels, e.g. `HTNLIFT_BUS__MODE=client`, `HTNLIFT_PLANNER__GRPC_PORT=6000`,
+`HTNLIFT_BUS__CONNECT=tcp/10.0.0.2:7447,tcp/10.0.0.3:7447` (lists are comma-separated).
+`HTNLIFT_ALFRED_ROOT` sets `alfred_root`.
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+import yaml
+
+PROJECT_ROOT = Path(__file__).resolve().parents[2]
+SERVICE_NAMES = ("llm", "vision", "planner", "controller", "learner")
+ENV_PREFIX = "HTNLIFT_"
+
+
+class ConfigError(ValueError):
+    """A configuration file or variable that cannot be used; the message names it."""
+
+
+@dataclass
+class BusConfig:
+    mode: str = "client"  # client | peer | router
+    connect: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
+    listen: list[str] = field(default_factory=list)
+    multicast_scouting: bool = False  # off: a stack on one host must not join another's
+
+
+@dataclass
+class RouterConfig:
+    listen: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
+
+
+@dataclass
+class ServiceConfig:
+    host: str = "127.0.0.1"  # bind address of gRPC and /metrics
+    grpc_port: int = 0
+    metrics_port: int = 0
+    address: str = ""  # how clients reach it; "" = host:grpc_port
+    workers: int = 8   # gRPC worker threads
+
+    @property
+    def target(self) -> str:
+        return self.address or f"{self.host}:{self.grpc_port}"
+
+
+@dataclass
+class SupervisorConfig:
+    backoff_initial_s: float = 0.5
+    backoff_max_s: float = 10.0
+    stable_after_s: float = 30.0  # a child up this long has its backoff reset
+    start_timeout_s: float = 90.0
+    stop_grace_s: float = 10.0
+
+
+def _service(grpc_port: int, metrics_port: int) -> Any:
+    return field(default_factory=lambda: ServiceConfig(grpc_port=grpc_port, metrics_port=metrics_port))
+
+
+@dataclass
+class Config:
+    robot: str = "robot0"
+    alfred_root: str = "../shared/alfred"  # relative paths are taken from the project root
+    run_dir: str = ".htnlift"  # pid and state files, logs, caches
+    log_level: str = "INFO"
+    log_format: str = "json"  # json | text
+    bus: BusConfig = field(default_factory=BusConfig)
+    router: RouterConfig = field(default_factory=RouterConfig)
+    supervisor: SupervisorConfig = field(default_factory=SupervisorConfig)
+    llm: ServiceConfig = _service(50051, 9101)
+    vision: ServiceConfig = _service(50052, 9102)
+    planner: ServiceConfig = _service(50053, 9103)
+    controller: ServiceConfig = _service(50054, 9104)
+    learner: ServiceConfig = _service(50055, 9105)
+
+    def service(self, name: str) -> ServiceConfig:
+        if name not in SERVICE_NAMES:
+            raise ConfigError(f"unknown service {name!r}; services are {', '.join(SERVICE_NAMES)}")
+        return getattr(self, name)
+
+    def resolve(self, path: str) -> Path:
+        p = Path(path).expanduser()
+        return p if p.is_absolute() else (PROJECT_ROOT / p).resolve()
+
+    @property
+    def alfred_path(self) -> Path:
+        return self.resolve(self.alfred_root)
+
+    @property
+    def run_path(self) -> Path:
+        return self.resolve(self.run_dir)
+
+
+def _coerce(value: Any, typ: Any, where: str) -> Any:
+    origin = typing.get_origin(typ)
+    if dataclasses.is_dataclass(typ):
+        if not isinstance(value, Mapping):
+            raise ConfigError(f"{where}: expected a mapping, got {value!r}")
+        return _build(typ, value, where)
+    if origin is list:
+        (item,) = typing.get_args(typ)
+        if isinstance(value, str):
+            value = [v.strip() for v in value.split(",") if v.strip()]
+        if not isinstance(value, list):
+            raise ConfigError(f"{where}: expected a list, got {value!r}")
+        return [_coerce(v, item, f"{where}[{i}]") for i, v in enumerate(value)]
+    if typ is bool:
+        if isinstance(value, bool):
+            return value
+        if str(value).lower() in ("1", "true", "yes", "on"):
+            return True
+        if str(value).lower() in ("0", "false", "no", "off"):
+            return False
+        raise ConfigError(f"{where}: expected a boolean, got {value!r}")
+    if typ in (int, float, str):
+        try:
+            return typ(value)
+        except (TypeError, ValueError):
+            raise ConfigError(f"{where}: expected {typ.__name__}, got {value!r}") from None
+    raise ConfigError(f"{where}: unsupported type {typ}")  # pragma: no cover
+
+
+def _build(cls: type, data: Mapping[str, Any], where: str) -> Any:
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(data) - names
+    if unknown:
+        raise ConfigError(f"{where}: unknown key(s) {', '.join(sorted(unknown))}; known: {', '.join(sorted(names))}")
+    base = cls()
+    for key, value in data.items():
+        setattr(base, key, _coerce(value, hints[key], f"{where}.{key}" if where else key))
+    return base
+
+
+def _merge(into: dict[str, Any], update: Mapping[str, Any]) -> dict[str, Any]:
+    for key, value in update.items():
+        if isinstance(value, Mapping) and isinstance(into.get(key), dict):
+            _merge(into[key], value)
+        else:
+            into[key] = value
+    return into
+
+
+def _env_overrides(env: Mapping[str, str]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for name, value in env.items():
+        if not name.startswith(ENV_PREFIX) or name == ENV_PREFIX + "CONFIG":
+            continue
+        path = name[len(ENV_PREFIX):].lower().split("__")
+        node = out
+        for part in path[:-1]:
+            node = node.setdefault(part, {})
+        node[path[-1]] = value
+    return out
+
+
+def to_dict(cfg: Config) -> dict[str, Any]:
+    return dataclasses.asdict(cfg)
+
+
+def load_config(path: str | os.PathLike[str] | None = None, env: Mapping[str, str] | None = None) -> Config:
+    """Defaults < file < environment. Raises ConfigError naming the bad file or key."""
+    env = os.environ if env is None else env
+    data: dict[str, Any] = {}
+    path = path or env.get(ENV_PREFIX + "CONFIG")
+    if path:
+        p = Path(path)
+        try:
+            loaded = yaml.safe_load(p.read_text()) or {}
+        except FileNotFoundError:
+            raise ConfigError(f"config file not found: {p}") from None
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"config file {p} is not valid YAML: {exc}") from None
+        if not isinstance(loaded, dict):
+            raise ConfigError(f"config file {p}: top level must be a mapping")
+        _merge(data, loaded)
+    _merge(data, _env_overrides(env))
+    try:
+        return _build(Config, data, "")
+    except ConfigError as exc:
+        raise ConfigError(f"{exc} (from {path or 'environment'})") from None
+
+
+def dump_config(cfg: Config, path: Path) -> None:
+    path.write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))

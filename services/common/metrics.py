@@ -1,0 +1,26 @@
+"""Prometheus metrics shared by every service, and the /metrics endpoint."""
+from __future__ import annotations
+
+from prometheus_client import Counter, Gauge, Histogram, start_http_server
+
+RPC_REQUESTS = Counter(
+    "htnlift_rpc_requests_total", "gRPC requests handled", ["service", "method", "code"]
+)
+RPC_SECONDS = Histogram(
+    "htnlift_rpc_seconds", "gRPC handling time", ["service", "method"],
+    buckets=(0.001, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30, 60),
+)
+SERVICE_INFO = Gauge("htnlift_service_up", "1 while the service is serving", ["service", "instance"])
+DEPENDENCY_HEALTHY = Gauge(
+    "htnlift_dependency_healthy", "1 when a service this one calls answers its health check",
+    ["service", "dependency"],
+)
+BUS_MESSAGES = Counter(
+    "htnlift_bus_messages_total", "bus messages by direction and key kind", ["service", "direction", "kind"]
+)
+
+
+def start_metrics(host: str, port: int) -> tuple[object, int]:
+    """Serve /metrics on host:port (port 0 picks a free one); returns (server, port)."""
+    server, _thread = start_http_server(port, addr=host)
+    return server, server.server_port

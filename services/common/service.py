@@ -1,0 +1,76 @@
+"""The base every service process runs on: config, logs, /metrics, bus, liveliness, gRPC,
+health, and a graceful stop on SIGTERM or SIGINT."""
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+from dataclasses import dataclass, field
+from typing import Callable
+
+from .bus import Bus, instance_id
+from .config import Config
+from .logs import setup_logging
+from .metrics import DEPENDENCY_HEALTHY, SERVICE_INFO, start_metrics
+from .rpc import Registration, RpcServer, health_status
+
+
+@dataclass
+class ServiceContext:
+    """What a service's servicers are built from."""
+    name: str
+    config: Config
+    bus: Bus
+    log: logging.Logger
+    stopping: threading.Event
+    # called on shutdown, in reverse order of registration
+    on_stop: list[Callable[[], None]] = field(default_factory=list)
+
+
+@dataclass
+class ServiceSpec:
+    name: str
+    build: Callable[[ServiceContext], list[Registration]]
+    dependencies: tuple[str, ...] = ()  # services whose health this one watches
+
+
+def _watch_dependencies(ctx: ServiceContext, deps: tuple[str, ...], period_s: float = 2.0) -> None:
+    while not ctx.stopping.is_set():
+        for dep in deps:
+            ok = health_status(ctx.config.service(dep).target, timeout_s=1.0) == "SERVING"
+            DEPENDENCY_HEALTHY.labels(ctx.name, dep).set(1 if ok else 0)
+        ctx.stopping.wait(period_s)
+
+
+def run_service(spec: ServiceSpec, config: Config) -> int:
+    log = setup_logging(spec.name, config.log_level, config.log_format)
+    svc_cfg = config.service(spec.name)
+    stopping = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda signum, _frame: stopping.set())
+
+    _metrics_server, metrics_port = start_metrics(svc_cfg.host, svc_cfg.metrics_port)
+    bus = Bus(config.bus)
+    ctx = ServiceContext(spec.name, config, bus, log, stopping)
+    server = RpcServer(spec.name, svc_cfg.host, svc_cfg.grpc_port, spec.build(ctx), workers=svc_cfg.workers)
+    server.start()
+    instance = instance_id()
+    bus.declare_alive(spec.name, instance)
+    SERVICE_INFO.labels(spec.name, instance).set(1)
+    if spec.dependencies:
+        threading.Thread(target=_watch_dependencies, args=(ctx, spec.dependencies), daemon=True).start()
+    log.info("serving", extra={"grpc": f"{svc_cfg.host}:{server.port}", "metrics": f"{svc_cfg.host}:{metrics_port}",
+                               "bus_mode": config.bus.mode, "bus_connect": config.bus.connect})
+    stopping.wait()
+
+    log.info("stopping")
+    SERVICE_INFO.labels(spec.name, instance).set(0)
+    server.stop(grace_s=config.supervisor.stop_grace_s / 2)
+    for hook in reversed(ctx.on_stop):
+        try:
+            hook()
+        except Exception:
+            log.exception("stop hook failed")
+    bus.close()
+    log.info("stopped")
+    return 0

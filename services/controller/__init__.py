@@ -1,0 +1,1 @@
+"""The robot-side agent: RunEpisode."""

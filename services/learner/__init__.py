@@ -1,0 +1,1 @@
+"""Offline learning of generalized HTN domains: Learn, Status, GetDomains."""

@@ -1,0 +1,1 @@
+"""LLM serving and NL2FL: Generate, Embed, ParseInstruction, ClassifyTask."""

@@ -1,0 +1,1 @@
+"""HTN planning with hard timeouts: Plan, ListDomains."""

@@ -1,0 +1,143 @@
+"""`htnlift up`, `down` and `status`: start the supervised stack in the background, stop it,
+and report each service's health, pid, uptime and restarts."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass
+
+from ..common.bus import Bus
+from ..common.config import SERVICE_NAMES, Config
+from ..common.rpc import health_status
+from .router import router_reachable
+from .supervisor import PID_FILE, STATE_FILE, child_argv, tail
+
+
+@dataclass
+class ServiceStatus:
+    name: str
+    healthy: bool
+    pid: int | None
+    uptime_s: float | None
+    restarts: int
+    health: str
+    on_bus: bool
+
+
+def _pid_alive(pid: int | None) -> bool:
+    if not pid:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def supervisor_pid(config: Config) -> int | None:
+    try:
+        pid = int((config.run_path / PID_FILE).read_text())
+    except (OSError, ValueError):
+        return None
+    return pid if _pid_alive(pid) else None
+
+
+def _read_state(config: Config) -> dict:
+    try:
+        return json.loads((config.run_path / STATE_FILE).read_text())
+    except (OSError, ValueError):
+        return {"children": {}}
+
+
+def stack_status(config: Config, check_bus: bool = True) -> dict:
+    state = _read_state(config)
+    now = time.time()
+    on_bus: set[str] = set()
+    router_up = router_reachable(config)
+    if check_bus and router_up:
+        try:
+            with Bus(config.bus) as bus:
+                on_bus = {a.name for a in bus.alive(timeout_s=1.0)}
+        except Exception:  # the bus is reported as absent rather than failing status
+            on_bus = set()
+    services = []
+    for name in SERVICE_NAMES:
+        child = state["children"].get(name, {})
+        pid = child.get("pid") if _pid_alive(child.get("pid")) else None
+        health = health_status(config.service(name).target, timeout_s=1.0)
+        services.append(ServiceStatus(
+            name=name, healthy=health == "SERVING", pid=pid,
+            uptime_s=round(now - child["started_at"], 1) if pid and child.get("started_at") else None,
+            restarts=int(child.get("restarts", 0)), health=health, on_bus=name in on_bus,
+        ))
+    router = state["children"].get("router", {})
+    return {
+        "services": [asdict(s) for s in services],
+        "router": {"reachable": router_up, "pid": router.get("pid") if _pid_alive(router.get("pid")) else None,
+                   "restarts": int(router.get("restarts", 0)), "listen": config.router.listen},
+        "supervisor": {"pid": supervisor_pid(config)},
+    }
+
+
+def format_status(status: dict) -> str:
+    rows = [f"{'service':<11} {'health':<12} {'pid':>7} {'uptime_s':>9} {'restarts':>8}  bus"]
+    for s in status["services"]:
+        rows.append(f"{s['name']:<11} {s['health']:<12} {s['pid'] or '-':>7} "
+                    f"{s['uptime_s'] if s['uptime_s'] is not None else '-':>9} {s['restarts']:>8}  "
+                    f"{'yes' if s['on_bus'] else 'no'}")
+    healthy = sum(s["healthy"] for s in status["services"])
+    r = status["router"]
+    rows.append(f"router {'reachable' if r['reachable'] else 'DOWN'} on {', '.join(r['listen'])}; "
+                f"supervisor pid {status['supervisor']['pid'] or '-'}; {healthy}/{len(status['services'])} healthy")
+    return "\n".join(rows)
+
+
+def up(config: Config, config_path: str | None, out=sys.stderr) -> int:
+    proc = None
+    if supervisor_pid(config):
+        print(f"stack already running (supervisor pid {supervisor_pid(config)})", file=out)
+    else:
+        run = config.run_path
+        (run / "logs").mkdir(parents=True, exist_ok=True)
+        argv = child_argv("router", config_path)[:-1] + ["supervise"]
+        with (run / "logs" / "supervisor.log").open("ab") as log:
+            proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
+                                    start_new_session=True)
+        print(f"started supervisor pid {proc.pid}; logs in {run / 'logs'}", file=out)
+    deadline = time.time() + config.supervisor.start_timeout_s
+    status = stack_status(config, check_bus=False)
+    while time.time() < deadline:
+        status = stack_status(config, check_bus=False)
+        if all(s["healthy"] for s in status["services"]):
+            print(format_status(stack_status(config)), file=out)
+            return 0
+        if (proc.poll() is not None) if proc else not supervisor_pid(config):
+            break
+        time.sleep(0.5)
+    print(format_status(status), file=out)
+    print("stack did not become healthy; last supervisor log lines:", file=out)
+    for line in tail(config.run_path / "logs" / "supervisor.log", 10):
+        print("  " + line, file=out)
+    return 1
+
+
+def down(config: Config, out=sys.stderr) -> int:
+    pid = supervisor_pid(config)
+    if not pid:
+        print("stack is not running", file=out)
+        return 0
+    os.kill(pid, signal.SIGTERM)
+    deadline = time.time() + config.supervisor.stop_grace_s * 2 + 5
+    while time.time() < deadline and _pid_alive(pid):
+        time.sleep(0.2)
+    if _pid_alive(pid):
+        print(f"supervisor {pid} did not stop; killing its process group", file=out)
+        os.killpg(os.getpgid(pid), signal.SIGKILL)
+    print("stack stopped", file=out)
+    return 0

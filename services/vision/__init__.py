@@ -1,0 +1,1 @@
+"""Semantic mapping from egocentric depth and segmentation: GetMap, GetInventory, Reset."""

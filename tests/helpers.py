@@ -1,0 +1,89 @@
+"""Helpers for tests that run real processes: a router, services, the supervisor, on
+127.0.0.1 with free ports."""
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Callable
+
+import yaml
+
+from services.common.config import SERVICE_NAMES, Config, load_config
+from services.common.rpc import health_status
+
+PROJECT_ROOT = Path(__file__).resolve().parents[1]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_until(pred: Callable[[], bool], timeout_s: float, what: str, period_s: float = 0.1) -> float:
+    start = time.time()
+    while time.time() - start < timeout_s:
+        if pred():
+            return time.time() - start
+        time.sleep(period_s)
+    raise AssertionError(f"timed out after {timeout_s}s waiting for {what}")
+
+
+def write_stack_config(tmp: Path, **extra) -> tuple[Path, Config]:
+    """A config file with every port free and the run dir under tmp."""
+    router = f"tcp/127.0.0.1:{free_port()}"
+    data = {
+        "run_dir": str(tmp / "run"),
+        "log_format": "json",
+        "bus": {"mode": "client", "connect": [router]},
+        "router": {"listen": [router]},
+        "supervisor": {"stop_grace_s": 4},
+    }
+    for name in SERVICE_NAMES:
+        data[name] = {"grpc_port": free_port(), "metrics_port": free_port()}
+    for key, value in extra.items():
+        data.setdefault(key, {}).update(value) if isinstance(value, dict) else data.__setitem__(key, value)
+    path = tmp / "htnlift.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path, load_config(path, env={})
+
+
+def clean_env(**extra: str) -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("HTNLIFT_")}
+    env.update(extra)
+    return env
+
+
+def spawn(args: list[str], config_path: Path | None, env: dict[str, str] | None = None, log: Path | None = None) -> subprocess.Popen:
+    argv = [sys.executable, "-m", "services.cli"] + (["--config", str(config_path)] if config_path else []) + args
+    out = log.open("ab") if log else subprocess.DEVNULL
+    proc = subprocess.Popen(argv, cwd=PROJECT_ROOT, env=env or clean_env(), stdout=out, stderr=subprocess.STDOUT)
+    proc.log_path = log  # type: ignore[attr-defined]
+    return proc
+
+
+def stop(proc: subprocess.Popen, timeout_s: float = 10) -> int:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    return proc.returncode
+
+
+def wait_serving(target: str, proc: subprocess.Popen | None = None, timeout_s: float = 30) -> None:
+    """Wait for SERVING; if the process dies first, fail at once with its log."""
+    def ready() -> bool:
+        if proc is not None and proc.poll() is not None:
+            log = getattr(proc, "log_path", None)
+            text = log.read_text()[-3000:] if log and log.exists() else "(no log)"
+            raise AssertionError(f"process for {target} exited with {proc.returncode}:\n{text}")
+        return health_status(target, timeout_s=0.5) == "SERVING"
+    wait_until(ready, timeout_s, f"{target} SERVING")

@@ -1,0 +1,67 @@
+"""Pub/sub and liveliness between separate processes through a real Zenoh router."""
+from __future__ import annotations
+
+import subprocess
+import sys
+import threading
+
+import numpy as np
+
+from services.common.bus import Bus, camera_key
+from services.common.messages import CameraFrame
+
+from .helpers import PROJECT_ROOT, clean_env, spawn, stop, wait_serving, wait_until
+
+PUBLISHER = """
+import sys, time, numpy as np
+from services.common.bus import Bus, camera_key
+from services.common.config import load_config
+from services.common.messages import AgentPose, CameraFrame
+cfg = load_config(sys.argv[1])
+with Bus(cfg.bus) as bus:
+    for step in range(60):
+        depth = np.full((300, 300), step / 10, dtype=np.float32)
+        ids = np.full((300, 300), step, dtype=np.int32)
+        bus.publish(camera_key("r7"), CameraFrame("r7", "ep", step, AgentPose(1, 0.9, 2, 90, 30), depth, ids, {step: "Apple"}))
+        time.sleep(0.05)
+"""
+
+
+def test_pubsub_between_processes(stack_config, router):
+    path, cfg = stack_config
+    got: list[CameraFrame] = []
+    done = threading.Event()
+
+    def on_frame(msg, key):
+        got.append(msg)
+        if len(got) >= 5:
+            done.set()
+
+    with Bus(cfg.bus) as bus:
+        bus.subscribe(camera_key("r7"), on_frame, expect=CameraFrame)
+        pub = subprocess.Popen([sys.executable, "-c", PUBLISHER, str(path)], cwd=PROJECT_ROOT, env=clean_env())
+        try:
+            assert done.wait(20), f"received {len(got)} frames"
+        finally:
+            pub.kill()
+            pub.wait()
+    frame = got[-1]
+    assert frame.robot == "r7" and frame.pose.rotation == 90.0
+    assert frame.depth.dtype == np.float32 and frame.depth.shape == (300, 300)
+    assert np.all(frame.depth == np.float32(frame.step / 10)) and frame.classes == {frame.step: "Apple"}
+    steps = [f.step for f in got]
+    assert steps == sorted(steps)  # one publisher, reliable transport: in order
+
+
+def test_liveliness_lists_who_is_up(stack_config, router, tmp_path):
+    path, cfg = stack_config
+    proc = spawn(["serve", "learner"], path, log=tmp_path / "learner.log")
+    try:
+        wait_serving(cfg.learner.target, proc)
+        with Bus(cfg.bus) as bus:
+            wait_until(lambda: "learner" in {a.name for a in bus.alive()}, 10, "learner token")
+            proc.kill()
+            proc.wait()
+            wait_until(lambda: "learner" not in {a.name for a in bus.alive()}, 15, "learner token gone")
+    finally:
+        stop(proc)

@@ -1,0 +1,89 @@
+"""Codec round trips of every bus message type, and refusal of what is not a message."""
+from __future__ import annotations
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
+
+from services.common import codec
+from services.common.messages import (AgentPose, CameraFrame, DomainVersionAnnounced, EpisodeEvent,
+                                      MapSnapshot)
+
+POSE = AgentPose(x=1.25, y=0.9, z=-2.5, rotation=90.0, horizon=30.0)
+SAMPLES = {
+    "AgentPose": POSE,
+    "CameraFrame": CameraFrame(
+        robot="r1", episode_id="e1", step=7, pose=POSE,
+        depth=np.random.default_rng(0).random((300, 300), dtype=np.float32),
+        instance_ids=np.arange(300 * 300, dtype=np.int32).reshape(300, 300) % 17,
+        classes={1: "Apple", 16: "CounterTop"}, stamp=12.5),
+    "MapSnapshot": MapSnapshot(robot="r1", episode_id="e1", step=3, cell_m=0.05, origin_x=-6.0, origin_z=-6.0,
+                               channels=["Apple", "obstacle", "explored"],
+                               data=np.zeros((3, 240, 240), dtype=np.uint8)),
+    "DomainVersionAnnounced": DomainVersionAnnounced(version="v0003", directory="/d/v0003", manifest_sha256="ab" * 32,
+                                                     domains={"pick_and_place_simple": "pick_and_place_simple.hddl"}),
+    "EpisodeEvent": EpisodeEvent(robot="r1", episode_id="e1", stage="planning", detail="PLAN 12 steps", step=40),
+}
+
+
+def _equal(a, b) -> bool:
+    if isinstance(a, np.ndarray):
+        return isinstance(b, np.ndarray) and a.dtype == b.dtype and a.shape == b.shape and np.array_equal(a, b)
+    if hasattr(a, "__dataclass_fields__"):
+        return type(a) is type(b) and all(_equal(getattr(a, f), getattr(b, f)) for f in a.__dataclass_fields__)
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(_equal(a[k], b[k]) for k in a)
+    if isinstance(a, list):
+        return len(a) == len(b) and all(_equal(x, y) for x, y in zip(a, b))
+    return a == b and type(a) is type(b)
+
+
+def test_every_registered_message_has_a_sample():
+    assert set(codec.registered_messages()) == set(SAMPLES)
+
+
+@pytest.mark.parametrize("name", sorted(SAMPLES))
+def test_round_trip(name):
+    msg = SAMPLES[name]
+    back = codec.decode(codec.encode(msg))
+    assert _equal(msg, back)
+    assert codec.decode(codec.encode(msg), expect=type(msg)) is not None
+
+
+def test_wrong_expected_type_is_refused():
+    with pytest.raises(codec.CodecError, match="expected MapSnapshot"):
+        codec.decode(codec.encode(SAMPLES["EpisodeEvent"]), expect=MapSnapshot)
+
+
+def test_schema_version_travels_and_is_checked():
+    raw = msgpack.unpackb(codec.encode(POSE))
+    assert raw["schema"] == codec.SCHEMA_VERSION and raw["type"] == "AgentPose"
+    raw["schema"] = codec.SCHEMA_VERSION + 1
+    with pytest.raises(codec.CodecError, match="schema version"):
+        codec.decode(msgpack.packb(raw))
+
+
+@pytest.mark.parametrize("payload", [b"", b"\xc1garbage", msgpack.packb([1, 2]),
+                                     msgpack.packb({"schema": 1, "type": "Nope", "body": {}}),
+                                     msgpack.packb({"schema": 1, "type": "AgentPose", "body": {"x": 1}})])
+def test_garbage_is_refused(payload):
+    with pytest.raises(codec.CodecError):
+        codec.decode(payload)
+
+
+def test_unregistered_type_cannot_be_encoded():
+    with pytest.raises(codec.CodecError):
+        codec.encode(object())
+
+
+@settings(max_examples=60, deadline=None)
+@given(hnp.arrays(dtype=st.sampled_from([np.uint8, np.int32, np.int64, np.float32, np.float64, np.bool_]),
+                  shape=hnp.array_shapes(min_dims=1, max_dims=3, max_side=16)))
+def test_arrays_round_trip(arr):
+    snap = MapSnapshot(robot="r", episode_id="e", step=0, cell_m=0.05, origin_x=0, origin_z=0, channels=[], data=arr)
+    back = codec.decode(codec.encode(snap))
+    assert back.data.dtype == arr.dtype and back.data.shape == arr.shape
+    assert np.array_equal(back.data, arr, equal_nan=arr.dtype.kind == "f")
