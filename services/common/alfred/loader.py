@@ -1,0 +1,68 @@
+"""Finding and loading trajectories. Never reads the goal off a path: held-out splits use
+opaque directory names."""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+from typing import Iterator
+
+from .records import FieldError, Trajectory
+
+TRAJ_FILE = "traj_data.json"
+
+
+class AlfredFormatError(ValueError):
+    """A trajectory file that cannot be used; the message names the file and the field."""
+
+    def __init__(self, path: Path | str, problem: str, field: str = "") -> None:
+        super().__init__(f"{path}: {problem}")
+        self.path, self.field = str(path), field
+
+
+def find_trajectories(data_dir: Path | str) -> list[Path]:
+    """Every traj_data.json below data_dir, at any depth, in a stable order."""
+    root = Path(data_dir)
+    if not root.is_dir():
+        raise FileNotFoundError(f"data directory not found: {root}")
+    found = []
+    for dirpath, dirnames, filenames in os.walk(root, followlinks=True):
+        dirnames.sort()
+        if TRAJ_FILE in filenames:
+            found.append(Path(dirpath) / TRAJ_FILE)
+    return sorted(found)
+
+
+def load_trajectory(path: Path | str) -> Trajectory:
+    path = Path(path)
+    if path.is_dir():
+        path = path / TRAJ_FILE
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise AlfredFormatError(path, "file not found") from None
+    except json.JSONDecodeError as exc:
+        raise AlfredFormatError(path, f"not valid JSON ({exc.msg} at line {exc.lineno})") from None
+    try:
+        return Trajectory.parse(data, str(path))
+    except FieldError as exc:
+        raise AlfredFormatError(path, f"field {exc}", exc.path) from None
+
+
+def iter_trajectories(data_dir: Path | str, limit: int | None = None) -> Iterator[Trajectory]:
+    for i, path in enumerate(find_trajectories(data_dir)):
+        if limit is not None and i >= limit:
+            return
+        yield load_trajectory(path)
+
+
+def data_hash(data_dir: Path | str) -> str:
+    """A content hash of every trajectory under data_dir (paths relative, bytes): the cache
+    key of anything trained or derived from it."""
+    root = Path(data_dir)
+    h = hashlib.sha256()
+    for path in find_trajectories(root):
+        h.update(str(path.relative_to(root)).encode())
+        h.update(hashlib.sha256(path.read_bytes()).digest())
+    return h.hexdigest()

@@ -1,0 +1,60 @@
+"""The egocentric camera: one model for the simulator's renderer and the vision service.
+
+World frame (AI2-THOR's): y up; yaw `rotation` 0 faces +z and 90 faces +x; `horizon` is the
+pitch, positive looking down. Depth is z-depth (along the optical axis), in metres."""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+
+CAMERA_HEIGHT_ABOVE_AGENT_M = 0.675  # THOR's camera sits this far above the agent's y (0.90 -> 1.576 m)
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    width: int = 300
+    height: int = 300
+    hfov_deg: float = 60.0
+
+    @property
+    def focal(self) -> float:
+        return (self.width / 2) / math.tan(math.radians(self.hfov_deg) / 2)
+
+    @cached_property
+    def rays(self) -> np.ndarray:
+        """(H, W, 3) camera-frame ray directions (x right, y up, z forward = 1)."""
+        c = (np.arange(self.width) + 0.5 - self.width / 2) / self.focal
+        r = -(np.arange(self.height) + 0.5 - self.height / 2) / self.focal
+        xs, ys = np.meshgrid(c, r)
+        return np.stack([xs, ys, np.ones_like(xs)], axis=-1)
+
+
+def camera_axes(rotation_deg: float, horizon_deg: float) -> np.ndarray:
+    """Rows: right, up, forward of the camera in world coordinates."""
+    yaw, pitch = math.radians(rotation_deg), math.radians(horizon_deg)
+    forward_flat = np.array([math.sin(yaw), 0.0, math.cos(yaw)])
+    right = np.array([math.cos(yaw), 0.0, -math.sin(yaw)])
+    up0 = np.array([0.0, 1.0, 0.0])
+    forward = forward_flat * math.cos(pitch) - up0 * math.sin(pitch)
+    up = up0 * math.cos(pitch) + forward_flat * math.sin(pitch)
+    return np.stack([right, up, forward])
+
+
+def world_to_camera(points: np.ndarray, eye: np.ndarray, axes: np.ndarray) -> np.ndarray:
+    return (np.asarray(points) - eye) @ axes.T
+
+
+def project(points_cam: np.ndarray, intr: Intrinsics) -> np.ndarray:
+    """(N, 3) camera-frame points -> (N, 2) pixel (col, row); z must be > 0."""
+    z = points_cam[:, 2]
+    col = points_cam[:, 0] / z * intr.focal + intr.width / 2
+    row = -points_cam[:, 1] / z * intr.focal + intr.height / 2
+    return np.stack([col, row], axis=1)
+
+
+def depth_to_points(depth: np.ndarray, eye: np.ndarray, axes: np.ndarray, intr: Intrinsics) -> np.ndarray:
+    """Back-project a z-depth image to (H, W, 3) world points."""
+    return eye + (intr.rays * depth[..., None]) @ axes

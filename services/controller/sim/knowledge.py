@@ -1,0 +1,387 @@
+"""What a floor plan holds, built from a data directory.
+
+A floor plan's static objects (counters, cabinets, sinks, lamps, ...) keep their ids across
+trajectories, but the layouts list only some of them; every trajectory of the floor plan in the
+data directory that names one adds it. Where each movable object starts (in or on which
+receptacle) is inferred from geometry alone: a receptacle class's prior (how far from its id's
+pivot, and at which height, objects on it lie) is learned from the train split's expert plans;
+instance boxes are then fitted to the objects the floor plan's trajectories put on each
+receptacle. The expert plans of the data being evaluated are never read for this; they only
+serve to report how often the inference agrees with them (`inference_agreement`).
+"""
+from __future__ import annotations
+
+import json
+import math
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ...common.alfred import Ontology, Trajectory, class_of, data_hash, load_layout, pivot_of
+from ...common.alfred.ids import format_id
+from ...common.alfred.loader import find_trajectories, load_trajectory
+from .shapes import MIN_FOOTPRINT, MIN_HEIGHT, RECEPTACLE_KIND, size_of
+
+GRID_M = 0.25
+PRIOR_VERSION = 2
+
+
+@dataclass(frozen=True)
+class Box:
+    lo: tuple[float, float, float]
+    hi: tuple[float, float, float]
+
+    @property
+    def center(self) -> np.ndarray:
+        return (np.array(self.lo) + np.array(self.hi)) / 2
+
+    @property
+    def half(self) -> np.ndarray:
+        return (np.array(self.hi) - np.array(self.lo)) / 2
+
+    @staticmethod
+    def around(center, size) -> "Box":
+        c, h = np.asarray(center, float), np.asarray(size, float) / 2
+        return Box(tuple(c - h), tuple(c + h))
+
+    def excess(self, p: np.ndarray) -> tuple[float, float]:
+        """(horizontal, vertical) distance of p outside the box."""
+        lo, hi = np.array(self.lo), np.array(self.hi)
+        out = np.maximum(lo - p, 0) + np.maximum(p - hi, 0)
+        return float(out[0] + out[2]), float(out[1])
+
+
+@dataclass(frozen=True)
+class ReceptaclePrior:
+    half_xz: float  # objects on it lie within this of the pivot, horizontally (p90)
+    dy_lo: float    # and between these heights relative to the pivot (p3, p97)
+    dy_hi: float
+    dy_med: float
+    samples: int
+
+
+DEFAULT_PRIOR = ReceptaclePrior(0.3, -0.6, 1.2, 0.3, 0)
+MOVABLE_PRIOR = ReceptaclePrior(0.14, -0.06, 0.2, 0.03, 0)
+
+
+@dataclass
+class TrainKnowledge:
+    """What the world takes from the train split's expert demonstrations (class level only)."""
+    priors: dict[str, ReceptaclePrior]
+    # (object class, receptacle class) pairs experts put that the ontology's lists leave out:
+    # the lists are for sampling goals, and miss where a knife is put down after slicing.
+    extra_accepts: frozenset[tuple[str, str]]
+
+
+def learn_train_knowledge(trajectories, ontology: Ontology) -> TrainKnowledge:
+    """Priors from expert plans: where picked objects lay relative to the pivot of the
+    receptacle the plan picked them from; and the put pairs the ontology misses."""
+    offsets: dict[str, list[np.ndarray]] = defaultdict(list)
+    extra: set[tuple[str, str]] = set()
+    for traj in trajectories:
+        for step in traj.high_pddl:
+            pa = step.planner_action
+            if pa.get("action") != "PickupObject" or "coordinateReceptacleObjectId" not in pa:
+                continue
+            rcls, coords = pa["coordinateReceptacleObjectId"]
+            oid = pa.get("objectId", "")
+            if len(oid.split("|")) != 4:
+                continue
+            pivot = np.array([coords[0], coords[4], coords[2]]) / 4
+            offsets[rcls].append(np.array(pivot_of(oid)) - pivot)
+        held = None
+        for a in traj.low_actions:
+            if a.action == "PickupObject":
+                held = class_of(a.object_id)
+            elif a.action == "PutObject" and held:
+                pair = (held, class_of(a.receptacle_object_id))
+                if not ontology.accepts(pair[1], pair[0]):
+                    extra.add(pair)
+    priors = {}
+    for rcls, offs in offsets.items():
+        a = np.array(offs)
+        if len(a) < 5:
+            continue
+        priors[rcls] = ReceptaclePrior(
+            half_xz=float(max(np.percentile(np.abs(a[:, [0, 2]]), 90), 0.1)),
+            dy_lo=float(np.percentile(a[:, 1], 3)) - 0.05, dy_hi=float(np.percentile(a[:, 1], 97)) + 0.05,
+            dy_med=float(np.median(a[:, 1])), samples=len(a))
+    return TrainKnowledge(priors, frozenset(extra))
+
+
+def load_train_knowledge(alfred_root: Path, ontology: Ontology, cache_dir: Path | None) -> TrainKnowledge:
+    """Learned from `<alfred_root>/json_2.1.0/train`, cached under cache_dir by the data's hash."""
+    train = Path(alfred_root) / "json_2.1.0" / "train"
+    key = data_hash(train)[:16]
+    cache = cache_dir / f"world-train-knowledge-v{PRIOR_VERSION}-{key}.json" if cache_dir else None
+    if cache and cache.exists():
+        data = json.loads(cache.read_text())
+        return TrainKnowledge({k: ReceptaclePrior(**v) for k, v in data["priors"].items()},
+                              frozenset(tuple(p) for p in data["extra_accepts"]))
+    tk = learn_train_knowledge((load_trajectory(p) for p in find_trajectories(train)), ontology)
+    if cache:
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        tmp = cache.with_suffix(".tmp")
+        tmp.write_text(json.dumps({"priors": {k: vars(v) for k, v in tk.priors.items()},
+                                   "extra_accepts": sorted(tk.extra_accepts)}, indent=1))
+        tmp.replace(cache)
+    return tk
+
+
+@dataclass
+class StaticObject:
+    id: str
+    cls: str
+    pivot: np.ndarray  # where it is: its id's position, or for a compound id the part's own
+    box: Box | None = None
+    id_pivot: np.ndarray = None  # the position its id encodes
+
+    def __post_init__(self) -> None:
+        if self.id_pivot is None:
+            self.id_pivot = self.pivot
+
+
+def _named_ids(traj: Trajectory) -> set[str]:
+    ids = set()
+    for a in traj.low_actions:
+        ids.update(i for i in (a.object_id, a.receptacle_object_id) if i)
+    for step in traj.high_pddl:
+        pa = step.planner_action
+        for k in ("objectId", "receptacleObjectId"):
+            if isinstance(pa.get(k), str) and pa[k].count("|") >= 3:
+                ids.add(pa[k])
+    return ids
+
+
+def agent_path(traj: Trajectory) -> list[tuple[float, float]]:
+    """The positions the expert stood on: the start, then every MoveAhead."""
+    s = traj.scene.agent_start
+    x, z, rot = s.x, s.z, s.rotation
+    out = [(x, z)]
+    for a in traj.low_actions:
+        if a.action == "MoveAhead":
+            r = math.radians(rot)
+            x, z = x + GRID_M * math.sin(r), z + GRID_M * math.cos(r)
+            out.append((x, z))
+        elif a.action == "RotateLeft":
+            rot = (rot - 90) % 360
+        elif a.action == "RotateRight":
+            rot = (rot + 90) % 360
+    return out
+
+
+def grid_cell(x: float, z: float) -> tuple[int, int]:
+    return round(x / GRID_M), round(z / GRID_M)
+
+
+def receptacle_cost(obj_cls: str, p: np.ndarray, rcls: str, pivot: np.ndarray, box: Box | None,
+                    prior: ReceptaclePrior, ontology: Ontology) -> float:
+    """How unlikely it is that an object at p starts in or on this receptacle (inf: cannot)."""
+    if not ontology.accepts(rcls, obj_cls):
+        return math.inf
+    d = p - pivot
+    if box is not None:
+        eh, ev = box.excess(p)
+    else:
+        eh = max(0.0, abs(d[0]) - prior.half_xz) + max(0.0, abs(d[2]) - prior.half_xz)
+        ev = max(0.0, prior.dy_lo - d[1]) + max(0.0, d[1] - prior.dy_hi)
+    return eh + 2 * ev + 0.02 * math.hypot(d[0], d[2])
+
+
+def _fit_box(rec: StaticObject, contents: list[tuple[str, np.ndarray]], prior: ReceptaclePrior) -> Box:
+    kind = RECEPTACLE_KIND.get(rec.cls, "surface")
+    px, py, pz = rec.pivot
+    foot = MIN_FOOTPRINT[kind] / 2
+    xs, zs = [px - foot, px + foot], [pz - foot, pz + foot]
+    bottoms, tops = [], []
+    for cls, p in contents:
+        w, h, d = size_of(cls)
+        r = max(w, d) / 2
+        xs += [p[0] - r, p[0] + r]
+        zs += [p[2] - r, p[2] + r]
+        bottoms.append(p[1] - h / 2)
+        tops.append(p[1] + h / 2)
+    x0, x1, z0, z1 = min(xs) - 0.03, max(xs) + 0.03, min(zs) - 0.03, max(zs) + 0.03
+    if kind == "surface":
+        top = float(np.median(bottoms)) if bottoms else py + max(prior.dy_med, 0.0) - 0.03
+        return Box((x0, 0.0, z0), (x1, max(top, 0.05), z1))
+    if kind == "shelf":
+        top = float(np.median(bottoms)) if bottoms else py
+        return Box((x0, top - 0.04, z0), (x1, top, z1))
+    if kind == "hanger":
+        return Box((x0, py - 0.15, z0), (x1, py + 0.1, z1))
+    lo = min([py - 0.05] + [b - 0.04 for b in bottoms])
+    hi = max([py + 0.05] + [t + 0.04 for t in tops])
+    lo = max(lo, 0.0)
+    hi = max(hi, lo + MIN_HEIGHT.get(rec.cls, 0.25))
+    return Box((x0, lo, z0), (x1, hi, z1))
+
+
+@dataclass
+class FloorPlanKnowledge:
+    floor_plan: str
+    statics: dict[str, StaticObject]
+    reachable: set[tuple[int, int]]          # grid cells (x/0.25, z/0.25)
+    doorless: set[str] = field(default_factory=set)  # openable class, but used unopened: no door
+    interaction_poses: dict[str, tuple[float, float, int, int]] = field(default_factory=dict)
+
+    def static_of_class(self, cls: str) -> list[StaticObject]:
+        return [s for s in self.statics.values() if s.cls == cls]
+
+
+class KnowledgeBase:
+    """Floor-plan knowledge for every floor plan of a data directory, built once."""
+
+    def __init__(self, data_dir: Path, alfred_root: Path, ontology: Ontology, cache_dir: Path | None = None,
+                 train: TrainKnowledge | None = None, trajectories: list[Trajectory] | None = None):
+        self.ontology = ontology
+        self.train = train if train is not None else load_train_knowledge(alfred_root, ontology, cache_dir)
+        self.priors = self.train.priors
+        self.alfred_root = Path(alfred_root)
+        trajs = trajectories if trajectories is not None else [load_trajectory(p) for p in find_trajectories(data_dir)]
+        by_fp: dict[str, list[Trajectory]] = defaultdict(list)
+        for t in trajs:
+            by_fp[t.floor_plan].append(t)
+        self.floor_plans = {fp: self._build(fp, ts) for fp, ts in sorted(by_fp.items())}
+
+    def prior(self, cls: str) -> ReceptaclePrior:
+        if cls in self.ontology.movable_receptacles:
+            return MOVABLE_PRIOR
+        return self.priors.get(cls, DEFAULT_PRIOR)
+
+    def max_cost(self, receptacle_cls: str) -> float:
+        """The least likely placement still believed. Inside a closed receptacle hides an
+        object, so that takes a confident match; on a surface is cheap to get wrong."""
+        return 0.15 if receptacle_cls in self.ontology.openable else 0.5
+
+    def accepts(self, receptacle_cls: str, object_cls: str) -> bool:
+        """Whether the world lets an object be put in a receptacle."""
+        return self.ontology.accepts(receptacle_cls, object_cls) or (object_cls, receptacle_cls) in self.train.extra_accepts
+
+    def is_static(self, cls: str) -> bool:
+        return cls not in self.ontology.pickupable and cls not in self.ontology.movable_receptacles
+
+    def _build(self, fp: str, trajs: list[Trajectory]) -> FloorPlanKnowledge:
+        layout = load_layout(self.alfred_root, fp)
+        statics: dict[str, StaticObject] = {}
+
+        def add(oid: str) -> None:
+            cls = class_of(oid)
+            if not self.is_static(cls) or oid in statics:
+                return
+            pivot = np.array(pivot_of(oid))
+            for s in statics.values():  # the same object named with other rounding
+                if s.cls == cls and np.max(np.abs(s.id_pivot - pivot)) <= 0.011 and s.id.count("|") == oid.count("|"):
+                    return
+            statics[oid] = StaticObject(oid, cls, pivot)
+
+        def add_named(cls: str, pivot: np.ndarray) -> None:
+            """A receptacle a plan names by class and position only."""
+            if not self.is_static(cls):
+                return
+            for s in statics.values():
+                if s.cls != cls:
+                    continue
+                if np.max(np.abs(s.pivot - pivot)) <= 0.011:
+                    return
+                # a basin named by its own position, known by its sink's compound id
+                if s.id.count("|") > 3 and s.pivot is s.id_pivot and math.hypot(*(s.pivot - pivot)[[0, 2]]) <= 0.75:
+                    s.pivot = pivot
+                    return
+            oid = format_id(cls, *pivot)
+            statics[oid] = StaticObject(oid, cls, pivot)
+
+        for oid in sorted(layout.receptacle_poses):
+            add(oid)
+        reachable = {grid_cell(x, z) for x, z in layout.reachable}
+        reachable |= {grid_cell(x, z) for x, z, _r, _h in layout.receptacle_poses.values()}
+        for t in trajs:
+            for oid in sorted(_named_ids(t)):
+                add(oid)
+            for step in t.high_pddl:
+                named = named_receptacle(step.planner_action)
+                if named:
+                    add_named(*named)
+            reachable |= {grid_cell(x, z) for x, z in agent_path(t)}
+        know = FloorPlanKnowledge(fp, statics, reachable, interaction_poses=dict(layout.receptacle_poses))
+        know.doorless = self._doorless(know, trajs)
+        self._fit_boxes(know, trajs)
+        return know
+
+    def _static_at(self, know: FloorPlanKnowledge, cls: str, pivot: np.ndarray) -> StaticObject | None:
+        for s in know.statics.values():
+            if s.cls == cls and np.max(np.abs(s.pivot - pivot)) <= 0.011:
+                return s
+        return None
+
+    def _doorless(self, know: FloorPlanKnowledge, trajs: list[Trajectory]) -> set[str]:
+        """Openable-class receptacles that a demonstration used without opening: THOR has
+        doorless cabinets the class list cannot tell apart."""
+        out: set[str] = set()
+        openable = self.ontology.openable
+        for t in trajs:
+            opened: set[str] = set()
+            for a in t.low_actions:
+                if a.action == "OpenObject":
+                    opened.add(a.object_id)
+                elif a.action == "PutObject" and class_of(a.receptacle_object_id) in openable:
+                    s = self._static_at(know, class_of(a.receptacle_object_id), np.array(pivot_of(a.receptacle_object_id)))
+                    if s and a.receptacle_object_id not in opened and s.id not in opened:
+                        out.add(s.id)
+            opened.clear()
+            for step in t.high_pddl:
+                pa = step.planner_action
+                if pa.get("action") == "OpenObject":
+                    opened.add(pa.get("objectId", ""))
+                named = named_receptacle(pa) if pa.get("action") == "PickupObject" else None
+                if named and named[0] in openable:
+                    s = self._static_at(know, *named)
+                    if s and s.id not in opened and not self._opened_before(t, step.high_idx, s):
+                        out.add(s.id)
+        return out
+
+    @staticmethod
+    def _opened_before(t: Trajectory, high_idx: int, s: StaticObject) -> bool:
+        for a in t.low_actions:
+            if a.high_idx > high_idx:
+                break
+            if a.action == "OpenObject" and class_of(a.object_id) == s.cls and \
+                    np.max(np.abs(np.array(pivot_of(a.object_id)) - s.pivot)) <= 0.011:
+                return True
+        return False
+
+    def _fit_boxes(self, know: FloorPlanKnowledge, trajs: list[Trajectory]) -> None:
+        receptacles = [s for s in know.statics.values() if s.cls in self.ontology.receptacles]
+        contents: dict[str, list[tuple[str, np.ndarray]]] = defaultdict(list)
+        for t in trajs:
+            for pose in t.scene.object_poses:
+                p = np.array([pose.x, pose.y, pose.z])
+                best, cost = None, math.inf
+                for r in receptacles:
+                    c = receptacle_cost(pose.object_class, p, r.cls, r.pivot, None, self.prior(r.cls), self.ontology)
+                    if c < cost:
+                        best, cost = r, c
+                if best is not None and cost < self.max_cost(best.cls):
+                    contents[best.id].append((pose.object_class, p))
+        for s in know.statics.values():
+            if s.cls in self.ontology.receptacles:
+                s.box = _fit_box(s, contents[s.id], self.prior(s.cls))
+            else:
+                w, h, d = size_of(s.cls)
+                lift = h / 2 if s.cls in ("DeskLamp", "FloorLamp") else 0.0
+                s.box = Box.around(s.pivot + np.array([0, lift, 0]), (w, h, d))
+
+
+def named_receptacle(step_planner_action: dict) -> tuple[str, np.ndarray] | None:
+    """The receptacle an expert PickupObject step picked from: (class, pivot)."""
+    rc = step_planner_action.get("coordinateReceptacleObjectId")
+    if not rc:
+        return None
+    cls, coords = rc
+    return cls, np.array([coords[0], coords[4], coords[2]]) / 4
+
+
+def pivot_id(cls: str, pivot: np.ndarray) -> str:
+    return format_id(cls, *pivot)
