@@ -20,6 +20,7 @@ def _parser() -> argparse.ArgumentParser:
                "(see README). `htnlift COMMAND --help` explains each command.",
     )
     p.add_argument("--config", help="YAML configuration file (default: $HTNLIFT_CONFIG, else built-in defaults)")
+    p.add_argument("--alfred-root", help="the ALFRED data (default: $HTNLIFT_ALFRED_ROOT, else ../shared/alfred)")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
     sub.add_parser("up", help="start the router and the five services under a supervisor, in the background")
     sub.add_parser("down", help="stop the running stack")
@@ -30,6 +31,23 @@ def _parser() -> argparse.ArgumentParser:
     sub.add_parser("router", help="run the Zenoh router in the foreground")
     sub.add_parser("supervise", help="run the supervisor in the foreground (what `up` starts)")
     sub.add_parser("config", help="print the effective configuration as JSON")
+    rp = sub.add_parser("replay", help="replay expert demonstrations in the simulator and score them",
+                        description="Replays every trajectory's expert low_actions under --data in the simulator "
+                                    "and scores ALFRED's goal conditions. Also reports how often the world's "
+                                    "inferred starting receptacles agree with those the expert plans name.")
+    rp.add_argument("--data", required=True, help="directory searched for traj_data.json at any depth")
+    rp.add_argument("--limit", type=int, help="replay only the first N trajectories (after --sample)")
+    rp.add_argument("--sample", type=int, help="replay a random sample of N trajectories")
+    rp.add_argument("--seed", type=int, default=0, help="seed of --sample (default 0)")
+    rp.add_argument("--render", action="store_true", help="render depth and segmentation at every step (slower)")
+    rp.add_argument("--json", metavar="OUT", help="write the full report as JSON")
+    tp = sub.add_parser("topdown", help="draw a trajectory's scene from above as a PNG")
+    tp.add_argument("--scene", required=True, help="a trajectory directory or traj_data.json")
+    tp.add_argument("--out", required=True, help="the PNG to write")
+    tp.add_argument("--after-expert", action="store_true", help="draw the state after replaying the expert, with its path")
+    bp = sub.add_parser("bench", help="regenerate a measured report in docs/")
+    bp.add_argument("target", choices=["world"], help="world: expert replay and simulator speed")
+    bp.add_argument("--out", help="the Markdown report (default docs/<target>.md)")
     hp = sub.add_parser("health", help="exit 0 when a service answers SERVING (for container health checks)")
     hp.add_argument("service", choices=SERVICE_NAMES)
     hp.add_argument("--timeout", type=float, default=2.0)
@@ -43,6 +61,26 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"htnlift: configuration error: {exc}", file=sys.stderr)
         return 2
+    if args.alfred_root:
+        config.alfred_root = args.alfred_root
+    try:
+        return _run(args, config)
+    except (FileNotFoundError, ValueError) as exc:  # bad input: a clear message, not a traceback
+        print(f"htnlift {args.command}: {exc}", file=sys.stderr)
+        return 2
+
+
+def _write_json(path: str | None, data: dict) -> None:
+    if path:
+        from pathlib import Path
+        out = Path(path)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = out.with_suffix(out.suffix + ".tmp")
+        tmp.write_text(json.dumps(data, indent=2))
+        tmp.replace(out)
+
+
+def _run(args, config) -> int:
     if args.command == "serve":
         from .common.service import run_service
         spec = importlib.import_module(f"services.{args.service}.service").SPEC
@@ -55,6 +93,32 @@ def main(argv: list[str] | None = None) -> int:
         return run_supervisor(config, args.config)
     if args.command == "config":
         print(json.dumps(to_dict(config), indent=2))
+        return 0
+    if args.command == "replay":
+        from pathlib import Path
+        from .controller.sim.replay import replay
+        report = replay(Path(args.data), config.alfred_path, config.run_path / "cache", limit=args.limit,
+                        sample=args.sample, seed=args.seed, render=args.render)
+        _write_json(args.json, report)
+        summary = {k: report[k] for k in ("episodes", "success_rate", "goal_condition_rate", "steps_per_second")}
+        summary["by_task_type"] = {t: round(v["success_rate"], 4) for t, v in report["by_task_type"].items()}
+        summary["failure_causes"] = report["failure_causes"]
+        summary["receptacle_inference_agreement"] = round(report["receptacle_inference"]["agreement"], 4)
+        print(json.dumps(summary, indent=2))
+        return 0
+    if args.command == "topdown":
+        from pathlib import Path
+        from .controller.sim.scenes import draw_scene
+        draw_scene(Path(args.scene), config, Path(args.out), after_expert=args.after_expert)
+        print(f"wrote {args.out}")
+        return 0
+    if args.command == "bench":
+        from pathlib import Path
+        from .common.config import PROJECT_ROOT
+        out = Path(args.out) if args.out else PROJECT_ROOT / "docs" / f"{args.target}.md"
+        from .controller.sim.bench import bench_world
+        bench_world(config.alfred_path, config.run_path / "cache", out)
+        print(f"wrote {out}")
         return 0
     if args.command == "health":
         from .common.rpc import health_status

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cached_property, lru_cache
 from pathlib import Path
 
 
@@ -32,7 +32,7 @@ class Ontology:
     def can(self, affordance: str, cls: str) -> bool:
         return cls in self.affordances.get(affordance, frozenset())
 
-    @property
+    @cached_property
     def pickupable(self) -> frozenset[str]:
         return frozenset(o for objs in self.receptacle_objects.values() for o in objs)
 

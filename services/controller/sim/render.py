@@ -1,0 +1,216 @@
+"""Egocentric frames (z-depth in metres, instance segmentation) and top-down pictures.
+
+Every object is a box of its class-typical size (receptacles: the box fitted to the floor
+plan); walls are boxes on the ring of cells around the room, which is the reachable grid and
+the furniture's footprints with holes filled. Floor (y = 0) and ceiling are planes. Frames are
+ray-cast exactly through the shared camera model, so depth is consistent from step to step:
+back-projecting a pixel's depth from any pose lands on the same box face.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy import ndimage
+
+from ...common.camera import Intrinsics, project, world_to_camera
+from .knowledge import GRID_M, Box
+from .world import World, WorldObject
+
+CEILING_M = 2.8
+WALL_HEIGHT_M = 2.8
+MAX_DEPTH_M = 12.0
+NEAR_M = 0.02
+_EDGES = [(a, b) for a in range(8) for b in range(a + 1, 8) if bin(a ^ b).count("1") == 1]
+
+
+def wall_boxes(world: World) -> list[Box]:
+    """Boxes on the ring of grid cells just outside the room."""
+    cells = set(world.know.reachable)
+    for s in world.know.statics.values():
+        if s.box is None:
+            continue
+        x0, x1 = math.floor(s.box.lo[0] / GRID_M + 0.5), math.floor(s.box.hi[0] / GRID_M + 0.5)
+        z0, z1 = math.floor(s.box.lo[2] / GRID_M + 0.5), math.floor(s.box.hi[2] / GRID_M + 0.5)
+        cells |= {(x, z) for x in range(x0, x1 + 1) for z in range(z0, z1 + 1)}
+    xs = [c[0] for c in cells]
+    zs = [c[1] for c in cells]
+    ox, oz = min(xs) - 3, min(zs) - 3
+    grid = np.zeros((max(xs) - ox + 4, max(zs) - oz + 4), bool)
+    for x, z in cells:
+        grid[x - ox, z - oz] = True
+    room = ndimage.binary_fill_holes(ndimage.binary_dilation(grid, structure=np.ones((3, 3))))
+    ring = ndimage.binary_dilation(room, structure=np.ones((3, 3))) & ~room
+    boxes = []
+    for i in range(ring.shape[0]):  # merge runs along z into one box each
+        j = 0
+        while j < ring.shape[1]:
+            if not ring[i, j]:
+                j += 1
+                continue
+            k = j
+            while k + 1 < ring.shape[1] and ring[i, k + 1]:
+                k += 1
+            x = (i + ox) * GRID_M
+            boxes.append(Box((x - GRID_M / 2, 0.0, (j + oz) * GRID_M - GRID_M / 2),
+                             (x + GRID_M / 2, WALL_HEIGHT_M, (k + oz) * GRID_M + GRID_M / 2)))
+            j = k + 1
+    return boxes
+
+
+@dataclass
+class Frame:
+    depth: np.ndarray         # float32 (H, W) metres, z-depth
+    instance_ids: np.ndarray  # int32 (H, W), 0 = walls, floor, ceiling
+    classes: dict[int, str]   # instance id -> class, for the ids in this frame
+
+
+class Renderer:
+    def __init__(self, world: World, intrinsics: Intrinsics | None = None):
+        self.world = world
+        self.intr = intrinsics or world.intr
+        self.walls = wall_boxes(world)
+        self._ids: dict[str, int] = {}
+        self.last: Frame | None = None
+        self._last_owner: dict[int, str] = {}
+
+    def instance_id(self, object_id: str) -> int:
+        if object_id not in self._ids:
+            self._ids[object_id] = len(self._ids) + 1
+        return self._ids[object_id]
+
+    def object_at(self, row: int, col: int) -> str | None:
+        """The object under a pixel of the last frame."""
+        if self.last is None or not (0 <= row < self.intr.height and 0 <= col < self.intr.width):
+            return None
+        return self._last_owner.get(int(self.last.instance_ids[row, col]))
+
+    def object_of_instance(self, instance: int) -> str | None:
+        return self._last_owner.get(int(instance))
+
+    def _rect(self, box: Box, eye: np.ndarray, axes: np.ndarray) -> tuple[int, int, int, int] | None:
+        lo, hi = np.array(box.lo), np.array(box.hi)
+        corners = np.array([[(hi if a & 1 else lo)[0], (hi if a & 2 else lo)[1], (hi if a & 4 else lo)[2]] for a in range(8)])
+        cam = world_to_camera(corners, eye, axes)
+        front = cam[:, 2] > NEAR_M
+        if not front.any():
+            return None
+        pts = [cam[front]]
+        if not front.all():  # clip the box's edges at the near plane
+            for a, b in _EDGES:
+                if front[a] != front[b]:
+                    t = (NEAR_M - cam[a, 2]) / (cam[b, 2] - cam[a, 2])
+                    pts.append((cam[a] + t * (cam[b] - cam[a]))[None])
+        px = project(np.concatenate(pts), self.intr)
+        c0, r0 = np.floor(px.min(axis=0)).astype(int)
+        c1, r1 = np.ceil(px.max(axis=0)).astype(int)
+        c0, r0 = max(c0, 0), max(r0, 0)
+        c1, r1 = min(c1 + 1, self.intr.width), min(r1 + 1, self.intr.height)
+        if c0 >= c1 or r0 >= r1:
+            return None
+        return r0, r1, c0, c1
+
+    def _drawables(self) -> list[tuple[Box, str, tuple[str, ...]]]:
+        """(box, object id, ancestor ids) for everything drawn, containers before contents."""
+        w = self.world
+        out = []
+        for o in w.state.objects.values():
+            if w.hidden(o):
+                continue
+            ancestors = []
+            p = o.parent
+            while p is not None and p in w.state.objects:
+                ancestors.append(p)
+                p = w.state.objects[p].parent
+            out.append((o.box, o.id, tuple(ancestors)))
+        out.sort(key=lambda d: len(d[2]))
+        return out
+
+    def render(self) -> Frame:
+        w = self.world
+        eye, axes = w.camera()
+        rays = (self.intr.rays @ axes).astype(np.float32)  # (H, W, 3) world directions, camera-forward 1
+        eye32 = eye.astype(np.float32)
+        H, W = self.intr.height, self.intr.width
+        depth = np.full((H, W), MAX_DEPTH_M, np.float32)
+        owner = np.zeros((H, W), np.int32)
+        dy = rays[..., 1]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t_floor = np.where(dy < -1e-6, (0.0 - eye[1]) / dy, np.inf)
+            t_ceil = np.where(dy > 1e-6, (CEILING_M - eye[1]) / dy, np.inf)
+        depth = np.minimum(depth, np.minimum(t_floor, t_ceil)).astype(np.float32)
+        items = [(b, "", ()) for b in self.walls] + self._drawables()
+        ids = {oid: self.instance_id(oid) for _b, oid, _a in items if oid}
+        with np.errstate(divide="ignore"):
+            inv = [np.ascontiguousarray(1.0 / rays[..., k]) for k in range(3)]  # once per frame
+        for box, oid, ancestors in items:
+            rect = self._rect(box, eye, axes)
+            if rect is None:
+                continue
+            r0, r1, c0, c1 = rect
+            tmin = tmax = None
+            with np.errstate(invalid="ignore"):
+                for k in range(3):
+                    ik = inv[k][r0:r1, c0:c1]
+                    a = (box.lo[k] - eye32[k]) * ik
+                    b = (box.hi[k] - eye32[k]) * ik
+                    lo_k, hi_k = np.minimum(a, b), np.maximum(a, b)
+                    tmin = lo_k if tmin is None else np.maximum(tmin, lo_k)
+                    tmax = hi_k if tmax is None else np.minimum(tmax, hi_k)
+            hit = (tmax >= tmin) & (tmin > NEAR_M)
+            cur_d = depth[r0:r1, c0:c1]
+            closer = hit & (tmin < cur_d)
+            if ancestors:  # contents show through their own container's walls
+                cur_o = owner[r0:r1, c0:c1]
+                inside = np.isin(cur_o, [ids[a] for a in ancestors if a in ids])
+                closer |= hit & inside
+            if closer.any():
+                cur_d[closer] = tmin[closer]
+                owner[r0:r1, c0:c1][closer] = ids[oid] if oid else 0
+        present = {int(i) for i in np.unique(owner)} - {0}
+        by_id = {v: k for k, v in ids.items()}
+        self._last_owner = {i: by_id[i] for i in present}
+        classes = {i: w.state.objects[by_id[i]].cls for i in present}
+        self.last = Frame(depth, owner, classes)
+        return self.last
+
+
+def topdown(world: World, path: list[tuple[float, float]] | None = None, px_per_m: int = 60,
+            walls: list[Box] | None = None) -> np.ndarray:
+    """A BGR picture of the scene from above: walls, reachable cells, receptacles, objects,
+    the agent and its path."""
+    walls = walls if walls is not None else wall_boxes(world)
+    xs = [b.lo[0] for b in walls] + [b.hi[0] for b in walls]
+    zs = [b.lo[2] for b in walls] + [b.hi[2] for b in walls]
+    x0, z1 = min(xs), max(zs)
+    Wp = int((max(xs) - x0) * px_per_m) + 1
+    Hp = int((z1 - min(zs)) * px_per_m) + 1
+    img = np.full((Hp, Wp, 3), 255, np.uint8)
+
+    def to_px(x: float, z: float) -> tuple[int, int]:
+        return int((x - x0) * px_per_m), int((z1 - z) * px_per_m)
+
+    def fill(b: Box, color, thickness=-1):
+        cv2.rectangle(img, to_px(b.lo[0], b.hi[2]), to_px(b.hi[0], b.lo[2]), color, thickness)
+
+    for cx, cz in world.know.reachable:
+        fill(Box((cx * GRID_M - 0.1, 0, cz * GRID_M - 0.1), (cx * GRID_M + 0.1, 0, cz * GRID_M + 0.1)), (235, 235, 235))
+    for b in walls:
+        fill(b, (90, 90, 90))
+    for o in world.state.objects.values():
+        if o.static and o.receptacle:
+            fill(o.box, (180, 220, 250) if not o.openable else (150, 200, 150))
+            fill(o.box, (60, 60, 60), 1)
+    for o in world.state.objects.values():
+        if not o.static and not world.hidden(o):
+            cv2.circle(img, to_px(o.pos[0], o.pos[2]), 3, (40, 90, 220), -1)
+    if path and len(path) > 1:
+        cv2.polylines(img, [np.array([to_px(x, z) for x, z in path], np.int32)], False, (200, 60, 60), 2)
+    a = world.state.agent
+    r = math.radians(a.rotation)
+    tip = to_px(a.x + 0.25 * math.sin(r), a.z + 0.25 * math.cos(r))
+    cv2.circle(img, to_px(a.x, a.z), 7, (200, 40, 40), -1)
+    cv2.line(img, to_px(a.x, a.z), tip, (200, 40, 40), 3)
+    return img
