@@ -41,6 +41,17 @@ def _parser() -> argparse.ArgumentParser:
     rp.add_argument("--seed", type=int, default=0, help="seed of --sample (default 0)")
     rp.add_argument("--render", action="store_true", help="render depth and segmentation at every step (slower)")
     rp.add_argument("--json", metavar="OUT", help="write the full report as JSON")
+    pe = sub.add_parser("plan-eval", help="plan every trajectory's ground-truth goal on the oracle scene and execute it",
+                        description="For each trajectory under --data: the simulator's true scene and the "
+                                    "ground-truth goal make an HDDL problem for the domain of its task type; the "
+                                    "plan is executed in the simulator (navigation by teleport) and scored.")
+    pe.add_argument("--domains", required=True, help="the learner's output directory (its latest good version) or one version directory")
+    pe.add_argument("--data", required=True, help="directory searched for traj_data.json at any depth")
+    pe.add_argument("--backend", default="", help="aries (default) or panda")
+    pe.add_argument("--timeout", type=float, default=5.0, help="hard deadline of each search, seconds (default 5)")
+    pe.add_argument("--limit", type=int, help="only the first N trajectories")
+    pe.add_argument("--through-stack", action="store_true", help="plan with the running planner service instead of in-process")
+    pe.add_argument("--json", metavar="OUT", help="write the full report as JSON")
     tp = sub.add_parser("topdown", help="draw a trajectory's scene from above as a PNG")
     tp.add_argument("--scene", required=True, help="a trajectory directory or traj_data.json")
     tp.add_argument("--out", required=True, help="the PNG to write")
@@ -105,6 +116,24 @@ def _run(args, config) -> int:
         summary["failure_causes"] = report["failure_causes"]
         summary["receptacle_inference_agreement"] = round(report["receptacle_inference"]["agreement"], 4)
         print(json.dumps(summary, indent=2))
+        return 0
+    if args.command == "plan-eval":
+        from pathlib import Path
+        from .planner.evaluate import plan_eval
+        if args.through_stack:
+            from .planner.client import RemotePlanner
+            engine = RemotePlanner(config.planner.target)
+        else:
+            from .planner.service import make_engine
+            config.planner.domains = str(Path(args.domains).resolve())
+            engine = make_engine(config, strict=True)
+        try:
+            report = plan_eval(engine, Path(args.data), config.alfred_path, config.run_path / "cache",
+                               backend=args.backend, timeout_s=args.timeout, limit=args.limit)
+        finally:
+            engine.close()
+        _write_json(args.json, report)
+        print(json.dumps({k: v for k, v in report.items() if k != "failures"}, indent=2))
         return 0
     if args.command == "topdown":
         from pathlib import Path

@@ -1,7 +1,6 @@
 """Shared access to the real ALFRED data in ../shared for tests."""
 from __future__ import annotations
 
-import math
 from functools import lru_cache
 from pathlib import Path
 
@@ -40,18 +39,9 @@ def world_of(traj):
 
 def face(world, obj, max_range: float = 1.2) -> bool:
     """Teleport the agent (a test's privilege) to a reachable cell from which obj is visible."""
-    from services.controller.sim.knowledge import GRID_M
-    a = world.state.agent
-    cells = sorted(world.know.reachable, key=lambda c: math.hypot(c[0] * GRID_M - obj.pos[0], c[1] * GRID_M - obj.pos[2]))
-    for cx, cz in cells[:12]:
-        a.x, a.z = cx * GRID_M, cz * GRID_M
-        yaw = math.degrees(math.atan2(obj.pos[0] - a.x, obj.pos[2] - a.z))
-        a.rotation = (round(yaw / 90) * 90) % 360
-        for h in (30, 45, 60, 15, 0, -15, -30):
-            a.horizon = h
-            if world.visible(obj) and world.distance(obj) <= max_range:
-                return True
-    return False
+    from services.controller.sim.goals import GoalSpec
+    from services.controller.sim.oracle import Oracle
+    return Oracle(world, GoalSpec("pick_and_place_simple", obj.cls)).teleport_to_view(obj.id, max_range)
 
 
 def by_class(world, cls):

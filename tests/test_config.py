@@ -47,3 +47,9 @@ def test_bad_config_names_the_problem(tmp_path, text, env, match):
 def test_missing_file(tmp_path):
     with pytest.raises(ConfigError, match="not found"):
         load_config(tmp_path / "nope.yaml", env={})
+
+
+def test_overriding_one_key_keeps_the_section_defaults():
+    cfg = load_config(None, env={"HTNLIFT_PLANNER__TIMEOUT_S": "2.5", "HTNLIFT_LLM__ADDRESS": "gpu-box:50051"})
+    assert cfg.planner.timeout_s == 2.5 and cfg.planner.grpc_port == 50053 and cfg.planner.metrics_port == 9103
+    assert cfg.llm.target == "gpu-box:50051" and cfg.llm.metrics_port == 9101

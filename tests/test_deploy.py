@@ -97,3 +97,14 @@ def test_health_command_matches_service(name, tmp_path):
     from services.cli import _parser
     args = _parser().parse_args(["health", name])
     assert args.command == "health" and args.service == name
+
+
+def test_grafana_dashboard_plots_the_planner_metrics():
+    import json
+    from services.planner import engine
+    dash = json.loads((DEPLOY / "grafana" / "planner-dashboard.json").read_text())
+    exprs = " ".join(t["expr"] for p in dash["panels"] for t in p["targets"])
+    for metric in (engine.SEARCH_SECONDS, engine.TIMEOUTS, engine.ERRORS, engine.OVERRUNS, engine.INFLIGHT):
+        name = metric._name
+        assert name in exprs, name
+    assert "htnlift_planner_search_seconds_bucket" in exprs

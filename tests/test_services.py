@@ -16,7 +16,7 @@ from .helpers import spawn, stop, wait_serving
 
 API = {"llm": "Llm", "vision": "Vision", "planner": "Planner", "controller": "Controller", "learner": "Learner"}
 # RPCs whose domain logic has landed answer for real; the rest must say UNIMPLEMENTED.
-IMPLEMENTED: dict[str, set[str]] = {}
+IMPLEMENTED: dict[str, set[str]] = {"planner": {"Plan", "ListDomains"}}
 
 
 def _reflected_services(target: str) -> set[str]:
@@ -41,18 +41,24 @@ def test_service_process(name, stack_config, router, tmp_path):
         methods = pb2.DESCRIPTOR.services_by_name[API[name]].methods
         with grpc.insecure_channel(svc.target) as ch:
             for m in methods:
-                if m.name in IMPLEMENTED.get(name, set()):
-                    continue
                 call = ch.unary_unary(f"/{full}/{m.name}", request_serializer=lambda x: x.SerializeToString(),
                                       response_deserializer=lambda b: b)
-                request = getattr(pb2, m.input_type.name)() if hasattr(pb2, m.input_type.name) else None
+                request = getattr(pb2, m.input_type.name)()
+                if m.name in IMPLEMENTED.get(name, set()):  # an empty request: answered, or refused as invalid
+                    try:
+                        call(request, timeout=10)
+                    except grpc.RpcError as err:
+                        assert err.code() != grpc.StatusCode.UNIMPLEMENTED, m.name
+                    continue
                 with pytest.raises(grpc.RpcError) as err:
                     call(request, timeout=5)
                 assert err.value.code() == grpc.StatusCode.UNIMPLEMENTED, m.name
 
         metrics = urllib.request.urlopen(f"http://127.0.0.1:{svc.metrics_port}/metrics", timeout=5).read().decode()
         assert f'htnlift_service_up{{instance=' in metrics and f'service="{name}"' in metrics
-        assert f'htnlift_rpc_requests_total{{code="UNIMPLEMENTED"' in metrics or not methods
+        assert "htnlift_rpc_requests_total{code=" in metrics
+        if set(m.name for m in methods) - IMPLEMENTED.get(name, set()):
+            assert 'htnlift_rpc_requests_total{code="UNIMPLEMENTED"' in metrics
     finally:
         assert stop(proc) == 0, (tmp_path / f"{name}.log").read_text()[-2000:]
     assert "stopped" in (tmp_path / f"{name}.log").read_text()

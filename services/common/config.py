@@ -53,6 +53,15 @@ class ServiceConfig:
 
 
 @dataclass
+class PlannerConfig(ServiceConfig):
+    domains: str = ".htnlift/domains"  # a learner store (its LATEST version) or one version directory
+    backend: str = "aries"             # aries | panda
+    timeout_s: float = 5.0             # default hard deadline of a search
+    max_concurrent: int = 2            # searches at once; more get RESOURCE_EXHAUSTED
+    panda_bin_dir: str = ""            # PANDA's binaries; "" = look on the PATH
+
+
+@dataclass
 class SupervisorConfig:
     backoff_initial_s: float = 0.5
     backoff_max_s: float = 10.0
@@ -77,7 +86,7 @@ class Config:
     supervisor: SupervisorConfig = field(default_factory=SupervisorConfig)
     llm: ServiceConfig = _service(50051, 9101)
     vision: ServiceConfig = _service(50052, 9102)
-    planner: ServiceConfig = _service(50053, 9103)
+    planner: PlannerConfig = field(default_factory=lambda: PlannerConfig(grpc_port=50053, metrics_port=9103))
     controller: ServiceConfig = _service(50054, 9104)
     learner: ServiceConfig = _service(50055, 9105)
 
@@ -99,12 +108,12 @@ class Config:
         return self.resolve(self.run_dir)
 
 
-def _coerce(value: Any, typ: Any, where: str) -> Any:
+def _coerce(value: Any, typ: Any, where: str, current: Any = None) -> Any:
     origin = typing.get_origin(typ)
     if dataclasses.is_dataclass(typ):
         if not isinstance(value, Mapping):
             raise ConfigError(f"{where}: expected a mapping, got {value!r}")
-        return _build(typ, value, where)
+        return _build(typ, value, where, current)
     if origin is list:
         (item,) = typing.get_args(typ)
         if isinstance(value, str):
@@ -128,15 +137,17 @@ def _coerce(value: Any, typ: Any, where: str) -> Any:
     raise ConfigError(f"{where}: unsupported type {typ}")  # pragma: no cover
 
 
-def _build(cls: type, data: Mapping[str, Any], where: str) -> Any:
+def _build(cls: type, data: Mapping[str, Any], where: str, base: Any = None) -> Any:
+    """Apply data onto base (default: cls's defaults); nested sections keep their own
+    defaults for the keys data does not set."""
     hints = typing.get_type_hints(cls)
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = set(data) - names
     if unknown:
         raise ConfigError(f"{where}: unknown key(s) {', '.join(sorted(unknown))}; known: {', '.join(sorted(names))}")
-    base = cls()
+    base = dataclasses.replace(base) if base is not None else cls()
     for key, value in data.items():
-        setattr(base, key, _coerce(value, hints[key], f"{where}.{key}" if where else key))
+        setattr(base, key, _coerce(value, hints[key], f"{where}.{key}" if where else key, getattr(base, key)))
     return base
 
 

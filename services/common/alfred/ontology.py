@@ -7,6 +7,11 @@ from functools import cached_property, lru_cache
 from pathlib import Path
 
 
+# The ontology's Toggleable lists the goal toggle targets (lamps); THOR toggles these too.
+TOGGLEABLE_EXTRA = frozenset({"Faucet", "Microwave", "StoveKnob", "Toaster", "CoffeeMachine", "LightSwitch",
+                              "Television", "Laptop", "Candle", "CellPhone"})
+
+
 @dataclass(frozen=True)
 class Ontology:
     objects: frozenset[str]
@@ -31,6 +36,9 @@ class Ontology:
 
     def can(self, affordance: str, cls: str) -> bool:
         return cls in self.affordances.get(affordance, frozenset())
+
+    def toggleable(self, cls: str) -> bool:
+        return self.can("Toggleable", cls) or cls in TOGGLEABLE_EXTRA
 
     @cached_property
     def pickupable(self) -> frozenset[str]:

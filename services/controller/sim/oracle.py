@@ -1,23 +1,14 @@
-"""The evaluator's side of the world: full state, ground-truth scene descriptions and goal
-scoring. A runtime agent gets only `agent.AgentInterface`, which holds no reference to this."""
+"""The evaluator's side of the world: full state, ground-truth scene descriptions, goal
+scoring, and teleporting (plan-eval's navigation). A runtime agent gets only
+`agent.AgentInterface`, which holds no reference to this."""
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
 
+from ...common.pb import common_pb2
 from .goals import GoalScore, GoalSpec, goal_conditions
+from .knowledge import GRID_M
 from .world import World
-
-
-@dataclass(frozen=True)
-class OracleObject:
-    id: str
-    cls: str
-    x: float
-    y: float
-    z: float
-    parent_id: str
-    is_open: bool
-    is_on: bool
 
 
 class Oracle:
@@ -32,12 +23,35 @@ class Oracle:
     def score(self) -> GoalScore:
         return goal_conditions(self.goal, self._world)
 
-    def scene(self) -> list[OracleObject]:
+    def scene_description(self) -> common_pb2.SceneDescription:
         """Every object with its true position and the receptacle it is in or on."""
-        out = []
-        for o in self._world.state.objects.values():
-            out.append(OracleObject(o.id, o.cls, *map(float, o.pos), o.parent or "", o.is_open, o.is_on))
-        return out
+        w = self._world
+        a = w.state.agent
+        scene = common_pb2.SceneDescription(
+            holding_id=w.state.holding or "",
+            agent=common_pb2.AgentPose(x=a.x, y=a.y, z=a.z, rotation=a.rotation, horizon=a.horizon))
+        for o in w.state.objects.values():
+            scene.objects.add(id=o.id, object_class=o.cls, x=float(o.pos[0]), y=float(o.pos[1]), z=float(o.pos[2]),
+                              parent_id=o.parent or "", is_open=o.is_open, is_on=o.is_on)
+        return scene
 
-    def holding(self) -> str:
-        return self._world.state.holding or ""
+    def teleport_to_view(self, object_id: str, max_range: float | None = None) -> bool:
+        """Put the agent on a reachable cell from which the object is visible (nearest first)."""
+        w = self._world
+        o = w.state.objects.get(object_id)
+        if o is None:
+            return False
+        reach = max_range if max_range is not None else w.ontology.visibility_m
+        a = w.state.agent
+        saved = (a.x, a.z, a.rotation, a.horizon)
+        cells = sorted(w.know.reachable, key=lambda c: math.hypot(c[0] * GRID_M - o.pos[0], c[1] * GRID_M - o.pos[2]))
+        for cx, cz in cells[:16]:
+            a.x, a.z = cx * GRID_M, cz * GRID_M
+            yaw = math.degrees(math.atan2(o.pos[0] - a.x, o.pos[2] - a.z))
+            a.rotation = (round(yaw / 90) * 90) % 360
+            for h in (30, 45, 60, 15, 0, -15, -30):
+                a.horizon = h
+                if w.visible(o) and w.distance(o) <= reach:
+                    return True
+        a.x, a.z, a.rotation, a.horizon = saved
+        return False

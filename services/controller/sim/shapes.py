@@ -62,10 +62,6 @@ def sliced_class(cls: str) -> str:
     return SLICED_CLASS.get(cls, f"{cls}Sliced")
 
 RECEPTACLE_KIND.update({"TVStand": "surface", "Toaster": "container"})
-# The ontology's Toggleable lists the goal toggle targets (lamps); THOR toggles these too.
-TOGGLEABLE_EXTRA = frozenset({"Faucet", "Microwave", "StoveKnob", "Toaster", "CoffeeMachine", "LightSwitch",
-                              "Television", "Laptop", "Candle", "CellPhone"})
-KNIVES = frozenset({"Knife", "ButterKnife"})
 
 # How far from a movable receptacle's centre an object's pivot can be and still be in it:
 # long things stand in cups off-centre; beside a plate is not on it.

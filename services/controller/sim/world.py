@@ -16,7 +16,8 @@ from ...common.alfred import Ontology, Trajectory, class_of, format_id, pivot_of
 from ...common.alfred.ids import suffix_of
 from ...common.camera import CAMERA_HEIGHT_ABOVE_AGENT_M, Intrinsics, camera_axes, project, world_to_camera
 from .knowledge import GRID_M, Box, FloorPlanKnowledge, KnowledgeBase, grid_cell, receptacle_cost
-from .shapes import CAPTURE_RADIUS_M, KNIVES, RECEPTACLE_KIND, SLICES, TOGGLEABLE_EXTRA, size_of, sliced_class
+from ...common.alfred.hddl import KNIVES
+from .shapes import CAPTURE_RADIUS_M, RECEPTACLE_KIND, SLICES, size_of, sliced_class
 
 NAV_ACTIONS = ("MoveAhead", "RotateLeft", "RotateRight", "LookUp", "LookDown")
 INTERACT_ACTIONS = ("PickupObject", "PutObject", "OpenObject", "CloseObject", "ToggleObjectOn",
@@ -108,7 +109,7 @@ class World:
         obj.pickupable = c in o.pickupable
         obj.receptacle = c in o.receptacles
         obj.openable = c in o.openable and obj.id not in self.know.doorless
-        obj.toggleable = o.can("Toggleable", c) or c in TOGGLEABLE_EXTRA
+        obj.toggleable = o.toggleable(c)
         obj.sliceable = o.can("Sliceable", c)
         return obj
 

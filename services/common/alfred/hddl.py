@@ -1,0 +1,166 @@
+"""The HDDL vocabulary of ALFRED shared by the learner (which writes domains) and the planner
+(which builds problems for them): types, predicates, primitive actions whose preconditions and
+effects follow ALFRED's rules, the compound tasks named after ALFRED's high-level actions, and
+how each primitive is executed by the controller.
+
+Every ALFRED class is a type under `thing`. Aries takes neither universal nor conditional
+effects, so ALFRED's side effects are explicit primitives: toggling a microwave with food in it
+is `heat-on`, closing a fridge with food in it is `cool-close`, running the faucet over a sink
+basin with something in it is `clean-on`. Slicing cannot create objects in HDDL: slicing leaves
+`(pieces-in ?o ?r)`, and the problem gives slice placeholders `(slice-of ?s ?o)` that
+`pickup-slice` takes from there (two for pick-two tasks).
+
+Contract of a domain: a top task `solve` whose parameter names are roles among ROLES (the
+roles any of its recipes use; a problem binds roles its goal does not use to `none`); a
+domain's other method parameters typed by a class (e.g. `?b - sinkbasin`) are tools, and the
+problem includes instances of those classes.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+ROLES = ("obj", "obj2", "parent", "mrecep", "toggle", "slice", "slice2")
+TOP_TASK = "solve"
+
+PREDICATES = """(:predicates
+    (at ?t - thing)
+    (in ?o - thing ?r - thing)
+    (holding ?o - thing)
+    (hand-empty)
+    (pickupable ?o - thing)
+    (accepts ?r - thing ?o - thing)
+    (openable ?r - thing)
+    (is-open ?r - thing)
+    (toggleable ?t - thing)
+    (is-on ?t - thing)
+    (sliceable ?o - thing)
+    (is-sliced ?o - thing)
+    (slice-of ?s - thing ?o - thing)
+    (pieces-in ?o - thing ?r - thing)
+    (taken ?s - thing)
+    (is-knife ?k - thing)
+    (heater ?m - thing)
+    (cooler ?f - thing)
+    (basin ?b - thing)
+    (faucet-of ?f - thing ?b - thing)
+    (is-hot ?o - thing)
+    (is-cold ?o - thing)
+    (is-clean ?o - thing)
+  )"""
+
+ACTIONS = """(:action navigate
+    :parameters (?from - thing ?to - thing)
+    :precondition (and (at ?from))
+    :effect (and (not (at ?from)) (at ?to)))
+  (:action pickup
+    :parameters (?o - thing ?r - thing)
+    :precondition (and (at ?r) (in ?o ?r) (hand-empty) (pickupable ?o) (or (not (openable ?r)) (is-open ?r)))
+    :effect (and (holding ?o) (not (hand-empty)) (not (in ?o ?r))))
+  (:action put
+    :parameters (?o - thing ?r - thing)
+    :precondition (and (at ?r) (holding ?o) (accepts ?r ?o) (or (not (openable ?r)) (is-open ?r)))
+    :effect (and (in ?o ?r) (hand-empty) (not (holding ?o))))
+  (:action open
+    :parameters (?r - thing)
+    :precondition (and (at ?r) (openable ?r) (not (is-open ?r)))
+    :effect (and (is-open ?r)))
+  (:action close
+    :parameters (?r - thing)
+    :precondition (and (at ?r) (openable ?r) (is-open ?r))
+    :effect (and (not (is-open ?r))))
+  (:action toggle-on
+    :parameters (?t - thing)
+    :precondition (and (at ?t) (toggleable ?t) (not (is-on ?t)))
+    :effect (and (is-on ?t)))
+  (:action toggle-off
+    :parameters (?t - thing)
+    :precondition (and (at ?t) (is-on ?t))
+    :effect (and (not (is-on ?t))))
+  (:action slice
+    :parameters (?o - thing ?r - thing ?k - thing)
+    :precondition (and (at ?r) (in ?o ?r) (holding ?k) (is-knife ?k) (sliceable ?o) (not (is-sliced ?o)))
+    :effect (and (is-sliced ?o) (not (in ?o ?r)) (pieces-in ?o ?r)))
+  (:action pickup-slice
+    :parameters (?s - thing ?o - thing ?r - thing)
+    :precondition (and (at ?r) (pieces-in ?o ?r) (slice-of ?s ?o) (hand-empty) (not (taken ?s)))
+    :effect (and (holding ?s) (taken ?s) (not (hand-empty))))
+  (:action heat-on
+    :parameters (?m - thing ?o - thing)
+    :precondition (and (at ?m) (heater ?m) (in ?o ?m) (not (is-open ?m)) (not (is-on ?m)))
+    :effect (and (is-on ?m) (is-hot ?o)))
+  (:action cool-close
+    :parameters (?f - thing ?o - thing)
+    :precondition (and (at ?f) (cooler ?f) (is-open ?f) (in ?o ?f))
+    :effect (and (not (is-open ?f)) (is-cold ?o)))
+  (:action clean-on
+    :parameters (?f - thing ?b - thing ?o - thing)
+    :precondition (and (at ?b) (basin ?b) (faucet-of ?f ?b) (in ?o ?b) (not (is-on ?f)))
+    :effect (and (is-on ?f) (is-clean ?o)))"""
+
+# What plays which part in ALFRED's state changes.
+HEATERS = frozenset({"Microwave"})
+COOLERS = frozenset({"Fridge"})
+BASINS = frozenset({"SinkBasin"})
+FAUCETS = frozenset({"Faucet"})
+KNIVES = frozenset({"Knife", "ButterKnife"})
+
+PRIMITIVE_NAMES = ("navigate", "pickup", "put", "open", "close", "toggle-on", "toggle-off", "slice",
+                   "pickup-slice", "heat-on", "cool-close", "clean-on")
+NONE = "none"  # the object unused roles are bound to
+
+
+@dataclass(frozen=True)
+class Execution:
+    """How the controller executes a primitive: ALFRED's action and which arguments it acts on."""
+    action: str                 # GotoLocation, PickupObject, PutObject, OpenObject, ...
+    target: int                 # index of the argument acted on
+    receptacle: int | None = None  # PutObject's receptacle
+
+
+EXECUTION: dict[str, Execution] = {
+    "navigate": Execution("GotoLocation", 1),
+    "pickup": Execution("PickupObject", 0),
+    "put": Execution("PutObject", 0, 1),
+    "open": Execution("OpenObject", 0),
+    "close": Execution("CloseObject", 0),
+    "toggle-on": Execution("ToggleObjectOn", 0),
+    "toggle-off": Execution("ToggleObjectOff", 0),
+    "slice": Execution("SliceObject", 0),
+    "pickup-slice": Execution("PickupObject", 0),
+    "heat-on": Execution("ToggleObjectOn", 0),
+    "cool-close": Execution("CloseObject", 0),
+    "clean-on": Execution("ToggleObjectOn", 0),
+}
+
+# ALFRED's high-level actions as compound tasks; the learner writes their methods.
+COMPOUND_TASKS: dict[str, tuple[str, ...]] = {
+    "GotoLocation": ("?to - thing",),
+    "PickupObject": ("?o - thing",),
+    "PutObject": ("?o - thing", "?r - thing"),
+    "SliceObject": ("?o - thing",),
+    "CleanObject": ("?o - thing",),
+    "HeatObject": ("?o - thing",),
+    "CoolObject": ("?o - thing",),
+    "ToggleObject": ("?t - thing",),
+}
+
+
+def hddl_name(text: str) -> str:
+    """A string as an HDDL identifier (lower case, letters, digits, '-' and '_')."""
+    out = "".join(c.lower() if c.isalnum() else "_" for c in text).strip("_")
+    return out if out and out[0].isalpha() else f"x_{out}"
+
+
+def type_of(cls: str) -> str:
+    """The HDDL type of an ALFRED class (HDDL is case-insensitive; readers lower-case)."""
+    return cls.lower()
+
+
+def types_block(classes: list[str]) -> str:
+    return "(:types thing - object\n    " + " ".join(sorted({type_of(c) for c in classes})) + " - thing)"
+
+
+def domain_text(name: str, classes: list[str], tasks: str, methods: str) -> str:
+    return (f"(define (domain {hddl_name(name)})\n"
+            f"  (:requirements :typing :hierarchy :negative-preconditions :disjunctive-preconditions :method-preconditions)\n"
+            f"  {types_block(classes)}\n  {PREDICATES}\n{tasks}\n{methods}\n  {ACTIONS}\n)\n")

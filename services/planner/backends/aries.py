@@ -1,0 +1,184 @@
+"""Aries, the default backend: the `up-aries` wheel's binary, driven over unified-planning's
+gRPC protocol. Each search slot keeps one Aries server process in its own process group; a
+search that outlives its deadline (or is cancelled) has its process group killed and the slot
+gets a fresh server. Problems are built as unified-planning objects from the domain parsed
+once, never re-parsed from text."""
+from __future__ import annotations
+
+import os
+import queue
+import signal
+import socket
+import subprocess
+import threading
+import time
+from pathlib import Path
+
+import grpc
+
+from . import ERROR, PLAN, TIMEOUT, UNSOLVABLE, SearchResult, TreeNode
+
+_STATUS = {
+    "SOLVED_SATISFICING": PLAN, "SOLVED_OPTIMALLY": PLAN,
+    "UNSOLVABLE_PROVEN": UNSOLVABLE, "UNSOLVABLE_INCOMPLETELY": UNSOLVABLE,
+    "TIMEOUT": TIMEOUT, "MEMOUT": ERROR, "INTERNAL_ERROR": ERROR, "UNSUPPORTED_PROBLEM": ERROR,
+}
+
+
+def aries_executable() -> Path:
+    import up_aries
+    exe = Path(up_aries.__file__).parent / "bin" / "up-aries_linux_amd64"
+    if not exe.is_file():
+        raise FileNotFoundError(f"the Aries binary is missing from the up-aries wheel ({exe})")
+    return exe
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class AriesServer:
+    """One Aries process serving unified-planning's gRPC API on a loopback port."""
+
+    def __init__(self, executable: Path):
+        self.port = _free_port()
+        self.proc = subprocess.Popen([str(executable), "serve", "--address", f"127.0.0.1:{self.port}"],
+                                     stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                     start_new_session=True)  # its own process group: killable as one
+        self.channel = grpc.insecure_channel(f"127.0.0.1:{self.port}")
+        try:
+            grpc.channel_ready_future(self.channel).result(timeout=10)
+        except grpc.FutureTimeoutError:
+            self.kill()
+            raise RuntimeError("the Aries server did not start within 10 s") from None
+        from unified_planning.grpc.generated import unified_planning_pb2_grpc
+        self.stub = unified_planning_pb2_grpc.UnifiedPlanningStub(self.channel)
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def kill(self) -> None:
+        try:
+            os.killpg(self.proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        self.proc.wait()
+        self.channel.close()
+
+
+class AriesBackend:
+    name = "aries"
+
+    def __init__(self, slots: int = 2):
+        import unified_planning.engines  # noqa: F401  (proto_reader needs it imported first)
+        from unified_planning.grpc.proto_reader import ProtobufReader
+        from unified_planning.grpc.proto_writer import ProtobufWriter
+        self.executable = aries_executable()
+        self._writer, self._reader = ProtobufWriter(), ProtobufReader()
+        self._idle: queue.LifoQueue[AriesServer] = queue.LifoQueue()
+        self._lock = threading.Lock()
+        self._all: set[AriesServer] = set()
+        self.slots = slots
+
+    def _take(self) -> AriesServer:
+        try:
+            server = self._idle.get_nowait()
+            if server.alive():
+                return server
+            self._forget(server)
+        except queue.Empty:
+            pass
+        server = AriesServer(self.executable)
+        with self._lock:
+            self._all.add(server)
+        return server
+
+    def _forget(self, server: AriesServer) -> None:
+        with self._lock:
+            self._all.discard(server)
+        server.kill()
+
+    def warm(self, n: int) -> None:
+        """Start n servers ahead of the first request."""
+        for _ in range(n):
+            self._idle.put(self._take())
+
+    def solve(self, domain, problem, timeout_s: float, cancelled=None) -> SearchResult:
+        from unified_planning.grpc.generated import unified_planning_pb2 as proto
+        start = time.perf_counter()
+        try:
+            up_problem = domain.to_up(problem)
+            request = proto.PlanRequest(problem=self._writer.convert(up_problem), engine_options={"optimal": "false"})
+        except Exception as exc:  # a domain and problem that do not fit together
+            return SearchResult(ERROR, f"cannot build the problem: {exc}", seconds=time.perf_counter() - start)
+        server = self._take()
+        call = server.stub.planOneShot.future(request, timeout=max(timeout_s - (time.perf_counter() - start), 0.001))
+        deadline = start + timeout_s
+        while not call.done():
+            if cancelled is not None and cancelled():
+                call.cancel()
+                self._forget(server)
+                return SearchResult(ERROR, "cancelled by the caller", seconds=time.perf_counter() - start)
+            if time.perf_counter() >= deadline:
+                call.cancel()
+                self._forget(server)  # kill the search itself, not just stop waiting for it
+                return SearchResult(TIMEOUT, f"no plan within {timeout_s:.3g} s; search killed",
+                                    seconds=time.perf_counter() - start)
+            time.sleep(0.002)
+        try:
+            response = call.result()
+        except grpc.RpcError as exc:
+            self._forget(server)
+            if exc.code() == grpc.StatusCode.DEADLINE_EXCEEDED:
+                return SearchResult(TIMEOUT, f"no plan within {timeout_s:.3g} s; search killed",
+                                    seconds=time.perf_counter() - start)
+            return SearchResult(ERROR, f"Aries failed: {exc.code().name} {exc.details()}", seconds=time.perf_counter() - start)
+        self._idle.put(server)
+        seconds = time.perf_counter() - start
+        try:
+            result = self._reader.convert(response, up_problem)
+        except Exception as exc:
+            return SearchResult(ERROR, f"cannot read Aries's answer: {exc}", seconds=seconds)
+        outcome = _STATUS.get(result.status.name, ERROR)
+        if outcome != PLAN:
+            logs = " ".join(m.message for m in getattr(result, "log_messages", None) or [])[:300]
+            return SearchResult(outcome, f"Aries: {result.status.name.lower()}{'; ' + logs if logs else ''}", seconds=seconds)
+        actions = [(a.action.name, tuple(str(x) for x in a.actual_parameters)) for a in result.plan.action_plan.actions]
+        return SearchResult(PLAN, "", actions, decomposition_tree(up_problem, result.plan), seconds)
+
+    def close(self) -> None:
+        with self._lock:
+            servers = list(self._all)
+            self._all.clear()
+        for s in servers:
+            s.kill()
+
+
+def decomposition_tree(problem, plan) -> list[TreeNode]:
+    """The plan's decomposition as a flat tree, children in their method's order."""
+    nodes = [TreeNode("root", ())]
+
+    def ordered(items: dict, order: list[str]) -> list:
+        rank = {ident: i for i, ident in enumerate(order)}
+        return [items[k] for k in sorted(items, key=lambda k: (rank.get(k, len(rank)), k))]
+
+    def add(instance, parent: int) -> None:
+        idx = len(nodes)
+        if hasattr(instance, "method"):
+            m = instance.method
+            value = {p.name: str(v) for p, v in zip(m.parameters, instance.parameters)}
+            task_args = tuple(value.get(str(getattr(a, "name", a)), str(a)) for a in m.achieved_task.parameters)
+            nodes.append(TreeNode(m.achieved_task.task.name, task_args, m.name))
+            nodes[parent].children.append(idx)
+            for child in ordered(instance.decomposition.subtasks, [st.identifier for st in m.subtasks]):
+                add(child, idx)
+        else:
+            nodes.append(TreeNode(instance.action.name, tuple(str(a) for a in instance.actual_parameters)))
+            nodes[parent].children.append(idx)
+
+    roots = [st.identifier for st in problem.task_network.subtasks]
+    for inst in ordered(plan.decomposition.subtasks, roots):
+        add(inst, 0)
+    return nodes

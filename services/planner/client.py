@@ -1,0 +1,40 @@
+"""The running planner service behind the engine's interface, for tools run through the stack."""
+from __future__ import annotations
+
+import grpc
+
+from ..common.pb import planner_pb2, planner_pb2_grpc
+from ..common.rpc import channel
+from .convert import from_response
+from .engine import PlannerBusy, PlanOutcome
+
+
+class RemotePlanner:
+    def __init__(self, target: str, rpc_margin_s: float = 2.0):
+        self._channel = channel(target)
+        self._stub = planner_pb2_grpc.PlannerStub(self._channel)
+        self.margin = rpc_margin_s
+        self.registry = _RemoteRegistry(self._stub)
+
+    def plan(self, goal, scene, backend: str = "", timeout_s: float = 0.0, cancelled=None) -> PlanOutcome:
+        req = planner_pb2.PlanRequest(goal=goal, scene=scene, backend=backend, timeout_s=timeout_s)
+        try:
+            resp = self._stub.Plan(req, timeout=(timeout_s or 30.0) + self.margin)
+        except grpc.RpcError as exc:
+            if exc.code() == grpc.StatusCode.RESOURCE_EXHAUSTED:
+                raise PlannerBusy(exc.details()) from None
+            return PlanOutcome("ERROR", f"planner service: {exc.code().name} {exc.details()}", backend=backend)
+        return from_response(resp)
+
+    def close(self) -> None:
+        self._channel.close()
+
+
+class _RemoteRegistry:
+    def __init__(self, stub):
+        self._stub = stub
+
+    @property
+    def version(self):
+        resp = self._stub.ListDomains(planner_pb2.ListDomainsRequest(), timeout=5)
+        return type("V", (), {"version": resp.version})() if resp.version else None

@@ -1,0 +1,118 @@
+"""Loaded domains: each HDDL file parsed once (cached by its hash), its roles and tools read
+off its top task and methods, ready to receive problems as unified-planning objects."""
+from __future__ import annotations
+
+import logging
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+
+from ..common.alfred import Ontology
+from ..common.alfred.hddl import ROLES, TOP_TASK
+from ..common.domain_store import DomainVersion, resolve, sha256_file
+from .problem import DomainInfo, ProblemIR
+
+log = logging.getLogger(__name__)
+
+
+class DomainError(ValueError):
+    """A domain file that cannot be used (does not parse, lacks the top task, ...)."""
+
+
+def _quiet_up():
+    import unified_planning.shortcuts as ups
+    ups.get_environment().credits_stream = None
+
+
+@dataclass
+class LoadedDomain:
+    info: DomainInfo
+    path: Path
+    text: str
+    sha256: str
+    base: object  # unified_planning HierarchicalProblem: the domain, no objects
+
+    def to_up(self, ir: ProblemIR):
+        from unified_planning.model import Object
+        p = self.base.clone()
+        objs = {}
+        for name, typ in ir.objects:
+            objs[name] = Object(name, p.user_type(typ))
+            p.add_object(objs[name])
+        for pred, args in ir.init:
+            p.set_initial_value(p.fluent(pred)(*(objs[a] for a in args)), True)
+        for pred, args in ir.goals:
+            p.add_goal(p.fluent(pred)(*(objs[a] for a in args)))
+        name, args = ir.task
+        p.task_network.add_subtask(p.get_task(name), *(objs[a] for a in args))
+        return p
+
+
+def parse_domain(path: Path, task_type: str, ontology: Ontology) -> LoadedDomain:
+    from unified_planning.io import PDDLReader
+    _quiet_up()
+    text = path.read_text()
+    try:
+        base = PDDLReader().parse_problem(str(path))
+    except Exception as exc:  # the reader raises many kinds; all mean "not a usable HDDL domain"
+        raise DomainError(f"{path}: does not parse as HDDL: {str(exc).splitlines()[0][:300] if str(exc) else type(exc).__name__}") from None
+    try:
+        top = base.get_task(TOP_TASK)
+    except Exception:
+        raise DomainError(f"{path}: no top task `{TOP_TASK}`") from None
+    roles = tuple(p.name for p in top.parameters)
+    unknown = [r for r in roles if r not in ROLES]
+    if unknown:
+        raise DomainError(f"{path}: top task parameters {unknown} are not roles ({', '.join(ROLES)})")
+    by_type = {c.lower(): c for c in ontology.objects | ontology.receptacles}
+    by_type.update({f"{c.lower()}sliced": f"{c}Sliced" for c in ontology.affordances.get("Sliceable", ())})
+    tools = set()
+    for m in base.methods:
+        for p in m.parameters:
+            t = p.type.name if hasattr(p.type, "name") else str(p.type)
+            if t != "thing" and t in by_type:
+                tools.add(by_type[t])
+    info = DomainInfo(path.stem, task_type, roles, frozenset(tools))
+    return LoadedDomain(info, path, text, sha256_file(path), base)
+
+
+class DomainRegistry:
+    """The domains in force, by task type; a new version replaces them without a restart."""
+
+    def __init__(self, ontology: Ontology):
+        self.ontology = ontology
+        self._lock = threading.Lock()
+        self._cache: dict[str, LoadedDomain] = {}
+        self.version: DomainVersion | None = None
+        self._by_type: dict[str, list[LoadedDomain]] = {}
+        self.errors: dict[str, str] = {}  # task type -> why its domain could not be loaded
+
+    def load(self, path: Path | str) -> DomainVersion:
+        """Load a version; a domain that fails to parse is reported for its task type while
+        the others load. Raises only when the version itself cannot be read."""
+        version = resolve(path)
+        by_type: dict[str, list[LoadedDomain]] = {}
+        errors: dict[str, str] = {}
+        for task_type in version.task_types:
+            for f in version.domain_files(task_type):
+                key = f"{sha256_file(f)}:{task_type}"
+                dom = self._cache.get(key)
+                if dom is None:
+                    try:
+                        dom = self._cache[key] = parse_domain(f, task_type, self.ontology)
+                    except DomainError as exc:
+                        errors[task_type] = str(exc)
+                        continue
+                by_type.setdefault(task_type, []).append(dom)
+        with self._lock:
+            self.version, self._by_type, self.errors = version, by_type, errors
+        log.info("domains loaded", extra={"version": version.version, "task_types": sorted(by_type), "errors": errors})
+        return version
+
+    def for_task(self, task_type: str) -> list[LoadedDomain]:
+        with self._lock:
+            return list(self._by_type.get(task_type, []))
+
+    def names(self) -> list[str]:
+        with self._lock:
+            return [d.info.name for ds in self._by_type.values() for d in ds]

@@ -1,0 +1,222 @@
+"""HDDL problems from a formal goal and a scene description.
+
+Only the objects a goal can involve enter the problem: one instance per role (the target,
+the receptacle, ...), the receptacles those are in, instances of the tool classes the domain's
+methods name (sink basins, faucets, microwaves, fridges, knives), and a slice placeholder per
+target when the goal wants it sliced. Instances are chosen nearest-first; `choice` walks the
+alternatives when a choice turns out unsolvable. Problems are built as a small intermediate
+form (facts), turned into HDDL text for PANDA or into unified-planning objects for Aries.
+"""
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass, field
+
+from ..common.alfred import Ontology
+from ..common.alfred.hddl import (BASINS, COOLERS, FAUCETS, HEATERS, KNIVES, NONE, ROLES, TOP_TASK, hddl_name,
+                                  type_of)
+from ..common.pb import common_pb2
+
+START = "start"
+FLOOR = "floor"  # where an object in no receptacle lies: GotoLocation(floor) is the object itself
+SLICED_SUFFIX = "Sliced"
+
+
+class ProblemError(ValueError):
+    """The scene cannot support the goal (e.g. no object of the target class): unsolvable."""
+
+
+@dataclass(frozen=True)
+class DomainInfo:
+    """What the problem builder needs of a domain: its top task's roles, its tool classes."""
+    name: str
+    task_type: str
+    roles: tuple[str, ...]
+    tool_classes: frozenset[str]
+
+
+@dataclass
+class ProblemIR:
+    objects: list[tuple[str, str]] = field(default_factory=list)          # (name, type)
+    init: list[tuple[str, tuple[str, ...]]] = field(default_factory=list)
+    goals: list[tuple[str, tuple[str, ...]]] = field(default_factory=list)
+    task: tuple[str, tuple[str, ...]] = (TOP_TASK, ())
+    names: dict[str, str] = field(default_factory=dict)  # HDDL name -> scene id (slices: "<whole id>|<Class>Sliced")
+    bindings: dict[str, str] = field(default_factory=dict)  # role -> HDDL name
+
+    def to_hddl(self, domain_name: str, problem_name: str = "p") -> str:
+        objs = "\n    ".join(f"{n} - {t}" for n, t in self.objects)
+        fact = lambda p, a: f"({p}{''.join(' ' + x for x in a)})"
+        init = "\n    ".join(fact(p, a) for p, a in self.init)
+        goals = " ".join(fact(p, a) for p, a in self.goals)
+        name, args = self.task
+        return (f"(define (problem {problem_name}) (:domain {hddl_name(domain_name)})\n"
+                f"  (:objects\n    {objs})\n"
+                f"  (:htn :parameters () :ordered-subtasks (and ({name}{''.join(' ' + a for a in args)})))\n"
+                f"  (:init\n    {init})\n"
+                f"  (:goal (and {goals}))\n)\n")
+
+
+def _dist(a: common_pb2.SceneObject, b) -> float:
+    return math.dist((a.x, a.z), (b.x, b.z))
+
+
+def _closed_in(obj: common_pb2.SceneObject, by_id: dict, ontology: Ontology) -> bool:
+    p = by_id.get(obj.parent_id)
+    return p is not None and p.object_class in ontology.openable and not p.is_open
+
+
+def build_problem(goal: common_pb2.FormalGoal, scene: common_pb2.SceneDescription, domain: DomainInfo,
+                  ontology: Ontology, choice: int = 0) -> ProblemIR:
+    """The `choice`-th most plausible binding of roles to instances (0 = nearest first)."""
+    objs = list(scene.objects)
+    by_id = {o.id: o for o in objs}
+    agent = scene.agent
+    holding = by_id.get(scene.holding_id)
+
+    def ranked(cls: str, near) -> list[common_pb2.SceneObject]:
+        cands = [o for o in objs if o.object_class == cls]
+        return sorted(cands, key=lambda o: (_closed_in(o, by_id, ontology) and o is not holding, _dist(o, near), o.id))
+
+    def need(cls: str, role: str) -> None:
+        if not cls:
+            raise ProblemError(f"the goal gives no class for role {role}")
+
+    need(goal.object, "obj")
+    targets = ranked(goal.object, agent)
+    two = goal.task_type == "pick_two_obj_and_place"
+    wanted = 2 if two and not goal.sliced else 1  # two slices come from one whole
+    if len(targets) < wanted:
+        raise ProblemError(f"the scene has {len(targets)} {goal.object}, the goal needs {wanted}")
+    anchor = targets[0]
+    options: dict[str, list[common_pb2.SceneObject]] = {}
+    for role, cls in (("parent", goal.parent), ("mrecep", goal.mrecep), ("toggle", goal.toggle)):
+        if cls:
+            options[role] = ranked(cls, anchor)[:2]
+            if not options[role]:
+                raise ProblemError(f"no {cls} in the scene (role {role})")
+    obj_choices = [tuple(targets[:wanted])] + ([tuple(targets[1:1 + wanted])] if len(targets) > wanted else [])
+    keys = list(options)
+    combos = sorted(itertools.product(range(len(obj_choices)), *[range(len(options[k])) for k in keys]), key=sum)
+    if choice >= len(combos):
+        raise ProblemError("no binding of roles to instances is left to try")
+    pick = combos[choice]
+    chosen = {"obj": obj_choices[pick[0]][0]}
+    if wanted == 2:
+        chosen["obj2"] = obj_choices[pick[0]][1]
+    for k, i in zip(keys, pick[1:]):
+        chosen[k] = options[k][i]
+    return _facts(goal, scene, domain, ontology, chosen, by_id, objs, holding)
+
+
+def _facts(goal, scene, domain, ontology, chosen, by_id, objs, holding) -> ProblemIR:
+    ir = ProblemIR()
+    include: dict[str, common_pb2.SceneObject] = {}
+
+    def add(o: common_pb2.SceneObject) -> None:
+        while o is not None and o.id not in include:
+            include[o.id] = o
+            o = by_id.get(o.parent_id)
+
+    for o in chosen.values():
+        add(o)
+    if holding is not None:
+        add(holding)
+    anchor = chosen["obj"]
+    for cls in sorted(domain.tool_classes):
+        for o in sorted((x for x in objs if x.object_class == cls), key=lambda x: (_dist(x, anchor), x.id))[:2]:
+            add(o)
+    counters: dict[str, int] = {}
+    name_of: dict[str, str] = {}
+    for oid, o in include.items():
+        base = hddl_name(o.object_class)
+        counters[base] = counters.get(base, 0) + 1
+        name = f"{base}_{counters[base]}"
+        name_of[oid] = name
+        ir.objects.append((name, type_of(o.object_class)))
+        ir.names[name] = oid
+    ir.objects.append((START, "thing"))
+    ir.names[START] = ""
+    ir.objects.append((NONE, "thing"))
+    ir.names[NONE] = ""
+    ir.objects.append((FLOOR, "thing"))
+    ir.names[FLOOR] = ""
+    slices: dict[str, str] = {}
+    if goal.sliced:
+        whole = chosen["obj"]
+        scls = whole.object_class + SLICED_SUFFIX
+        for role in (("slice", "slice2") if goal.task_type == "pick_two_obj_and_place" else ("slice",)):
+            sname = f"{name_of[whole.id]}_{role}"
+            ir.objects.append((sname, type_of(scls)))
+            ir.names[sname] = f"{whole.id}|{scls}"
+            slices[role] = sname
+            ir.init.append(("slice-of", (sname, name_of[whole.id])))
+            ir.init.append(("pickupable", (sname,)))
+
+    fact = ir.init.append
+    fact(("at", (START,)))
+    fact(("holding", (name_of[holding.id],)) if holding is not None else ("hand-empty", ()))
+    items = []
+    for oid, o in include.items():
+        n, c = name_of[oid], o.object_class
+        if o is not holding:
+            fact(("in", (n, name_of.get(o.parent_id, FLOOR))))
+        if c in ontology.pickupable:
+            fact(("pickupable", (n,)))
+            items.append((n, c))
+        if c in ontology.openable:
+            fact(("openable", (n,)))
+            if o.is_open:
+                fact(("is-open", (n,)))
+        if ontology.toggleable(c):
+            fact(("toggleable", (n,)))
+            if o.is_on:
+                fact(("is-on", (n,)))
+        if ontology.can("Sliceable", c):
+            fact(("sliceable", (n,)))
+        if c in KNIVES:
+            fact(("is-knife", (n,)))
+        if c in HEATERS:
+            fact(("heater", (n,)))
+        if c in COOLERS:
+            fact(("cooler", (n,)))
+        if c in BASINS:
+            fact(("basin", (n,)))
+    items += [(s, chosen["obj"].object_class + SLICED_SUFFIX) for s in slices.values()]
+    for oid, r in include.items():
+        if r.object_class not in ontology.receptacles:
+            continue
+        for n, c in items:
+            if n != name_of[oid] and ontology.accepts(r.object_class, c):
+                fact(("accepts", (name_of[oid], n)))
+    basins = [o for o in include.values() if o.object_class in BASINS]
+    for f in (o for o in include.values() if o.object_class in FAUCETS):
+        if basins:
+            fact(("faucet-of", (name_of[f.id], name_of[min(basins, key=lambda b: (_dist(f, b), b.id)).id])))
+
+    bind = {r: name_of[o.id] for r, o in chosen.items()}
+    bind.update(slices)
+    ir.bindings = bind
+    placed = slices.get("slice", bind["obj"])
+    t = goal.task_type
+    goals = ir.goals.append
+    if goal.sliced:
+        goals(("is-sliced", (bind["obj"],)))
+    if t == "pick_two_obj_and_place":
+        goals(("in", (placed, bind["parent"])))
+        goals(("in", (slices.get("slice2", bind.get("obj2", "")), bind["parent"])))
+    elif t == "look_at_obj_in_light":
+        goals(("holding", (placed,)))
+        goals(("is-on", (bind["toggle"],)))
+    elif t == "pick_and_place_with_movable_recep":
+        goals(("in", (placed, bind["mrecep"])))
+        goals(("in", (bind["mrecep"], bind["parent"])))
+    else:
+        goals(("in", (placed, bind["parent"])))
+        change = {"pick_clean_then_place_in_recep": "is-clean", "pick_heat_then_place_in_recep": "is-hot",
+                  "pick_cool_then_place_in_recep": "is-cold"}.get(t)
+        if change:
+            goals((change, (placed,)))
+    ir.task = (TOP_TASK, tuple(bind.get(r, NONE) for r in domain.roles))
+    return ir

@@ -1,0 +1,152 @@
+"""The planner service as its own process: each outcome, hard timeouts, deadlines, the bounded
+pool, metrics, and new domains announced on the bus."""
+from __future__ import annotations
+
+import re
+import threading
+import time
+import urllib.request
+
+import grpc
+import pytest
+
+from services.common.alfred import load_ontology
+from services.common.bus import DOMAINS_KEY, Bus
+from services.common.messages import DomainVersionAnnounced
+from services.common.pb import planner_pb2, planner_pb2_grpc
+from services.controller.sim.goals import GoalSpec
+from services.controller.sim.oracle import Oracle
+from services.planner.evaluate import ground_truth_goal
+
+from .alfred import ALFRED_ROOT, first_of, needs_alfred, world_of
+from .helpers import spawn, stop, wait_serving, wait_until, write_stack_config
+from .planner_domains import write_domains
+
+pytestmark = needs_alfred
+ONT = load_ontology(ALFRED_ROOT)
+
+
+@pytest.fixture
+def planner(tmp_path):
+    store = tmp_path / "domains"
+    write_domains(store / "v1", ONT, hard=True, broken=True)
+    path, cfg = write_stack_config(tmp_path, planner={"domains": str(store / "v1"), "max_concurrent": 2, "timeout_s": 5})
+    router = spawn(["router"], path, log=tmp_path / "router.log")
+    proc = spawn(["serve", "planner"], path, log=tmp_path / "planner.log")
+    try:
+        wait_serving(cfg.planner.target, proc, timeout_s=60)
+        with grpc.insecure_channel(cfg.planner.target) as ch:
+            yield planner_pb2_grpc.PlannerStub(ch), cfg, store, path
+    finally:
+        stop(proc)
+        stop(router)
+
+
+def _request(task_type="pick_and_place_simple", timeout_s=5.0, edit=None):
+    traj = first_of(task_type, lambda t: not t.pddl_params.object_sliced)
+    w = world_of(traj)
+    scene = Oracle(w, GoalSpec.from_pddl(traj.task_type, traj.pddl_params)).scene_description()
+    goal = ground_truth_goal(traj)
+    if edit:
+        edit(goal, scene)
+    return planner_pb2.PlanRequest(goal=goal, scene=scene, timeout_s=timeout_s)
+
+
+def _metrics(cfg) -> str:
+    return urllib.request.urlopen(f"http://127.0.0.1:{cfg.planner.metrics_port}/metrics", timeout=5).read().decode()
+
+
+def test_each_outcome(planner):
+    stub, cfg, _store, _ = planner
+    ok = stub.Plan(_request(), timeout=30)
+    assert ok.outcome == planner_pb2.PLAN and ok.domain == "pick_and_place_simple" and ok.domain_version == "v1"
+    actions = [s.action for s in ok.steps]
+    assert actions[0] == "GotoLocation" and "PickupObject" in actions and actions[-1] == "PutObject"
+    ids = {o.id for o in _request().scene.objects}
+    assert all(a in ids for s in ok.steps for a in s.args if a)  # steps act on scene ids
+    assert ok.tree[0].task == "root" and ok.tree[ok.tree[0].children[0]].task == "solve"
+
+    def drop_parent(goal, scene):
+        goal.parent = "Bathtub"
+    no = stub.Plan(_request(edit=drop_parent), timeout=30)
+    assert no.outcome == planner_pb2.UNSOLVABLE and "Bathtub" in no.reason
+
+    def no_microwave(goal, scene):
+        keep = [o for o in scene.objects if o.object_class != "Microwave"]
+        del scene.objects[:]
+        scene.objects.extend(keep)
+    search_no = stub.Plan(_request("pick_heat_then_place_in_recep", edit=no_microwave), timeout=30)
+    assert search_no.outcome == planner_pb2.UNSOLVABLE and search_no.reason.startswith("Aries")
+
+    broken = stub.Plan(_request("pick_clean_then_place_in_recep"), timeout=30)
+    assert broken.outcome == planner_pb2.ERROR and "does not parse" in broken.reason
+    missing = stub.Plan(_request("look_at_obj_in_light"), timeout=30)
+    assert missing.outcome == planner_pb2.ERROR and "no domain" in missing.reason
+    with pytest.raises(grpc.RpcError) as err:
+        stub.Plan(planner_pb2.PlanRequest(), timeout=10)
+    assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+
+
+def test_timeout_kills_the_search_and_others_are_served(planner):
+    stub, cfg, _store, _ = planner
+    hard = _request("pick_cool_then_place_in_recep", timeout_s=1.5)
+    results = {}
+    t = threading.Thread(target=lambda: results.setdefault("hard", stub.Plan(hard, timeout=30)))
+    start = time.time()
+    t.start()
+    time.sleep(0.2)
+    easy = stub.Plan(_request(), timeout=30)  # answered while the hard one searches
+    assert easy.outcome == planner_pb2.PLAN and time.time() - start < 1.5
+    t.join(10)
+    took = time.time() - start
+    assert results["hard"].outcome == planner_pb2.TIMEOUT and "killed" in results["hard"].reason
+    assert 1.4 < took < 2.6
+    text = _metrics(cfg)
+    assert re.search(r'htnlift_planner_timeouts_total\{backend="aries",domain="pick_cool_then_place_in_recep"\} 1\.0', text)
+    assert re.search(r'htnlift_planner_search_seconds_bucket\{backend="aries",domain="pick_and_place_simple",le="0\.5",outcome="PLAN"\}', text)
+    assert "htnlift_planner_inflight 0.0" in text and "htnlift_planner_overruns_total" in text
+
+
+def test_grpc_deadline_and_cancellation_stop_the_search(planner):
+    stub, cfg, _store, _ = planner
+    start = time.time()
+    try:  # the search is bounded by the caller's deadline: a TIMEOUT answer just inside it
+        resp = stub.Plan(_request("pick_cool_then_place_in_recep", timeout_s=60), timeout=1.0)
+        assert resp.outcome == planner_pb2.TIMEOUT
+    except grpc.RpcError as err:
+        assert err.code() == grpc.StatusCode.DEADLINE_EXCEEDED
+    assert time.time() - start < 1.5
+    wait_until(lambda: "htnlift_planner_inflight 0.0" in _metrics(cfg), 3, "search stopped at the deadline")
+    future = stub.Plan.future(_request("pick_cool_then_place_in_recep", timeout_s=60), timeout=60)
+    wait_until(lambda: "htnlift_planner_inflight 1.0" in _metrics(cfg), 5, "search running")
+    future.cancel()
+    cancelled_at = time.time()
+    wait_until(lambda: "htnlift_planner_inflight 0.0" in _metrics(cfg), 3, "search stopped on cancellation")
+    assert time.time() - cancelled_at < 2
+
+
+def test_full_pool_answers_resource_exhausted(planner):
+    stub, cfg, _store, _ = planner
+    hard = _request("pick_cool_then_place_in_recep", timeout_s=3)
+    threads = [threading.Thread(target=lambda: stub.Plan(hard, timeout=30)) for _ in range(2)]
+    for t in threads:
+        t.start()
+    wait_until(lambda: "htnlift_planner_inflight 2.0" in _metrics(cfg), 5, "two searches running")
+    with pytest.raises(grpc.RpcError) as err:
+        stub.Plan(_request(), timeout=10)
+    assert err.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+    for t in threads:
+        t.join(15)
+
+
+def test_new_domains_announced_on_the_bus_are_loaded(planner):
+    stub, cfg, store, _ = planner
+    assert stub.ListDomains(planner_pb2.ListDomainsRequest(), timeout=5).version == "v1"
+    v2 = write_domains(store / "v2", ONT)
+    with Bus(cfg.bus) as bus:
+        def announced():
+            bus.publish(DOMAINS_KEY, DomainVersionAnnounced("v2", str(v2), "0" * 64))
+            return stub.ListDomains(planner_pb2.ListDomainsRequest(), timeout=5).version == "v2"
+        wait_until(announced, 20, "v2 loaded", period_s=0.5)
+    again = stub.Plan(_request("pick_clean_then_place_in_recep"), timeout=30)
+    assert again.outcome == planner_pb2.ERROR and "no domain" in again.reason  # v2 has no broken clean domain
