@@ -52,6 +52,20 @@ def _parser() -> argparse.ArgumentParser:
     pe.add_argument("--limit", type=int, help="only the first N trajectories")
     pe.add_argument("--through-stack", action="store_true", help="plan with the running planner service instead of in-process")
     pe.add_argument("--json", metavar="OUT", help="write the full report as JSON")
+    lp = sub.add_parser("learn", help="learn generalized HTN methods from demonstrations and write HDDL domains",
+                        description="Constructs a method per annotation of every trajectory under --data, clusters "
+                                    "them, merges each cluster into recipes and common methods, and writes one HDDL "
+                                    "domain per cluster as a new version under --out (the last good version stays in "
+                                    "force if anything fails).")
+    lp.add_argument("--data", required=True, help="directory searched for traj_data.json at any depth (the train split)")
+    lp.add_argument("--out", default="", help="the domain store (default: planner.domains, .htnlift/domains)")
+    lp.add_argument("--variation", default="relevant", help="method sentences: full, no_arguments, no_subtasks, neither, structure, relevant")
+    lp.add_argument("--encoder", default="tfidf", help="tfidf (default), minilm, or embed (the llm service's Embed)")
+    lp.add_argument("--algorithm", default="kmeans", choices=["kmeans", "dbscan"])
+    lp.add_argument("--k", type=int, default=7, help="k-means clusters (default 7)")
+    lp.add_argument("--seed", type=int, default=0)
+    lp.add_argument("--announce", action="store_true", help="announce the new version on the bus (planners load it)")
+    lp.add_argument("--json", metavar="OUT", help="write the run's summary as JSON")
     tp = sub.add_parser("topdown", help="draw a trajectory's scene from above as a PNG")
     tp.add_argument("--scene", required=True, help="a trajectory directory or traj_data.json")
     tp.add_argument("--out", required=True, help="the PNG to write")
@@ -134,6 +148,24 @@ def _run(args, config) -> int:
             engine.close()
         _write_json(args.json, report)
         print(json.dumps({k: v for k, v in report.items() if k != "failures"}, indent=2))
+        return 0
+    if args.command == "learn":
+        from pathlib import Path
+        from .learner.pipeline import LearnOptions, learn
+        out = Path(args.out) if args.out else config.resolve(config.planner.domains)
+        opts = LearnOptions(variation=args.variation, encoder=args.encoder, algorithm=args.algorithm, k=args.k, seed=args.seed)
+        if args.encoder == "embed":
+            from .llm.client import remote_embedder
+            opts.embed_fn = remote_embedder(config.llm.target)
+        summary, version = learn(Path(args.data), out, config.alfred_path, config.run_path / "cache", opts)
+        if args.announce:
+            from .common.bus import DOMAINS_KEY, Bus
+            from .common.messages import DomainVersionAnnounced
+            with Bus(config.bus) as bus:
+                bus.publish(DOMAINS_KEY, DomainVersionAnnounced(version.version, str(version.directory), version.manifest_sha256))
+        _write_json(args.json, summary)
+        print(json.dumps({k: v for k, v in summary.items() if k != "clustering"} | {
+            "clustering": {k: v for k, v in summary["clustering"].items() if k != "task_types"}}, indent=2))
         return 0
     if args.command == "topdown":
         from pathlib import Path

@@ -68,8 +68,7 @@ HARD_METHODS = """
 
 
 def classes(ontology) -> list[str]:
-    sliced = [f"{c}Sliced" for c in ontology.affordances["Sliceable"]]
-    return sorted(ontology.objects | ontology.receptacles | set(sliced))
+    return sorted(ontology.world_classes)
 
 
 def write_domains(root: Path, ontology, hard: bool = False, broken: bool = False) -> Path:

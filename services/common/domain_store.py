@@ -92,13 +92,17 @@ def write_version(store: Path, files: dict[str, str | bytes], manifest: dict) ->
         shutil.rmtree(tmp)
     tmp.mkdir()
     hashes = {}
-    for name, content in files.items():
-        data = content.encode() if isinstance(content, str) else content
-        (tmp / name).write_bytes(data)
-        hashes[name] = hashlib.sha256(data).hexdigest()
-    manifest = {**manifest, "version": version, "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-                "files": hashes}
-    (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2, sort_keys=True))
+    try:
+        for name, content in files.items():
+            data = content.encode() if isinstance(content, str) else content
+            (tmp / name).write_bytes(data)
+            hashes[name] = hashlib.sha256(data).hexdigest()
+        manifest = {**manifest, "version": version, "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                    "files": hashes}
+        (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2, sort_keys=True))
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
     final = store / "versions" / version
     os.replace(tmp, final)
     latest_tmp = store / f".{LATEST}.tmp-{os.getpid()}"

@@ -1,8 +1,76 @@
-"""The learner service process: its gRPC API is protos/learner.proto."""
+"""The learner service process: gRPC `Learn` (a background job), `Status` (its progress),
+`GetDomains` (a version's HDDL). A new version is announced on the bus for the planners."""
 from __future__ import annotations
 
+import threading
+import uuid
+from pathlib import Path
+
+import grpc
+
+from ..common.bus import DOMAINS_KEY
+from ..common.domain_store import DomainStoreError, resolve, sha256_file
+from ..common.messages import DomainVersionAnnounced
 from ..common.pb import learner_pb2, learner_pb2_grpc
 from ..common.rpc import registration
-from ..common.service import ServiceSpec
+from ..common.service import ServiceContext, ServiceSpec
+from .pipeline import LearnOptions, learn
 
-SPEC = ServiceSpec("learner", lambda ctx: [registration(learner_pb2, learner_pb2_grpc, "Learner")], dependencies=())
+
+class LearnerServicer(learner_pb2_grpc.LearnerServicer):
+    def __init__(self, ctx: ServiceContext):
+        self.ctx = ctx
+        self.jobs: dict[str, dict] = {}
+        self._lock = threading.Lock()
+        self.default_out = ctx.config.resolve(ctx.config.planner.domains)
+
+    def Learn(self, request, context):
+        data = Path(request.data_dir or self.ctx.config.alfred_path / "json_2.1.0" / "train")
+        out = Path(request.out_dir) if request.out_dir else self.default_out
+        if not data.is_dir():
+            context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"data directory not found: {data}")
+        with self._lock:
+            if any(j["state"] in ("queued", "running") for j in self.jobs.values()):
+                context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED, "a learning job is already running")
+            job_id = uuid.uuid4().hex[:12]
+            self.jobs[job_id] = {"state": "queued", "stage": "", "progress": 0.0, "version": "", "error": ""}
+        threading.Thread(target=self._run, args=(job_id, data, out, request.seed), daemon=True).start()
+        return learner_pb2.LearnResponse(job_id=job_id)
+
+    def _run(self, job_id: str, data: Path, out: Path, seed: int) -> None:
+        job = self.jobs[job_id]
+        job["state"] = "running"
+
+        def progress(stage: str, frac: float) -> None:
+            job["stage"], job["progress"] = stage, frac
+        try:
+            cfg = self.ctx.config
+            _summary, version = learn(data, out, cfg.alfred_path, cfg.run_path / "cache",
+                                      LearnOptions(seed=seed, progress=False), on_progress=progress)
+            job["version"] = version.version
+            self.ctx.bus.publish(DOMAINS_KEY, DomainVersionAnnounced(
+                version.version, str(version.directory), version.manifest_sha256,
+                {t: ",".join(f.name for f in version.domain_files(t)) for t in version.task_types}))
+            job["state"] = "done"
+        except Exception as exc:  # the job fails; the last good version stays in force
+            self.ctx.log.exception("learning failed", extra={"job": job_id})
+            job["state"], job["error"] = "failed", f"{type(exc).__name__}: {exc}"
+
+    def Status(self, request, context):
+        job = self.jobs.get(request.job_id)
+        if job is None:
+            context.abort(grpc.StatusCode.NOT_FOUND, f"no job {request.job_id!r}")
+        return learner_pb2.StatusResponse(job_id=request.job_id, **job)
+
+    def GetDomains(self, request, context):
+        target = self.default_out / "versions" / request.version if request.version else self.default_out
+        try:
+            version = resolve(target)
+        except DomainStoreError as exc:
+            context.abort(grpc.StatusCode.NOT_FOUND, str(exc))
+        files = [f for t in version.task_types for f in version.domain_files(t)]
+        return learner_pb2.GetDomainsResponse(version=version.version, domains=[
+            learner_pb2.DomainFile(name=f.name, hddl=f.read_text(), sha256=sha256_file(f)) for f in dict.fromkeys(files)])
+
+
+SPEC = ServiceSpec("learner", lambda ctx: [registration(learner_pb2, learner_pb2_grpc, "Learner", LearnerServicer(ctx))])

@@ -64,8 +64,7 @@ def parse_domain(path: Path, task_type: str, ontology: Ontology) -> LoadedDomain
     unknown = [r for r in roles if r not in ROLES]
     if unknown:
         raise DomainError(f"{path}: top task parameters {unknown} are not roles ({', '.join(ROLES)})")
-    by_type = {c.lower(): c for c in ontology.objects | ontology.receptacles}
-    by_type.update({f"{c.lower()}sliced": f"{c}Sliced" for c in ontology.affordances.get("Sliceable", ())})
+    by_type = {c.lower(): c for c in ontology.world_classes}
     tools = set()
     for m in base.methods:
         for p in m.parameters:

@@ -12,6 +12,7 @@ from ..common.pb import planner_pb2, planner_pb2_grpc
 from ..common.rpc import registration
 from ..common.service import ServiceContext, ServiceSpec
 from .backends.aries import AriesBackend
+from .backends.inprocess import InProcessBackend
 from .backends.panda import PandaBackend, find_panda
 from .convert import to_response
 from .domains import DomainError, DomainRegistry
@@ -55,7 +56,7 @@ def make_engine(config, log=None, strict: bool = False) -> PlannerEngine:
             raise
         if log:
             log.warning("no domains loaded yet", extra={"path": str(path), "error": str(exc)})
-    backends = {"aries": AriesBackend()}
+    backends = {"aries": AriesBackend(), "inprocess": InProcessBackend()}
     panda = find_panda(pc.panda_bin_dir)
     if panda:
         backends["panda"] = PandaBackend(panda)

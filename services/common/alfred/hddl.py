@@ -8,7 +8,8 @@ effects, so ALFRED's side effects are explicit primitives: toggling a microwave 
 is `heat-on`, closing a fridge with food in it is `cool-close`, running the faucet over a sink
 basin with something in it is `clean-on`. Slicing cannot create objects in HDDL: slicing leaves
 `(pieces-in ?o ?r)`, and the problem gives slice placeholders `(slice-of ?s ?o)` that
-`pickup-slice` takes from there (two for pick-two tasks).
+`pickup-slice` takes from there (two for pick-two tasks). Turning something off needs only that
+it is on: it always follows turning it on from the same place (a faucet from its basin).
 
 Contract of a domain: a top task `solve` whose parameter names are roles among ROLES (the
 roles any of its recipes use; a problem binds roles its goal does not use to `none`); a
@@ -54,7 +55,7 @@ ACTIONS = """(:action navigate
     :effect (and (not (at ?from)) (at ?to)))
   (:action pickup
     :parameters (?o - thing ?r - thing)
-    :precondition (and (at ?r) (in ?o ?r) (hand-empty) (pickupable ?o) (or (not (openable ?r)) (is-open ?r)))
+    :precondition (and (or (at ?r) (at ?o)) (in ?o ?r) (hand-empty) (pickupable ?o) (or (not (openable ?r)) (is-open ?r)))
     :effect (and (holding ?o) (not (hand-empty)) (not (in ?o ?r))))
   (:action put
     :parameters (?o - thing ?r - thing)
@@ -74,15 +75,15 @@ ACTIONS = """(:action navigate
     :effect (and (is-on ?t)))
   (:action toggle-off
     :parameters (?t - thing)
-    :precondition (and (at ?t) (is-on ?t))
+    :precondition (and (is-on ?t))
     :effect (and (not (is-on ?t))))
   (:action slice
     :parameters (?o - thing ?r - thing ?k - thing)
-    :precondition (and (at ?r) (in ?o ?r) (holding ?k) (is-knife ?k) (sliceable ?o) (not (is-sliced ?o)))
+    :precondition (and (or (at ?r) (at ?o)) (in ?o ?r) (holding ?k) (is-knife ?k) (sliceable ?o) (not (is-sliced ?o)))
     :effect (and (is-sliced ?o) (not (in ?o ?r)) (pieces-in ?o ?r)))
   (:action pickup-slice
     :parameters (?s - thing ?o - thing ?r - thing)
-    :precondition (and (at ?r) (pieces-in ?o ?r) (slice-of ?s ?o) (hand-empty) (not (taken ?s)))
+    :precondition (and (or (at ?r) (at ?s) (at ?o)) (pieces-in ?o ?r) (slice-of ?s ?o) (hand-empty) (not (taken ?s)))
     :effect (and (holding ?s) (taken ?s) (not (hand-empty))))
   (:action heat-on
     :parameters (?m - thing ?o - thing)

@@ -41,6 +41,13 @@ class Ontology:
         return self.can("Toggleable", cls) or cls in TOGGLEABLE_EXTRA
 
     @cached_property
+    def world_classes(self) -> frozenset[str]:
+        """Every class a scene can hold: objects, receptacles, sliced pieces, and THOR's
+        toggleables the lists leave out (Faucet)."""
+        sliced = {f"{c}Sliced" for c in self.affordances.get("Sliceable", ())} | {"EggCracked"}
+        return frozenset(self.objects | self.receptacles | sliced | (TOGGLEABLE_EXTRA - {"Television", "Laptop"}) | {"Faucet"})
+
+    @cached_property
     def pickupable(self) -> frozenset[str]:
         return frozenset(o for objs in self.receptacle_objects.values() for o in objs)
 

@@ -1,0 +1,156 @@
+"""Generalized methods as HDDL domains (dissertation 4.7.3). The primitive actions, predicates
+and compound tasks come from the shared schema (services/common/alfred/hddl.py); the methods
+of the compound tasks (the simple methods) are learned as the distinct primitive sequences the
+demonstrations show for each high-level action, with the relations among their arguments as
+method preconditions; the recipes and common methods come from generalization."""
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass
+
+from ..common.alfred import class_of
+from ..common.alfred.hddl import (BASINS, COMPOUND_TASKS, COOLERS, FAUCETS, HEATERS, KNIVES, ROLES, TOP_TASK,
+                                  domain_text, hddl_name, type_of)
+from .construct import SimpleMethod
+from .generalize import CommonRef, GeneralMethod
+from .parameterize import _same
+
+MIN_VARIANT_SUPPORT = 20  # a variant seen fewer times is noise; rare but real ones (slices) are seen more
+MAX_VARIANTS = 12
+
+
+@dataclass(frozen=True)
+class Variant:
+    task: str
+    params: tuple[tuple[str, str], ...]          # (variable, type)
+    preconditions: tuple[tuple[str, tuple[str, ...]], ...]
+    primitives: tuple[tuple[str, tuple[str, ...]], ...]
+
+
+def _variant(step: SimpleMethod) -> Variant | None:
+    task = step.m_name
+    if task == "GotoLocation" or task not in COMPOUND_TASKS:
+        return None
+    names: list[tuple[str, str]] = []  # (id, variable)
+    params: dict[str, str] = {}
+    pre: list[tuple[str, tuple[str, ...]]] = []
+    head = [a.split()[0] for a in COMPOUND_TASKS[task]]  # ?o, ?r, ?t
+
+    def bind(oid: str, var: str, typ: str = "thing") -> str:
+        for known, v in names:
+            if _same(known, oid):
+                return v
+        names.append((oid, var))
+        params.setdefault(var, typ)
+        return var
+
+    for i, var in enumerate(head):
+        if i < len(step.ids) and step.ids[i]:
+            bind(step.ids[i], var)
+    if task in ("CleanObject", "HeatObject", "CoolObject") and len(step.ids) > 1 and step.ids[1]:
+        cls = class_of(step.ids[1])
+        bind(step.ids[1], f"?{hddl_name(cls)}", type_of(cls))
+    prims = []
+    for s in step.subtasks:
+        args = []
+        for k, oid in enumerate(s.ids):
+            if not oid:
+                if s.primitive == "pickup" and k == 1:  # where it lay is unknown: any container
+                    args.append(bind(f"container-of:{step.ids[0]}", "?r"))
+                    continue
+                return None
+            v = next((v for known, v in names if _same(known, oid)), None)
+            if v is None:
+                cls = class_of(oid)
+                if s.primitive == "slice" and k == 2:
+                    v = bind(oid, "?k")
+                    pre.append(("holding", (v,)))
+                elif s.primitive == "pickup-slice" and k == 1:
+                    v = bind(oid, "?w")
+                    pre.append(("slice-of", (args[0], v)))
+                elif cls in FAUCETS:
+                    v = bind(oid, "?faucet", type_of(cls))
+                elif cls in BASINS | HEATERS | COOLERS:
+                    v = bind(oid, f"?{hddl_name(cls)}", type_of(cls))
+                else:
+                    v = bind(oid, f"?x{len(params)}")
+            args.append(v)
+        # a relation is a precondition only when no earlier primitive of this variant makes it
+        # (after `put ?o ?m`, picking ?o up from ?m needs nothing at the method's start)
+        made = {("in", a) for p, a in prims if p == "put"} | {("pieces-in", (a[0], a[1])) for p, a in prims if p == "slice"}
+        if s.primitive in ("pickup", "slice") and ("in", (args[0], args[1])) not in made:
+            pre.append(("in", (args[0], args[1])))
+        elif s.primitive == "pickup-slice" and ("pieces-in", (args[1], args[2])) not in made:
+            pre.append(("pieces-in", (args[1], args[2])))
+        prims.append((s.primitive, tuple(args)))
+    if not prims:
+        return None
+    return Variant(task, tuple(params.items()), tuple(dict.fromkeys(pre)), tuple(prims))
+
+
+def learn_variants(steps: list[SimpleMethod]) -> dict[str, list[tuple[Variant, int]]]:
+    """The most frequent distinct primitive sequences of each compound task, with support."""
+    counts: dict[str, Counter] = {}
+    for step in steps:
+        v = _variant(step)
+        if v is not None:
+            counts.setdefault(v.task, Counter())[v] += 1
+    out = {}
+    for t, c in sorted(counts.items()):
+        ranked = sorted(c.items(), key=lambda vc: (-vc[1], str(vc[0].primitives)))
+        out[t] = [vc for vc in ranked if vc[1] >= MIN_VARIANT_SUPPORT][:MAX_VARIANTS] or ranked[:1]
+    return out
+
+
+def _fact(pred: str, args: tuple[str, ...]) -> str:
+    return f"({pred}{''.join(' ' + a for a in args)})"
+
+
+def _method(name: str, params: list[tuple[str, str]], task: str, task_args: tuple[str, ...],
+            pre: tuple[tuple[str, tuple[str, ...]], ...], subtasks: list[str]) -> str:
+    ps = " ".join(f"{v} - {t}" for v, t in params)
+    cond = f"\n    :precondition (and {' '.join(_fact(p, a) for p, a in pre)})" if pre else ""
+    subs = " ".join(subtasks)
+    return (f"  (:method {name}\n    :parameters ({ps})\n    :task ({task}{''.join(' ' + a for a in task_args)})"
+            f"{cond}\n    :ordered-subtasks (and {subs}))")
+
+
+def _call(t) -> str:
+    if isinstance(t, CommonRef):
+        return _fact(t.name, t.args)
+    return _fact(hddl_name(t.task), t.args)
+
+
+def domain(general: GeneralMethod, variants: dict[str, list[tuple[Variant, int]]], classes: list[str],
+           name: str) -> tuple[str, tuple[str, ...]]:
+    """(HDDL text, roles of its top task) of one cluster's generalized method."""
+    used = {a for r in general.recipes for t in r.body for a in t.args} | \
+           {a for b in general.commons.values() for t in b for a in t.args} | \
+           {a for r in general.recipes for _p, args in r.preconditions for a in args}
+    roles = tuple(r for r in ROLES if f"?{r}" in used)
+    role_vars = [f"?{r}" for r in roles]
+    tasks = [f"  (:task {TOP_TASK} :parameters ({' '.join(f'{v} - thing' for v in role_vars)}))"]
+    tasks += [f"  (:task {hddl_name(t)} :parameters ({' '.join(p)}))" for t, p in COMPOUND_TASKS.items()]
+    for cname in general.commons:
+        tasks.append(f"  (:task {cname} :parameters ({' '.join(f'{v} - thing' for v in general.common_params(cname))}))")
+    methods = [_method("goto", [("?from", "thing"), ("?to", "thing")], "gotolocation", ("?to",),
+                       (("at", ("?from",)),), ["(navigate ?from ?to)"])]
+    for task, vs in variants.items():
+        for k, (v, _support) in enumerate(vs):
+            methods.append(_method(f"{hddl_name(task)}-v{k}", list(v.params), hddl_name(task),
+                                   tuple(a.split()[0] for a in COMPOUND_TASKS[task]), v.preconditions,
+                                   [_fact(p, a) for p, a in v.primitives]))
+    for cname, body in general.commons.items():
+        params = [(v, "thing") for v in general.common_params(cname)]
+        methods.append(_method(f"{cname}-m", params, cname, tuple(v for v, _t in params), (), [_call(t) for t in body]))
+    for r in general.recipes:
+        types = dict(r.types)
+        variables = list(dict.fromkeys(role_vars + [a for t in r.body for a in t.args]
+                                       + [a for _p, args in r.preconditions for a in args]))
+        params = [(v, type_of(types[v]) if v in types else "thing") for v in variables]
+        methods.append(_method(r.name, params, TOP_TASK, tuple(role_vars), r.preconditions, [_call(t) for t in r.body]))
+    return domain_text(name, classes, "\n".join(tasks), "\n".join(methods)), roles
+
+
+def all_classes(ontology) -> list[str]:
+    return sorted(ontology.world_classes)

@@ -1,0 +1,222 @@
+"""`htnlift learn`: from the train demonstrations to a versioned directory of HDDL domains.
+
+Stages (each a pure function, see their modules): construct methods (NL2FL names, cached),
+sentences, embedding, clustering, generalization per cluster, HDDL per cluster. Artifacts are
+written atomically as a new version (services/common/domain_store.py) only once every domain
+parses; a run that fails or is interrupted leaves the last good version in force."""
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+from tqdm import tqdm
+
+from ..common.alfred import data_hash, load_ontology
+from ..common.alfred.loader import find_trajectories, load_trajectory
+from ..common.domain_store import DomainVersion, write_version
+from ..llm.nl2fl import MethodName, name_method
+from . import cluster as clu
+from .construct import HierarchicalMethod, hierarchical_methods
+from .generalize import GeneralMethod, generalize
+from .hddl_writer import all_classes, domain, learn_variants
+from .parameterize import parameterize
+from .sentences import sentence
+
+LEARNER_VERSION = 1
+
+
+@dataclass
+class LearnOptions:
+    variation: str = "relevant"
+    encoder: str = "tfidf"          # tfidf | minilm | embed (an Embed backend, given as embed_fn)
+    algorithm: str = "kmeans"       # kmeans | dbscan
+    k: int = 7
+    eps: float = 0.3
+    seed: int = 0
+    min_support: int = 2
+    min_share: float = 0.01         # a recipe must cover this share of its cluster
+    namer: str = "rules"            # how hierarchical methods are named from goal sentences
+    progress: bool = True
+    embed_fn: Callable | None = field(default=None, repr=False)
+    keyphrases: dict[str, list[str]] | None = field(default=None, repr=False)  # sentence -> LLM keyphrases
+
+
+class Stages:
+    def __init__(self, progress: bool):
+        self.seconds: dict[str, float] = {}
+        self.progress = progress
+        self._t = 0.0
+
+    def start(self, name: str) -> None:
+        self._name, self._t = name, time.perf_counter()
+
+    def done(self) -> None:
+        self.seconds[self._name] = round(time.perf_counter() - self._t, 2)
+
+
+def cached_namer(cache_file: Path, classes: frozenset[str]) -> tuple[Callable[[str], MethodName], Callable[[], None]]:
+    """NL2FL of goal sentences, kept in a JSON file so a rerun does not reparse."""
+    try:
+        cache = json.loads(cache_file.read_text())
+    except (OSError, ValueError):
+        cache = {}
+    fresh = {"n": 0}
+
+    def namer(text: str) -> MethodName:
+        hit = cache.get(text)
+        if hit is None:
+            m = name_method(text, classes)
+            cache[text] = hit = [m.m_name, list(m.m_args)]
+            fresh["n"] += 1
+        return MethodName(hit[0], tuple(hit[1]))
+
+    def save() -> None:
+        if fresh["n"]:
+            cache_file.parent.mkdir(parents=True, exist_ok=True)
+            tmp = cache_file.with_suffix(".tmp")
+            tmp.write_text(json.dumps(cache))
+            tmp.replace(cache_file)
+    return namer, save
+
+
+def encode(sentences: list[str], opts: LearnOptions) -> np.ndarray:
+    if opts.keyphrases:
+        sentences = [s + " " + " ".join(opts.keyphrases.get(s, [])) for s in sentences]
+    if opts.encoder == "tfidf":
+        return clu.tfidf_encoder(sentences)
+    if opts.encoder == "minilm":
+        return clu.embed(sentences, clu.minilm_encoder)
+    if opts.encoder == "embed":
+        if opts.embed_fn is None:
+            raise ValueError("encoder 'embed' needs an Embed backend")
+        return clu.embed(sentences, opts.embed_fn)
+    raise ValueError(f"unknown encoder {opts.encoder!r}; encoders are {', '.join(clu.ENCODERS)}")
+
+
+def construct_all(data_dir: Path, alfred_root: Path, cache_dir: Path, opts: LearnOptions, stages: Stages):
+    ontology = load_ontology(alfred_root)
+    classes = frozenset(ontology.objects | ontology.receptacles)
+    stages.start("load")
+    paths = find_trajectories(data_dir)
+    if not paths:
+        raise FileNotFoundError(f"no traj_data.json under {data_dir}")
+    trajs = [load_trajectory(p) for p in tqdm(paths, desc="load", unit="traj", disable=not opts.progress)]
+    stages.done()
+    stages.start("construct")
+    namer, save = cached_namer(cache_dir / f"nl2fl-{opts.namer}-v{LEARNER_VERSION}.json", classes)
+    methods: list[HierarchicalMethod] = []
+    for t in tqdm(trajs, desc="construct", unit="traj", disable=not opts.progress):
+        methods += hierarchical_methods(t, classes, namer)
+    save()
+    stages.done()
+    return ontology, trajs, methods
+
+
+def cluster_methods(methods: list[HierarchicalMethod], opts: LearnOptions, stages: Stages):
+    stages.start("embed")
+    sentences = [sentence(m, opts.variation) for m in tqdm(methods, desc="sentences", unit="m", disable=not opts.progress)]
+    X = encode(sentences, opts)
+    stages.done()
+    stages.start("cluster")
+    truth = [m.task_type for m in methods]
+    if opts.algorithm == "kmeans":
+        labels = clu.kmeans(X, opts.k, opts.seed)
+    elif opts.algorithm == "dbscan":
+        labels = clu.dbscan(X, opts.eps)
+    else:
+        raise ValueError(f"unknown algorithm {opts.algorithm!r}")
+    sc = clu.scores(X, labels, truth, seed=opts.seed)
+    stages.done()
+    return X, labels, sc, sentences
+
+
+def learn(data_dir: Path, out_dir: Path, alfred_root: Path, cache_dir: Path, opts: LearnOptions | None = None,
+          on_progress: Callable[[str, float], None] | None = None) -> tuple[dict, DomainVersion]:
+    opts = opts or LearnOptions()
+    stages = Stages(opts.progress)
+    report = lambda stage, frac: on_progress(stage, frac) if on_progress else None  # noqa: E731
+    report("construct", 0.0)
+    ontology, trajs, methods = construct_all(data_dir, alfred_root, cache_dir, opts, stages)
+    report("cluster", 0.3)
+    X, labels, sc, _sentences = cluster_methods(methods, opts, stages)
+    mapping = clu.cluster_task_types(labels, [m.task_type for m in methods])
+    report("generalize", 0.6)
+    stages.start("generalize")
+    generals: list[GeneralMethod] = []
+    for c in tqdm(sorted(mapping), desc="generalize", unit="cluster", disable=not opts.progress):
+        if c < 0:
+            continue  # DBSCAN's noise
+        idx = np.flatnonzero(labels == c)
+        centroid = X[idx].mean(axis=0)
+        base_i = idx[int(np.argmin(((X[idx] - centroid) ** 2).sum(axis=1)))]
+        params = [parameterize(methods[i]) for i in idx]
+        generals.append(generalize(c, mapping[c]["task_type"], params, parameterize(methods[base_i]),
+                                   opts.min_support, opts.min_share))
+    stages.done()
+    report("hddl", 0.8)
+    stages.start("hddl")
+    variants = learn_variants([s for m in methods[:: max(1, len(methods) // 20000)] for s in m.subtasks])
+    classes = all_classes(ontology)
+    files: dict[str, str] = {}
+    domains: dict[str, list[str]] = {}
+    roles: dict[str, list[str]] = {}
+    for g in generals:
+        name = f"cluster{g.cluster}_{g.task_type}"
+        text, rs = domain(g, variants, classes, name)
+        files[f"{name}.hddl"] = text
+        files[f"{name}.json"] = json.dumps(g.to_json(), indent=1, sort_keys=True)
+        domains.setdefault(g.task_type, []).append(f"{name}.hddl")
+        roles[name] = list(rs)
+    for t in sorted({m.task_type for m in methods} - set(domains)):  # a type no cluster is mostly: its biggest share
+        c = max((g for g in generals), key=lambda g: mapping[g.cluster]["counts"].get(t, 0))
+        domains[t] = [f"cluster{c.cluster}_{c.task_type}.hddl"]
+    _check_parse(files)
+    stages.done()
+    summary = {
+        "demonstrations": len(trajs),
+        "methods": len(methods),
+        "options": {k: v for k, v in vars(opts).items() if k not in ("embed_fn", "keyphrases", "progress")}
+        | {"keyphrases": bool(opts.keyphrases)},
+        "clustering": sc.as_dict() | {"task_types": {str(k): v for k, v in mapping.items()}},
+        "recipes": sum(len(g.recipes) for g in generals),
+        "common_methods": sum(len(g.commons) for g in generals),
+        "simple_methods": {t: len(v) for t, v in variants.items()},
+        "seconds": stages.seconds,
+    }
+    manifest = {
+        "learner_version": LEARNER_VERSION,
+        "inputs": {"data_dir": str(data_dir), "data_sha256": data_hash(data_dir), "options": summary["options"]},
+        "metrics": {"clustering": sc.as_dict(), "recipes": summary["recipes"], "common_methods": summary["common_methods"]},
+        "domains": {t: {"files": fs} for t, fs in sorted(domains.items())},
+        "roles": roles,
+    }
+    version = write_version(out_dir, files, manifest)
+    summary["version"] = version.version
+    summary["domains"] = {t: [str(version.directory / f) for f in fs] for t, fs in sorted(domains.items())}
+    report("done", 1.0)
+    return summary, version
+
+
+def _check_parse(files: dict[str, str]) -> None:
+    """Every domain must parse before anything is written."""
+    import tempfile
+
+    from unified_planning.io import PDDLReader
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, text in files.items():
+            if name.endswith(".hddl"):
+                path = Path(tmp) / name
+                path.write_text(text)
+                try:
+                    PDDLReader().parse_problem(str(path))
+                except Exception as exc:
+                    raise ValueError(f"learned domain {name} does not parse: {str(exc)[:300]}") from None
+
+
+def text_hash(text: str) -> str:
+    return hashlib.sha256(text.encode()).hexdigest()

@@ -1,0 +1,98 @@
+"""`htnlift learn` on a small real sample: the JSON it reports, versioned and atomic output,
+determinism, and domains that unified-planning parses and Aries solves problems with."""
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from collections import defaultdict
+
+import pytest
+
+from services.common.alfred import TASK_TYPES, find_trajectories, load_ontology, load_trajectory
+from services.common.domain_store import LATEST, resolve
+from services.controller.sim.goals import GoalSpec
+from services.controller.sim.oracle import Oracle
+from services.planner.backends.aries import AriesBackend
+from services.planner.domains import DomainRegistry
+from services.planner.engine import PlannerEngine
+from services.planner.evaluate import execute_by_teleport, ground_truth_goal
+
+from .alfred import ALFRED_ROOT, needs_alfred, valid_seen, world_of
+from .helpers import PROJECT_ROOT
+
+pytestmark = needs_alfred
+
+
+@pytest.fixture(scope="module")
+def sample(tmp_path_factory):
+    """Eight train demonstrations of each task type, under opaque names."""
+    root = tmp_path_factory.mktemp("train_sample")
+    per_type = defaultdict(int)
+    for p in find_trajectories(ALFRED_ROOT / "json_2.1.0" / "train"):
+        t = p.parent.parent.name.split("-")[0]
+        if per_type[t] < 8:
+            per_type[t] += 1
+            d = root / f"d{sum(per_type.values()):03d}"
+            d.mkdir()
+            shutil.copy(p, d / "traj_data.json")
+        if len(per_type) == 7 and all(v >= 8 for v in per_type.values()):
+            break
+    return root
+
+
+def _learn(sample, out, *extra):
+    p = subprocess.run([sys.executable, "-m", "services.cli", "learn", "--data", str(sample), "--out", str(out),
+                        "--json", str(out / "summary.json"), *extra], cwd=PROJECT_ROOT, capture_output=True, text=True,
+                       timeout=600)
+    assert p.returncode == 0, p.stderr[-3000:]
+    return json.loads((out / "summary.json").read_text()), p
+
+
+def test_learn_writes_a_version_with_a_manifest(sample, tmp_path):
+    out = tmp_path / "store"
+    summary, p = _learn(sample, out)
+    assert summary["demonstrations"] == 56 and summary["methods"] >= 56 * 3
+    for key in ("silhouette", "davies_bouldin", "calinski_harabasz", "ari", "nmi", "purity", "clusters"):
+        assert key in summary["clustering"]
+    assert summary["recipes"] >= 7 and "common_methods" in summary and set(summary["seconds"]) >= {"construct", "cluster", "hddl"}
+    assert "construct" in p.stderr  # progress bars
+    version = resolve(out)
+    assert version.version == "v0001" == (out / LATEST).read_text().strip()
+    m = version.manifest
+    assert set(m["domains"]) == set(TASK_TYPES) and m["inputs"]["data_sha256"] and m["metrics"]["clustering"]
+    assert all(len(h) == 64 for h in m["files"].values())
+    for paths in summary["domains"].values():
+        assert all(p.endswith(".hddl") for p in paths)
+
+    again, _ = _learn(sample, out)
+    assert resolve(out).version == "v0002"
+    first = {n: (out / "versions" / "v0001" / n).read_text() for n in m["files"]}
+    second = {n: (out / "versions" / "v0002" / n).read_text() for n in m["files"]}
+    assert first == second  # same input, same seed, same output
+
+    bad = subprocess.run([sys.executable, "-m", "services.cli", "learn", "--data", str(tmp_path / "nowhere"), "--out",
+                          str(out)], cwd=PROJECT_ROOT, capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and resolve(out).version == "v0002"  # the last good version stays
+
+
+def test_learned_domains_plan_and_execute(sample, tmp_path):
+    out = tmp_path / "store"
+    _learn(sample, out)
+    ont = load_ontology(ALFRED_ROOT)
+    reg = DomainRegistry(ont)
+    reg.load(out)
+    assert not reg.errors
+    engine = PlannerEngine(ont, reg, {"aries": AriesBackend()})
+    try:
+        solved = 0
+        for traj in [t for t in valid_seen() if t.task_type == "pick_and_place_simple"][:3]:
+            w = world_of(traj)
+            oracle = Oracle(w, GoalSpec.from_pddl(traj.task_type, traj.pddl_params))
+            res = engine.plan(ground_truth_goal(traj), oracle.scene_description(), timeout_s=20)
+            if res.outcome == "PLAN" and execute_by_teleport(oracle, res.steps) is None and oracle.score().success:
+                solved += 1
+        assert solved >= 2
+    finally:
+        engine.close()
