@@ -47,7 +47,7 @@ def _parser() -> argparse.ArgumentParser:
                                     "plan is executed in the simulator (navigation by teleport) and scored.")
     pe.add_argument("--domains", required=True, help="the learner's output directory (its latest good version) or one version directory")
     pe.add_argument("--data", required=True, help="directory searched for traj_data.json at any depth")
-    pe.add_argument("--backend", default="", help="aries (default) or panda")
+    pe.add_argument("--backend", default="", help="inprocess (default), aries, or panda")
     pe.add_argument("--timeout", type=float, default=5.0, help="hard deadline of each search, seconds (default 5)")
     pe.add_argument("--limit", type=int, help="only the first N trajectories")
     pe.add_argument("--through-stack", action="store_true", help="plan with the running planner service instead of in-process")
@@ -71,7 +71,9 @@ def _parser() -> argparse.ArgumentParser:
     tp.add_argument("--out", required=True, help="the PNG to write")
     tp.add_argument("--after-expert", action="store_true", help="draw the state after replaying the expert, with its path")
     bp = sub.add_parser("bench", help="regenerate a measured report in docs/")
-    bp.add_argument("target", choices=["world"], help="world: expert replay and simulator speed")
+    bp.add_argument("target", choices=["world", "planner", "learner"],
+                    help="world: expert replay and simulator speed; planner: plan-eval and scaling; learner: clustering tables")
+    bp.add_argument("--domains", default="", help="planner: the learned domains (default: planner.domains)")
     bp.add_argument("--out", help="the Markdown report (default docs/<target>.md)")
     hp = sub.add_parser("health", help="exit 0 when a service answers SERVING (for container health checks)")
     hp.add_argument("service", choices=SERVICE_NAMES)
@@ -177,8 +179,15 @@ def _run(args, config) -> int:
         from pathlib import Path
         from .common.config import PROJECT_ROOT
         out = Path(args.out) if args.out else PROJECT_ROOT / "docs" / f"{args.target}.md"
-        from .controller.sim.bench import bench_world
-        bench_world(config.alfred_path, config.run_path / "cache", out)
+        if args.target == "world":
+            from .controller.sim.bench import bench_world
+            bench_world(config.alfred_path, config.run_path / "cache", out)
+        elif args.target == "planner":
+            from .planner.bench import bench_planner
+            bench_planner(config, Path(args.domains) if args.domains else config.resolve(config.planner.domains), out)
+        else:
+            from .learner.bench import bench_learner
+            bench_learner(config, out)
         print(f"wrote {out}")
         return 0
     if args.command == "health":

@@ -21,10 +21,10 @@ SIMPLE_METHODS = """
     :ordered-subtasks (and (open ?r) (pickup ?o ?r) (close ?r)))
   (:method pickup-plain :parameters (?o - thing ?r - thing) :task (pickupobject ?o)
     :precondition (and (in ?o ?r)) :ordered-subtasks (and (pickup ?o ?r)))
-  (:method put-closed :parameters (?o - thing ?r - thing) :task (putobject ?o ?r)
-    :precondition (and (openable ?r) (not (is-open ?r))) :ordered-subtasks (and (open ?r) (put ?o ?r) (close ?r)))
-  (:method put-plain :parameters (?o - thing ?r - thing) :task (putobject ?o ?r)
-    :ordered-subtasks (and (put ?o ?r)))
+  (:method put-closed :parameters (?o - thing ?r - thing ?c - thing) :task (putobject ?o ?r)
+    :precondition (and (openable ?r) (not (is-open ?r)) (in ?r ?c)) :ordered-subtasks (and (open ?r) (put ?o ?r ?c) (close ?r)))
+  (:method put-plain :parameters (?o - thing ?r - thing ?c - thing) :task (putobject ?o ?r)
+    :precondition (and (in ?r ?c)) :ordered-subtasks (and (put ?o ?r ?c)))
   (:method recipe0 :parameters (?obj - thing ?parent - thing ?src - thing) :task (solve ?obj ?parent)
     :precondition (and (in ?obj ?src))
     :ordered-subtasks (and (gotolocation ?src) (pickupobject ?obj) (gotolocation ?parent) (putobject ?obj ?parent)))"""
@@ -39,8 +39,8 @@ HEAT_TASKS = """
 
 HEAT_METHODS = SIMPLE_METHODS.replace("(:method recipe0", "(:method unused-simple").replace(
     "(solve ?obj ?parent)", "(solve ?obj ?parent ?obj)") + """
-  (:method heat :parameters (?o - thing ?m - microwave) :task (heatobject ?o)
-    :ordered-subtasks (and (open ?m) (put ?o ?m) (close ?m) (heat-on ?m ?o) (toggle-off ?m) (open ?m) (pickup ?o ?m) (close ?m)))
+  (:method heat :parameters (?o - thing ?m - microwave ?c - thing) :task (heatobject ?o)
+    :precondition (and (in ?m ?c)) :ordered-subtasks (and (open ?m) (put ?o ?m ?c) (close ?m) (heat-on ?m ?o) (toggle-off ?m) (open ?m) (pickup ?o ?m) (close ?m)))
   (:method slice-it :parameters (?o - thing ?r - thing ?k - knife) :task (sliceobject ?o)
     :precondition (and (in ?o ?r)) :ordered-subtasks (and (slice ?o ?r ?k)))
   (:method heat-recipe :parameters (?obj - thing ?parent - thing ?slice - thing ?src - thing ?m - microwave)

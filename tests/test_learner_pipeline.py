@@ -96,3 +96,46 @@ def test_learned_domains_plan_and_execute(sample, tmp_path):
         assert solved >= 2
     finally:
         engine.close()
+
+
+def test_learner_service_learns_and_announces(sample, tmp_path):
+    import threading
+    import time
+
+    import grpc
+
+    from services.common.bus import DOMAINS_KEY, Bus
+    from services.common.messages import DomainVersionAnnounced
+    from services.common.pb import learner_pb2, learner_pb2_grpc
+    from services.stack.router import router_reachable
+
+    from .helpers import spawn, stop, wait_serving, wait_until, write_stack_config
+    path, cfg = write_stack_config(tmp_path)
+    router = spawn(["router"], path, log=tmp_path / "router.log")
+    proc = spawn(["serve", "learner"], path, log=tmp_path / "learner.log")
+    heard = []
+    try:
+        wait_until(lambda: router_reachable(cfg), 15, "router")
+        wait_serving(cfg.learner.target, proc)
+        with Bus(cfg.bus) as bus, grpc.insecure_channel(cfg.learner.target) as ch:
+            bus.subscribe(DOMAINS_KEY, lambda m, k: heard.append(m), expect=DomainVersionAnnounced)
+            time.sleep(0.5)
+            stub = learner_pb2_grpc.LearnerStub(ch)
+            job = stub.Learn(learner_pb2.LearnRequest(data_dir=str(sample), out_dir=str(tmp_path / "store")), timeout=10).job_id
+            with pytest.raises(grpc.RpcError) as busy:
+                stub.Learn(learner_pb2.LearnRequest(data_dir=str(sample), out_dir=str(tmp_path / "store")), timeout=10)
+            assert busy.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+            wait_until(lambda: stub.Status(learner_pb2.StatusRequest(job_id=job), timeout=5).state in ("done", "failed"),
+                       300, "learning done", period_s=0.5)
+            st = stub.Status(learner_pb2.StatusRequest(job_id=job), timeout=5)
+            assert st.state == "done" and st.version == "v0001" and st.progress == 1.0, st.error
+            wait_until(lambda: heard, 10, "announcement")
+            assert heard[0].version == "v0001" and heard[0].directory.endswith("v0001")
+            with pytest.raises(grpc.RpcError):
+                stub.GetDomains(learner_pb2.GetDomainsRequest(version="v9999"), timeout=5)
+            with pytest.raises(grpc.RpcError) as bad:
+                stub.Learn(learner_pb2.LearnRequest(data_dir=str(tmp_path / "nowhere")), timeout=10)
+            assert bad.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    finally:
+        stop(proc)
+        stop(router)

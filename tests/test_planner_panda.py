@@ -16,7 +16,7 @@ Found a solution with cost 4
 0 navigate start countertop_1
 1 pickup apple_1 countertop_1
 2 navigate countertop_1 fridge_1
-3 put apple_1 fridge_1
+3 put apple_1 fridge_1 floor
 root 4
 4 solve apple_1 fridge_1 -> recipe0 5 6 7 8
 5 gotolocation countertop_1 -> goto 0
@@ -30,7 +30,7 @@ root 4
 def test_reads_the_ipc_plan_format():
     actions, tree = parse_ipc_plan(IPC_PLAN)
     assert actions == [("navigate", ("start", "countertop_1")), ("pickup", ("apple_1", "countertop_1")),
-                       ("navigate", ("countertop_1", "fridge_1")), ("put", ("apple_1", "fridge_1"))]
+                       ("navigate", ("countertop_1", "fridge_1")), ("put", ("apple_1", "fridge_1", "floor"))]
     root = tree[0]
     solve = tree[root.children[0]]
     assert solve.task == "solve" and solve.method == "recipe0" and solve.args == ("apple_1", "fridge_1")

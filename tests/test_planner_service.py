@@ -30,7 +30,9 @@ ONT = load_ontology(ALFRED_ROOT)
 def planner(tmp_path):
     store = tmp_path / "domains"
     write_domains(store / "v1", ONT, hard=True, broken=True)
-    path, cfg = write_stack_config(tmp_path, planner={"domains": str(store / "v1"), "max_concurrent": 2, "timeout_s": 5})
+    # Aries by default here: these tests are about killing a search in its own process group
+    path, cfg = write_stack_config(tmp_path, planner={"domains": str(store / "v1"), "max_concurrent": 2, "timeout_s": 5,
+                                                      "backend": "aries"})
     router = spawn(["router"], path, log=tmp_path / "router.log")
     proc = spawn(["serve", "planner"], path, log=tmp_path / "planner.log")
     try:
@@ -62,6 +64,9 @@ def test_each_outcome(planner):
     assert ok.outcome == planner_pb2.PLAN and ok.domain == "pick_and_place_simple" and ok.domain_version == "v1"
     actions = [s.action for s in ok.steps]
     assert actions[0] == "GotoLocation" and "PickupObject" in actions and actions[-1] == "PutObject"
+    inproc = stub.Plan(planner_pb2.PlanRequest(goal=_request().goal, scene=_request().scene, backend="inprocess"), timeout=30)
+    assert inproc.outcome == planner_pb2.PLAN and inproc.backend == "inprocess"
+    assert [s.action for s in inproc.steps] == actions  # the two backends agree on this problem
     ids = {o.id for o in _request().scene.objects}
     assert all(a in ids for s in ok.steps for a in s.args if a)  # steps act on scene ids
     assert ok.tree[0].task == "root" and ok.tree[ok.tree[0].children[0]].task == "solve"

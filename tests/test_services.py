@@ -16,7 +16,8 @@ from .helpers import spawn, stop, wait_serving
 
 API = {"llm": "Llm", "vision": "Vision", "planner": "Planner", "controller": "Controller", "learner": "Learner"}
 # RPCs whose domain logic has landed answer for real; the rest must say UNIMPLEMENTED.
-IMPLEMENTED: dict[str, set[str]] = {"planner": {"Plan", "ListDomains"}}
+IMPLEMENTED: dict[str, set[str]] = {"planner": {"Plan", "ListDomains"}, "learner": {"Status", "GetDomains"}}
+NOT_CALLED = {("learner", "Learn")}  # would learn from all of train; tests/test_learner_pipeline.py runs it
 
 
 def _reflected_services(target: str) -> set[str]:
@@ -41,6 +42,8 @@ def test_service_process(name, stack_config, router, tmp_path):
         methods = pb2.DESCRIPTOR.services_by_name[API[name]].methods
         with grpc.insecure_channel(svc.target) as ch:
             for m in methods:
+                if (name, m.name) in NOT_CALLED:
+                    continue
                 call = ch.unary_unary(f"/{full}/{m.name}", request_serializer=lambda x: x.SerializeToString(),
                                       response_deserializer=lambda b: b)
                 request = getattr(pb2, m.input_type.name)()
@@ -57,7 +60,7 @@ def test_service_process(name, stack_config, router, tmp_path):
         metrics = urllib.request.urlopen(f"http://127.0.0.1:{svc.metrics_port}/metrics", timeout=5).read().decode()
         assert f'htnlift_service_up{{instance=' in metrics and f'service="{name}"' in metrics
         assert "htnlift_rpc_requests_total{code=" in metrics
-        if set(m.name for m in methods) - IMPLEMENTED.get(name, set()):
+        if set(m.name for m in methods) - IMPLEMENTED.get(name, set()) - {m for n, m in NOT_CALLED if n == name}:
             assert 'htnlift_rpc_requests_total{code="UNIMPLEMENTED"' in metrics
     finally:
         assert stop(proc) == 0, (tmp_path / f"{name}.log").read_text()[-2000:]

@@ -55,7 +55,7 @@ class ServiceConfig:
 @dataclass
 class PlannerConfig(ServiceConfig):
     domains: str = ".htnlift/domains"  # a learner store (its LATEST version) or one version directory
-    backend: str = "aries"             # aries | panda
+    backend: str = "inprocess"         # inprocess (measured fastest, docs/planner.md) | aries | panda
     timeout_s: float = 5.0             # default hard deadline of a search
     max_concurrent: int = 2            # searches at once; more get RESOURCE_EXHAUSTED
     panda_bin_dir: str = ""            # PANDA's binaries; "" = look on the PATH

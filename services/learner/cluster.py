@@ -23,10 +23,14 @@ def instruct(query: str, task: str = EMBED_INSTRUCTION) -> str:
     return f"Instruct: {task}\nQuery: {query}"
 
 
-def tfidf_encoder(sentences: Sequence[str]) -> np.ndarray:
-    """TF-IDF over 1-3-grams of the sentence's tokens (actions are tokens), L2-normalized."""
-    vec = TfidfVectorizer(ngram_range=(1, 3), token_pattern=r"\S+", sublinear_tf=True)
-    return vec.fit_transform(sentences).toarray().astype(np.float32)
+def tfidf_encoder(sentences: Sequence[str], max_features: int = 5000) -> np.ndarray:
+    """TF-IDF over 1-3-grams of the sentence's tokens (actions are tokens), L2-normalized. Fit on
+    the distinct sentences; the vocabulary is capped (the `full` variation has 10^5 n-grams)."""
+    uniq = sorted(set(sentences))
+    index = {s: i for i, s in enumerate(uniq)}
+    vec = TfidfVectorizer(ngram_range=(1, 3), token_pattern=r"\S+", sublinear_tf=True, max_features=max_features)
+    vectors = vec.fit_transform(uniq).toarray().astype(np.float32)
+    return vectors[[index[s] for s in sentences]]
 
 
 _MINILM = None

@@ -27,6 +27,11 @@ class Variant:
     primitives: tuple[tuple[str, tuple[str, ...]], ...]
 
 
+def _container_of(oid: str) -> str:
+    """A stand-in id for 'what oid is in', which no real id can equal."""
+    return "container-of:" + oid.replace("|", "/")
+
+
 def _variant(step: SimpleMethod) -> Variant | None:
     task = step.m_name
     if task == "GotoLocation" or task not in COMPOUND_TASKS:
@@ -56,7 +61,7 @@ def _variant(step: SimpleMethod) -> Variant | None:
         for k, oid in enumerate(s.ids):
             if not oid:
                 if s.primitive == "pickup" and k == 1:  # where it lay is unknown: any container
-                    args.append(bind(f"container-of:{step.ids[0]}", "?r"))
+                    args.append(bind(_container_of(step.ids[0]), "?r"))
                     continue
                 return None
             v = next((v for known, v in names if _same(known, oid)), None)
@@ -77,11 +82,15 @@ def _variant(step: SimpleMethod) -> Variant | None:
             args.append(v)
         # a relation is a precondition only when no earlier primitive of this variant makes it
         # (after `put ?o ?m`, picking ?o up from ?m needs nothing at the method's start)
-        made = {("in", a) for p, a in prims if p == "put"} | {("pieces-in", (a[0], a[1])) for p, a in prims if p == "slice"}
+        made = {("in", a[:2]) for p, a in prims if p == "put"} | {("pieces-in", (a[0], a[1])) for p, a in prims if p == "slice"}
         if s.primitive in ("pickup", "slice") and ("in", (args[0], args[1])) not in made:
             pre.append(("in", (args[0], args[1])))
         elif s.primitive == "pickup-slice" and ("pieces-in", (args[1], args[2])) not in made:
             pre.append(("pieces-in", (args[1], args[2])))
+        if s.primitive == "put":  # the receptacle's own container, bound from the state
+            c = bind(_container_of(s.ids[1]), f"?c{len(params)}")
+            pre.append(("in", (args[1], c)))
+            args.append(c)
         prims.append((s.primitive, tuple(args)))
     if not prims:
         return None
@@ -134,7 +143,9 @@ def domain(general: GeneralMethod, variants: dict[str, list[tuple[Variant, int]]
     for cname in general.commons:
         tasks.append(f"  (:task {cname} :parameters ({' '.join(f'{v} - thing' for v in general.common_params(cname))}))")
     methods = [_method("goto", [("?from", "thing"), ("?to", "thing")], "gotolocation", ("?to",),
-                       (("at", ("?from",)),), ["(navigate ?from ?to)"])]
+                       (("at", ("?from",)),), ["(navigate ?from ?to)"]),
+               _method("goto-into", [("?from", "thing"), ("?to", "thing"), ("?c", "thing")], "gotolocation", ("?to",),
+                       (("at", ("?from",)), ("in", ("?to", "?c")), ("openable", ("?c",))), ["(navigate-into ?from ?to ?c)"])]
     for task, vs in variants.items():
         for k, (v, _support) in enumerate(vs):
             methods.append(_method(f"{hddl_name(task)}-v{k}", list(v.params), hddl_name(task),

@@ -58,7 +58,11 @@ def execute_by_teleport(oracle: Oracle, steps) -> StepFailure | None:
     for i, (action, args) in enumerate(steps):
         target = concrete(args[0]) if args else ""
         if action == "GotoLocation":
-            if target and not oracle.teleport_to_view(target):
+            place = target
+            while place in world.state.objects and world.hidden(world.state.objects[place]) and \
+                    world.state.objects[place].parent:  # inside a closed receptacle: go to the receptacle
+                place = world.state.objects[place].parent
+            if place and not oracle.teleport_to_view(place):
                 return StepFailure(i, action, target, "no reachable place from which it is visible")
             continue
         if action == "PickupObject" and target not in world.state.objects:

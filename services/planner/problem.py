@@ -68,8 +68,9 @@ def _closed_in(obj: common_pb2.SceneObject, by_id: dict, ontology: Ontology) -> 
 
 
 def build_problem(goal: common_pb2.FormalGoal, scene: common_pb2.SceneDescription, domain: DomainInfo,
-                  ontology: Ontology, choice: int = 0) -> ProblemIR:
-    """The `choice`-th most plausible binding of roles to instances (0 = nearest first)."""
+                  ontology: Ontology, choice: int = 0, extra_objects: int = 0) -> ProblemIR:
+    """The `choice`-th most plausible binding of roles to instances (0 = nearest first).
+    extra_objects: that many more scene objects, unrelated to the goal (for benchmarks)."""
     objs = list(scene.objects)
     by_id = {o.id: o for o in objs}
     agent = scene.agent
@@ -107,10 +108,10 @@ def build_problem(goal: common_pb2.FormalGoal, scene: common_pb2.SceneDescriptio
         chosen["obj2"] = obj_choices[pick[0]][1]
     for k, i in zip(keys, pick[1:]):
         chosen[k] = options[k][i]
-    return _facts(goal, scene, domain, ontology, chosen, by_id, objs, holding)
+    return _facts(goal, scene, domain, ontology, chosen, by_id, objs, holding, extra_objects)
 
 
-def _facts(goal, scene, domain, ontology, chosen, by_id, objs, holding) -> ProblemIR:
+def _facts(goal, scene, domain, ontology, chosen, by_id, objs, holding, extra_objects=0) -> ProblemIR:
     ir = ProblemIR()
     include: dict[str, common_pb2.SceneObject] = {}
 
@@ -127,6 +128,8 @@ def _facts(goal, scene, domain, ontology, chosen, by_id, objs, holding) -> Probl
     for cls in sorted(domain.tool_classes):
         for o in sorted((x for x in objs if x.object_class == cls), key=lambda x: (_dist(x, anchor), x.id))[:2]:
             add(o)
+    for o in sorted((x for x in objs if x.id not in include), key=lambda x: (_dist(x, anchor), x.id))[:extra_objects]:
+        add(o)
     counters: dict[str, int] = {}
     name_of: dict[str, str] = {}
     for oid, o in include.items():

@@ -9,7 +9,10 @@ is `heat-on`, closing a fridge with food in it is `cool-close`, running the fauc
 basin with something in it is `clean-on`. Slicing cannot create objects in HDDL: slicing leaves
 `(pieces-in ?o ?r)`, and the problem gives slice placeholders `(slice-of ?s ?o)` that
 `pickup-slice` takes from there (two for pick-two tasks). Turning something off needs only that
-it is on: it always follows turning it on from the same place (a faucet from its basin).
+it is on: it always follows turning it on from the same place (a faucet from its basin). Going
+to something in a receptacle (`navigate-into`) reaches the receptacle too: a pot in the fridge
+is taken out by opening the fridge where the pot is. Putting into a receptacle needs the
+receptacle's own container open too (`?c`: a pot in a closed fridge takes nothing).
 
 Contract of a domain: a top task `solve` whose parameter names are roles among ROLES (the
 roles any of its recipes use; a problem binds roles its goal does not use to `none`); a
@@ -53,13 +56,18 @@ ACTIONS = """(:action navigate
     :parameters (?from - thing ?to - thing)
     :precondition (and (at ?from))
     :effect (and (not (at ?from)) (at ?to)))
+  (:action navigate-into
+    :parameters (?from - thing ?to - thing ?c - thing)
+    :precondition (and (at ?from) (in ?to ?c))
+    :effect (and (not (at ?from)) (at ?to) (at ?c)))
   (:action pickup
     :parameters (?o - thing ?r - thing)
     :precondition (and (or (at ?r) (at ?o)) (in ?o ?r) (hand-empty) (pickupable ?o) (or (not (openable ?r)) (is-open ?r)))
     :effect (and (holding ?o) (not (hand-empty)) (not (in ?o ?r))))
   (:action put
-    :parameters (?o - thing ?r - thing)
-    :precondition (and (at ?r) (holding ?o) (accepts ?r ?o) (or (not (openable ?r)) (is-open ?r)))
+    :parameters (?o - thing ?r - thing ?c - thing)
+    :precondition (and (at ?r) (holding ?o) (accepts ?r ?o) (or (not (openable ?r)) (is-open ?r))
+                       (in ?r ?c) (or (not (openable ?c)) (is-open ?c)))
     :effect (and (in ?o ?r) (hand-empty) (not (holding ?o))))
   (:action open
     :parameters (?r - thing)
@@ -79,7 +87,8 @@ ACTIONS = """(:action navigate
     :effect (and (not (is-on ?t))))
   (:action slice
     :parameters (?o - thing ?r - thing ?k - thing)
-    :precondition (and (or (at ?r) (at ?o)) (in ?o ?r) (holding ?k) (is-knife ?k) (sliceable ?o) (not (is-sliced ?o)))
+    :precondition (and (or (at ?r) (at ?o)) (in ?o ?r) (or (not (openable ?r)) (is-open ?r)) (holding ?k) (is-knife ?k)
+                       (sliceable ?o) (not (is-sliced ?o)))
     :effect (and (is-sliced ?o) (not (in ?o ?r)) (pieces-in ?o ?r)))
   (:action pickup-slice
     :parameters (?s - thing ?o - thing ?r - thing)
@@ -105,7 +114,7 @@ BASINS = frozenset({"SinkBasin"})
 FAUCETS = frozenset({"Faucet"})
 KNIVES = frozenset({"Knife", "ButterKnife"})
 
-PRIMITIVE_NAMES = ("navigate", "pickup", "put", "open", "close", "toggle-on", "toggle-off", "slice",
+PRIMITIVE_NAMES = ("navigate", "navigate-into", "pickup", "put", "open", "close", "toggle-on", "toggle-off", "slice",
                    "pickup-slice", "heat-on", "cool-close", "clean-on")
 NONE = "none"  # the object unused roles are bound to
 
@@ -120,6 +129,7 @@ class Execution:
 
 EXECUTION: dict[str, Execution] = {
     "navigate": Execution("GotoLocation", 1),
+    "navigate-into": Execution("GotoLocation", 1),
     "pickup": Execution("PickupObject", 0),
     "put": Execution("PutObject", 0, 1),
     "open": Execution("OpenObject", 0),
