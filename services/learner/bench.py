@@ -40,15 +40,15 @@ def projection_png(X: np.ndarray, truth: list[str], path: Path, n: int = 4000, s
     idx = rng.choice(len(truth), size=min(n, len(truth)), replace=False)
     P = TruncatedSVD(2, random_state=seed).fit_transform(X[idx])
     P = P + rng.normal(scale=0.01, size=P.shape)  # many methods share a point: jitter to show them
-    W, H, m = 900, 700, 40
+    W, H, m = 1000, 700, 40
     lo, hi = P.min(0), P.max(0)
     img = np.full((H, W, 3), 255, np.uint8)
-    xy = ((P - lo) / np.maximum(hi - lo, 1e-9) * [W - 2 * m - 220, H - 2 * m] + m).astype(int)
+    xy = ((P - lo) / np.maximum(hi - lo, 1e-9) * [W - 2 * m - 300, H - 2 * m] + m).astype(int)
     for (x, y), i in zip(xy, idx):
         cv2.circle(img, (int(x), int(H - y)), 3, COLORS[TASK_TYPES.index(truth[i])][::-1], -1)
     for k, t in enumerate(TASK_TYPES):
-        cv2.circle(img, (W - 215, 40 + 22 * k), 6, COLORS[k][::-1], -1)
-        cv2.putText(img, t, (W - 203, 45 + 22 * k), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+        cv2.circle(img, (W - 285, 40 + 22 * k), 6, COLORS[k][::-1], -1)
+        cv2.putText(img, t, (W - 273, 45 + 22 * k), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
     cv2.putText(img, "methods (relevant sentences, TF-IDF), 2-D SVD, by true task type", (m, 25),
                 cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
     cv2.imwrite(str(path), img)
@@ -63,7 +63,8 @@ def solve_train_problems(version, config, per_type: int = 50) -> dict:
     trajs = [load_trajectory(p) for p in find_trajectories(data)]
     chosen = []
     for t in TASK_TYPES:
-        chosen += [x for x in trajs if x.task_type == t][::37][:per_type]
+        of_type = [x for x in trajs if x.task_type == t]
+        chosen += of_type[::max(1, len(of_type) // per_type)][:per_type]  # evenly spread over the split
     kb = KnowledgeBase(data, config.alfred_path, load_ontology(config.alfred_path), cache_dir=config.run_path / "cache",
                        trajectories=trajs)
     config.planner.domains = str(version.directory)
@@ -153,7 +154,7 @@ def bench_learner(config, out: Path) -> None:
     png = out.parent / "learner-clusters.png"
     projection_png(X("relevant", "tfidf"), truth, png)
     lines += ["", f"![clusters]({png.name})", "", "## Solving train problems with the learned domains", "",
-              "Problems from 50 train trajectories of each task type (every 37th; the simulator's true scene, the "
+              "Problems from 50 train trajectories of each task type (evenly spread over the split; the simulator's true scene, the "
               "ground-truth goal), planned with the default backend and executed in the simulator (navigation by teleport).",
               "", "| task type | problems | plans | goal reached |", "| --- | ---: | ---: | ---: |"]
     for t, r in solve_train_problems(version, config).items():

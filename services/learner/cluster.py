@@ -60,7 +60,11 @@ def kmeans(X: np.ndarray, k: int, seed: int) -> np.ndarray:
 
 
 def dbscan(X: np.ndarray, eps: float, min_samples: int = 20) -> np.ndarray:
-    return DBSCAN(eps=eps, min_samples=min_samples).fit_predict(X)
+    """DBSCAN on the distinct vectors weighted by how many methods share each: the same
+    clustering, without neighbourhoods of thousands of identical points."""
+    uniq, inverse, counts = np.unique(X, axis=0, return_inverse=True, return_counts=True)
+    labels = DBSCAN(eps=eps, min_samples=min_samples).fit_predict(uniq, sample_weight=counts)
+    return labels[inverse.ravel()]
 
 
 def purity(truth: Sequence[str], labels: np.ndarray) -> float:

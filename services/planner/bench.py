@@ -62,7 +62,7 @@ def _problems(alfred_root: Path, cache: Path, per_type: int = 2):
 
 
 def scaling(domains: Path, alfred_root: Path, cache: Path, tmp: Path, factors=(1, 5, 10, 50), extras=(0, 20, 40),
-            timeout_s: float = 10.0) -> list[dict]:
+            timeout_s: float = 5.0) -> list[dict]:
     ontology = load_ontology(alfred_root)
     version = resolve(domains)
     problems = _problems(alfred_root, cache)
@@ -79,8 +79,8 @@ def scaling(domains: Path, alfred_root: Path, cache: Path, tmp: Path, factors=(1
             methods = sum(len(d.base.methods) for d in parsed.values()) / len(parsed)
             for extra in extras:
                 for name, backend in backends.items():
-                    if name == "aries" and (factor > 10 or extra > 20):
-                        continue  # measured below these sizes; beyond, each search runs to its timeout
+                    if name == "aries" and (factor > 10 or extra > 0):
+                        continue  # Aries is measured up to 10x without extra objects: beyond, searches run to the timeout
                     secs, outcomes = [], []
                     for traj, scene in problems:
                         dom = parsed[traj.task_type]
@@ -136,7 +136,8 @@ def bench_planner(config, domains: Path, out: Path) -> None:
     lines += ["", "## Scaling", "",
               "Search time over 14 valid_seen problems (2 per task type) as the domains grow by plausible distractor "
               "recipes (copies whose last put goes to the wrong place, tried before the real ones) and the problems by "
-              "unrelated scene objects. Timeout 10 s.", "",
+              "unrelated scene objects. Timeout 5 s; Aries only up to 10x recipes and no extra objects (beyond that its "
+              "searches run to the timeout).", "",
               "| backend | recipes | methods per domain | extra objects | objects | p50 | p99 | max | plans |",
               "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for r in rows:
