@@ -4,10 +4,9 @@ from __future__ import annotations
 from functools import lru_cache
 from pathlib import Path
 
-import numpy as np
 import pytest
 
-from services.common.alfred import TASK_TYPES, find_trajectories, load_ontology, load_trajectory
+from services.common.alfred import find_trajectories, load_ontology, load_trajectory
 from services.common.config import load_config
 
 ALFRED_ROOT = load_config(None).alfred_path

@@ -10,7 +10,7 @@ from collections import defaultdict
 
 import pytest
 
-from services.common.alfred import TASK_TYPES, find_trajectories, load_ontology, load_trajectory
+from services.common.alfred import TASK_TYPES, find_trajectories, load_ontology
 from services.common.domain_store import LATEST, resolve
 from services.controller.sim.goals import GoalSpec
 from services.controller.sim.oracle import Oracle
@@ -99,7 +99,6 @@ def test_learned_domains_plan_and_execute(sample, tmp_path):
 
 
 def test_learner_service_learns_and_announces(sample, tmp_path):
-    import threading
     import time
 
     import grpc

@@ -7,7 +7,7 @@ import pytest
 from services.common.alfred import Trajectory, load_ontology
 from services.learner.cluster import cluster_task_types, purity, scores
 from services.learner.construct import hierarchical_methods, simple_methods
-from services.learner.generalize import CommonRef, GeneralMethod, Recipe, generalize, longest_common_run, merge
+from services.learner.generalize import CommonRef, GeneralMethod, generalize, longest_common_run, merge
 from services.learner.parameterize import Call, ParamMethod, parameterize
 from services.learner.sentences import sentence
 from services.llm.nl2fl import MethodName, formalize, name_method, parameterize as nl_parameterize, repair_json

@@ -2,7 +2,6 @@
 whenever PANDA's binaries are on the PATH (PANDA is not on any package registry)."""
 from __future__ import annotations
 
-from pathlib import Path
 
 import pytest
 
@@ -62,7 +61,7 @@ def test_real_panda_solves_a_problem(tmp_path):  # pragma: no cover - only where
     from services.planner.domains import parse_domain
     from services.planner.problem import build_problem
 
-    from .alfred import ALFRED_ROOT, first_of, world_of
+    from .alfred import ALFRED_ROOT
     from .planner_domains import write_domains
     from .test_planner_service import _request
     ont = load_ontology(ALFRED_ROOT)

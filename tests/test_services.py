@@ -58,7 +58,7 @@ def test_service_process(name, stack_config, router, tmp_path):
                 assert err.value.code() == grpc.StatusCode.UNIMPLEMENTED, m.name
 
         metrics = urllib.request.urlopen(f"http://127.0.0.1:{svc.metrics_port}/metrics", timeout=5).read().decode()
-        assert f'htnlift_service_up{{instance=' in metrics and f'service="{name}"' in metrics
+        assert 'htnlift_service_up{instance=' in metrics and f'service="{name}"' in metrics
         assert "htnlift_rpc_requests_total{code=" in metrics
         if set(m.name for m in methods) - IMPLEMENTED.get(name, set()) - {m for n, m in NOT_CALLED if n == name}:
             assert 'htnlift_rpc_requests_total{code="UNIMPLEMENTED"' in metrics

@@ -4,7 +4,6 @@ problems of each task type (docs/learner.md)."""
 from __future__ import annotations
 
 import time
-from collections import Counter
 from pathlib import Path
 
 import cv2
@@ -14,10 +13,7 @@ from sklearn.metrics import silhouette_score
 
 from ..common.alfred import TASK_TYPES, load_ontology
 from ..common.alfred.loader import find_trajectories, load_trajectory
-from ..controller.sim.goals import GoalSpec
 from ..controller.sim.knowledge import KnowledgeBase
-from ..controller.sim.oracle import Oracle
-from ..controller.sim.world import World
 from . import cluster as clu
 from .pipeline import LearnOptions, Stages, construct_all, learn
 from .sentences import VARIATIONS, sentence

@@ -9,7 +9,7 @@ from collections import Counter
 from dataclasses import dataclass
 
 from ..common.alfred import class_of
-from ..common.alfred.hddl import (BASINS, COMPOUND_TASKS, COOLERS, FAUCETS, HEATERS, KNIVES, ROLES, TOP_TASK,
+from ..common.alfred.hddl import (BASINS, COMPOUND_TASKS, COOLERS, FAUCETS, HEATERS, ROLES, TOP_TASK,
                                   domain_text, hddl_name, type_of)
 from .construct import SimpleMethod
 from .generalize import CommonRef, GeneralMethod

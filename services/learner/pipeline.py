@@ -6,7 +6,6 @@ written atomically as a new version (services/common/domain_store.py) only once 
 parses; a run that fails or is interrupted leaves the last good version in force."""
 from __future__ import annotations
 
-import hashlib
 import json
 import time
 from dataclasses import dataclass, field
@@ -218,5 +217,3 @@ def _check_parse(files: dict[str, str]) -> None:
                     raise ValueError(f"learned domain {name} does not parse: {str(exc)[:300]}") from None
 
 
-def text_hash(text: str) -> str:
-    return hashlib.sha256(text.encode()).hexdigest()

@@ -19,7 +19,6 @@ from ..controller.sim.world import World
 from .backends.aries import AriesBackend
 from .backends.inprocess import InProcessBackend
 from .domains import parse_domain
-from .engine import PlannerEngine
 from .evaluate import ground_truth_goal, plan_eval
 from .problem import build_problem
 from .service import make_engine

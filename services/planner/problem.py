@@ -14,7 +14,7 @@ import math
 from dataclasses import dataclass, field
 
 from ..common.alfred import Ontology
-from ..common.alfred.hddl import (BASINS, COOLERS, FAUCETS, HEATERS, KNIVES, NONE, ROLES, TOP_TASK, hddl_name,
+from ..common.alfred.hddl import (BASINS, COOLERS, FAUCETS, HEATERS, KNIVES, NONE, TOP_TASK, hddl_name,
                                   type_of)
 from ..common.pb import common_pb2
 

@@ -17,7 +17,7 @@ from scipy import ndimage
 
 from ...common.camera import Intrinsics, project, world_to_camera
 from .knowledge import GRID_M, Box
-from .world import World, WorldObject
+from .world import World
 
 CEILING_M = 2.8
 WALL_HEIGHT_M = 2.8
