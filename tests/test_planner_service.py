@@ -155,3 +155,30 @@ def test_new_domains_announced_on_the_bus_are_loaded(planner):
         wait_until(announced, 20, "v2 loaded", period_s=0.5)
     again = stub.Plan(_request("pick_clean_then_place_in_recep"), timeout=30)
     assert again.outcome == planner_pb2.ERROR and "no domain" in again.reason  # v2 has no broken clean domain
+
+
+def test_plan_eval_through_the_service_matches_in_process(planner, tmp_path):
+    import shutil
+
+    from services.common.config import load_config
+    from services.planner.client import RemotePlanner
+    from services.planner.evaluate import plan_eval
+    from services.planner.service import make_engine
+
+    from .alfred import CACHE, valid_seen
+    stub, cfg, store, path = planner
+    data = tmp_path / "few"
+    for i, traj in enumerate([t for t in valid_seen() if t.task_type == "pick_and_place_simple"][:4]):
+        (data / f"e{i}").mkdir(parents=True)
+        shutil.copy(traj.path, data / f"e{i}" / "traj_data.json")
+    remote = RemotePlanner(cfg.planner.target)
+    local_cfg = load_config(path, env={})
+    local = make_engine(local_cfg, strict=True)
+    try:
+        a = plan_eval(remote, data, ALFRED_ROOT, CACHE, backend="aries", timeout_s=10, progress=False)
+        b = plan_eval(local, data, ALFRED_ROOT, CACHE, backend="aries", timeout_s=10, progress=False)
+    finally:
+        remote.close()
+        local.close()
+    assert a["outcomes"] == b["outcomes"] == {"PLAN": 4} and a["success_rate"] == b["success_rate"]
+    assert a["backend"] == "aries" and a["domains_version"] == "v1"

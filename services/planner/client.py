@@ -15,6 +15,7 @@ class RemotePlanner:
         self._stub = planner_pb2_grpc.PlannerStub(self._channel)
         self.margin = rpc_margin_s
         self.registry = _RemoteRegistry(self._stub)
+        self.default_backend = ""  # the backend the service last reported using
 
     def plan(self, goal, scene, backend: str = "", timeout_s: float = 0.0, cancelled=None) -> PlanOutcome:
         req = planner_pb2.PlanRequest(goal=goal, scene=scene, backend=backend, timeout_s=timeout_s)
@@ -24,7 +25,9 @@ class RemotePlanner:
             if exc.code() == grpc.StatusCode.RESOURCE_EXHAUSTED:
                 raise PlannerBusy(exc.details()) from None
             return PlanOutcome("ERROR", f"planner service: {exc.code().name} {exc.details()}", backend=backend)
-        return from_response(resp)
+        out = from_response(resp)
+        self.default_backend = out.backend or self.default_backend
+        return out
 
     def close(self) -> None:
         self._channel.close()
