@@ -71,8 +71,9 @@ def _parser() -> argparse.ArgumentParser:
     tp.add_argument("--out", required=True, help="the PNG to write")
     tp.add_argument("--after-expert", action="store_true", help="draw the state after replaying the expert, with its path")
     bp = sub.add_parser("bench", help="regenerate a measured report in docs/")
-    bp.add_argument("target", choices=["world", "planner", "learner"],
-                    help="world: expert replay and simulator speed; planner: plan-eval and scaling; learner: clustering tables")
+    bp.add_argument("target", choices=["world", "planner", "learner", "vision"],
+                    help="world: expert replay and simulator speed; planner: plan-eval and scaling; "
+                         "learner: clustering tables; vision: map update time")
     bp.add_argument("--domains", default="", help="planner: the learned domains (default: planner.domains)")
     bp.add_argument("--out", help="the Markdown report (default docs/<target>.md)")
     hp = sub.add_parser("health", help="exit 0 when a service answers SERVING (for container health checks)")
@@ -185,6 +186,9 @@ def _run(args, config) -> int:
         elif args.target == "planner":
             from .planner.bench import bench_planner
             bench_planner(config, Path(args.domains) if args.domains else config.resolve(config.planner.domains), out)
+        elif args.target == "vision":
+            from .vision.bench import bench_vision
+            bench_vision(config, out)
         else:
             from .learner.bench import bench_learner
             bench_learner(config, out)

@@ -12,6 +12,9 @@ from grpc_reflection.v1alpha import reflection
 from .metrics import RPC_REQUESTS, RPC_SECONDS
 
 HEALTH_SERVICE = health.SERVICE_NAME
+MAX_MESSAGE_BYTES = 64 * 1024 * 1024  # a full semantic map (C+2 channels of 240 x 240) is about 7 MB
+MESSAGE_OPTIONS = [("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
+                   ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES)]
 # Servicer registrations: (add_XServicer_to_server, servicer, full service name)
 Registration = tuple[Callable[[object, grpc.Server], None], object, str]
 
@@ -57,7 +60,7 @@ class RpcServer:
             interceptors=[MetricsInterceptor(service)],
             # grpc defaults to SO_REUSEPORT: a second server on a taken port would silently
             # share it. A taken port must fail the start instead.
-            options=[("grpc.so_reuseport", 0)],
+            options=[("grpc.so_reuseport", 0), *MESSAGE_OPTIONS],
         )
         self.health = health.HealthServicer()
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self.server)
@@ -86,7 +89,8 @@ class RpcServer:
 
 
 def channel(target: str) -> grpc.Channel:
-    return grpc.insecure_channel(target, options=[("grpc.enable_retries", 1), ("grpc.keepalive_time_ms", 30000)])
+    return grpc.insecure_channel(target, options=[("grpc.enable_retries", 1), ("grpc.keepalive_time_ms", 30000),
+                                                  *MESSAGE_OPTIONS])
 
 
 def health_status(target: str, timeout_s: float = 1.0, service: str = "") -> str:

@@ -1,8 +1,87 @@
-"""The vision service process: its gRPC API is protos/vision.proto."""
+"""The vision service process: one semantic map per robot and episode, fed by camera frames
+over the bus (htnlift/<robot>/camera/frame); gRPC GetMap, GetInventory, Reset
+(protos/vision.proto); map snapshots published on htnlift/<robot>/map/snapshot."""
 from __future__ import annotations
 
-from ..common.pb import vision_pb2, vision_pb2_grpc
-from ..common.rpc import registration
-from ..common.service import ServiceSpec
+import threading
+import time
 
-SPEC = ServiceSpec("vision", lambda ctx: [registration(vision_pb2, vision_pb2_grpc, "Vision")], dependencies=())
+import grpc
+import numpy as np
+
+from ..common.alfred import load_ontology
+from ..common.bus import ROOT, map_key
+from ..common.messages import CameraFrame, MapSnapshot
+from ..common.pb import common_pb2, vision_pb2, vision_pb2_grpc
+from ..common.rpc import registration
+from ..common.service import ServiceContext, ServiceSpec
+from .mapping import SemanticMap
+
+SNAPSHOT_PERIOD_S = 1.0
+
+
+class VisionServicer(vision_pb2_grpc.VisionServicer):
+    def __init__(self, ctx: ServiceContext):
+        self.ctx = ctx
+        ont = load_ontology(ctx.config.alfred_path)
+        self.classes = sorted(ont.world_classes)
+        self.receptacles = ont.receptacles
+        self.placeable = ont.pickupable | ont.movable_receptacles
+        self.maps: dict[tuple[str, str], SemanticMap] = {}
+        self._lock = threading.Lock()
+        self._published: dict[tuple[str, str], float] = {}
+
+    def on_frame(self, f: CameraFrame, key: str) -> None:
+        k = (f.robot, f.episode_id)
+        with self._lock:
+            m = self.maps.get(k)
+            if m is None:
+                m = self.maps[k] = SemanticMap(self.classes, (f.pose.x, f.pose.z))
+            m.update(f.depth, f.instance_ids, f.classes, (f.pose.x, f.pose.y, f.pose.z, f.pose.rotation, f.pose.horizon))
+        now = time.monotonic()
+        if now - self._published.get(k, 0.0) >= SNAPSHOT_PERIOD_S:
+            self._published[k] = now
+            self.ctx.bus.publish(map_key(f.robot), MapSnapshot(f.robot, f.episode_id, m.steps, m.spec.cell_m,
+                                                               m.origin[0], m.origin[1], m.channels, m.array()))
+
+    def _map(self, key, context) -> SemanticMap:
+        m = self.maps.get((key.robot, key.episode_id))
+        if m is None:
+            context.abort(grpc.StatusCode.NOT_FOUND, f"no map for robot {key.robot!r} episode {key.episode_id!r}")
+        return m
+
+    def GetMap(self, request, context):
+        m = self._map(request.key, context)
+        with self._lock:
+            data = m.array()
+        channels = m.channels
+        if request.channel:
+            if request.channel not in channels:
+                context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"no channel {request.channel!r}")
+            i = channels.index(request.channel)
+            data, channels = data[i:i + 1], [request.channel]
+        return vision_pb2.GetMapResponse(size=m.spec.size, cell_m=m.spec.cell_m, origin_x=m.origin[0], origin_z=m.origin[1],
+                                         channels=channels, data=np.ascontiguousarray(data).tobytes(), step=m.steps)
+
+    def GetInventory(self, request, context):
+        m = self._map(request.key, context)
+        with self._lock:
+            objs = m.objects(self.receptacles, self.placeable, request.on_threshold_m or 0.25)
+        scene = common_pb2.SceneDescription()
+        for o in objs:
+            scene.objects.add(id=o.id, object_class=o.object_class, x=o.x, y=o.y, z=o.z, parent_id=o.parent_id)
+        return vision_pb2.GetInventoryResponse(scene=scene, step=m.steps)
+
+    def Reset(self, request, context):
+        with self._lock:
+            self.maps.pop((request.key.robot, request.key.episode_id), None)
+        return vision_pb2.ResetResponse()
+
+
+def build(ctx: ServiceContext):
+    servicer = VisionServicer(ctx)
+    ctx.bus.subscribe(f"{ROOT}/*/camera/frame", servicer.on_frame, expect=CameraFrame)
+    return [registration(vision_pb2, vision_pb2_grpc, "Vision", servicer)]
+
+
+SPEC = ServiceSpec("vision", build)

@@ -1,0 +1,129 @@
+"""FILM-style semantic mapping (dissertation 4.8.1): each frame's depth becomes a point cloud
+through the shared camera model, moves into the allocentric frame by the agent's pose, and is
+binned into an M x M grid of 5 cm cells with C class channels, an obstacle channel and an
+explored channel. Maps accumulate over an episode. torch, on the GPU when there is one."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import torch
+
+from ..common.camera import CAMERA_HEIGHT_ABOVE_AGENT_M, Intrinsics, camera_axes
+
+OBSTACLE, EXPLORED = "obstacle", "explored"
+MAX_RANGE_M = 5.0          # depth beyond this is too coarse to map
+OBSTACLE_BAND_M = (0.15, 1.9)  # heights that block the agent (above the floor, below the camera)
+
+
+@dataclass(frozen=True)
+class MapSpec:
+    size: int = 240      # M cells per side
+    cell_m: float = 0.05
+
+    @property
+    def extent_m(self) -> float:
+        return self.size * self.cell_m
+
+
+@dataclass(frozen=True)
+class MappedObject:
+    id: str
+    object_class: str
+    x: float
+    y: float
+    z: float
+    cells: int
+    parent_id: str = ""
+
+
+class SemanticMap:
+    """One robot's map of one episode, centred on where the episode started."""
+
+    def __init__(self, classes: list[str], origin_xz: tuple[float, float], spec: MapSpec = MapSpec(),
+                 intrinsics: Intrinsics = Intrinsics(), device: str | None = None):
+        self.spec, self.intr = spec, intrinsics
+        self.classes = list(classes)
+        self.index = {c: i for i, c in enumerate(self.classes)}
+        self.channels = self.classes + [OBSTACLE, EXPLORED]
+        self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+        half = spec.extent_m / 2
+        self.origin = (origin_xz[0] - half, origin_xz[1] - half)  # world x, z of cell (0, 0)
+        M, C = spec.size, len(self.classes)
+        self.grid = torch.zeros((C + 2, M, M), dtype=torch.uint8, device=self.device)
+        self.height_sum = torch.zeros((C, M, M), dtype=torch.float32, device=self.device)
+        self.height_n = torch.zeros((C, M, M), dtype=torch.float32, device=self.device)
+        self._rays = torch.as_tensor(intrinsics.rays, dtype=torch.float32, device=self.device)
+        self.steps = 0
+
+    def update(self, depth: np.ndarray, instance_ids: np.ndarray, classes: dict[int, str],
+               pose: tuple[float, float, float, float, float]) -> None:
+        """Add one frame: z-depth (metres), instance ids, id -> class, and the agent's pose
+        (x, y, z, rotation, horizon) with y the agent's height (the camera sits above it)."""
+        x, y, z, rot, hor = pose
+        eye = torch.tensor([x, y + CAMERA_HEIGHT_ABOVE_AGENT_M, z], dtype=torch.float32, device=self.device)
+        axes = torch.as_tensor(camera_axes(rot, hor), dtype=torch.float32, device=self.device)
+        d = torch.as_tensor(depth, dtype=torch.float32, device=self.device)
+        pts = eye + (self._rays * d[..., None]) @ axes          # (H, W, 3) world points
+        valid = (d > 0.05) & (d < MAX_RANGE_M)
+        M, cell = self.spec.size, self.spec.cell_m
+        ix = torch.floor((pts[..., 0] - self.origin[0]) / cell).long()
+        iz = torch.floor((pts[..., 2] - self.origin[1]) / cell).long()
+        valid &= (ix >= 0) & (ix < M) & (iz >= 0) & (iz < M)
+        C = len(self.classes)
+        self.grid[C + 1, iz[valid], ix[valid]] = 1
+        h = pts[..., 1]
+        blocks = valid & (h > OBSTACLE_BAND_M[0]) & (h < OBSTACLE_BAND_M[1])
+        self.grid[C, iz[blocks], ix[blocks]] = 1
+        ids = torch.as_tensor(instance_ids.astype(np.int64), device=self.device)
+        lut = torch.full((int(ids.max().item()) + 1 if ids.numel() else 1,), -1, dtype=torch.long, device=self.device)
+        for inst, cls in classes.items():
+            if cls in self.index and 0 <= inst < lut.numel():
+                lut[inst] = self.index[cls]
+        ch = lut[ids]
+        seen = valid & (ch >= 0)
+        c, r, q = ch[seen], iz[seen], ix[seen]
+        self.grid[c, r, q] = 1
+        self.height_sum.index_put_((c, r, q), h[seen], accumulate=True)
+        self.height_n.index_put_((c, r, q), torch.ones_like(h[seen]), accumulate=True)
+        self.steps += 1
+
+    def cell_to_world(self, r: float, q: float) -> tuple[float, float]:
+        return self.origin[0] + (q + 0.5) * self.spec.cell_m, self.origin[1] + (r + 0.5) * self.spec.cell_m
+
+    def array(self) -> np.ndarray:
+        return self.grid.cpu().numpy()
+
+    def objects(self, receptacles: frozenset[str], placeable: frozenset[str], on_threshold_m: float = 0.25) -> list[MappedObject]:
+        """Instances as connected regions of each class channel, and for what can be placed
+        (placeable), the receptacle it lies in or on: the nearest receptacle region within
+        on_threshold_m of it (the dissertation's rule). Furniture has no receptacle."""
+        grid = self.array()
+        hs, hn = self.height_sum.cpu().numpy(), self.height_n.cpu().numpy()
+        found: list[tuple[MappedObject, np.ndarray]] = []
+        for c, cls in enumerate(self.classes):
+            if not grid[c].any():
+                continue
+            n, labels = cv2.connectedComponents(grid[c], connectivity=8)
+            for k in range(1, n):
+                rr, qq = np.nonzero(labels == k)
+                wx, wz = self.cell_to_world(rr.mean(), qq.mean())
+                wy = float(hs[c, rr, qq].sum() / max(hn[c, rr, qq].sum(), 1.0))
+                found.append((MappedObject(f"{cls}_{len(found)}", cls, wx, wy, wz, len(rr)), np.stack([rr, qq], 1)))
+        recs = [(o, cells) for o, cells in found if o.object_class in receptacles]
+        out = []
+        for o, cells in found:
+            if o.object_class not in placeable:
+                out.append(o)
+                continue
+            best, dist = "", on_threshold_m
+            for r, rcells in recs:
+                if r.id == o.id:
+                    continue
+                gap = np.min(np.linalg.norm((rcells[:, None, :] - cells[None, :, :]).reshape(-1, 2), axis=1)) * self.spec.cell_m \
+                    if len(rcells) * len(cells) < 400_000 else np.hypot(r.x - o.x, r.z - o.z)
+                if gap <= dist:
+                    best, dist = r.id, gap
+            out.append(MappedObject(o.id, o.object_class, o.x, o.y, o.z, o.cells, best))
+        return out

@@ -1,0 +1,119 @@
+"""Semantic mapping from rendered frames, the inventory's in/on rule, and frames over the real
+bus reaching the vision service."""
+from __future__ import annotations
+
+import time
+
+import grpc
+import numpy as np
+import pytest
+
+from services.common.alfred import load_ontology
+from services.common.bus import Bus, camera_key
+from services.common.camera import camera_axes
+from services.common.messages import AgentPose, CameraFrame
+from services.common.pb import vision_pb2, vision_pb2_grpc
+from services.common.rpc import channel
+from services.controller.sim.render import Renderer
+from services.vision.mapping import SemanticMap
+
+from .alfred import ALFRED_ROOT, first_of, needs_alfred, world_of
+from .helpers import spawn, stop, wait_serving, wait_until, write_stack_config
+
+pytestmark = needs_alfred
+ONT = load_ontology(ALFRED_ROOT)
+CLASSES = sorted(ONT.world_classes)
+PLACEABLE = ONT.pickupable | ONT.movable_receptacles
+
+
+def _pose(a):
+    return (a.x, a.y, a.z, a.rotation, a.horizon)
+
+
+def test_a_known_box_lands_in_its_cells():
+    w = world_of(first_of("pick_and_place_simple"))
+    a = w.state.agent
+    a.horizon = 0
+    obj = next(o for o in w.state.objects.values() if o.pickupable and not w.hidden(o))
+    obj.pos = a.eye + camera_axes(a.rotation, 0)[2] * 1.0
+    obj.parent = None
+    frame = Renderer(w).render()
+    m = SemanticMap(CLASSES, (a.x, a.z))
+    m.update(frame.depth, frame.instance_ids, frame.classes, _pose(a))
+    grid = m.array()
+    rr, qq = np.nonzero(grid[m.index[obj.cls]])
+    assert len(rr) > 0
+    xs = [m.cell_to_world(r, q)[0] for r, q in zip(rr, qq)]
+    zs = [m.cell_to_world(r, q)[1] for r, q in zip(rr, qq)]
+    lo, hi = obj.box.lo, obj.box.hi
+    tol = m.spec.cell_m  # a cell's centre lies within one cell of the face it saw
+    assert min(xs) >= lo[0] - tol and max(xs) <= hi[0] + tol and min(zs) >= lo[2] - tol and max(zs) <= hi[2] + tol
+    assert grid[m.channels.index("explored")].sum() > grid[m.index[obj.cls]].sum()
+
+
+def test_maps_accumulate_over_poses():
+    w = world_of(first_of("pick_heat_then_place_in_recep"))
+    r = Renderer(w)
+    a = w.state.agent
+    m = SemanticMap(CLASSES, (a.x, a.z))
+    f = r.render()
+    m.update(f.depth, f.instance_ids, f.classes, _pose(a))
+    first = m.array().copy()
+    w.step("RotateLeft")
+    w.step("RotateLeft")
+    f = r.render()
+    m.update(f.depth, f.instance_ids, f.classes, _pose(a))
+    second = m.array()
+    explored = m.channels.index("explored")
+    assert second[explored].sum() > first[explored].sum() * 1.3  # the view behind adds cells
+    assert np.all(second >= first)  # nothing seen is forgotten
+    assert m.steps == 2
+
+
+def test_inventory_in_on_relation():
+    m = SemanticMap(CLASSES, (0.0, 0.0))
+    c, a, b = m.index["CounterTop"], m.index["Apple"], m.index["Book"]
+    m.grid[c, 100:110, 100:130] = 1                      # a counter
+    m.grid[a, 104:106, 112:114] = 1                      # an apple on it
+    m.grid[b, 200:202, 200:202] = 1                      # a book far away
+    objs = {o.object_class: o for o in m.objects(ONT.receptacles, PLACEABLE)}
+    assert objs["Apple"].parent_id == objs["CounterTop"].id
+    assert objs["Book"].parent_id == "" and objs["CounterTop"].parent_id == ""
+
+
+def test_frames_over_the_bus_reach_the_service(tmp_path):
+    path, cfg = write_stack_config(tmp_path)
+    router = spawn(["router"], path, log=tmp_path / "router.log")
+    proc = spawn(["serve", "vision"], path, log=tmp_path / "vision.log")
+    try:
+        wait_serving(cfg.vision.target, proc)
+        w = world_of(first_of("pick_and_place_simple"))
+        r = Renderer(w)
+        a = w.state.agent
+        key = vision_pb2.MapKey(robot="r1", episode_id="e1")
+        with Bus(cfg.bus) as bus, channel(cfg.vision.target) as ch:
+            stub = vision_pb2_grpc.VisionStub(ch)
+            with pytest.raises(grpc.RpcError) as err:
+                stub.GetMap(vision_pb2.GetMapRequest(key=key), timeout=5)
+            assert err.value.code() == grpc.StatusCode.NOT_FOUND
+
+            def send_and_check() -> bool:
+                f = r.render()
+                bus.publish(camera_key("r1"), CameraFrame("r1", "e1", w.state.steps, AgentPose(*_pose(a)),
+                                                          f.depth, f.instance_ids, f.classes, time.time()))
+                try:
+                    return stub.GetMap(vision_pb2.GetMapRequest(key=key, channel="explored"), timeout=5).step >= 1
+                except grpc.RpcError:
+                    return False
+            wait_until(send_and_check, 15, "the service mapped a frame", period_s=0.3)
+            resp = stub.GetMap(vision_pb2.GetMapRequest(key=key), timeout=5)
+            grid = np.frombuffer(resp.data, np.uint8).reshape(len(resp.channels), resp.size, resp.size)
+            assert resp.size == 240 and grid[list(resp.channels).index("explored")].sum() > 100
+            inv = stub.GetInventory(vision_pb2.GetInventoryRequest(key=key), timeout=5)
+            assert len(inv.scene.objects) >= 1
+            stub.Reset(vision_pb2.ResetRequest(key=key), timeout=5)
+            with pytest.raises(grpc.RpcError):
+                stub.GetMap(vision_pb2.GetMapRequest(key=key), timeout=5)
+    finally:
+        stop(proc)
+        stop(router)
