@@ -6,6 +6,7 @@ import argparse
 import importlib
 import json
 import sys
+from pathlib import Path
 
 from .common.config import SERVICE_NAMES, ConfigError, load_config, to_dict
 
@@ -100,7 +101,6 @@ def main(argv: list[str] | None = None) -> int:
 
 def _write_json(path: str | None, data: dict) -> None:
     if path:
-        from pathlib import Path
         out = Path(path)
         out.parent.mkdir(parents=True, exist_ok=True)
         tmp = out.with_suffix(out.suffix + ".tmp")
@@ -123,7 +123,6 @@ def _run(args, config) -> int:
         print(json.dumps(to_dict(config), indent=2))
         return 0
     if args.command == "replay":
-        from pathlib import Path
         from .controller.sim.replay import replay
         report = replay(Path(args.data), config.alfred_path, config.run_path / "cache", limit=args.limit,
                         sample=args.sample, seed=args.seed, render=args.render)
@@ -135,7 +134,6 @@ def _run(args, config) -> int:
         print(json.dumps(summary, indent=2))
         return 0
     if args.command == "plan-eval":
-        from pathlib import Path
         from .planner.evaluate import plan_eval
         if args.through_stack:
             from .planner.client import RemotePlanner
@@ -153,7 +151,6 @@ def _run(args, config) -> int:
         print(json.dumps({k: v for k, v in report.items() if k != "failures"}, indent=2))
         return 0
     if args.command == "learn":
-        from pathlib import Path
         from .learner.pipeline import LearnOptions, learn
         out = Path(args.out) if args.out else config.resolve(config.planner.domains)
         opts = LearnOptions(variation=args.variation, encoder=args.encoder, algorithm=args.algorithm, k=args.k, seed=args.seed)
@@ -171,13 +168,11 @@ def _run(args, config) -> int:
             "clustering": {k: v for k, v in summary["clustering"].items() if k != "task_types"}}, indent=2))
         return 0
     if args.command == "topdown":
-        from pathlib import Path
         from .controller.sim.scenes import draw_scene
         draw_scene(Path(args.scene), config, Path(args.out), after_expert=args.after_expert)
         print(f"wrote {args.out}")
         return 0
     if args.command == "bench":
-        from pathlib import Path
         from .common.config import PROJECT_ROOT
         out = Path(args.out) if args.out else PROJECT_ROOT / "docs" / f"{args.target}.md"
         if args.target == "world":

@@ -11,9 +11,8 @@ import numpy as np
 from sklearn.decomposition import TruncatedSVD
 from sklearn.metrics import silhouette_score
 
-from ..common.alfred import TASK_TYPES, load_ontology
-from ..common.alfred.loader import find_trajectories, load_trajectory
-from ..controller.sim.knowledge import KnowledgeBase
+from ..common.alfred import TASK_TYPES
+from ..controller.sim.knowledge import load_split
 from . import cluster as clu
 from .pipeline import LearnOptions, Stages, construct_all, learn
 from .sentences import VARIATIONS, sentence
@@ -56,13 +55,11 @@ def solve_train_problems(version, config, per_type: int = 50) -> dict:
     from ..planner.evaluate import evaluate_trajectory
     from ..planner.service import make_engine
     data = config.alfred_path / "json_2.1.0" / "train"
-    trajs = [load_trajectory(p) for p in find_trajectories(data)]
+    trajs, kb = load_split(data, config.alfred_path, config.run_path / "cache")
     chosen = []
     for t in TASK_TYPES:
         of_type = [x for x in trajs if x.task_type == t]
         chosen += of_type[::max(1, len(of_type) // per_type)][:per_type]  # evenly spread over the split
-    kb = KnowledgeBase(data, config.alfred_path, load_ontology(config.alfred_path), cache_dir=config.run_path / "cache",
-                       trajectories=trajs)
     config.planner.domains = str(version.directory)
     engine = make_engine(config, strict=True)
     out = {}

@@ -9,11 +9,11 @@ from collections import Counter
 from dataclasses import dataclass
 
 from ..common.alfred import class_of
+from ..common.alfred.ids import same_object
 from ..common.alfred.hddl import (BASINS, COMPOUND_TASKS, COOLERS, FAUCETS, HEATERS, ROLES, TOP_TASK,
                                   domain_text, hddl_name, type_of)
 from .construct import SimpleMethod
 from .generalize import CommonRef, GeneralMethod
-from .parameterize import _same
 
 MIN_VARIANT_SUPPORT = 20  # a variant seen fewer times is noise; rare but real ones (slices) are seen more
 MAX_VARIANTS = 12
@@ -43,7 +43,7 @@ def _variant(step: SimpleMethod) -> Variant | None:
 
     def bind(oid: str, var: str, typ: str = "thing") -> str:
         for known, v in names:
-            if _same(known, oid):
+            if same_object(known, oid):
                 return v
         names.append((oid, var))
         params.setdefault(var, typ)
@@ -64,7 +64,7 @@ def _variant(step: SimpleMethod) -> Variant | None:
                     args.append(bind(_container_of(step.ids[0]), "?r"))
                     continue
                 return None
-            v = next((v for known, v in names if _same(known, oid)), None)
+            v = next((v for known, v in names if same_object(known, oid)), None)
             if v is None:
                 cls = class_of(oid)
                 if s.primitive == "slice" and k == 2:

@@ -8,7 +8,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from ..common.alfred import class_of, pivot_of
+from ..common.alfred import class_of
+from ..common.alfred.ids import same_object
 from ..common.alfred.hddl import BASINS, COOLERS, FAUCETS, HEATERS, KNIVES
 from .construct import HierarchicalMethod, SimpleMethod
 
@@ -44,18 +45,6 @@ class ParamMethod:
         return tuple(seen)
 
 
-def _same(a: str, b: str) -> bool:
-    """Two ids of one object (ids round positions, and differ in sign on zero)."""
-    if not a or not b or class_of(a) != class_of(b) or a.count("|") != b.count("|"):
-        return False
-    if a == b:
-        return True
-    try:
-        return max(abs(x - y) for x, y in zip(pivot_of(a), pivot_of(b))) <= 0.011 and a.split("|")[4:] == b.split("|")[4:]
-    except ValueError:
-        return False
-
-
 def goal_roles(method: HierarchicalMethod) -> list[tuple[str, str]]:
     """(id, role) of the instances the goal is about, read off what the demonstration does
     with them: the target and its slices, a second target, the receptacle the last put of a
@@ -64,12 +53,12 @@ def goal_roles(method: HierarchicalMethod) -> list[tuple[str, str]]:
     roles: list[tuple[str, str]] = []
 
     def add(oid: str, role: str) -> None:
-        if oid and not any(_same(oid, i) for i, _r in roles) and role not in {r for _i, r in roles}:
+        if oid and not any(same_object(oid, i) for i, _r in roles) and role not in {r for _i, r in roles}:
             roles.append((oid, role))
 
     ids = [i for step in method.subtasks for i in step.ids if i]
     wholes = list(dict.fromkeys(i for i in ids if class_of(i) == obj and i.count("|") == 3))
-    wholes = [w for k, w in enumerate(wholes) if not any(_same(w, x) for x in wholes[:k])]
+    wholes = [w for k, w in enumerate(wholes) if not any(same_object(w, x) for x in wholes[:k])]
     if wholes:
         add(wholes[0], "?obj")
     if len(wholes) > 1:
@@ -97,7 +86,7 @@ class _Namer:
     def var(self, oid: str, tool: bool = False) -> str:
         """The variable of an id; tool: it is used as a tool here (an appliance, a knife)."""
         for known, v in self.known:
-            if _same(known, oid):
+            if same_object(known, oid):
                 return v
         v = self._new(oid, tool)
         self.known.append((oid, v))

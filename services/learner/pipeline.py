@@ -159,7 +159,7 @@ def learn(data_dir: Path, out_dir: Path, alfred_root: Path, cache_dir: Path, opt
     stages.done()
     report("hddl", 0.8)
     stages.start("hddl")
-    variants = learn_variants([s for m in methods[:: max(1, len(methods) // 20000)] for s in m.subtasks])
+    variants = learn_variants([s for m in methods for s in m.subtasks])
     classes = all_classes(ontology)
     files: dict[str, str] = {}
     domains: dict[str, list[str]] = {}

@@ -10,10 +10,9 @@ from pathlib import Path
 import numpy as np
 
 from ..common.alfred import TASK_TYPES, load_ontology
-from ..common.alfred.loader import find_trajectories, load_trajectory
 from ..common.domain_store import resolve
 from ..controller.sim.goals import GoalSpec
-from ..controller.sim.knowledge import KnowledgeBase
+from ..controller.sim.knowledge import load_split
 from ..controller.sim.oracle import Oracle
 from ..controller.sim.world import World
 from .backends.aries import AriesBackend
@@ -50,8 +49,7 @@ def with_distractors(text: str, factor: int) -> str:
 
 def _problems(alfred_root: Path, cache: Path, per_type: int = 2):
     data = alfred_root / "json_2.1.0" / "valid_seen"
-    trajs = [load_trajectory(p) for p in find_trajectories(data)]
-    kb = KnowledgeBase(data, alfred_root, load_ontology(alfred_root), cache_dir=cache, trajectories=trajs)
+    trajs, kb = load_split(data, alfred_root, cache)
     out = []
     for t in TASK_TYPES:
         for traj in [x for x in trajs if x.task_type == t and not x.pddl_params.object_sliced][:per_type]:

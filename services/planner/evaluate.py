@@ -11,11 +11,10 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from ..common.alfred import Trajectory, load_ontology
-from ..common.alfred.loader import find_trajectories, load_trajectory
+from ..common.alfred import Trajectory
 from ..common.pb import common_pb2
 from ..controller.sim.goals import GoalSpec
-from ..controller.sim.knowledge import KnowledgeBase
+from ..controller.sim.knowledge import KnowledgeBase, load_split
 from ..controller.sim.oracle import Oracle
 from ..controller.sim.world import World
 from .backends import PLAN, TIMEOUT
@@ -107,11 +106,7 @@ def evaluate_trajectory(traj: Trajectory, kb: KnowledgeBase, engine: PlannerEngi
 
 def plan_eval(engine: PlannerEngine, data_dir: Path, alfred_root: Path, cache_dir: Path | None, backend: str = "aries",
               timeout_s: float = 5.0, limit: int | None = None, progress: bool = True) -> dict:
-    ontology = load_ontology(alfred_root)
-    trajs = [load_trajectory(p) for p in find_trajectories(data_dir)]
-    if not trajs:
-        raise FileNotFoundError(f"no traj_data.json under {data_dir}")
-    kb = KnowledgeBase(data_dir, alfred_root, ontology, cache_dir=cache_dir, trajectories=trajs)
+    trajs, kb = load_split(data_dir, alfred_root, cache_dir)
     chosen = trajs[:limit] if limit else trajs
     results = []
     t0 = time.perf_counter()

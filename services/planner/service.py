@@ -66,7 +66,8 @@ def make_engine(config, log=None, strict: bool = False) -> PlannerEngine:
 
 def build(ctx: ServiceContext):
     engine = make_engine(ctx.config, ctx.log)
-    engine.backends["aries"].warm(min(2, ctx.config.planner.max_concurrent))
+    if engine.default_backend == "aries":  # otherwise its servers start on first use
+        engine.backends["aries"].warm(min(2, ctx.config.planner.max_concurrent))
 
     def on_domains(msg: DomainVersionAnnounced, key: str) -> None:
         try:

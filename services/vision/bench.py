@@ -10,8 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from ..common.alfred import load_ontology
-from ..common.alfred.loader import find_trajectories, load_trajectory
-from ..controller.sim.knowledge import KnowledgeBase
+from ..controller.sim.knowledge import load_split
 from ..controller.sim.render import Renderer
 from ..controller.sim.world import World
 from .mapping import SemanticMap
@@ -23,8 +22,7 @@ def bench_vision(config, out: Path, episodes: int = 20) -> dict:
     root = config.alfred_path
     data = root / "json_2.1.0" / "valid_seen"
     ont = load_ontology(root)
-    trajs = [load_trajectory(p) for p in find_trajectories(data)]
-    kb = KnowledgeBase(data, root, ont, cache_dir=config.run_path / "cache", trajectories=trajs)
+    trajs, kb = load_split(data, root, config.run_path / "cache")
     classes = sorted(ont.world_classes)
     times = []
     t0 = time.time()

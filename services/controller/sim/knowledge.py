@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from ...common.alfred import Ontology, Trajectory, class_of, data_hash, load_layout, pivot_of
-from ...common.alfred.ids import format_id
+from ...common.alfred.ids import format_id, same_object
 from ...common.alfred.loader import find_trajectories, load_trajectory
 from .shapes import MIN_FOOTPRINT, MIN_HEIGHT, RECEPTACLE_KIND, size_of
 
@@ -269,13 +269,9 @@ class KnowledgeBase:
 
         def add(oid: str) -> None:
             cls = class_of(oid)
-            if not self.is_static(cls) or oid in statics:
-                return
-            pivot = np.array(pivot_of(oid))
-            for s in statics.values():  # the same object named with other rounding
-                if s.cls == cls and np.max(np.abs(s.id_pivot - pivot)) <= 0.011 and s.id.count("|") == oid.count("|"):
-                    return
-            statics[oid] = StaticObject(oid, cls, pivot)
+            if not self.is_static(cls) or any(same_object(s.id, oid) for s in statics.values()):
+                return  # known, perhaps under other rounding
+            statics[oid] = StaticObject(oid, cls, np.array(pivot_of(oid)))
 
         def add_named(cls: str, pivot: np.ndarray) -> None:
             """A receptacle a plan names by class and position only."""
@@ -385,3 +381,16 @@ def named_receptacle(step_planner_action: dict) -> tuple[str, np.ndarray] | None
 
 def pivot_id(cls: str, pivot: np.ndarray) -> str:
     return format_id(cls, *pivot)
+
+
+def load_split(data_dir: Path, alfred_root: Path, cache_dir: Path | None, progress: bool = False):
+    """Every trajectory under data_dir and the knowledge of its floor plans, read once."""
+    from tqdm import tqdm
+
+    from ...common.alfred import load_ontology
+    paths = find_trajectories(data_dir)
+    if not paths:
+        raise FileNotFoundError(f"no traj_data.json under {data_dir}")
+    trajs = [load_trajectory(p) for p in tqdm(paths, desc="load", unit="traj", disable=not progress)]
+    kb = KnowledgeBase(data_dir, alfred_root, load_ontology(alfred_root), cache_dir=cache_dir, trajectories=trajs)
+    return trajs, kb

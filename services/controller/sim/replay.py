@@ -12,10 +12,9 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from ...common.alfred import Trajectory, load_ontology
-from ...common.alfred.loader import find_trajectories, load_trajectory
+from ...common.alfred import Trajectory
 from .goals import GoalSpec, goal_conditions
-from .knowledge import KnowledgeBase, named_receptacle
+from .knowledge import KnowledgeBase, load_split, named_receptacle
 from .world import World
 
 
@@ -81,13 +80,8 @@ def replay_trajectory(traj: Trajectory, kb: KnowledgeBase, render: bool = False)
 
 def replay(data_dir: Path, alfred_root: Path, cache_dir: Path | None, limit: int | None = None,
            sample: int | None = None, seed: int = 0, render: bool = False, progress: bool = True) -> dict:
-    ontology = load_ontology(alfred_root)
-    paths = find_trajectories(data_dir)
-    if not paths:
-        raise FileNotFoundError(f"no traj_data.json under {data_dir}")
     t0 = time.perf_counter()
-    trajs = [load_trajectory(p) for p in tqdm(paths, desc="load", unit="traj", disable=not progress)]
-    kb = KnowledgeBase(data_dir, alfred_root, ontology, cache_dir=cache_dir, trajectories=trajs)
+    trajs, kb = load_split(data_dir, alfred_root, cache_dir, progress)
     setup_s = time.perf_counter() - t0
     chosen = trajs
     if sample is not None and sample < len(trajs):
