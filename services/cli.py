@@ -67,14 +67,44 @@ def _parser() -> argparse.ArgumentParser:
     lp.add_argument("--seed", type=int, default=0)
     lp.add_argument("--announce", action="store_true", help="announce the new version on the bus (planners load it)")
     lp.add_argument("--json", metavar="OUT", help="write the run's summary as JSON")
+    pa = sub.add_parser("parse", help="parse one instruction into a formal goal (NL2FL)",
+                        description="Prints the formal goal (task type, object, parent, movable receptacle, toggle, "
+                                    "sliced, and the dissertation's m_name/m_args) of an instruction.")
+    pa.add_argument("goal", help="the goal sentence, e.g. \"Put a chilled apple on the table.\"")
+    pa.add_argument("--step", action="append", default=[], help="a step-by-step instruction (repeatable)")
+    pa.add_argument("--scene-class", action="append", default=[], help="a class present in the scene, once per instance (repeatable)")
+    pa.add_argument("--parser", default="", help="learned (default), llm, or dissertation")
+    pa.add_argument("--through-stack", action="store_true", help="ask the running llm service instead of in-process")
+    ev = sub.add_parser("parse-eval", help="parse every annotation under a directory and score against the ground truth",
+                        description="Parses the goal sentence (and with --inputs goal+steps the step-by-step "
+                                    "instructions) of every annotation of every trajectory under --data, and compares "
+                                    "the formal goal with the trajectory's task_type and pddl_params. The parser sees "
+                                    "the scene's classes (instances and fixed receptacles) unless --no-scene.")
+    ev.add_argument("--data", required=True, help="directory searched for traj_data.json at any depth")
+    ev.add_argument("--parser", default="", help="learned (default), llm, or dissertation")
+    ev.add_argument("--inputs", default="goal+steps", choices=["goal", "goal+steps"])
+    ev.add_argument("--no-scene", action="store_true", help="do not give the parser the scene's classes")
+    ev.add_argument("--limit", type=int, help="an evenly spread sample of N annotations (the LLM parsers take seconds each)")
+    ev.add_argument("--through-stack", action="store_true", help="parse with the running llm service instead of in-process")
+    ev.add_argument("--json", metavar="OUT", help="write the report as JSON")
+    ge = sub.add_parser("generate", help="generate text with the configured LLM backend, optionally constrained",
+                        description="Sends one prompt to the LLM backend (in-process by default) and prints the text. "
+                                    "--json-schema FILE or --choice (repeatable) constrain the output.")
+    ge.add_argument("prompt")
+    ge.add_argument("--system", default="", help="a system message (the prompt then goes as a chat user message)")
+    ge.add_argument("--max-tokens", type=int, default=64)
+    ge.add_argument("--temperature", type=float, default=0.0)
+    ge.add_argument("--json-schema", metavar="FILE", help="a JSON schema the output must follow")
+    ge.add_argument("--choice", action="append", default=[], help="an allowed output (repeatable)")
+    ge.add_argument("--through-stack", action="store_true", help="ask the running llm service instead of in-process")
     tp = sub.add_parser("topdown", help="draw a trajectory's scene from above as a PNG")
     tp.add_argument("--scene", required=True, help="a trajectory directory or traj_data.json")
     tp.add_argument("--out", required=True, help="the PNG to write")
     tp.add_argument("--after-expert", action="store_true", help="draw the state after replaying the expert, with its path")
     bp = sub.add_parser("bench", help="regenerate a measured report in docs/")
-    bp.add_argument("target", choices=["world", "planner", "learner", "vision"],
+    bp.add_argument("target", choices=["world", "planner", "learner", "vision", "language"],
                     help="world: expert replay and simulator speed; planner: plan-eval and scaling; "
-                         "learner: clustering tables; vision: map update time")
+                         "learner: clustering tables; vision: map update time; language: parse-eval of every parser")
     bp.add_argument("--domains", default="", help="planner: the learned domains (default: planner.domains)")
     bp.add_argument("--out", help="the Markdown report (default docs/<target>.md)")
     hp = sub.add_parser("health", help="exit 0 when a service answers SERVING (for container health checks)")
@@ -108,6 +138,55 @@ def _write_json(path: str | None, data: dict) -> None:
         tmp.replace(out)
 
 
+def _language_engine(args, config):
+    """The in-process LanguageEngine, or the running llm service behind the same methods."""
+    if args.through_stack:
+        from .llm.client import RemoteLanguage
+        return RemoteLanguage(config.llm.target)
+    from .llm.engine import LanguageEngine
+    return LanguageEngine(config)
+
+
+def _language(args, config) -> int:
+    from .llm.backends import BackendError
+    from .llm.client import LlmServiceError
+    from .llm.parsers import Instruction, InstructionError
+    engine = _language_engine(args, config)
+    try:
+        if args.command == "parse":
+            from google.protobuf.json_format import MessageToDict
+            result = engine.parse(Instruction(args.goal, tuple(args.step), tuple(args.scene_class)), args.parser)
+            print(json.dumps({"goal": MessageToDict(result.goal, always_print_fields_with_no_presence=True),
+                              "template": result.template}, indent=2, default=str))
+            return 0
+        if args.command == "generate":
+            from .common.pb import llm_pb2
+            req = llm_pb2.GenerateRequest(max_tokens=args.max_tokens, temperature=args.temperature, choices=args.choice)
+            if args.system:
+                req.messages.extend([llm_pb2.ChatMessage(role="system", content=args.system),
+                                     llm_pb2.ChatMessage(role="user", content=args.prompt)])
+            else:
+                req.prompt = args.prompt
+            if args.json_schema:
+                req.json_schema = Path(args.json_schema).read_text()
+            print(engine.generate(req).text)
+            return 0
+        from .llm.evaluate import parse_eval
+        name = args.parser or config.llm.parser
+        report = parse_eval(lambda ins: engine.parse(ins, name), name, Path(args.data), config.alfred_path,
+                            inputs=args.inputs, with_scene=not args.no_scene, limit=args.limit)
+        report["through_stack"] = bool(args.through_stack)
+        _write_json(args.json, report)
+        print(json.dumps({k: v for k, v in report.items() if k != "confusion"}, indent=2))
+        return 0
+    except InstructionError as exc:
+        print(f"htnlift {args.command}: {exc.code}: {exc}", file=sys.stderr)
+        return 2
+    except (BackendError, LlmServiceError) as exc:
+        print(f"htnlift {args.command}: {exc}", file=sys.stderr)
+        return 1
+
+
 def _run(args, config) -> int:
     if args.command == "serve":
         from .common.service import run_service
@@ -124,7 +203,7 @@ def _run(args, config) -> int:
         return 0
     if args.command == "replay":
         from .controller.sim.replay import replay
-        report = replay(Path(args.data), config.alfred_path, config.run_path / "cache", limit=args.limit,
+        report = replay(Path(args.data), config.alfred_path, config.cache_path, limit=args.limit,
                         sample=args.sample, seed=args.seed, render=args.render)
         _write_json(args.json, report)
         summary = {k: report[k] for k in ("episodes", "success_rate", "goal_condition_rate", "steps_per_second")}
@@ -143,7 +222,7 @@ def _run(args, config) -> int:
             config.planner.domains = str(Path(args.domains).resolve())
             engine = make_engine(config, strict=True)
         try:
-            report = plan_eval(engine, Path(args.data), config.alfred_path, config.run_path / "cache",
+            report = plan_eval(engine, Path(args.data), config.alfred_path, config.cache_path,
                                backend=args.backend, timeout_s=args.timeout, limit=args.limit)
         finally:
             engine.close()
@@ -157,7 +236,7 @@ def _run(args, config) -> int:
         if args.encoder == "embed":
             from .llm.client import remote_embedder
             opts.embed_fn = remote_embedder(config.llm.target)
-        summary, version = learn(Path(args.data), out, config.alfred_path, config.run_path / "cache", opts)
+        summary, version = learn(Path(args.data), out, config.alfred_path, config.cache_path, opts)
         if args.announce:
             from .common.bus import DOMAINS_KEY, Bus
             from .common.messages import DomainVersionAnnounced
@@ -167,6 +246,8 @@ def _run(args, config) -> int:
         print(json.dumps({k: v for k, v in summary.items() if k != "clustering"} | {
             "clustering": {k: v for k, v in summary["clustering"].items() if k != "task_types"}}, indent=2))
         return 0
+    if args.command in ("parse", "parse-eval", "generate"):
+        return _language(args, config)
     if args.command == "topdown":
         from .controller.sim.scenes import draw_scene
         draw_scene(Path(args.scene), config, Path(args.out), after_expert=args.after_expert)
@@ -177,10 +258,13 @@ def _run(args, config) -> int:
         out = Path(args.out) if args.out else PROJECT_ROOT / "docs" / f"{args.target}.md"
         if args.target == "world":
             from .controller.sim.bench import bench_world
-            bench_world(config.alfred_path, config.run_path / "cache", out)
+            bench_world(config.alfred_path, config.cache_path, out)
         elif args.target == "planner":
             from .planner.bench import bench_planner
             bench_planner(config, Path(args.domains) if args.domains else config.resolve(config.planner.domains), out)
+        elif args.target == "language":
+            from .llm.bench import bench_language
+            bench_language(config, out)
         elif args.target == "vision":
             from .vision.bench import bench_vision
             bench_vision(config, out)

@@ -17,6 +17,7 @@ from services.common.config import SERVICE_NAMES, Config, load_config
 from services.common.rpc import health_status
 
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
+PROJECT_CACHE = load_config(None, env={}).cache_path
 
 
 def free_port() -> int:
@@ -39,6 +40,7 @@ def write_stack_config(tmp: Path, **extra) -> tuple[Path, Config]:
     router = f"tcp/127.0.0.1:{free_port()}"
     data = {
         "run_dir": str(tmp / "run"),
+        "cache_dir": str(PROJECT_CACHE),  # trained parsers and converted models are shared across tests
         "log_format": "json",
         "bus": {"mode": "client", "connect": [router]},
         "router": {"listen": [router]},

@@ -55,7 +55,7 @@ def solve_train_problems(version, config, per_type: int = 50) -> dict:
     from ..planner.evaluate import evaluate_trajectory
     from ..planner.service import make_engine
     data = config.alfred_path / "json_2.1.0" / "train"
-    trajs, kb = load_split(data, config.alfred_path, config.run_path / "cache")
+    trajs, kb = load_split(data, config.alfred_path, config.cache_path)
     chosen = []
     for t in TASK_TYPES:
         of_type = [x for x in trajs if x.task_type == t]
@@ -74,7 +74,7 @@ def solve_train_problems(version, config, per_type: int = 50) -> dict:
 
 def bench_learner(config, out: Path) -> None:
     t0 = time.time()
-    cache = config.run_path / "cache"
+    cache = config.cache_path
     train = config.alfred_path / "json_2.1.0" / "train"
     stages = Stages(False)
     _ont, trajs, methods = construct_all(train, config.alfred_path, cache, LearnOptions(progress=False), stages)

@@ -45,7 +45,7 @@ class LearnerServicer(learner_pb2_grpc.LearnerServicer):
             job["stage"], job["progress"] = stage, frac
         try:
             cfg = self.ctx.config
-            _summary, version = learn(data, out, cfg.alfred_path, cfg.run_path / "cache",
+            _summary, version = learn(data, out, cfg.alfred_path, cfg.cache_path,
                                       LearnOptions(seed=seed, progress=False), on_progress=progress)
             job["version"] = version.version
             self.ctx.bus.publish(DOMAINS_KEY, DomainVersionAnnounced(

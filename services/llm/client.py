@@ -1,30 +1,58 @@
-"""The running llm service behind plain functions, for tools pointed at the stack."""
+"""The running llm service behind the LanguageEngine's methods, for tools pointed at the stack."""
 from __future__ import annotations
 
-from typing import Callable, Sequence
+import json
+from collections.abc import Callable, Sequence
 
 import grpc
 import numpy as np
 
 from ..common.pb import llm_pb2, llm_pb2_grpc
 from ..common.rpc import channel
+from .parsers import Instruction, InstructionError, ParseResult
 
 
 class LlmServiceError(RuntimeError):
     pass
 
 
-def remote_embedder(target: str, instruction: str = "", batch: int = 256) -> Callable[[Sequence[str]], np.ndarray]:
-    """Sentences -> vectors through the llm service's Embed RPC."""
-    stub = llm_pb2_grpc.LlmStub(channel(target))
+class RemoteLanguage:
+    """generate / embed / parse / classify through the llm service's RPCs."""
 
-    def encode(texts: Sequence[str]) -> np.ndarray:
+    def __init__(self, target: str, timeout_s: float = 300.0) -> None:
+        self.target, self.timeout_s = target, timeout_s
+        self.stub = llm_pb2_grpc.LlmStub(channel(target))
+
+    def _rpc(self, method: str, request):
+        try:
+            return getattr(self.stub, method)(request, timeout=self.timeout_s)
+        except grpc.RpcError as exc:
+            if exc.code() == grpc.StatusCode.INVALID_ARGUMENT:
+                code, _, message = (exc.details() or "").partition(": ")
+                raise InstructionError(code, message) from None
+            raise LlmServiceError(f"llm service at {self.target}: {exc.code().name} {exc.details()}") from None
+
+    def generate(self, req: llm_pb2.GenerateRequest) -> llm_pb2.GenerateResponse:
+        return self._rpc("Generate", req)
+
+    def embed(self, texts: Sequence[str], instruction: str = "", batch: int = 256) -> np.ndarray:
         out = []
         for i in range(0, len(texts), batch):
-            try:
-                resp = stub.Embed(llm_pb2.EmbedRequest(texts=list(texts[i:i + batch]), instruction=instruction), timeout=300)
-            except grpc.RpcError as exc:
-                raise LlmServiceError(f"llm service at {target}: {exc.code().name} {exc.details()}") from None
+            resp = self._rpc("Embed", llm_pb2.EmbedRequest(texts=list(texts[i:i + batch]), instruction=instruction))
             out += [list(v.values) for v in resp.vectors]
         return np.asarray(out, dtype=np.float32)
-    return encode
+
+    def parse(self, ins: Instruction, parser: str = "") -> ParseResult:
+        resp = self._rpc("ParseInstruction", llm_pb2.ParseInstructionRequest(
+            goal=ins.goal, steps=list(ins.steps), scene_classes=list(ins.scene_classes), parser=parser))
+        return ParseResult(resp.goal, json.loads(resp.template_json or "{}"))
+
+    def classify(self, goal: str, steps: Sequence[str] = ()) -> tuple[str, float]:
+        resp = self._rpc("ClassifyTask", llm_pb2.ClassifyTaskRequest(goal=goal, steps=list(steps)))
+        return resp.task_type, resp.confidence
+
+
+def remote_embedder(target: str, instruction: str = "", batch: int = 256) -> Callable[[Sequence[str]], np.ndarray]:
+    """Sentences -> vectors through the llm service's Embed RPC (the learner's `embed` encoder)."""
+    remote = RemoteLanguage(target)
+    return lambda texts: remote.embed(texts, instruction, batch)

@@ -103,12 +103,12 @@ def bench_planner(config, domains: Path, out: Path) -> None:
         engine = make_engine(config, strict=True)
         try:
             reports[backend] = plan_eval(engine, config.alfred_path / "json_2.1.0" / "valid_seen", config.alfred_path,
-                                         config.run_path / "cache", backend=backend, timeout_s=5.0)
+                                         config.cache_path, backend=backend, timeout_s=5.0)
         finally:
             engine.close()
     tmp = config.run_path / "bench-planner"
     tmp.mkdir(parents=True, exist_ok=True)
-    rows = scaling(domains, config.alfred_path, config.run_path / "cache", tmp)
+    rows = scaling(domains, config.alfred_path, config.cache_path, tmp)
     lines = ["# The planner: learned domains on valid_seen, and scaling", "",
              f"Regenerate with `{COMMAND}` (took {time.time() - t0:.0f} s on this machine: 2 cores).", "",
              f"Domains: version `{reports['inprocess']['domains_version']}` of `{domains}` (learned by `htnlift learn` on "

@@ -28,7 +28,7 @@ def world_for(traj_path: Path, config: Config) -> World:
     peers = [load_trajectory(p) for p in find_trajectories(data_dir)]
     same_plan = [t for t in peers if t.floor_plan == traj.floor_plan]
     kb = KnowledgeBase(data_dir, config.alfred_path, load_ontology(config.alfred_path),
-                       cache_dir=config.run_path / "cache", trajectories=same_plan)
+                       cache_dir=config.cache_path, trajectories=same_plan)
     return World(traj, kb)
 
 

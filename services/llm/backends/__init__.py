@@ -1,0 +1,51 @@
+"""Text generation backends behind one interface. Every backend takes the protobuf
+GenerateRequest and answers a GenerateResponse, so the service, the tools and the tests speak
+the same contract; constrained output (json_schema or choices) is guaranteed by every backend:
+locally by constrained decoding, remotely by the endpoint's structured output and a check."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Protocol
+
+from ...common.pb import llm_pb2
+from ..constrained import SchemaError, choices_node, compile_schema
+
+
+class BackendError(RuntimeError):
+    """The backend cannot answer (not installed, endpoint down, model missing)."""
+
+
+class GenerateBackend(Protocol):
+    name: str
+
+    def generate(self, req: llm_pb2.GenerateRequest) -> llm_pb2.GenerateResponse: ...
+
+
+def constraint_of(req: llm_pb2.GenerateRequest):
+    """The compiled constraint of a request, or None. SchemaError on a bad schema."""
+    if req.json_schema and req.choices:
+        raise SchemaError("give json_schema or choices, not both")
+    if req.json_schema:
+        try:
+            schema = json.loads(req.json_schema)
+        except json.JSONDecodeError as exc:
+            raise SchemaError(f"json_schema is not JSON: {exc}") from None
+        return compile_schema(schema)
+    if req.choices:
+        return choices_node(list(req.choices))
+    return None
+
+
+def make_backend(name: str, model: str = "", base_url: str = "", api_key_env: str = "OPENAI_API_KEY",
+                 cache_dir: Path | None = None) -> GenerateBackend:
+    if name == "transformers":
+        from .local import TransformersBackend
+        return TransformersBackend(model, cache_dir)
+    if name == "vllm":
+        from .vllm import VllmBackend
+        return VllmBackend(model)
+    if name == "openai":
+        from .openai import OpenAIBackend
+        return OpenAIBackend(base_url, model, api_key_env)
+    raise BackendError(f"unknown llm backend {name!r}; backends are transformers, vllm, openai")

@@ -1,0 +1,211 @@
+"""Language: constrained decoding, the dissertation's NL2FL steps, the learned parser, input
+checks. The service itself is exercised in test_llm_service.py."""
+from __future__ import annotations
+
+import json
+from collections import Counter
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from services.llm import constrained, learned
+from services.llm.constrained import SchemaError, accepts, choices_node, compile_schema, decode
+from services.llm.nl2fl import formalize, parameterize, repair_json
+from services.llm.parsers import Instruction, InstructionError, check_instruction, read_task_type
+
+from .alfred import ALFRED_ROOT as ALFRED
+
+# A vocabulary like a byte-level BPE's: every single character, plus multi-character pieces.
+CHARS = list('{}[],:"-.0123456789 abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ_\n\\\'')
+VOCAB = CHARS + ['{"', '":', '","', '"}', '},', 'true', 'false', 'null', '12', '3.5', '"A', 'pple', 'Apple"',
+                 '"Pan"', 'Pa', 'n"', '[]', '[{', '}]', ' {', '"x":"', 'é', '\ufffd']
+EOS = len(VOCAB)
+
+leaf = st.one_of(
+    st.just({"type": "string", "maxLength": 6}), st.just({"type": "integer"}), st.just({"type": "number"}),
+    st.just({"type": "boolean"}), st.just({"type": "null"}),
+    st.lists(st.sampled_from(["Apple", "Pan", "PanX", "", "a b", 3, True, None]), min_size=1, max_size=4).map(lambda v: {"enum": v}),
+)
+schemas = st.recursive(leaf, lambda kids: st.one_of(
+    st.dictionaries(st.sampled_from(["task_type", "object", "x", "n"]), kids, max_size=3).map(
+        lambda d: {"type": "object", "properties": d}),
+    st.tuples(kids, st.integers(0, 2), st.integers(0, 2)).map(
+        lambda t: {"type": "array", "items": t[0], "minItems": min(t[1], t[2]), "maxItems": max(t[1], t[2])}),
+), max_leaves=6)
+
+
+def valid(schema: dict, value) -> bool:
+    """An independent check of the subset, on the parsed value."""
+    if "enum" in schema:
+        return any(value == v and type(value) is type(v) for v in schema["enum"])
+    t = schema["type"]
+    if t == "object":
+        return isinstance(value, dict) and list(value) == list(schema["properties"]) and all(
+            valid(s, value[k]) for k, s in schema["properties"].items())
+    if t == "array":
+        return isinstance(value, list) and schema["minItems"] <= len(value) <= schema["maxItems"] and all(
+            valid(schema["items"], v) for v in value)
+    if t == "string":
+        return isinstance(value, str) and len(value) <= schema["maxLength"]
+    if t == "integer":
+        return isinstance(value, int) and not isinstance(value, bool)
+    if t == "number":
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if t == "boolean":
+        return isinstance(value, bool)
+    return value is None
+
+
+@settings(max_examples=150, deadline=None)
+@given(schema=schemas, seed=st.integers(0, 2**31), budget=st.integers(1, 60), temperature=st.sampled_from([0.0, 0.7, 1.5]))
+def test_constrained_decoding_never_leaves_the_schema(schema, seed, budget, temperature):
+    rng = np.random.default_rng(seed)
+    node = compile_schema(schema)
+    out = decode(lambda ids: rng.normal(size=EOS + 1) * 4, VOCAB, EOS, node, max_tokens=budget,
+                 temperature=temperature, rng=rng)
+    assert accepts(node, out.text), out.text
+    assert valid(schema, json.loads(out.text)), (schema, out.text)
+
+
+@settings(max_examples=100, deadline=None)
+@given(choices=st.lists(st.sampled_from(["Pan", "PanX", "Apple", "pick_two_obj_and_place", "a", "ab"]), min_size=1, max_size=5),
+       seed=st.integers(0, 2**31), budget=st.integers(1, 30))
+def test_choices_decode_to_exactly_one_of_them(choices, seed, budget):
+    rng = np.random.default_rng(seed)
+    out = decode(lambda ids: rng.normal(size=EOS + 1) * 4, VOCAB, EOS, choices_node(choices), max_tokens=budget,
+                 temperature=1.0, rng=rng)
+    assert out.text in choices
+
+
+def test_decoding_follows_the_model_where_it_may():
+    node = compile_schema({"type": "object", "properties": {"object": {"enum": ["Apple", "Pan"]}}})
+    want = '{"object":"Pan"}'
+    pieces = ['{"', 'object', '":', '"Pan"', '}']
+    vocab = VOCAB + ["object"]
+
+    def logits(ids):  # the model wants one fixed piece at each step, and an unquoted Pan first
+        step = len(ids)
+        z = np.zeros(len(vocab) + 1)
+        if step < len(pieces):
+            z[vocab.index(pieces[step])] = 10
+        z[vocab.index("Pa")] = 20 if step == 3 else 0  # a prefix of the value is allowed too
+        return z
+    out = decode(logits, vocab, len(vocab), node, max_tokens=20)
+    assert out.text == want and out.finish_reason == "stop"
+
+
+def test_unsupported_schemas_are_refused():
+    for bad in ({"type": "string", "pattern": "a+"}, {"anyOf": []}, {"enum": []}, {"type": "array"}, [1]):
+        with pytest.raises(SchemaError):
+            compile_schema(bad)
+
+
+def test_completion_finishes_any_prefix():
+    node = compile_schema({"type": "object", "properties": {"a": {"type": "array", "items": {"type": "integer"}, "minItems": 2},
+                                                            "b": {"enum": ["xy", "x"]}, "c": {"type": "number"}}})
+    doc = '{"a":[12,3],"b":"xy","c":3.5}'
+    for i in range(len(doc)):
+        state = constrained.feed_text(constrained.start(node), doc[:i])
+        assert state is not None
+        assert accepts(node, doc[:i] + constrained.completion(state))
+
+
+# The dissertation's post-processing (section 4.5) ------------------------------------------------
+
+def test_formalize_and_parameterize_the_dissertation_examples():
+    classes = frozenset({"Spatula", "SinkBasin", "Knife", "Book", "Cabinet", "Dresser", "ToiletPaper", "Floor"})
+    template = {"Action": "place", "Object": "spatula", "Into": "the sink"}
+    assert formalize(template) == "place spatula sink"
+    m = parameterize(template, classes)
+    assert (m.m_name, m.m_args) == ("place", ("Spatula", "SinkBasin"))
+    nav = repair_json('{"Action": "turn", "Direction": "left", "Preposition": "face", "Landmark": "dresser"}')
+    assert parameterize(nav, classes).m_name == "GotoLocation" and parameterize(nav, classes).m_args == ("Dresser",)
+    knife = repair_json('Action: pick up\nObject: yellow-handled knife\nFrom: the wall')
+    assert parameterize(knife, classes).m_args == ("Knife",)
+
+
+def test_task_type_answers_are_read_like_the_dissertation_asks():
+    assert read_task_type("task_type = HeatandPlace") == "pick_heat_then_place_in_recep"
+    assert read_task_type("task_type = <<PickTwo>>") == "pick_two_obj_and_place"
+    assert read_task_type("The answer: Look at Obj") == "look_at_obj_in_light"
+    assert read_task_type("I cannot tell") is None
+
+
+def test_bad_instructions_get_a_code():
+    with pytest.raises(InstructionError) as e:
+        check_instruction(Instruction("   "))
+    assert e.value.code == "empty"
+    with pytest.raises(InstructionError) as e:
+        check_instruction(Instruction("put " * 1000), max_chars=2000)
+    assert e.value.code == "too_long"
+    with pytest.raises(InstructionError) as e:
+        check_instruction(Instruction("put it", (), ("Apple; DROP",)))
+    assert e.value.code == "bad_scene"
+    assert check_instruction(Instruction("", ("pick up the apple",))).goal == "pick up the apple"
+
+
+# The learned parser --------------------------------------------------------------------------
+
+def P(**fields):
+    """Field distributions: field=value or field={value: p}."""
+    out = {}
+    for f in learned.FIELDS:
+        v = fields.get(f, "" if f != "sliced" else "False")
+        out[f] = v if isinstance(v, dict) else {v: 1.0}
+    return out
+
+
+def test_joint_decoding_keeps_the_task_types_structure():
+    dist = P(task_type={"look_at_obj_in_light": 0.6, "pick_and_place_simple": 0.4}, object={"Book": 1.0},
+             parent={"": 0.45, "Desk": 0.55}, toggle={"": 0.4, "DeskLamp": 0.6})
+    goal, _ = learned.joint_decode(dist)
+    assert goal["task_type"] == "look_at_obj_in_light" and goal["toggle"] == "DeskLamp" and goal["parent"] == ""
+    dist = P(task_type="pick_and_place_with_movable_recep", object="Spoon", parent="SinkBasin",
+             mrecep={"": 0.8, "Mug": 0.15, "Cup": 0.05})
+    assert learned.joint_decode(dist)[0]["mrecep"] == "Mug"
+
+
+def test_grounding_in_the_scene_corrects_an_object_that_is_not_there():
+    dist = P(task_type={"pick_two_obj_and_place": 0.55, "pick_and_place_simple": 0.45},
+             object={"Potato": 0.7, "Egg": 0.3}, parent="Fridge", sliced={"True": 0.6, "False": 0.4})
+    assert learned.joint_decode(dist)[0]["object"] == "Potato"
+    scene = learned.Scene(Counter({"Egg": 1, "Fridge": 1}))
+    goal, _ = learned.joint_decode(dist, scene)
+    # no potato: the egg; one egg: not Pick Two; no knife: not sliced
+    assert (goal["object"], goal["task_type"], goal["sliced"]) == ("Egg", "pick_and_place_simple", "False")
+
+
+def _small_train(n: int = 400):
+    """Annotations of n trajectories spread evenly over the train split (it is sorted by type)."""
+    from services.common.alfred.loader import find_trajectories, load_trajectory
+    paths = find_trajectories(ALFRED / "json_2.1.0" / "train")
+    ex = []
+    for t in (load_trajectory(p) for p in paths[:: max(1, len(paths) // n)][:n]):
+        ex += [learned.Example(a.task_desc, tuple(a.high_descs), learned.label_of(t)) for a in t.annotations]
+    return ex
+
+
+def test_learned_parser_training_is_reproducible_from_a_seed():
+    ex = _small_train(150)
+    a = learned.train_learned_parser(ALFRED, seed=3, examples=ex)
+    b = learned.train_learned_parser(ALFRED, seed=3, examples=ex)
+    goals, steps = [e.goal for e in ex[:40]], [e.steps for e in ex[:40]]
+    for inputs in (False, True):
+        pa, pb = a.models(inputs).probabilities(goals, steps), b.models(inputs).probabilities(goals, steps)
+        assert pa == pb
+    assert a.data_hash == b.data_hash
+
+
+def test_learned_parser_reads_real_annotations():
+    from services.common.alfred import load_ontology
+    from services.llm.parsers import LearnedParser, fields_of
+    model = learned.train_learned_parser(ALFRED, seed=0, examples=_small_train(1200))
+    parser = LearnedParser(model, load_ontology(ALFRED).world_classes)
+    got = fields_of(parser.parse(Instruction("Put a washed apple in the fridge.", ("Pick up the apple on the counter.",
+                                                                                 "Rinse the apple in the sink.",
+                                                                                 "Put the apple in the fridge."))).goal)
+    assert (got["task_type"], got["object"], got["parent"]) == ("pick_clean_then_place_in_recep", "Apple", "Fridge")
+    low = parser.parse(Instruction("Stellen Sie den gewaschenen Apfel in den Kühlschrank.")).goal
+    assert low.confidence < 0.3

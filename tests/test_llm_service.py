@@ -1,0 +1,119 @@
+"""The llm service as its own process: SmolLM2 through the transformers backend with
+constrained output, the openai backend against a running OpenAI-compatible endpoint (the first
+service's HTTP face), embeddings, parsing, classification, bad input, metrics."""
+from __future__ import annotations
+
+import json
+import urllib.request
+
+import grpc
+import numpy as np
+import pytest
+
+from services.common.pb import llm_pb2, llm_pb2_grpc
+from services.llm.client import RemoteLanguage
+from services.llm.constrained import accepts, compile_schema
+from services.llm.parsers import Instruction, InstructionError
+
+from .alfred import needs_alfred
+from .helpers import free_port, spawn, stop, wait_serving, write_stack_config
+
+pytestmark = needs_alfred
+SCHEMA = {"type": "object", "properties": {
+    "task_type": {"enum": ["pick_and_place_simple", "pick_heat_then_place_in_recep", "look_at_obj_in_light"]},
+    "object": {"enum": ["Apple", "Mug", "Book"]}, "sliced": {"type": "boolean"}, "count": {"type": "integer"}}}
+
+
+@pytest.fixture(scope="module")
+def llm(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("llm")
+    openai_port = free_port()
+    path, cfg = write_stack_config(tmp, llm={"openai_port": openai_port})
+    router = spawn(["router"], path, log=tmp / "router.log")
+    proc = spawn(["serve", "llm"], path, log=tmp / "llm.log")
+    try:
+        wait_serving(cfg.llm.target, proc, timeout_s=90)
+        with grpc.insecure_channel(cfg.llm.target) as ch:
+            yield llm_pb2_grpc.LlmStub(ch), cfg, tmp, path, openai_port
+    finally:
+        stop(proc)
+        stop(router)
+
+
+def chat(text: str) -> list[llm_pb2.ChatMessage]:
+    return [llm_pb2.ChatMessage(role="user", content=text)]
+
+
+def test_transformers_backend_generates_and_keeps_to_the_schema(llm):
+    stub, *_ = llm
+    resp = stub.Generate(llm_pb2.GenerateRequest(messages=chat("Heat an apple in the microwave. Give the goal as JSON."),
+                                                 max_tokens=48, json_schema=json.dumps(SCHEMA)), timeout=300)
+    assert resp.backend == "transformers" and accepts(compile_schema(SCHEMA), resp.text)
+    assert set(json.loads(resp.text)) == set(SCHEMA["properties"])
+    pick = stub.Generate(llm_pb2.GenerateRequest(messages=chat("Which is a fruit?"), max_tokens=8,
+                                                 choices=["Apple", "Mug", "Book"], temperature=0.8, seed=5), timeout=120)
+    assert pick.text in ("Apple", "Mug", "Book")
+    free = stub.Generate(llm_pb2.GenerateRequest(prompt="The kitchen has a", max_tokens=6), timeout=120)
+    assert free.completion_tokens >= 1 and free.finish_reason in ("stop", "length")
+
+
+def test_openai_backend_answers_through_a_running_endpoint(llm, tmp_path):
+    """A second service with backend=openai, pointed at the first one's OpenAI-compatible API."""
+    _, first, _, _, openai_port = llm
+    path, cfg = write_stack_config(tmp_path, bus={"connect": list(first.bus.connect)},
+                                   llm={"backend": "openai", "base_url": f"http://127.0.0.1:{openai_port}/v1"})
+    proc = spawn(["serve", "llm"], path, log=tmp_path / "llm-openai.log")
+    try:
+        wait_serving(cfg.llm.target, proc, timeout_s=60)
+        remote = RemoteLanguage(cfg.llm.target)
+        resp = remote.generate(llm_pb2.GenerateRequest(messages=chat("Give the goal as JSON: put a mug on the desk"),
+                                                       max_tokens=48, json_schema=json.dumps(SCHEMA)))
+        assert resp.backend == "openai" and accepts(compile_schema(SCHEMA), resp.text)
+        pick = remote.generate(llm_pb2.GenerateRequest(prompt="Pick one:", max_tokens=8, choices=["Mug", "Book"]))
+        assert pick.text in ("Mug", "Book")
+    finally:
+        stop(proc)
+
+
+def test_embed_parse_and_classify(llm):
+    _, cfg, *_ = llm
+    remote = RemoteLanguage(cfg.llm.target)
+    v = remote.embed(["put the apple in the fridge", "chill an apple", "turn on the lamp"])
+    assert v.shape == (3, 384)
+    assert np.allclose(np.linalg.norm(v, axis=1), 1, atol=1e-3)
+    assert v[0] @ v[1] > v[0] @ v[2]
+    result = remote.parse(Instruction("Put a chilled apple on the counter.",
+                                      ("Pick up the apple.", "Cool the apple in the fridge.", "Put the apple on the counter.")))
+    g = result.goal
+    assert (g.task_type, g.object, g.parent) == ("pick_cool_then_place_in_recep", "Apple", "CounterTop")
+    assert g.m_args[0] == "Apple" and 0 < g.confidence <= 1
+    task_type, conf = remote.classify("Examine the book under the desk lamp.")
+    assert task_type == "look_at_obj_in_light" and conf > 0.5
+
+
+def test_bad_input_gets_a_clear_error_not_a_crash(llm):
+    stub, cfg, *_ = llm
+    remote = RemoteLanguage(cfg.llm.target)
+    for ins, code in ((Instruction(""), "empty"), (Instruction("put " * 2000), "too_long")):
+        with pytest.raises(InstructionError) as e:
+            remote.parse(ins)
+        assert e.value.code == code
+    with pytest.raises(grpc.RpcError) as e:
+        stub.Generate(llm_pb2.GenerateRequest(prompt="x", json_schema='{"type": "string", "pattern": "a"}'), timeout=30)
+    assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "bad_schema" in e.value.details()
+    with pytest.raises(grpc.RpcError) as e:
+        stub.ParseInstruction(llm_pb2.ParseInstructionRequest(goal="put it away", parser="nonsense"), timeout=30)
+    assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    odd = remote.parse(Instruction("Ponga la manzana lavada en el refrigerador, por favor."))
+    assert odd.goal.confidence < 0.3
+    # the service is still up
+    assert remote.classify("Put the mug in the sink.")[0]
+
+
+def test_metrics_count_requests_latency_and_tokens(llm):
+    stub, cfg, *_ = llm
+    stub.Generate(llm_pb2.GenerateRequest(prompt="Hello", max_tokens=3), timeout=120)
+    text = urllib.request.urlopen(f"http://127.0.0.1:{cfg.llm.metrics_port}/metrics", timeout=5).read().decode()
+    assert 'htnlift_llm_requests_total{backend="transformers",outcome="ok",rpc="Generate"}' in text
+    assert "htnlift_llm_request_seconds_bucket" in text and "htnlift_llm_tokens_per_second_bucket" in text
+    assert 'rpc="ParseInstruction"' in text
