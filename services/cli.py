@@ -65,6 +65,9 @@ def _parser() -> argparse.ArgumentParser:
     lp.add_argument("--algorithm", default="kmeans", choices=["kmeans", "dbscan"])
     lp.add_argument("--k", type=int, default=7, help="k-means clusters (default 7)")
     lp.add_argument("--seed", type=int, default=0)
+    lp.add_argument("--keyphrases", action="store_true",
+                    help="append LLM keyphrases to the method sentences (the dissertation's prompt; cached per sentence)")
+    lp.add_argument("--through-stack", action="store_true", help="ask the running llm service for keyphrases and embeddings")
     lp.add_argument("--announce", action="store_true", help="announce the new version on the bus (planners load it)")
     lp.add_argument("--json", metavar="OUT", help="write the run's summary as JSON")
     pa = sub.add_parser("parse", help="parse one instruction into a formal goal (NL2FL)",
@@ -97,6 +100,43 @@ def _parser() -> argparse.ArgumentParser:
     ge.add_argument("--json-schema", metavar="FILE", help="a JSON schema the output must follow")
     ge.add_argument("--choice", action="append", default=[], help="an allowed output (repeatable)")
     ge.add_argument("--through-stack", action="store_true", help="ask the running llm service instead of in-process")
+    me = sub.add_parser("map-eval", help="explore each episode's scene, build the semantic map, score it against the truth",
+                        description="For each trajectory under --data the agent explores from the episode's start "
+                                    "(random moves or frontiers by fast marching) for --steps actions, mapping every "
+                                    "frame; then the map's inventory is scored: are the goal object and goal receptacle "
+                                    "in it, how far is each mapped instance from the true object, how much floor was seen.")
+    me.add_argument("--data", required=True, help="directory searched for traj_data.json at any depth")
+    me.add_argument("--explore", default="frontier", choices=["random", "frontier"])
+    me.add_argument("--steps", type=int, default=300, help="exploration budget in actions (default 300)")
+    me.add_argument("--noise", default="", help="segmentation noise, e.g. miss=0.1,misclassify=0.05,merge=0.02")
+    me.add_argument("--limit", type=int, help="an evenly spread sample of N trajectories")
+    me.add_argument("--seed", type=int, default=0)
+    me.add_argument("--png-dir", help="write the first maps as PNGs here")
+    me.add_argument("--json", metavar="OUT", help="write the report as JSON")
+    ru = sub.add_parser("run", help="run one episode: an instruction in a scene, through the running stack",
+                        description="Sends the instruction and scene to the running controller service, which parses "
+                                    "it (llm), explores and maps (vision), plans (planner) and acts; prints the goal, "
+                                    "the plan, the actions and the outcome, and draws the path from above.")
+    ru.add_argument("instruction", help="the goal sentence, e.g. \"Put a washed apple in the fridge.\"")
+    ru.add_argument("--scene", required=True, help="a trajectory directory (or traj_data.json) whose scene to load")
+    ru.add_argument("--step", action="append", default=[], help="a step-by-step instruction (repeatable)")
+    ru.add_argument("--data", default="", help="the split the scene belongs to (default: found from the scene's path)")
+    ru.add_argument("--png", default="", help="the top-down PNG of the path (default: <run_dir>/run-<scene>.png)")
+    ru.add_argument("--in-process", action="store_true", help="run standalone, without the stack")
+    ru.add_argument("--domains", default="", help="--in-process: the learned domains (default planner.domains)")
+    ev2 = sub.add_parser("eval", help="every annotation under a directory as one episode, scored (ALFRED's protocol)",
+                         description="Runs each annotation of each trajectory under --data as an episode: parse, explore "
+                                     "and map, plan, act; scores task success, goal-condition success and their "
+                                     "path-length-weighted versions, and attributes each failure to the first stage that "
+                                     "went wrong. In-process by default; --through-stack sends each episode to the running "
+                                     "controller service, which uses the running llm, vision and planner.")
+    ev2.add_argument("--data", required=True, help="directory searched for traj_data.json at any depth")
+    ev2.add_argument("--limit", type=int, help="an evenly spread sample of N episodes")
+    ev2.add_argument("--through-stack", action="store_true")
+    ev2.add_argument("--domains", default="", help="in-process: the learned domains (default planner.domains)")
+    ev2.add_argument("--explore-steps", type=int, default=0, help="exploration budget per episode (default 300)")
+    ev2.add_argument("--json", metavar="OUT", help="write the summary and every episode as JSON")
+    ev2.add_argument("--report", metavar="DIR", help="write report.md (the dissertation's table 5.10 shape), PNG bars, episode logs")
     tp = sub.add_parser("topdown", help="draw a trajectory's scene from above as a PNG")
     tp.add_argument("--scene", required=True, help="a trajectory directory or traj_data.json")
     tp.add_argument("--out", required=True, help="the PNG to write")
@@ -233,9 +273,14 @@ def _run(args, config) -> int:
         from .learner.pipeline import LearnOptions, learn
         out = Path(args.out) if args.out else config.resolve(config.planner.domains)
         opts = LearnOptions(variation=args.variation, encoder=args.encoder, algorithm=args.algorithm, k=args.k, seed=args.seed)
-        if args.encoder == "embed":
-            from .llm.client import remote_embedder
-            opts.embed_fn = remote_embedder(config.llm.target)
+        if args.encoder == "embed" or args.keyphrases:
+            language = _language_engine(args, config)
+            if args.encoder == "embed":
+                opts.embed_fn = language.embed
+            if args.keyphrases:
+                from .learner.keyphrases import cache_file_for
+                opts.keyphrase_fn = language.generate
+                opts.keyphrase_cache = cache_file_for(config.cache_path, config.llm.backend + config.llm.model, args.variation)
         summary, version = learn(Path(args.data), out, config.alfred_path, config.cache_path, opts)
         if args.announce:
             from .common.bus import DOMAINS_KEY, Bus
@@ -248,6 +293,18 @@ def _run(args, config) -> int:
         return 0
     if args.command in ("parse", "parse-eval", "generate"):
         return _language(args, config)
+    if args.command in ("run", "eval"):
+        from .controller.cli import run_command, eval_command
+        return (run_command if args.command == "run" else eval_command)(args, config)
+    if args.command == "map-eval":
+        from .vision.evaluate import map_eval
+        if args.steps < 1:
+            raise ValueError("--steps must be at least 1")
+        report = map_eval(Path(args.data), config.alfred_path, config.cache_path, args.explore, args.steps, args.noise,
+                          args.limit, args.seed, Path(args.png_dir) if args.png_dir else None)
+        _write_json(args.json, report)
+        print(json.dumps({k: v for k, v in report.items() if k not in ("episodes_detail", "by_step")}, indent=2))
+        return 0
     if args.command == "topdown":
         from .controller.sim.scenes import draw_scene
         draw_scene(Path(args.scene), config, Path(args.out), after_expert=args.after_expert)

@@ -43,6 +43,8 @@ class LearnOptions:
     progress: bool = True
     embed_fn: Callable | None = field(default=None, repr=False)
     keyphrases: dict[str, list[str]] | None = field(default=None, repr=False)  # sentence -> LLM keyphrases
+    keyphrase_fn: Callable | None = field(default=None, repr=False)  # a Generate backend: keyphrases made (and cached)
+    keyphrase_cache: Path | None = None
 
 
 class Stages:
@@ -119,6 +121,9 @@ def construct_all(data_dir: Path, alfred_root: Path, cache_dir: Path, opts: Lear
 def cluster_methods(methods: list[HierarchicalMethod], opts: LearnOptions, stages: Stages):
     stages.start("embed")
     sentences = [sentence(m, opts.variation) for m in tqdm(methods, desc="sentences", unit="m", disable=not opts.progress)]
+    if opts.keyphrase_fn is not None and opts.keyphrases is None:
+        from .keyphrases import keyphrases
+        opts.keyphrases = keyphrases(sentences, opts.keyphrase_fn, opts.keyphrase_cache, progress=opts.progress)
     X = encode(sentences, opts)
     stages.done()
     stages.start("cluster")
@@ -179,7 +184,7 @@ def learn(data_dir: Path, out_dir: Path, alfred_root: Path, cache_dir: Path, opt
     summary = {
         "demonstrations": len(trajs),
         "methods": len(methods),
-        "options": {k: v for k, v in vars(opts).items() if k not in ("embed_fn", "keyphrases", "progress")}
+        "options": {k: v for k, v in vars(opts).items() if k not in ("embed_fn", "keyphrases", "keyphrase_fn", "keyphrase_cache", "progress")}
         | {"keyphrases": bool(opts.keyphrases)},
         "clustering": sc.as_dict() | {"task_types": {str(k): v for k, v in mapping.items()}},
         "recipes": sum(len(g.recipes) for g in generals),

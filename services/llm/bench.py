@@ -12,7 +12,7 @@ from .engine import LanguageEngine
 from .evaluate import parse_eval
 
 COMMAND = "htnlift bench language"
-LLM_SAMPLE = 120
+LLM_SAMPLE = 60
 
 
 def _row(label: str, r: dict) -> str:

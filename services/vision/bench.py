@@ -16,6 +16,50 @@ from ..controller.sim.world import World
 from .mapping import SemanticMap
 
 COMMAND = "htnlift bench vision --out docs/vision.md"
+RANDOM_SAMPLE = 60  # random exploration is a baseline; its runs take the full budget, so a sample
+
+
+def _map_row(label: str, r: dict) -> str:
+    return (f"| {label} | {r['episodes']} | {r['targets_found_rate']:.1%} | {r['position_error_m']['p50']:.3f} | "
+            f"{r['position_error_m']['p90']:.3f} | {r['coverage']:.1%} | {r['frame_ms']['p50']:.1f} / {r['frame_ms']['p95']:.1f} |")
+
+
+def map_accuracy(config, data: Path) -> list[str]:
+    from .evaluate import map_eval
+    runs = {
+        "frontier, ground truth": dict(explore_kind="frontier"),
+        "frontier, noise miss=0.1 misclassify=0.05": dict(explore_kind="frontier", noise="miss=0.1,misclassify=0.05"),
+        "frontier, noise miss=0.1 misclassify=0.05 merge=0.05": dict(explore_kind="frontier", noise="miss=0.1,misclassify=0.05,merge=0.05"),
+        f"random, ground truth (sample of {RANDOM_SAMPLE})": dict(explore_kind="random", limit=RANDOM_SAMPLE),
+    }
+    results = {k: map_eval(data, config.alfred_path, config.cache_path, steps=300, **kw) for k, kw in runs.items()}
+    lines = ["## Map accuracy (`htnlift map-eval --data <valid_seen> --explore frontier|random --steps 300 [--noise ...]`)", "",
+             "Each valid_seen trajectory is an episode: the agent starts at the episode's start and explores for at most 300 "
+             "actions through the agent interface (random: the dissertation's random moves; frontier: look around, then "
+             "fast marching to the nearest reachable frontier and look around again, until no frontier is left). "
+             "*Targets found*: the goal object and the goal receptacle (and the movable receptacle or the lamp) are in the "
+             "map's inventory, the dissertation's measure. Position error: each mapped instance to the nearest true object "
+             "of its class, on the floor plane. Coverage: the share of the reachable floor grid seen.", "",
+             "| exploration, segmentation | episodes | targets found | position error p50 (m) | p90 (m) | coverage | "
+             "frame ms p50 / p95 |", "| --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    lines += [_map_row(k, r) for k, r in results.items()]
+    lines += ["", "The dissertation's mapping found the needed objects in 30% of its episodes.", "",
+              "### Coverage and targets found against steps", "",
+              "| step | " + " | ".join(f"{k}: coverage, found" for k in results) + " |",
+              "| ---: | " + " | ".join("---:" for _ in results) + " |"]
+    steps = sorted({int(s) for r in results.values() for s in r["by_step"]})
+    for s in steps:
+        cells = []
+        for r in results.values():
+            row = r["by_step"].get(s)
+            cells.append(f"{row['coverage']:.1%}, {row['targets_found_rate']:.1%}" if row else "")
+        lines.append(f"| {s} | " + " | ".join(cells) + " |")
+    lines += ["", "A frontier run stops when no frontier is left; its map then stays as it is in later rows.", "",
+              "### What was missed (frontier, ground truth)", "",
+              "| class | episodes |", "| --- | ---: |"]
+    lines += [f"| {c} | {n} |" for c, n in results["frontier, ground truth"]["most_missed"].items()]
+    lines.append("")
+    return lines
 
 
 def bench_vision(config, out: Path, episodes: int = 20) -> dict:
@@ -48,9 +92,8 @@ def bench_vision(config, out: Path, episodes: int = 20) -> dict:
              "valid_seen episodes; the time is the update alone.", "",
              "| frames | p50 | p95 | max |", "| ---: | ---: | ---: | ---: |",
              f"| {result['frames']} | {result['p50_ms']:.1f} ms | {result['p95_ms']:.1f} ms | {result['max_ms']:.1f} ms |", "",
-             "Target: at most 30 ms at the median.", "",
-             "Not measured yet: map accuracy with exploration (`htnlift map-eval`, random and frontier exploration, the "
-             "noise model) — issue 6 continues.", ""]
+             "Target: at most 30 ms at the median.", ""]
+    lines += map_accuracy(config, data)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text("\n".join(lines))
     return result

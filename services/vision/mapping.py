@@ -127,3 +127,67 @@ class SemanticMap:
                     best, dist = r.id, gap
             out.append(MappedObject(o.id, o.object_class, o.x, o.y, o.z, o.cells, best))
         return out
+
+
+class MapFeed:
+    """A SemanticMap fed with observations (depth, segmentation, pose) through a segmentation
+    source: the in-process MapView of exploration and of the controller."""
+
+    def __init__(self, semantic_map: SemanticMap, segmenter=None, receptacles: frozenset[str] = frozenset(),
+                 placeable: frozenset[str] = frozenset()) -> None:
+        from ..controller.policy.navigation import GridFrame
+        from .segmentation import GroundTruth
+        self.map = semantic_map
+        self.receptacles, self.placeable = receptacles, placeable
+        self.segmenter = segmenter or GroundTruth()
+        self.frame = GridFrame(semantic_map.origin[0], semantic_map.origin[1], semantic_map.spec.cell_m, semantic_map.spec.size)
+        self.update_ms: list[float] = []
+
+    def update(self, obs) -> None:
+        import time
+        if obs.depth is None:
+            return
+        t0 = time.perf_counter()
+        ids, classes = self.segmenter.segment(None, obs.instance_ids, obs.classes)
+        p = obs.pose
+        self.map.update(obs.depth, ids, classes, (p.x, p.y, p.z, p.rotation, p.horizon))
+        self.update_ms.append((time.perf_counter() - t0) * 1000)
+
+    def layers(self) -> tuple[np.ndarray, np.ndarray]:
+        C = len(self.map.classes)
+        g = self.map.grid
+        return g[C].cpu().numpy() > 0, g[C + 1].cpu().numpy() > 0
+
+    def class_layer(self, cls: str) -> np.ndarray:
+        i = self.map.index.get(cls)
+        return np.zeros((self.map.spec.size,) * 2, dtype=bool) if i is None else self.map.grid[i].cpu().numpy() > 0
+
+    def inventory(self, on_threshold_m: float = 0.25) -> list[MappedObject]:
+        return self.map.objects(self.receptacles, self.placeable, on_threshold_m)
+
+
+CLASS_COLOURS_SEED = 7
+
+
+def render_png(semantic_map: SemanticMap, path, path_xz: list[tuple[float, float]] | None = None,
+               scale: int = 3) -> None:
+    """The map for people: explored floor light, obstacles dark, each class its own colour,
+    the agent's path in red."""
+    from pathlib import Path
+    grid = semantic_map.array()
+    C = len(semantic_map.classes)
+    img = np.full(grid.shape[1:] + (3,), 255, dtype=np.uint8)
+    img[grid[C + 1] > 0] = (235, 235, 235)
+    img[grid[C] > 0] = (90, 90, 90)
+    rng = np.random.default_rng(CLASS_COLOURS_SEED)
+    colours = rng.integers(40, 230, size=(C, 3))
+    for c in range(C):
+        img[grid[c] > 0] = colours[c]
+    if path_xz:
+        cell = semantic_map.spec.cell_m
+        pts = np.array([[(x - semantic_map.origin[0]) / cell, (z - semantic_map.origin[1]) / cell] for x, z in path_xz])
+        cv2.polylines(img, [pts.astype(np.int32).reshape(-1, 1, 2)], False, (220, 0, 0), 1)
+    img = cv2.resize(img[::-1], None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)  # north up
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(out), img[:, :, ::-1])

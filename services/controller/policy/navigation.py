@@ -1,0 +1,130 @@
+"""FILM's deterministic navigation: fast marching (scikit-fmm) over the map's obstacle channel
+to a goal region, and the discrete action that descends the distance field. The agent moves
+on ALFRED's 0.25 m grid and turns by 90 degrees; the map has 5 cm cells. Unknown cells count as
+free (optimism finds paths through unexplored space); cells where a move was blocked are
+marked as obstacles, so the agent routes around what it bumped into."""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+import skfmm
+
+STEP_M = 0.25
+AGENT_RADIUS_M = 0.15  # obstacles are grown by this much before planning (bumps are marked as they happen)
+HEADINGS = (0, 90, 180, 270)
+
+
+@dataclass
+class GridFrame:
+    """The map's geometry: world (x, z) metres to (row, col) cells and back."""
+    origin_x: float
+    origin_z: float
+    cell_m: float
+    size: int
+
+    def cell(self, x: float, z: float) -> tuple[int, int]:
+        return int(math.floor((z - self.origin_z) / self.cell_m)), int(math.floor((x - self.origin_x) / self.cell_m))
+
+    def world(self, r: float, c: float) -> tuple[float, float]:
+        return self.origin_x + (c + 0.5) * self.cell_m, self.origin_z + (r + 0.5) * self.cell_m
+
+    def inside(self, r: int, c: int) -> bool:
+        return 0 <= r < self.size and 0 <= c < self.size
+
+
+def heading_vector(rotation: float) -> tuple[float, float]:
+    r = math.radians(rotation)
+    return math.sin(r), math.cos(r)
+
+
+@dataclass
+class Navigator:
+    frame: GridFrame
+    collisions: np.ndarray = field(default=None)  # cells marked blocked by failed moves
+    radius_m: float = AGENT_RADIUS_M
+
+    def __post_init__(self) -> None:
+        if self.collisions is None:
+            self.collisions = np.zeros((self.frame.size, self.frame.size), dtype=bool)
+
+    def traversible(self, obstacle: np.ndarray, agent_xz: tuple[float, float],
+                    explored: np.ndarray | None = None) -> np.ndarray:
+        """Free cells: not within the agent's radius of an obstacle, not bumped into, and, when
+        `explored` is given, seen (unknown space is then not trusted: a bump costs a failure)."""
+        grow = max(1, int(round(self.radius_m / self.frame.cell_m)))
+        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * grow + 1, 2 * grow + 1))
+        blocked = cv2.dilate((obstacle > 0).astype(np.uint8), kernel) > 0
+        if explored is not None:
+            blocked |= ~explored
+        r, c = self.frame.cell(*agent_xz)
+        k = 2  # the agent stands where it stands, whatever the dilation says; bumps still count
+        blocked[max(0, r - k):r + k + 1, max(0, c - k):c + k + 1] = False
+        blocked |= self.collisions
+        return ~blocked
+
+    def distance_field(self, traversible: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        """Geodesic distance in metres from every traversible cell to the goal cells (inf where
+        unreachable)."""
+        goal = goal & traversible
+        if not goal.any():
+            return np.full(goal.shape, np.inf)
+        if not (traversible & ~goal).any():  # everything free is goal: no front to march
+            return np.where(goal, 0.0, np.inf)
+        phi = np.ma.MaskedArray(np.where(goal, -1.0, 1.0), mask=~traversible)
+        try:
+            d = skfmm.distance(phi, dx=self.frame.cell_m)
+        except ValueError:  # goal and free space do not touch
+            return np.where(goal, 0.0, np.inf)
+        out = np.asarray(d.filled(np.inf), dtype=np.float64)
+        out[goal] = 0.0
+        return out
+
+    def mark_blocked(self, x: float, z: float, rotation: float) -> None:
+        """A MoveAhead from (x, z) failed: the cells just ahead are an obstacle."""
+        hx, hz = heading_vector(rotation)
+        for t in np.linspace(0.15, STEP_M, 4):
+            r, c = self.frame.cell(x + hx * t, z + hz * t)
+            if self.frame.inside(r, c):
+                self.collisions[max(0, r - 1):r + 2, max(0, c - 1):c + 2] = True
+
+    def _segment_free(self, trav: np.ndarray, x: float, z: float, rotation: float) -> bool:
+        hx, hz = heading_vector(rotation)
+        for t in np.linspace(0.05, STEP_M, 6):
+            r, c = self.frame.cell(x + hx * t, z + hz * t)
+            if not self.frame.inside(r, c) or not trav[r, c]:
+                return False
+        return True
+
+    def next_action(self, dist: np.ndarray, trav: np.ndarray, x: float, z: float, rotation: float) -> str | None:
+        """The action that brings the agent closer along the field; None at the goal or when no
+        move helps (a local minimum: the caller re-plans or gives up)."""
+        r, c = self.frame.cell(x, z)
+        here = dist[r, c] if self.frame.inside(r, c) else np.inf
+        if here <= 0:
+            return None
+        best, best_h = here - 1e-6, None
+        for h in HEADINGS:
+            hx, hz = heading_vector(h)
+            nr, nc = self.frame.cell(x + hx * STEP_M, z + hz * STEP_M)
+            if not self.frame.inside(nr, nc) or not self._segment_free(trav, x, z, h):
+                continue
+            if dist[nr, nc] < best:
+                best, best_h = dist[nr, nc], h
+        if best_h is None:
+            return None
+        turn = (best_h - rotation) % 360
+        return {0: "MoveAhead", 90: "RotateRight", 270: "RotateLeft", 180: "RotateRight"}[int(round(turn)) % 360]
+
+
+def disk(shape: tuple[int, int], cells: np.ndarray, radius_cells: float) -> np.ndarray:
+    """Cells within radius of any of the given (row, col) cells."""
+    m = np.zeros(shape, dtype=np.uint8)
+    for r, c in cells:
+        m[int(r), int(c)] = 1
+    if radius_cells <= 0:
+        return m > 0
+    d = cv2.distanceTransform((1 - m).astype(np.uint8), cv2.DIST_L2, 5)
+    return d <= radius_cells

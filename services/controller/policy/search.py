@@ -1,0 +1,54 @@
+"""The semantic search prior: where objects of a class tend to be, as the receptacle classes the
+train split's experts picked them up from (FILM's prior, learned from demonstrations instead of
+hand-set). Given the receptacles on the map, it ranks where to look for an unmapped object."""
+from __future__ import annotations
+
+import json
+import os
+from collections import Counter, defaultdict
+from dataclasses import dataclass
+from pathlib import Path
+
+from ...common.alfred.loader import data_hash, iter_trajectories
+
+
+@dataclass
+class SearchPrior:
+    counts: dict[str, dict[str, int]]  # object class -> receptacle class -> pickups seen
+
+    def where(self, object_class: str, present: set[str] | None = None) -> list[tuple[str, float]]:
+        """Receptacle classes with P(receptacle | object), most likely first, limited to the
+        present ones when given."""
+        row = self.counts.get(object_class, {})
+        items = [(r, n) for r, n in row.items() if present is None or r in present]
+        total = sum(n for _, n in items)
+        return sorted(((r, n / total) for r, n in items), key=lambda kv: -kv[1]) if total else []
+
+
+def learn_search_prior(trajectories) -> SearchPrior:
+    counts: dict[str, Counter] = defaultdict(Counter)
+    for t in trajectories:
+        for step in t.high_pddl:
+            if step.action != "PickupObject":
+                continue
+            pa = step.planner_action
+            obj = (pa.get("objectId") or "").split("|")[0]
+            rec = (pa.get("coordinateReceptacleObjectId") or [""])[0]
+            if obj and rec:
+                counts[obj][rec] += 1
+    return SearchPrior({o: dict(c) for o, c in counts.items()})
+
+
+def load_search_prior(alfred_root: Path, cache_dir: Path | None) -> SearchPrior:
+    """Learned on <alfred_root>/json_2.1.0/train, cached under its hash."""
+    train = Path(alfred_root) / "json_2.1.0" / "train"
+    path = Path(cache_dir) / f"search-prior-{data_hash(train)[:16]}.json" if cache_dir else None
+    if path is not None and path.exists():
+        return SearchPrior(json.loads(path.read_text()))
+    prior = learn_search_prior(iter_trajectories(train))
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".tmp{os.getpid()}")
+        tmp.write_text(json.dumps(prior.counts))
+        tmp.replace(path)
+    return prior

@@ -1,0 +1,61 @@
+"""LLM keyphrases for method sentences (dissertation 4.7.1 after Viswanathan et al. 2024): the
+dissertation's few-shot prompt asks for the unique action of a sentence as a JSON list; the
+answer is constrained to a short list of short strings, and cached per model and sentence, so a
+rerun asks nothing twice. The keyphrases are appended to the sentence before encoding."""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+from ..common.pb import llm_pb2
+
+PROMPT = """What is the unique action between each of these sentences? For a given user query, provide a comprehensive set of keyphrases that could describe this query's intent. These keyphrases should be distinct from those that might describe queries with different intents. Generate the set of keyphrases as a JSON-formatted list.
+
+Query: "put GotoLocation PickupObject GotoLocation SliceObject GotoLocation PutObject GotoLocation PickupObject GotoLocation CoolObject GotoLocation PutObject."
+
+Keyphrases: ["Cool", "cool object"]
+
+Query: "examine GotoLocation PickupObject GotoLocation ToggleObject"
+
+Keyphrases: ["Toggle", "examine object"]
+
+Query: "heat GotoLocation PickupObject GotoLocation SliceObject GotoLocation PutObject GotoLocation PickupObject GotoLocation HeatObject GotoLocation PutObject."
+
+Keyphrases: ["Heat", "heat object"]
+
+Query: "{query}"
+
+Keyphrases: """
+SCHEMA = {"type": "array", "items": {"type": "string", "maxLength": 24}, "minItems": 1, "maxItems": 4}
+GenerateFn = Callable[[llm_pb2.GenerateRequest], llm_pb2.GenerateResponse]
+
+
+def keyphrase_request(sentence: str) -> llm_pb2.GenerateRequest:
+    return llm_pb2.GenerateRequest(prompt=PROMPT.replace("{query}", sentence), max_tokens=40, temperature=0.0,
+                                   json_schema=json.dumps(SCHEMA))
+
+
+def keyphrases(sentences: Sequence[str], generate: GenerateFn, cache_file: Path | None = None,
+               progress: bool = False) -> dict[str, list[str]]:
+    """sentence -> keyphrases for the distinct sentences, from the cache where it has them."""
+    cache: dict[str, list[str]] = {}
+    if cache_file is not None and cache_file.exists():
+        cache = json.loads(cache_file.read_text())
+    todo = [s for s in dict.fromkeys(sentences) if s not in cache]
+    from tqdm import tqdm
+    for i, s in enumerate(tqdm(todo, desc="keyphrases", unit="sentence", disable=not progress)):
+        cache[s] = [k.strip() for k in json.loads(generate(keyphrase_request(s)).text) if k.strip()]
+        if cache_file is not None and (i % 20 == 19 or i == len(todo) - 1):  # nothing lost on a crash
+            cache_file.parent.mkdir(parents=True, exist_ok=True)
+            tmp = cache_file.with_suffix(f".tmp{os.getpid()}")
+            tmp.write_text(json.dumps(cache))
+            tmp.replace(cache_file)
+    return {s: cache[s] for s in sentences}
+
+
+def cache_file_for(cache_dir: Path, model: str, variation: str) -> Path:
+    tag = hashlib.sha256(f"{model}|{PROMPT}|{json.dumps(SCHEMA)}".encode()).hexdigest()[:12]
+    return Path(cache_dir) / f"keyphrases-{variation}-{tag}.json"
