@@ -89,3 +89,10 @@ def wait_serving(target: str, proc: subprocess.Popen | None = None, timeout_s: f
             raise AssertionError(f"process for {target} exited with {proc.returncode}:\n{text}")
         return health_status(target, timeout_s=0.5) == "SERVING"
     wait_until(ready, timeout_s, f"{target} SERVING")
+
+
+def ensure_trained_parser() -> None:
+    """Train (once, into the shared cache) the learned parser the llm service loads, so a
+    service's first request does not wait minutes for it."""
+    from services.llm.learned import load_learned_parser
+    load_learned_parser(load_config(None, env={}).alfred_path, PROJECT_CACHE)

@@ -209,3 +209,23 @@ def test_learned_parser_reads_real_annotations():
     assert (got["task_type"], got["object"], got["parent"]) == ("pick_clean_then_place_in_recep", "Apple", "Fridge")
     low = parser.parse(Instruction("Stellen Sie den gewaschenen Apfel in den Kühlschrank.")).goal
     assert low.confidence < 0.3
+
+
+def test_keyphrases_come_from_the_llm_constrained_and_cached(tmp_path):
+    from services.common.config import load_config
+    from services.learner.keyphrases import keyphrases
+    from services.llm.engine import LanguageEngine
+    engine = LanguageEngine(load_config(None))
+    calls = []
+
+    def generate(req):
+        calls.append(req)
+        return engine.generate(req)
+    sentences = ["heat GotoLocation PickupObject GotoLocation HeatObject GotoLocation PutObject",
+                 "clean GotoLocation PickupObject GotoLocation CleanObject GotoLocation PutObject"]
+    cache = tmp_path / "kp.json"
+    got = keyphrases(sentences + sentences[:1], generate, cache)
+    assert len(calls) == 2 and set(got) == set(sentences)
+    assert all(1 <= len(v) <= 4 and all(isinstance(k, str) and len(k) <= 24 for k in v) for v in got.values())
+    again = keyphrases(sentences, lambda req: pytest.fail("asked again"), cache)
+    assert again == {s: got[s] for s in sentences}

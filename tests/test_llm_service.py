@@ -16,9 +16,9 @@ from services.llm.constrained import accepts, compile_schema
 from services.llm.parsers import Instruction, InstructionError
 
 from .alfred import needs_alfred
-from .helpers import free_port, spawn, stop, wait_serving, write_stack_config
+from .helpers import ensure_trained_parser, free_port, spawn, stop, wait_serving, write_stack_config
 
-pytestmark = needs_alfred
+pytestmark = [needs_alfred, pytest.mark.timeout(1200)]  # the first run trains the parser (minutes)
 SCHEMA = {"type": "object", "properties": {
     "task_type": {"enum": ["pick_and_place_simple", "pick_heat_then_place_in_recep", "look_at_obj_in_light"]},
     "object": {"enum": ["Apple", "Mug", "Book"]}, "sliced": {"type": "boolean"}, "count": {"type": "integer"}}}
@@ -27,6 +27,7 @@ SCHEMA = {"type": "object", "properties": {
 @pytest.fixture(scope="module")
 def llm(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("llm")
+    ensure_trained_parser()
     openai_port = free_port()
     path, cfg = write_stack_config(tmp, llm={"openai_port": openai_port})
     router = spawn(["router"], path, log=tmp / "router.log")

@@ -17,6 +17,8 @@ from .helpers import spawn, stop, wait_serving
 API = {"llm": "Llm", "vision": "Vision", "planner": "Planner", "controller": "Controller", "learner": "Learner"}
 # RPCs whose domain logic has landed answer for real; the rest must say UNIMPLEMENTED.
 IMPLEMENTED: dict[str, set[str]] = {"planner": {"Plan", "ListDomains"}, "learner": {"Status", "GetDomains"},
+                                   "llm": {"Generate", "Embed", "ParseInstruction", "ClassifyTask"},
+                                   "controller": {"RunEpisode"},
                                    "vision": {"GetMap", "GetInventory", "Reset"}}
 NOT_CALLED = {("learner", "Learn")}  # would learn from all of train; tests/test_learner_pipeline.py runs it
 

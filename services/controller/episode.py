@@ -174,7 +174,10 @@ class EpisodeRunner:
         searched: set[str] = set()
         for cls in missing:
             present = {o.object_class for o in self.objects.values()}
-            for rec_cls, _p in self.rt.prior.where(cls, present)[: self.limits.search_receptacles]:
+            ranked = self.rt.prior.where(cls, present)
+            # what lay in the open would have been mapped: closed receptacles first
+            ranked = [r for r in ranked if r[0] in self.rt.openable] + [r for r in ranked if r[0] not in self.rt.openable]
+            for rec_cls, _p in ranked[: self.limits.search_receptacles]:
                 for rec in [o for o in self.objects.values() if o.object_class == rec_cls and o.id not in searched][:2]:
                     searched.add(rec.id)
                     try:
@@ -251,14 +254,17 @@ class EpisodeRunner:
                         pass
 
     def sidestep(self) -> None:
-        """Step to the side and turn back, to see and reach the target from elsewhere."""
-        for a in ("RotateLeft", "MoveAhead", "RotateRight"):
-            obs = self.act(a)
-            if a == "MoveAhead" and not obs.success:
-                self.act("RotateRight")
-                self.act("RotateRight")
+        """Step to a side the map shows free and turn back, to see and reach the target from
+        elsewhere; no step at all when neither side is free (a bump is a failure)."""
+        obstacle, explored = self.rt.mapview.layers()
+        p = self.agent.last.pose
+        trav = self.nav.traversible(obstacle, (p.x, p.z), explored)
+        for turn, back in (("RotateLeft", "RotateRight"), ("RotateRight", "RotateLeft")):
+            heading = (p.rotation + (-90 if turn == "RotateLeft" else 90)) % 360
+            if self.nav.segment_free(trav, p.x, p.z, heading):
+                self.act(turn)
                 self.act("MoveAhead")
-                self.act("RotateLeft")
+                self.act(back)
                 return
 
     def execute(self, plan, start: int = 0) -> None:

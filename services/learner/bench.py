@@ -72,6 +72,32 @@ def solve_train_problems(version, config, per_type: int = 50) -> dict:
     return out
 
 
+def keyphrase_table(config, methods, truth, X, km) -> list[str]:
+    """Table 5.5: the dissertation's `neither` sentences with and without LLM keyphrases (its
+    prompt, through the configured LLM backend, cached per sentence), MiniLM, k-means k=7."""
+    from ..llm.engine import LanguageEngine
+    from .keyphrases import cache_file_for, keyphrases
+    engine = LanguageEngine(config)
+    S = [sentence(m, "neither") for m in methods]
+    t = time.time()
+    kp = keyphrases(S, engine.generate, cache_file_for(config.cache_path, config.llm.backend + config.llm.model, "neither"),
+                    progress=True)
+    took = time.time() - t
+    augmented = [f"{s} {' '.join(kp[s])}".replace("_", " ") for s in S]
+    xk = clu.embed(augmented, clu.minilm_encoder)
+    with_kp = clu.scores(xk, clu.kmeans(xk, 7, 0), truth)
+    sample = sorted(set(S))[:3]
+    lines = ["", "## Table 5.5: keyphrases", "",
+             f"The dissertation's keyphrase prompt (three few-shot examples), answered by {engine.backend_name} "
+             f"(SmolLM2-135M-Instruct on CPU unless configured otherwise) with its output constrained to a JSON list of "
+             f"at most four strings; {len(set(S))} distinct `neither` sentences, {took:.0f} s (0 when cached). The keyphrases "
+             "are appended to each sentence before encoding (MiniLM), as the dissertation does; k-means, k=7.", "", *HEADER]
+    lines.append(_row("neither, MiniLM", km("neither", "minilm")))
+    lines.append(_row("neither + keyphrases, MiniLM", with_kp))
+    lines += ["", "Examples: " + "; ".join(f"`{s}` -> {kp[s]}" for s in sample), ""]
+    return lines
+
+
 def bench_learner(config, out: Path) -> None:
     t0 = time.time()
     cache = config.cache_path
@@ -129,9 +155,7 @@ def bench_learner(config, out: Path) -> None:
     for variation in VARIATIONS:
         for encoder in ("minilm", "tfidf"):
             lines.append(_row(f"{variation}, {encoder}", km(variation, encoder)))
-    lines += ["", "## Table 5.5: keyphrases", "", "Not measured yet: LLM keyphrases need the llm service's `Generate` "
-              "(issue 4). The learner reads them as `sentence -> keyphrases` (LearnOptions.keyphrases) and appends them "
-              "before encoding, as the dissertation does.", ""]
+    lines += keyphrase_table(config, methods, truth, X, km)
     # the default run
     cfg_out = config.run_path / "bench-learner-domains"
     summary, version = learn(train, cfg_out, config.alfred_path, cache, LearnOptions(progress=False))

@@ -90,7 +90,7 @@ class Navigator:
             if self.frame.inside(r, c):
                 self.collisions[max(0, r - 1):r + 2, max(0, c - 1):c + 2] = True
 
-    def _segment_free(self, trav: np.ndarray, x: float, z: float, rotation: float) -> bool:
+    def segment_free(self, trav: np.ndarray, x: float, z: float, rotation: float) -> bool:
         hx, hz = heading_vector(rotation)
         for t in np.linspace(0.05, STEP_M, 6):
             r, c = self.frame.cell(x + hx * t, z + hz * t)
@@ -109,7 +109,7 @@ class Navigator:
         for h in HEADINGS:
             hx, hz = heading_vector(h)
             nr, nc = self.frame.cell(x + hx * STEP_M, z + hz * STEP_M)
-            if not self.frame.inside(nr, nc) or not self._segment_free(trav, x, z, h):
+            if not self.frame.inside(nr, nc) or not self.segment_free(trav, x, z, h):
                 continue
             if dist[nr, nc] < best:
                 best, best_h = dist[nr, nc], h

@@ -1,0 +1,167 @@
+"""The low-level policy and the episode runner: fast marching to a goal, the search prior,
+exploration filling the map, the noise model, recovery and re-planning, and whole episodes on
+real valid_seen trajectories with the real learned domains and parser."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from services.common.alfred import load_ontology
+from services.common.config import load_config
+from services.controller.episode import EpisodeLimits, EpisodeRunner, StepFailed
+from services.controller.evaluate import run_scored_episode
+from services.controller.policy.exploration import explore
+from services.controller.policy.navigation import GridFrame, Navigator, disk
+from services.controller.policy.search import learn_search_prior
+from services.controller.sim.agent import AgentInterface
+from services.vision.mapping import MapFeed, SemanticMap
+from services.vision.segmentation import NoiseModel
+
+from .alfred import ALFRED_ROOT, VALID_SEEN as VALID_SEEN_DIR, first_of, knowledge, needs_alfred, valid_seen, world_of
+
+pytestmark = [needs_alfred, pytest.mark.timeout(1200)]  # the first run trains the parser (minutes)
+ONT = load_ontology(ALFRED_ROOT)
+CLASSES = sorted(ONT.world_classes)
+
+
+class Walker:
+    """A point agent on the 0.25 m grid with a wall map: the navigator's contract alone."""
+
+    def __init__(self, x, z, rotation, blocked):
+        self.x, self.z, self.rotation, self.blocked = x, z, rotation, blocked
+
+    def act(self, a):
+        if a == "MoveAhead":
+            import math
+            r = math.radians(self.rotation)
+            nx, nz = self.x + 0.25 * math.sin(r), self.z + 0.25 * math.cos(r)
+            if self.blocked(nx, nz):
+                return False
+            self.x, self.z = round(nx * 4) / 4, round(nz * 4) / 4
+        else:
+            self.rotation = (self.rotation + (90 if a == "RotateRight" else -90)) % 360
+        return True
+
+
+def test_fast_marching_reaches_the_goal_around_a_wall_and_stops_at_the_distance():
+    frame = GridFrame(0.0, 0.0, 0.05, 120)  # 6 m square
+    obstacle = np.zeros((120, 120), dtype=bool)
+    obstacle[60, 0:100] = True             # a wall across z = 3 m with a gap at x > 5 m
+    nav = Navigator(frame)
+    target = np.array([[100, 20]])         # the object at z = 5 m, x = 1 m
+    goal = disk(obstacle.shape, target, 0.75 / 0.05) & ~disk(obstacle.shape, target, 0.3 / 0.05)
+    trav = nav.traversible(obstacle, (1.0, 1.0))
+    dist = nav.distance_field(trav, goal)
+    assert np.isfinite(dist[frame.cell(1.0, 1.0)])
+    w = Walker(1.0, 1.0, 0, lambda x, z: obstacle[frame.cell(x, z)])
+    for _ in range(200):
+        a = nav.next_action(dist, trav, w.x, w.z, w.rotation)
+        if a is None:
+            break
+        assert w.act(a), "the planned move ran into the wall"
+    d = np.hypot(w.x - 1.0, w.z - 5.0)
+    assert 0.3 <= d <= 0.75 + 0.05, (w.x, w.z)
+    assert w.x > 4.9 or w.z < 3  # it went round through the gap
+
+
+def test_search_prior_sends_the_agent_to_a_likely_receptacle():
+    prior = learn_search_prior(valid_seen())
+    eggs = prior.where("Egg")
+    assert eggs and eggs[0][0] in ("Fridge", "CounterTop", "DiningTable", "SinkBasin")
+    assert abs(sum(p for _, p in eggs) - 1) < 1e-9
+    only = prior.where("Egg", present={"Fridge", "Sofa"})
+    assert [r for r, _ in only] == ["Fridge"]
+
+
+def test_frontier_exploration_maps_the_goal_objects_and_random_covers_less():
+    traj = first_of("pick_heat_then_place_in_recep")
+    results = {}
+    for kind in ("frontier", "random"):
+        agent = AgentInterface(world_of(traj))
+        p = agent.last.pose
+        feed = MapFeed(SemanticMap(CLASSES, (p.x, p.z)))
+        trace = explore(kind, agent, feed, 150)
+        _, explored = feed.layers()
+        results[kind] = (explored.sum(), {o.object_class for o in feed.map.objects(ONT.receptacles, ONT.pickupable)})
+        assert trace.steps <= 150
+    assert results["frontier"][0] > results["random"][0]
+    assert {"Microwave", traj.pddl_params.parent_target} <= results["frontier"][1]
+
+
+def test_noise_model_misses_and_misclassifies_at_its_rates():
+    ids = np.zeros((50, 400), dtype=np.int32)
+    classes = {}
+    for k in range(1, 401):
+        ids[:, k - 1] = k
+        classes[k] = "Apple"
+    noise = NoiseModel(miss=0.1, misclassify=0.05, seed=3)
+    out_ids, out_classes = noise.apply(ids, classes, CLASSES)
+    missed = 400 - len(np.unique(out_ids[out_ids > 0]))
+    wrong = sum(1 for k, c in out_classes.items() if c != "Apple")
+    assert 20 <= missed <= 65 and 6 <= wrong <= 40
+    with pytest.raises(ValueError):
+        NoiseModel.parse("miss=2")
+    with pytest.raises(ValueError):
+        NoiseModel.parse("blur=0.1")
+
+
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory):
+    from services.controller.runtime import LocalStack
+
+    from .test_stack_episode import learned_domains
+    s = LocalStack(load_config(None), learned_domains(tmp_path_factory.mktemp("domains")))
+    yield s
+    s.close()
+
+
+def test_an_episode_end_to_end_on_a_real_trajectory(stack):
+    traj = first_of("pick_and_place_simple")
+    report = run_scored_episode(traj, 0, knowledge(), stack.make_runtime)
+    assert report.goal == report.truth  # the goal sentence parsed right
+    assert report.plan and report.plan[0][0] == "GotoLocation"
+    assert report.success and report.failure_stage == "none" and report.goal_condition == 1.0
+    assert 0 < report.plw_success <= 1 and report.steps <= 1000
+    assert all(a["action"] for a in report.actions)
+
+
+def test_a_failed_step_is_recovered_or_re_planned(stack):
+    traj = first_of("pick_and_place_simple")
+    agent = AgentInterface(world_of(traj))
+    runner = EpisodeRunner(agent, stack.make_runtime(agent, "t"), EpisodeLimits())
+    real = runner.interact
+    calls = {"n": 0}
+
+    def flaky(action, sid):  # the first pick-up fails as if the gripper slipped
+        calls["n"] += 1
+        if action == "PickupObject" and calls["n"] == 1:
+            return False
+        return real(action, sid)
+    runner.interact = flaky
+    out = runner.run(traj.annotations[0].task_desc, traj.annotations[0].high_descs)
+    assert calls["n"] >= 3 and out.plan_completed
+    assert any(a.action == "RotateLeft" for a in out.actions)  # the sidestep
+
+
+def test_unreachable_targets_end_in_a_clear_failure_not_a_hang(stack):
+    traj = first_of("pick_and_place_simple")
+    agent = AgentInterface(world_of(traj))
+    rt = stack.make_runtime(agent, "t")
+    runner = EpisodeRunner(agent, rt, EpisodeLimits(max_steps=60, explore_steps=20))
+    out = runner.run("Put the pineapple on the moon.", ())
+    assert out.reason and out.stage in ("planning", "control", "vision", "language")
+    assert agent.steps <= 60
+    with pytest.raises(StepFailed):
+        runner.target_of("Nothing_99")
+
+
+
+def test_map_eval_reports_targets_errors_coverage_and_draws_maps(tmp_path):
+    from services.vision.evaluate import map_eval
+    r = map_eval(VALID_SEEN_DIR, ALFRED_ROOT, None, "frontier", 120, "miss=0.1,misclassify=0.05", limit=2,
+                 png_dir=tmp_path, progress=False)
+    assert r["episodes"] == 2 and 0 <= r["targets_found_rate"] <= 1
+    assert r["position_error_m"]["p50"] is not None and r["position_error_m"]["p50"] < 0.5
+    assert 0.3 < r["coverage"] <= 1 and r["frame_ms"]["p50"] > 0
+    assert sorted(p.name for p in tmp_path.glob("*.png")) == ["map-000.png", "map-001.png"]
+    assert r["by_step"] and all(0 <= v["coverage"] <= 1 for v in r["by_step"].values())

@@ -1,0 +1,89 @@
+"""Episodes through the running stack: the controller as its own process, knowing only the
+router endpoint and the services' addresses, gives the same outcomes as in-process; a planner
+killed during an episode ends it with a clear failure, not a hang."""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import grpc
+import pytest
+
+from services.common.config import load_config
+from services.common.pb import controller_pb2, controller_pb2_grpc
+from services.controller.evaluate import episodes_of, run_scored_episode
+from services.controller.runtime import LocalStack
+from services.controller.sim.knowledge import load_split
+
+from .alfred import ALFRED_ROOT, VALID_SEEN, needs_alfred
+from .helpers import ensure_trained_parser, spawn, stop, wait_serving, write_stack_config
+
+pytestmark = [needs_alfred, pytest.mark.timeout(1200)]  # the first run trains the parser (minutes)
+EPISODES = 3
+DOMAINS = load_config(None).resolve(load_config(None).planner.domains)
+
+
+def learned_domains(tmp: Path) -> Path:
+    """The default store when it has a version; else domains learned here from the train split."""
+    if (DOMAINS / "LATEST").exists():
+        return DOMAINS
+    from services.learner.pipeline import LearnOptions, learn
+    cfg = load_config(None)
+    learn(ALFRED_ROOT / "json_2.1.0" / "train", tmp / "domains", ALFRED_ROOT, cfg.cache_path, LearnOptions(progress=False))
+    return tmp / "domains"
+
+
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory):
+    ensure_trained_parser()
+    tmp = tmp_path_factory.mktemp("stack")
+    domains = learned_domains(tmp)
+    path, cfg = write_stack_config(tmp, planner={"domains": str(domains)}, alfred_root=str(ALFRED_ROOT))
+    procs = {"router": spawn(["router"], path, log=tmp / "router.log")}
+    for name in ("llm", "vision", "planner", "controller"):
+        procs[name] = spawn(["serve", name], path, log=tmp / f"{name}.log")
+    try:
+        for name in ("llm", "vision", "planner", "controller"):
+            wait_serving(cfg.service(name).target, procs[name], timeout_s=180)
+        yield cfg, procs, path, tmp, domains
+    finally:
+        for p in procs.values():
+            stop(p)
+
+
+def _remote(cfg, traj, annotation, timeout=600):
+    stub = controller_pb2_grpc.ControllerStub(grpc.insecure_channel(cfg.controller.target))
+    return stub.RunEpisode(controller_pb2.RunEpisodeRequest(scene_path=str(Path(traj.path).parent), annotation=annotation,
+                                                            data_dir=str(VALID_SEEN)), timeout=timeout)
+
+
+def test_through_the_stack_equals_in_process(stack):
+    cfg, *_, domains = stack
+    trajs, kb = load_split(VALID_SEEN, ALFRED_ROOT, load_config(None).cache_path)
+    local = LocalStack(load_config(None), domains)
+    try:
+        for traj, i in episodes_of(trajs, EPISODES):
+            here = run_scored_episode(traj, i, kb, local.make_runtime)
+            there = json.loads(_remote(cfg, traj, i).report_json)
+            for key in ("success", "goal_condition", "failure_stage", "goal", "plan", "steps", "failures"):
+                assert there[key] == (here.plan if key == "plan" else getattr(here, key)), key
+            assert there["actions"] == here.actions
+    finally:
+        local.close()
+
+
+def test_killing_the_planner_mid_stack_gives_a_clear_failure(stack):
+    cfg, procs, path, tmp, _ = stack
+    trajs, _ = load_split(VALID_SEEN, ALFRED_ROOT, load_config(None).cache_path)
+    traj, i = episodes_of(trajs, 1)[0]
+    stop(procs["planner"])
+    t0 = time.monotonic()
+    resp = _remote(cfg, traj, i, timeout=300)
+    assert time.monotonic() - t0 < 300
+    assert not resp.task_success and resp.failure_stage in ("planning", "language")
+    assert "planner" in resp.reason
+    procs["planner"] = spawn(["serve", "planner"], path, log=tmp / "planner-2.log")
+    wait_serving(cfg.planner.target, procs["planner"], timeout_s=120)
+    again = _remote(cfg, traj, i)  # a restarted planner serves the next episode
+    assert "UNAVAILABLE" not in again.reason
