@@ -64,6 +64,9 @@ class TransformersBackend:
             if cached is not None:
                 self._save_cached(cached)
         self.model.eval()
+        import inspect
+        # transformers 5 renamed the KV cache argument from past_key_values to cache
+        self._cache_arg = "cache" if "cache" in inspect.signature(self.model.forward).parameters else "past_key_values"
         self.model_name = model or gguf or str(src)
         self.eos_id = int(self.tokenizer.eos_token_id)
         special = set(self.tokenizer.all_special_ids)
@@ -115,8 +118,8 @@ class TransformersBackend:
             def next_logits(generated: list[int]) -> np.ndarray:
                 seq = prompt + generated
                 new = seq[cache["fed"]:]
-                out = self.model(torch.tensor([new]), past_key_values=cache["past"], use_cache=True)
-                cache["past"], cache["fed"] = out.past_key_values, len(seq)
+                out = self.model(torch.tensor([new]), use_cache=True, **{self._cache_arg: cache["past"]})
+                cache["past"], cache["fed"] = getattr(out, self._cache_arg), len(seq)
                 return out.logits[0, -1].float().numpy()
 
             if node is not None:
