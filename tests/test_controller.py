@@ -54,14 +54,16 @@ def test_fast_marching_reaches_the_goal_around_a_wall_and_stops_at_the_distance(
     dist = nav.distance_field(trav, goal)
     assert np.isfinite(dist[frame.cell(1.0, 1.0)])
     w = Walker(1.0, 1.0, 0, lambda x, z: obstacle[frame.cell(x, z)])
+    xs = []
     for _ in range(200):
         a = nav.next_action(dist, trav, w.x, w.z, w.rotation)
         if a is None:
             break
         assert w.act(a), "the planned move ran into the wall"
+        xs.append(w.x)
     d = np.hypot(w.x - 1.0, w.z - 5.0)
     assert 0.3 <= d <= 0.75 + 0.05, (w.x, w.z)
-    assert w.x > 4.9 or w.z < 3  # it went round through the gap
+    assert max(xs) >= 5.0  # it went round through the gap, not through the wall
 
 
 def test_search_prior_sends_the_agent_to_a_likely_receptacle():
@@ -75,17 +77,17 @@ def test_search_prior_sends_the_agent_to_a_likely_receptacle():
 
 def test_frontier_exploration_maps_the_goal_objects_and_random_covers_less():
     traj = first_of("pick_heat_then_place_in_recep")
-    results = {}
-    for kind in ("frontier", "random"):
+
+    def run(kind, budget):
         agent = AgentInterface(world_of(traj))
         p = agent.last.pose
         feed = MapFeed(SemanticMap(CLASSES, (p.x, p.z)))
-        trace = explore(kind, agent, feed, 150)
+        trace = explore(kind, agent, feed, budget)
+        assert trace.steps <= budget
         _, explored = feed.layers()
-        results[kind] = (explored.sum(), {o.object_class for o in feed.map.objects(ONT.receptacles, ONT.pickupable)})
-        assert trace.steps <= 150
-    assert results["frontier"][0] > results["random"][0]
-    assert {"Microwave", traj.pddl_params.parent_target} <= results["frontier"][1]
+        return explored.sum(), {o.object_class for o in feed.map.objects(ONT.receptacles, ONT.pickupable)}
+    assert run("frontier", 40)[0] > run("random", 40)[0]  # the same steps see more
+    assert {"Microwave", traj.pddl_params.parent_target} <= run("frontier", 150)[1]
 
 
 def test_noise_model_misses_and_misclassifies_at_its_rates():
