@@ -178,6 +178,6 @@ def _bars(summary: dict, path: Path) -> None:
             w = int((W - pad - 80) * v[key])
             cv2.rectangle(img, (pad, y + j * 18), (pad + w, y + j * 18 + 14), colour, -1)
             cv2.putText(img, f"{v[key]:.0%}", (pad + w + 5, y + j * 18 + 12), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
-    cv2.putText(img, "green: task success, orange: goal conditions", (10, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
+    cv2.putText(img, "green: task success, blue: goal conditions", (10, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
     cv2.imwrite(str(path), img)
 
