@@ -20,7 +20,10 @@ class RemotePlanner:
     def plan(self, goal, scene, backend: str = "", timeout_s: float = 0.0, cancelled=None) -> PlanOutcome:
         req = planner_pb2.PlanRequest(goal=goal, scene=scene, backend=backend, timeout_s=timeout_s)
         try:
-            resp = self._stub.Plan(req, timeout=(timeout_s or 30.0) + self.margin)
+            # wait_for_ready: a planner restarting (or a channel in reconnect backoff) gets the
+            # request once it is up, within the same deadline; a planner that stays down is a
+            # clear DEADLINE_EXCEEDED, not a hang
+            resp = self._stub.Plan(req, timeout=(timeout_s or 30.0) + self.margin, wait_for_ready=True)
         except grpc.RpcError as exc:
             if exc.code() == grpc.StatusCode.RESOURCE_EXHAUSTED:
                 raise PlannerBusy(exc.details()) from None
