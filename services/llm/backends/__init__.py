@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Protocol
 
 from ...common.pb import llm_pb2
+from .. import constrained
 from ..constrained import SchemaError, choices_node, compile_schema
 
 
@@ -35,6 +36,21 @@ def constraint_of(req: llm_pb2.GenerateRequest):
     if req.choices:
         return choices_node(list(req.choices))
     return None
+
+
+def checked_output(node, text: str, source: str) -> str:
+    """A remote backend's answer held to the constraint: compacted JSON if that is what the
+    endpoint sent with spaces, else a BackendError."""
+    text = text.strip()
+    if node is None or constrained.accepts(node, text):
+        return text
+    try:
+        text = json.dumps(json.loads(text), separators=(",", ":"))
+    except json.JSONDecodeError:
+        pass
+    if not constrained.accepts(node, text):
+        raise BackendError(f"{source} ignored the output constraint: {text[:120]!r}")
+    return text
 
 
 def make_backend(name: str, model: str = "", base_url: str = "", api_key_env: str = "OPENAI_API_KEY",

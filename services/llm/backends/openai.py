@@ -11,8 +11,7 @@ import urllib.error
 import urllib.request
 
 from ...common.pb import llm_pb2
-from .. import constrained
-from . import BackendError, constraint_of
+from . import BackendError, checked_output, constraint_of
 
 
 def post_json(url: str, body: dict, api_key: str = "", timeout_s: float = 120.0) -> dict:
@@ -68,15 +67,7 @@ class OpenAIBackend:
         except (KeyError, IndexError, TypeError):
             raise BackendError(f"{self.base_url}: unexpected answer {str(data)[:200]}") from None
         if node is not None:
-            text = text.strip()
-            if not constrained.accepts(node, text):
-                # endpoints emit spaces in JSON; compact it before judging
-                try:
-                    text = json.dumps(json.loads(text), separators=(",", ":"))
-                except json.JSONDecodeError:
-                    pass
-            if not constrained.accepts(node, text):
-                raise BackendError(f"{self.base_url} ignored the output constraint: {text[:120]!r}")
+            text = checked_output(node, text, self.base_url)
         usage = data.get("usage") or {}
         return llm_pb2.GenerateResponse(text=text, prompt_tokens=int(usage.get("prompt_tokens", 0)),
                                         completion_tokens=int(usage.get("completion_tokens", 0)), backend=self.name,

@@ -6,8 +6,7 @@ from __future__ import annotations
 import json
 
 from ...common.pb import llm_pb2
-from .. import constrained
-from . import BackendError, constraint_of
+from . import BackendError, checked_output, constraint_of
 
 
 class VllmBackend:
@@ -38,13 +37,8 @@ class VllmBackend:
             out = self.llm.generate([req.prompt], params)[0]
         comp = out.outputs[0]
         text = comp.text
-        if node is not None and not constrained.accepts(node, text):
-            try:
-                text = json.dumps(json.loads(text), separators=(",", ":"))
-            except json.JSONDecodeError:
-                pass
-            if not constrained.accepts(node, text):
-                raise BackendError(f"vllm output left the constraint: {text[:120]!r}")
+        if node is not None:
+            text = checked_output(node, text, "vllm")
         return llm_pb2.GenerateResponse(text=text, prompt_tokens=len(out.prompt_token_ids),
                                         completion_tokens=len(comp.token_ids), backend=self.name,
                                         finish_reason=comp.finish_reason or "stop")
