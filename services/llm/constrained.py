@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass
-from typing import Callable, Iterable, Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -185,7 +185,9 @@ def feed(state: tuple | None, ch: str) -> tuple | None:
                 int_part = t.split(".")[0].lstrip("-")
                 ok = digits < MAX_NUMBER_DIGITS and not (int_part == "0" and "." not in t)
             elif ch == ".":
-                ok = not node.integer and "." not in t and bool(t) and t[-1].isdigit()
+                # a point needs a digit after it, so not once the digits are used up
+                ok = (not node.integer and "." not in t and bool(t) and t[-1].isdigit()
+                      and sum(c.isdigit() for c in t) < MAX_NUMBER_DIGITS)
             if ok:
                 return state[:-1] + (("num", node, t + ch),)
             if _complete(top):
@@ -372,7 +374,3 @@ def decode(next_logits: Callable[[list[int]], np.ndarray], vocab: Sequence[str],
         return Decoded(ids, text, "stop")
     return Decoded(ids, text + completion(state), "length")
 
-
-def allowed_texts(node: object, vocab: Iterable[str], state: tuple) -> list[str]:
-    """Every vocabulary text that may come next (for tests and inspection)."""
-    return [v for v in vocab if v and feed_text(state, v) is not None]
