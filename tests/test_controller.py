@@ -66,6 +66,26 @@ def test_fast_marching_reaches_the_goal_around_a_wall_and_stops_at_the_distance(
     assert max(xs) >= 5.0  # it went round through the gap, not through the wall
 
 
+def test_cells_stood_on_are_free_and_a_walled_in_agent_is_let_out():
+    frame = GridFrame(0.0, 0.0, 0.05, 120)
+    obstacle = np.zeros((120, 120), dtype=bool)
+    obstacle[40:80, 40:80] = True          # the map claims a 2 m block of furniture round the agent
+    nav = Navigator(frame)
+    inside = (3.0, 3.0)
+    trav = nav.traversible(obstacle, inside)
+    assert nav.boxed_in(trav, inside)
+    goal = np.zeros_like(obstacle)
+    goal[10:20, 10:20] = True
+    assert not np.isfinite(nav.distance_field(trav, goal)[frame.cell(*inside)])
+    relaxed = nav.traversible(obstacle, inside, relax_m=1.0)
+    assert np.isfinite(nav.distance_field(relaxed, goal)[frame.cell(*inside)])
+    assert not relaxed[frame.cell(5.5, 5.5)]  # far obstacles still count
+    nav.note(2.25, 3.0)                       # the agent has stood here: free whatever the map says
+    assert nav.traversible(obstacle, inside)[frame.cell(2.25, 3.0)]
+    nav.mark_blocked(2.25, 3.0, 270)          # a bump outranks having been near
+    assert not nav.traversible(obstacle, inside)[frame.cell(2.05, 3.0)]
+
+
 def test_search_prior_sends_the_agent_to_a_likely_receptacle():
     prior = learn_search_prior(valid_seen())
     eggs = prior.where("Egg")

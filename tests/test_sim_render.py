@@ -118,3 +118,28 @@ def test_topdown_command(tmp_path):
     assert p.returncode == 0, p.stderr[-1500:]
     img = cv2.imread(str(out))
     assert img is not None and img.shape[0] > 100
+
+
+def _enclosed_fixtures():
+    """A world with drawers, cabinets or basins whose boxes lie inside a counter's or desk's
+    bounding box, and those fixtures."""
+    from .alfred import valid_seen
+    for t in valid_seen()[::7]:
+        w = world_of(t)
+        found = [o for o in w.state.objects.values() if o.cls in ("Drawer", "Cabinet", "SinkBasin") and o.static and any(
+            q.cls in ("CounterTop", "Desk") and np.all(np.array(q.box.lo) <= np.array(o.box.lo) + 0.02)
+            and np.all(np.array(q.box.hi) >= np.array(o.box.hi) - 0.02) for q in w.state.objects.values())]
+        if len(found) >= 3:
+            return w, found
+    return None, []
+
+
+def test_fixtures_inside_a_counters_bounding_box_are_drawn():
+    w, fixtures = _enclosed_fixtures()
+    assert fixtures, "no drawers inside a counter's box in valid_seen"
+    r = Renderer(w)
+    drawn = 0
+    for o in fixtures:
+        if face(w, o, max_range=1.5):
+            drawn += (r.render().instance_ids == r.instance_id(o.id)).sum() > 20
+    assert drawn >= len(fixtures) / 2, (drawn, len(fixtures))  # on the counter's faces, not behind its box

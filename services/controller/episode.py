@@ -14,12 +14,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..common.alfred.hddl import BASINS, COOLERS, FAUCETS, HEATERS, KNIVES
 from ..common.camera import CAMERA_HEIGHT_ABOVE_AGENT_M
 from ..common.pb import common_pb2
 from ..llm.parsers import Instruction
 from .policy.exploration import explore
 from .policy.interaction import choose, heading_to, horizon_to, pitch_actions, seen_instances, turn_actions
-from .policy.navigation import Navigator, disk
+from .policy.navigation import ESCAPE_M, Navigator, disk
 from .policy.search import SearchPrior
 
 log = logging.getLogger(__name__)
@@ -105,6 +106,7 @@ class EpisodeRunner:
         self.out.path.append((obs.pose.x, obs.pose.z))
         if action == "MoveAhead" and not obs.success:
             self.nav.mark_blocked(before.x, before.z, before.rotation)
+        self.nav.note(obs.pose.x, obs.pose.z)
         if self.agent.failures >= self.limits.max_failures:
             raise BudgetExceeded(f"failure budget of {self.limits.max_failures} spent")
         return obs
@@ -165,19 +167,26 @@ class EpisodeRunner:
         return inv
 
     def search_missing(self, goal: common_pb2.FormalGoal) -> None:
-        """Look for goal classes the map lacks where the prior says they tend to be, opening
-        what opens; bounded."""
-        wanted = [c for c in (goal.object, goal.parent, goal.mrecep, goal.toggle) if c]
-        missing = [c for c in wanted if c not in {o.object_class for o in self.objects.values()}]
-        if not missing:
-            return
+        """Look for what the goal needs and the map lacks (the goal's classes, two of the
+        object for Pick Two, the appliance of a state change, a knife for a slice) where the
+        prior says it tends to be, opening what opens; bounded."""
         searched: set[str] = set()
-        for cls in missing:
+        for alternatives, count in needed_classes(goal):
+            def have() -> bool:
+                return sum(o.object_class in alternatives for o in self.objects.values()) >= count
+            if have():
+                continue
             present = {o.object_class for o in self.objects.values()}
-            ranked = self.rt.prior.where(cls, present)
+            ranked = sorted((r for cls in alternatives for r in self.rt.prior.where(cls, present)), key=lambda r: -r[1])
             # what lay in the open would have been mapped: closed receptacles first
             ranked = [r for r in ranked if r[0] in self.rt.openable] + [r for r in ranked if r[0] not in self.rt.openable]
-            for rec_cls, _p in ranked[: self.limits.search_receptacles]:
+            tried: set[str] = set()
+            for rec_cls, _p in ranked:
+                if rec_cls in tried:
+                    continue
+                tried.add(rec_cls)
+                if len(tried) > self.limits.search_receptacles:
+                    break
                 for rec in [o for o in self.objects.values() if o.object_class == rec_cls and o.id not in searched][:2]:
                     searched.add(rec.id)
                     try:
@@ -192,9 +201,9 @@ class EpisodeRunner:
                     except StepFailed:
                         continue
                     self.inventory()
-                    if cls in {o.object_class for o in self.objects.values()}:
+                    if have():
                         break
-                if cls in {o.object_class for o in self.objects.values()}:
+                if have():
                     break
 
     def scene(self) -> common_pb2.SceneDescription:
@@ -318,6 +327,9 @@ class EpisodeRunner:
             if not np.isfinite(dist[r0, c0]):  # then through unknown space
                 trav = self.nav.traversible(obstacle, (p.x, p.z))
                 dist = self.nav.distance_field(trav, goal)
+            if not np.isfinite(dist[r0, c0]) and self.nav.boxed_in(trav, (p.x, p.z)):  # walled in by the map
+                trav = self.nav.traversible(obstacle, (p.x, p.z), relax_m=ESCAPE_M)
+                dist = self.nav.distance_field(trav, goal)
             log.debug("goto %s: goal cells %d reachable %d, distance here %.2f", sid, int(goal.sum()),
                       int((goal & trav).sum()), float(dist[r0, c0]) if mv.frame.inside(r0, c0) else -1)
             blocked = False
@@ -380,6 +392,7 @@ class _Counting:
     def __init__(self, runner: EpisodeRunner) -> None:
         self.runner = runner
         self.frame = runner.rt.mapview.frame
+        self.before = None
 
     def update(self, obs) -> None:
         r = self.runner
@@ -387,6 +400,10 @@ class _Counting:
         if obs.action:
             r.out.actions.append(ActionRecord(obs.action, "explore", obs.success, obs.reason))
             r.out.path.append((obs.pose.x, obs.pose.z))
+            if obs.action == "MoveAhead" and not obs.success and self.before is not None:  # the task's navigation knows too
+                r.nav.mark_blocked(self.before.x, self.before.z, self.before.rotation)
+        r.nav.note(obs.pose.x, obs.pose.z)
+        self.before = obs.pose
         if r.agent.steps >= r.limits.max_steps:
             raise BudgetExceeded(f"step budget of {r.limits.max_steps} spent exploring")
         if r.agent.failures >= r.limits.max_failures:
@@ -404,6 +421,19 @@ def _component_near(layer: np.ndarray, r: int, c: int) -> np.ndarray:
     rr, cc = np.nonzero(labels)
     k = int(np.argmin((rr - r) ** 2 + (cc - c) ** 2))
     return labels == labels[rr[k], cc[k]]
+
+
+def needed_classes(goal: common_pb2.FormalGoal) -> list[tuple[frozenset[str], int]]:
+    """What a plan for the goal needs on the map: (any of these classes, how many)."""
+    needs = [(frozenset({c}), 1) for c in (goal.parent, goal.mrecep, goal.toggle) if c]
+    if goal.object:
+        needs.insert(0, (frozenset({goal.object}), 2 if goal.task_type == "pick_two_obj_and_place" else 1))
+    appliance = {"pick_heat_then_place_in_recep": [HEATERS], "pick_cool_then_place_in_recep": [COOLERS],
+                 "pick_clean_then_place_in_recep": [BASINS, FAUCETS]}.get(goal.task_type, [])
+    needs += [(frozenset(a), 1) for a in appliance]
+    if goal.sliced:
+        needs.append((frozenset(KNIVES), 1))
+    return needs
 
 
 def grounding_classes(inventory, pickupable: frozenset[str]) -> tuple[str, ...]:

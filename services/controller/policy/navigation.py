@@ -2,7 +2,9 @@
 to a goal region, and the discrete action that descends the distance field. The agent moves
 on ALFRED's 0.25 m grid and turns by 90 degrees; the map has 5 cm cells. Unknown cells count as
 free (optimism finds paths through unexplored space); cells where a move was blocked are
-marked as obstacles, so the agent routes around what it bumped into."""
+marked as obstacles, so the agent routes around what it bumped into, and cells it has stood on
+are free whatever the depth says (a counter's overhang or a box's bounding volume can cover
+floor the robot stands on)."""
 from __future__ import annotations
 
 import math
@@ -14,6 +16,7 @@ import skfmm
 
 STEP_M = 0.25
 AGENT_RADIUS_M = 0.15  # obstacles are grown by this much before planning (bumps are marked as they happen)
+ESCAPE_M = 1.0         # when boxed in by the map, obstacles this near are doubted (the agent got here)
 HEADINGS = (0, 90, 180, 270)
 
 
@@ -45,25 +48,50 @@ class Navigator:
     frame: GridFrame
     collisions: np.ndarray = field(default=None)  # cells marked blocked by failed moves
     radius_m: float = AGENT_RADIUS_M
+    visited: np.ndarray = field(default=None)     # cells the agent has stood on
 
     def __post_init__(self) -> None:
         if self.collisions is None:
             self.collisions = np.zeros((self.frame.size, self.frame.size), dtype=bool)
+        if self.visited is None:
+            self.visited = np.zeros((self.frame.size, self.frame.size), dtype=bool)
+
+    def note(self, x: float, z: float) -> None:
+        """The agent is at (x, z): the cells within 0.15 m are free (squares of 7 cells, so
+        the squares of two positions a step apart touch)."""
+        r, c = self.frame.cell(x, z)
+        if self.frame.inside(r, c):
+            self.visited[max(0, r - 3):r + 4, max(0, c - 3):c + 4] = True
 
     def traversible(self, obstacle: np.ndarray, agent_xz: tuple[float, float],
-                    explored: np.ndarray | None = None) -> np.ndarray:
+                    explored: np.ndarray | None = None, relax_m: float = 0.0) -> np.ndarray:
         """Free cells: not within the agent's radius of an obstacle, not bumped into, and, when
-        `explored` is given, seen (unknown space is then not trusted: a bump costs a failure)."""
+        `explored` is given, seen (unknown space is then not trusted: a bump costs a failure).
+        Cells stood on are free; with relax_m, so are obstacles that near the agent."""
         grow = max(1, int(round(self.radius_m / self.frame.cell_m)))
         kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * grow + 1, 2 * grow + 1))
         blocked = cv2.dilate((obstacle > 0).astype(np.uint8), kernel) > 0
+        r, c = self.frame.cell(*agent_xz)
+        if relax_m > 0:
+            k = int(round(relax_m / self.frame.cell_m))
+            near = np.zeros_like(blocked)
+            near[max(0, r - k):r + k + 1, max(0, c - k):c + k + 1] = True
+            blocked &= ~near
         if explored is not None:
             blocked |= ~explored
-        r, c = self.frame.cell(*agent_xz)
         k = 2  # the agent stands where it stands, whatever the dilation says; bumps still count
         blocked[max(0, r - k):r + k + 1, max(0, c - k):c + k + 1] = False
+        blocked &= ~self.visited
         blocked |= self.collisions
         return ~blocked
+
+    def boxed_in(self, trav: np.ndarray, agent_xz: tuple[float, float], min_cells: int = 400) -> bool:
+        """The agent's free component is smaller than min_cells (1 m^2 at 5 cm cells)."""
+        r, c = self.frame.cell(*agent_xz)
+        if not self.frame.inside(r, c) or not trav[r, c]:
+            return True
+        _n, labels = cv2.connectedComponents(trav.astype(np.uint8), connectivity=8)
+        return int((labels == labels[r, c]).sum()) < min_cells
 
     def distance_field(self, traversible: np.ndarray, goal: np.ndarray) -> np.ndarray:
         """Geodesic distance in metres from every traversible cell to the goal cells (inf where

@@ -113,18 +113,28 @@ class Renderer:
         return r0, r1, c0, c1
 
     def _drawables(self) -> list[tuple[Box, str, tuple[str, ...]]]:
-        """(box, object id, ancestor ids) for everything drawn, containers before contents."""
+        """(box, object id, ids it shows through) for everything drawn, containers before
+        contents. An object shows through its containers' walls, and through the bounding box
+        of a fixed, non-openable fixture that encloses it: an L-shaped counter's or a desk's box
+        covers its drawers, cabinets, basin and burners, which in the scene are on its faces."""
         w = self.world
+        shown = [o for o in w.state.objects.values() if not w.hidden(o)]
+        lo = np.array([o.box.lo for o in shown]).reshape(-1, 3)
+        hi = np.array([o.box.hi for o in shown]).reshape(-1, 3)
+        fixture = np.array([o.static and not o.pickupable and not o.openable for o in shown], dtype=bool)
+        tol = 0.02
+        encloses = ((lo[None, :, :] <= lo[:, None, :] + tol).all(-1) & (hi[None, :, :] >= hi[:, None, :] - tol).all(-1)
+                    & fixture[None, :])  # [i, j]: j's box holds i's
+        np.fill_diagonal(encloses, False)
         out = []
-        for o in w.state.objects.values():
-            if w.hidden(o):
-                continue
-            ancestors = []
+        for i, o in enumerate(shown):
+            through = []
             p = o.parent
             while p is not None and p in w.state.objects:
-                ancestors.append(p)
+                through.append(p)
                 p = w.state.objects[p].parent
-            out.append((o.box, o.id, tuple(ancestors)))
+            through += [shown[j].id for j in np.nonzero(encloses[i])[0] if shown[j].id not in through]
+            out.append((o.box, o.id, tuple(through)))
         out.sort(key=lambda d: len(d[2]))
         return out
 
