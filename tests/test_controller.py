@@ -8,7 +8,8 @@ import pytest
 
 from services.common.alfred import load_ontology
 from services.common.config import load_config
-from services.controller.episode import EpisodeLimits, EpisodeRunner, StepFailed
+from services.common.pb import common_pb2
+from services.controller.episode import EpisodeLimits, EpisodeRunner, StepFailed, _aligned_cells, needed_classes
 from services.controller.evaluate import run_scored_episode
 from services.controller.policy.exploration import explore
 from services.controller.policy.navigation import GridFrame, Navigator, disk
@@ -70,6 +71,7 @@ def test_cells_stood_on_are_free_and_a_walled_in_agent_is_let_out():
     frame = GridFrame(0.0, 0.0, 0.05, 120)
     obstacle = np.zeros((120, 120), dtype=bool)
     obstacle[40:80, 40:80] = True          # the map claims a 2 m block of furniture round the agent
+    obstacle[100:115, 100:115] = True      # and a real one far away
     nav = Navigator(frame)
     inside = (3.0, 3.0)
     trav = nav.traversible(obstacle, inside)
@@ -84,6 +86,23 @@ def test_cells_stood_on_are_free_and_a_walled_in_agent_is_let_out():
     assert nav.traversible(obstacle, inside)[frame.cell(2.25, 3.0)]
     nav.mark_blocked(2.25, 3.0, 270)          # a bump outranks having been near
     assert not nav.traversible(obstacle, inside)[frame.cell(2.05, 3.0)]
+
+
+def test_what_a_plan_needs_on_the_map_follows_the_task_type():
+    def needs(**goal):
+        return {(tuple(sorted(a)), n) for a, n in needed_classes(common_pb2.FormalGoal(**goal))}
+    assert needs(task_type="pick_two_obj_and_place", object="Book", parent="Desk") == {(("Book",), 2), (("Desk",), 1)}
+    assert (("Microwave",), 1) in needs(task_type="pick_heat_then_place_in_recep", object="Egg", parent="CounterTop")
+    clean = needs(task_type="pick_clean_then_place_in_recep", object="Mug", parent="Cabinet")
+    assert {(("SinkBasin",), 1), (("Faucet",), 1)} <= clean
+    assert (("ButterKnife", "Knife"), 1) in needs(task_type="pick_and_place_simple", object="Apple", parent="Fridge", sliced=True)
+
+
+def test_small_targets_are_approached_in_line_with_a_heading():
+    frame = GridFrame(0.0, 0.0, 0.05, 60)
+    aligned = _aligned_cells(frame, (60, 60), 1.5, 1.5)
+    assert aligned[frame.cell(1.5, 0.5)] and aligned[frame.cell(0.5, 1.5)]  # straight south and west of it
+    assert not aligned[frame.cell(0.5, 0.5)]                              # on the diagonal: out of view after a turn
 
 
 def test_search_prior_sends_the_agent_to_a_likely_receptacle():

@@ -26,6 +26,8 @@ from .policy.search import SearchPrior
 log = logging.getLogger(__name__)
 REACH_M = 1.3             # agent to target on the floor plane (ALFRED allows 1.5 to the nearest point of its box)
 MIN_STANDOFF_M = 0.35
+ALIGNED_DEG = 20.0        # the agent turns by 90 degrees and sees 30 to either side: stand where a
+SMALL_TARGET_M = 0.6      # small target lies this near one of the four headings
 PLAN_TIMEOUT_S = 5.0
 
 
@@ -93,6 +95,7 @@ class EpisodeRunner:
         self.on_event = on_event or (lambda kind, data: None)
         self.holding: str = ""
         self.opened: set[str] = set()
+        self.placed: dict[str, str] = {}  # object -> receptacle it was put in: the map keeps where it was
         self.objects: dict[str, common_pb2.SceneObject] = {}
 
     # acting ------------------------------------------------------------------------------------
@@ -164,6 +167,10 @@ class EpisodeRunner:
         self.objects = {o.id: common_pb2.SceneObject(id=o.id, object_class=o.object_class, x=o.x, y=o.y, z=o.z,
                                                      parent_id=parent(o), is_open=o.id in self.opened)
                         for o in inv}
+        for oid, rid in self.placed.items():
+            o, r = self.objects.get(oid), self.objects.get(rid)
+            if o is not None and r is not None:
+                o.x, o.y, o.z, o.parent_id = r.x, r.y, r.z, rid
         return inv
 
     def search_missing(self, goal: common_pb2.FormalGoal) -> None:
@@ -229,6 +236,11 @@ class EpisodeRunner:
         return list(out.steps)
 
     # execution ---------------------------------------------------------------------------------
+    def _move(self, sid: str, receptacle: str) -> None:
+        o, r = self.objects.get(sid.partition("|")[0]), self.objects.get(receptacle.partition("|")[0])
+        if o is not None and r is not None:
+            o.x, o.y, o.z, o.parent_id = r.x, r.y, r.z, r.id
+
     def target_of(self, sid: str) -> tuple[str, tuple[float, float, float]]:
         """(class, mapped position) of a plan argument; a slice placeholder `<id>|<Class>` is a
         piece of that class where the whole was."""
@@ -299,8 +311,11 @@ class EpisodeRunner:
                 raise StepFailed(f"{action} {acted_on} failed: {why}", k)
             if action == "PickupObject":
                 self.holding = args[0]
+                self.placed.pop(args[0].partition("|")[0], None)
             elif action == "PutObject":
                 self.holding = ""
+                self.placed[args[0].partition("|")[0]] = args[1].partition("|")[0]
+                self._move(args[0], args[1])
             elif action == "OpenObject":
                 self.opened.add(args[0])
             elif action == "CloseObject":
@@ -318,12 +333,20 @@ class EpisodeRunner:
         radius_m = REACH_M
         goal = disk(layer.shape, np.argwhere(region), radius_m / mv.frame.cell_m)
         goal &= ~disk(layer.shape, np.argwhere(region), MIN_STANDOFF_M / mv.frame.cell_m)
+        goals = [goal]
+        rr_, cc_ = np.nonzero(region)
+        if (max(np.ptp(rr_), np.ptp(cc_)) + 1) * mv.frame.cell_m <= SMALL_TARGET_M:
+            goals.insert(0, goal & _aligned_cells(mv.frame, layer.shape, pos[0], pos[2]))
         for _ in range(3):  # re-plan the path after bumping into things
             obstacle, explored = mv.layers()
             p = self.agent.last.pose
             r0, c0 = mv.frame.cell(p.x, p.z)
             trav = self.nav.traversible(obstacle, (p.x, p.z), explored)  # seen floor first
-            dist = self.nav.distance_field(trav, goal)
+            for g in goals:  # in line with the target first, then anywhere near it
+                dist = self.nav.distance_field(trav, g)
+                if np.isfinite(dist[r0, c0]):
+                    goal = g
+                    break
             if not np.isfinite(dist[r0, c0]):  # then through unknown space
                 trav = self.nav.traversible(obstacle, (p.x, p.z))
                 dist = self.nav.distance_field(trav, goal)
@@ -411,6 +434,15 @@ class _Counting:
 
     def layers(self):
         return self.runner.rt.mapview.layers()
+
+
+def _aligned_cells(frame, shape: tuple[int, int], x: float, z: float) -> np.ndarray:
+    """Cells from which (x, z) lies within ALIGNED_DEG of a heading the agent can face."""
+    rows, cols = np.indices(shape)
+    wx = frame.origin_x + (cols + 0.5) * frame.cell_m
+    wz = frame.origin_z + (rows + 0.5) * frame.cell_m
+    ang = np.degrees(np.arctan2(x - wx, z - wz)) % 90.0
+    return np.minimum(ang, 90.0 - ang) <= ALIGNED_DEG
 
 
 def _component_near(layer: np.ndarray, r: int, c: int) -> np.ndarray:

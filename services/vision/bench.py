@@ -36,7 +36,9 @@ def map_accuracy(config, data: Path) -> list[str]:
     lines = ["## Map accuracy (`htnlift map-eval --data <valid_seen> --explore frontier|random --steps 300 [--noise ...]`)", "",
              "Each valid_seen trajectory is an episode: the agent starts at the episode's start and explores for at most 300 "
              "actions through the agent interface (random: the dissertation's random moves; frontier: look around, then "
-             "fast marching to the nearest reachable frontier and look around again, until no frontier is left). "
+             "fast marching to the nearest reachable frontier and look around again until no frontier is left, then close "
+             "looks: go to the nearest seen floor more than 1.5 m from everywhere the agent has been and look around, "
+             "until none is left; objects inside closed receptacles stay unseen, since exploring opens nothing). "
              "*Targets found*: the goal object and the goal receptacle (and the movable receptacle or the lamp) are in the "
              "map's inventory, the dissertation's measure. Position error: each mapped instance to the nearest true object "
              "of its class, on the floor plane. Coverage: the share of the reachable floor grid seen.", "",
@@ -54,7 +56,7 @@ def map_accuracy(config, data: Path) -> list[str]:
             row = r["by_step"].get(s)
             cells.append(f"{row['coverage']:.1%}, {row['targets_found_rate']:.1%}" if row else "")
         lines.append(f"| {s} | " + " | ".join(cells) + " |")
-    lines += ["", "A frontier run stops when no frontier is left; its map then stays as it is in later rows.", "",
+    lines += ["", "A frontier run stops when no frontier and no close look is left; its map then stays as it is in later rows.", "",
               "### What was missed (frontier, ground truth)", "",
               "| class | episodes |", "| --- | ---: |"]
     lines += [f"| {c} | {n} |" for c, n in results["frontier, ground truth"]["most_missed"].items()]

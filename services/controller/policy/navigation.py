@@ -70,13 +70,13 @@ class Navigator:
         Cells stood on are free; with relax_m, so are obstacles that near the agent."""
         grow = max(1, int(round(self.radius_m / self.frame.cell_m)))
         kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * grow + 1, 2 * grow + 1))
-        blocked = cv2.dilate((obstacle > 0).astype(np.uint8), kernel) > 0
         r, c = self.frame.cell(*agent_xz)
+        obstacle = obstacle > 0
         if relax_m > 0:
             k = int(round(relax_m / self.frame.cell_m))
-            near = np.zeros_like(blocked)
-            near[max(0, r - k):r + k + 1, max(0, c - k):c + k + 1] = True
-            blocked &= ~near
+            obstacle = obstacle.copy()
+            obstacle[max(0, r - k):r + k + 1, max(0, c - k):c + k + 1] = False
+        blocked = cv2.dilate(obstacle.astype(np.uint8), kernel) > 0
         if explored is not None:
             blocked |= ~explored
         k = 2  # the agent stands where it stands, whatever the dilation says; bumps still count
