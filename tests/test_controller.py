@@ -88,6 +88,35 @@ def test_cells_stood_on_are_free_and_a_walled_in_agent_is_let_out():
     assert not nav.traversible(obstacle, inside)[frame.cell(2.05, 3.0)]
 
 
+def test_the_speed_field_keeps_paths_off_furniture_and_on_floor_already_walked():
+    frame = GridFrame(0.0, 0.0, 0.05, 80)
+    obstacle = np.zeros((80, 80), dtype=bool)
+    obstacle[20:60, 20:60] = True          # a block in the middle: round it left or right, as far either way
+    start, goal_xz = (2.0, 0.5), (2.0, 3.5)
+
+    def walk(walked_x):
+        nav = Navigator(frame)
+        for z in np.arange(0.75, 3.5, 0.25):
+            nav.note(walked_x, z)
+        goal = disk(obstacle.shape, np.array([frame.cell(*goal_xz)]), 3)
+        trav = nav.traversible(obstacle, start)
+        speed = nav.speed(obstacle)
+        assert speed[frame.cell(walked_x, 2.0)] == 1.0 and speed[frame.cell(2.0, 0.9)] < 0.6  # walked; beside the block
+        field = nav.distance_field(trav, goal, speed)
+        w = Walker(*start, 0, lambda x, z: obstacle[frame.cell(x, z)])
+        xs = []
+        for _ in range(100):
+            a = nav.next_action(field, trav, w.x, w.z, w.rotation)
+            if a is None:
+                break
+            assert w.act(a)
+            xs.append(w.x)
+        assert np.hypot(w.x - goal_xz[0], w.z - goal_xz[1]) <= 0.2
+        return xs
+    assert max(walk(3.5)) >= 3.25          # the way walked before, not the equally long other one
+    assert min(walk(0.5)) <= 0.75
+
+
 def test_what_a_plan_needs_on_the_map_follows_the_task_type():
     def needs(**goal):
         return {(tuple(sorted(a)), n) for a, n in needed_classes(common_pb2.FormalGoal(**goal))}

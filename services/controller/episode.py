@@ -26,6 +26,7 @@ from .policy.search import SearchPrior
 log = logging.getLogger(__name__)
 REACH_M = 1.3             # agent to target on the floor plane (ALFRED allows 1.5 to the nearest point of its box)
 MIN_STANDOFF_M = 0.35
+WIDE_BERTH_M = 0.3
 ALIGNED_DEG = 20.0        # the agent turns by 90 degrees and sees 30 to either side: stand where a
 SMALL_TARGET_M = 0.6      # small target lies this near one of the four headings
 PLAN_TIMEOUT_S = 5.0
@@ -91,6 +92,9 @@ class EpisodeRunner:
         self.agent, self.rt = agent, runtime
         self.limits = limits or EpisodeLimits()
         self.nav = Navigator(runtime.mapview.frame)
+        # wide berth first: the floor near furniture is where moves are refused (a bump is a failure)
+        self.wide_nav = Navigator(runtime.mapview.frame, collisions=self.nav.collisions, visited=self.nav.visited,
+                                  radius_m=WIDE_BERTH_M)
         self.out = EpisodeOutcome()
         self.on_event = on_event or (lambda kind, data: None)
         self.holding: str = ""
@@ -341,15 +345,20 @@ class EpisodeRunner:
             obstacle, explored = mv.layers()
             p = self.agent.last.pose
             r0, c0 = mv.frame.cell(p.x, p.z)
-            trav = self.nav.traversible(obstacle, (p.x, p.z), explored)  # seen floor first
-            for g in goals:  # in line with the target first, then anywhere near it
-                dist = self.nav.distance_field(trav, g)
-                if np.isfinite(dist[r0, c0]):
-                    goal = g
+            speed = self.nav.speed(obstacle)
+            found = False
+            for nav in (self.wide_nav, self.nav):  # seen floor first, clear of furniture first
+                trav = nav.traversible(obstacle, (p.x, p.z), explored)
+                for g in goals:  # in line with the target first, then anywhere near it
+                    dist = nav.distance_field(trav, g, speed)
+                    if np.isfinite(dist[r0, c0]):
+                        goal, found = g, True
+                        break
+                if found:
                     break
             if not np.isfinite(dist[r0, c0]):  # then through unknown space
                 trav = self.nav.traversible(obstacle, (p.x, p.z))
-                dist = self.nav.distance_field(trav, goal)
+                dist = self.nav.distance_field(trav, goal, speed)
             if not np.isfinite(dist[r0, c0]) and self.nav.boxed_in(trav, (p.x, p.z)):  # walled in by the map
                 trav = self.nav.traversible(obstacle, (p.x, p.z), relax_m=ESCAPE_M)
                 dist = self.nav.distance_field(trav, goal)

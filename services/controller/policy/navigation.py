@@ -93,9 +93,9 @@ class Navigator:
         _n, labels = cv2.connectedComponents(trav.astype(np.uint8), connectivity=8)
         return int((labels == labels[r, c]).sum()) < min_cells
 
-    def distance_field(self, traversible: np.ndarray, goal: np.ndarray) -> np.ndarray:
+    def distance_field(self, traversible: np.ndarray, goal: np.ndarray, speed: np.ndarray | None = None) -> np.ndarray:
         """Geodesic distance in metres from every traversible cell to the goal cells (inf where
-        unreachable)."""
+        unreachable); with a speed field, travel time instead (metres at speed 1)."""
         goal = goal & traversible
         if not goal.any():
             return np.full(goal.shape, np.inf)
@@ -103,12 +103,25 @@ class Navigator:
             return np.where(goal, 0.0, np.inf)
         phi = np.ma.MaskedArray(np.where(goal, -1.0, 1.0), mask=~traversible)
         try:
-            d = skfmm.distance(phi, dx=self.frame.cell_m)
+            if speed is None:
+                d = skfmm.distance(phi, dx=self.frame.cell_m)
+            else:
+                d = skfmm.travel_time(phi, np.ma.MaskedArray(speed, mask=~traversible), dx=self.frame.cell_m)
         except ValueError:  # goal and free space do not touch
             return np.where(goal, 0.0, np.inf)
         out = np.asarray(d.filled(np.inf), dtype=np.float64)
         out[goal] = 0.0
         return out
+
+    def speed(self, obstacle: np.ndarray, clearance_m: float = 0.5, slowest: float = 0.3) -> np.ndarray:
+        """A speed field that prefers the middle of the floor and the cells already stood on:
+        full speed on visited cells and clearance_m or more from obstacles and bumps, down to
+        `slowest` beside them. The path is then a little longer and bumps much rarer."""
+        blocked = ((obstacle > 0) | self.collisions).astype(np.uint8)
+        clear_m = cv2.distanceTransform(1 - blocked, cv2.DIST_L2, 5) * self.frame.cell_m
+        speed = np.clip(slowest + (1 - slowest) * clear_m / clearance_m, slowest, 1.0)
+        speed[self.visited & ~self.collisions] = 1.0
+        return speed
 
     def mark_blocked(self, x: float, z: float, rotation: float) -> None:
         """A MoveAhead from (x, z) failed: the cells just ahead are an obstacle."""
