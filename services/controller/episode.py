@@ -27,6 +27,7 @@ log = logging.getLogger(__name__)
 REACH_M = 1.3             # agent to target on the floor plane (ALFRED allows 1.5 to the nearest point of its box)
 MIN_STANDOFF_M = 0.35
 WIDE_BERTH_M = 0.3
+FIXTURE_HOSTS = ("CounterTop", "SinkBasin", "DiningTable", "Desk")  # where appliances and taps stand
 ALIGNED_DEG = 20.0        # the agent turns by 90 degrees and sees 30 to either side: stand where a
 SMALL_TARGET_M = 0.6      # small target lies this near one of the four headings
 PLAN_TIMEOUT_S = 5.0
@@ -191,6 +192,9 @@ class EpisodeRunner:
             ranked = sorted((r for cls in alternatives for r in self.rt.prior.where(cls, present)), key=lambda r: -r[1])
             # what lay in the open would have been mapped: closed receptacles first
             ranked = [r for r in ranked if r[0] in self.rt.openable] + [r for r in ranked if r[0] not in self.rt.openable]
+            fixture = not ranked  # nobody picks up a microwave or a faucet: look along the counters, up and around
+            if fixture:
+                ranked = [(c, 1.0) for c in FIXTURE_HOSTS if c in present]
             tried: set[str] = set()
             for rec_cls, _p in ranked:
                 if rec_cls in tried:
@@ -209,6 +213,15 @@ class EpisodeRunner:
                         for pitch in (0.0, 30.0, 60.0):
                             for a in pitch_actions(self.agent.last.pose.horizon, pitch):
                                 self.act(a)
+                        if fixture and not have():
+                            self.inventory()
+                            for a in pitch_actions(self.agent.last.pose.horizon, 0.0):
+                                self.act(a)
+                            for _ in range(4):
+                                if have():
+                                    break
+                                self.act("RotateRight")
+                                self.inventory()
                     except StepFailed:
                         continue
                     self.inventory()
