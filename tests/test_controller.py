@@ -230,7 +230,7 @@ def test_map_eval_reports_targets_errors_coverage_and_draws_maps(tmp_path):
     from services.vision.evaluate import map_eval
     r = map_eval(VALID_SEEN_DIR, ALFRED_ROOT, None, "frontier", 120, "miss=0.1,misclassify=0.05", limit=2,
                  png_dir=tmp_path, progress=False)
-    assert r["episodes"] == 2 and 0 <= r["targets_found_rate"] <= 1
+    assert r["episodes"] == 2 and 0 <= r["targets_located_rate"] <= r["targets_found_rate"] <= 1
     assert r["position_error_m"]["p50"] is not None and r["position_error_m"]["p50"] < 0.5
     assert 0.3 < r["coverage"] <= 1 and r["frame_ms"]["p50"] > 0
     assert sorted(p.name for p in tmp_path.glob("*.png")) == ["map-000.png", "map-001.png"]

@@ -20,7 +20,8 @@ RANDOM_SAMPLE = 60  # random exploration is a baseline; its runs take the full b
 
 
 def _map_row(label: str, r: dict) -> str:
-    return (f"| {label} | {r['episodes']} | {r['targets_found_rate']:.1%} | {r['position_error_m']['p50']:.3f} | "
+    return (f"| {label} | {r['episodes']} | {r['targets_found_rate']:.1%} | {r['targets_located_rate']:.1%} | "
+            f"{r['position_error_m']['p50']:.3f} | "
             f"{r['position_error_m']['p90']:.3f} | {r['coverage']:.1%} | {r['frame_ms']['p50']:.1f} / {r['frame_ms']['p95']:.1f} |")
 
 
@@ -40,10 +41,11 @@ def map_accuracy(config, data: Path) -> list[str]:
              "looks: go to the nearest seen floor more than 1.5 m from everywhere the agent has been and look around, "
              "until none is left; objects inside closed receptacles stay unseen, since exploring opens nothing). "
              "*Targets found*: the goal object and the goal receptacle (and the movable receptacle or the lamp) are in the "
-             "map's inventory, the dissertation's measure. Position error: each mapped instance to the nearest true object "
+             "map's inventory, the dissertation's measure. *Located*: besides, each has a mapped instance within 0.5 m of a "
+             "true object of its class, so a misclassified instance elsewhere does not count. Position error: each mapped instance to the nearest true object "
              "of its class, on the floor plane. Coverage: the share of the reachable floor grid seen.", "",
-             "| exploration, segmentation | episodes | targets found | position error p50 (m) | p90 (m) | coverage | "
-             "frame ms p50 / p95 |", "| --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
+             "| exploration, segmentation | episodes | targets found | located | position error p50 (m) | p90 (m) | "
+             "coverage | frame ms p50 / p95 |", "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
     lines += [_map_row(k, r) for k, r in results.items()]
     lines += ["", "The dissertation's mapping found the needed objects in 30% of its episodes.", "",
               "### Coverage and targets found against steps", "",

@@ -20,6 +20,7 @@ from .mapping import MapFeed, SemanticMap, render_png
 from .segmentation import GroundTruth, NoiseModel, Noisy
 
 CHECKPOINT_EVERY = 25
+LOCATED_M = 0.5  # a target is located when a mapped instance of its class is this near a true one
 
 
 def goal_classes(traj) -> list[str]:
@@ -75,14 +76,18 @@ def map_episode(traj, kb, ontology, explore_kind: str, steps: int, noise: NoiseM
     for o in world.state.objects.values():
         truth.setdefault(o.cls, []).append((float(o.pos[0]), float(o.pos[2])))
     errors = []
+    nearest: dict[str, float] = {}  # class -> the best mapped instance's distance to a true one
     for o in inventory:
         pts = truth.get(o.object_class)
         if pts:
             errors.append(float(min(np.hypot(o.x - x, o.z - z) for x, z in pts)))
+            nearest[o.object_class] = min(nearest.get(o.object_class, np.inf), errors[-1])
+    located = all(nearest.get(c, np.inf) <= LOCATED_M for c in wanted)
     if png is not None:
         render_png(smap, png, trace.positions)
     return {"trajectory": traj.path, "task_type": traj.task_type, "targets": wanted,
-            "targets_found": all(c in have for c in wanted), "missing": [c for c in wanted if c not in have],
+            "targets_found": all(c in have for c in wanted), "targets_located": located,
+            "missing": [c for c in wanted if c not in have],
             "instances": len(inventory), "position_errors_m": errors, "coverage": round(coverage(), 4),
             "steps": trace.steps, "frame_ms": feed.update_ms, "checkpoints": checkpoints}
 
@@ -121,6 +126,7 @@ def map_eval(data_dir: Path, alfred_root: Path, cache_dir: Path | None, explore_
     return {
         "episodes": n, "explore": explore_kind, "steps": steps, "noise": noise or "none", "data": str(data_dir),
         "targets_found_rate": round(sum(ep["targets_found"] for ep in episodes) / n, 4),
+        "targets_located_rate": round(sum(ep["targets_located"] for ep in episodes) / n, 4),
         "by_task_type": {t: {"episodes": len(v), "targets_found_rate": round(sum(v) / len(v), 4)} for t, v in sorted(by_type.items())},
         "position_error_m": {"p50": _pct(errors, 50), "p90": _pct(errors, 90), "instances": len(errors)},
         "coverage": round(float(np.mean([ep["coverage"] for ep in episodes])), 4),
