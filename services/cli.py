@@ -102,9 +102,10 @@ def _parser() -> argparse.ArgumentParser:
     ge.add_argument("--through-stack", action="store_true", help="ask the running llm service instead of in-process")
     me = sub.add_parser("map-eval", help="explore each episode's scene, build the semantic map, score it against the truth",
                         description="For each trajectory under --data the agent explores from the episode's start "
-                                    "(random moves or frontiers by fast marching) for --steps actions, mapping every "
-                                    "frame; then the map's inventory is scored: are the goal object and goal receptacle "
-                                    "in it, how far is each mapped instance from the true object, how much floor was seen.")
+                                    "(random moves, or frontiers by fast marching and then close looks) for at most --steps "
+                                    "actions, mapping every frame; then the map's inventory is scored: are the goal object "
+                                    "and goal receptacle in it (found), is each within 0.5 m of a true one (located), how "
+                                    "far is each mapped instance from the true object, how much floor was seen.")
     me.add_argument("--data", required=True, help="directory searched for traj_data.json at any depth")
     me.add_argument("--explore", default="frontier", choices=["random", "frontier"])
     me.add_argument("--steps", type=int, default=300, help="exploration budget in actions (default 300)")
