@@ -112,9 +112,7 @@ class EpisodeRunner:
         self.rt.mapview.update(obs)
         self.out.actions.append(ActionRecord(action, target, obs.success, obs.reason))
         self.out.path.append((obs.pose.x, obs.pose.z))
-        if action == "MoveAhead" and not obs.success:
-            self.nav.mark_blocked(before.x, before.z, before.rotation)
-        self.nav.note(obs.pose.x, obs.pose.z)
+        self.nav.record(before, action, obs)
         if self.agent.failures >= self.limits.max_failures:
             raise BudgetExceeded(f"failure budget of {self.limits.max_failures} spent")
         return obs
@@ -173,9 +171,7 @@ class EpisodeRunner:
                                                      parent_id=parent(o), is_open=o.id in self.opened)
                         for o in inv}
         for oid, rid in self.placed.items():
-            o, r = self.objects.get(oid), self.objects.get(rid)
-            if o is not None and r is not None:
-                o.x, o.y, o.z, o.parent_id = r.x, r.y, r.z, rid
+            self._move(oid, rid)
         return inv
 
     def search_missing(self, goal: common_pb2.FormalGoal) -> None:
@@ -184,7 +180,7 @@ class EpisodeRunner:
         prior says it tends to be, opening what opens; bounded."""
         searched: set[str] = set()
         for alternatives, count in needed_classes(goal):
-            def have() -> bool:
+            def have(alternatives=alternatives, count=count) -> bool:
                 return sum(o.object_class in alternatives for o in self.objects.values()) >= count
             if have():
                 continue
@@ -195,13 +191,7 @@ class EpisodeRunner:
             fixture = not ranked  # nobody picks up a microwave or a faucet: look along the counters, up and around
             if fixture:
                 ranked = [(c, 1.0) for c in FIXTURE_HOSTS if c in present]
-            tried: set[str] = set()
-            for rec_cls, _p in ranked:
-                if rec_cls in tried:
-                    continue
-                tried.add(rec_cls)
-                if len(tried) > self.limits.search_receptacles:
-                    break
+            for rec_cls in list(dict.fromkeys(c for c, _p in ranked))[: self.limits.search_receptacles]:
                 for rec in [o for o in self.objects.values() if o.object_class == rec_cls and o.id not in searched][:2]:
                     searched.add(rec.id)
                     try:
@@ -253,8 +243,9 @@ class EpisodeRunner:
         return list(out.steps)
 
     # execution ---------------------------------------------------------------------------------
-    def _move(self, sid: str, receptacle: str) -> None:
-        o, r = self.objects.get(sid.partition("|")[0]), self.objects.get(receptacle.partition("|")[0])
+    def _move(self, oid: str, rid: str) -> None:
+        """Object oid is where receptacle rid is (both map ids, no slice suffix)."""
+        o, r = self.objects.get(oid), self.objects.get(rid)
         if o is not None and r is not None:
             o.x, o.y, o.z, o.parent_id = r.x, r.y, r.z, r.id
 
@@ -331,8 +322,9 @@ class EpisodeRunner:
                 self.placed.pop(args[0].partition("|")[0], None)
             elif action == "PutObject":
                 self.holding = ""
-                self.placed[args[0].partition("|")[0]] = args[1].partition("|")[0]
-                self._move(args[0], args[1])
+                oid, rid = args[0].partition("|")[0], args[1].partition("|")[0]
+                self.placed[oid] = rid
+                self._move(oid, rid)
             elif action == "OpenObject":
                 self.opened.add(args[0])
             elif action == "CloseObject":
@@ -445,9 +437,7 @@ class _Counting:
         if obs.action:
             r.out.actions.append(ActionRecord(obs.action, "explore", obs.success, obs.reason))
             r.out.path.append((obs.pose.x, obs.pose.z))
-            if obs.action == "MoveAhead" and not obs.success and self.before is not None:  # the task's navigation knows too
-                r.nav.mark_blocked(self.before.x, self.before.z, self.before.rotation)
-        r.nav.note(obs.pose.x, obs.pose.z)
+        r.nav.record(self.before, obs.action, obs)  # the task's navigation learns from exploring too
         self.before = obs.pose
         if r.agent.steps >= r.limits.max_steps:
             raise BudgetExceeded(f"step budget of {r.limits.max_steps} spent exploring")

@@ -47,9 +47,7 @@ def _act(agent, view: MapView, action: str, trace: ExplorationTrace, nav: Naviga
     trace.steps += 1
     trace.positions.append((obs.pose.x, obs.pose.z))
     if nav is not None:
-        if action == "MoveAhead" and not obs.success:
-            nav.mark_blocked(before.x, before.z, before.rotation)
-        nav.note(obs.pose.x, obs.pose.z)
+        nav.record(before, action, obs)
     return obs
 
 
@@ -174,15 +172,13 @@ def explore_frontier(agent, view: MapView, budget: int, seed: int = 0,
                 return nav, relax, trav, best
         return None
 
-    def frontier(obstacle, explored):
-        return frontier_cells(obstacle, explored)
-
     def far_from_path(obstacle, explored):
-        been = np.array([view.frame.cell(x, z) for x, z in trace.positions] or [view.frame.cell(agent.last.pose.x, agent.last.pose.z)])
+        xz = trace.positions or [(agent.last.pose.x, agent.last.pose.z)]
+        been = np.unique(np.array([view.frame.cell(x, z) for x, z in xz]), axis=0)  # scans repeat a cell
         near = disk(explored.shape, been[[view.frame.inside(r, c) for r, c in been]], CLOSE_LOOK_M / view.frame.cell_m)
         return explored & ~obstacle & ~near
 
-    for target_of in (frontier, far_from_path):
+    for target_of in (frontier_cells, far_from_path):
         while trace.steps < budget:
             chosen = pick(target_of)
             if chosen is None:

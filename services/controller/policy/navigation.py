@@ -123,6 +123,13 @@ class Navigator:
         speed[self.visited & ~self.collisions] = 1.0
         return speed
 
+    def record(self, before, action: str, obs) -> None:
+        """What one action taught: a refused move marks the cells ahead, and where the agent
+        ended up is free. `before` is the pose it acted from (None when unknown)."""
+        if action == "MoveAhead" and not obs.success and before is not None:
+            self.mark_blocked(before.x, before.z, before.rotation)
+        self.note(obs.pose.x, obs.pose.z)
+
     def mark_blocked(self, x: float, z: float, rotation: float) -> None:
         """A MoveAhead from (x, z) failed: the cells just ahead are an obstacle."""
         hx, hz = heading_vector(rotation)
