@@ -143,9 +143,10 @@ def _parser() -> argparse.ArgumentParser:
     tp.add_argument("--out", required=True, help="the PNG to write")
     tp.add_argument("--after-expert", action="store_true", help="draw the state after replaying the expert, with its path")
     bp = sub.add_parser("bench", help="regenerate a measured report in docs/")
-    bp.add_argument("target", choices=["world", "planner", "learner", "vision", "language"],
+    bp.add_argument("target", choices=["world", "planner", "learner", "vision", "language", "language-selection"],
                     help="world: expert replay and simulator speed; planner: plan-eval and scaling; "
-                         "learner: clustering tables; vision: map update time; language: parse-eval of every parser")
+                         "learner: clustering tables; vision: map update time; language: parse-eval of every parser; "
+                         "language-selection: the learned parser's parts, measured on held-out parts of the train split")
     bp.add_argument("--domains", default="", help="planner: the learned domains (default: planner.domains)")
     bp.add_argument("--out", help="the Markdown report (default docs/<target>.md)")
     hp = sub.add_parser("health", help="exit 0 when a service answers SERVING (for container health checks)")
@@ -323,6 +324,9 @@ def _run(args, config) -> int:
         elif args.target == "language":
             from .llm.bench import bench_language
             bench_language(config, out)
+        elif args.target == "language-selection":
+            from .llm.selection import bench_language_selection
+            bench_language_selection(config, out)
         elif args.target == "vision":
             from .vision.bench import bench_vision
             bench_vision(config, out)

@@ -177,13 +177,40 @@ def test_grounding_in_the_scene_corrects_an_object_that_is_not_there():
     assert (goal["object"], goal["task_type"], goal["sliced"]) == ("Egg", "pick_and_place_simple", "False")
 
 
+def test_four_of_a_kind_in_the_scene_is_evidence_for_the_goals_class():
+    # ALFRED's generator sets out extra instances of what a task uses: learned from the examples
+    def ex(obj, scene):
+        return learned.Example("put it away", (), {"object": obj, "mrecep": ""}, scene)
+    examples = ([ex("Mug", ("Mug",) * 4 + ("Cup",)) for _ in range(20)] + [ex("Cup", ("Cup",) * 4 + ("Mug",))
+                                                                            for _ in range(20)]
+                + [ex("Cup", ("Cup", "Mug", "Mug")) for _ in range(10)])
+    ratios = learned.count_likelihood_ratios(examples)
+    assert ratios["object"][4] > 5 > 1 > ratios["object"][1]
+    dist = P(object={"Cup": 0.6, "Mug": 0.4}, parent="Cabinet")
+    scene = learned.Scene(Counter({"Cup": 1, "Mug": 4, "Cabinet": 1}))
+    assert learned.joint_decode(dist, scene)[0]["object"] == "Cup"
+    assert learned.joint_decode(dist, scene, count_ratios=ratios)[0]["object"] == "Mug"
+    assert learned.joint_decode(dist, None, count_ratios=ratios)[0]["object"] == "Cup"  # no scene, no counts
+
+
+def test_the_steps_pick_ups_and_put_downs_are_read_on_their_own():
+    steps = ("Walk to the counter.", "Pick up the spoon.", "Put the spoon in the bowl.", "Pick up the bowl.",
+             "Walk to the sink.", "Put the bowl in the sink.")
+    v = learned._views("Put a bowl with a spoon in the sink.", steps, use_steps=True)
+    assert (v["pick"], v["pick2"], v["put1"], v["put2"]) == (steps[1], steps[3], steps[2], steps[5])
+    assert v["shape"] == "npick2 nput2 nsteps6"
+    assert set(learned._views("Put a bowl in the sink.", (), use_steps=False)) == {"goal", "goal_chars"}
+
+
 def _small_train(n: int = 400):
     """Annotations of n trajectories spread evenly over the train split (it is sorted by type)."""
+    from services.common.alfred.layouts import scene_classes
     from services.common.alfred.loader import find_trajectories, load_trajectory
     paths = find_trajectories(ALFRED / "json_2.1.0" / "train")
     ex = []
     for t in (load_trajectory(p) for p in paths[:: max(1, len(paths) // n)][:n]):
-        ex += [learned.Example(a.task_desc, tuple(a.high_descs), learned.label_of(t)) for a in t.annotations]
+        ex += [learned.Example(a.task_desc, tuple(a.high_descs), learned.label_of(t), scene_classes(t, ALFRED))
+               for a in t.annotations]
     return ex
 
 
@@ -191,17 +218,21 @@ def test_learned_parser_training_is_reproducible_from_a_seed():
     ex = _small_train(150)
     a = learned.train_learned_parser(ALFRED, seed=3, examples=ex)
     b = learned.train_learned_parser(ALFRED, seed=3, examples=ex)
+    assert a.goal_encoder is not None  # the fine-tuned encoder is part of what is reproduced
     goals, steps = [e.goal for e in ex[:40]], [e.steps for e in ex[:40]]
-    for inputs in (False, True):
-        pa, pb = a.models(inputs).probabilities(goals, steps), b.models(inputs).probabilities(goals, steps)
-        assert pa == pb
-    assert a.data_hash == b.data_hash
+    for with_steps in (False, True):
+        assert a.probabilities(goals, steps, with_steps) == b.probabilities(goals, steps, with_steps)
+    assert a.count_ratios == b.count_ratios and a.data_hash == b.data_hash
+    c = learned.train_learned_parser(ALFRED, seed=4, examples=ex)
+    assert c.probabilities(goals, steps, False) != a.probabilities(goals, steps, False)
 
 
 def test_learned_parser_reads_real_annotations():
     from services.common.alfred import load_ontology
     from services.llm.parsers import LearnedParser, fields_of
-    model = learned.train_learned_parser(ALFRED, seed=0, examples=_small_train(1200))
+
+    from .helpers import PROJECT_CACHE
+    model = learned.load_learned_parser(ALFRED, PROJECT_CACHE)  # the model the service loads, trained once
     parser = LearnedParser(model, load_ontology(ALFRED).world_classes)
     got = fields_of(parser.parse(Instruction("Put a washed apple in the fridge.", ("Pick up the apple on the counter.",
                                                                                  "Rinse the apple in the sink.",

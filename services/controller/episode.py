@@ -9,6 +9,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -482,7 +483,9 @@ def needed_classes(goal: common_pb2.FormalGoal) -> list[tuple[frozenset[str], in
 
 def grounding_classes(inventory, pickupable: frozenset[str]) -> tuple[str, ...]:
     """Scene classes for parsing: the furniture and receptacles mapped (these are seen when
-    they are there), and every pickupable class twice, since small things may be out of sight
-    (inside a closed fridge) and must not be ruled out."""
+    they are there), and every pickupable class at least twice, since small things may be out of
+    sight (inside a closed fridge) and must not be ruled out; as often as it was mapped when that
+    is more (the parser weighs candidates by their instance counts)."""
     fixed = sorted({o.object_class for o in inventory} - pickupable)
-    return tuple(fixed) + tuple(sorted(pickupable)) * 2
+    mapped = Counter(o.object_class for o in inventory if o.object_class in pickupable)
+    return tuple(fixed) + tuple(c for c in sorted(pickupable) for _ in range(max(2, mapped[c])))

@@ -151,7 +151,7 @@ class LanguageEngine:
         """The task type by the learned model's task-type classifier, and its probability."""
         ins = check_instruction(Instruction(goal, tuple(steps)), self.cfg.max_input_chars)
         model = self.learned_model()
-        P = model.models(bool(ins.steps)).probabilities([ins.goal], [ins.steps])[0]["task_type"]
+        P = model.probabilities([ins.goal], [ins.steps], bool(ins.steps))[0]["task_type"]
         task_type, p = max(P.items(), key=lambda kv: kv[1])
         english = learned.english_share(ins.goal, model.vocabulary)
         LLM_REQUESTS.labels("learned", "ClassifyTask", "ok").inc()

@@ -9,23 +9,12 @@ from collections import Counter, defaultdict
 from pathlib import Path
 from typing import Callable
 
-from ..common.alfred.layouts import load_layout
+from ..common.alfred.layouts import scene_classes
 from ..common.alfred.loader import iter_trajectories
 from .learned import FIELDS, label_of
 from .parsers import Instruction, InstructionError, ParseResult, fields_of
 
 ParseFn = Callable[[Instruction], ParseResult]
-
-
-def scene_classes(traj, alfred_root: Path) -> tuple[str, ...]:
-    """What a robot would know of the scene after looking around: each object instance's class,
-    and the fixed receptacles of the floor plan."""
-    instances = [p.object_class for p in traj.scene.object_poses]
-    try:
-        fixed = sorted(load_layout(Path(alfred_root), traj.floor_plan).object_classes - set(instances))
-    except FileNotFoundError:
-        fixed = []
-    return tuple(instances) + tuple(fixed)
 
 
 def annotations(data_dir: Path, alfred_root: Path, with_steps: bool, with_scene: bool, limit: int | None = None):

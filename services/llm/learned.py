@@ -3,8 +3,11 @@ movable receptacle, toggle target, sliced), trained on the train split's annotat
 `pddl_params`, then a joint decoder that picks the most probable *consistent* goal: the task
 type fixes which fields are empty, and when the scene's classes are known the goal must be
 possible there (the object present, twice for Pick Two; a knife for a sliced object; the
-receptacles present). TF-IDF over words and characters of the goal sentence, and over the
-steps (all of them, the pick-up step, the last two) when they are given; logistic regression.
+receptacles present) and weighed by how many instances of each candidate the scene holds.
+TF-IDF over words and characters of the goal sentence, and over the steps (all of them, the
+first and second pick-up, the first and second put-down, the last two, and their counts) when
+they are given; logistic regression. The goal sentence alone is read by a fine-tuned sentence
+encoder too (goal_encoder.py), whose field distributions are mixed with the regression's.
 
 Trained only on `<alfred-root>/json_2.1.0/train`, cached under the data's content hash and the
 seed, so an evaluation never trains on what it reads."""
@@ -23,15 +26,23 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
+from ..common.alfred.layouts import scene_classes
 from ..common.alfred.loader import data_hash, iter_trajectories
 from ..common.alfred.records import TASK_TYPES
+from .goal_encoder import GoalEncoder, train_goal_encoder
 
 log = logging.getLogger(__name__)
 FIELDS = ("task_type", "object", "parent", "mrecep", "toggle", "sliced")
 INPUTS = ("goal", "goal+steps")
-MODEL_VERSION = 3  # bump when features or decoding change, so caches are rebuilt
+MODEL_VERSION = 4  # bump when features or decoding change, so caches are rebuilt
 KNIVES = ("Knife", "ButterKnife")
 PICKUP = re.compile(r"\b(pick|take|grab|get|remove|lift|retrieve|collect)\b", re.I)
+PUTDOWN = re.compile(r"\b(put|place|set|drop|insert|leave|deposit)\b", re.I)
+COUNTED_FIELDS = ("object", "mrecep")  # movable things, whose instance count in a scene varies
+MAX_COUNT = 4  # counts of 4 or more share one likelihood ratio
+# The fine-tuned goal encoder's share of the (geometric) mix with the regression, per input;
+# chosen on a held-out part of the train split (docs/language.md).
+ENCODER_WEIGHT = {"goal": 0.7, "goal+steps": 0.0}
 
 
 @dataclass(frozen=True)
@@ -39,6 +50,7 @@ class Example:
     goal: str
     steps: tuple[str, ...]
     labels: dict = field(default_factory=dict)  # field -> str ("True"/"False" for sliced)
+    scene: tuple[str, ...] = ()  # the scene's classes, one per instance (layouts.scene_classes)
 
 
 def label_of(traj) -> dict:
@@ -47,17 +59,31 @@ def label_of(traj) -> dict:
             "mrecep": p.mrecep_target, "toggle": p.toggle_target, "sliced": str(bool(p.object_sliced))}
 
 
+def examples_of(traj, alfred_root: Path) -> list[Example]:
+    labels, scene = label_of(traj), scene_classes(traj, alfred_root)
+    return [Example(a.task_desc, tuple(a.high_descs), labels, scene) for a in traj.annotations]
+
+
 def train_examples(train_dir: Path) -> list[Example]:
-    return [Example(a.task_desc, tuple(a.high_descs), label_of(t))
-            for t in iter_trajectories(train_dir) for a in t.annotations]
+    """Every annotation under `<alfred-root>/json_2.1.0/train`, with its scene's classes."""
+    alfred_root = Path(train_dir).parent.parent
+    return [e for t in iter_trajectories(train_dir) for e in examples_of(t, alfred_root)]
 
 
-def _views(goal: str, steps: Sequence[str], use_steps: bool) -> dict[str, str]:
+def _views(goal: str, steps: Sequence[str], use_steps: bool, step_structure: bool = True) -> dict[str, str]:
     v = {"goal": goal, "goal_chars": goal}
-    if use_steps:
-        pick = next((s for s in steps if PICKUP.search(s)), "")
-        v.update(steps=" ".join(steps), pick=pick, last=steps[-1] if steps else "",
-                 second_last=steps[-2] if len(steps) > 1 else "")
+    if use_steps and not step_structure:  # the version-3 views, kept for the selection report
+        v.update(steps=" ".join(steps), pick=next((s for s in steps if PICKUP.search(s)), ""),
+                 last=steps[-1] if steps else "", second_last=steps[-2] if len(steps) > 1 else "")
+    elif use_steps:
+        # A movable receptacle is the second thing picked up and the first thing put something
+        # in; Pick Two picks up twice; so the pick-ups and put-downs are read on their own.
+        picks = [s for s in steps if PICKUP.search(s)]
+        puts = [s for s in steps if PUTDOWN.search(s)]
+        v.update(steps=" ".join(steps), pick=picks[0] if picks else "", pick2=picks[1] if len(picks) > 1 else "",
+                 put1=puts[0] if puts else "", put2=puts[1] if len(puts) > 1 else "",
+                 last=steps[-1] if steps else "", second_last=steps[-2] if len(steps) > 1 else "",
+                 shape=f"npick{min(len(picks), 4)} nput{min(len(puts), 4)} nsteps{min(len(steps), 9)}")
     return v
 
 
@@ -67,10 +93,11 @@ class FieldModels:
     use_steps: bool
     vectorizers: dict
     classifiers: dict  # field -> LogisticRegression
+    step_structure: bool = True
 
     def features(self, goals: Sequence[str], steps: Sequence[Sequence[str]]):
         from scipy.sparse import hstack
-        views = [_views(g, s, self.use_steps) for g, s in zip(goals, steps)]
+        views = [_views(g, s, self.use_steps, self.step_structure) for g, s in zip(goals, steps)]
         return hstack([vec.transform([v[k] for v in views]) for k, vec in self.vectorizers.items()]).tocsr()
 
     def probabilities(self, goals: Sequence[str], steps: Sequence[Sequence[str]]) -> list[dict[str, dict[str, float]]]:
@@ -90,12 +117,12 @@ class ConstantField:
 
 
 def fit_field_models(examples: Sequence[Example], use_steps: bool, seed: int = 0, C: float = 10.0,
-                     n_jobs: int = 2) -> FieldModels:
+                     n_jobs: int = 2, step_structure: bool = True) -> FieldModels:
     from joblib import Parallel, delayed
     from scipy.sparse import hstack
     from sklearn.feature_extraction.text import TfidfVectorizer
     from sklearn.linear_model import LogisticRegression
-    views = [_views(e.goal, e.steps, use_steps) for e in examples]
+    views = [_views(e.goal, e.steps, use_steps, step_structure) for e in examples]
     vectorizers = {}
     for k in views[0]:
         vectorizers[k] = (TfidfVectorizer(analyzer="char_wb", ngram_range=(2, 5), sublinear_tf=True, min_df=3)
@@ -108,7 +135,7 @@ def fit_field_models(examples: Sequence[Example], use_steps: bool, seed: int = 0
             return f, ConstantField(y[0])
         return f, LogisticRegression(C=C, max_iter=3000, random_state=seed).fit(X, y)
     fitted = Parallel(n_jobs=n_jobs, prefer="threads")(delayed(fit)(f) for f in FIELDS)
-    return FieldModels(use_steps, vectorizers, dict(fitted))
+    return FieldModels(use_steps, vectorizers, dict(fitted), step_structure)
 
 
 # Joint decoding -----------------------------------------------------------------------------
@@ -131,9 +158,48 @@ def _ranked(dist: dict[str, float], k: int, keep=lambda v: True) -> list[tuple[s
     return [(v, p) for v, p in sorted(dist.items(), key=lambda kv: -kv[1]) if keep(v)][:k]
 
 
-def joint_decode(P: dict[str, dict[str, float]], scene: Scene | None = None, k: int = 8) -> tuple[dict, float]:
+def count_likelihood_ratios(examples: Sequence[Example]) -> dict[str, tuple[float, ...]]:
+    """For each counted field, P(n instances in the scene | the class is the goal's) over
+    P(n instances | a class the field takes elsewhere, present but not the goal's), for n = 0..4+
+    (index 0 unused: the goal's class is always present). ALFRED's task generator sets out extra
+    instances of what a task uses, so four of a kind is strong evidence; elsewhere the ratio is
+    near one. Add-one smoothed."""
+    out = {}
+    for f in COUNTED_FIELDS:
+        values = {e.labels[f] for e in examples} - {""}
+        goal_n, other_n = Counter(), Counter()
+        for e in examples:
+            truth = e.labels[f]
+            if not truth or not e.scene:
+                continue
+            counts = Counter(e.scene)
+            goal_n[min(counts[truth], MAX_COUNT)] += 1
+            other_n.update(min(n, MAX_COUNT) for c, n in counts.items() if c != truth and c in values)
+        g, o = sum(goal_n.values()), sum(other_n.values())
+        out[f] = tuple(1.0 if n == 0 or not g or not o else
+                       ((goal_n[n] + 1) / (g + MAX_COUNT)) / ((other_n[n] + 1) / (o + MAX_COUNT))
+                       for n in range(MAX_COUNT + 1))
+    return out
+
+
+def weigh_by_counts(P: dict[str, dict[str, float]], scene: Scene, ratios: dict[str, tuple[float, ...]]) -> dict:
+    """The field distributions times each candidate's instance-count likelihood ratio, renormalized."""
+    out = dict(P)
+    for f, r in ratios.items():
+        w = {v: p * (r[min(scene.counts.get(v, 0), MAX_COUNT)] if v else 1.0) for v, p in P[f].items()}
+        z = sum(w.values()) or 1.0
+        out[f] = {v: x / z for v, x in w.items()}
+    return out
+
+
+def joint_decode(P: dict[str, dict[str, float]], scene: Scene | None = None, k: int = 8,
+                 count_ratios: dict[str, tuple[float, ...]] | None = None) -> tuple[dict, float]:
     """The most probable goal that is consistent with its task type and, given a scene, possible
-    in it. Returns the fields and the goal's probability under the field models."""
+    in it (candidates weighed by their instance counts when `count_ratios` are given). Returns
+    the fields and the goal's score under the field models."""
+    if scene is not None and count_ratios:
+        P = weigh_by_counts(P, scene, count_ratios)
+
     def present(n: int = 1):
         return lambda v: scene is None or scene.has(v, n)
     lg = lambda p: math.log(max(p, 1e-12))  # noqa: E731
@@ -175,13 +241,39 @@ class LearnedParserModel:
     seed: int
     by_inputs: dict  # "goal" | "goal+steps" -> FieldModels
     vocabulary: frozenset  # words of the training goals, for the English-ness check
+    count_ratios: dict = field(default_factory=dict)  # count_likelihood_ratios of the training scenes
+    goal_encoder: GoalEncoder | None = None
 
     def models(self, with_steps: bool) -> FieldModels:
         return self.by_inputs["goal+steps" if with_steps else "goal"]
 
+    def probabilities(self, goals: Sequence[str], steps: Sequence[Sequence[str]], with_steps: bool) -> list[dict]:
+        """Each instruction's field distributions: the regression's, mixed with the goal
+        encoder's where it has a share."""
+        P = self.models(with_steps).probabilities(goals, steps)
+        w = ENCODER_WEIGHT["goal+steps" if with_steps else "goal"]
+        if self.goal_encoder is None or w <= 0:
+            return P
+        return [mix_geometric(e, p, w) for e, p in zip(self.goal_encoder.probabilities(goals), P)]
+
+    def decode(self, P: dict, scene: Scene | None) -> tuple[dict, float]:
+        return joint_decode(P, scene, count_ratios=self.count_ratios)
+
+
+def mix_geometric(a: dict, b: dict, w: float) -> dict:
+    """Per field, the normalized weighted geometric mean of two distributions (weight w on a)."""
+    out = {}
+    for f in b:
+        values = set(a.get(f, {})) | set(b[f])
+        m = {v: math.exp(w * math.log(max(a.get(f, {}).get(v, 0.0), 1e-9))
+                         + (1 - w) * math.log(max(b[f].get(v, 0.0), 1e-9))) for v in values}
+        z = sum(m.values())
+        out[f] = {v: x / z for v, x in m.items()}
+    return out
+
 
 def train_learned_parser(train_dir: Path, seed: int = 0, examples: Sequence[Example] | None = None,
-                         progress: bool = False) -> LearnedParserModel:
+                         progress: bool = False, goal_encoder: bool = True) -> LearnedParserModel:
     examples = list(examples) if examples is not None else train_examples(train_dir)
     if not examples:
         raise ValueError(f"no training annotations under {train_dir}")
@@ -190,14 +282,20 @@ def train_learned_parser(train_dir: Path, seed: int = 0, examples: Sequence[Exam
         if progress:
             log.info("training the learned parser (%s) on %d annotations", inputs, len(examples))
         by_inputs[inputs] = fit_field_models(examples, use_steps=inputs == "goal+steps", seed=seed)
+    encoder = None
+    if goal_encoder and any(w > 0 for w in ENCODER_WEIGHT.values()):
+        encoder = train_goal_encoder([e.goal for e in examples], [e.labels for e in examples], FIELDS, seed=seed,
+                                     progress=progress)
     vocab = frozenset(w for e in examples for w in re.findall(r"[a-z]+", e.goal.lower()))
-    digest = hashlib.sha256(repr([(e.goal, e.steps, sorted(e.labels.items())) for e in examples]).encode()).hexdigest()
-    return LearnedParserModel(digest, seed, by_inputs, vocab)
+    digest = hashlib.sha256(repr([(e.goal, e.steps, sorted(e.labels.items()), e.scene)
+                                  for e in examples]).encode()).hexdigest()
+    return LearnedParserModel(digest, seed, by_inputs, vocab, count_likelihood_ratios(examples), encoder)
 
 
 def load_learned_parser(alfred_root: Path, cache_dir: Path | None, seed: int = 0, progress: bool = False) -> LearnedParserModel:
     """The parser trained on `<alfred_root>/json_2.1.0/train`, from the cache when the data's
-    hash, the seed and the model version match; trained (about two minutes) otherwise."""
+    hash, the seed and the model version match; trained (about fifteen minutes on two cores,
+    most of it fine-tuning the goal encoder) otherwise."""
     train_dir = Path(alfred_root) / "json_2.1.0" / "train"
     if not train_dir.is_dir():
         raise FileNotFoundError(f"the learned parser trains on {train_dir}, which does not exist")

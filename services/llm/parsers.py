@@ -92,9 +92,9 @@ class LearnedParser:
 
     def parse(self, ins: Instruction) -> ParseResult:
         with_steps = self.use_steps and bool(ins.steps)
-        P = self.model.models(with_steps).probabilities([ins.goal], [ins.steps])[0]
+        P = self.model.probabilities([ins.goal], [ins.steps], with_steps)[0]
         scene = learned.Scene.of(ins.scene_classes) if self.use_scene else None
-        fields, p = learned.joint_decode(P, scene)
+        fields, p = self.model.decode(P, scene)
         english = learned.english_share(ins.goal + " " + " ".join(ins.steps), self.model.vocabulary)
         confidence = p * min(1.0, english / 0.6)  # mostly unknown words: not an instruction we learned
         m_name, m_args = method_form(ins.goal, fields, self.classes)

@@ -32,3 +32,15 @@ def load_layout(alfred_root: Path, floor_plan: str) -> FloorPlanLayout:
         raise ValueError(f"{npy}: expected a (K, 2) array, got shape {reachable.shape}")
     poses = {k: (float(v[0]), float(v[1]), int(v[2]), int(v[3])) for k, v in openable.items()}
     return FloorPlanLayout(floor_plan, reachable.astype(np.float64), frozenset(classes), poses)
+
+
+def scene_classes(traj, alfred_root: Path) -> tuple[str, ...]:
+    """What a robot would know of a trajectory's scene after looking around: each object
+    instance's class (one entry per instance, so counts matter), and the fixed receptacles of
+    the floor plan."""
+    instances = [p.object_class for p in traj.scene.object_poses]
+    try:
+        fixed = sorted(load_layout(Path(alfred_root), traj.floor_plan).object_classes - set(instances))
+    except FileNotFoundError:
+        fixed = []
+    return tuple(instances) + tuple(fixed)
