@@ -5,8 +5,8 @@ its mean-pooled tokens, trained end to end on the sum of the fields' cross-entro
 Words alone leave a goal sentence ambiguous more often than the steps do ("a chilled apple",
 "a heated mug", "a rinsed fork"), and a bag of n-grams does not carry what a paraphrase shares;
 fine-tuned, the encoder reads the goal sentence better than TF-IDF with logistic regression, and
-the mix of the two better than either (docs/language.md). On CPU it trains in about ten
-minutes on the train split and reads about a hundred sentences a second."""
+the mix of the two better than either (docs/language-selection.md). On two CPU cores it
+fine-tunes on the train split in about twelve minutes."""
 from __future__ import annotations
 
 import os

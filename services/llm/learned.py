@@ -6,8 +6,9 @@ possible there (the object present, twice for Pick Two; a knife for a sliced obj
 receptacles present) and weighed by how many instances of each candidate the scene holds.
 TF-IDF over words and characters of the goal sentence, and over the steps (all of them, the
 first and second pick-up, the first and second put-down, the last two, and their counts) when
-they are given; logistic regression. The goal sentence alone is read by a fine-tuned sentence
-encoder too (goal_encoder.py), whose field distributions are mixed with the regression's.
+they are given; logistic regression. The goal sentence is read by a fine-tuned sentence
+encoder too (goal_encoder.py), whose field distributions are mixed with the regression's, with
+the larger share when the steps are not given.
 
 Trained only on `<alfred-root>/json_2.1.0/train`, cached under the data's content hash and the
 seed, so an evaluation never trains on what it reads."""
@@ -41,8 +42,8 @@ PUTDOWN = re.compile(r"\b(put|place|set|drop|insert|leave|deposit)\b", re.I)
 COUNTED_FIELDS = ("object", "mrecep")  # movable things, whose instance count in a scene varies
 MAX_COUNT = 4  # counts of 4 or more share one likelihood ratio
 # The fine-tuned goal encoder's share of the (geometric) mix with the regression, per input;
-# chosen on a held-out part of the train split (docs/language.md).
-ENCODER_WEIGHT = {"goal": 0.7, "goal+steps": 0.0}
+# chosen on held-out parts of the train split (docs/language-selection.md).
+ENCODER_WEIGHT = {"goal": 0.7, "goal+steps": 0.3}
 
 
 @dataclass(frozen=True)
