@@ -17,6 +17,7 @@ from typing import Sequence
 import numpy as np
 
 FIELD_DROPOUT = 0.1
+MAX_TOKENS = 40  # goal sentences are short; the few longer ones are cut
 
 
 def _minilm_path() -> str:
@@ -55,7 +56,7 @@ class GoalEncoder:
     """The fine-tuned weights and each field's values; the network is rebuilt on first use."""
     values: dict  # field -> tuple of values, in head order
     state: dict  # the network's weights (CPU tensors)
-    max_length: int = 40
+    max_length: int = MAX_TOKENS
     _loaded: tuple | None = field(default=None, repr=False, compare=False)
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False, compare=False)
 
@@ -118,7 +119,8 @@ def train_goal_encoder(texts: Sequence[str], labels: Sequence[dict], fields: Seq
         order = rng.permutation(n)
         for k in range(0, n, batch_size):
             idx = order[k:k + batch_size]
-            enc = tok([texts[i] or " " for i in idx], padding=True, truncation=True, max_length=40, return_tensors="pt")
+            enc = tok([texts[i] or " " for i in idx], padding=True, truncation=True, max_length=MAX_TOKENS,
+                      return_tensors="pt")
             logits = net(enc)
             loss = sum(loss_fn(logits[f], targets[f][idx]) for f in fields)
             opt.zero_grad()

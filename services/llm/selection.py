@@ -54,8 +54,10 @@ def bench_language_selection(config, out: Path, seed: int = 0) -> dict:
     root = config.alfred_path
     groups = [(t.path, t.floor_plan, learned.examples_of(t, root)) for t in iter_trajectories(root / "json_2.1.0" / "train")]
     results: dict[str, list] = {}
+    sizes: dict[str, tuple[int, int]] = {}
     for split, (train, held) in holdouts(groups, seed).items():
         rows = results[split] = []
+        sizes[split] = (len(train), len(held))
         ratios = learned.count_likelihood_ratios(train)
         goals, steps = [e.goal for e in held], [e.steps for e in held]
         encoder = train_goal_encoder([e.goal for e in train], [e.labels for e in train], learned.FIELDS, seed=seed,
@@ -77,7 +79,6 @@ def bench_language_selection(config, out: Path, seed: int = 0) -> dict:
             mixed = [learned.mix_geometric(a, b, w) for a, b in zip(P_enc, P_steps)]
             rows.append(("goal+steps", f"pick-ups and put-downs and encoder ({w:.0%} encoder), counts",
                          score(held, mixed, ratios)))
-        results[split + " sizes"] = [len(train), len(held)]
     took = round(time.time() - t0)
     lines = ["# Language: how the learned parser's parts were chosen", "",
              f"Regenerate with `{COMMAND}` (took {took} s on this machine: 2 cores, no GPU). Only the train split is "
@@ -89,7 +90,7 @@ def bench_language_selection(config, out: Path, seed: int = 0) -> dict:
              "(`learned.count_likelihood_ratios`); `encoder` is the fine-tuned goal encoder (`goal_encoder.py`), "
              "mixed geometrically with the regression. What the parser uses is set in `learned.ENCODER_WEIGHT`.", ""]
     for split in ("trials", "floor plans"):
-        n_train, n_held = results[split + " sizes"]
+        n_train, n_held = sizes[split]
         lines += [f"## Held out: {split} ({n_held} annotations held out, {n_train} trained on)", "",
                   "| inputs | parts | exact match | movable receptacle | worst task type |",
                   "| --- | --- | ---: | ---: | --- |"]
