@@ -187,7 +187,9 @@ def stack(tmp_path_factory):
 
 def test_an_episode_end_to_end_on_a_real_trajectory(stack):
     traj = first_of("pick_and_place_simple")
-    report = run_scored_episode(traj, 0, knowledge(), stack.make_runtime)
+    # annotation 1 ("Place book on right bedside table"): annotation 0 names only "the table" in a
+    # room with a dining table too, a parsing question parse-eval measures, not this test's
+    report = run_scored_episode(traj, 1, knowledge(), stack.make_runtime)
     assert report.goal == report.truth  # the goal sentence parsed right
     assert report.plan and report.plan[0][0] == "GotoLocation"
     assert report.success and report.failure_stage == "none" and report.goal_condition == 1.0
