@@ -274,7 +274,7 @@ def mix_geometric(a: dict, b: dict, w: float) -> dict:
 
 
 def train_learned_parser(train_dir: Path, seed: int = 0, examples: Sequence[Example] | None = None,
-                         progress: bool = False, goal_encoder: bool = True) -> LearnedParserModel:
+                         progress: bool = False) -> LearnedParserModel:
     examples = list(examples) if examples is not None else train_examples(train_dir)
     if not examples:
         raise ValueError(f"no training annotations under {train_dir}")
@@ -284,7 +284,7 @@ def train_learned_parser(train_dir: Path, seed: int = 0, examples: Sequence[Exam
             log.info("training the learned parser (%s) on %d annotations", inputs, len(examples))
         by_inputs[inputs] = fit_field_models(examples, use_steps=inputs == "goal+steps", seed=seed)
     encoder = None
-    if goal_encoder and any(w > 0 for w in ENCODER_WEIGHT.values()):
+    if any(w > 0 for w in ENCODER_WEIGHT.values()):
         encoder = train_goal_encoder([e.goal for e in examples], [e.labels for e in examples], FIELDS, seed=seed,
                                      progress=progress)
     vocab = frozenset(w for e in examples for w in re.findall(r"[a-z]+", e.goal.lower()))

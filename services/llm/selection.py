@@ -75,10 +75,10 @@ def bench_language_selection(config, out: Path, seed: int = 0) -> dict:
         rows.append(("goal+steps", "regression, version-3 step views, counts", score(held, P_v3, ratios)))
         P_steps = learned.fit_field_models(train, use_steps=True, seed=seed).probabilities(goals, steps)
         rows.append(("goal+steps", "regression, pick-ups and put-downs, counts", score(held, P_steps, ratios)))
-        for w in MIXES[:1]:
-            mixed = [learned.mix_geometric(a, b, w) for a, b in zip(P_enc, P_steps)]
-            rows.append(("goal+steps", f"pick-ups and put-downs and encoder ({w:.0%} encoder), counts",
-                         score(held, mixed, ratios)))
+        w = MIXES[0]  # the steps carry most of it: only the smallest share is tried
+        mixed = [learned.mix_geometric(a, b, w) for a, b in zip(P_enc, P_steps)]
+        rows.append(("goal+steps", f"pick-ups and put-downs and encoder ({w:.0%} encoder), counts",
+                     score(held, mixed, ratios)))
     took = round(time.time() - t0)
     lines = ["# Language: how the learned parser's parts were chosen", "",
              f"Regenerate with `{COMMAND}` (took {took} s on this machine: 2 cores, no GPU). Only the train split is "
