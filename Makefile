@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STUBS  := services/common/pb/common_pb2.py
 
-.PHONY: help setup protos up down status test clean
+.PHONY: help setup protos up down status lint test clean
 .DEFAULT_GOAL := help
 
 help:
@@ -12,7 +12,8 @@ help:
 	@echo "make up      start the Zenoh router and the five services in the background (supervised)"
 	@echo "make down    stop them"
 	@echo "make status  health, pid, uptime and restarts of each service"
-	@echo "make test    run the test suite (pytest)"
+	@echo "make lint    ruff (lint and format) and the type check of the shared core and its contracts"
+	@echo "make test    lint, then the test suite (pytest)"
 
 setup: $(VENV)/.installed $(STUBS)
 
@@ -26,10 +27,10 @@ $(VENV)/.installed: pyproject.toml
 	touch $@
 
 $(STUBS): $(wildcard protos/*.proto) $(VENV)/.installed
-	$(BIN)/python -m services.common.protogen
+	$(BIN)/python -m htnlift.common.protogen
 
 protos: $(VENV)/.installed
-	$(BIN)/python -m services.common.protogen
+	$(BIN)/python -m htnlift.common.protogen
 
 up: setup
 	$(BIN)/htnlift up
@@ -40,7 +41,12 @@ down:
 status:
 	$(BIN)/htnlift status
 
-test: setup
+lint: setup
+	$(BIN)/ruff check services tests setup.py
+	$(BIN)/ruff format --check services tests setup.py
+	$(BIN)/mypy services/common
+
+test: setup lint
 	$(BIN)/python -m pytest -q
 
 clean:

@@ -1,4 +1,5 @@
 """Shared access to the real ALFRED data in ../shared for tests."""
+
 from __future__ import annotations
 
 from functools import lru_cache
@@ -6,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from services.common.alfred import find_trajectories, load_ontology, load_trajectory
-from services.common.config import load_config
+from htnlift.common.alfred import find_trajectories, load_ontology, load_trajectory
+from htnlift.common.config import load_config
 
 ALFRED_ROOT = load_config(None).alfred_path
 VALID_SEEN = ALFRED_ROOT / "json_2.1.0" / "valid_seen"
@@ -23,8 +24,11 @@ def valid_seen():
 
 @lru_cache(maxsize=1)
 def knowledge():
-    from services.controller.sim.knowledge import KnowledgeBase
-    return KnowledgeBase(VALID_SEEN, ALFRED_ROOT, load_ontology(ALFRED_ROOT), cache_dir=CACHE, trajectories=valid_seen())
+    from htnlift.sim.knowledge import KnowledgeBase
+
+    return KnowledgeBase(
+        VALID_SEEN, ALFRED_ROOT, load_ontology(ALFRED_ROOT), cache_dir=CACHE, trajectories=valid_seen()
+    )
 
 
 def first_of(task_type: str, pred=lambda t: True):
@@ -32,15 +36,17 @@ def first_of(task_type: str, pred=lambda t: True):
 
 
 def world_of(traj):
-    from services.controller.sim.world import World
+    from htnlift.sim.world import World
+
     return World(traj, knowledge())
 
 
 def face(world, obj, max_range: float = 1.2) -> bool:
     """Teleport the agent (a test's privilege) to a reachable cell from which obj is visible."""
-    from services.controller.sim.goals import GoalSpec
-    from services.controller.sim.oracle import Oracle
-    return Oracle(world, GoalSpec("pick_and_place_simple", obj.cls)).teleport_to_view(obj.id, max_range)
+    from htnlift.common.goal import FormalGoal
+    from htnlift.sim.oracle import Oracle
+
+    return Oracle(world, FormalGoal("pick_and_place_simple", obj.cls)).teleport_to_view(obj.id, max_range)
 
 
 def by_class(world, cls):

@@ -2,7 +2,7 @@ from __future__ import annotations
 
 import pytest
 
-from services.stack.router import router_reachable
+from htnlift.stack.router import router_reachable
 
 from .helpers import spawn, stop, wait_until, write_stack_config
 

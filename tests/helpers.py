@@ -1,5 +1,6 @@
 """Helpers for tests that run real processes: a router, services, the supervisor, on
 127.0.0.1 with free ports."""
+
 from __future__ import annotations
 
 import os
@@ -8,13 +9,13 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import yaml
 
-from services.common.config import SERVICE_NAMES, Config, load_config
-from services.common.rpc import health_status
+from htnlift.common.config import SERVICE_NAMES, Config, load_config
+from htnlift.common.rpc import health_status
 
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
 PROJECT_CACHE = load_config(None, env={}).cache_path
@@ -61,8 +62,10 @@ def clean_env(**extra: str) -> dict[str, str]:
     return env
 
 
-def spawn(args: list[str], config_path: Path | None, env: dict[str, str] | None = None, log: Path | None = None) -> subprocess.Popen:
-    argv = [sys.executable, "-m", "services.cli"] + (["--config", str(config_path)] if config_path else []) + args
+def spawn(
+    args: list[str], config_path: Path | None, env: dict[str, str] | None = None, log: Path | None = None
+) -> subprocess.Popen:
+    argv = [sys.executable, "-m", "htnlift.cli"] + (["--config", str(config_path)] if config_path else []) + args
     out = log.open("ab") if log else subprocess.DEVNULL
     proc = subprocess.Popen(argv, cwd=PROJECT_ROOT, env=env or clean_env(), stdout=out, stderr=subprocess.STDOUT)
     proc.log_path = log  # type: ignore[attr-defined]
@@ -82,17 +85,20 @@ def stop(proc: subprocess.Popen, timeout_s: float = 10) -> int:
 
 def wait_serving(target: str, proc: subprocess.Popen | None = None, timeout_s: float = 30) -> None:
     """Wait for SERVING; if the process dies first, fail at once with its log."""
+
     def ready() -> bool:
         if proc is not None and proc.poll() is not None:
             log = getattr(proc, "log_path", None)
             text = log.read_text()[-3000:] if log and log.exists() else "(no log)"
             raise AssertionError(f"process for {target} exited with {proc.returncode}:\n{text}")
         return health_status(target, timeout_s=0.5) == "SERVING"
+
     wait_until(ready, timeout_s, f"{target} SERVING")
 
 
 def ensure_trained_parser() -> None:
     """Train (once, into the shared cache) the learned parser the llm service loads, so a
     service's first request does not wait minutes for it."""
-    from services.llm.learned import load_learned_parser
+    from htnlift.llm.learned import load_learned_parser
+
     load_learned_parser(load_config(None, env={}).alfred_path, PROJECT_CACHE)

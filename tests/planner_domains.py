@@ -1,11 +1,12 @@
 """Domains written by hand for the planner's tests: methods by hand on the shared schema
 (types, predicates, primitive actions of services/common/alfred/hddl.py)."""
+
 from __future__ import annotations
 
 import json
 from pathlib import Path
 
-from services.common.alfred.hddl import domain_text
+from htnlift.common.alfred.hddl import domain_text
 
 SIMPLE_TASKS = """
   (:task solve :parameters (?obj - thing ?parent - thing))
@@ -37,8 +38,11 @@ HEAT_TASKS = """
   (:task heatobject :parameters (?o - thing))
   (:task sliceobject :parameters (?o - thing))"""
 
-HEAT_METHODS = SIMPLE_METHODS.replace("(:method recipe0", "(:method unused-simple").replace(
-    "(solve ?obj ?parent)", "(solve ?obj ?parent ?obj)") + """
+HEAT_METHODS = (
+    SIMPLE_METHODS.replace("(:method recipe0", "(:method unused-simple").replace(
+        "(solve ?obj ?parent)", "(solve ?obj ?parent ?obj)"
+    )
+    + """
   (:method heat :parameters (?o - thing ?m - microwave ?c - thing) :task (heatobject ?o)
     :precondition (and (in ?m ?c)) :ordered-subtasks (and (open ?m) (put ?o ?m ?c) (close ?m) (heat-on ?m ?o) (toggle-off ?m) (open ?m) (pickup ?o ?m) (close ?m)))
   (:method slice-it :parameters (?o - thing ?r - thing ?k - knife) :task (sliceobject ?o)
@@ -53,6 +57,7 @@ HEAT_METHODS = SIMPLE_METHODS.replace("(:method recipe0", "(:method unused-simpl
     :ordered-subtasks (and (gotolocation ?ksrc) (pickupobject ?k) (gotolocation ?src) (sliceobject ?obj)
                            (gotolocation ?src) (putobject ?k ?src) (pickup-slice ?slice ?obj ?src) (gotolocation ?m)
                            (heatobject ?slice) (gotolocation ?parent) (putobject ?slice ?parent)))"""
+)
 
 # Unsolvable and recursive: a depth-bounded search never ends. For the timeout tests.
 HARD_TASKS = """
@@ -84,6 +89,7 @@ def write_domains(root: Path, ontology, hard: bool = False, broken: bool = False
         files["pick_clean_then_place_in_recep"] = "(define (domain broken) (:requirements :hierarchy) (:task solve"
     for name, text in files.items():
         (root / f"{name}.hddl").write_text(text)
-    (root / "manifest.json").write_text(json.dumps(
-        {"version": root.name, "domains": {k: {"files": [f"{k}.hddl"]} for k in files}}))
+    (root / "manifest.json").write_text(
+        json.dumps({"version": root.name, "domains": {k: {"files": [f"{k}.hddl"]} for k in files}})
+    )
     return root

@@ -1,4 +1,5 @@
 """The ALFRED data model on the real data: walking at any depth, typed records, clear errors."""
+
 from __future__ import annotations
 
 import json
@@ -6,8 +7,18 @@ import shutil
 
 import pytest
 
-from services.common.alfred import (TASK_TYPES, AlfredFormatError, class_of, data_hash, find_trajectories,
-                                    format_id, load_layout, load_ontology, load_trajectory, pivot_of)
+from htnlift.common.alfred import (
+    TASK_TYPES,
+    AlfredFormatError,
+    class_of,
+    data_hash,
+    find_trajectories,
+    format_id,
+    load_layout,
+    load_ontology,
+    load_trajectory,
+    pivot_of,
+)
 
 from .alfred import ALFRED_ROOT, VALID_SEEN, needs_alfred, valid_seen
 

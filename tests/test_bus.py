@@ -1,4 +1,5 @@
 """Pub/sub and liveliness between separate processes through a real Zenoh router."""
+
 from __future__ import annotations
 
 import subprocess
@@ -7,16 +8,16 @@ import threading
 
 import numpy as np
 
-from services.common.bus import Bus, camera_key
-from services.common.messages import CameraFrame
+from htnlift.common.bus import Bus, camera_key
+from htnlift.common.messages import CameraFrame
 
 from .helpers import PROJECT_ROOT, clean_env, spawn, stop, wait_serving, wait_until
 
 PUBLISHER = """
 import sys, time, numpy as np
-from services.common.bus import Bus, camera_key
-from services.common.config import load_config
-from services.common.messages import AgentPose, CameraFrame
+from htnlift.common.bus import Bus, camera_key
+from htnlift.common.config import load_config
+from htnlift.common.messages import AgentPose, CameraFrame
 cfg = load_config(sys.argv[1])
 with Bus(cfg.bus) as bus:
     for step in range(60):

@@ -1,4 +1,5 @@
 """Codec round trips of every bus message type, and refusal of what is not a message."""
+
 from __future__ import annotations
 
 import msgpack
@@ -8,23 +9,38 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from services.common import codec
-from services.common.messages import (AgentPose, CameraFrame, DomainVersionAnnounced, EpisodeEvent,
-                                      MapSnapshot)
+from htnlift.common import codec
+from htnlift.common.messages import AgentPose, CameraFrame, DomainVersionAnnounced, EpisodeEvent, MapSnapshot
 
 POSE = AgentPose(x=1.25, y=0.9, z=-2.5, rotation=90.0, horizon=30.0)
 SAMPLES = {
     "AgentPose": POSE,
     "CameraFrame": CameraFrame(
-        robot="r1", episode_id="e1", step=7, pose=POSE,
+        robot="r1",
+        episode_id="e1",
+        step=7,
+        pose=POSE,
         depth=np.random.default_rng(0).random((300, 300), dtype=np.float32),
         instance_ids=np.arange(300 * 300, dtype=np.int32).reshape(300, 300) % 17,
-        classes={1: "Apple", 16: "CounterTop"}, stamp=12.5),
-    "MapSnapshot": MapSnapshot(robot="r1", episode_id="e1", step=3, cell_m=0.05, origin_x=-6.0, origin_z=-6.0,
-                               channels=["Apple", "obstacle", "explored"],
-                               data=np.zeros((3, 240, 240), dtype=np.uint8)),
-    "DomainVersionAnnounced": DomainVersionAnnounced(version="v0003", directory="/d/v0003", manifest_sha256="ab" * 32,
-                                                     domains={"pick_and_place_simple": "pick_and_place_simple.hddl"}),
+        classes={1: "Apple", 16: "CounterTop"},
+        stamp=12.5,
+    ),
+    "MapSnapshot": MapSnapshot(
+        robot="r1",
+        episode_id="e1",
+        step=3,
+        cell_m=0.05,
+        origin_x=-6.0,
+        origin_z=-6.0,
+        channels=["Apple", "obstacle", "explored"],
+        data=np.zeros((3, 240, 240), dtype=np.uint8),
+    ),
+    "DomainVersionAnnounced": DomainVersionAnnounced(
+        version="v0003",
+        directory="/d/v0003",
+        manifest_sha256="ab" * 32,
+        domains={"pick_and_place_simple": "pick_and_place_simple.hddl"},
+    ),
     "EpisodeEvent": EpisodeEvent(robot="r1", episode_id="e1", stage="planning", detail="PLAN 12 steps", step=40),
 }
 
@@ -66,9 +82,16 @@ def test_schema_version_travels_and_is_checked():
         codec.decode(msgpack.packb(raw))
 
 
-@pytest.mark.parametrize("payload", [b"", b"\xc1garbage", msgpack.packb([1, 2]),
-                                     msgpack.packb({"schema": 1, "type": "Nope", "body": {}}),
-                                     msgpack.packb({"schema": 1, "type": "AgentPose", "body": {"x": 1}})])
+@pytest.mark.parametrize(
+    "payload",
+    [
+        b"",
+        b"\xc1garbage",
+        msgpack.packb([1, 2]),
+        msgpack.packb({"schema": 1, "type": "Nope", "body": {}}),
+        msgpack.packb({"schema": 1, "type": "AgentPose", "body": {"x": 1}}),
+    ],
+)
 def test_garbage_is_refused(payload):
     with pytest.raises(codec.CodecError):
         codec.decode(payload)
@@ -80,8 +103,12 @@ def test_unregistered_type_cannot_be_encoded():
 
 
 @settings(max_examples=60, deadline=None)
-@given(hnp.arrays(dtype=st.sampled_from([np.uint8, np.int32, np.int64, np.float32, np.float64, np.bool_]),
-                  shape=hnp.array_shapes(min_dims=1, max_dims=3, max_side=16)))
+@given(
+    hnp.arrays(
+        dtype=st.sampled_from([np.uint8, np.int32, np.int64, np.float32, np.float64, np.bool_]),
+        shape=hnp.array_shapes(min_dims=1, max_dims=3, max_side=16),
+    )
+)
 def test_arrays_round_trip(arr):
     snap = MapSnapshot(robot="r", episode_id="e", step=0, cell_m=0.05, origin_x=0, origin_z=0, channels=[], data=arr)
     back = codec.decode(codec.encode(snap))

@@ -1,8 +1,10 @@
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 
-from services.common.config import PROJECT_ROOT, ConfigError, load_config
+from htnlift.common.config import ConfigError, load_config
 
 
 def test_defaults_bind_loopback():
@@ -10,14 +12,21 @@ def test_defaults_bind_loopback():
     assert cfg.bus.connect == ["tcp/127.0.0.1:7447"] and cfg.router.listen == ["tcp/127.0.0.1:7447"]
     for name in ("llm", "vision", "planner", "controller", "learner"):
         assert cfg.service(name).host == "127.0.0.1"
-    assert cfg.alfred_path == (PROJECT_ROOT / "../shared/alfred").resolve()
+    assert cfg.alfred_path == (Path.cwd() / "../shared/alfred").resolve()  # the working directory, never the install
 
 
 def test_file_then_environment(tmp_path):
     f = tmp_path / "c.yaml"
     f.write_text("robot: kitchen1\nplanner:\n  grpc_port: 6000\nbus:\n  mode: peer\n")
-    cfg = load_config(f, env={"HTNLIFT_PLANNER__GRPC_PORT": "6001", "HTNLIFT_BUS__CONNECT": "tcp/a:1, tcp/b:2",
-                              "HTNLIFT_ALFRED_ROOT": "/data/alfred", "HTNLIFT_BUS__MULTICAST_SCOUTING": "no"})
+    cfg = load_config(
+        f,
+        env={
+            "HTNLIFT_PLANNER__GRPC_PORT": "6001",
+            "HTNLIFT_BUS__CONNECT": "tcp/a:1, tcp/b:2",
+            "HTNLIFT_ALFRED_ROOT": "/data/alfred",
+            "HTNLIFT_BUS__MULTICAST_SCOUTING": "no",
+        },
+    )
     assert cfg.robot == "kitchen1" and cfg.bus.mode == "peer"
     assert cfg.planner.grpc_port == 6001 and cfg.planner.target == "127.0.0.1:6001"
     assert cfg.bus.connect == ["tcp/a:1", "tcp/b:2"] and cfg.bus.multicast_scouting is False
@@ -30,13 +39,16 @@ def test_config_file_from_environment(tmp_path):
     assert load_config(None, env={"HTNLIFT_CONFIG": str(f)}).robot == "r9"
 
 
-@pytest.mark.parametrize("text,env,match", [
-    ("plannr:\n  grpc_port: 1\n", {}, "unknown key.*plannr"),
-    ("planner:\n  grpc_port: many\n", {}, "planner.grpc_port: expected int"),
-    ("- a\n- b\n", {}, "top level must be a mapping"),
-    ("a: [\n", {}, "not valid YAML"),
-    ("", {"HTNLIFT_BUS__MULTICAST_SCOUTING": "maybe"}, "bus.multicast_scouting: expected a boolean"),
-])
+@pytest.mark.parametrize(
+    "text,env,match",
+    [
+        ("plannr:\n  grpc_port: 1\n", {}, "unknown key.*plannr"),
+        ("planner:\n  grpc_port: many\n", {}, "planner.grpc_port: expected int"),
+        ("- a\n- b\n", {}, "top level must be a mapping"),
+        ("a: [\n", {}, "not valid YAML"),
+        ("", {"HTNLIFT_BUS__MULTICAST_SCOUTING": "maybe"}, "bus.multicast_scouting: expected a boolean"),
+    ],
+)
 def test_bad_config_names_the_problem(tmp_path, text, env, match):
     f = tmp_path / "c.yaml"
     f.write_text(text)

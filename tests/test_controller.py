@@ -1,24 +1,28 @@
 """The low-level policy and the episode runner: fast marching to a goal, the search prior,
 exploration filling the map, the noise model, recovery and re-planning, and whole episodes on
 real valid_seen trajectories with the real learned domains and parser."""
+
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from services.common.alfred import load_ontology
-from services.common.config import load_config
-from services.common.pb import common_pb2
-from services.controller.episode import EpisodeLimits, EpisodeRunner, StepFailed, _aligned_cells, needed_classes
-from services.controller.evaluate import run_scored_episode
-from services.controller.policy.exploration import explore
-from services.controller.policy.navigation import GridFrame, Navigator, disk
-from services.controller.policy.search import learn_search_prior
-from services.controller.sim.agent import AgentInterface
-from services.vision.mapping import MapFeed, SemanticMap
-from services.vision.segmentation import NoiseModel
+from htnlift.common.alfred import load_ontology
+from htnlift.common.config import load_config
+from htnlift.common.goal import FormalGoal
+from htnlift.common.grid import GridFrame
+from htnlift.controller.approach import _aligned_cells
+from htnlift.controller.episode import EpisodeLimits, EpisodeRunner, StepFailed, needed_classes
+from htnlift.controller.policy.exploration import explore
+from htnlift.controller.policy.navigation import Navigator, disk
+from htnlift.controller.policy.search import learn_search_prior
+from htnlift.evaluation.episodes import run_scored_episode
+from htnlift.sim.agent import AgentInterface
+from htnlift.vision.mapping import MapFeed, SemanticMap
+from htnlift.vision.segmentation import NoiseModel
 
-from .alfred import ALFRED_ROOT, VALID_SEEN as VALID_SEEN_DIR, first_of, knowledge, needs_alfred, valid_seen, world_of
+from .alfred import ALFRED_ROOT, first_of, knowledge, needs_alfred, valid_seen, world_of
+from .alfred import VALID_SEEN as VALID_SEEN_DIR
 
 pytestmark = [needs_alfred, pytest.mark.timeout(1200)]  # the first run trains the parser (minutes)
 ONT = load_ontology(ALFRED_ROOT)
@@ -34,6 +38,7 @@ class Walker:
     def act(self, a):
         if a == "MoveAhead":
             import math
+
             r = math.radians(self.rotation)
             nx, nz = self.x + 0.25 * math.sin(r), self.z + 0.25 * math.cos(r)
             if self.blocked(nx, nz):
@@ -47,9 +52,9 @@ class Walker:
 def test_fast_marching_reaches_the_goal_around_a_wall_and_stops_at_the_distance():
     frame = GridFrame(0.0, 0.0, 0.05, 120)  # 6 m square
     obstacle = np.zeros((120, 120), dtype=bool)
-    obstacle[60, 0:100] = True             # a wall across z = 3 m with a gap at x > 5 m
+    obstacle[60, 0:100] = True  # a wall across z = 3 m with a gap at x > 5 m
     nav = Navigator(frame)
-    target = np.array([[100, 20]])         # the object at z = 5 m, x = 1 m
+    target = np.array([[100, 20]])  # the object at z = 5 m, x = 1 m
     goal = disk(obstacle.shape, target, 0.75 / 0.05) & ~disk(obstacle.shape, target, 0.3 / 0.05)
     trav = nav.traversible(obstacle, (1.0, 1.0))
     dist = nav.distance_field(trav, goal)
@@ -70,8 +75,8 @@ def test_fast_marching_reaches_the_goal_around_a_wall_and_stops_at_the_distance(
 def test_cells_stood_on_are_free_and_a_walled_in_agent_is_let_out():
     frame = GridFrame(0.0, 0.0, 0.05, 120)
     obstacle = np.zeros((120, 120), dtype=bool)
-    obstacle[40:80, 40:80] = True          # the map claims a 2 m block of furniture round the agent
-    obstacle[100:115, 100:115] = True      # and a real one far away
+    obstacle[40:80, 40:80] = True  # the map claims a 2 m block of furniture round the agent
+    obstacle[100:115, 100:115] = True  # and a real one far away
     nav = Navigator(frame)
     inside = (3.0, 3.0)
     trav = nav.traversible(obstacle, inside)
@@ -82,16 +87,16 @@ def test_cells_stood_on_are_free_and_a_walled_in_agent_is_let_out():
     relaxed = nav.traversible(obstacle, inside, relax_m=1.0)
     assert np.isfinite(nav.distance_field(relaxed, goal)[frame.cell(*inside)])
     assert not relaxed[frame.cell(5.5, 5.5)]  # far obstacles still count
-    nav.note(2.25, 3.0)                       # the agent has stood here: free whatever the map says
+    nav.note(2.25, 3.0)  # the agent has stood here: free whatever the map says
     assert nav.traversible(obstacle, inside)[frame.cell(2.25, 3.0)]
-    nav.mark_blocked(2.25, 3.0, 270)          # a bump outranks having been near
+    nav.mark_blocked(2.25, 3.0, 270)  # a bump outranks having been near
     assert not nav.traversible(obstacle, inside)[frame.cell(2.05, 3.0)]
 
 
 def test_the_speed_field_keeps_paths_off_furniture_and_on_floor_already_walked():
     frame = GridFrame(0.0, 0.0, 0.05, 80)
     obstacle = np.zeros((80, 80), dtype=bool)
-    obstacle[20:60, 20:60] = True          # a block in the middle: round it left or right, as far either way
+    obstacle[20:60, 20:60] = True  # a block in the middle: round it left or right, as far either way
     start, goal_xz = (2.0, 0.5), (2.0, 3.5)
 
     def walk(walked_x):
@@ -113,25 +118,29 @@ def test_the_speed_field_keeps_paths_off_furniture_and_on_floor_already_walked()
             xs.append(w.x)
         assert np.hypot(w.x - goal_xz[0], w.z - goal_xz[1]) <= 0.2
         return xs
-    assert max(walk(3.5)) >= 3.25          # the way walked before, not the equally long other one
+
+    assert max(walk(3.5)) >= 3.25  # the way walked before, not the equally long other one
     assert min(walk(0.5)) <= 0.75
 
 
 def test_what_a_plan_needs_on_the_map_follows_the_task_type():
     def needs(**goal):
-        return {(tuple(sorted(a)), n) for a, n in needed_classes(common_pb2.FormalGoal(**goal))}
+        return {(tuple(sorted(a)), n) for a, n in needed_classes(FormalGoal(**goal))}
+
     assert needs(task_type="pick_two_obj_and_place", object="Book", parent="Desk") == {(("Book",), 2), (("Desk",), 1)}
     assert (("Microwave",), 1) in needs(task_type="pick_heat_then_place_in_recep", object="Egg", parent="CounterTop")
     clean = needs(task_type="pick_clean_then_place_in_recep", object="Mug", parent="Cabinet")
     assert {(("SinkBasin",), 1), (("Faucet",), 1)} <= clean
-    assert (("ButterKnife", "Knife"), 1) in needs(task_type="pick_and_place_simple", object="Apple", parent="Fridge", sliced=True)
+    assert (("ButterKnife", "Knife"), 1) in needs(
+        task_type="pick_and_place_simple", object="Apple", parent="Fridge", sliced=True
+    )
 
 
 def test_small_targets_are_approached_in_line_with_a_heading():
     frame = GridFrame(0.0, 0.0, 0.05, 60)
     aligned = _aligned_cells(frame, (60, 60), 1.5, 1.5)
     assert aligned[frame.cell(1.5, 0.5)] and aligned[frame.cell(0.5, 1.5)]  # straight south and west of it
-    assert not aligned[frame.cell(0.5, 0.5)]                              # on the diagonal: out of view after a turn
+    assert not aligned[frame.cell(0.5, 0.5)]  # on the diagonal: out of view after a turn
 
 
 def test_search_prior_sends_the_agent_to_a_likely_receptacle():
@@ -154,6 +163,7 @@ def test_frontier_exploration_maps_the_goal_objects_and_random_covers_less():
         assert trace.steps <= budget
         _, explored = feed.layers()
         return explored.sum(), {o.object_class for o in feed.map.objects(ONT.receptacles, ONT.pickupable)}
+
     assert run("frontier", 40)[0] > run("random", 40)[0]  # the same steps see more
     assert {"Microwave", traj.pddl_params.parent_target} <= run("frontier", 150)[1]
 
@@ -177,9 +187,10 @@ def test_noise_model_misses_and_misclassifies_at_its_rates():
 
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory):
-    from services.controller.runtime import LocalStack
+    from htnlift.controller.runtime import LocalStack
 
     from .test_stack_episode import learned_domains
+
     s = LocalStack(load_config(None), learned_domains(tmp_path_factory.mktemp("domains")))
     yield s
     s.close()
@@ -201,7 +212,7 @@ def test_a_failed_step_is_recovered_or_re_planned(stack):
     traj = first_of("pick_and_place_simple")
     agent = AgentInterface(world_of(traj))
     runner = EpisodeRunner(agent, stack.make_runtime(agent, "t"), EpisodeLimits())
-    real = runner.interact
+    real = runner.approach.interact
     calls = {"n": 0}
 
     def flaky(action, sid):  # the first pick-up fails as if the gripper slipped
@@ -209,7 +220,8 @@ def test_a_failed_step_is_recovered_or_re_planned(stack):
         if action == "PickupObject" and calls["n"] == 1:
             return False
         return real(action, sid)
-    runner.interact = flaky
+
+    runner.approach.interact = flaky
     out = runner.run(traj.annotations[0].task_desc, traj.annotations[0].high_descs)
     assert calls["n"] >= 3 and out.plan_completed
     assert any(a.action == "RotateLeft" for a in out.actions)  # the sidestep
@@ -224,14 +236,23 @@ def test_unreachable_targets_end_in_a_clear_failure_not_a_hang(stack):
     assert out.reason and out.stage in ("planning", "control", "vision", "language")
     assert agent.steps <= 60
     with pytest.raises(StepFailed):
-        runner.target_of("Nothing_99")
-
+        runner.belief.target_of("Nothing_99")
 
 
 def test_map_eval_reports_targets_errors_coverage_and_draws_maps(tmp_path):
-    from services.vision.evaluate import map_eval
-    r = map_eval(VALID_SEEN_DIR, ALFRED_ROOT, None, "frontier", 120, "miss=0.1,misclassify=0.05", limit=2,
-                 png_dir=tmp_path, progress=False)
+    from htnlift.evaluation.maps import map_eval
+
+    r = map_eval(
+        VALID_SEEN_DIR,
+        ALFRED_ROOT,
+        None,
+        "frontier",
+        120,
+        "miss=0.1,misclassify=0.05",
+        limit=2,
+        png_dir=tmp_path,
+        progress=False,
+    )
     assert r["episodes"] == 2 and 0 <= r["targets_located_rate"] <= r["targets_found_rate"] <= 1
     assert r["position_error_m"]["p50"] is not None and r["position_error_m"]["p50"] < 0.5
     assert 0.3 < r["coverage"] <= 1 and r["frame_ms"]["p50"] > 0

@@ -1,5 +1,6 @@
 """deploy/ cannot run here (no Docker engine): check that every service, port, metric path and
 address it names agrees with the code's configuration."""
+
 from __future__ import annotations
 
 import re
@@ -8,7 +9,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from services.common.config import SERVICE_NAMES, load_config
+from htnlift.common.config import SERVICE_NAMES, load_config
 
 DEPLOY = Path(__file__).resolve().parents[1] / "deploy"
 CFG = load_config(None, env={})
@@ -37,7 +38,10 @@ def test_compose_services_ports_and_health():
         assert published == {cfg.grpc_port, cfg.metrics_port}
         assert all(p.startswith("127.0.0.1:") for p in svc["ports"])  # loopback unless configured
     for dep in ("llm", "vision", "planner"):
-        assert compose["controller"]["environment"][f"HTNLIFT_{dep.upper()}__ADDRESS"] == f"{dep}:{CFG.service(dep).grpc_port}"
+        assert (
+            compose["controller"]["environment"][f"HTNLIFT_{dep.upper()}__ADDRESS"]
+            == f"{dep}:{CFG.service(dep).grpc_port}"
+        )
 
 
 def test_prometheus_scrapes_every_metrics_endpoint():
@@ -71,7 +75,9 @@ def test_k8s_deployments_services_and_autoscalers():
     by_kind = {}
     for d in docs:
         by_kind.setdefault(d["kind"], {})[d["metadata"]["name"]] = d
-    assert set(SERVICE_NAMES) | {"zenoh"} <= set(by_kind["Deployment"]) and set(SERVICE_NAMES) | {"zenoh"} <= set(by_kind["Service"])
+    assert set(SERVICE_NAMES) | {"zenoh"} <= set(by_kind["Deployment"]) and set(SERVICE_NAMES) | {"zenoh"} <= set(
+        by_kind["Service"]
+    )
     for name in SERVICE_NAMES:
         cfg = CFG.service(name)
         pod = by_kind["Deployment"][name]["spec"]["template"]
@@ -94,14 +100,17 @@ def test_k8s_deployments_services_and_autoscalers():
 @pytest.mark.parametrize("name", SERVICE_NAMES)
 def test_health_command_matches_service(name, tmp_path):
     # the probe the images use is a real subcommand of the CLI
-    from services.cli import _parser
+    from htnlift.cli import _parser
+
     args = _parser().parse_args(["health", name])
     assert args.command == "health" and args.service == name
 
 
 def test_grafana_dashboard_plots_the_planner_metrics():
     import json
-    from services.planner import engine
+
+    from htnlift.planner import engine
+
     dash = json.loads((DEPLOY / "grafana" / "planner-dashboard.json").read_text())
     exprs = " ".join(t["expr"] for p in dash["panels"] for t in p["targets"])
     for metric in (engine.SEARCH_SECONDS, engine.TIMEOUTS, engine.ERRORS, engine.OVERRUNS, engine.INFLIGHT):

@@ -1,5 +1,6 @@
 """Language: constrained decoding, the dissertation's NL2FL steps, the learned parser, input
 checks. The service itself is exercised in test_llm_service.py."""
+
 from __future__ import annotations
 
 import json
@@ -10,30 +11,64 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from services.llm import constrained, learned
-from services.llm.constrained import SchemaError, accepts, choices_node, compile_schema, decode
-from services.llm.nl2fl import formalize, parameterize, repair_json
-from services.llm.parsers import Instruction, InstructionError, check_instruction, read_task_type
+from htnlift.llm import constrained, learned
+from htnlift.llm.constrained import SchemaError, accepts, choices_node, compile_schema, decode
+from htnlift.llm.nl2fl import formalize, parameterize, repair_json
+from htnlift.llm.parsers import Instruction, InstructionError, check_instruction, read_task_type
 
 from .alfred import ALFRED_ROOT as ALFRED
 
 # A vocabulary like a byte-level BPE's: every single character, plus multi-character pieces.
-CHARS = list('{}[],:"-.0123456789 abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ_\n\\\'')
-VOCAB = CHARS + ['{"', '":', '","', '"}', '},', 'true', 'false', 'null', '12', '3.5', '"A', 'pple', 'Apple"',
-                 '"Pan"', 'Pa', 'n"', '[]', '[{', '}]', ' {', '"x":"', 'é', '\ufffd']
+CHARS = list("{}[],:\"-.0123456789 abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ_\n\\'")
+VOCAB = CHARS + [
+    '{"',
+    '":',
+    '","',
+    '"}',
+    "},",
+    "true",
+    "false",
+    "null",
+    "12",
+    "3.5",
+    '"A',
+    "pple",
+    'Apple"',
+    '"Pan"',
+    "Pa",
+    'n"',
+    "[]",
+    "[{",
+    "}]",
+    " {",
+    '"x":"',
+    "é",
+    "\ufffd",
+]
 EOS = len(VOCAB)
 
 leaf = st.one_of(
-    st.just({"type": "string", "maxLength": 6}), st.just({"type": "integer"}), st.just({"type": "number"}),
-    st.just({"type": "boolean"}), st.just({"type": "null"}),
-    st.lists(st.sampled_from(["Apple", "Pan", "PanX", "", "a b", 3, True, None]), min_size=1, max_size=4).map(lambda v: {"enum": v}),
+    st.just({"type": "string", "maxLength": 6}),
+    st.just({"type": "integer"}),
+    st.just({"type": "number"}),
+    st.just({"type": "boolean"}),
+    st.just({"type": "null"}),
+    st.lists(st.sampled_from(["Apple", "Pan", "PanX", "", "a b", 3, True, None]), min_size=1, max_size=4).map(
+        lambda v: {"enum": v}
+    ),
 )
-schemas = st.recursive(leaf, lambda kids: st.one_of(
-    st.dictionaries(st.sampled_from(["task_type", "object", "x", "n"]), kids, max_size=3).map(
-        lambda d: {"type": "object", "properties": d}),
-    st.tuples(kids, st.integers(0, 2), st.integers(0, 2)).map(
-        lambda t: {"type": "array", "items": t[0], "minItems": min(t[1], t[2]), "maxItems": max(t[1], t[2])}),
-), max_leaves=6)
+schemas = st.recursive(
+    leaf,
+    lambda kids: st.one_of(
+        st.dictionaries(st.sampled_from(["task_type", "object", "x", "n"]), kids, max_size=3).map(
+            lambda d: {"type": "object", "properties": d}
+        ),
+        st.tuples(kids, st.integers(0, 2), st.integers(0, 2)).map(
+            lambda t: {"type": "array", "items": t[0], "minItems": min(t[1], t[2]), "maxItems": max(t[1], t[2])}
+        ),
+    ),
+    max_leaves=6,
+)
 
 
 def valid(schema: dict, value) -> bool:
@@ -42,11 +77,17 @@ def valid(schema: dict, value) -> bool:
         return any(value == v and type(value) is type(v) for v in schema["enum"])
     t = schema["type"]
     if t == "object":
-        return isinstance(value, dict) and list(value) == list(schema["properties"]) and all(
-            valid(s, value[k]) for k, s in schema["properties"].items())
+        return (
+            isinstance(value, dict)
+            and list(value) == list(schema["properties"])
+            and all(valid(s, value[k]) for k, s in schema["properties"].items())
+        )
     if t == "array":
-        return isinstance(value, list) and schema["minItems"] <= len(value) <= schema["maxItems"] and all(
-            valid(schema["items"], v) for v in value)
+        return (
+            isinstance(value, list)
+            and schema["minItems"] <= len(value) <= schema["maxItems"]
+            and all(valid(schema["items"], v) for v in value)
+        )
     if t == "string":
         return isinstance(value, str) and len(value) <= schema["maxLength"]
     if t == "integer":
@@ -59,30 +100,45 @@ def valid(schema: dict, value) -> bool:
 
 
 @settings(max_examples=150, deadline=None)
-@given(schema=schemas, seed=st.integers(0, 2**31), budget=st.integers(1, 60), temperature=st.sampled_from([0.0, 0.7, 1.5]))
+@given(
+    schema=schemas, seed=st.integers(0, 2**31), budget=st.integers(1, 60), temperature=st.sampled_from([0.0, 0.7, 1.5])
+)
 def test_constrained_decoding_never_leaves_the_schema(schema, seed, budget, temperature):
     rng = np.random.default_rng(seed)
     node = compile_schema(schema)
-    out = decode(lambda ids: rng.normal(size=EOS + 1) * 4, VOCAB, EOS, node, max_tokens=budget,
-                 temperature=temperature, rng=rng)
+    out = decode(
+        lambda ids: rng.normal(size=EOS + 1) * 4, VOCAB, EOS, node, max_tokens=budget, temperature=temperature, rng=rng
+    )
     assert accepts(node, out.text), out.text
     assert valid(schema, json.loads(out.text)), (schema, out.text)
 
 
 @settings(max_examples=100, deadline=None)
-@given(choices=st.lists(st.sampled_from(["Pan", "PanX", "Apple", "pick_two_obj_and_place", "a", "ab"]), min_size=1, max_size=5),
-       seed=st.integers(0, 2**31), budget=st.integers(1, 30))
+@given(
+    choices=st.lists(
+        st.sampled_from(["Pan", "PanX", "Apple", "pick_two_obj_and_place", "a", "ab"]), min_size=1, max_size=5
+    ),
+    seed=st.integers(0, 2**31),
+    budget=st.integers(1, 30),
+)
 def test_choices_decode_to_exactly_one_of_them(choices, seed, budget):
     rng = np.random.default_rng(seed)
-    out = decode(lambda ids: rng.normal(size=EOS + 1) * 4, VOCAB, EOS, choices_node(choices), max_tokens=budget,
-                 temperature=1.0, rng=rng)
+    out = decode(
+        lambda ids: rng.normal(size=EOS + 1) * 4,
+        VOCAB,
+        EOS,
+        choices_node(choices),
+        max_tokens=budget,
+        temperature=1.0,
+        rng=rng,
+    )
     assert out.text in choices
 
 
 def test_decoding_follows_the_model_where_it_may():
     node = compile_schema({"type": "object", "properties": {"object": {"enum": ["Apple", "Pan"]}}})
     want = '{"object":"Pan"}'
-    pieces = ['{"', 'object', '":', '"Pan"', '}']
+    pieces = ['{"', "object", '":', '"Pan"', "}"]
     vocab = VOCAB + ["object"]
 
     def logits(ids):  # the model wants one fixed piece at each step, and an unquoted Pan first
@@ -92,6 +148,7 @@ def test_decoding_follows_the_model_where_it_may():
             z[vocab.index(pieces[step])] = 10
         z[vocab.index("Pa")] = 20 if step == 3 else 0  # a prefix of the value is allowed too
         return z
+
     out = decode(logits, vocab, len(vocab), node, max_tokens=20)
     assert out.text == want and out.finish_reason == "stop"
 
@@ -103,8 +160,16 @@ def test_unsupported_schemas_are_refused():
 
 
 def test_completion_finishes_any_prefix():
-    node = compile_schema({"type": "object", "properties": {"a": {"type": "array", "items": {"type": "integer"}, "minItems": 2},
-                                                            "b": {"enum": ["xy", "x"]}, "c": {"type": "number"}}})
+    node = compile_schema(
+        {
+            "type": "object",
+            "properties": {
+                "a": {"type": "array", "items": {"type": "integer"}, "minItems": 2},
+                "b": {"enum": ["xy", "x"]},
+                "c": {"type": "number"},
+            },
+        }
+    )
     doc = '{"a":[12,3],"b":"xy","c":3.5}'
     for i in range(len(doc)):
         state = constrained.feed_text(constrained.start(node), doc[:i])
@@ -114,6 +179,7 @@ def test_completion_finishes_any_prefix():
 
 # The dissertation's post-processing (section 4.5) ------------------------------------------------
 
+
 def test_formalize_and_parameterize_the_dissertation_examples():
     classes = frozenset({"Spatula", "SinkBasin", "Knife", "Book", "Cabinet", "Dresser", "ToiletPaper", "Floor"})
     template = {"Action": "place", "Object": "spatula", "Into": "the sink"}
@@ -122,7 +188,7 @@ def test_formalize_and_parameterize_the_dissertation_examples():
     assert (m.m_name, m.m_args) == ("place", ("Spatula", "SinkBasin"))
     nav = repair_json('{"Action": "turn", "Direction": "left", "Preposition": "face", "Landmark": "dresser"}')
     assert parameterize(nav, classes).m_name == "GotoLocation" and parameterize(nav, classes).m_args == ("Dresser",)
-    knife = repair_json('Action: pick up\nObject: yellow-handled knife\nFrom: the wall')
+    knife = repair_json("Action: pick up\nObject: yellow-handled knife\nFrom: the wall")
     assert parameterize(knife, classes).m_args == ("Knife",)
 
 
@@ -148,6 +214,7 @@ def test_bad_instructions_get_a_code():
 
 # The learned parser --------------------------------------------------------------------------
 
+
 def P(**fields):
     """Field distributions: field=value or field={value: p}."""
     out = {}
@@ -158,18 +225,30 @@ def P(**fields):
 
 
 def test_joint_decoding_keeps_the_task_types_structure():
-    dist = P(task_type={"look_at_obj_in_light": 0.6, "pick_and_place_simple": 0.4}, object={"Book": 1.0},
-             parent={"": 0.45, "Desk": 0.55}, toggle={"": 0.4, "DeskLamp": 0.6})
+    dist = P(
+        task_type={"look_at_obj_in_light": 0.6, "pick_and_place_simple": 0.4},
+        object={"Book": 1.0},
+        parent={"": 0.45, "Desk": 0.55},
+        toggle={"": 0.4, "DeskLamp": 0.6},
+    )
     goal, _ = learned.joint_decode(dist)
     assert goal["task_type"] == "look_at_obj_in_light" and goal["toggle"] == "DeskLamp" and goal["parent"] == ""
-    dist = P(task_type="pick_and_place_with_movable_recep", object="Spoon", parent="SinkBasin",
-             mrecep={"": 0.8, "Mug": 0.15, "Cup": 0.05})
+    dist = P(
+        task_type="pick_and_place_with_movable_recep",
+        object="Spoon",
+        parent="SinkBasin",
+        mrecep={"": 0.8, "Mug": 0.15, "Cup": 0.05},
+    )
     assert learned.joint_decode(dist)[0]["mrecep"] == "Mug"
 
 
 def test_grounding_in_the_scene_corrects_an_object_that_is_not_there():
-    dist = P(task_type={"pick_two_obj_and_place": 0.55, "pick_and_place_simple": 0.45},
-             object={"Potato": 0.7, "Egg": 0.3}, parent="Fridge", sliced={"True": 0.6, "False": 0.4})
+    dist = P(
+        task_type={"pick_two_obj_and_place": 0.55, "pick_and_place_simple": 0.45},
+        object={"Potato": 0.7, "Egg": 0.3},
+        parent="Fridge",
+        sliced={"True": 0.6, "False": 0.4},
+    )
     assert learned.joint_decode(dist)[0]["object"] == "Potato"
     scene = learned.Scene(Counter({"Egg": 1, "Fridge": 1}))
     goal, _ = learned.joint_decode(dist, scene)
@@ -181,9 +260,12 @@ def test_four_of_a_kind_in_the_scene_is_evidence_for_the_goals_class():
     # ALFRED's generator sets out extra instances of what a task uses: learned from the examples
     def ex(obj, scene):
         return learned.Example("put it away", (), {"object": obj, "mrecep": ""}, scene)
-    examples = ([ex("Mug", ("Mug",) * 4 + ("Cup",)) for _ in range(20)] + [ex("Cup", ("Cup",) * 4 + ("Mug",))
-                                                                            for _ in range(20)]
-                + [ex("Cup", ("Cup", "Mug", "Mug")) for _ in range(10)])
+
+    examples = (
+        [ex("Mug", ("Mug",) * 4 + ("Cup",)) for _ in range(20)]
+        + [ex("Cup", ("Cup",) * 4 + ("Mug",)) for _ in range(20)]
+        + [ex("Cup", ("Cup", "Mug", "Mug")) for _ in range(10)]
+    )
     ratios = learned.count_likelihood_ratios(examples)
     assert ratios["object"][4] > 5 > 1 > ratios["object"][1]
     dist = P(object={"Cup": 0.6, "Mug": 0.4}, parent="Cabinet")
@@ -194,8 +276,14 @@ def test_four_of_a_kind_in_the_scene_is_evidence_for_the_goals_class():
 
 
 def test_the_steps_pick_ups_and_put_downs_are_read_on_their_own():
-    steps = ("Walk to the counter.", "Pick up the spoon.", "Put the spoon in the bowl.", "Pick up the bowl.",
-             "Walk to the sink.", "Put the bowl in the sink.")
+    steps = (
+        "Walk to the counter.",
+        "Pick up the spoon.",
+        "Put the spoon in the bowl.",
+        "Pick up the bowl.",
+        "Walk to the sink.",
+        "Put the bowl in the sink.",
+    )
     v = learned._views("Put a bowl with a spoon in the sink.", steps, use_steps=True)
     assert (v["pick"], v["pick2"], v["put1"], v["put2"]) == (steps[1], steps[3], steps[2], steps[5])
     assert v["shape"] == "npick2 nput2 nsteps6"
@@ -204,13 +292,16 @@ def test_the_steps_pick_ups_and_put_downs_are_read_on_their_own():
 
 def _small_train(n: int = 400):
     """Annotations of n trajectories spread evenly over the train split (it is sorted by type)."""
-    from services.common.alfred.layouts import scene_classes
-    from services.common.alfred.loader import find_trajectories, load_trajectory
+    from htnlift.common.alfred.layouts import scene_classes
+    from htnlift.common.alfred.loader import find_trajectories, load_trajectory
+
     paths = find_trajectories(ALFRED / "json_2.1.0" / "train")
     ex = []
     for t in (load_trajectory(p) for p in paths[:: max(1, len(paths) // n)][:n]):
-        ex += [learned.Example(a.task_desc, tuple(a.high_descs), learned.label_of(t), scene_classes(t, ALFRED))
-               for a in t.annotations]
+        ex += [
+            learned.Example(a.task_desc, tuple(a.high_descs), learned.label_of(t), scene_classes(t, ALFRED))
+            for a in t.annotations
+        ]
     return ex
 
 
@@ -228,32 +319,42 @@ def test_learned_parser_training_is_reproducible_from_a_seed():
 
 
 def test_learned_parser_reads_real_annotations():
-    from services.common.alfred import load_ontology
-    from services.llm.parsers import LearnedParser, fields_of
+    from htnlift.common.alfred import load_ontology
+    from htnlift.llm.parsers import LearnedParser
 
     from .helpers import PROJECT_CACHE
+
     model = learned.load_learned_parser(ALFRED, PROJECT_CACHE)  # the model the service loads, trained once
     parser = LearnedParser(model, load_ontology(ALFRED).world_classes)
-    got = fields_of(parser.parse(Instruction("Put a washed apple in the fridge.", ("Pick up the apple on the counter.",
-                                                                                 "Rinse the apple in the sink.",
-                                                                                 "Put the apple in the fridge."))).goal)
+    got = (
+        parser.parse(
+            Instruction(
+                "Put a washed apple in the fridge.",
+                ("Pick up the apple on the counter.", "Rinse the apple in the sink.", "Put the apple in the fridge."),
+            )
+        ).goal
+    ).fields()
     assert (got["task_type"], got["object"], got["parent"]) == ("pick_clean_then_place_in_recep", "Apple", "Fridge")
     low = parser.parse(Instruction("Stellen Sie den gewaschenen Apfel in den Kühlschrank.")).goal
     assert low.confidence < 0.3
 
 
 def test_keyphrases_come_from_the_llm_constrained_and_cached(tmp_path):
-    from services.common.config import load_config
-    from services.learner.keyphrases import keyphrases
-    from services.llm.engine import LanguageEngine
+    from htnlift.common.config import load_config
+    from htnlift.learner.keyphrases import keyphrases
+    from htnlift.llm.engine import LanguageEngine
+
     engine = LanguageEngine(load_config(None))
     calls = []
 
     def generate(req):
         calls.append(req)
         return engine.generate(req)
-    sentences = ["heat GotoLocation PickupObject GotoLocation HeatObject GotoLocation PutObject",
-                 "clean GotoLocation PickupObject GotoLocation CleanObject GotoLocation PutObject"]
+
+    sentences = [
+        "heat GotoLocation PickupObject GotoLocation HeatObject GotoLocation PutObject",
+        "clean GotoLocation PickupObject GotoLocation CleanObject GotoLocation PutObject",
+    ]
     cache = tmp_path / "kp.json"
     got = keyphrases(sentences + sentences[:1], generate, cache)
     assert len(calls) == 2 and set(got) == set(sentences)

@@ -1,5 +1,6 @@
 """`htnlift learn` on a small real sample: the JSON it reports, versioned and atomic output,
 determinism, and domains that unified-planning parses and Aries solves problems with."""
+
 from __future__ import annotations
 
 import json
@@ -10,14 +11,14 @@ from collections import defaultdict
 
 import pytest
 
-from services.common.alfred import TASK_TYPES, find_trajectories, load_ontology
-from services.common.domain_store import LATEST, resolve
-from services.controller.sim.goals import GoalSpec
-from services.controller.sim.oracle import Oracle
-from services.planner.backends.aries import AriesBackend
-from services.planner.domains import DomainRegistry
-from services.planner.engine import PlannerEngine
-from services.planner.evaluate import execute_by_teleport, ground_truth_goal
+from htnlift.common.alfred import TASK_TYPES, find_trajectories, load_ontology
+from htnlift.common.domain_store import LATEST, resolve
+from htnlift.common.goal import FormalGoal
+from htnlift.evaluation.plans import execute_by_teleport
+from htnlift.planner.backends.aries import AriesBackend
+from htnlift.planner.domains import DomainRegistry
+from htnlift.planner.engine import PlannerEngine
+from htnlift.sim.oracle import Oracle
 
 from .alfred import ALFRED_ROOT, needs_alfred, valid_seen, world_of
 from .helpers import PROJECT_ROOT
@@ -43,9 +44,25 @@ def sample(tmp_path_factory):
 
 
 def _learn(sample, out, *extra):
-    p = subprocess.run([sys.executable, "-m", "services.cli", "learn", "--data", str(sample), "--out", str(out),
-                        "--json", str(out / "summary.json"), *extra], cwd=PROJECT_ROOT, capture_output=True, text=True,
-                       timeout=600)
+    p = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "htnlift.cli",
+            "learn",
+            "--data",
+            str(sample),
+            "--out",
+            str(out),
+            "--json",
+            str(out / "summary.json"),
+            *extra,
+        ],
+        cwd=PROJECT_ROOT,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert p.returncode == 0, p.stderr[-3000:]
     return json.loads((out / "summary.json").read_text()), p
 
@@ -56,7 +73,11 @@ def test_learn_writes_a_version_with_a_manifest(sample, tmp_path):
     assert summary["demonstrations"] == 56 and summary["methods"] >= 56 * 3
     for key in ("silhouette", "davies_bouldin", "calinski_harabasz", "ari", "nmi", "purity", "clusters"):
         assert key in summary["clustering"]
-    assert summary["recipes"] >= 7 and "common_methods" in summary and set(summary["seconds"]) >= {"construct", "cluster", "hddl"}
+    assert (
+        summary["recipes"] >= 7
+        and "common_methods" in summary
+        and set(summary["seconds"]) >= {"construct", "cluster", "hddl"}
+    )
     assert "construct" in p.stderr  # progress bars
     version = resolve(out)
     assert version.version == "v0001" == (out / LATEST).read_text().strip()
@@ -72,8 +93,13 @@ def test_learn_writes_a_version_with_a_manifest(sample, tmp_path):
     second = {n: (out / "versions" / "v0002" / n).read_text() for n in m["files"]}
     assert first == second  # same input, same seed, same output
 
-    bad = subprocess.run([sys.executable, "-m", "services.cli", "learn", "--data", str(tmp_path / "nowhere"), "--out",
-                          str(out)], cwd=PROJECT_ROOT, capture_output=True, text=True, timeout=120)
+    bad = subprocess.run(
+        [sys.executable, "-m", "htnlift.cli", "learn", "--data", str(tmp_path / "nowhere"), "--out", str(out)],
+        cwd=PROJECT_ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert bad.returncode == 2 and resolve(out).version == "v0002"  # the last good version stays
 
 
@@ -84,13 +110,15 @@ def test_learned_domains_plan_and_execute(sample, tmp_path):
     reg = DomainRegistry(ont)
     reg.load(out)
     assert not reg.errors
-    engine = PlannerEngine(ont, reg, {"aries": AriesBackend()})
+    engine = PlannerEngine(
+        ont, reg, {"aries": AriesBackend()}, max_concurrent=2, default_timeout_s=5.0, default_backend="aries"
+    )
     try:
         solved = 0
         for traj in [t for t in valid_seen() if t.task_type == "pick_and_place_simple"][:3]:
             w = world_of(traj)
-            oracle = Oracle(w, GoalSpec.from_pddl(traj.task_type, traj.pddl_params))
-            res = engine.plan(ground_truth_goal(traj), oracle.scene_description(), timeout_s=20)
+            oracle = Oracle(w, FormalGoal.from_trajectory(traj))
+            res = engine.plan(FormalGoal.from_trajectory(traj), oracle.scene_description(), timeout_s=20)
             if res.outcome == "PLAN" and execute_by_teleport(oracle, res.steps) is None and oracle.score().success:
                 solved += 1
         assert solved >= 2
@@ -103,12 +131,13 @@ def test_learner_service_learns_and_announces(sample, tmp_path):
 
     import grpc
 
-    from services.common.bus import DOMAINS_KEY, Bus
-    from services.common.messages import DomainVersionAnnounced
-    from services.common.pb import learner_pb2, learner_pb2_grpc
-    from services.stack.router import router_reachable
+    from htnlift.common.bus import DOMAINS_KEY, Bus
+    from htnlift.common.messages import DomainVersionAnnounced
+    from htnlift.common.pb import learner_pb2, learner_pb2_grpc
+    from htnlift.stack.router import router_reachable
 
     from .helpers import spawn, stop, wait_serving, wait_until, write_stack_config
+
     path, cfg = write_stack_config(tmp_path)
     router = spawn(["router"], path, log=tmp_path / "router.log")
     proc = spawn(["serve", "learner"], path, log=tmp_path / "learner.log")
@@ -120,12 +149,18 @@ def test_learner_service_learns_and_announces(sample, tmp_path):
             bus.subscribe(DOMAINS_KEY, lambda m, k: heard.append(m), expect=DomainVersionAnnounced)
             time.sleep(0.5)
             stub = learner_pb2_grpc.LearnerStub(ch)
-            job = stub.Learn(learner_pb2.LearnRequest(data_dir=str(sample), out_dir=str(tmp_path / "store")), timeout=10).job_id
+            job = stub.Learn(
+                learner_pb2.LearnRequest(data_dir=str(sample), out_dir=str(tmp_path / "store")), timeout=10
+            ).job_id
             with pytest.raises(grpc.RpcError) as busy:
                 stub.Learn(learner_pb2.LearnRequest(data_dir=str(sample), out_dir=str(tmp_path / "store")), timeout=10)
             assert busy.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
-            wait_until(lambda: stub.Status(learner_pb2.StatusRequest(job_id=job), timeout=5).state in ("done", "failed"),
-                       300, "learning done", period_s=0.5)
+            wait_until(
+                lambda: stub.Status(learner_pb2.StatusRequest(job_id=job), timeout=5).state in ("done", "failed"),
+                300,
+                "learning done",
+                period_s=0.5,
+            )
             st = stub.Status(learner_pb2.StatusRequest(job_id=job), timeout=5)
             assert st.state == "done" and st.version == "v0001" and st.progress == 1.0, st.error
             wait_until(lambda: heard, 10, "announcement")

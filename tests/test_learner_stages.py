@@ -1,45 +1,98 @@
 """Each learner stage on small hand-checked inputs, the dissertation's listings among them."""
+
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from services.common.alfred import Trajectory, load_ontology
-from services.learner.cluster import cluster_task_types, purity, scores
-from services.learner.construct import hierarchical_methods, simple_methods
-from services.learner.generalize import CommonRef, GeneralMethod, generalize, longest_common_run, merge
-from services.learner.parameterize import Call, ParamMethod, parameterize
-from services.learner.sentences import sentence
-from services.llm.nl2fl import MethodName, formalize, name_method, parameterize as nl_parameterize, repair_json
+from htnlift.common.alfred import Trajectory, load_ontology
+from htnlift.learner.cluster import cluster_task_types, purity, scores
+from htnlift.learner.construct import hierarchical_methods, simple_methods
+from htnlift.learner.generalize import CommonRef, GeneralMethod, generalize, longest_common_run, merge
+from htnlift.learner.parameterize import Call, ParamMethod, parameterize
+from htnlift.learner.sentences import sentence
+from htnlift.llm.nl2fl import MethodName, formalize, name_method, repair_json
+from htnlift.llm.nl2fl import parameterize as nl_parameterize
 
 from .alfred import ALFRED_ROOT, needs_alfred
 
 ONT = load_ontology(ALFRED_ROOT) if ALFRED_ROOT.exists() else None
 CLASSES = frozenset(ONT.objects | ONT.receptacles) if ONT else frozenset()
-BREAD, MICRO, COUNTER = "Bread|+00.50|+00.95|+01.20", "Microwave|+01.00|+00.90|+01.00", "CounterTop|+00.40|+00.95|+01.30"
+BREAD, MICRO, COUNTER = (
+    "Bread|+00.50|+00.95|+01.20",
+    "Microwave|+01.00|+00.90|+01.00",
+    "CounterTop|+00.40|+00.95|+01.30",
+)
 
 
 def _trajectory() -> Trajectory:
     """Listing 4.1: take the bread out of the microwave and place it on the counter top."""
-    low = [("MoveAhead", "", "", 0), ("OpenObject", MICRO, "", 1), ("PickupObject", BREAD, "", 1),
-           ("CloseObject", MICRO, "", 1), ("RotateLeft", "", "", 2), ("PutObject", BREAD, COUNTER, 3)]
+    low = [
+        ("MoveAhead", "", "", 0),
+        ("OpenObject", MICRO, "", 1),
+        ("PickupObject", BREAD, "", 1),
+        ("CloseObject", MICRO, "", 1),
+        ("RotateLeft", "", "", 2),
+        ("PutObject", BREAD, COUNTER, 3),
+    ]
     data = {
-        "task_id": "t", "task_type": "pick_and_place_simple",
-        "pddl_params": {"object_target": "Bread", "parent_target": "CounterTop", "mrecep_target": "",
-                        "toggle_target": "", "object_sliced": False},
+        "task_id": "t",
+        "task_type": "pick_and_place_simple",
+        "pddl_params": {
+            "object_target": "Bread",
+            "parent_target": "CounterTop",
+            "mrecep_target": "",
+            "toggle_target": "",
+            "object_sliced": False,
+        },
         "turk_annotations": {"anns": [{"task_desc": "Place heated bread on counter top", "high_descs": ["a", "b"]}]},
-        "plan": {"high_pddl": [
-            {"high_idx": 0, "discrete_action": {"action": "GotoLocation", "args": ["microwave"]}, "planner_action": {"action": "GotoLocation"}},
-            {"high_idx": 1, "discrete_action": {"action": "PickupObject", "args": ["bread"]},
-             "planner_action": {"action": "PickupObject", "objectId": BREAD, "coordinateReceptacleObjectId": ["Microwave", [4.0, 4.0, 4.0, 4.0, 3.6, 3.6]]}},
-            {"high_idx": 2, "discrete_action": {"action": "GotoLocation", "args": ["countertop"]}, "planner_action": {"action": "GotoLocation"}},
-            {"high_idx": 3, "discrete_action": {"action": "PutObject", "args": ["bread", "countertop"]},
-             "planner_action": {"action": "PutObject", "objectId": BREAD, "receptacleObjectId": COUNTER}},
-            {"high_idx": 4, "discrete_action": {"action": "NoOp", "args": []}, "planner_action": {"action": "End"}}],
-            "low_actions": [{"high_idx": h, "api_action": {"action": a, **({"objectId": o} if o else {}),
-                                                           **({"receptacleObjectId": r} if r else {})}} for a, o, r, h in low]},
-        "scene": {"floor_plan": "FloorPlan1", "scene_num": 1, "object_poses": [], "dirty_and_empty": False,
-                  "init_action": {"x": 0.0, "y": 0.9, "z": 0.0, "rotation": 0, "horizon": 30}},
+        "plan": {
+            "high_pddl": [
+                {
+                    "high_idx": 0,
+                    "discrete_action": {"action": "GotoLocation", "args": ["microwave"]},
+                    "planner_action": {"action": "GotoLocation"},
+                },
+                {
+                    "high_idx": 1,
+                    "discrete_action": {"action": "PickupObject", "args": ["bread"]},
+                    "planner_action": {
+                        "action": "PickupObject",
+                        "objectId": BREAD,
+                        "coordinateReceptacleObjectId": ["Microwave", [4.0, 4.0, 4.0, 4.0, 3.6, 3.6]],
+                    },
+                },
+                {
+                    "high_idx": 2,
+                    "discrete_action": {"action": "GotoLocation", "args": ["countertop"]},
+                    "planner_action": {"action": "GotoLocation"},
+                },
+                {
+                    "high_idx": 3,
+                    "discrete_action": {"action": "PutObject", "args": ["bread", "countertop"]},
+                    "planner_action": {"action": "PutObject", "objectId": BREAD, "receptacleObjectId": COUNTER},
+                },
+                {"high_idx": 4, "discrete_action": {"action": "NoOp", "args": []}, "planner_action": {"action": "End"}},
+            ],
+            "low_actions": [
+                {
+                    "high_idx": h,
+                    "api_action": {
+                        "action": a,
+                        **({"objectId": o} if o else {}),
+                        **({"receptacleObjectId": r} if r else {}),
+                    },
+                }
+                for a, o, r, h in low
+            ],
+        },
+        "scene": {
+            "floor_plan": "FloorPlan1",
+            "scene_num": 1,
+            "object_poses": [],
+            "dirty_and_empty": False,
+            "init_action": {"x": 0.0, "y": 0.9, "z": 0.0, "rotation": 0, "horizon": 30},
+        },
     }
     return Trajectory.parse(data, "listing-4.1")
 
@@ -50,7 +103,10 @@ def test_simple_methods_listing_4_2():
     pick = steps[1]
     assert (pick.m_name, pick.m_args) == ("PickupObject", ("Bread",))
     assert [(s.s_name, s.s_args) for s in pick.subtasks] == [
-        ("OpenObject", ("Microwave",)), ("PickupObject", ("Bread",)), ("CloseObject", ("Microwave",))]
+        ("OpenObject", ("Microwave",)),
+        ("PickupObject", ("Bread",)),
+        ("CloseObject", ("Microwave",)),
+    ]
     assert [s.primitive for s in pick.subtasks] == ["open", "pickup", "close"]
     assert pick.subtasks[1].ids == (BREAD, MICRO)  # picked from where the plan says it lay
     assert steps[0].subtasks[0].s_name == "Navigate" and steps[-1].subtasks[0].primitive == "put"
@@ -69,8 +125,10 @@ def test_hierarchical_method_listing_4_3():
 def test_sentence_variations_5_1_4():
     (m,) = hierarchical_methods(_trajectory(), CLASSES, lambda s: MethodName("put", ("Bread", "CounterTop")))
     assert sentence(m, "neither") == "put GotoLocation PickupObject GotoLocation PutObject"
-    assert sentence(m, "no_arguments") == ("put GotoLocation Navigate PickupObject OpenObject PickupObject CloseObject "
-                                           "GotoLocation Navigate PutObject PutObject")
+    assert sentence(m, "no_arguments") == (
+        "put GotoLocation Navigate PickupObject OpenObject PickupObject CloseObject "
+        "GotoLocation Navigate PutObject PutObject"
+    )
     assert sentence(m, "no_subtasks").startswith("put Bread CounterTop GotoLocation Microwave PickupObject Bread")
     assert sentence(m, "full").startswith("put Bread CounterTop GotoLocation Microwave Navigate Microwave")
     assert sentence(m, "relevant") == "PickupObject_A PutObject_A_B"
@@ -83,8 +141,12 @@ def test_parameterize_listings_4_4_to_4_6():
     (m,) = hierarchical_methods(_trajectory(), CLASSES, lambda s: MethodName("put", ("Bread", "CounterTop")))
     p = parameterize(m)
     # the object and the location become variables; where the bread lay is the `on` precondition
-    assert [str(c) for c in p.calls] == ["GotoLocation(?loc1)", "PickupObject(?obj)", "GotoLocation(?parent)",
-                                         "PutObject(?obj, ?parent)"]
+    assert [str(c) for c in p.calls] == [
+        "GotoLocation(?loc1)",
+        "PickupObject(?obj)",
+        "GotoLocation(?parent)",
+        "PutObject(?obj, ?parent)",
+    ]
     assert p.preconditions == (("in", ("?obj", "?loc1")),)
     assert set(p.has) == {"?obj", "?parent", "?loc1"}
 
@@ -106,14 +168,27 @@ def test_merge_without_a_common_sequence_adds_a_recipe():
 
 
 def test_merge_extracts_a_shared_sequence_into_a_common_method():
-    a = _pm(("GotoLocation", "?loc1"), ("PickupObject", "?obj"), ("GotoLocation", "?parent"), ("PutObject", "?obj", "?parent"))
-    b = _pm(("GotoLocation", "?loc1"), ("PickupObject", "?obj"), ("GotoLocation", "?microwave"), ("HeatObject", "?obj"),
-            ("GotoLocation", "?parent"), ("PutObject", "?obj", "?parent"))
+    a = _pm(
+        ("GotoLocation", "?loc1"),
+        ("PickupObject", "?obj"),
+        ("GotoLocation", "?parent"),
+        ("PutObject", "?obj", "?parent"),
+    )
+    b = _pm(
+        ("GotoLocation", "?loc1"),
+        ("PickupObject", "?obj"),
+        ("GotoLocation", "?microwave"),
+        ("HeatObject", "?obj"),
+        ("GotoLocation", "?parent"),
+        ("PutObject", "?obj", "?parent"),
+    )
     g = generalize(0, "t", [a, a, b, b], base=a)
     assert len(g.commons) == 1
     body = g.commons["common0"]
-    assert body == [Call("GotoLocation", ("?loc1",)), Call("PickupObject", ("?obj",))] or \
-        body == [Call("GotoLocation", ("?parent",)), Call("PutObject", ("?obj", "?parent"))]
+    assert body == [Call("GotoLocation", ("?loc1",)), Call("PickupObject", ("?obj",))] or body == [
+        Call("GotoLocation", ("?parent",)),
+        Call("PutObject", ("?obj", "?parent")),
+    ]
     ref = CommonRef("common0", g.common_params("common0"))
     assert all(ref in r.body for r in g.recipes)
     assert len(g.recipes) == 2
@@ -130,7 +205,9 @@ def test_merge_reuses_a_common_method_that_holds_the_sequence():
 
 def test_rare_methods_are_left_out():
     a = _pm(("PickupObject", "?obj"), ("PutObject", "?obj", "?parent"))
-    odd = _pm(("ToggleObject", "?toggle"),)
+    odd = _pm(
+        ("ToggleObject", "?toggle"),
+    )
     g = generalize(0, "t", [a] * 50 + [odd], base=a, min_support=2)
     assert len(g.recipes) == 1 and g.recipes[0].support == 50
 
@@ -148,14 +225,24 @@ def test_cluster_metrics_and_mapping():
 
 def test_nl2fl_post_processing():
     assert formalize({"Action": "place", "Object": "spatula", "Into": "the sink"}) == "place spatula sink"
-    assert repair_json("```json {'Action': 'pick up', Object: 'knife',} ```") == {"Action": "pick up", "Object": "knife"}
-    assert repair_json('Action: pick up\nObject: yellow-handled knife\nFrom: the wall')["Object"] == "yellow-handled knife"
+    assert repair_json("```json {'Action': 'pick up', Object: 'knife',} ```") == {
+        "Action": "pick up",
+        "Object": "knife",
+    }
+    assert (
+        repair_json("Action: pick up\nObject: yellow-handled knife\nFrom: the wall")["Object"] == "yellow-handled knife"
+    )
 
 
 @needs_alfred
 def test_nl2fl_argument_check():
     m = nl_parameterize({"Action": "place", "Object": "spatula", "Into": "the counter top"}, CLASSES)
     assert m == MethodName("place", ("Spatula", "CounterTop"))
-    nav = nl_parameterize({"Action": "turn", "Direction": "left", "Preposition": "face", "Landmark": "dresser"}, CLASSES)
+    nav = nl_parameterize(
+        {"Action": "turn", "Direction": "left", "Preposition": "face", "Landmark": "dresser"}, CLASSES
+    )
     assert nav == MethodName("GotoLocation", ("Dresser",))
-    assert nl_parameterize({"Action": "put", "Object": "the apples", "Into": "fridge"}, CLASSES).m_args == ("Apple", "Fridge")
+    assert nl_parameterize({"Action": "put", "Object": "the apples", "Into": "fridge"}, CLASSES).m_args == (
+        "Apple",
+        "Fridge",
+    )

@@ -1,6 +1,7 @@
 """The llm service as its own process: SmolLM2 through the transformers backend with
 constrained output, the openai backend against a running OpenAI-compatible endpoint (the first
 service's HTTP face), embeddings, parsing, classification, bad input, metrics."""
+
 from __future__ import annotations
 
 import json
@@ -10,18 +11,24 @@ import grpc
 import numpy as np
 import pytest
 
-from services.common.pb import llm_pb2, llm_pb2_grpc
-from services.llm.client import RemoteLanguage
-from services.llm.constrained import accepts, compile_schema
-from services.llm.parsers import Instruction, InstructionError
+from htnlift.common.pb import llm_pb2, llm_pb2_grpc
+from htnlift.llm.client import RemoteLanguage
+from htnlift.llm.constrained import accepts, compile_schema
+from htnlift.llm.parsers import Instruction, InstructionError
 
 from .alfred import needs_alfred
 from .helpers import ensure_trained_parser, free_port, spawn, stop, wait_serving, write_stack_config
 
 pytestmark = [needs_alfred, pytest.mark.timeout(1200)]  # the first run trains the parser (minutes)
-SCHEMA = {"type": "object", "properties": {
-    "task_type": {"enum": ["pick_and_place_simple", "pick_heat_then_place_in_recep", "look_at_obj_in_light"]},
-    "object": {"enum": ["Apple", "Mug", "Book"]}, "sliced": {"type": "boolean"}, "count": {"type": "integer"}}}
+SCHEMA = {
+    "type": "object",
+    "properties": {
+        "task_type": {"enum": ["pick_and_place_simple", "pick_heat_then_place_in_recep", "look_at_obj_in_light"]},
+        "object": {"enum": ["Apple", "Mug", "Book"]},
+        "sliced": {"type": "boolean"},
+        "count": {"type": "integer"},
+    },
+}
 
 
 @pytest.fixture(scope="module")
@@ -47,12 +54,22 @@ def chat(text: str) -> list[llm_pb2.ChatMessage]:
 
 def test_transformers_backend_generates_and_keeps_to_the_schema(llm):
     stub, *_ = llm
-    resp = stub.Generate(llm_pb2.GenerateRequest(messages=chat("Heat an apple in the microwave. Give the goal as JSON."),
-                                                 max_tokens=48, json_schema=json.dumps(SCHEMA)), timeout=300)
+    resp = stub.Generate(
+        llm_pb2.GenerateRequest(
+            messages=chat("Heat an apple in the microwave. Give the goal as JSON."),
+            max_tokens=48,
+            json_schema=json.dumps(SCHEMA),
+        ),
+        timeout=300,
+    )
     assert resp.backend == "transformers" and accepts(compile_schema(SCHEMA), resp.text)
     assert set(json.loads(resp.text)) == set(SCHEMA["properties"])
-    pick = stub.Generate(llm_pb2.GenerateRequest(messages=chat("Which is a fruit?"), max_tokens=8,
-                                                 choices=["Apple", "Mug", "Book"], temperature=0.8, seed=5), timeout=120)
+    pick = stub.Generate(
+        llm_pb2.GenerateRequest(
+            messages=chat("Which is a fruit?"), max_tokens=8, choices=["Apple", "Mug", "Book"], temperature=0.8, seed=5
+        ),
+        timeout=120,
+    )
     assert pick.text in ("Apple", "Mug", "Book")
     free = stub.Generate(llm_pb2.GenerateRequest(prompt="The kitchen has a", max_tokens=6), timeout=120)
     assert free.completion_tokens >= 1 and free.finish_reason in ("stop", "length")
@@ -61,14 +78,22 @@ def test_transformers_backend_generates_and_keeps_to_the_schema(llm):
 def test_openai_backend_answers_through_a_running_endpoint(llm, tmp_path):
     """A second service with backend=openai, pointed at the first one's OpenAI-compatible API."""
     _, first, _, _, openai_port = llm
-    path, cfg = write_stack_config(tmp_path, bus={"connect": list(first.bus.connect)},
-                                   llm={"backend": "openai", "base_url": f"http://127.0.0.1:{openai_port}/v1"})
+    path, cfg = write_stack_config(
+        tmp_path,
+        bus={"connect": list(first.bus.connect)},
+        llm={"backend": "openai", "base_url": f"http://127.0.0.1:{openai_port}/v1"},
+    )
     proc = spawn(["serve", "llm"], path, log=tmp_path / "llm-openai.log")
     try:
         wait_serving(cfg.llm.target, proc, timeout_s=60)
         remote = RemoteLanguage(cfg.llm.target)
-        resp = remote.generate(llm_pb2.GenerateRequest(messages=chat("Give the goal as JSON: put a mug on the desk"),
-                                                       max_tokens=48, json_schema=json.dumps(SCHEMA)))
+        resp = remote.generate(
+            llm_pb2.GenerateRequest(
+                messages=chat("Give the goal as JSON: put a mug on the desk"),
+                max_tokens=48,
+                json_schema=json.dumps(SCHEMA),
+            )
+        )
         assert resp.backend == "openai" and accepts(compile_schema(SCHEMA), resp.text)
         pick = remote.generate(llm_pb2.GenerateRequest(prompt="Pick one:", max_tokens=8, choices=["Mug", "Book"]))
         assert pick.text in ("Mug", "Book")
@@ -83,8 +108,12 @@ def test_embed_parse_and_classify(llm):
     assert v.shape == (3, 384)
     assert np.allclose(np.linalg.norm(v, axis=1), 1, atol=1e-3)
     assert v[0] @ v[1] > v[0] @ v[2]
-    result = remote.parse(Instruction("Put a chilled apple on the counter.",
-                                      ("Pick up the apple.", "Cool the apple in the fridge.", "Put the apple on the counter.")))
+    result = remote.parse(
+        Instruction(
+            "Put a chilled apple on the counter.",
+            ("Pick up the apple.", "Cool the apple in the fridge.", "Put the apple on the counter."),
+        )
+    )
     g = result.goal
     assert (g.task_type, g.object, g.parent) == ("pick_cool_then_place_in_recep", "Apple", "CounterTop")
     assert g.m_args[0] == "Apple" and 0 < g.confidence <= 1

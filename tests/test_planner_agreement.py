@@ -1,19 +1,20 @@
 """The in-process planner agrees with Aries on benchmark problems: domains learned from the full
 train split, two valid_seen problems of each task type; both plans reach the goal when
 executed in the simulator."""
+
 from __future__ import annotations
 
 import pytest
 
-from services.common.alfred import TASK_TYPES, load_ontology
-from services.controller.sim.goals import GoalSpec
-from services.controller.sim.oracle import Oracle
-from services.learner.pipeline import LearnOptions, learn
-from services.planner.backends.aries import AriesBackend
-from services.planner.backends.inprocess import InProcessBackend
-from services.planner.domains import DomainRegistry
-from services.planner.engine import PlannerEngine
-from services.planner.evaluate import execute_by_teleport, ground_truth_goal
+from htnlift.common.alfred import TASK_TYPES, load_ontology
+from htnlift.common.goal import FormalGoal
+from htnlift.evaluation.plans import execute_by_teleport
+from htnlift.learner.pipeline import LearnOptions, learn
+from htnlift.planner.backends.aries import AriesBackend
+from htnlift.planner.backends.inprocess import InProcessBackend
+from htnlift.planner.domains import DomainRegistry
+from htnlift.planner.engine import PlannerEngine
+from htnlift.sim.oracle import Oracle
 
 from .alfred import ALFRED_ROOT, CACHE, needs_alfred, valid_seen, world_of
 
@@ -27,7 +28,14 @@ def engine(tmp_path_factory):
     ont = load_ontology(ALFRED_ROOT)
     reg = DomainRegistry(ont)
     reg.load(out)
-    eng = PlannerEngine(ont, reg, {"aries": AriesBackend(), "inprocess": InProcessBackend()}, default_backend="inprocess")
+    eng = PlannerEngine(
+        ont,
+        reg,
+        {"aries": AriesBackend(), "inprocess": InProcessBackend()},
+        max_concurrent=2,
+        default_timeout_s=5.0,
+        default_backend="inprocess",
+    )
     yield eng
     eng.close()
 
@@ -38,8 +46,12 @@ def test_backends_agree(engine, task_type):
         results = {}
         for backend in ("inprocess", "aries"):
             world = world_of(traj)
-            oracle = Oracle(world, GoalSpec.from_pddl(traj.task_type, traj.pddl_params))
-            out = engine.plan(ground_truth_goal(traj), oracle.scene_description(), backend=backend, timeout_s=20)
-            reached = out.outcome == "PLAN" and execute_by_teleport(oracle, out.steps) is None and oracle.score().success
+            oracle = Oracle(world, FormalGoal.from_trajectory(traj))
+            out = engine.plan(
+                FormalGoal.from_trajectory(traj), oracle.scene_description(), backend=backend, timeout_s=20
+            )
+            reached = (
+                out.outcome == "PLAN" and execute_by_teleport(oracle, out.steps) is None and oracle.score().success
+            )
             results[backend] = (out.outcome, reached)
         assert results["inprocess"] == results["aries"], (traj.path, results)

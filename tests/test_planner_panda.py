@@ -1,12 +1,12 @@
 """The PANDA backend: its command line and its reading of the IPC 2020 plan format; a real run
 whenever PANDA's binaries are on the PATH (PANDA is not on any package registry)."""
-from __future__ import annotations
 
+from __future__ import annotations
 
 import pytest
 
-from services.planner.backends import ERROR, PLAN, UNSOLVABLE
-from services.planner.backends.panda import PandaBackend, find_panda, interpret_output, parse_ipc_plan
+from htnlift.planner.backends import ERROR, PLAN, UNSOLVABLE
+from htnlift.planner.backends.panda import PandaBackend, find_panda, interpret_output, parse_ipc_plan
 
 # the IPC 2020 HTN plan format, as pandaPIengine prints it (ids, actions, root, decompositions)
 IPC_PLAN = """Searching with ...
@@ -28,8 +28,12 @@ root 4
 
 def test_reads_the_ipc_plan_format():
     actions, tree = parse_ipc_plan(IPC_PLAN)
-    assert actions == [("navigate", ("start", "countertop_1")), ("pickup", ("apple_1", "countertop_1")),
-                       ("navigate", ("countertop_1", "fridge_1")), ("put", ("apple_1", "fridge_1", "floor"))]
+    assert actions == [
+        ("navigate", ("start", "countertop_1")),
+        ("pickup", ("apple_1", "countertop_1")),
+        ("navigate", ("countertop_1", "fridge_1")),
+        ("put", ("apple_1", "fridge_1", "floor")),
+    ]
     root = tree[0]
     solve = tree[root.children[0]]
     assert solve.task == "solve" and solve.method == "recipe0" and solve.args == ("apple_1", "fridge_1")
@@ -50,20 +54,23 @@ def test_command_line(tmp_path):
     bins = {n: f"/opt/panda/{n}" for n in ("pandaPIparser", "pandaPIgrounder", "pandaPIengine")}
     cmd = PandaBackend(bins).command(tmp_path)
     assert cmd[:2] == ["bash", "-c"]
-    assert cmd[2] == ('"/opt/panda/pandaPIparser" domain.hddl problem.hddl problem.parsed && '
-                      '"/opt/panda/pandaPIgrounder" problem.parsed problem.psas && "/opt/panda/pandaPIengine" problem.psas')
+    assert cmd[2] == (
+        '"/opt/panda/pandaPIparser" domain.hddl problem.hddl problem.parsed && '
+        '"/opt/panda/pandaPIgrounder" problem.parsed problem.psas && "/opt/panda/pandaPIengine" problem.psas'
+    )
     assert find_panda(str(tmp_path)) is None  # no binaries there
 
 
 @pytest.mark.skipif(find_panda() is None, reason="PANDA's binaries are not on the PATH")
 def test_real_panda_solves_a_problem(tmp_path):  # pragma: no cover - only where PANDA is installed
-    from services.common.alfred import load_ontology
-    from services.planner.domains import parse_domain
-    from services.planner.problem import build_problem
+    from htnlift.common.alfred import load_ontology
+    from htnlift.planner.domains import parse_domain
+    from htnlift.planner.problem import build_problem
 
     from .alfred import ALFRED_ROOT
     from .planner_domains import write_domains
     from .test_planner_service import _request
+
     ont = load_ontology(ALFRED_ROOT)
     d = write_domains(tmp_path / "v1", ont)
     dom = parse_domain(d / "pick_and_place_simple.hddl", "pick_and_place_simple", ont)

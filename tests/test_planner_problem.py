@@ -1,26 +1,28 @@
 """Problem generation for each task type from real scenes (the simulator's oracle)."""
+
 from __future__ import annotations
 
 import pytest
 
-from services.common.alfred import TASK_TYPES, load_ontology
-from services.common.alfred.hddl import NONE, ROLES
-from services.controller.sim.goals import GoalSpec
-from services.controller.sim.oracle import Oracle
-from services.planner.evaluate import ground_truth_goal
-from services.planner.problem import DomainInfo, ProblemError, build_problem
+from htnlift.common.alfred import TASK_TYPES, load_ontology
+from htnlift.common.alfred.hddl import NONE, ROLES
+from htnlift.common.goal import FormalGoal
+from htnlift.planner.problem import DomainInfo, ProblemError, build_problem
+from htnlift.sim.oracle import Oracle
 
 from .alfred import ALFRED_ROOT, first_of, needs_alfred, world_of
 
 pytestmark = needs_alfred
 ONT = load_ontology(ALFRED_ROOT)
-ALL_ROLES = DomainInfo("all", "", ROLES, frozenset({"Microwave", "Fridge", "SinkBasin", "Faucet", "Knife", "ButterKnife"}))
+ALL_ROLES = DomainInfo(
+    "all", "", ROLES, frozenset({"Microwave", "Fridge", "SinkBasin", "Faucet", "Knife", "ButterKnife"})
+)
 
 
 def _problem(traj, **kw):
     w = world_of(traj)
-    scene = Oracle(w, GoalSpec.from_pddl(traj.task_type, traj.pddl_params)).scene_description()
-    return build_problem(ground_truth_goal(traj), scene, kw.get("domain", ALL_ROLES), ONT), scene
+    scene = Oracle(w, FormalGoal.from_trajectory(traj)).scene_description()
+    return build_problem(FormalGoal.from_trajectory(traj), scene, kw.get("domain", ALL_ROLES), ONT), scene
 
 
 def _facts(ir, pred):
@@ -42,11 +44,16 @@ def test_problem_for_each_task_type(task_type):
     if task_type == "look_at_obj_in_light":
         assert goals["holding"] == (placed,) and goals["is-on"] == (ir.bindings["toggle"],)
     elif task_type == "pick_and_place_with_movable_recep":
-        assert (("in", (placed, ir.bindings["mrecep"])) in ir.goals) and (("in", (ir.bindings["mrecep"], ir.bindings["parent"])) in ir.goals)
+        assert (("in", (placed, ir.bindings["mrecep"])) in ir.goals) and (
+            ("in", (ir.bindings["mrecep"], ir.bindings["parent"])) in ir.goals
+        )
     else:
         assert ("in", (placed, ir.bindings["parent"])) in ir.goals
-    change = {"pick_clean_then_place_in_recep": "is-clean", "pick_heat_then_place_in_recep": "is-hot",
-              "pick_cool_then_place_in_recep": "is-cold"}.get(task_type)
+    change = {
+        "pick_clean_then_place_in_recep": "is-clean",
+        "pick_heat_then_place_in_recep": "is-hot",
+        "pick_cool_then_place_in_recep": "is-cold",
+    }.get(task_type)
     if change:
         assert goals[change] == (placed,)
     if task_type == "pick_two_obj_and_place" and not p.object_sliced:
@@ -62,6 +69,7 @@ def test_problem_for_each_task_type(task_type):
     def cls(name):
         sid = ir.names[name]
         return cls_of.get(sid) or sid.rsplit("|", 1)[-1]  # slice placeholders end in their class
+
     accepts = _facts(ir, "accepts")
     assert accepts and all(ONT.accepts(cls(r), cls(o)) for r, o in accepts)
 
@@ -87,8 +95,8 @@ def test_tools_of_the_domain_are_included():
 def test_missing_classes_are_unsolvable_not_crashes():
     traj = first_of("pick_and_place_simple")
     w = world_of(traj)
-    scene = Oracle(w, GoalSpec.from_pddl(traj.task_type, traj.pddl_params)).scene_description()
-    goal = ground_truth_goal(traj)
+    scene = Oracle(w, FormalGoal.from_trajectory(traj)).scene_description()
+    goal = FormalGoal.from_trajectory(traj).to_proto()  # a proto, to edit its fields
     goal.parent = "Bathtub"
     with pytest.raises(ProblemError, match="no Bathtub"):
         build_problem(goal, scene, ALL_ROLES, ONT)
@@ -101,6 +109,7 @@ def test_hddl_text_round_trips_through_the_reader(tmp_path):
     from unified_planning.io import PDDLReader
 
     from .planner_domains import write_domains
+
     d = write_domains(tmp_path / "v1", ONT)
     traj = first_of("pick_and_place_simple")
     ir, _ = _problem(traj, domain=DomainInfo("hand_simple", "", ("obj", "parent"), frozenset()))

@@ -1,5 +1,6 @@
 """The planner service as its own process: each outcome, hard timeouts, deadlines, the bounded
 pool, metrics, and new domains announced on the bus."""
+
 from __future__ import annotations
 
 import re
@@ -10,13 +11,12 @@ import urllib.request
 import grpc
 import pytest
 
-from services.common.alfred import load_ontology
-from services.common.bus import DOMAINS_KEY, Bus
-from services.common.messages import DomainVersionAnnounced
-from services.common.pb import planner_pb2, planner_pb2_grpc
-from services.controller.sim.goals import GoalSpec
-from services.controller.sim.oracle import Oracle
-from services.planner.evaluate import ground_truth_goal
+from htnlift.common.alfred import load_ontology
+from htnlift.common.bus import DOMAINS_KEY, Bus
+from htnlift.common.goal import FormalGoal
+from htnlift.common.messages import DomainVersionAnnounced
+from htnlift.common.pb import planner_pb2, planner_pb2_grpc
+from htnlift.sim.oracle import Oracle
 
 from .alfred import ALFRED_ROOT, first_of, needs_alfred, world_of
 from .helpers import spawn, stop, wait_serving, wait_until, write_stack_config
@@ -31,8 +31,9 @@ def planner(tmp_path):
     store = tmp_path / "domains"
     write_domains(store / "v1", ONT, hard=True, broken=True)
     # Aries by default here: these tests are about killing a search in its own process group
-    path, cfg = write_stack_config(tmp_path, planner={"domains": str(store / "v1"), "max_concurrent": 2, "timeout_s": 5,
-                                                      "backend": "aries"})
+    path, cfg = write_stack_config(
+        tmp_path, planner={"domains": str(store / "v1"), "max_concurrent": 2, "timeout_s": 5, "backend": "aries"}
+    )
     router = spawn(["router"], path, log=tmp_path / "router.log")
     proc = spawn(["serve", "planner"], path, log=tmp_path / "planner.log")
     try:
@@ -47,8 +48,8 @@ def planner(tmp_path):
 def _request(task_type="pick_and_place_simple", timeout_s=5.0, edit=None):
     traj = first_of(task_type, lambda t: not t.pddl_params.object_sliced)
     w = world_of(traj)
-    scene = Oracle(w, GoalSpec.from_pddl(traj.task_type, traj.pddl_params)).scene_description()
-    goal = ground_truth_goal(traj)
+    scene = Oracle(w, FormalGoal.from_trajectory(traj)).scene_description()
+    goal = FormalGoal.from_trajectory(traj).to_proto()
     if edit:
         edit(goal, scene)
     return planner_pb2.PlanRequest(goal=goal, scene=scene, timeout_s=timeout_s)
@@ -64,7 +65,9 @@ def test_each_outcome(planner):
     assert ok.outcome == planner_pb2.PLAN and ok.domain == "pick_and_place_simple" and ok.domain_version == "v1"
     actions = [s.action for s in ok.steps]
     assert actions[0] == "GotoLocation" and "PickupObject" in actions and actions[-1] == "PutObject"
-    inproc = stub.Plan(planner_pb2.PlanRequest(goal=_request().goal, scene=_request().scene, backend="inprocess"), timeout=30)
+    inproc = stub.Plan(
+        planner_pb2.PlanRequest(goal=_request().goal, scene=_request().scene, backend="inprocess"), timeout=30
+    )
     assert inproc.outcome == planner_pb2.PLAN and inproc.backend == "inprocess"
     assert [s.action for s in inproc.steps] == actions  # the two backends agree on this problem
     ids = {o.id for o in _request().scene.objects}
@@ -73,6 +76,7 @@ def test_each_outcome(planner):
 
     def drop_parent(goal, scene):
         goal.parent = "Bathtub"
+
     no = stub.Plan(_request(edit=drop_parent), timeout=30)
     assert no.outcome == planner_pb2.UNSOLVABLE and "Bathtub" in no.reason
 
@@ -80,6 +84,7 @@ def test_each_outcome(planner):
         keep = [o for o in scene.objects if o.object_class != "Microwave"]
         del scene.objects[:]
         scene.objects.extend(keep)
+
     search_no = stub.Plan(_request("pick_heat_then_place_in_recep", edit=no_microwave), timeout=30)
     assert search_no.outcome == planner_pb2.UNSOLVABLE and search_no.reason.startswith("Aries")
 
@@ -107,8 +112,13 @@ def test_timeout_kills_the_search_and_others_are_served(planner):
     assert results["hard"].outcome == planner_pb2.TIMEOUT and "killed" in results["hard"].reason
     assert 1.4 < took < 2.6
     text = _metrics(cfg)
-    assert re.search(r'htnlift_planner_timeouts_total\{backend="aries",domain="pick_cool_then_place_in_recep"\} 1\.0', text)
-    assert re.search(r'htnlift_planner_search_seconds_bucket\{backend="aries",domain="pick_and_place_simple",le="0\.5",outcome="PLAN"\}', text)
+    assert re.search(
+        r'htnlift_planner_timeouts_total\{backend="aries",domain="pick_cool_then_place_in_recep"\} 1\.0', text
+    )
+    assert re.search(
+        r'htnlift_planner_search_seconds_bucket\{backend="aries",domain="pick_and_place_simple",le="0\.5",outcome="PLAN"\}',
+        text,
+    )
     assert "htnlift_planner_inflight 0.0" in text and "htnlift_planner_overruns_total" in text
 
 
@@ -149,9 +159,11 @@ def test_new_domains_announced_on_the_bus_are_loaded(planner):
     assert stub.ListDomains(planner_pb2.ListDomainsRequest(), timeout=5).version == "v1"
     v2 = write_domains(store / "v2", ONT)
     with Bus(cfg.bus) as bus:
+
         def announced():
             bus.publish(DOMAINS_KEY, DomainVersionAnnounced("v2", str(v2), "0" * 64))
             return stub.ListDomains(planner_pb2.ListDomainsRequest(), timeout=5).version == "v2"
+
         wait_until(announced, 20, "v2 loaded", period_s=0.5)
     again = stub.Plan(_request("pick_clean_then_place_in_recep"), timeout=30)
     assert again.outcome == planner_pb2.ERROR and "no domain" in again.reason  # v2 has no broken clean domain
@@ -160,12 +172,13 @@ def test_new_domains_announced_on_the_bus_are_loaded(planner):
 def test_plan_eval_through_the_service_matches_in_process(planner, tmp_path):
     import shutil
 
-    from services.common.config import load_config
-    from services.planner.client import RemotePlanner
-    from services.planner.evaluate import plan_eval
-    from services.planner.service import make_engine
+    from htnlift.common.config import load_config
+    from htnlift.evaluation.plans import plan_eval
+    from htnlift.planner.client import RemotePlanner
+    from htnlift.planner.engine import make_engine
 
     from .alfred import CACHE, valid_seen
+
     stub, cfg, store, path = planner
     data = tmp_path / "few"
     for i, traj in enumerate([t for t in valid_seen() if t.task_type == "pick_and_place_simple"][:4]):

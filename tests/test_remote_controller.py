@@ -1,11 +1,12 @@
 """The controller as a robot-side process: it knows only the router endpoint and the
 services' gRPC addresses (environment only, no config file), and reaches the stack."""
+
 from __future__ import annotations
 
 import re
 import urllib.request
 
-from services.common.bus import Bus
+from htnlift.common.bus import Bus
 
 from .helpers import clean_env, free_port, spawn, stop, wait_serving, wait_until
 
@@ -32,7 +33,9 @@ def test_controller_reaches_stack_by_endpoints_alone(stack_config, router, tmp_p
 
         def deps_up() -> bool:
             text = urllib.request.urlopen(f"http://127.0.0.1:{metrics_port}/metrics", timeout=5).read().decode()
-            found = dict(re.findall(r'htnlift_dependency_healthy\{dependency="(\w+)",service="controller"\} (\S+)', text))
+            found = dict(
+                re.findall(r'htnlift_dependency_healthy\{dependency="(\w+)",service="controller"\} (\S+)', text)
+            )
             return found == {"llm": "1.0", "vision": "1.0", "planner": "1.0"}
 
         wait_until(deps_up, 15, "controller sees llm, vision, planner healthy")

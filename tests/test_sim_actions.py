@@ -1,10 +1,11 @@
 """Each primitive action's preconditions and effects, on worlds built from real scenes."""
+
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from services.controller.sim.knowledge import GRID_M, grid_cell
+from htnlift.sim.knowledge import GRID_M, grid_cell
 
 from .alfred import by_class, face, first_of, needs_alfred, world_of
 
@@ -74,7 +75,9 @@ def test_closed_receptacles_hide_and_put_rules():
     w = _kitchen()
     fridge = by_class(w, "Fridge")[0]
     inside = [o for o in w.state.objects.values() if o.parent == fridge.id]
-    egg_like = next(o for o in w.state.objects.values() if o.pickupable and not w.hidden(o) and w.kb.accepts("Fridge", o.cls))
+    egg_like = next(
+        o for o in w.state.objects.values() if o.pickupable and not w.hidden(o) and w.kb.accepts("Fridge", o.cls)
+    )
     assert face(w, egg_like) and w.step("PickupObject", egg_like.id).success
     assert face(w, fridge)
     assert w.step("PutObject", receptacle_id=fridge.id).reason == "receptacle-closed"
@@ -105,14 +108,21 @@ def test_put_needs_a_compatible_receptacle():
     assert w.state.holding == pan_or_pot.id
     faucet = by_class(w, "Faucet")
     if faucet:
-        assert w.step("PutObject", receptacle_id=faucet[0].id).reason in ("not-a-receptacle", "out-of-range", "not-in-view")
+        assert w.step("PutObject", receptacle_id=faucet[0].id).reason in (
+            "not-a-receptacle",
+            "out-of-range",
+            "not-in-view",
+        )
 
 
 def test_microwave_heats_and_faucet_cleans():
     w = _kitchen()
     micro = by_class(w, "Microwave")[0]
-    food = next(o for o in w.state.objects.values() if w.ontology.can("Heatable", o.cls) and not w.hidden(o)
-                and w.kb.accepts("Microwave", o.cls))
+    food = next(
+        o
+        for o in w.state.objects.values()
+        if w.ontology.can("Heatable", o.cls) and not w.hidden(o) and w.kb.accepts("Microwave", o.cls)
+    )
     assert face(w, food) and w.step("PickupObject", food.id).success
     assert face(w, micro) and w.step("OpenObject", micro.id).success
     assert w.step("PutObject", receptacle_id=micro.id).success

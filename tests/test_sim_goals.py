@@ -1,10 +1,12 @@
 """ALFRED's goal conditions for all seven task types and the sliced variants: each rule
 with a state that passes (the end of the expert's replay) and states that fail it."""
+
 from __future__ import annotations
 
 import pytest
 
-from services.controller.sim.goals import GoalSpec, goal_conditions, path_weighted
+from htnlift.common.goal import FormalGoal
+from htnlift.sim.goals import goal_conditions, path_weighted
 
 from .alfred import first_of, needs_alfred, world_of
 
@@ -15,7 +17,7 @@ def _replayed(traj):
     w = world_of(traj)
     for a in traj.low_actions:
         assert w.step(a.action, a.object_id, a.receptacle_object_id).success, a
-    return w, GoalSpec.from_pddl(traj.task_type, traj.pddl_params)
+    return w, FormalGoal.from_trajectory(traj)
 
 
 def _targets(w, goal):
@@ -29,7 +31,7 @@ def _other_receptacle(w, not_cls):
 def test_pick_and_place():
     t = first_of("pick_and_place_simple")
     w0 = world_of(t)
-    goal = GoalSpec.from_pddl(t.task_type, t.pddl_params)
+    goal = FormalGoal.from_trajectory(t)
     assert not goal_conditions(goal, w0).success
     w, goal = _replayed(t)
     s = goal_conditions(goal, w)
@@ -84,11 +86,14 @@ def test_look_at_in_light():
     assert goal_conditions(goal, w).met == 1
 
 
-@pytest.mark.parametrize("task_type,changed", [
-    ("pick_clean_then_place_in_recep", "cleaned"),
-    ("pick_heat_then_place_in_recep", "heated"),
-    ("pick_cool_then_place_in_recep", "cooled"),
-])
+@pytest.mark.parametrize(
+    "task_type,changed",
+    [
+        ("pick_clean_then_place_in_recep", "cleaned"),
+        ("pick_heat_then_place_in_recep", "heated"),
+        ("pick_cool_then_place_in_recep", "cooled"),
+    ],
+)
 def test_state_change_then_place(task_type, changed):
     t = first_of(task_type, lambda t: not t.pddl_params.object_sliced)
     w, goal = _replayed(t)
@@ -122,8 +127,11 @@ def test_movable_receptacle():
     w, goal = _replayed(t)
     s = goal_conditions(goal, w)
     assert s.success and s.total == 3
-    mrecep = next(o for o in w.state.objects.values() if o.cls == goal.mrecep and o.parent
-                  and w.state.objects[o.parent].cls == goal.parent)
+    mrecep = next(
+        o
+        for o in w.state.objects.values()
+        if o.cls == goal.mrecep and o.parent and w.state.objects[o.parent].cls == goal.parent
+    )
     obj = next(o for o in _targets(w, goal) if o.parent == mrecep.id)
     obj.parent = mrecep.parent  # out of the bowl, onto the table beside it
     assert goal_conditions(goal, w).met == 1
@@ -133,4 +141,6 @@ def test_movable_receptacle():
 
 
 def test_path_weighting():
-    assert path_weighted(1.0, 50, 100) == 0.5 and path_weighted(1.0, 50, 20) == 1.0 and path_weighted(0.5, 10, 20) == 0.25
+    assert (
+        path_weighted(1.0, 50, 100) == 0.5 and path_weighted(1.0, 50, 20) == 1.0 and path_weighted(0.5, 10, 20) == 0.25
+    )

@@ -1,12 +1,13 @@
 """Rendered frames: depth agrees with the box geometry, frames agree between poses, and a
 pixel-targeted interaction acts on the object under that pixel."""
+
 from __future__ import annotations
 
 import numpy as np
 
-from services.common.camera import camera_axes, depth_to_points
-from services.controller.sim.agent import AgentInterface
-from services.controller.sim.render import Renderer, topdown
+from htnlift.common.camera import camera_axes, depth_to_points
+from htnlift.sim.agent import AgentInterface
+from htnlift.sim.render import Renderer, topdown
 
 from .alfred import face, first_of, needs_alfred, world_of
 
@@ -86,7 +87,12 @@ def test_pixel_targeted_pickup_takes_the_object_under_the_pixel():
     assert obs.success and obs.holding
     assert w.state.objects[w.state.holding].cls == target.cls
     miss = agent.act("PutObject", pixel=(0, 0))  # the ceiling corner: nothing there
-    assert not miss.success and miss.reason in ("no-object-at-target", "not-a-receptacle", "out-of-range", "not-in-view")
+    assert not miss.success and miss.reason in (
+        "no-object-at-target",
+        "not-a-receptacle",
+        "out-of-range",
+        "not-in-view",
+    )
 
 
 def test_agent_interface_hides_the_world():
@@ -111,10 +117,16 @@ def test_topdown_command(tmp_path):
     import cv2
 
     from .helpers import PROJECT_ROOT
+
     traj = first_of("pick_two_obj_and_place")
     out = tmp_path / "scene.png"
-    p = subprocess.run([sys.executable, "-m", "services.cli", "topdown", "--scene", traj.path, "--out", str(out),
-                        "--after-expert"], cwd=PROJECT_ROOT, capture_output=True, text=True, timeout=120)
+    p = subprocess.run(
+        [sys.executable, "-m", "htnlift.cli", "topdown", "--scene", traj.path, "--out", str(out), "--after-expert"],
+        cwd=PROJECT_ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert p.returncode == 0, p.stderr[-1500:]
     img = cv2.imread(str(out))
     assert img is not None and img.shape[0] > 100
@@ -124,11 +136,21 @@ def _enclosed_fixtures():
     """A world with drawers, cabinets or basins whose boxes lie inside a counter's or desk's
     bounding box, and those fixtures."""
     from .alfred import valid_seen
+
     for t in valid_seen()[::7]:
         w = world_of(t)
-        found = [o for o in w.state.objects.values() if o.cls in ("Drawer", "Cabinet", "SinkBasin") and o.static and any(
-            q.cls in ("CounterTop", "Desk") and np.all(np.array(q.box.lo) <= np.array(o.box.lo) + 0.02)
-            and np.all(np.array(q.box.hi) >= np.array(o.box.hi) - 0.02) for q in w.state.objects.values())]
+        found = [
+            o
+            for o in w.state.objects.values()
+            if o.cls in ("Drawer", "Cabinet", "SinkBasin")
+            and o.static
+            and any(
+                q.cls in ("CounterTop", "Desk")
+                and np.all(np.array(q.box.lo) <= np.array(o.box.lo) + 0.02)
+                and np.all(np.array(q.box.hi) >= np.array(o.box.hi) - 0.02)
+                for q in w.state.objects.values()
+            )
+        ]
         if len(found) >= 3:
             return w, found
     return None, []

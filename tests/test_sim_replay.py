@@ -1,4 +1,5 @@
 """Replay of real expert demonstrations of every task type, and the `htnlift replay` tool."""
+
 from __future__ import annotations
 
 import json
@@ -7,8 +8,8 @@ import sys
 
 import pytest
 
-from services.common.alfred import TASK_TYPES
-from services.controller.sim.replay import replay_trajectory
+from htnlift.common.alfred import TASK_TYPES
+from htnlift.evaluation.replay import replay_trajectory
 
 from .alfred import VALID_SEEN, knowledge, needs_alfred, valid_seen
 from .helpers import PROJECT_ROOT
@@ -37,8 +38,26 @@ def test_replay_with_rendering_matches_without():
 
 def test_replay_command(tmp_path):
     out = tmp_path / "r.json"
-    p = subprocess.run([sys.executable, "-m", "services.cli", "replay", "--data", str(VALID_SEEN), "--sample", "12",
-                        "--seed", "3", "--json", str(out)], cwd=PROJECT_ROOT, capture_output=True, text=True, timeout=600)
+    p = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "htnlift.cli",
+            "replay",
+            "--data",
+            str(VALID_SEEN),
+            "--sample",
+            "12",
+            "--seed",
+            "3",
+            "--json",
+            str(out),
+        ],
+        cwd=PROJECT_ROOT,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert p.returncode == 0, p.stderr[-2000:]
     report = json.loads(out.read_text())
     assert report["episodes"] == 12 and 0.9 <= report["success_rate"] <= 1.0
@@ -46,6 +65,11 @@ def test_replay_command(tmp_path):
         assert key in report
     assert all({"episodes", "success_rate"} <= set(v) for v in report["by_task_type"].values())
     assert "replay" in p.stderr  # the progress bar
-    bad = subprocess.run([sys.executable, "-m", "services.cli", "replay", "--data", str(tmp_path / "none")],
-                         cwd=PROJECT_ROOT, capture_output=True, text=True, timeout=60)
+    bad = subprocess.run(
+        [sys.executable, "-m", "htnlift.cli", "replay", "--data", str(tmp_path / "none")],
+        cwd=PROJECT_ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert bad.returncode == 2 and "not found" in bad.stderr

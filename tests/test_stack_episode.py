@@ -1,6 +1,7 @@
 """Episodes through the running stack: the controller as its own process, knowing only the
 router endpoint and the services' addresses, gives the same outcomes as in-process; a planner
 killed during an episode ends it with a clear failure, not a hang."""
+
 from __future__ import annotations
 
 import json
@@ -10,11 +11,11 @@ from pathlib import Path
 import grpc
 import pytest
 
-from services.common.config import load_config
-from services.common.pb import controller_pb2, controller_pb2_grpc
-from services.controller.evaluate import episodes_of, run_scored_episode
-from services.controller.runtime import LocalStack
-from services.controller.sim.knowledge import load_split
+from htnlift.common.config import load_config
+from htnlift.common.pb import controller_pb2, controller_pb2_grpc
+from htnlift.controller.runtime import LocalStack
+from htnlift.evaluation.episodes import episodes_of, run_scored_episode
+from htnlift.sim.knowledge import load_split
 
 from .alfred import ALFRED_ROOT, VALID_SEEN, needs_alfred
 from .helpers import ensure_trained_parser, spawn, stop, wait_serving, write_stack_config
@@ -28,9 +29,12 @@ def learned_domains(tmp: Path) -> Path:
     """The default store when it has a version; else domains learned here from the train split."""
     if (DOMAINS / "LATEST").exists():
         return DOMAINS
-    from services.learner.pipeline import LearnOptions, learn
+    from htnlift.learner.pipeline import LearnOptions, learn
+
     cfg = load_config(None)
-    learn(ALFRED_ROOT / "json_2.1.0" / "train", tmp / "domains", ALFRED_ROOT, cfg.cache_path, LearnOptions(progress=False))
+    learn(
+        ALFRED_ROOT / "json_2.1.0" / "train", tmp / "domains", ALFRED_ROOT, cfg.cache_path, LearnOptions(progress=False)
+    )
     return tmp / "domains"
 
 
@@ -54,8 +58,12 @@ def stack(tmp_path_factory):
 
 def _remote(cfg, traj, annotation, timeout=600):
     stub = controller_pb2_grpc.ControllerStub(grpc.insecure_channel(cfg.controller.target))
-    return stub.RunEpisode(controller_pb2.RunEpisodeRequest(scene_path=str(Path(traj.path).parent), annotation=annotation,
-                                                            data_dir=str(VALID_SEEN)), timeout=timeout)
+    return stub.RunEpisode(
+        controller_pb2.RunEpisodeRequest(
+            scene_path=str(Path(traj.path).parent), annotation=annotation, data_dir=str(VALID_SEEN)
+        ),
+        timeout=timeout,
+    )
 
 
 def test_through_the_stack_equals_in_process(stack):
@@ -71,6 +79,30 @@ def test_through_the_stack_equals_in_process(stack):
             assert there["actions"] == here.actions
     finally:
         local.close()
+
+
+def test_the_controller_publishes_episode_events_on_the_bus(stack):
+    from htnlift.common.bus import Bus, episode_key
+    from htnlift.common.messages import EpisodeEvent
+
+    cfg, *_ = stack
+    trajs, _ = load_split(VALID_SEEN, ALFRED_ROOT, load_config(None).cache_path)
+    traj, i = episodes_of(trajs, 1)[0]
+    events: list[EpisodeEvent] = []
+    bus = Bus(cfg.bus)
+    try:
+        bus.subscribe(episode_key(cfg.robot), lambda msg, key: events.append(msg), expect=EpisodeEvent)
+        time.sleep(0.5)  # the subscription reaches the router
+        resp = _remote(cfg, traj, i)
+        deadline = time.monotonic() + 10
+        while not any(e.stage == "end" for e in events) and time.monotonic() < deadline:
+            time.sleep(0.05)
+    finally:
+        bus.close()
+    stages = [e.stage for e in events]
+    assert stages[0] == "start" and stages[-1] == "end" and "goal" in stages and "plan" in stages, stages
+    assert len({e.episode_id for e in events}) == 1 and events[-1].step == resp.steps
+    assert json.loads(events[-1].detail)["reason"] == resp.reason
 
 
 def test_killing_the_planner_mid_stack_gives_a_clear_failure(stack):

@@ -1,4 +1,5 @@
 """`htnlift up` / `status` / `down`, and the supervisor bringing a killed service back."""
+
 from __future__ import annotations
 
 import json
@@ -11,8 +12,14 @@ from .helpers import PROJECT_ROOT, clean_env, wait_until
 
 
 def _cli(path, *args, timeout=120):
-    return subprocess.run([sys.executable, "-m", "services.cli", "--config", str(path), *args], cwd=PROJECT_ROOT,
-                          env=clean_env(), capture_output=True, text=True, timeout=timeout)
+    return subprocess.run(
+        [sys.executable, "-m", "htnlift.cli", "--config", str(path), *args],
+        cwd=PROJECT_ROOT,
+        env=clean_env(),
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
 
 
 def _status(path):
@@ -40,8 +47,13 @@ def test_up_kill_restart_down(stack_config):
 
         for victim in ("planner", "llm"):
             os.kill(before[victim], signal.SIGKILL)
-            took = wait_until(lambda: (lambda s: s["healthy"] and s["pid"] not in (None, before[victim]))(
-                next(x for x in _status(path)["services"] if x["name"] == victim)), 10, f"{victim} healthy again")
+            took = wait_until(
+                lambda victim=victim: (lambda s: s["healthy"] and s["pid"] not in (None, before[victim]))(
+                    next(x for x in _status(path)["services"] if x["name"] == victim)
+                ),
+                10,
+                f"{victim} healthy again",
+            )
             assert took < 10
         after = {s["name"]: s for s in _status(path)["services"]}
         for name in ("vision", "controller", "learner"):

@@ -1,5 +1,6 @@
 """Semantic mapping from rendered frames, the inventory's in/on rule, and frames over the real
 bus reaching the vision service."""
+
 from __future__ import annotations
 
 import time
@@ -8,14 +9,14 @@ import grpc
 import numpy as np
 import pytest
 
-from services.common.alfred import load_ontology
-from services.common.bus import Bus, camera_key
-from services.common.camera import camera_axes
-from services.common.messages import AgentPose, CameraFrame
-from services.common.pb import vision_pb2, vision_pb2_grpc
-from services.common.rpc import channel
-from services.controller.sim.render import Renderer
-from services.vision.mapping import SemanticMap
+from htnlift.common.alfred import load_ontology
+from htnlift.common.bus import Bus, camera_key
+from htnlift.common.camera import camera_axes
+from htnlift.common.messages import AgentPose, CameraFrame
+from htnlift.common.pb import vision_pb2, vision_pb2_grpc
+from htnlift.common.rpc import channel
+from htnlift.sim.render import Renderer
+from htnlift.vision.mapping import SemanticMap
 
 from .alfred import ALFRED_ROOT, first_of, needs_alfred, world_of
 from .helpers import spawn, stop, wait_serving, wait_until, write_stack_config
@@ -73,9 +74,9 @@ def test_maps_accumulate_over_poses():
 def test_inventory_in_on_relation():
     m = SemanticMap(CLASSES, (0.0, 0.0))
     c, a, b = m.index["CounterTop"], m.index["Apple"], m.index["Book"]
-    m.grid[c, 100:110, 100:130] = 1                      # a counter
-    m.grid[a, 104:106, 112:114] = 1                      # an apple on it
-    m.grid[b, 200:202, 200:202] = 1                      # a book far away
+    m.grid[c, 100:110, 100:130] = 1  # a counter
+    m.grid[a, 104:106, 112:114] = 1  # an apple on it
+    m.grid[b, 200:202, 200:202] = 1  # a book far away
     objs = {o.object_class: o for o in m.objects(ONT.receptacles, PLACEABLE)}
     assert objs["Apple"].parent_id == objs["CounterTop"].id
     assert objs["Book"].parent_id == "" and objs["CounterTop"].parent_id == ""
@@ -99,12 +100,17 @@ def test_frames_over_the_bus_reach_the_service(tmp_path):
 
             def send_and_check() -> bool:
                 f = r.render()
-                bus.publish(camera_key("r1"), CameraFrame("r1", "e1", w.state.steps, AgentPose(*_pose(a)),
-                                                          f.depth, f.instance_ids, f.classes, time.time()))
+                bus.publish(
+                    camera_key("r1"),
+                    CameraFrame(
+                        "r1", "e1", w.state.steps, AgentPose(*_pose(a)), f.depth, f.instance_ids, f.classes, time.time()
+                    ),
+                )
                 try:
                     return stub.GetMap(vision_pb2.GetMapRequest(key=key, channel="explored"), timeout=5).step >= 1
                 except grpc.RpcError:
                     return False
+
             wait_until(send_and_check, 15, "the service mapped a frame", period_s=0.3)
             resp = stub.GetMap(vision_pb2.GetMapRequest(key=key), timeout=5)
             grid = np.frombuffer(resp.data, np.uint8).reshape(len(resp.channels), resp.size, resp.size)

@@ -1,1 +1,2 @@
-"""The small shared core: bus, codec, RPC helpers, config, metrics, the ALFRED data model."""
+"""The shared core: config, bus, codec, RPC helpers, metrics, the service base, the ALFRED data
+model, the formal goal and the contracts between stages. It imports nothing else of htnlift."""

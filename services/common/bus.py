@@ -8,14 +8,16 @@ Key expressions:
   htnlift/svc/<service>/<instance>     liveliness token of each running service process
 "fleet" and "svc" are reserved and cannot be robot names.
 """
+
 from __future__ import annotations
 
 import json
 import logging
 import os
 import socket
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable, TypeVar
+from typing import Any, TypeVar
 
 import zenoh
 
@@ -91,7 +93,7 @@ class Bus:
     def subscribe(self, key: str, callback: Callable[[Any, str], None], expect: type | None = None) -> Any:
         def on_sample(sample: zenoh.Sample) -> None:
             try:
-                msg = codec.decode(sample.payload.to_bytes(), expect)
+                msg: Any = codec.decode(sample.payload.to_bytes(), expect)
             except codec.CodecError as exc:
                 log.warning("dropped undecodable message", extra={"key": str(sample.key_expr), "error": str(exc)})
                 return
@@ -129,7 +131,7 @@ class Bus:
         self._publishers.clear()
         self.session.close()
 
-    def __enter__(self) -> "Bus":
+    def __enter__(self) -> Bus:
         return self
 
     def __exit__(self, *exc: Any) -> None:

@@ -2,6 +2,7 @@
 
 World frame (AI2-THOR's): y up; yaw `rotation` 0 faces +z and 90 faces +x; `horizon` is the
 pitch, positive looking down. Depth is z-depth (along the optical axis), in metres."""
+
 from __future__ import annotations
 
 import math

@@ -4,6 +4,7 @@ Every payload is an envelope `{"schema": SCHEMA_VERSION, "type": <registered nam
 so a receiver can refuse what it cannot read. numpy arrays travel as a msgpack extension
 (dtype, shape, raw bytes): camera frames and maps cross the bus without copies into lists.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -76,7 +77,7 @@ def _from_wire(value: Any, typ: Any, where: str) -> Any:
             return None
         inner = [a for a in args if a is not type(None)]
         return _from_wire(value, inner[0], where)
-    if dataclasses.is_dataclass(typ):
+    if isinstance(typ, type) and dataclasses.is_dataclass(typ):
         if not isinstance(value, dict):
             raise CodecError(f"{where}: expected a map for {typ.__name__}")
         hints = typing.get_type_hints(typ)

@@ -6,6 +6,7 @@
 
 A version is written into a temporary directory and renamed into place, and LATEST is replaced
 atomically after that: a crash mid-run leaves the last good version in force."""
+
 from __future__ import annotations
 
 import hashlib
@@ -77,7 +78,9 @@ def _read(directory: Path) -> DomainVersion:
 
 def next_version(store: Path) -> str:
     versions = store / "versions"
-    existing = [d.name for d in versions.iterdir() if d.is_dir() and d.name.startswith("v")] if versions.is_dir() else []
+    existing = (
+        [d.name for d in versions.iterdir() if d.is_dir() and d.name.startswith("v")] if versions.is_dir() else []
+    )
     numbers = [int(n[1:]) for n in existing if n[1:].isdigit()]
     return f"v{max(numbers, default=0) + 1:04d}"
 
@@ -97,8 +100,12 @@ def write_version(store: Path, files: dict[str, str | bytes], manifest: dict) ->
             data = content.encode() if isinstance(content, str) else content
             (tmp / name).write_bytes(data)
             hashes[name] = hashlib.sha256(data).hexdigest()
-        manifest = {**manifest, "version": version, "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-                    "files": hashes}
+        manifest = {
+            **manifest,
+            "version": version,
+            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "files": hashes,
+        }
         (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2, sort_keys=True))
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)

@@ -1,4 +1,5 @@
 """Structured logs: one JSON object per line on stderr (or plain text), tagged by service."""
+
 from __future__ import annotations
 
 import json

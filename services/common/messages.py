@@ -1,4 +1,5 @@
 """Bus messages (Zenoh, msgpack): one dataclass per concept, shared by every service."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -15,20 +16,21 @@ class AgentPose:
     y: float
     z: float
     rotation: float  # yaw, degrees
-    horizon: float   # camera pitch, degrees, positive looks down
+    horizon: float  # camera pitch, degrees, positive looks down
 
 
 @bus_message
 @dataclass
 class CameraFrame:
     """One egocentric observation, controller -> vision."""
+
     robot: str
     episode_id: str
     step: int
     pose: AgentPose
-    depth: np.ndarray         # float32 (H, W), metres
+    depth: np.ndarray  # float32 (H, W), metres
     instance_ids: np.ndarray  # int32 (H, W), 0 = nothing
-    classes: dict[int, str]   # instance id -> ALFRED class
+    classes: dict[int, str]  # instance id -> ALFRED class
     stamp: float = 0.0
 
 
@@ -36,6 +38,7 @@ class CameraFrame:
 @dataclass
 class MapSnapshot:
     """The semantic map of a robot's episode, vision -> anyone."""
+
     robot: str
     episode_id: str
     step: int
@@ -50,6 +53,7 @@ class MapSnapshot:
 @dataclass
 class DomainVersionAnnounced:
     """The learner wrote a new good domain version; planners load it without restart."""
+
     version: str
     directory: str
     manifest_sha256: str
@@ -60,6 +64,7 @@ class DomainVersionAnnounced:
 @dataclass
 class EpisodeEvent:
     """Progress of an episode on a robot: stage changes, actions, outcome."""
+
     robot: str
     episode_id: str
     stage: str

@@ -1,18 +1,20 @@
 """Prometheus metrics shared by every service, and the /metrics endpoint."""
+
 from __future__ import annotations
 
 from prometheus_client import Counter, Gauge, Histogram, start_http_server
 
-RPC_REQUESTS = Counter(
-    "htnlift_rpc_requests_total", "gRPC requests handled", ["service", "method", "code"]
-)
+RPC_REQUESTS = Counter("htnlift_rpc_requests_total", "gRPC requests handled", ["service", "method", "code"])
 RPC_SECONDS = Histogram(
-    "htnlift_rpc_seconds", "gRPC handling time", ["service", "method"],
+    "htnlift_rpc_seconds",
+    "gRPC handling time",
+    ["service", "method"],
     buckets=(0.001, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30, 60),
 )
 SERVICE_INFO = Gauge("htnlift_service_up", "1 while the service is serving", ["service", "instance"])
 DEPENDENCY_HEALTHY = Gauge(
-    "htnlift_dependency_healthy", "1 when a service this one calls answers its health check",
+    "htnlift_dependency_healthy",
+    "1 when a service this one calls answers its health check",
     ["service", "dependency"],
 )
 BUS_MESSAGES = Counter(

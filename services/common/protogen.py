@@ -3,6 +3,7 @@
 protoc writes absolute imports (`import common_pb2`); they are rewritten to relative ones so
 the stubs live inside this package instead of on sys.path's top level.
 """
+
 from __future__ import annotations
 
 import re
@@ -16,8 +17,8 @@ _ABS_IMPORT = re.compile(r"^import (\w+_pb2) as (\w+)$", re.MULTILINE)
 
 
 def generate(proto_dir: Path = PROTO_DIR, out_dir: Path = OUT_DIR) -> list[Path]:
-    from grpc_tools import protoc
     import grpc_tools
+    from grpc_tools import protoc
 
     protos = sorted(proto_dir.glob("*.proto"))
     if not protos:

@@ -1,9 +1,10 @@
 """gRPC helpers: a server with health, reflection and metrics; channels and health probes."""
+
 from __future__ import annotations
 
 import time
+from collections.abc import Callable, Iterable
 from concurrent import futures
-from typing import Callable, Iterable
 
 import grpc
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
@@ -13,8 +14,10 @@ from .metrics import RPC_REQUESTS, RPC_SECONDS
 
 HEALTH_SERVICE = health.SERVICE_NAME
 MAX_MESSAGE_BYTES = 64 * 1024 * 1024  # a full semantic map (C+2 channels of 240 x 240) is about 7 MB
-MESSAGE_OPTIONS = [("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
-                   ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES)]
+MESSAGE_OPTIONS = [
+    ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
+    ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
+]
 # Servicer registrations: (add_XServicer_to_server, servicer, full service name)
 Registration = tuple[Callable[[object, grpc.Server], None], object, str]
 
@@ -48,7 +51,8 @@ class MetricsInterceptor(grpc.ServerInterceptor):
                 RPC_REQUESTS.labels(service, method, code.name).inc()
 
         return grpc.unary_unary_rpc_method_handler(
-            wrapped, request_deserializer=handler.request_deserializer,
+            wrapped,
+            request_deserializer=handler.request_deserializer,
             response_serializer=handler.response_serializer,
         )
 
@@ -89,15 +93,18 @@ class RpcServer:
 
 
 def channel(target: str) -> grpc.Channel:
-    return grpc.insecure_channel(target, options=[("grpc.enable_retries", 1), ("grpc.keepalive_time_ms", 30000),
-                                                  *MESSAGE_OPTIONS])
+    return grpc.insecure_channel(
+        target, options=[("grpc.enable_retries", 1), ("grpc.keepalive_time_ms", 30000), *MESSAGE_OPTIONS]
+    )
 
 
 def health_status(target: str, timeout_s: float = 1.0, service: str = "") -> str:
     """SERVING, NOT_SERVING, ... or UNREACHABLE."""
     with channel(target) as ch:
         try:
-            resp = health_pb2_grpc.HealthStub(ch).Check(health_pb2.HealthCheckRequest(service=service), timeout=timeout_s)
+            resp = health_pb2_grpc.HealthStub(ch).Check(
+                health_pb2.HealthCheckRequest(service=service), timeout=timeout_s
+            )
         except grpc.RpcError:
             return "UNREACHABLE"
         return health_pb2.HealthCheckResponse.ServingStatus.Name(resp.status)
@@ -110,6 +117,7 @@ def _unimplemented_servicer(pb2, pb2_grpc, service: str) -> object:
     def make(method: str):
         def handler(self, request, context):
             context.abort(grpc.StatusCode.UNIMPLEMENTED, f"{service}.{method} is not implemented in this build")
+
         return handler
 
     return type(f"Unimplemented{service}", (base,), {m: make(m) for m in methods})()

@@ -1,12 +1,13 @@
 """The base every service process runs on: config, logs, /metrics, bus, liveliness, gRPC,
 health, and a graceful stop on SIGTERM or SIGINT."""
+
 from __future__ import annotations
 
 import logging
 import signal
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 from .bus import Bus, instance_id
 from .config import Config
@@ -18,6 +19,7 @@ from .rpc import Registration, RpcServer, health_status
 @dataclass
 class ServiceContext:
     """What a service's servicers are built from."""
+
     name: str
     config: Config
     bus: Bus
@@ -59,8 +61,15 @@ def run_service(spec: ServiceSpec, config: Config) -> int:
     SERVICE_INFO.labels(spec.name, instance).set(1)
     if spec.dependencies:
         threading.Thread(target=_watch_dependencies, args=(ctx, spec.dependencies), daemon=True).start()
-    log.info("serving", extra={"grpc": f"{svc_cfg.host}:{server.port}", "metrics": f"{svc_cfg.host}:{metrics_port}",
-                               "bus_mode": config.bus.mode, "bus_connect": config.bus.connect})
+    log.info(
+        "serving",
+        extra={
+            "grpc": f"{svc_cfg.host}:{server.port}",
+            "metrics": f"{svc_cfg.host}:{metrics_port}",
+            "bus_mode": config.bus.mode,
+            "bus_connect": config.bus.connect,
+        },
+    )
     stopping.wait()
 
     log.info("stopping")

@@ -1,27 +1,41 @@
 """The controller service process (protos/controller.proto): the robot side. RunEpisode loads a
-scene into the simulator, runs the episode with the running llm, vision and planner services
-(frames to vision over Zenoh; requests over gRPC), and scores it afterwards."""
+scene into the simulator (the agent it drives, as it would drive a robot) and runs the episode
+with the running llm, vision and planner services (frames to vision over Zenoh; requests over
+gRPC). Scoring is not the controller's: given a scorer (the CLI gives the evaluation's), the
+response carries its judgement of the world afterwards; without one, the outcome alone."""
+
 from __future__ import annotations
 
 import dataclasses
 import json
 import threading
+import time
 import uuid
+from collections.abc import Callable
 from dataclasses import asdict
+from functools import partial
 from pathlib import Path
+from typing import Any
 
 import grpc
 
-from ..common.alfred import load_ontology
 from ..common.alfred.loader import AlfredFormatError, load_trajectory
-from ..common.pb import common_pb2, controller_pb2, controller_pb2_grpc
+from ..common.alfred.records import Annotation
+from ..common.bus import episode_key
+from ..common.messages import EpisodeEvent
+from ..common.pb import controller_pb2, controller_pb2_grpc
 from ..common.rpc import registration
 from ..common.service import ServiceContext, ServiceSpec
-from .episode import EpisodeLimits
-from .evaluate import run_scored_episode
+from ..sim.agent import AgentInterface
+from ..sim.knowledge import KnowledgeBase, load_split
+from ..sim.scenes import split_dir_of
+from ..sim.world import World
+from .episode import EpisodeLimits, EpisodeOutcome, EpisodeRunner
 from .runtime import RemoteStack
-from .sim.knowledge import KnowledgeBase, load_split
-from .sim.scenes import split_dir_of
+
+# (trajectory, annotation, world, agent, outcome, seconds) -> a report with success,
+# goal_condition, failure_stage, reason, steps (and anything else, as JSON)
+Scorer = Callable[[Any, int, World, AgentInterface, EpisodeOutcome, float], Any]
 
 
 def trajectory_file(scene_path: str) -> Path:
@@ -30,10 +44,10 @@ def trajectory_file(scene_path: str) -> Path:
 
 
 class ControllerServicer(controller_pb2_grpc.ControllerServicer):
-    def __init__(self, ctx: ServiceContext) -> None:
+    def __init__(self, ctx: ServiceContext, scorer: Scorer | None = None) -> None:
         self.ctx = ctx
+        self.scorer = scorer
         self.stack = RemoteStack(ctx.config, ctx.bus)
-        self.ontology = load_ontology(ctx.config.alfred_path)
         self._kbs: dict[str, KnowledgeBase] = {}
         self._lock = threading.Lock()  # one episode at a time: one simulated robot
 
@@ -44,6 +58,19 @@ class ControllerServicer(controller_pb2_grpc.ControllerServicer):
             self._kbs[data_dir] = load_split(Path(data_dir), cfg.alfred_path, cfg.cache_path)[1]
         return self._kbs[data_dir]
 
+    def _publisher(self, episode_id: str, agent: AgentInterface) -> Callable[[str, dict], None]:
+        """Episode events on the bus (htnlift/<robot>/episode/event), for dashboards to follow."""
+        robot = self.ctx.config.robot
+
+        def publish(kind: str, data: dict) -> None:
+            event = EpisodeEvent(robot, episode_id, kind, json.dumps(data, default=str), agent.steps)
+            try:
+                self.ctx.bus.publish(episode_key(robot), event)
+            except Exception as exc:  # progress reports never end an episode
+                self.ctx.log.warning("episode event not published", extra={"error": str(exc)})
+
+        return publish
+
     def RunEpisode(self, request, context):
         try:
             traj = load_trajectory(trajectory_file(request.scene_path))
@@ -52,37 +79,57 @@ class ControllerServicer(controller_pb2_grpc.ControllerServicer):
         if request.annotation >= len(traj.annotations):
             context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"the scene has {len(traj.annotations)} annotations")
         if request.instruction:  # an instruction of the caller's own instead of the annotation's
-            from ..common.alfred.records import Annotation
             anns = list(traj.annotations)
             anns[request.annotation] = Annotation(request.instruction, tuple(request.steps))
             traj = dataclasses.replace(traj, annotations=tuple(anns))
         limits = EpisodeLimits(max_steps=request.max_steps or 1000, max_failures=request.max_failures or 10)
         if request.explore_steps:
             limits.explore_steps = request.explore_steps
+        episode_id = f"ep-{uuid.uuid4().hex[:12]}"
+        ann = traj.annotations[request.annotation]
         with self._lock:
-            kb = self._knowledge(request.data_dir, traj)
+            world = World(traj, self._knowledge(request.data_dir, traj))
+            agent = AgentInterface(world, render=True)
+            publish = self._publisher(episode_id, agent)
+            publish("start", {"instruction": ann.task_desc})
             try:
-                report = run_scored_episode(traj, request.annotation, kb, self.stack.make_runtime, limits,
-                                            episode_id=f"ep-{uuid.uuid4().hex[:12]}")
+                t0 = time.perf_counter()
+                out = EpisodeRunner(agent, self.stack.make_runtime(agent, episode_id), limits, publish).run(
+                    ann.task_desc, tuple(ann.high_descs)
+                )
+                seconds = time.perf_counter() - t0
             finally:
                 self.stack.release()
+            publish("end", {"plan_completed": out.plan_completed, "stage": out.stage, "reason": out.reason})
         resp = controller_pb2.RunEpisodeResponse(
-            episode_id=report.episode, task_success=report.success, goal_condition_success=report.goal_condition,
-            failure_stage=report.failure_stage, reason=report.reason, steps=report.steps,
-            report_json=json.dumps(asdict(report)))
-        if report.goal:
-            resp.goal.CopyFrom(common_pb2.FormalGoal(**{k: (v == "True" if k == "sliced" else v) for k, v in report.goal.items()}))
-        for action, args in report.plan:
-            resp.plan.add(action=action, args=args)
-        for a in report.actions:
-            resp.actions.add(**a)
+            episode_id=episode_id,
+            reason=out.reason,
+            steps=agent.steps,
+            failure_stage=out.stage if not out.plan_completed else "none",
+        )
+        if self.scorer is not None:
+            report = self.scorer(traj, request.annotation, world, agent, out, seconds)
+            resp.episode_id, resp.task_success = report.episode, report.success
+            resp.goal_condition_success, resp.failure_stage = report.goal_condition, report.failure_stage
+            resp.report_json = json.dumps(asdict(report))
+        if out.goal is not None:
+            resp.goal.CopyFrom(out.goal.to_proto())
+        for action, args in out.plan:
+            resp.plan.add(action=action, args=list(args))
+        for a in out.actions:
+            resp.actions.add(**asdict(a))
         return resp
 
 
-def build(ctx: ServiceContext):
-    servicer = ControllerServicer(ctx)
+def build(ctx: ServiceContext, scorer: Scorer | None = None):
+    servicer = ControllerServicer(ctx, scorer)
     ctx.on_stop.append(servicer.stack.close)
     return [registration(controller_pb2, controller_pb2_grpc, "Controller", servicer)]
 
 
 SPEC = ServiceSpec("controller", build, dependencies=("llm", "vision", "planner"))
+
+
+def with_scorer(scorer: Scorer) -> ServiceSpec:
+    """The controller service whose responses carry scorer's judgement of each episode."""
+    return dataclasses.replace(SPEC, build=partial(build, scorer=scorer))

@@ -1,19 +1,25 @@
 """Clustering methods (dissertation 4.7.1, 5.1): sentences embedded by an encoder, clustered
 by k-means or DBSCAN, scored with the dissertation's internal metrics and the external ones
 it lacked (ARI, NMI, purity against the true task type, which clustering never sees)."""
+
 from __future__ import annotations
 
 from collections import Counter
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Callable, Sequence
 
 import numpy as np
 from sklearn.cluster import DBSCAN, KMeans
 from sklearn.feature_extraction.text import TfidfVectorizer
-from sklearn.metrics import (adjusted_rand_score, calinski_harabasz_score, davies_bouldin_score,
-                             normalized_mutual_info_score, silhouette_score)
+from sklearn.metrics import (
+    adjusted_rand_score,
+    calinski_harabasz_score,
+    davies_bouldin_score,
+    normalized_mutual_info_score,
+    silhouette_score,
+)
 
-from ..llm.embed import EMBED_INSTRUCTION, instruct, minilm_encoder  # noqa: F401  (the encoders clustering offers)
+from ..llm.client import EMBED_INSTRUCTION, instruct, minilm_encoder  # noqa: F401  (the encoders clustering offers)
 
 ENCODERS = ("tfidf", "minilm", "embed")
 
@@ -81,9 +87,16 @@ def scores(X: np.ndarray, labels: np.ndarray, truth: Sequence[str], seed: int = 
         sil = float(silhouette_score(X[idx], labels[idx])) if len(set(labels[idx])) > 1 else float("nan")
         db = float(davies_bouldin_score(X[idx], labels[idx]))
         ch = float(calinski_harabasz_score(X[idx], labels[idx]))
-    return ClusterScores(sil, db, ch, float(adjusted_rand_score(truth, labels)),
-                         float(normalized_mutual_info_score(truth, labels)), purity(truth, labels), n_clusters,
-                         int((~core).sum()))
+    return ClusterScores(
+        sil,
+        db,
+        ch,
+        float(adjusted_rand_score(truth, labels)),
+        float(normalized_mutual_info_score(truth, labels)),
+        purity(truth, labels),
+        n_clusters,
+        int((~core).sum()),
+    )
 
 
 def cluster_task_types(labels: np.ndarray, truth: Sequence[str]) -> dict[int, dict]:
@@ -93,6 +106,10 @@ def cluster_task_types(labels: np.ndarray, truth: Sequence[str]) -> dict[int, di
     for c in sorted(set(int(x) for x in labels)):
         counts = Counter(truth[labels == c])
         top, n = counts.most_common(1)[0]
-        out[c] = {"task_type": top, "size": int(sum(counts.values())), "share": round(n / sum(counts.values()), 4),
-                  "counts": dict(counts.most_common())}
+        out[c] = {
+            "task_type": top,
+            "size": int(sum(counts.values())),
+            "share": round(n / sum(counts.values()), 4),
+            "counts": dict(counts.most_common()),
+        }
     return out

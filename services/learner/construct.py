@@ -3,6 +3,7 @@ low-level actions; hierarchical methods, one per annotation, named by NL2FL of i
 sentence. Each low-level interaction is also labelled with the schema primitive it is (a
 light symbolic state is kept through the trajectory for that: what is in what, what has been
 sliced, which close cools)."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -17,23 +18,24 @@ NAVIGATION = {"MoveAhead", "RotateLeft", "RotateRight", "LookUp", "LookDown"}
 @dataclass(frozen=True)
 class Subtask:
     """A primitive subtask (the dissertation's s_name, s_args) and the schema primitive it is."""
-    s_name: str                  # ALFRED action: Navigate, PickupObject, OpenObject, ...
-    s_args: tuple[str, ...]      # classes
-    primitive: str               # navigate, pickup, put, open, close, heat-on, ...
-    ids: tuple[str, ...]         # the primitive's arguments as THOR ids ("" where unknown)
+
+    s_name: str  # ALFRED action: Navigate, PickupObject, OpenObject, ...
+    s_args: tuple[str, ...]  # classes
+    primitive: str  # navigate, pickup, put, open, close, heat-on, ...
+    ids: tuple[str, ...]  # the primitive's arguments as THOR ids ("" where unknown)
 
 
 @dataclass(frozen=True)
 class SimpleMethod:
-    m_name: str                  # ALFRED high-level action
-    m_args: tuple[str, ...]      # classes
-    ids: tuple[str, ...]         # THOR ids of m_args
+    m_name: str  # ALFRED high-level action
+    m_args: tuple[str, ...]  # classes
+    ids: tuple[str, ...]  # THOR ids of m_args
     subtasks: tuple[Subtask, ...]
 
 
 @dataclass(frozen=True)
 class HierarchicalMethod:
-    m_name: str                  # from NL2FL of the goal sentence
+    m_name: str  # from NL2FL of the goal sentence
     m_args: tuple[str, ...]
     subtasks: tuple[SimpleMethod, ...]
     trajectory: str
@@ -42,9 +44,18 @@ class HierarchicalMethod:
     goal: tuple[str, str, str, str, bool] = field(default=("", "", "", "", False), compare=False)  # pddl_params
 
     def to_json(self) -> dict:
-        return {"m_name": self.m_name, "m_args": list(self.m_args), "subtasks": [
-            {"m_name": s.m_name, "m_args": list(s.m_args),
-             "subtasks": [{"s_name": t.s_name, "s_args": list(t.s_args)} for t in s.subtasks]} for s in self.subtasks]}
+        return {
+            "m_name": self.m_name,
+            "m_args": list(self.m_args),
+            "subtasks": [
+                {
+                    "m_name": s.m_name,
+                    "m_args": list(s.m_args),
+                    "subtasks": [{"s_name": t.s_name, "s_args": list(t.s_args)} for t in s.subtasks],
+                }
+                for s in self.subtasks
+            ],
+        }
 
 
 def _cls(arg: str, classes: frozenset[str]) -> str:
@@ -57,8 +68,8 @@ class _State:
     def __init__(self) -> None:
         self.parent: dict[str, str] = {}
         self.holding = ""
-        self.sliced_at: dict[str, str] = {}   # whole id -> where it was sliced
-        self.taken: set[str] = set()          # slices picked up already
+        self.sliced_at: dict[str, str] = {}  # whole id -> where it was sliced
+        self.taken: set[str] = set()  # slices picked up already
         self.put_this_step: list[tuple[str, str]] = []
 
 
@@ -67,7 +78,7 @@ def simple_methods(traj: Trajectory, classes: frozenset[str]) -> tuple[SimpleMet
     out = []
     steps = [h for h in traj.high_pddl if h.action != "NoOp"]
     named = {i for a in traj.low_actions for i in (a.object_id, a.receptacle_object_id) if i}
-    for i, h in enumerate(steps):
+    for h in steps:
         lows = [a for a in traj.low_actions if a.high_idx == h.high_idx]
         pa = h.planner_action
         st.put_this_step = []

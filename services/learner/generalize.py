@@ -7,6 +7,7 @@ calls (contiguous, so one call can stand for it) with any recipe, if at least MI
 becomes a new common method in both; then it is added as a recipe. Methods seen fewer than
 `min_support` times, or in less than `min_share` of the cluster, are left out (the
 demonstrations hold oddities, and every recipe costs search time)."""
+
 from __future__ import annotations
 
 from collections import Counter
@@ -51,13 +52,23 @@ class GeneralMethod:
 
     def to_json(self) -> dict:
         return {
-            "cluster": self.cluster, "task_type": self.task_type,
-            "recipes": {r.name: {"m_name": "solve", "subtasks": [str(t) for t in r.body],
-                                 "preconditions": [{"on" if p == "in" else p: list(a)} for p, a in r.preconditions]
-                                 + [{"has": list(r.has)}], "types": dict(r.types), "support": r.support}
-                        for r in self.recipes},
-            "common_methods": {n: {"m_name": n, "m_args": list(self.common_params(n)), "subtasks": [str(t) for t in b]}
-                               for n, b in self.commons.items()},
+            "cluster": self.cluster,
+            "task_type": self.task_type,
+            "recipes": {
+                r.name: {
+                    "m_name": "solve",
+                    "subtasks": [str(t) for t in r.body],
+                    "preconditions": [{"on" if p == "in" else p: list(a)} for p, a in r.preconditions]
+                    + [{"has": list(r.has)}],
+                    "types": dict(r.types),
+                    "support": r.support,
+                }
+                for r in self.recipes
+            },
+            "common_methods": {
+                n: {"m_name": n, "m_args": list(self.common_params(n)), "subtasks": [str(t) for t in b]}
+                for n, b in self.commons.items()
+            },
         }
 
 
@@ -80,7 +91,7 @@ def replace_run(seq: list, body: list, ref) -> list:
     """Every occurrence of body in seq replaced by ref."""
     out, i, n = [], 0, len(body)
     while i < len(seq):
-        if seq[i:i + n] == body:
+        if seq[i : i + n] == body:
             out.append(ref)
             i += n
         else:
@@ -102,7 +113,7 @@ def merge(method: GeneralMethod, new: list[Token]) -> list[Token]:
             best = (r, i, j, n)
     if best is not None:
         r, i, j, n = best
-        body = list(new[j:j + n])
+        body = list(new[j : j + n])
         name = f"common{len(method.commons)}"
         method.commons[name] = body
         ref = CommonRef(name, method.common_params(name))
@@ -112,8 +123,14 @@ def merge(method: GeneralMethod, new: list[Token]) -> list[Token]:
     return new
 
 
-def generalize(cluster: int, task_type: str, methods: list[ParamMethod], base: ParamMethod | None,
-               min_support: int = 2, min_share: float = 0.0) -> GeneralMethod:
+def generalize(
+    cluster: int,
+    task_type: str,
+    methods: list[ParamMethod],
+    base: ParamMethod | None,
+    min_support: int = 2,
+    min_share: float = 0.0,
+) -> GeneralMethod:
     """Recipes and common methods of one cluster; base: its method nearest the centroid.
     A distinct method becomes a recipe when seen at least min_support times and in at least
     min_share of the cluster's methods: rare variants cost search time and add no coverage."""

@@ -3,15 +3,26 @@ and compound tasks come from the shared schema (services/common/alfred/hddl.py);
 of the compound tasks (the simple methods) are learned as the distinct primitive sequences the
 demonstrations show for each high-level action, with the relations among their arguments as
 method preconditions; the recipes and common methods come from generalization."""
+
 from __future__ import annotations
 
 from collections import Counter
 from dataclasses import dataclass
 
 from ..common.alfred import class_of
+from ..common.alfred.hddl import (
+    BASINS,
+    COMPOUND_TASKS,
+    COOLERS,
+    FAUCETS,
+    HEATERS,
+    ROLES,
+    TOP_TASK,
+    domain_text,
+    hddl_name,
+    type_of,
+)
 from ..common.alfred.ids import same_object
-from ..common.alfred.hddl import (BASINS, COMPOUND_TASKS, COOLERS, FAUCETS, HEATERS, ROLES, TOP_TASK,
-                                  domain_text, hddl_name, type_of)
 from .construct import SimpleMethod
 from .generalize import CommonRef, GeneralMethod
 
@@ -22,7 +33,7 @@ MAX_VARIANTS = 12
 @dataclass(frozen=True)
 class Variant:
     task: str
-    params: tuple[tuple[str, str], ...]          # (variable, type)
+    params: tuple[tuple[str, str], ...]  # (variable, type)
     preconditions: tuple[tuple[str, tuple[str, ...]], ...]
     primitives: tuple[tuple[str, tuple[str, ...]], ...]
 
@@ -82,7 +93,9 @@ def _variant(step: SimpleMethod) -> Variant | None:
             args.append(v)
         # a relation is a precondition only when no earlier primitive of this variant makes it
         # (after `put ?o ?m`, picking ?o up from ?m needs nothing at the method's start)
-        made = {("in", a[:2]) for p, a in prims if p == "put"} | {("pieces-in", (a[0], a[1])) for p, a in prims if p == "slice"}
+        made = {("in", a[:2]) for p, a in prims if p == "put"} | {
+            ("pieces-in", (a[0], a[1])) for p, a in prims if p == "slice"
+        }
         if s.primitive in ("pickup", "slice") and ("in", (args[0], args[1])) not in made:
             pre.append(("in", (args[0], args[1])))
         elif s.primitive == "pickup-slice" and ("pieces-in", (args[1], args[2])) not in made:
@@ -115,13 +128,21 @@ def _fact(pred: str, args: tuple[str, ...]) -> str:
     return f"({pred}{''.join(' ' + a for a in args)})"
 
 
-def _method(name: str, params: list[tuple[str, str]], task: str, task_args: tuple[str, ...],
-            pre: tuple[tuple[str, tuple[str, ...]], ...], subtasks: list[str]) -> str:
+def _method(
+    name: str,
+    params: list[tuple[str, str]],
+    task: str,
+    task_args: tuple[str, ...],
+    pre: tuple[tuple[str, tuple[str, ...]], ...],
+    subtasks: list[str],
+) -> str:
     ps = " ".join(f"{v} - {t}" for v, t in params)
     cond = f"\n    :precondition (and {' '.join(_fact(p, a) for p, a in pre)})" if pre else ""
     subs = " ".join(subtasks)
-    return (f"  (:method {name}\n    :parameters ({ps})\n    :task ({task}{''.join(' ' + a for a in task_args)})"
-            f"{cond}\n    :ordered-subtasks (and {subs}))")
+    return (
+        f"  (:method {name}\n    :parameters ({ps})\n    :task ({task}{''.join(' ' + a for a in task_args)})"
+        f"{cond}\n    :ordered-subtasks (and {subs}))"
+    )
 
 
 def _call(t) -> str:
@@ -130,34 +151,63 @@ def _call(t) -> str:
     return _fact(hddl_name(t.task), t.args)
 
 
-def domain(general: GeneralMethod, variants: dict[str, list[tuple[Variant, int]]], classes: list[str],
-           name: str) -> tuple[str, tuple[str, ...]]:
+def domain(
+    general: GeneralMethod, variants: dict[str, list[tuple[Variant, int]]], classes: list[str], name: str
+) -> tuple[str, tuple[str, ...]]:
     """(HDDL text, roles of its top task) of one cluster's generalized method."""
-    used = {a for r in general.recipes for t in r.body for a in t.args} | \
-           {a for b in general.commons.values() for t in b for a in t.args} | \
-           {a for r in general.recipes for _p, args in r.preconditions for a in args}
+    used = (
+        {a for r in general.recipes for t in r.body for a in t.args}
+        | {a for b in general.commons.values() for t in b for a in t.args}
+        | {a for r in general.recipes for _p, args in r.preconditions for a in args}
+    )
     roles = tuple(r for r in ROLES if f"?{r}" in used)
     role_vars = [f"?{r}" for r in roles]
     tasks = [f"  (:task {TOP_TASK} :parameters ({' '.join(f'{v} - thing' for v in role_vars)}))"]
     tasks += [f"  (:task {hddl_name(t)} :parameters ({' '.join(p)}))" for t, p in COMPOUND_TASKS.items()]
     for cname in general.commons:
-        tasks.append(f"  (:task {cname} :parameters ({' '.join(f'{v} - thing' for v in general.common_params(cname))}))")
-    methods = [_method("goto", [("?from", "thing"), ("?to", "thing")], "gotolocation", ("?to",),
-                       (("at", ("?from",)),), ["(navigate ?from ?to)"]),
-               _method("goto-into", [("?from", "thing"), ("?to", "thing"), ("?c", "thing")], "gotolocation", ("?to",),
-                       (("at", ("?from",)), ("in", ("?to", "?c")), ("openable", ("?c",))), ["(navigate-into ?from ?to ?c)"])]
+        tasks.append(
+            f"  (:task {cname} :parameters ({' '.join(f'{v} - thing' for v in general.common_params(cname))}))"
+        )
+    methods = [
+        _method(
+            "goto",
+            [("?from", "thing"), ("?to", "thing")],
+            "gotolocation",
+            ("?to",),
+            (("at", ("?from",)),),
+            ["(navigate ?from ?to)"],
+        ),
+        _method(
+            "goto-into",
+            [("?from", "thing"), ("?to", "thing"), ("?c", "thing")],
+            "gotolocation",
+            ("?to",),
+            (("at", ("?from",)), ("in", ("?to", "?c")), ("openable", ("?c",))),
+            ["(navigate-into ?from ?to ?c)"],
+        ),
+    ]
     for task, vs in variants.items():
         for k, (v, _support) in enumerate(vs):
-            methods.append(_method(f"{hddl_name(task)}-v{k}", list(v.params), hddl_name(task),
-                                   tuple(a.split()[0] for a in COMPOUND_TASKS[task]), v.preconditions,
-                                   [_fact(p, a) for p, a in v.primitives]))
+            methods.append(
+                _method(
+                    f"{hddl_name(task)}-v{k}",
+                    list(v.params),
+                    hddl_name(task),
+                    tuple(a.split()[0] for a in COMPOUND_TASKS[task]),
+                    v.preconditions,
+                    [_fact(p, a) for p, a in v.primitives],
+                )
+            )
     for cname, body in general.commons.items():
         params = [(v, "thing") for v in general.common_params(cname)]
         methods.append(_method(f"{cname}-m", params, cname, tuple(v for v, _t in params), (), [_call(t) for t in body]))
     for r in general.recipes:
         types = dict(r.types)
-        variables = list(dict.fromkeys(role_vars + [a for t in r.body for a in t.args]
-                                       + [a for _p, args in r.preconditions for a in args]))
+        variables = list(
+            dict.fromkeys(
+                role_vars + [a for t in r.body for a in t.args] + [a for _p, args in r.preconditions for a in args]
+            )
+        )
         params = [(v, type_of(types[v]) if v in types else "thing") for v in variables]
         methods.append(_method(r.name, params, TOP_TASK, tuple(role_vars), r.preconditions, [_call(t) for t in r.body]))
     return domain_text(name, classes, "\n".join(tasks), "\n".join(methods)), roles

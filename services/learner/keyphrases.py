@@ -2,6 +2,7 @@
 dissertation's few-shot prompt asks for the unique action of a sentence as a JSON list; the
 answer is constrained to a short list of short strings, and cached per model and sentence, so a
 rerun asks nothing twice. The keyphrases are appended to the sentence before encoding."""
+
 from __future__ import annotations
 
 import hashlib
@@ -34,18 +35,21 @@ GenerateFn = Callable[[llm_pb2.GenerateRequest], llm_pb2.GenerateResponse]
 
 
 def keyphrase_request(sentence: str) -> llm_pb2.GenerateRequest:
-    return llm_pb2.GenerateRequest(prompt=PROMPT.replace("{query}", sentence), max_tokens=40, temperature=0.0,
-                                   json_schema=json.dumps(SCHEMA))
+    return llm_pb2.GenerateRequest(
+        prompt=PROMPT.replace("{query}", sentence), max_tokens=40, temperature=0.0, json_schema=json.dumps(SCHEMA)
+    )
 
 
-def keyphrases(sentences: Sequence[str], generate: GenerateFn, cache_file: Path | None = None,
-               progress: bool = False) -> dict[str, list[str]]:
+def keyphrases(
+    sentences: Sequence[str], generate: GenerateFn, cache_file: Path | None = None, progress: bool = False
+) -> dict[str, list[str]]:
     """sentence -> keyphrases for the distinct sentences, from the cache where it has them."""
     cache: dict[str, list[str]] = {}
     if cache_file is not None and cache_file.exists():
         cache = json.loads(cache_file.read_text())
     todo = [s for s in dict.fromkeys(sentences) if s not in cache]
     from tqdm import tqdm
+
     for i, s in enumerate(tqdm(todo, desc="keyphrases", unit="sentence", disable=not progress)):
         cache[s] = [k.strip() for k in json.loads(generate(keyphrase_request(s)).text) if k.strip()]
         if cache_file is not None and (i % 20 == 19 or i == len(todo) - 1):  # nothing lost on a crash

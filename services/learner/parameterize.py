@@ -4,13 +4,14 @@ become variables typed by their class, everything else `?locN`; and the `on` pre
 (`in` here) come from where each object is first picked up, the `has` ones from what is
 involved. The role of each argument is read off the demonstration's own goal (pddl_params),
 matching classes and instances."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 from ..common.alfred import class_of
-from ..common.alfred.ids import same_object
 from ..common.alfred.hddl import BASINS, COOLERS, FAUCETS, HEATERS, KNIVES
+from ..common.alfred.ids import same_object
 from .construct import HierarchicalMethod, SimpleMethod
 
 TOOLS = HEATERS | COOLERS | BASINS | FAUCETS | KNIVES
@@ -19,6 +20,7 @@ TOOLS = HEATERS | COOLERS | BASINS | FAUCETS | KNIVES
 @dataclass(frozen=True)
 class Call:
     """A compound task applied to variables: ("PickupObject", ("?obj",))."""
+
     task: str
     args: tuple[str, ...]
 
@@ -30,8 +32,8 @@ class Call:
 class ParamMethod:
     calls: tuple[Call, ...]
     preconditions: tuple[tuple[str, tuple[str, ...]], ...]  # ("in", ("?obj", "?loc1")), ...
-    types: tuple[tuple[str, str], ...]                     # variable -> class for tool variables
-    has: tuple[str, ...]                                   # every variable involved
+    types: tuple[tuple[str, str], ...]  # variable -> class for tool variables
+    has: tuple[str, ...]  # every variable involved
 
     @property
     def variables(self) -> tuple[str, ...]:
@@ -63,8 +65,13 @@ def goal_roles(method: HierarchicalMethod) -> list[tuple[str, str]]:
         add(wholes[0], "?obj")
     if len(wholes) > 1:
         add(wholes[1], "?obj2")
-    slices = [i for step in method.subtasks if step.m_name == "PickupObject"
-              for i in step.ids[:1] if i.count("|") > 3 and i.split("|")[0] == obj]
+    slices = [
+        i
+        for step in method.subtasks
+        if step.m_name == "PickupObject"
+        for i in step.ids[:1]
+        if i.count("|") > 3 and i.split("|")[0] == obj
+    ]
     for sid, role in zip(dict.fromkeys(slices), ("?slice", "?slice2")):
         add(sid, role)
     if mrecep:
@@ -131,7 +138,7 @@ def parameterize(method: HierarchicalMethod) -> ParamMethod:
     picked: set[str] = set()
     for i, step in enumerate(steps):
         if step.m_name == "GotoLocation":
-            nxt = next((s for s in steps[i + 1:] if s.m_name != "GotoLocation"), None)
+            nxt = next((s for s in steps[i + 1 :] if s.m_name != "GotoLocation"), None)
             place = _place(nxt) if nxt else ""
             if place:
                 appliance = nxt.m_name in ("CleanObject", "HeatObject", "CoolObject")

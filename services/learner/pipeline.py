@@ -4,13 +4,14 @@ Stages (each a pure function, see their modules): construct methods (NL2FL names
 sentences, embedding, clustering, generalization per cluster, HDDL per cluster. Artifacts are
 written atomically as a new version (services/common/domain_store.py) only once every domain
 parses; a run that fails or is interrupted leaves the last good version in force."""
+
 from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 from tqdm import tqdm
@@ -18,7 +19,7 @@ from tqdm import tqdm
 from ..common.alfred import data_hash, load_ontology
 from ..common.alfred.loader import find_trajectories, load_trajectory
 from ..common.domain_store import DomainVersion, write_version
-from ..llm.nl2fl import MethodName, name_method
+from ..llm.client import MethodName, name_method
 from . import cluster as clu
 from .construct import HierarchicalMethod, hierarchical_methods
 from .generalize import GeneralMethod, generalize
@@ -32,14 +33,14 @@ LEARNER_VERSION = 1
 @dataclass
 class LearnOptions:
     variation: str = "relevant"
-    encoder: str = "tfidf"          # tfidf | minilm | embed (an Embed backend, given as embed_fn)
-    algorithm: str = "kmeans"       # kmeans | dbscan
+    encoder: str = "tfidf"  # tfidf | minilm | embed (an Embed backend, given as embed_fn)
+    algorithm: str = "kmeans"  # kmeans | dbscan
     k: int = 7
     eps: float = 0.3
     seed: int = 0
     min_support: int = 2
-    min_share: float = 0.01         # a recipe must cover this share of its cluster
-    namer: str = "rules"            # how hierarchical methods are named from goal sentences
+    min_share: float = 0.01  # a recipe must cover this share of its cluster
+    namer: str = "rules"  # how hierarchical methods are named from goal sentences
     progress: bool = True
     embed_fn: Callable | None = field(default=None, repr=False)
     keyphrases: dict[str, list[str]] | None = field(default=None, repr=False)  # sentence -> LLM keyphrases
@@ -82,6 +83,7 @@ def cached_namer(cache_file: Path, classes: frozenset[str]) -> tuple[Callable[[s
             tmp = cache_file.with_suffix(".tmp")
             tmp.write_text(json.dumps(cache))
             tmp.replace(cache_file)
+
     return namer, save
 
 
@@ -120,9 +122,12 @@ def construct_all(data_dir: Path, alfred_root: Path, cache_dir: Path, opts: Lear
 
 def cluster_methods(methods: list[HierarchicalMethod], opts: LearnOptions, stages: Stages):
     stages.start("embed")
-    sentences = [sentence(m, opts.variation) for m in tqdm(methods, desc="sentences", unit="m", disable=not opts.progress)]
+    sentences = [
+        sentence(m, opts.variation) for m in tqdm(methods, desc="sentences", unit="m", disable=not opts.progress)
+    ]
     if opts.keyphrase_fn is not None and opts.keyphrases is None:
         from .keyphrases import keyphrases
+
         opts.keyphrases = keyphrases(sentences, opts.keyphrase_fn, opts.keyphrase_cache, progress=opts.progress)
     X = encode(sentences, opts)
     stages.done()
@@ -139,8 +144,14 @@ def cluster_methods(methods: list[HierarchicalMethod], opts: LearnOptions, stage
     return X, labels, sc, sentences
 
 
-def learn(data_dir: Path, out_dir: Path, alfred_root: Path, cache_dir: Path, opts: LearnOptions | None = None,
-          on_progress: Callable[[str, float], None] | None = None) -> tuple[dict, DomainVersion]:
+def learn(
+    data_dir: Path,
+    out_dir: Path,
+    alfred_root: Path,
+    cache_dir: Path,
+    opts: LearnOptions | None = None,
+    on_progress: Callable[[str, float], None] | None = None,
+) -> tuple[dict, DomainVersion]:
     opts = opts or LearnOptions()
     stages = Stages(opts.progress)
     report = lambda stage, frac: on_progress(stage, frac) if on_progress else None  # noqa: E731
@@ -159,8 +170,11 @@ def learn(data_dir: Path, out_dir: Path, alfred_root: Path, cache_dir: Path, opt
         centroid = X[idx].mean(axis=0)
         base_i = idx[int(np.argmin(((X[idx] - centroid) ** 2).sum(axis=1)))]
         params = [parameterize(methods[i]) for i in idx]
-        generals.append(generalize(c, mapping[c]["task_type"], params, parameterize(methods[base_i]),
-                                   opts.min_support, opts.min_share))
+        generals.append(
+            generalize(
+                c, mapping[c]["task_type"], params, parameterize(methods[base_i]), opts.min_support, opts.min_share
+            )
+        )
     stages.done()
     report("hddl", 0.8)
     stages.start("hddl")
@@ -184,7 +198,11 @@ def learn(data_dir: Path, out_dir: Path, alfred_root: Path, cache_dir: Path, opt
     summary = {
         "demonstrations": len(trajs),
         "methods": len(methods),
-        "options": {k: v for k, v in vars(opts).items() if k not in ("embed_fn", "keyphrases", "keyphrase_fn", "keyphrase_cache", "progress")}
+        "options": {
+            k: v
+            for k, v in vars(opts).items()
+            if k not in ("embed_fn", "keyphrases", "keyphrase_fn", "keyphrase_cache", "progress")
+        }
         | {"keyphrases": bool(opts.keyphrases)},
         "clustering": sc.as_dict() | {"task_types": {str(k): v for k, v in mapping.items()}},
         "recipes": sum(len(g.recipes) for g in generals),
@@ -195,7 +213,11 @@ def learn(data_dir: Path, out_dir: Path, alfred_root: Path, cache_dir: Path, opt
     manifest = {
         "learner_version": LEARNER_VERSION,
         "inputs": {"data_dir": str(data_dir), "data_sha256": data_hash(data_dir), "options": summary["options"]},
-        "metrics": {"clustering": sc.as_dict(), "recipes": summary["recipes"], "common_methods": summary["common_methods"]},
+        "metrics": {
+            "clustering": sc.as_dict(),
+            "recipes": summary["recipes"],
+            "common_methods": summary["common_methods"],
+        },
         "domains": {t: {"files": fs} for t, fs in sorted(domains.items())},
         "roles": roles,
     }
@@ -211,6 +233,7 @@ def _check_parse(files: dict[str, str]) -> None:
     import tempfile
 
     from unified_planning.io import PDDLReader
+
     with tempfile.TemporaryDirectory() as tmp:
         for name, text in files.items():
             if name.endswith(".hddl"):
@@ -220,5 +243,3 @@ def _check_parse(files: dict[str, str]) -> None:
                     PDDLReader().parse_problem(str(path))
                 except Exception as exc:
                     raise ValueError(f"learned domain {name} does not parse: {str(exc)[:300]}") from None
-
-

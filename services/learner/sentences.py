@@ -3,6 +3,7 @@
 instance first appears (A, B, C, ...), so that putting an object into something and then
 picking that something up (a movable receptacle) reads differently from picking up a second
 object of the same class (pick two) without naming any class or goal role."""
+
 from __future__ import annotations
 
 from .construct import HierarchicalMethod
@@ -49,6 +50,7 @@ def _structure(m: HierarchicalMethod) -> list[str]:
             classes.setdefault(cls, letters[key])
         piece = "s" if oid.count("|") > 3 else ""
         return letters[key] + piece
+
     out = []
     for s in m.subtasks:
         if s.m_name == "GotoLocation":
@@ -111,7 +113,10 @@ def _relevant(m: HierarchicalMethod) -> list[str]:
         key = _whole(oid)
         if key not in letters:
             cls = key.split("|")[0]
-            letters[key] = f"{first_of_class[cls]}2" if cls in first_of_class else chr(ord("A") + len(first_of_class) % 26)
+            letters[key] = (
+                f"{first_of_class[cls]}2" if cls in first_of_class else chr(ord("A") + len(first_of_class) % 26)
+            )
             first_of_class.setdefault(cls, letters[key])
         return letters[key]
+
     return [s.m_name + "_" + "_".join(letter(i) for i in s.ids if i) for s in kept]

@@ -1,5 +1,6 @@
 """The learner service process: gRPC `Learn` (a background job), `Status` (its progress),
 `GetDomains` (a version's HDDL). A new version is announced on the bus for the planners."""
+
 from __future__ import annotations
 
 import threading
@@ -43,14 +44,27 @@ class LearnerServicer(learner_pb2_grpc.LearnerServicer):
 
         def progress(stage: str, frac: float) -> None:
             job["stage"], job["progress"] = stage, frac
+
         try:
             cfg = self.ctx.config
-            _summary, version = learn(data, out, cfg.alfred_path, cfg.cache_path,
-                                      LearnOptions(seed=seed, progress=False), on_progress=progress)
+            _summary, version = learn(
+                data,
+                out,
+                cfg.alfred_path,
+                cfg.cache_path,
+                LearnOptions(seed=seed, progress=False),
+                on_progress=progress,
+            )
             job["version"] = version.version
-            self.ctx.bus.publish(DOMAINS_KEY, DomainVersionAnnounced(
-                version.version, str(version.directory), version.manifest_sha256,
-                {t: ",".join(f.name for f in version.domain_files(t)) for t in version.task_types}))
+            self.ctx.bus.publish(
+                DOMAINS_KEY,
+                DomainVersionAnnounced(
+                    version.version,
+                    str(version.directory),
+                    version.manifest_sha256,
+                    {t: ",".join(f.name for f in version.domain_files(t)) for t in version.task_types},
+                ),
+            )
             job["state"] = "done"
         except Exception as exc:  # the job fails; the last good version stays in force
             self.ctx.log.exception("learning failed", extra={"job": job_id})
@@ -69,8 +83,15 @@ class LearnerServicer(learner_pb2_grpc.LearnerServicer):
         except DomainStoreError as exc:
             context.abort(grpc.StatusCode.NOT_FOUND, str(exc))
         files = [f for t in version.task_types for f in version.domain_files(t)]
-        return learner_pb2.GetDomainsResponse(version=version.version, domains=[
-            learner_pb2.DomainFile(name=f.name, hddl=f.read_text(), sha256=sha256_file(f)) for f in dict.fromkeys(files)])
+        return learner_pb2.GetDomainsResponse(
+            version=version.version,
+            domains=[
+                learner_pb2.DomainFile(name=f.name, hddl=f.read_text(), sha256=sha256_file(f))
+                for f in dict.fromkeys(files)
+            ],
+        )
 
 
-SPEC = ServiceSpec("learner", lambda ctx: [registration(learner_pb2, learner_pb2_grpc, "Learner", LearnerServicer(ctx))])
+SPEC = ServiceSpec(
+    "learner", lambda ctx: [registration(learner_pb2, learner_pb2_grpc, "Learner", LearnerServicer(ctx))]
+)

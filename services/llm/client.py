@@ -1,4 +1,7 @@
-"""The running llm service behind the LanguageEngine's methods, for tools pointed at the stack."""
+"""The llm service as other services and tools reach it: `local_language` (the in-process engine,
+the default of every tool) or `RemoteLanguage` (the running service's RPCs); both satisfy
+`common.contracts.Language`. The learner's encoders and method namer come from here too."""
+
 from __future__ import annotations
 
 import json
@@ -7,9 +10,25 @@ from collections.abc import Callable, Sequence
 import grpc
 import numpy as np
 
+from ..common.contracts import Instruction, InstructionError, ParseResult
+from ..common.goal import FormalGoal
 from ..common.pb import llm_pb2, llm_pb2_grpc
 from ..common.rpc import channel
-from .parsers import Instruction, InstructionError, ParseResult
+from .embed import EMBED_INSTRUCTION, instruct, minilm_encoder
+from .engine import LanguageEngine as local_language
+from .nl2fl import MethodName, name_method
+
+__all__ = [
+    "EMBED_INSTRUCTION",
+    "LlmServiceError",
+    "MethodName",
+    "RemoteLanguage",
+    "instruct",
+    "local_language",
+    "minilm_encoder",
+    "name_method",
+    "remote_embedder",
+]
 
 
 class LlmServiceError(RuntimeError):
@@ -38,14 +57,18 @@ class RemoteLanguage:
     def embed(self, texts: Sequence[str], instruction: str = "", batch: int = 256) -> np.ndarray:
         out = []
         for i in range(0, len(texts), batch):
-            resp = self._rpc("Embed", llm_pb2.EmbedRequest(texts=list(texts[i:i + batch]), instruction=instruction))
+            resp = self._rpc("Embed", llm_pb2.EmbedRequest(texts=list(texts[i : i + batch]), instruction=instruction))
             out += [list(v.values) for v in resp.vectors]
         return np.asarray(out, dtype=np.float32)
 
     def parse(self, ins: Instruction, parser: str = "") -> ParseResult:
-        resp = self._rpc("ParseInstruction", llm_pb2.ParseInstructionRequest(
-            goal=ins.goal, steps=list(ins.steps), scene_classes=list(ins.scene_classes), parser=parser))
-        return ParseResult(resp.goal, json.loads(resp.template_json or "{}"))
+        resp = self._rpc(
+            "ParseInstruction",
+            llm_pb2.ParseInstructionRequest(
+                goal=ins.goal, steps=list(ins.steps), scene_classes=list(ins.scene_classes), parser=parser
+            ),
+        )
+        return ParseResult(FormalGoal.from_proto(resp.goal), json.loads(resp.template_json or "{}"))
 
     def classify(self, goal: str, steps: Sequence[str] = ()) -> tuple[str, float]:
         resp = self._rpc("ClassifyTask", llm_pb2.ClassifyTaskRequest(goal=goal, steps=list(steps)))

@@ -7,18 +7,32 @@ runs out, the shortest completion is appended, so the output is always in the la
 Supported schema keywords: type (object, array, string, integer, number, boolean, null), enum,
 const, properties (all emitted, in order), items, minItems, maxItems, maxLength. Output is
 compact JSON (no whitespace), and strings take no escapes."""
+
 from __future__ import annotations
 
 import json
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Callable, Sequence
 
 import numpy as np
 
 MAX_STRING = 64
 MAX_NUMBER_DIGITS = 12
-SUPPORTED = {"type", "enum", "const", "properties", "items", "minItems", "maxItems", "maxLength",
-             "required", "additionalProperties", "title", "description", "$schema"}
+SUPPORTED = {
+    "type",
+    "enum",
+    "const",
+    "properties",
+    "items",
+    "minItems",
+    "maxItems",
+    "maxLength",
+    "required",
+    "additionalProperties",
+    "title",
+    "description",
+    "$schema",
+}
 
 
 class SchemaError(ValueError):
@@ -26,6 +40,7 @@ class SchemaError(ValueError):
 
 
 # Compiled nodes ------------------------------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class Lit:
@@ -107,6 +122,7 @@ def choices_node(choices: Sequence[str]) -> Lit:
 #                                     3 after a value (',' or '}' next)
 #         ("arr", node, count, phase) phase: 0 before '[', 1 item or ']' next, 2 item done
 
+
 def start(node: object) -> tuple:
     return (_frame(node),)
 
@@ -159,7 +175,9 @@ def feed(state: tuple | None, ch: str) -> tuple | None:
             if any(o.startswith(prefix) for o in top[1].options):
                 new = state[:-1] + (("lit", top[1], prefix),)
                 # a literal that no longer option extends is done at once
-                if prefix in top[1].options and not any(len(o) > len(prefix) and o.startswith(prefix) for o in top[1].options):
+                if prefix in top[1].options and not any(
+                    len(o) > len(prefix) and o.startswith(prefix) for o in top[1].options
+                ):
                     return _pop(new)
                 return new
             if _complete(top):
@@ -186,8 +204,13 @@ def feed(state: tuple | None, ch: str) -> tuple | None:
                 ok = digits < MAX_NUMBER_DIGITS and not (int_part == "0" and "." not in t)
             elif ch == ".":
                 # a point needs a digit after it, so not once the digits are used up
-                ok = (not node.integer and "." not in t and bool(t) and t[-1].isdigit()
-                      and sum(c.isdigit() for c in t) < MAX_NUMBER_DIGITS)
+                ok = (
+                    not node.integer
+                    and "." not in t
+                    and bool(t)
+                    and t[-1].isdigit()
+                    and sum(c.isdigit() for c in t) < MAX_NUMBER_DIGITS
+                )
             if ok:
                 return state[:-1] + (("num", node, t + ch),)
             if _complete(top):
@@ -208,7 +231,11 @@ def feed(state: tuple | None, ch: str) -> tuple | None:
                 return state[:-1] + (("obj", node, i, 4), _frame(node.fields[i][1]))
             if phase == 3:
                 if i < len(node.fields):
-                    return state[:-1] + (("obj", node, i, 1), ("lit", Lit((node.fields[i][0],)), "")) if ch == "," else None
+                    return (
+                        state[:-1] + (("obj", node, i, 1), ("lit", Lit((node.fields[i][0],)), ""))
+                        if ch == ","
+                        else None
+                    )
                 return _pop(state) if ch == "}" else None
             return None
         # array
@@ -267,7 +294,7 @@ def completion(state: tuple) -> str:
         top = state[-1]
         kind = top[0]
         if kind == "lit":
-            rest = min((o for o in top[1].options if o.startswith(top[2])), key=len)[len(top[2]):]
+            rest = min((o for o in top[1].options if o.startswith(top[2])), key=len)[len(top[2]) :]
             out.append(rest)
             state = feed_text(state, rest) if rest else _pop(state)
             continue
@@ -310,6 +337,7 @@ def accepts(node: object, text: str) -> bool:
 
 # The decoder ---------------------------------------------------------------------------------
 
+
 @dataclass
 class Decoded:
     token_ids: list[int]
@@ -317,9 +345,17 @@ class Decoded:
     finish_reason: str  # "stop" (constraint complete), "length" (budget hit, completion appended)
 
 
-def decode(next_logits: Callable[[list[int]], np.ndarray], vocab: Sequence[str], eos_id: int, node: object,
-           max_tokens: int, temperature: float = 0.0, top_p: float = 1.0, rng: np.random.Generator | None = None,
-           shortlist: int = 64) -> Decoded:
+def decode(
+    next_logits: Callable[[list[int]], np.ndarray],
+    vocab: Sequence[str],
+    eos_id: int,
+    node: object,
+    max_tokens: int,
+    temperature: float = 0.0,
+    top_p: float = 1.0,
+    rng: np.random.Generator | None = None,
+    shortlist: int = 64,
+) -> Decoded:
     """Generate under `node`: at each step the model's logits over the vocabulary are ranked
     and the first tokens that keep the text in the language are kept (all of them are scanned
     when none of the shortlist fits). Greedy at temperature 0, otherwise nucleus sampling over
@@ -373,4 +409,3 @@ def decode(next_logits: Callable[[list[int]], np.ndarray], vocab: Sequence[str],
     if done(state):
         return Decoded(ids, text, "stop")
     return Decoded(ids, text + completion(state), "length")
-

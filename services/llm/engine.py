@@ -1,6 +1,7 @@
 """The language engine: generation, embeddings, instruction parsing and task classification in
 one object, used in-process by the tools and wrapped by the llm service, so both paths run the
 same code. Models load lazily (the first call that needs one), each once, thread-safely."""
+
 from __future__ import annotations
 
 import threading
@@ -13,20 +14,28 @@ from prometheus_client import Counter, Histogram
 
 from ..common.alfred import load_ontology
 from ..common.config import Config
+from ..common.contracts import Instruction, InstructionError, ParseResult
 from ..common.pb import llm_pb2
 from . import learned
 from .backends import BackendError, GenerateBackend, make_backend
 from .constrained import SchemaError
 from .embed import Embedder
-from .parsers import (PARSERS, Instruction, InstructionError, LearnedParser, Parser, ParseResult, check_instruction,
-                      make_parser)
+from .parsers import PARSERS, LearnedParser, Parser, check_instruction, make_parser
 
 LLM_REQUESTS = Counter("htnlift_llm_requests_total", "llm requests", ["backend", "rpc", "outcome"])
-LLM_SECONDS = Histogram("htnlift_llm_request_seconds", "llm request latency", ["backend", "rpc"],
-                        buckets=(0.005, 0.01, 0.05, 0.1, 0.25, 0.5, 1, 2, 5, 10, 30, 60, 120))
+LLM_SECONDS = Histogram(
+    "htnlift_llm_request_seconds",
+    "llm request latency",
+    ["backend", "rpc"],
+    buckets=(0.005, 0.01, 0.05, 0.1, 0.25, 0.5, 1, 2, 5, 10, 30, 60, 120),
+)
 LLM_TOKENS = Counter("htnlift_llm_completion_tokens_total", "tokens generated", ["backend", "rpc"])
-LLM_TOKENS_PER_S = Histogram("htnlift_llm_tokens_per_second", "generation speed of a request", ["backend", "rpc"],
-                             buckets=(1, 2, 5, 10, 20, 40, 80, 160, 320, 640))
+LLM_TOKENS_PER_S = Histogram(
+    "htnlift_llm_tokens_per_second",
+    "generation speed of a request",
+    ["backend", "rpc"],
+    buckets=(1, 2, 5, 10, 20, 40, 80, 160, 320, 640),
+)
 MAX_EMBED_TEXTS = 4096
 
 
@@ -50,8 +59,9 @@ class LanguageEngine:
     def backend(self) -> GenerateBackend:
         with self._lock:
             if self._backend is None:
-                self._backend = make_backend(self.cfg.backend, self.cfg.model, self.cfg.base_url, self.cfg.api_key_env,
-                                             self.cache_dir)
+                self._backend = make_backend(
+                    self.cfg.backend, self.cfg.model, self.cfg.base_url, self.cfg.api_key_env, self.cache_dir
+                )
             return self._backend
 
     @property
@@ -80,8 +90,9 @@ class LanguageEngine:
                 if name == "learned":
                     self._parsers[name] = LearnedParser(self.learned_model(), self.classes)
                 else:
-                    self._parsers[name] = make_parser(name, self.config.alfred_path, self.cache_dir, self.classes,
-                                                      generate=self._generate_for_parser)
+                    self._parsers[name] = make_parser(
+                        name, self.config.alfred_path, self.cache_dir, self.classes, generate=self._generate_for_parser
+                    )
             return self._parsers[name]
 
     # operations -------------------------------------------------------------------------------
@@ -92,10 +103,14 @@ class LanguageEngine:
         if not req.prompt and not req.messages:
             raise InstructionError("empty", "give a prompt or chat messages")
         if req.max_tokens > self.cfg.max_tokens_cap:
-            raise InstructionError("too_long", f"max_tokens {req.max_tokens} is above the cap {self.cfg.max_tokens_cap}")
+            raise InstructionError(
+                "too_long", f"max_tokens {req.max_tokens} is above the cap {self.cfg.max_tokens_cap}"
+            )
         size = len(req.prompt) + sum(len(m.content) for m in req.messages)
         if size > 16 * self.cfg.max_input_chars:
-            raise InstructionError("too_long", f"the prompt has {size} characters; the limit is {16 * self.cfg.max_input_chars}")
+            raise InstructionError(
+                "too_long", f"the prompt has {size} characters; the limit is {16 * self.cfg.max_input_chars}"
+            )
         backend = self.backend
         t0 = time.perf_counter()
         outcome = "error"
@@ -120,6 +135,7 @@ class LanguageEngine:
                 endpoint = None
                 if self.cfg.embedder == "openai":
                     from .backends.openai import OpenAIBackend
+
                     endpoint = OpenAIBackend(self.cfg.base_url, self.cfg.embed_model, self.cfg.api_key_env)
                 self._embedder = Embedder(self.cfg.embedder, endpoint, self.cfg.embed_model)
             return self._embedder

@@ -12,6 +12,7 @@ the larger share when the steps are not given.
 
 Trained only on `<alfred-root>/json_2.1.0/train`, cached under the data's content hash and the
 seed, so an evaluation never trains on what it reads."""
+
 from __future__ import annotations
 
 import hashlib
@@ -21,22 +22,22 @@ import os
 import pickle
 import re
 from collections import Counter
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Sequence
 
 import numpy as np
 
+from ..common.alfred.hddl import KNIVES
 from ..common.alfred.layouts import scene_classes
 from ..common.alfred.loader import data_hash, iter_trajectories
 from ..common.alfred.records import TASK_TYPES
+from ..common.goal import FIELDS, FormalGoal
 from .goal_encoder import GoalEncoder, train_goal_encoder
 
 log = logging.getLogger(__name__)
-FIELDS = ("task_type", "object", "parent", "mrecep", "toggle", "sliced")
 INPUTS = ("goal", "goal+steps")
 MODEL_VERSION = 4  # bump when features or decoding change, so caches are rebuilt
-KNIVES = ("Knife", "ButterKnife")
 PICKUP = re.compile(r"\b(pick|take|grab|get|remove|lift|retrieve|collect)\b", re.I)
 PUTDOWN = re.compile(r"\b(put|place|set|drop|insert|leave|deposit)\b", re.I)
 COUNTED_FIELDS = ("object", "mrecep")  # movable things, whose instance count in a scene varies
@@ -54,10 +55,10 @@ class Example:
     scene: tuple[str, ...] = ()  # the scene's classes, one per instance (layouts.scene_classes)
 
 
-def label_of(traj) -> dict:
-    p = traj.pddl_params
-    return {"task_type": traj.task_type, "object": p.object_target, "parent": p.parent_target,
-            "mrecep": p.mrecep_target, "toggle": p.toggle_target, "sliced": str(bool(p.object_sliced))}
+def label_of(traj) -> dict[str, str]:
+    """The classifiers' labels of a demonstration: its goal's fields as strings (sliced is
+    "True" or "False")."""
+    return {k: str(v) for k, v in FormalGoal.from_trajectory(traj).fields().items()}
 
 
 def examples_of(traj, alfred_root: Path) -> list[Example]:
@@ -74,23 +75,34 @@ def train_examples(train_dir: Path) -> list[Example]:
 def _views(goal: str, steps: Sequence[str], use_steps: bool, step_structure: bool = True) -> dict[str, str]:
     v = {"goal": goal, "goal_chars": goal}
     if use_steps and not step_structure:  # the version-3 views, kept for the selection report
-        v.update(steps=" ".join(steps), pick=next((s for s in steps if PICKUP.search(s)), ""),
-                 last=steps[-1] if steps else "", second_last=steps[-2] if len(steps) > 1 else "")
+        v.update(
+            steps=" ".join(steps),
+            pick=next((s for s in steps if PICKUP.search(s)), ""),
+            last=steps[-1] if steps else "",
+            second_last=steps[-2] if len(steps) > 1 else "",
+        )
     elif use_steps:
         # A movable receptacle is the second thing picked up and the first thing put something
         # in; Pick Two picks up twice; so the pick-ups and put-downs are read on their own.
         picks = [s for s in steps if PICKUP.search(s)]
         puts = [s for s in steps if PUTDOWN.search(s)]
-        v.update(steps=" ".join(steps), pick=picks[0] if picks else "", pick2=picks[1] if len(picks) > 1 else "",
-                 put1=puts[0] if puts else "", put2=puts[1] if len(puts) > 1 else "",
-                 last=steps[-1] if steps else "", second_last=steps[-2] if len(steps) > 1 else "",
-                 shape=f"npick{min(len(picks), 4)} nput{min(len(puts), 4)} nsteps{min(len(steps), 9)}")
+        v.update(
+            steps=" ".join(steps),
+            pick=picks[0] if picks else "",
+            pick2=picks[1] if len(picks) > 1 else "",
+            put1=puts[0] if puts else "",
+            put2=puts[1] if len(puts) > 1 else "",
+            last=steps[-1] if steps else "",
+            second_last=steps[-2] if len(steps) > 1 else "",
+            shape=f"npick{min(len(picks), 4)} nput{min(len(puts), 4)} nsteps{min(len(steps), 9)}",
+        )
     return v
 
 
 @dataclass
 class FieldModels:
     """Vectorizers and one classifier per field, for one kind of input."""
+
     use_steps: bool
     vectorizers: dict
     classifiers: dict  # field -> LogisticRegression
@@ -98,13 +110,17 @@ class FieldModels:
 
     def features(self, goals: Sequence[str], steps: Sequence[Sequence[str]]):
         from scipy.sparse import hstack
+
         views = [_views(g, s, self.use_steps, self.step_structure) for g, s in zip(goals, steps)]
         return hstack([vec.transform([v[k] for v in views]) for k, vec in self.vectorizers.items()]).tocsr()
 
     def probabilities(self, goals: Sequence[str], steps: Sequence[Sequence[str]]) -> list[dict[str, dict[str, float]]]:
         X = self.features(goals, steps)
         per_field = {f: (c.classes_, c.predict_proba(X)) for f, c in self.classifiers.items()}
-        return [{f: dict(zip(cls, map(float, probs[i]))) for f, (cls, probs) in per_field.items()} for i in range(X.shape[0])]
+        return [
+            {f: dict(zip(cls, map(float, probs[i]))) for f, (cls, probs) in per_field.items()}
+            for i in range(X.shape[0])
+        ]
 
 
 class ConstantField:
@@ -117,17 +133,27 @@ class ConstantField:
         return np.ones((X.shape[0], 1))
 
 
-def fit_field_models(examples: Sequence[Example], use_steps: bool, seed: int = 0, C: float = 10.0,
-                     n_jobs: int = 2, step_structure: bool = True) -> FieldModels:
+def fit_field_models(
+    examples: Sequence[Example],
+    use_steps: bool,
+    seed: int = 0,
+    C: float = 10.0,
+    n_jobs: int = 2,
+    step_structure: bool = True,
+) -> FieldModels:
     from joblib import Parallel, delayed
     from scipy.sparse import hstack
     from sklearn.feature_extraction.text import TfidfVectorizer
     from sklearn.linear_model import LogisticRegression
+
     views = [_views(e.goal, e.steps, use_steps, step_structure) for e in examples]
     vectorizers = {}
     for k in views[0]:
-        vectorizers[k] = (TfidfVectorizer(analyzer="char_wb", ngram_range=(2, 5), sublinear_tf=True, min_df=3)
-                          if k == "goal_chars" else TfidfVectorizer(ngram_range=(1, 2), sublinear_tf=True, min_df=2))
+        vectorizers[k] = (
+            TfidfVectorizer(analyzer="char_wb", ngram_range=(2, 5), sublinear_tf=True, min_df=3)
+            if k == "goal_chars"
+            else TfidfVectorizer(ngram_range=(1, 2), sublinear_tf=True, min_df=2)
+        )
     X = hstack([vec.fit_transform([v[k] for v in views]) for k, vec in vectorizers.items()]).tocsr()
 
     def fit(f: str):
@@ -135,19 +161,22 @@ def fit_field_models(examples: Sequence[Example], use_steps: bool, seed: int = 0
         if len(set(y)) < 2:  # a field the data never varies
             return f, ConstantField(y[0])
         return f, LogisticRegression(C=C, max_iter=3000, random_state=seed).fit(X, y)
+
     fitted = Parallel(n_jobs=n_jobs, prefer="threads")(delayed(fit)(f) for f in FIELDS)
     return FieldModels(use_steps, vectorizers, dict(fitted), step_structure)
 
 
 # Joint decoding -----------------------------------------------------------------------------
 
+
 @dataclass(frozen=True)
 class Scene:
     """What is known of the scene: a count per class (one per instance seen)."""
+
     counts: Counter
 
     @classmethod
-    def of(cls, classes: Iterable[str]) -> "Scene | None":
+    def of(cls, classes: Iterable[str]) -> Scene | None:
         c = Counter(x for x in classes if x)
         return cls(c) if c else None
 
@@ -177,9 +206,12 @@ def count_likelihood_ratios(examples: Sequence[Example]) -> dict[str, tuple[floa
             goal_n[min(counts[truth], MAX_COUNT)] += 1
             other_n.update(min(n, MAX_COUNT) for c, n in counts.items() if c != truth and c in values)
         g, o = sum(goal_n.values()), sum(other_n.values())
-        out[f] = tuple(1.0 if n == 0 or not g or not o else
-                       ((goal_n[n] + 1) / (g + MAX_COUNT)) / ((other_n[n] + 1) / (o + MAX_COUNT))
-                       for n in range(MAX_COUNT + 1))
+        out[f] = tuple(
+            1.0
+            if n == 0 or not g or not o
+            else ((goal_n[n] + 1) / (g + MAX_COUNT)) / ((other_n[n] + 1) / (o + MAX_COUNT))
+            for n in range(MAX_COUNT + 1)
+        )
     return out
 
 
@@ -193,8 +225,12 @@ def weigh_by_counts(P: dict[str, dict[str, float]], scene: Scene, ratios: dict[s
     return out
 
 
-def joint_decode(P: dict[str, dict[str, float]], scene: Scene | None = None, k: int = 8,
-                 count_ratios: dict[str, tuple[float, ...]] | None = None) -> tuple[dict, float]:
+def joint_decode(
+    P: dict[str, dict[str, float]],
+    scene: Scene | None = None,
+    k: int = 8,
+    count_ratios: dict[str, tuple[float, ...]] | None = None,
+) -> tuple[dict, float]:
     """The most probable goal that is consistent with its task type and, given a scene, possible
     in it (candidates weighed by their instance counts when `count_ratios` are given). Returns
     the fields and the goal's score under the field models."""
@@ -203,17 +239,22 @@ def joint_decode(P: dict[str, dict[str, float]], scene: Scene | None = None, k: 
 
     def present(n: int = 1):
         return lambda v: scene is None or scene.has(v, n)
+
     lg = lambda p: math.log(max(p, 1e-12))  # noqa: E731
     best, best_score = None, -math.inf
     for tt, p_tt in _ranked(P["task_type"], len(TASK_TYPES)):
         look, movable = tt == "look_at_obj_in_light", tt == "pick_and_place_with_movable_recep"
         n_obj = 2 if tt == "pick_two_obj_and_place" else 1
         objs = _ranked(P["object"], k, present(n_obj))
-        parents = [("", P["parent"].get("", 0.0))] if look else _ranked(P["parent"], k, lambda v: v != "" and present()(v))
-        mreceps = (_ranked(P["mrecep"], k, lambda v: v != "" and present()(v)) if movable
-                   else [("", P["mrecep"].get("", 0.0))])
-        toggles = (_ranked(P["toggle"], 3, lambda v: v != "" and present()(v)) if look
-                   else [("", P["toggle"].get("", 0.0))])
+        parents = (
+            [("", P["parent"].get("", 0.0))] if look else _ranked(P["parent"], k, lambda v: v != "" and present()(v))
+        )
+        mreceps = (
+            _ranked(P["mrecep"], k, lambda v: v != "" and present()(v)) if movable else [("", P["mrecep"].get("", 0.0))]
+        )
+        toggles = (
+            _ranked(P["toggle"], 3, lambda v: v != "" and present()(v)) if look else [("", P["toggle"].get("", 0.0))]
+        )
         knife = scene is None or any(scene.has(c) for c in KNIVES)
         slices = [(v, p) for v, p in P["sliced"].items() if v == "False" or knife]
         base = lg(p_tt)
@@ -227,14 +268,21 @@ def joint_decode(P: dict[str, dict[str, float]], scene: Scene | None = None, k: 
                             s = base + lg(p_o) + lg(p_pa) + lg(p_mr) + lg(p_tg) + lg(p_sl)
                             if s > best_score:
                                 best_score = s
-                                best = {"task_type": tt, "object": o, "parent": pa, "mrecep": mr, "toggle": tg,
-                                        "sliced": sl}
+                                best = {
+                                    "task_type": tt,
+                                    "object": o,
+                                    "parent": pa,
+                                    "mrecep": mr,
+                                    "toggle": tg,
+                                    "sliced": sl,
+                                }
     if best is None:  # nothing the scene allows: the scene list is incomplete, so decode without it
         return joint_decode(P, None, k) if scene is not None else ({}, 0.0)
     return best, math.exp(best_score)
 
 
 # The trained model, cached ------------------------------------------------------------------
+
 
 @dataclass
 class LearnedParserModel:
@@ -266,15 +314,20 @@ def mix_geometric(a: dict, b: dict, w: float) -> dict:
     out = {}
     for f in b:
         values = set(a.get(f, {})) | set(b[f])
-        m = {v: math.exp(w * math.log(max(a.get(f, {}).get(v, 0.0), 1e-9))
-                         + (1 - w) * math.log(max(b[f].get(v, 0.0), 1e-9))) for v in values}
+        m = {
+            v: math.exp(
+                w * math.log(max(a.get(f, {}).get(v, 0.0), 1e-9)) + (1 - w) * math.log(max(b[f].get(v, 0.0), 1e-9))
+            )
+            for v in values
+        }
         z = sum(m.values())
         out[f] = {v: x / z for v, x in m.items()}
     return out
 
 
-def train_learned_parser(train_dir: Path, seed: int = 0, examples: Sequence[Example] | None = None,
-                         progress: bool = False) -> LearnedParserModel:
+def train_learned_parser(
+    train_dir: Path, seed: int = 0, examples: Sequence[Example] | None = None, progress: bool = False
+) -> LearnedParserModel:
     examples = list(examples) if examples is not None else train_examples(train_dir)
     if not examples:
         raise ValueError(f"no training annotations under {train_dir}")
@@ -285,15 +338,19 @@ def train_learned_parser(train_dir: Path, seed: int = 0, examples: Sequence[Exam
         by_inputs[inputs] = fit_field_models(examples, use_steps=inputs == "goal+steps", seed=seed)
     encoder = None
     if any(w > 0 for w in ENCODER_WEIGHT.values()):
-        encoder = train_goal_encoder([e.goal for e in examples], [e.labels for e in examples], FIELDS, seed=seed,
-                                     progress=progress)
+        encoder = train_goal_encoder(
+            [e.goal for e in examples], [e.labels for e in examples], FIELDS, seed=seed, progress=progress
+        )
     vocab = frozenset(w for e in examples for w in re.findall(r"[a-z]+", e.goal.lower()))
-    digest = hashlib.sha256(repr([(e.goal, e.steps, sorted(e.labels.items()), e.scene)
-                                  for e in examples]).encode()).hexdigest()
+    digest = hashlib.sha256(
+        repr([(e.goal, e.steps, sorted(e.labels.items()), e.scene) for e in examples]).encode()
+    ).hexdigest()
     return LearnedParserModel(digest, seed, by_inputs, vocab, count_likelihood_ratios(examples), encoder)
 
 
-def load_learned_parser(alfred_root: Path, cache_dir: Path | None, seed: int = 0, progress: bool = False) -> LearnedParserModel:
+def load_learned_parser(
+    alfred_root: Path, cache_dir: Path | None, seed: int = 0, progress: bool = False
+) -> LearnedParserModel:
     """The parser trained on `<alfred_root>/json_2.1.0/train`, from the cache when the data's
     hash, the seed and the model version match; trained (about fifteen minutes on two cores,
     most of it fine-tuning the goal encoder) otherwise."""

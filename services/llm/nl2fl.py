@@ -2,6 +2,7 @@
 (Action and Object and a location, or a Navigation template), then formalize, parameterize and
 check the arguments against ALFRED's CamelCase classes. Template sources are pluggable: an
 LLM (the dissertation's one-shot prompt) or `rule_template`, a fast lexical one."""
+
 from __future__ import annotations
 
 import json
@@ -10,14 +11,89 @@ from dataclasses import dataclass
 
 from ..common.alfred.vocabulary import mentions, to_class, words
 
-ARTICLES = {"a", "an", "the", "and", "in", "on", "into", "onto", "to", "of", "from", "at", "with", "inside",
-            "top", "it", "its", "then", "up", "down", "some", "that", "this", "over", "off", "out", "for", "under"}
+ARTICLES = {
+    "a",
+    "an",
+    "the",
+    "and",
+    "in",
+    "on",
+    "into",
+    "onto",
+    "to",
+    "of",
+    "from",
+    "at",
+    "with",
+    "inside",
+    "top",
+    "it",
+    "its",
+    "then",
+    "up",
+    "down",
+    "some",
+    "that",
+    "this",
+    "over",
+    "off",
+    "out",
+    "for",
+    "under",
+}
 LOCATION_KEYS = ("From", "Into", "On", "To", "In", "Onto", "Location", "Destination", "Landmark", "Target")
 ACTION_VERBS = (
-    "put", "place", "set", "drop", "move", "take", "pick", "grab", "get", "carry", "bring", "throw", "toss", "dispose",
-    "turn", "switch", "examine", "look", "inspect", "view", "hold", "study", "read", "check", "observe", "cook", "heat",
-    "warm", "microwave", "chill", "cool", "refrigerate", "freeze", "clean", "rinse", "wash", "slice", "cut", "chop",
-    "open", "close", "walk", "go", "head", "face", "leave", "store", "insert", "deposit", "transfer", "relocate",
+    "put",
+    "place",
+    "set",
+    "drop",
+    "move",
+    "take",
+    "pick",
+    "grab",
+    "get",
+    "carry",
+    "bring",
+    "throw",
+    "toss",
+    "dispose",
+    "turn",
+    "switch",
+    "examine",
+    "look",
+    "inspect",
+    "view",
+    "hold",
+    "study",
+    "read",
+    "check",
+    "observe",
+    "cook",
+    "heat",
+    "warm",
+    "microwave",
+    "chill",
+    "cool",
+    "refrigerate",
+    "freeze",
+    "clean",
+    "rinse",
+    "wash",
+    "slice",
+    "cut",
+    "chop",
+    "open",
+    "close",
+    "walk",
+    "go",
+    "head",
+    "face",
+    "leave",
+    "store",
+    "insert",
+    "deposit",
+    "transfer",
+    "relocate",
 )
 PREPOSITIONS = {"in", "into", "on", "onto", "to", "inside", "at", "under", "by", "near", "next", "beside", "within"}
 
@@ -52,8 +128,12 @@ def repair_json(text: str) -> dict:
             end = i + 1
             break
     chunk = s[start:end] if end else s[start:] + "}"
-    for attempt in (chunk, chunk.replace("'", '"'), re.sub(r",\s*([}\]])", r"\1", chunk.replace("'", '"')),
-                    re.sub(r"([{,]\s*)([A-Za-z_]+)\s*:", r'\1"\2":', re.sub(r",\s*([}\]])", r"\1", chunk.replace("'", '"')))):
+    for attempt in (
+        chunk,
+        chunk.replace("'", '"'),
+        re.sub(r",\s*([}\]])", r"\1", chunk.replace("'", '"')),
+        re.sub(r"([{,]\s*)([A-Za-z_]+)\s*:", r'\1"\2":', re.sub(r",\s*([}\]])", r"\1", chunk.replace("'", '"'))),
+    ):
         try:
             obj = json.loads(attempt)
         except json.JSONDecodeError:
@@ -70,8 +150,7 @@ def is_navigation(template: dict) -> bool:
 def formalize(template: dict) -> str:
     """{"Action": "place", "Object": "spatula", "Into": "the sink"} -> "place spatula sink"."""
     keys = ["Action", "Direction", "Preposition", "Object", *LOCATION_KEYS]
-    parts = [template[k] for k in keys if template.get(k)] + \
-            [v for k, v in template.items() if k not in keys and v]
+    parts = [template[k] for k in keys if template.get(k)] + [v for k, v in template.items() if k not in keys and v]
     return " ".join(w for w in words(" ".join(parts)) if w not in ARTICLES)
 
 
@@ -100,7 +179,11 @@ def rule_template(sentence: str, classes: frozenset[str]) -> dict:
     ws = words(sentence)
     verb_at = next((i for i, w in enumerate(ws) if w in ACTION_VERBS), 0)
     action = ws[verb_at] if ws else ""
-    if action in ("pick", "turn", "switch", "look") and verb_at + 1 < len(ws) and ws[verb_at + 1] in ("up", "on", "off", "at"):
+    if (
+        action in ("pick", "turn", "switch", "look")
+        and verb_at + 1 < len(ws)
+        and ws[verb_at + 1] in ("up", "on", "off", "at")
+    ):
         action = f"{action} {ws[verb_at + 1]}"
     found = mentions(" ".join(ws), classes)
     after = [(i, c) for i, c in found if i > verb_at] or found

@@ -2,6 +2,7 @@
 clients written for OpenAI's API (and another htnlift stack's `openai` backend) can use the
 stack's model: /v1/chat/completions, /v1/completions (with `response_format` JSON schemas and
 vLLM's `guided_choice`), /v1/embeddings, /v1/models."""
+
 from __future__ import annotations
 
 import json
@@ -9,21 +10,26 @@ import threading
 import time
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
+from ..common.contracts import InstructionError
 from ..common.pb import llm_pb2
 from .backends import BackendError
 from .constrained import SchemaError
-from .parsers import InstructionError
 
 
 def request_of(body: dict) -> llm_pb2.GenerateRequest:
-    req = llm_pb2.GenerateRequest(max_tokens=int(body.get("max_tokens") or 128),
-                                  temperature=float(body.get("temperature") or 0.0), top_p=float(body.get("top_p") or 1.0),
-                                  seed=int(body.get("seed") or 0))
+    req = llm_pb2.GenerateRequest(
+        max_tokens=int(body.get("max_tokens") or 128),
+        temperature=float(body.get("temperature") or 0.0),
+        top_p=float(body.get("top_p") or 1.0),
+        seed=int(body.get("seed") or 0),
+    )
     stop = body.get("stop") or []
     req.stop.extend([stop] if isinstance(stop, str) else list(stop))
     if "messages" in body:
-        req.messages.extend(llm_pb2.ChatMessage(role=str(m.get("role", "user")), content=str(m.get("content", "")))
-                            for m in body["messages"])
+        req.messages.extend(
+            llm_pb2.ChatMessage(role=str(m.get("role", "user")), content=str(m.get("content", "")))
+            for m in body["messages"]
+        )
     else:
         req.prompt = str(body.get("prompt", ""))
     fmt = body.get("response_format") or {}
@@ -61,21 +67,42 @@ def serve_openai(engine, host: str, port: int) -> ThreadingHTTPServer:
                     texts = body.get("input", [])
                     texts = [texts] if isinstance(texts, str) else list(texts)
                     vecs = engine.embed(texts)
-                    self._send(200, {"object": "list", "model": engine.embedder().name, "data": [
-                        {"object": "embedding", "index": i, "embedding": v.tolist()} for i, v in enumerate(vecs)]})
+                    self._send(
+                        200,
+                        {
+                            "object": "list",
+                            "model": engine.embedder().name,
+                            "data": [
+                                {"object": "embedding", "index": i, "embedding": v.tolist()} for i, v in enumerate(vecs)
+                            ],
+                        },
+                    )
                     return
                 if route not in ("/v1/chat/completions", "/v1/completions"):
                     self._send(404, {"error": {"message": f"no route {self.path}"}})
                     return
                 resp = engine.generate(request_of(body), rpc="openai")
                 chat = route.endswith("chat/completions")
-                choice = ({"index": 0, "message": {"role": "assistant", "content": resp.text}} if chat
-                          else {"index": 0, "text": resp.text})
+                choice = (
+                    {"index": 0, "message": {"role": "assistant", "content": resp.text}}
+                    if chat
+                    else {"index": 0, "text": resp.text}
+                )
                 choice["finish_reason"] = resp.finish_reason
-                self._send(200, {"id": f"htnlift-{time.time_ns()}", "object": "chat.completion" if chat else "text_completion",
-                                 "model": resp.backend, "choices": [choice],
-                                 "usage": {"prompt_tokens": resp.prompt_tokens, "completion_tokens": resp.completion_tokens,
-                                           "total_tokens": resp.prompt_tokens + resp.completion_tokens}})
+                self._send(
+                    200,
+                    {
+                        "id": f"htnlift-{time.time_ns()}",
+                        "object": "chat.completion" if chat else "text_completion",
+                        "model": resp.backend,
+                        "choices": [choice],
+                        "usage": {
+                            "prompt_tokens": resp.prompt_tokens,
+                            "completion_tokens": resp.completion_tokens,
+                            "total_tokens": resp.prompt_tokens + resp.completion_tokens,
+                        },
+                    },
+                )
             except (json.JSONDecodeError, InstructionError, SchemaError, ValueError) as exc:
                 self._send(400, {"error": {"message": str(exc), "type": "invalid_request_error"}})
             except BackendError as exc:

@@ -12,42 +12,24 @@
 
 Every parser takes an `Instruction` and answers a `ParseResult`; bad input raises
 `InstructionError` with a code, and an unreliable parse carries a low confidence."""
+
 from __future__ import annotations
 
 import json
 import re
-from dataclasses import dataclass
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Callable, Protocol, Sequence
+from typing import Protocol
 
 from ..common.alfred.records import TASK_TYPES
-from ..common.pb import common_pb2, llm_pb2
+from ..common.contracts import Instruction, InstructionError, ParseResult
+from ..common.goal import FormalGoal
+from ..common.pb import llm_pb2
 from . import learned, nl2fl
 
 PARSERS = ("learned", "llm", "dissertation")
 LOW_CONFIDENCE = 0.3
 GenerateFn = Callable[[llm_pb2.GenerateRequest], llm_pb2.GenerateResponse]
-
-
-class InstructionError(ValueError):
-    """Input no parser should try: `code` is empty | too_long | bad_scene."""
-
-    def __init__(self, code: str, message: str) -> None:
-        super().__init__(message)
-        self.code = code
-
-
-@dataclass(frozen=True)
-class Instruction:
-    goal: str
-    steps: tuple[str, ...] = ()
-    scene_classes: tuple[str, ...] = ()  # one entry per instance seen (counts matter); () = unknown
-
-
-@dataclass(frozen=True)
-class ParseResult:
-    goal: common_pb2.FormalGoal
-    template: dict
 
 
 def check_instruction(ins: Instruction, max_chars: int = 2000) -> Instruction:
@@ -76,18 +58,27 @@ def method_form(sentence: str, fields: dict, classes: frozenset[str]) -> tuple[s
     return m.m_name, [a for a in args if a]
 
 
-def formal_goal(fields: dict, m_name: str, m_args: Sequence[str], confidence: float) -> common_pb2.FormalGoal:
-    return common_pb2.FormalGoal(task_type=fields.get("task_type", ""), object=fields.get("object", ""),
-                                 parent=fields.get("parent", ""), mrecep=fields.get("mrecep", ""),
-                                 toggle=fields.get("toggle", ""), sliced=str(fields.get("sliced")) == "True",
-                                 m_name=m_name, m_args=list(m_args), confidence=max(0.0, min(1.0, confidence)))
+def formal_goal(fields: dict, m_name: str, m_args: Sequence[str], confidence: float) -> FormalGoal:
+    """The goal of a parser's field labels (the classifiers' strings: sliced is "True"/"False")."""
+    return FormalGoal(
+        task_type=fields.get("task_type", ""),
+        object=fields.get("object", ""),
+        parent=fields.get("parent", ""),
+        mrecep=fields.get("mrecep", ""),
+        toggle=fields.get("toggle", ""),
+        sliced=str(fields.get("sliced")) == "True",
+        m_name=m_name,
+        m_args=tuple(m_args),
+        confidence=max(0.0, min(1.0, confidence)),
+    )
 
 
 class LearnedParser:
     name = "learned"
 
-    def __init__(self, model: learned.LearnedParserModel, classes: frozenset[str], use_steps: bool = True,
-                 use_scene: bool = True) -> None:
+    def __init__(
+        self, model: learned.LearnedParserModel, classes: frozenset[str], use_steps: bool = True, use_scene: bool = True
+    ) -> None:
         self.model, self.classes, self.use_steps, self.use_scene = model, classes, use_steps, use_scene
 
     def parse(self, ins: Instruction) -> ParseResult:
@@ -129,9 +120,12 @@ a microwaved object)
 7.PickMovable
 answer should be in the form: task_type = <<TASK_TYPE>> and nothing else"""
 DISSERTATION_TASKS = {
-    "heatandplace": "pick_heat_then_place_in_recep", "pickandplace": "pick_and_place_simple",
-    "coolandplace": "pick_cool_then_place_in_recep", "cleanandplace": "pick_clean_then_place_in_recep",
-    "picktwo": "pick_two_obj_and_place", "lookatobj": "look_at_obj_in_light",
+    "heatandplace": "pick_heat_then_place_in_recep",
+    "pickandplace": "pick_and_place_simple",
+    "coolandplace": "pick_cool_then_place_in_recep",
+    "cleanandplace": "pick_clean_then_place_in_recep",
+    "picktwo": "pick_two_obj_and_place",
+    "lookatobj": "look_at_obj_in_light",
     "pickmovable": "pick_and_place_with_movable_recep",
 }
 
@@ -154,38 +148,58 @@ class DissertationParser:
         self.generate, self.classes, self.max_tokens = generate, classes, max_tokens
 
     def parse(self, ins: Instruction) -> ParseResult:
-        raw = self.generate(llm_pb2.GenerateRequest(messages=chat(TEMPLATE_SYSTEM, ins.goal), max_tokens=self.max_tokens,
-                                                    temperature=0.0)).text
+        raw = self.generate(
+            llm_pb2.GenerateRequest(
+                messages=chat(TEMPLATE_SYSTEM, ins.goal), max_tokens=self.max_tokens, temperature=0.0
+            )
+        ).text
         confidence = 1.0
         try:
             template = nl2fl.repair_json(raw)
             method = nl2fl.parameterize(template, self.classes)
         except nl2fl.TemplateError:
             template, method, confidence = {}, nl2fl.MethodName("", ()), 0.0
-        answer = self.generate(llm_pb2.GenerateRequest(messages=chat(TASK_SYSTEM, ins.goal), max_tokens=16,
-                                                       temperature=0.0)).text
+        answer = self.generate(
+            llm_pb2.GenerateRequest(messages=chat(TASK_SYSTEM, ins.goal), max_tokens=16, temperature=0.0)
+        ).text
         task_type = read_task_type(answer)
         if task_type is None:
             task_type, confidence = "pick_and_place_simple", 0.0
         args = list(method.m_args)
-        fields = {"task_type": task_type, "object": args[0] if args else "", "parent": "", "mrecep": "",
-                  "toggle": "", "sliced": "slice" in method.m_name.lower()}
+        fields = {
+            "task_type": task_type,
+            "object": args[0] if args else "",
+            "parent": "",
+            "mrecep": "",
+            "toggle": "",
+            "sliced": "slice" in method.m_name.lower(),
+        }
         if len(args) > 1:  # the location is the parent, or the lamp of a look-at task
             fields["toggle" if task_type == "look_at_obj_in_light" else "parent"] = args[-1]
         if not args:
             confidence = 0.0
-        return ParseResult(formal_goal(fields, method.m_name, args, confidence),
-                           {"template": template, "task_answer": answer.strip()})
+        return ParseResult(
+            formal_goal(fields, method.m_name, args, confidence), {"template": template, "task_answer": answer.strip()}
+        )
 
 
 # The LLM with retrieval, steps, a constrained template and grounding --------------------------
 
+
 class LlmFewShotParser:
     name = "llm"
 
-    def __init__(self, generate: GenerateFn, examples: Sequence[learned.Example], classes: frozenset[str],
-                 shots: int = 4, use_steps: bool = True, use_scene: bool = True) -> None:
+    def __init__(
+        self,
+        generate: GenerateFn,
+        examples: Sequence[learned.Example],
+        classes: frozenset[str],
+        shots: int = 4,
+        use_steps: bool = True,
+        use_scene: bool = True,
+    ) -> None:
         from sklearn.feature_extraction.text import TfidfVectorizer
+
         self.generate, self.classes, self.shots = generate, classes, shots
         self.use_steps, self.use_scene = use_steps, use_scene
         self.examples = list(examples)
@@ -200,6 +214,7 @@ class LlmFewShotParser:
         def enum(f: str) -> list[str]:
             vals = [v for v in self.values[f] if v == "" or scene is None or scene.has(v)]
             return vals or self.values[f]
+
         props = {"task_type": {"enum": list(TASK_TYPES)}}
         props.update({f: {"enum": enum(f)} for f in ("object", "parent", "mrecep", "toggle")})
         props["sliced"] = {"type": "boolean"}
@@ -212,7 +227,11 @@ class LlmFewShotParser:
         parts = ["Turn each household instruction into its goal as JSON.", ""]
         for i in nearest:
             e = self.examples[i]
-            parts += [self._block(e.goal, e.steps), "Goal: " + json.dumps(_json_labels(e.labels), separators=(",", ":")), ""]
+            parts += [
+                self._block(e.goal, e.steps),
+                "Goal: " + json.dumps(_json_labels(e.labels), separators=(",", ":")),
+                "",
+            ]
         parts += [self._block(ins.goal, ins.steps), "Goal: "]
         return "\n".join(parts)
 
@@ -226,8 +245,11 @@ class LlmFewShotParser:
         if not self.use_steps:
             ins = Instruction(ins.goal, (), ins.scene_classes)
         scene = learned.Scene.of(ins.scene_classes) if self.use_scene else None
-        resp = self.generate(llm_pb2.GenerateRequest(prompt=self.prompt(ins), max_tokens=96, temperature=0.0,
-                                                     json_schema=json.dumps(self.schema(scene))))
+        resp = self.generate(
+            llm_pb2.GenerateRequest(
+                prompt=self.prompt(ins), max_tokens=96, temperature=0.0, json_schema=json.dumps(self.schema(scene))
+            )
+        )
         out = json.loads(resp.text)  # constrained: always this schema
         fields = {f: (str(out[f]) if f == "sliced" else out[f]) for f in learned.FIELDS}
         fields["sliced"] = "True" if out["sliced"] else "False"
@@ -242,13 +264,15 @@ def _json_labels(labels: dict) -> dict:
     return out
 
 
-def fields_of(goal: common_pb2.FormalGoal) -> dict:
-    return {"task_type": goal.task_type, "object": goal.object, "parent": goal.parent, "mrecep": goal.mrecep,
-            "toggle": goal.toggle, "sliced": str(bool(goal.sliced))}
-
-
-def make_parser(name: str, alfred_root: Path, cache_dir: Path | None, classes: frozenset[str],
-                generate: GenerateFn | None = None, use_steps: bool = True, use_scene: bool = True) -> Parser:
+def make_parser(
+    name: str,
+    alfred_root: Path,
+    cache_dir: Path | None,
+    classes: frozenset[str],
+    generate: GenerateFn | None = None,
+    use_steps: bool = True,
+    use_scene: bool = True,
+) -> Parser:
     if name == "learned":
         model = learned.load_learned_parser(alfred_root, cache_dir)
         return LearnedParser(model, classes, use_steps, use_scene)
@@ -260,4 +284,3 @@ def make_parser(name: str, alfred_root: Path, cache_dir: Path | None, classes: f
         examples = learned.train_examples(Path(alfred_root) / "json_2.1.0" / "train")
         return LlmFewShotParser(generate, examples, classes, use_steps=use_steps, use_scene=use_scene)
     raise ValueError(f"unknown parser {name!r}; parsers are {', '.join(PARSERS)}")
-

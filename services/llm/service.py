@@ -1,5 +1,6 @@
 """The llm service process: protos/llm.proto over the LanguageEngine. Models load in the
 background at start, so health answers at once and the first request waits for them."""
+
 from __future__ import annotations
 
 import json
@@ -7,13 +8,13 @@ import threading
 
 import grpc
 
+from ..common.contracts import Instruction, InstructionError
 from ..common.pb import llm_pb2, llm_pb2_grpc
 from ..common.rpc import registration
 from ..common.service import ServiceContext, ServiceSpec
 from .backends import BackendError
 from .constrained import SchemaError
 from .engine import LanguageEngine
-from .parsers import Instruction, InstructionError
 
 
 class LlmServicer(llm_pb2_grpc.LlmServicer):
@@ -38,22 +39,29 @@ class LlmServicer(llm_pb2_grpc.LlmServicer):
     def Embed(self, request, context):
         def run():
             vectors = self.engine.embed(list(request.texts), request.instruction)
-            return llm_pb2.EmbedResponse(vectors=[llm_pb2.Vector(values=v.tolist()) for v in vectors],
-                                         model=self.engine.embedder().name)
+            return llm_pb2.EmbedResponse(
+                vectors=[llm_pb2.Vector(values=v.tolist()) for v in vectors], model=self.engine.embedder().name
+            )
+
         return self._call(context, run)
 
     def ParseInstruction(self, request, context):
         def run():
             ins = Instruction(request.goal, tuple(request.steps), tuple(request.scene_classes))
             result = self.engine.parse(ins, request.parser)
-            return llm_pb2.ParseInstructionResponse(goal=result.goal, parser=request.parser or self.engine.cfg.parser,
-                                                    template_json=json.dumps(result.template, default=str))
+            return llm_pb2.ParseInstructionResponse(
+                goal=result.goal.to_proto(),
+                parser=request.parser or self.engine.cfg.parser,
+                template_json=json.dumps(result.template, default=str),
+            )
+
         return self._call(context, run)
 
     def ClassifyTask(self, request, context):
         def run():
             task_type, confidence = self.engine.classify(request.goal, list(request.steps))
             return llm_pb2.ClassifyTaskResponse(task_type=task_type, confidence=confidence)
+
         return self._call(context, run)
 
 
@@ -65,9 +73,11 @@ def build(ctx: ServiceContext):
             engine.parser()
         except Exception as exc:  # noqa: BLE001  logged: the RPCs report it to callers
             ctx.log.error("language models could not be loaded", extra={"error": str(exc)})
+
     threading.Thread(target=warm, name="llm-warm", daemon=True).start()
     if ctx.config.llm.openai_port:
         from .openai_api import serve_openai
+
         server = serve_openai(engine, ctx.config.llm.host, ctx.config.llm.openai_port)
         ctx.on_stop.append(server.shutdown)
         ctx.log.info("OpenAI-compatible API", extra={"port": ctx.config.llm.openai_port})

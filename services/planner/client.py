@@ -1,12 +1,18 @@
-"""The running planner service behind the engine's interface, for tools run through the stack."""
+"""The planner as other services and tools reach it: `local_planner` (in-process, the default of
+every tool) or `RemotePlanner` (the running service); both satisfy `common.contracts.Planner`."""
+
 from __future__ import annotations
 
 import grpc
 
+from ..common.contracts import PlannerBusy, PlanOutcome
+from ..common.goal import as_proto
 from ..common.pb import planner_pb2, planner_pb2_grpc
 from ..common.rpc import channel
 from .convert import from_response
-from .engine import PlannerBusy, PlanOutcome
+from .engine import make_engine as local_planner
+
+__all__ = ["PlannerBusy", "PlanOutcome", "RemotePlanner", "local_planner"]
 
 
 class RemotePlanner:
@@ -18,7 +24,7 @@ class RemotePlanner:
         self.default_backend = ""  # the backend the service last reported using
 
     def plan(self, goal, scene, backend: str = "", timeout_s: float = 0.0, cancelled=None) -> PlanOutcome:
-        req = planner_pb2.PlanRequest(goal=goal, scene=scene, backend=backend, timeout_s=timeout_s)
+        req = planner_pb2.PlanRequest(goal=as_proto(goal), scene=scene, backend=backend, timeout_s=timeout_s)
         try:
             # wait_for_ready: a planner restarting (or a channel in reconnect backoff) gets the
             # request once it is up, within the same deadline; a planner that stays down is a

@@ -1,5 +1,6 @@
 """Loaded domains: each HDDL file parsed once (cached by its hash), its roles and tools read
 off its top task and methods, ready to receive problems as unified-planning objects."""
+
 from __future__ import annotations
 
 import logging
@@ -21,6 +22,7 @@ class DomainError(ValueError):
 
 def _quiet_up():
     import unified_planning.shortcuts as ups
+
     ups.get_environment().credits_stream = None
 
 
@@ -34,6 +36,7 @@ class LoadedDomain:
 
     def to_up(self, ir: ProblemIR):
         from unified_planning.model import Object
+
         p = self.base.clone()
         objs = {}
         for name, typ in ir.objects:
@@ -50,12 +53,15 @@ class LoadedDomain:
 
 def parse_domain(path: Path, task_type: str, ontology: Ontology) -> LoadedDomain:
     from unified_planning.io import PDDLReader
+
     _quiet_up()
     text = path.read_text()
     try:
         base = PDDLReader().parse_problem(str(path))
     except Exception as exc:  # the reader raises many kinds; all mean "not a usable HDDL domain"
-        raise DomainError(f"{path}: does not parse as HDDL: {str(exc).splitlines()[0][:300] if str(exc) else type(exc).__name__}") from None
+        raise DomainError(
+            f"{path}: does not parse as HDDL: {str(exc).splitlines()[0][:300] if str(exc) else type(exc).__name__}"
+        ) from None
     try:
         top = base.get_task(TOP_TASK)
     except Exception:

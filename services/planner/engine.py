@@ -1,47 +1,41 @@
 """The planner: from a formal goal and a scene to a plan, under a hard deadline, with a
 bounded number of concurrent searches."""
+
 from __future__ import annotations
 
 import threading
 import time
-from dataclasses import dataclass, field
-from typing import Callable
+from collections.abc import Callable
 
 from prometheus_client import Counter, Gauge, Histogram
 
-from ..common.alfred import Ontology
+from ..common.alfred import Ontology, load_ontology
 from ..common.alfred.hddl import EXECUTION
+from ..common.config import Config
+from ..common.contracts import ERROR, PLAN, TIMEOUT, UNSOLVABLE, PlannerBusy, PlanOutcome, TreeNode
+from ..common.domain_store import DomainStoreError
+from ..common.goal import FormalGoal
 from ..common.pb import common_pb2
-from .backends import ERROR, PLAN, TIMEOUT, UNSOLVABLE, Backend, SearchResult, TreeNode
-from .domains import DomainRegistry
+from .backends import Backend, SearchResult
+from .backends.aries import AriesBackend
+from .backends.inprocess import InProcessBackend
+from .backends.panda import PandaBackend, find_panda
+from .domains import DomainError, DomainRegistry
 from .problem import ProblemError, build_problem
 
 SEARCH_SECONDS = Histogram(
-    "htnlift_planner_search_seconds", "HTN search time, by backend, domain and outcome", ["backend", "domain", "outcome"],
-    buckets=(0.005, 0.01, 0.025, 0.05, 0.1, 0.2, 0.5, 1, 2, 5, 10, 30, 60, 120))
+    "htnlift_planner_search_seconds",
+    "HTN search time, by backend, domain and outcome",
+    ["backend", "domain", "outcome"],
+    buckets=(0.005, 0.01, 0.025, 0.05, 0.1, 0.2, 0.5, 1, 2, 5, 10, 30, 60, 120),
+)
 TIMEOUTS = Counter("htnlift_planner_timeouts_total", "searches killed at their deadline", ["backend", "domain"])
 ERRORS = Counter("htnlift_planner_errors_total", "searches that ended in an error", ["backend", "domain"])
-OVERRUNS = Counter("htnlift_planner_overruns_total", "searches that outlived their deadline by more than 1 s", ["backend"])
+OVERRUNS = Counter(
+    "htnlift_planner_overruns_total", "searches that outlived their deadline by more than 1 s", ["backend"]
+)
 INFLIGHT = Gauge("htnlift_planner_inflight", "searches running now")
 MAX_BINDINGS = 3  # alternative role bindings tried after an unsolvable one
-
-
-class PlannerBusy(RuntimeError):
-    """Every search slot is taken."""
-
-
-@dataclass
-class PlanOutcome:
-    outcome: str
-    reason: str
-    steps: list[tuple[str, tuple[str, ...]]] = field(default_factory=list)  # (ALFRED action, scene ids)
-    primitives: list[tuple[str, tuple[str, ...]]] = field(default_factory=list)  # (HDDL action, HDDL args)
-    tree: list[TreeNode] = field(default_factory=list)
-    search_seconds: float = 0.0
-    backend: str = ""
-    domain: str = ""
-    version: str = ""
-    names: dict[str, str] = field(default_factory=dict)  # HDDL name -> scene id
 
 
 def to_steps(actions, names: dict[str, str]) -> list[tuple[str, tuple[str, ...]]]:
@@ -57,8 +51,16 @@ def to_steps(actions, names: dict[str, str]) -> list[tuple[str, tuple[str, ...]]
 
 
 class PlannerEngine:
-    def __init__(self, ontology: Ontology, registry: DomainRegistry, backends: dict[str, Backend],
-                 max_concurrent: int = 2, default_timeout_s: float = 5.0, default_backend: str = "aries"):
+    def __init__(
+        self,
+        ontology: Ontology,
+        registry: DomainRegistry,
+        backends: dict[str, Backend],
+        *,
+        max_concurrent: int,
+        default_timeout_s: float,
+        default_backend: str,
+    ):
         self.ontology = ontology
         self.registry = registry
         self.backends = backends
@@ -66,13 +68,21 @@ class PlannerEngine:
         self.default_timeout_s = default_timeout_s
         self._slots = threading.BoundedSemaphore(max_concurrent)
 
-    def plan(self, goal: common_pb2.FormalGoal, scene: common_pb2.SceneDescription, backend: str = "",
-             timeout_s: float = 0.0, cancelled: Callable[[], bool] | None = None) -> PlanOutcome:
+    def plan(
+        self,
+        goal: FormalGoal,
+        scene: common_pb2.SceneDescription,
+        backend: str = "",
+        timeout_s: float = 0.0,
+        cancelled: Callable[[], bool] | None = None,
+    ) -> PlanOutcome:
         if not self._slots.acquire(blocking=False):
             raise PlannerBusy("every search slot is busy")
         INFLIGHT.inc()
         try:
-            return self._plan(goal, scene, backend or self.default_backend, timeout_s or self.default_timeout_s, cancelled)
+            return self._plan(
+                goal, scene, backend or self.default_backend, timeout_s or self.default_timeout_s, cancelled
+            )
         finally:
             INFLIGHT.dec()
             self._slots.release()
@@ -81,12 +91,18 @@ class PlannerEngine:
         version = self.registry.version.version if self.registry.version else ""
         backend = self.backends.get(backend_name)
         if backend is None:
-            return PlanOutcome(ERROR, f"unknown backend {backend_name!r}; have {', '.join(sorted(self.backends))}",
-                               backend=backend_name, version=version)
+            return PlanOutcome(
+                ERROR,
+                f"unknown backend {backend_name!r}; have {', '.join(sorted(self.backends))}",
+                backend=backend_name,
+                version=version,
+            )
         domains = self.registry.for_task(goal.task_type)
         if not domains:
-            why = self.registry.errors.get(goal.task_type) or \
-                f"no domain for task type {goal.task_type!r} in version {version or '(none loaded)'}"
+            why = (
+                self.registry.errors.get(goal.task_type)
+                or f"no domain for task type {goal.task_type!r} in version {version or '(none loaded)'}"
+            )
             return self._record(PlanOutcome(ERROR, why, backend=backend_name, version=version), timeout_s, 0.0)
         start = time.perf_counter()
         last = PlanOutcome(UNSOLVABLE, "no domain found a plan", backend=backend_name, version=version)
@@ -94,22 +110,42 @@ class PlannerEngine:
             for choice in range(MAX_BINDINGS):
                 left = timeout_s - (time.perf_counter() - start)
                 if left <= 0:
-                    return self._record(PlanOutcome(TIMEOUT, f"no plan within {timeout_s:.3g} s", backend=backend_name,
-                                                    domain=dom.info.name, version=version), timeout_s, time.perf_counter() - start)
+                    return self._record(
+                        PlanOutcome(
+                            TIMEOUT,
+                            f"no plan within {timeout_s:.3g} s",
+                            backend=backend_name,
+                            domain=dom.info.name,
+                            version=version,
+                        ),
+                        timeout_s,
+                        time.perf_counter() - start,
+                    )
                 try:
                     ir = build_problem(goal, scene, dom.info, self.ontology, choice=choice)
                 except ProblemError as exc:
                     if choice == 0:  # later choices running out says less than the search did
-                        last = PlanOutcome(UNSOLVABLE, str(exc), backend=backend_name, domain=dom.info.name, version=version)
+                        last = PlanOutcome(
+                            UNSOLVABLE, str(exc), backend=backend_name, domain=dom.info.name, version=version
+                        )
                     break
                 res: SearchResult = backend.solve(dom, ir, left, cancelled)
-                out = PlanOutcome(res.outcome, res.reason, backend=backend_name, domain=dom.info.name, version=version,
-                                  names=ir.names, search_seconds=res.seconds)
+                out = PlanOutcome(
+                    res.outcome,
+                    res.reason,
+                    backend=backend_name,
+                    domain=dom.info.name,
+                    version=version,
+                    names=ir.names,
+                    search_seconds=res.seconds,
+                )
                 if res.outcome == PLAN:
                     out.primitives = res.actions
                     out.steps = to_steps(res.actions, ir.names)
-                    out.tree = [TreeNode(n.task, tuple(ir.names.get(a) or a for a in n.args), n.method, n.children)
-                                for n in res.tree]
+                    out.tree = [
+                        TreeNode(n.task, tuple(ir.names.get(a) or a for a in n.args), n.method, n.children)
+                        for n in res.tree
+                    ]
                     return self._record(out, timeout_s, time.perf_counter() - start)
                 last = out
                 if res.outcome != UNSOLVABLE:
@@ -130,3 +166,30 @@ class PlannerEngine:
     def close(self) -> None:
         for b in self.backends.values():
             b.close()
+
+
+def make_engine(config: Config, log=None, strict: bool = False) -> PlannerEngine:
+    """The planner with the configured domains; strict: a store that cannot be read raises."""
+    ontology = load_ontology(config.alfred_path)
+    registry = DomainRegistry(ontology)
+    pc = config.planner
+    path = config.resolve(pc.domains)
+    try:
+        registry.load(path)
+    except (DomainStoreError, DomainError) as exc:
+        if strict:
+            raise
+        if log:
+            log.warning("no domains loaded yet", extra={"path": str(path), "error": str(exc)})
+    backends = {"aries": AriesBackend(), "inprocess": InProcessBackend()}
+    panda = find_panda(pc.panda_bin_dir)
+    if panda:
+        backends["panda"] = PandaBackend(panda)
+    return PlannerEngine(
+        ontology,
+        registry,
+        backends,
+        max_concurrent=pc.max_concurrent,
+        default_timeout_s=pc.timeout_s,
+        default_backend=pc.backend,
+    )

@@ -7,6 +7,7 @@ target when the goal wants it sliced. Instances are chosen nearest-first; `choic
 alternatives when a choice turns out unsolvable. Problems are built as a small intermediate
 form (facts), turned into HDDL text for PANDA or into unified-planning objects for Aries.
 """
+
 from __future__ import annotations
 
 import itertools
@@ -14,8 +15,8 @@ import math
 from dataclasses import dataclass, field
 
 from ..common.alfred import Ontology
-from ..common.alfred.hddl import (BASINS, COOLERS, FAUCETS, HEATERS, KNIVES, NONE, TOP_TASK, hddl_name,
-                                  type_of)
+from ..common.alfred.hddl import BASINS, COOLERS, FAUCETS, HEATERS, KNIVES, NONE, TOP_TASK, hddl_name, type_of
+from ..common.goal import FormalGoal
 from ..common.pb import common_pb2
 
 START = "start"
@@ -30,6 +31,7 @@ class ProblemError(ValueError):
 @dataclass(frozen=True)
 class DomainInfo:
     """What the problem builder needs of a domain: its top task's roles, its tool classes."""
+
     name: str
     task_type: str
     roles: tuple[str, ...]
@@ -38,7 +40,7 @@ class DomainInfo:
 
 @dataclass
 class ProblemIR:
-    objects: list[tuple[str, str]] = field(default_factory=list)          # (name, type)
+    objects: list[tuple[str, str]] = field(default_factory=list)  # (name, type)
     init: list[tuple[str, tuple[str, ...]]] = field(default_factory=list)
     goals: list[tuple[str, tuple[str, ...]]] = field(default_factory=list)
     task: tuple[str, tuple[str, ...]] = (TOP_TASK, ())
@@ -51,11 +53,13 @@ class ProblemIR:
         init = "\n    ".join(fact(p, a) for p, a in self.init)
         goals = " ".join(fact(p, a) for p, a in self.goals)
         name, args = self.task
-        return (f"(define (problem {problem_name}) (:domain {hddl_name(domain_name)})\n"
-                f"  (:objects\n    {objs})\n"
-                f"  (:htn :parameters () :ordered-subtasks (and ({name}{''.join(' ' + a for a in args)})))\n"
-                f"  (:init\n    {init})\n"
-                f"  (:goal (and {goals}))\n)\n")
+        return (
+            f"(define (problem {problem_name}) (:domain {hddl_name(domain_name)})\n"
+            f"  (:objects\n    {objs})\n"
+            f"  (:htn :parameters () :ordered-subtasks (and ({name}{''.join(' ' + a for a in args)})))\n"
+            f"  (:init\n    {init})\n"
+            f"  (:goal (and {goals}))\n)\n"
+        )
 
 
 def _dist(a: common_pb2.SceneObject, b) -> float:
@@ -67,8 +71,14 @@ def _closed_in(obj: common_pb2.SceneObject, by_id: dict, ontology: Ontology) -> 
     return p is not None and p.object_class in ontology.openable and not p.is_open
 
 
-def build_problem(goal: common_pb2.FormalGoal, scene: common_pb2.SceneDescription, domain: DomainInfo,
-                  ontology: Ontology, choice: int = 0, extra_objects: int = 0) -> ProblemIR:
+def build_problem(
+    goal: FormalGoal,
+    scene: common_pb2.SceneDescription,
+    domain: DomainInfo,
+    ontology: Ontology,
+    choice: int = 0,
+    extra_objects: int = 0,
+) -> ProblemIR:
     """The `choice`-th most plausible binding of roles to instances (0 = nearest first).
     extra_objects: that many more scene objects, unrelated to the goal (for benchmarks)."""
     objs = list(scene.objects)
@@ -97,7 +107,7 @@ def build_problem(goal: common_pb2.FormalGoal, scene: common_pb2.SceneDescriptio
             options[role] = ranked(cls, anchor)[:2]
             if not options[role]:
                 raise ProblemError(f"no {cls} in the scene (role {role})")
-    obj_choices = [tuple(targets[:wanted])] + ([tuple(targets[1:1 + wanted])] if len(targets) > wanted else [])
+    obj_choices = [tuple(targets[:wanted])] + ([tuple(targets[1 : 1 + wanted])] if len(targets) > wanted else [])
     keys = list(options)
     combos = sorted(itertools.product(range(len(obj_choices)), *[range(len(options[k])) for k in keys]), key=sum)
     if choice >= len(combos):
@@ -149,7 +159,7 @@ def _facts(goal, scene, domain, ontology, chosen, by_id, objs, holding, extra_ob
     if goal.sliced:
         whole = chosen["obj"]
         scls = whole.object_class + SLICED_SUFFIX
-        for role in (("slice", "slice2") if goal.task_type == "pick_two_obj_and_place" else ("slice",)):
+        for role in ("slice", "slice2") if goal.task_type == "pick_two_obj_and_place" else ("slice",):
             sname = f"{name_of[whole.id]}_{role}"
             ir.objects.append((sname, type_of(scls)))
             ir.names[sname] = f"{whole.id}|{scls}"
@@ -217,8 +227,11 @@ def _facts(goal, scene, domain, ontology, chosen, by_id, objs, holding, extra_ob
         goals(("in", (bind["mrecep"], bind["parent"])))
     else:
         goals(("in", (placed, bind["parent"])))
-        change = {"pick_clean_then_place_in_recep": "is-clean", "pick_heat_then_place_in_recep": "is-hot",
-                  "pick_cool_then_place_in_recep": "is-cold"}.get(t)
+        change = {
+            "pick_clean_then_place_in_recep": "is-clean",
+            "pick_heat_then_place_in_recep": "is-hot",
+            "pick_cool_then_place_in_recep": "is-cold",
+        }.get(t)
         if change:
             goals((change, (placed,)))
     ir.task = (TOP_TASK, tuple(bind.get(r, NONE) for r in domain.roles))

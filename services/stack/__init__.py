@@ -1,2 +1,2 @@
-"""Running the stack on one host without Docker: the Zenoh router, a supervisor that keeps
-the five services up, and the up/down/status controls behind `make up` and `htnlift status`."""
+"""Running the stack on one host: the Zenoh router process, the supervisor, up/down/status.
+It imports only the shared core (htnlift.common)."""

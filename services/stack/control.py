@@ -1,5 +1,6 @@
 """`htnlift up`, `down` and `status`: start the supervised stack in the background, stop it,
 and report each service's health, pid, uptime and restarts."""
+
 from __future__ import annotations
 
 import json
@@ -71,16 +72,26 @@ def stack_status(config: Config, check_bus: bool = True) -> dict:
         child = state["children"].get(name, {})
         pid = child.get("pid") if _pid_alive(child.get("pid")) else None
         health = health_status(config.service(name).target, timeout_s=1.0)
-        services.append(ServiceStatus(
-            name=name, healthy=health == "SERVING", pid=pid,
-            uptime_s=round(now - child["started_at"], 1) if pid and child.get("started_at") else None,
-            restarts=int(child.get("restarts", 0)), health=health, on_bus=name in on_bus,
-        ))
+        services.append(
+            ServiceStatus(
+                name=name,
+                healthy=health == "SERVING",
+                pid=pid,
+                uptime_s=round(now - child["started_at"], 1) if pid and child.get("started_at") else None,
+                restarts=int(child.get("restarts", 0)),
+                health=health,
+                on_bus=name in on_bus,
+            )
+        )
     router = state["children"].get("router", {})
     return {
         "services": [asdict(s) for s in services],
-        "router": {"reachable": router_up, "pid": router.get("pid") if _pid_alive(router.get("pid")) else None,
-                   "restarts": int(router.get("restarts", 0)), "listen": config.router.listen},
+        "router": {
+            "reachable": router_up,
+            "pid": router.get("pid") if _pid_alive(router.get("pid")) else None,
+            "restarts": int(router.get("restarts", 0)),
+            "listen": config.router.listen,
+        },
         "supervisor": {"pid": supervisor_pid(config)},
     }
 
@@ -88,13 +99,17 @@ def stack_status(config: Config, check_bus: bool = True) -> dict:
 def format_status(status: dict) -> str:
     rows = [f"{'service':<11} {'health':<12} {'pid':>7} {'uptime_s':>9} {'restarts':>8}  bus"]
     for s in status["services"]:
-        rows.append(f"{s['name']:<11} {s['health']:<12} {s['pid'] or '-':>7} "
-                    f"{s['uptime_s'] if s['uptime_s'] is not None else '-':>9} {s['restarts']:>8}  "
-                    f"{'yes' if s['on_bus'] else 'no'}")
+        rows.append(
+            f"{s['name']:<11} {s['health']:<12} {s['pid'] or '-':>7} "
+            f"{s['uptime_s'] if s['uptime_s'] is not None else '-':>9} {s['restarts']:>8}  "
+            f"{'yes' if s['on_bus'] else 'no'}"
+        )
     healthy = sum(s["healthy"] for s in status["services"])
     r = status["router"]
-    rows.append(f"router {'reachable' if r['reachable'] else 'DOWN'} on {', '.join(r['listen'])}; "
-                f"supervisor pid {status['supervisor']['pid'] or '-'}; {healthy}/{len(status['services'])} healthy")
+    rows.append(
+        f"router {'reachable' if r['reachable'] else 'DOWN'} on {', '.join(r['listen'])}; "
+        f"supervisor pid {status['supervisor']['pid'] or '-'}; {healthy}/{len(status['services'])} healthy"
+    )
     return "\n".join(rows)
 
 
@@ -107,8 +122,9 @@ def up(config: Config, config_path: str | None, out=sys.stderr) -> int:
         (run / "logs").mkdir(parents=True, exist_ok=True)
         argv = child_argv("router", config_path)[:-1] + ["supervise"]
         with (run / "logs" / "supervisor.log").open("ab") as log:
-            proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
-                                    start_new_session=True)
+            proc = subprocess.Popen(
+                argv, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT, start_new_session=True
+            )
         print(f"started supervisor pid {proc.pid}; logs in {run / 'logs'}", file=out)
     deadline = time.time() + config.supervisor.start_timeout_s
     status = stack_status(config, check_bus=False)

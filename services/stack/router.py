@@ -1,4 +1,5 @@
 """The Zenoh router process (eclipse-zenoh in router mode)."""
+
 from __future__ import annotations
 
 import signal

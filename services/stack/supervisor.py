@@ -6,9 +6,9 @@ A child that exits is started again after a backoff that doubles from
 state (pids, start times, restarts) is written atomically to `<run_dir>/state.json` after
 every change, for `htnlift status`.
 """
+
 from __future__ import annotations
 
-import json
 import logging
 import os
 import signal
@@ -21,6 +21,7 @@ from pathlib import Path
 
 from ..common.config import SERVICE_NAMES, Config
 from ..common.logs import setup_logging
+from ..common.output import write_json
 
 log = logging.getLogger("htnlift.supervisor")
 STATE_FILE = "state.json"
@@ -54,19 +55,13 @@ def tail(path: Path, lines: int = 3) -> list[str]:
         with path.open("rb") as fh:
             fh.seek(0, os.SEEK_END)
             fh.seek(max(0, fh.tell() - 4096))
-            return [l.decode(errors="replace") for l in fh.read().splitlines()[-lines:]]
+            return [ln.decode(errors="replace") for ln in fh.read().splitlines()[-lines:]]
     except OSError:
         return []
 
 
-def write_json_atomic(path: Path, data: object) -> None:
-    tmp = path.with_suffix(path.suffix + f".{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(data, indent=2))
-    os.replace(tmp, path)
-
-
 def child_argv(kind: str, config_path: str | None) -> list[str]:
-    argv = [sys.executable, "-m", "services.cli"]
+    argv = [sys.executable, "-m", "htnlift.cli"]
     if config_path:
         argv += ["--config", config_path]
     return argv + (["router"] if kind == "router" else ["serve", kind])
@@ -78,7 +73,9 @@ class Supervisor:
         self.run_dir = config.run_path
         self.logs = self.run_dir / "logs"
         self.logs.mkdir(parents=True, exist_ok=True)
-        self.children = [Child(n, child_argv(n, config_path), log_path=self.logs / f"{n}.log") for n in ("router", *names)]
+        self.children = [
+            Child(n, child_argv(n, config_path), log_path=self.logs / f"{n}.log") for n in ("router", *names)
+        ]
         self.stopping = threading.Event()
         self.started_at = time.time()
 
@@ -90,14 +87,16 @@ class Supervisor:
             "children": {
                 c.name: {
                     "pid": c.proc.pid if c.proc and c.proc.poll() is None else None,
-                    "started_at": c.started_at, "restarts": c.restarts, "last_exit": c.last_exit,
+                    "started_at": c.started_at,
+                    "restarts": c.restarts,
+                    "last_exit": c.last_exit,
                 }
                 for c in self.children
             },
         }
 
     def _save(self) -> None:
-        write_json_atomic(self.run_dir / STATE_FILE, self.state())
+        write_json(self.run_dir / STATE_FILE, self.state())
 
     # -- children ------------------------------------------------------------------------
     def _start(self, child: Child) -> None:
@@ -119,8 +118,10 @@ class Supervisor:
         child.backoff_s = sup.backoff_initial_s if child.backoff_s == 0 else min(child.backoff_s * 2, sup.backoff_max_s)
         child.next_start = now + child.backoff_s
         child.restarts += 1
-        log.warning("child died; restarting", extra={
-            "child": child.name, "cause": cause, "backoff_s": child.backoff_s, "log_tail": tail(child.log_path)})
+        log.warning(
+            "child died; restarting",
+            extra={"child": child.name, "cause": cause, "backoff_s": child.backoff_s, "log_tail": tail(child.log_path)},
+        )
 
     def step(self) -> bool:
         """One supervision pass; True when anything changed."""

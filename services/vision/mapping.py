@@ -2,6 +2,7 @@
 through the shared camera model, moves into the allocentric frame by the agent's pose, and is
 binned into an M x M grid of 5 cm cells with C class channels, an obstacle channel and an
 explored channel. Maps accumulate over an episode. torch, on the GPU when there is one."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -11,15 +12,16 @@ import numpy as np
 import torch
 
 from ..common.camera import CAMERA_HEIGHT_ABOVE_AGENT_M, Intrinsics, camera_axes
+from ..common.grid import GridFrame
 
 OBSTACLE, EXPLORED = "obstacle", "explored"
-MAX_RANGE_M = 5.0          # depth beyond this is too coarse to map
+MAX_RANGE_M = 5.0  # depth beyond this is too coarse to map
 OBSTACLE_BAND_M = (0.15, 1.9)  # heights that block the agent (above the floor, below the camera)
 
 
 @dataclass(frozen=True)
 class MapSpec:
-    size: int = 240      # M cells per side
+    size: int = 240  # M cells per side
     cell_m: float = 0.05
 
     @property
@@ -41,8 +43,14 @@ class MappedObject:
 class SemanticMap:
     """One robot's map of one episode, centred on where the episode started."""
 
-    def __init__(self, classes: list[str], origin_xz: tuple[float, float], spec: MapSpec = MapSpec(),
-                 intrinsics: Intrinsics = Intrinsics(), device: str | None = None):
+    def __init__(
+        self,
+        classes: list[str],
+        origin_xz: tuple[float, float],
+        spec: MapSpec = MapSpec(),
+        intrinsics: Intrinsics = Intrinsics(),
+        device: str | None = None,
+    ):
         self.spec, self.intr = spec, intrinsics
         self.classes = list(classes)
         self.index = {c: i for i, c in enumerate(self.classes)}
@@ -57,15 +65,20 @@ class SemanticMap:
         self._rays = torch.as_tensor(intrinsics.rays, dtype=torch.float32, device=self.device)
         self.steps = 0
 
-    def update(self, depth: np.ndarray, instance_ids: np.ndarray, classes: dict[int, str],
-               pose: tuple[float, float, float, float, float]) -> None:
+    def update(
+        self,
+        depth: np.ndarray,
+        instance_ids: np.ndarray,
+        classes: dict[int, str],
+        pose: tuple[float, float, float, float, float],
+    ) -> None:
         """Add one frame: z-depth (metres), instance ids, id -> class, and the agent's pose
         (x, y, z, rotation, horizon) with y the agent's height (the camera sits above it)."""
         x, y, z, rot, hor = pose
         eye = torch.tensor([x, y + CAMERA_HEIGHT_ABOVE_AGENT_M, z], dtype=torch.float32, device=self.device)
         axes = torch.as_tensor(camera_axes(rot, hor), dtype=torch.float32, device=self.device)
         d = torch.as_tensor(depth, dtype=torch.float32, device=self.device)
-        pts = eye + (self._rays * d[..., None]) @ axes          # (H, W, 3) world points
+        pts = eye + (self._rays * d[..., None]) @ axes  # (H, W, 3) world points
         valid = (d > 0.05) & (d < MAX_RANGE_M)
         M, cell = self.spec.size, self.spec.cell_m
         ix = torch.floor((pts[..., 0] - self.origin[0]) / cell).long()
@@ -95,7 +108,9 @@ class SemanticMap:
     def array(self) -> np.ndarray:
         return self.grid.cpu().numpy()
 
-    def objects(self, receptacles: frozenset[str], placeable: frozenset[str], on_threshold_m: float = 0.25) -> list[MappedObject]:
+    def objects(
+        self, receptacles: frozenset[str], placeable: frozenset[str], on_threshold_m: float = 0.25
+    ) -> list[MappedObject]:
         """Instances as connected regions of each class channel, and for what can be placed
         (placeable), the receptacle it lies in or on: the nearest receptacle region within
         on_threshold_m of it (the dissertation's rule). Furniture has no receptacle."""
@@ -121,8 +136,12 @@ class SemanticMap:
             for r, rcells in recs:
                 if r.id == o.id:
                     continue
-                gap = np.min(np.linalg.norm((rcells[:, None, :] - cells[None, :, :]).reshape(-1, 2), axis=1)) * self.spec.cell_m \
-                    if len(rcells) * len(cells) < 400_000 else np.hypot(r.x - o.x, r.z - o.z)
+                gap = (
+                    np.min(np.linalg.norm((rcells[:, None, :] - cells[None, :, :]).reshape(-1, 2), axis=1))
+                    * self.spec.cell_m
+                    if len(rcells) * len(cells) < 400_000
+                    else np.hypot(r.x - o.x, r.z - o.z)
+                )
                 if gap <= dist:
                     best, dist = r.id, gap
             out.append(MappedObject(o.id, o.object_class, o.x, o.y, o.z, o.cells, best))
@@ -133,18 +152,26 @@ class MapFeed:
     """A SemanticMap fed with observations (depth, segmentation, pose) through a segmentation
     source: the in-process MapView of exploration and of the controller."""
 
-    def __init__(self, semantic_map: SemanticMap, segmenter=None, receptacles: frozenset[str] = frozenset(),
-                 placeable: frozenset[str] = frozenset()) -> None:
-        from ..controller.policy.navigation import GridFrame
+    def __init__(
+        self,
+        semantic_map: SemanticMap,
+        segmenter=None,
+        receptacles: frozenset[str] = frozenset(),
+        placeable: frozenset[str] = frozenset(),
+    ) -> None:
         from .segmentation import GroundTruth
+
         self.map = semantic_map
         self.receptacles, self.placeable = receptacles, placeable
         self.segmenter = segmenter or GroundTruth()
-        self.frame = GridFrame(semantic_map.origin[0], semantic_map.origin[1], semantic_map.spec.cell_m, semantic_map.spec.size)
+        self.frame = GridFrame(
+            semantic_map.origin[0], semantic_map.origin[1], semantic_map.spec.cell_m, semantic_map.spec.size
+        )
         self.update_ms: list[float] = []
 
     def update(self, obs) -> None:
         import time
+
         if obs.depth is None:
             return
         t0 = time.perf_counter()
@@ -169,11 +196,13 @@ class MapFeed:
 CLASS_COLOURS_SEED = 7
 
 
-def render_png(semantic_map: SemanticMap, path, path_xz: list[tuple[float, float]] | None = None,
-               scale: int = 3) -> None:
+def render_png(
+    semantic_map: SemanticMap, path, path_xz: list[tuple[float, float]] | None = None, scale: int = 3
+) -> None:
     """The map for people: explored floor light, obstacles dark, each class its own colour,
     the agent's path in red."""
     from pathlib import Path
+
     grid = semantic_map.array()
     C = len(semantic_map.classes)
     img = np.full(grid.shape[1:] + (3,), 255, dtype=np.uint8)

@@ -1,19 +1,20 @@
-"""Where instance segmentation comes from. The simulator's ground truth, optionally through a
+"""Where instance segmentation comes from: the simulator's ground truth, optionally through a
 noise model (instances missed, merged into a neighbour, or given a wrong class, each at its own
-rate, drawn per frame as a detector errs), or a trained model for real cameras behind the same
-interface (torchvision's Mask R-CNN given a weights file; torchvision is not installed here)."""
+rate, drawn per frame as a detector errs). A learned segmenter for real cameras would stand
+behind the same interface; none is wired in yet (camera frames carry no RGB)."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Protocol
 
 import numpy as np
 
 
 class Segmenter(Protocol):
-    def segment(self, rgb: np.ndarray | None, instance_ids: np.ndarray | None,
-                classes: dict[int, str]) -> tuple[np.ndarray, dict[int, str]]:
+    def segment(
+        self, rgb: np.ndarray | None, instance_ids: np.ndarray | None, classes: dict[int, str]
+    ) -> tuple[np.ndarray, dict[int, str]]:
         """(instance ids, id -> class) of a frame. Ground-truth sources read the given ids;
         model sources read the RGB image."""
         ...
@@ -28,9 +29,9 @@ class GroundTruth:
 
 @dataclass
 class NoiseModel:
-    miss: float = 0.0          # an instance is not detected
-    merge: float = 0.0         # an instance is labelled as a touching one
-    misclassify: float = 0.0   # an instance gets a wrong class
+    miss: float = 0.0  # an instance is not detected
+    merge: float = 0.0  # an instance is labelled as a touching one
+    misclassify: float = 0.0  # an instance gets a wrong class
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -41,8 +42,8 @@ class NoiseModel:
         self._rng = np.random.default_rng(self.seed)
 
     @classmethod
-    def parse(cls, text: str, seed: int = 0) -> "NoiseModel":
-        """"miss=0.1,misclassify=0.05" -> NoiseModel."""
+    def parse(cls, text: str, seed: int = 0) -> NoiseModel:
+        """ "miss=0.1,misclassify=0.05" -> NoiseModel."""
         kw = {}
         for part in filter(None, (p.strip() for p in (text or "").split(","))):
             key, _, value = part.partition("=")
@@ -58,7 +59,9 @@ class NoiseModel:
     def active(self) -> bool:
         return self.miss > 0 or self.merge > 0 or self.misclassify > 0
 
-    def apply(self, instance_ids: np.ndarray, classes: dict[int, str], vocabulary: list[str]) -> tuple[np.ndarray, dict[int, str]]:
+    def apply(
+        self, instance_ids: np.ndarray, classes: dict[int, str], vocabulary: list[str]
+    ) -> tuple[np.ndarray, dict[int, str]]:
         ids = instance_ids.copy()
         out = dict(classes)
         present = [i for i in np.unique(ids) if i != 0 and i in classes]
@@ -90,40 +93,3 @@ class Noisy:
 
     def segment(self, rgb, instance_ids, classes):
         return self.noise.apply(instance_ids, classes, self.vocabulary)
-
-
-class MaskRCNN:
-    """torchvision's Mask R-CNN for real cameras: `weights` a state dict trained on the given
-    class names (index 0 is the background)."""
-
-    def __init__(self, weights: Path, class_names: list[str], score_threshold: float = 0.5, device: str = "cpu") -> None:
-        try:
-            import torch
-            from torchvision.models.detection import maskrcnn_resnet50_fpn
-        except ImportError:
-            raise RuntimeError("the Mask R-CNN segmenter needs torchvision (pip install torchvision)") from None
-        if not Path(weights).exists():
-            raise FileNotFoundError(f"Mask R-CNN weights {weights} not found")
-        self.torch = torch
-        self.class_names, self.score_threshold = list(class_names), score_threshold
-        self.model = maskrcnn_resnet50_fpn(weights=None, weights_backbone=None, num_classes=len(class_names) + 1)
-        self.model.load_state_dict(torch.load(weights, map_location=device))
-        self.model.eval().to(device)
-        self.device = device
-
-    def segment(self, rgb, instance_ids, classes):
-        if rgb is None:
-            raise ValueError("Mask R-CNN needs an RGB frame")
-        t = self.torch.as_tensor(rgb, dtype=self.torch.float32, device=self.device).permute(2, 0, 1) / 255.0
-        with self.torch.inference_mode():
-            out = self.model([t])[0]
-        ids = np.zeros(rgb.shape[:2], dtype=np.int32)
-        table: dict[int, str] = {}
-        order = np.argsort(out["scores"].cpu().numpy())  # higher scores painted last, on top
-        for k, i in enumerate(order, start=1):
-            if float(out["scores"][i]) < self.score_threshold:
-                continue
-            mask = out["masks"][i, 0].cpu().numpy() > 0.5
-            ids[mask] = k
-            table[k] = self.class_names[int(out["labels"][i]) - 1]
-        return ids, table

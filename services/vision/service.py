@@ -1,6 +1,7 @@
 """The vision service process: one semantic map per robot and episode, fed by camera frames
 over the bus (htnlift/<robot>/camera/frame); gRPC GetMap, GetInventory, Reset
 (protos/vision.proto); map snapshots published on htnlift/<robot>/map/snapshot."""
+
 from __future__ import annotations
 
 import threading
@@ -37,12 +38,18 @@ class VisionServicer(vision_pb2_grpc.VisionServicer):
             m = self.maps.get(k)
             if m is None:
                 m = self.maps[k] = SemanticMap(self.classes, (f.pose.x, f.pose.z))
-            m.update(f.depth, f.instance_ids, f.classes, (f.pose.x, f.pose.y, f.pose.z, f.pose.rotation, f.pose.horizon))
+            m.update(
+                f.depth, f.instance_ids, f.classes, (f.pose.x, f.pose.y, f.pose.z, f.pose.rotation, f.pose.horizon)
+            )
         now = time.monotonic()
         if now - self._published.get(k, 0.0) >= SNAPSHOT_PERIOD_S:
             self._published[k] = now
-            self.ctx.bus.publish(map_key(f.robot), MapSnapshot(f.robot, f.episode_id, m.steps, m.spec.cell_m,
-                                                               m.origin[0], m.origin[1], m.channels, m.array()))
+            self.ctx.bus.publish(
+                map_key(f.robot),
+                MapSnapshot(
+                    f.robot, f.episode_id, m.steps, m.spec.cell_m, m.origin[0], m.origin[1], m.channels, m.array()
+                ),
+            )
 
     def _map(self, key, context) -> SemanticMap:
         m = self.maps.get((key.robot, key.episode_id))
@@ -59,9 +66,16 @@ class VisionServicer(vision_pb2_grpc.VisionServicer):
             if request.channel not in channels:
                 context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"no channel {request.channel!r}")
             i = channels.index(request.channel)
-            data, channels = data[i:i + 1], [request.channel]
-        return vision_pb2.GetMapResponse(size=m.spec.size, cell_m=m.spec.cell_m, origin_x=m.origin[0], origin_z=m.origin[1],
-                                         channels=channels, data=np.ascontiguousarray(data).tobytes(), step=m.steps)
+            data, channels = data[i : i + 1], [request.channel]
+        return vision_pb2.GetMapResponse(
+            size=m.spec.size,
+            cell_m=m.spec.cell_m,
+            origin_x=m.origin[0],
+            origin_z=m.origin[1],
+            channels=channels,
+            data=np.ascontiguousarray(data).tobytes(),
+            step=m.steps,
+        )
 
     def GetInventory(self, request, context):
         m = self._map(request.key, context)

@@ -19,6 +19,7 @@ roles any of its recipes use; a problem binds roles its goal does not use to `no
 domain's other method parameters typed by a class (e.g. `?b - sinkbasin`) are tools, and the
 problem includes instances of those classes.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -114,16 +115,30 @@ BASINS = frozenset({"SinkBasin"})
 FAUCETS = frozenset({"Faucet"})
 KNIVES = frozenset({"Knife", "ButterKnife"})
 
-PRIMITIVE_NAMES = ("navigate", "navigate-into", "pickup", "put", "open", "close", "toggle-on", "toggle-off", "slice",
-                   "pickup-slice", "heat-on", "cool-close", "clean-on")
+PRIMITIVE_NAMES = (
+    "navigate",
+    "navigate-into",
+    "pickup",
+    "put",
+    "open",
+    "close",
+    "toggle-on",
+    "toggle-off",
+    "slice",
+    "pickup-slice",
+    "heat-on",
+    "cool-close",
+    "clean-on",
+)
 NONE = "none"  # the object unused roles are bound to
 
 
 @dataclass(frozen=True)
 class Execution:
     """How the controller executes a primitive: ALFRED's action and which arguments it acts on."""
-    action: str                 # GotoLocation, PickupObject, PutObject, OpenObject, ...
-    target: int                 # index of the argument acted on
+
+    action: str  # GotoLocation, PickupObject, PutObject, OpenObject, ...
+    target: int  # index of the argument acted on
     receptacle: int | None = None  # PutObject's receptacle
 
 
@@ -172,6 +187,8 @@ def types_block(classes: list[str]) -> str:
 
 
 def domain_text(name: str, classes: list[str], tasks: str, methods: str) -> str:
-    return (f"(define (domain {hddl_name(name)})\n"
-            f"  (:requirements :typing :hierarchy :negative-preconditions :disjunctive-preconditions :method-preconditions)\n"
-            f"  {types_block(classes)}\n  {PREDICATES}\n{tasks}\n{methods}\n  {ACTIONS}\n)\n")
+    return (
+        f"(define (domain {hddl_name(name)})\n"
+        f"  (:requirements :typing :hierarchy :negative-preconditions :disjunctive-preconditions :method-preconditions)\n"
+        f"  {types_block(classes)}\n  {PREDICATES}\n{tasks}\n{methods}\n  {ACTIONS}\n)\n"
+    )

@@ -1,5 +1,6 @@
 """THOR object ids: `Type|x|y|z` (position at scene start, two decimals with sign), with a
 suffix for parts: `Sink|..|SinkBasin`, `Apple|..|AppleSliced_3`."""
+
 from __future__ import annotations
 
 

@@ -1,5 +1,6 @@
 """Scene layouts: reachable agent positions, object classes present, receptacles with an
 agent pose from which each can be reached."""
+
 from __future__ import annotations
 
 import json
@@ -13,7 +14,7 @@ import numpy as np
 @dataclass(frozen=True)
 class FloorPlanLayout:
     floor_plan: str
-    reachable: np.ndarray                   # (K, 2) x, z metres on the 0.25 m grid
+    reachable: np.ndarray  # (K, 2) x, z metres on the 0.25 m grid
     object_classes: frozenset[str]
     receptacle_poses: dict[str, tuple[float, float, int, int]]  # id -> (x, z, rotation, horizon)
 

@@ -1,12 +1,13 @@
 """Finding and loading trajectories. Never reads the goal off a path: held-out splits use
 opaque directory names."""
+
 from __future__ import annotations
 
 import hashlib
 import json
 import os
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 from .records import FieldError, Trajectory
 

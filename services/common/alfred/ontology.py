@@ -1,4 +1,5 @@
 """ALFRED's ontology: classes, receptacle compatibility, affordances, agent constants."""
+
 from __future__ import annotations
 
 import json
@@ -6,10 +7,21 @@ from dataclasses import dataclass
 from functools import cached_property, lru_cache
 from pathlib import Path
 
-
 # The ontology's Toggleable lists the goal toggle targets (lamps); THOR toggles these too.
-TOGGLEABLE_EXTRA = frozenset({"Faucet", "Microwave", "StoveKnob", "Toaster", "CoffeeMachine", "LightSwitch",
-                              "Television", "Laptop", "Candle", "CellPhone"})
+TOGGLEABLE_EXTRA = frozenset(
+    {
+        "Faucet",
+        "Microwave",
+        "StoveKnob",
+        "Toaster",
+        "CoffeeMachine",
+        "LightSwitch",
+        "Television",
+        "Laptop",
+        "Candle",
+        "CellPhone",
+    }
+)
 
 
 @dataclass(frozen=True)
@@ -19,7 +31,7 @@ class Ontology:
     movable_receptacles: frozenset[str]
     openable: frozenset[str]
     receptacle_objects: dict[str, frozenset[str]]  # receptacle class -> object classes it accepts
-    affordances: dict[str, frozenset[str]]         # Heatable, Coolable, Cleanable, Toggleable, Sliceable
+    affordances: dict[str, frozenset[str]]  # Heatable, Coolable, Cleanable, Toggleable, Sliceable
     goals: tuple[str, ...]
     step_m: float
     horizon_step_deg: float
@@ -45,7 +57,9 @@ class Ontology:
         """Every class a scene can hold: objects, receptacles, sliced pieces, and THOR's
         toggleables the lists leave out (Faucet)."""
         sliced = {f"{c}Sliced" for c in self.affordances.get("Sliceable", ())} | {"EggCracked"}
-        return frozenset(self.objects | self.receptacles | sliced | (TOGGLEABLE_EXTRA - {"Television", "Laptop"}) | {"Faucet"})
+        return frozenset(
+            self.objects | self.receptacles | sliced | (TOGGLEABLE_EXTRA - {"Television", "Laptop"}) | {"Faucet"}
+        )
 
     @cached_property
     def pickupable(self) -> frozenset[str]:
@@ -82,4 +96,6 @@ def load_ontology(alfred_root: Path) -> Ontology:
     try:
         return _parse(json.loads(path.read_text()), str(path))
     except FileNotFoundError:
-        raise FileNotFoundError(f"ALFRED ontology not found at {path} (set --alfred-root or HTNLIFT_ALFRED_ROOT)") from None
+        raise FileNotFoundError(
+            f"ALFRED ontology not found at {path} (set --alfred-root or HTNLIFT_ALFRED_ROOT)"
+        ) from None

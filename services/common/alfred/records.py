@@ -1,13 +1,18 @@
 """Typed records of an ALFRED trajectory (traj_data.json)."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 from typing import Any
 
 TASK_TYPES = (
-    "pick_and_place_simple", "pick_two_obj_and_place", "look_at_obj_in_light",
-    "pick_clean_then_place_in_recep", "pick_heat_then_place_in_recep",
-    "pick_cool_then_place_in_recep", "pick_and_place_with_movable_recep",
+    "pick_and_place_simple",
+    "pick_two_obj_and_place",
+    "look_at_obj_in_light",
+    "pick_clean_then_place_in_recep",
+    "pick_heat_then_place_in_recep",
+    "pick_cool_then_place_in_recep",
+    "pick_and_place_with_movable_recep",
 )
 
 
@@ -44,9 +49,14 @@ class PddlParams:
     object_sliced: bool
 
     @classmethod
-    def parse(cls, d: Any, where: str = "pddl_params") -> "PddlParams":
-        return cls(*(_get(d, k, str, where) for k in ("object_target", "parent_target", "mrecep_target", "toggle_target")),
-                   _get(d, "object_sliced", bool, where))
+    def parse(cls, d: Any, where: str = "pddl_params") -> PddlParams:
+        return cls(
+            object_target=_get(d, "object_target", str, where),
+            parent_target=_get(d, "parent_target", str, where),
+            mrecep_target=_get(d, "mrecep_target", str, where),
+            toggle_target=_get(d, "toggle_target", str, where),
+            object_sliced=_get(d, "object_sliced", bool, where),
+        )
 
 
 @dataclass(frozen=True)
@@ -55,7 +65,7 @@ class Annotation:
     high_descs: tuple[str, ...]
 
     @classmethod
-    def parse(cls, d: Any, where: str) -> "Annotation":
+    def parse(cls, d: Any, where: str) -> Annotation:
         descs = _get(d, "high_descs", list, where)
         if not all(isinstance(s, str) for s in descs):
             raise FieldError(f"{where}.high_descs", "expected a list of strings")
@@ -65,30 +75,38 @@ class Annotation:
 @dataclass(frozen=True)
 class HighStep:
     high_idx: int
-    action: str               # discrete_action.action: GotoLocation, PickupObject, ...
-    args: tuple[str, ...]     # discrete_action.args, lower case
-    planner_action: dict      # the grounded form, as released
+    action: str  # discrete_action.action: GotoLocation, PickupObject, ...
+    args: tuple[str, ...]  # discrete_action.args, lower case
+    planner_action: dict  # the grounded form, as released
 
     @classmethod
-    def parse(cls, d: Any, where: str) -> "HighStep":
+    def parse(cls, d: Any, where: str) -> HighStep:
         da = _get(d, "discrete_action", dict, where)
-        return cls(_get(d, "high_idx", int, where), _get(da, "action", str, f"{where}.discrete_action"),
-                   tuple(_get(da, "args", list, f"{where}.discrete_action")), _get(d, "planner_action", dict, where))
+        return cls(
+            _get(d, "high_idx", int, where),
+            _get(da, "action", str, f"{where}.discrete_action"),
+            tuple(_get(da, "args", list, f"{where}.discrete_action")),
+            _get(d, "planner_action", dict, where),
+        )
 
 
 @dataclass(frozen=True)
 class LowAction:
     high_idx: int
-    action: str                       # api_action.action
+    action: str  # api_action.action
     object_id: str = ""
     receptacle_object_id: str = ""
 
     @classmethod
-    def parse(cls, d: Any, where: str) -> "LowAction":
+    def parse(cls, d: Any, where: str) -> LowAction:
         api = _get(d, "api_action", dict, where)
         w = f"{where}.api_action"
-        return cls(_get(d, "high_idx", int, where), _get(api, "action", str, w),
-                   _get(api, "objectId", str, w, ""), _get(api, "receptacleObjectId", str, w, ""))
+        return cls(
+            _get(d, "high_idx", int, where),
+            _get(api, "action", str, w),
+            _get(api, "objectId", str, w, ""),
+            _get(api, "receptacleObjectId", str, w, ""),
+        )
 
 
 @dataclass(frozen=True)
@@ -103,7 +121,7 @@ class ObjectPose:
         return self.object_name.split("_", 1)[0]
 
     @classmethod
-    def parse(cls, d: Any, where: str) -> "ObjectPose":
+    def parse(cls, d: Any, where: str) -> ObjectPose:
         pos = _get(d, "position", dict, where)
         return cls(_get(d, "objectName", str, where), *(_get(pos, k, float, f"{where}.position") for k in "xyz"))
 
@@ -128,22 +146,35 @@ class Scene:
     random_seed: int
 
     @classmethod
-    def parse(cls, d: Any, where: str = "scene") -> "Scene":
+    def parse(cls, d: Any, where: str = "scene") -> Scene:
         ia = _get(d, "init_action", dict, where)
         w = f"{where}.init_action"
         start = AgentStart(*(_get(ia, k, float, w) for k in ("x", "y", "z", "rotation", "horizon")))
-        poses = tuple(ObjectPose.parse(p, f"{where}.object_poses[{i}]")
-                      for i, p in enumerate(_get(d, "object_poses", list, where)))
-        toggles = tuple((_get(t, "objectType", str, f"{where}.object_toggles[{i}]"),
-                         _get(t, "isOn", bool, f"{where}.object_toggles[{i}]"))
-                        for i, t in enumerate(_get(d, "object_toggles", list, where, [])))
-        return cls(_get(d, "floor_plan", str, where), _get(d, "scene_num", int, where), start, poses, toggles,
-                   bool(_get(d, "dirty_and_empty", (bool, int), where, False)), int(_get(d, "random_seed", int, where, 0)))
+        poses = tuple(
+            ObjectPose.parse(p, f"{where}.object_poses[{i}]")
+            for i, p in enumerate(_get(d, "object_poses", list, where))
+        )
+        toggles = tuple(
+            (
+                _get(t, "objectType", str, f"{where}.object_toggles[{i}]"),
+                _get(t, "isOn", bool, f"{where}.object_toggles[{i}]"),
+            )
+            for i, t in enumerate(_get(d, "object_toggles", list, where, []))
+        )
+        return cls(
+            _get(d, "floor_plan", str, where),
+            _get(d, "scene_num", int, where),
+            start,
+            poses,
+            toggles,
+            bool(_get(d, "dirty_and_empty", (bool, int), where, False)),
+            int(_get(d, "random_seed", int, where, 0)),
+        )
 
 
 @dataclass(frozen=True)
 class Trajectory:
-    path: str             # the traj_data.json it came from
+    path: str  # the traj_data.json it came from
     task_id: str
     task_type: str
     pddl_params: PddlParams
@@ -158,7 +189,7 @@ class Trajectory:
         return self.scene.floor_plan
 
     @classmethod
-    def parse(cls, d: Any, path: str) -> "Trajectory":
+    def parse(cls, d: Any, path: str) -> Trajectory:
         task_type = _get(d, "task_type", str, "")
         if task_type not in TASK_TYPES:
             raise FieldError("task_type", f"unknown task type {task_type!r}")
@@ -170,8 +201,13 @@ class Trajectory:
             task_type=task_type,
             pddl_params=PddlParams.parse(_get(d, "pddl_params", dict, "")),
             annotations=tuple(Annotation.parse(a, f"turk_annotations.anns[{i}]") for i, a in enumerate(anns)),
-            high_pddl=tuple(HighStep.parse(h, f"plan.high_pddl[{i}]") for i, h in enumerate(_get(plan, "high_pddl", list, "plan"))),
-            low_actions=tuple(LowAction.parse(a, f"plan.low_actions[{i}]") for i, a in enumerate(_get(plan, "low_actions", list, "plan"))),
+            high_pddl=tuple(
+                HighStep.parse(h, f"plan.high_pddl[{i}]") for i, h in enumerate(_get(plan, "high_pddl", list, "plan"))
+            ),
+            low_actions=tuple(
+                LowAction.parse(a, f"plan.low_actions[{i}]")
+                for i, a in enumerate(_get(plan, "low_actions", list, "plan"))
+            ),
             scene=Scene.parse(_get(d, "scene", dict, "")),
             raw=d,
         )

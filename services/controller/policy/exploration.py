@@ -3,6 +3,7 @@ look around, then repeatedly go to the nearest reachable frontier (explored free
 unexplored ones) by fast marching and look around there. Both act through the agent interface
 and feed every frame to a map (`MapView`), so they run the same against the in-process map or
 the vision service."""
+
 from __future__ import annotations
 
 from collections.abc import Callable
@@ -12,15 +13,16 @@ from typing import Protocol
 import cv2
 import numpy as np
 
-from .navigation import ESCAPE_M, GridFrame, Navigator, disk
+from ...common.grid import GridFrame
+from .navigation import ESCAPE_M, Navigator, disk
 
 EXPLORATIONS = ("random", "frontier")
-SCAN_HORIZON = 30.0          # look down this much while exploring: tables and counters in view
-NEAR_HORIZON = 60.0          # and at first this much: the floor around the agent, so it can move on seen floor
-MIN_FRONTIER_M = 0.75        # frontiers nearer than this are already seen from here
-MIN_FRONTIER_CELLS = 8       # smaller frontier fragments are noise
-CLOSE_LOOK_M = 1.5           # floor farther than this from the path was only seen from afar
-EXPLORE_RADIUS_M = 0.3       # keep well clear of furniture: a bump is a failure, and frontiers need no closeness
+SCAN_HORIZON = 30.0  # look down this much while exploring: tables and counters in view
+NEAR_HORIZON = 60.0  # and at first this much: the floor around the agent, so it can move on seen floor
+MIN_FRONTIER_M = 0.75  # frontiers nearer than this are already seen from here
+MIN_FRONTIER_CELLS = 8  # smaller frontier fragments are noise
+CLOSE_LOOK_M = 1.5  # floor farther than this from the path was only seen from afar
+EXPLORE_RADIUS_M = 0.3  # keep well clear of furniture: a bump is a failure, and frontiers need no closeness
 
 
 class MapView(Protocol):
@@ -58,8 +60,9 @@ def _to_horizon(agent, view, trace, horizon: float, budget: int) -> None:
             return
 
 
-def explore_random(agent, view: MapView, budget: int, seed: int = 0,
-                   on_step: Callable[[ExplorationTrace], None] | None = None) -> ExplorationTrace:
+def explore_random(
+    agent, view: MapView, budget: int, seed: int = 0, on_step: Callable[[ExplorationTrace], None] | None = None
+) -> ExplorationTrace:
     rng = np.random.default_rng(seed)
     trace = ExplorationTrace()
     view.update(agent.last)
@@ -79,14 +82,26 @@ def frontier_cells(obstacle: np.ndarray, explored: np.ndarray) -> np.ndarray:
     return free & near_unknown
 
 
-def _goto_region(agent, view: MapView, nav: Navigator, goal: np.ndarray, trace: ExplorationTrace, budget: int,
-                 on_step, relax_m: float = 0.0, max_moves: int = 40, max_bumps: int = 3) -> None:
+def _goto_region(
+    agent,
+    view: MapView,
+    nav: Navigator,
+    goal: np.ndarray,
+    trace: ExplorationTrace,
+    budget: int,
+    on_step,
+    relax_m: float = 0.0,
+    max_moves: int = 40,
+    max_bumps: int = 3,
+) -> None:
     """Descend the distance field to the goal region, re-planning after a bump."""
+
     def field():
         obstacle, explored = view.layers()
         pose = agent.last.pose
         trav = nav.traversible(obstacle, (pose.x, pose.z), explored, relax_m)
         return trav, nav.distance_field(trav, goal)
+
     trav, dist = field()
     moved = bumps = 0
     while trace.steps < budget and moved < max_moves and bumps < max_bumps:
@@ -103,8 +118,9 @@ def _goto_region(agent, view: MapView, nav: Navigator, goal: np.ndarray, trace: 
             trav, dist = field()
 
 
-def _nearest(nav: Navigator, trav: np.ndarray, here_cell: tuple[int, int], targets: np.ndarray,
-             min_m: float) -> tuple[int, int] | None:
+def _nearest(
+    nav: Navigator, trav: np.ndarray, here_cell: tuple[int, int], targets: np.ndarray, min_m: float
+) -> tuple[int, int] | None:
     here = np.zeros_like(trav)
     here[here_cell] = True
     from_agent = nav.distance_field(trav, here)
@@ -124,8 +140,9 @@ def _components(mask: np.ndarray, min_cells: int) -> np.ndarray:
     return keep
 
 
-def explore_frontier(agent, view: MapView, budget: int, seed: int = 0,
-                     on_step: Callable[[ExplorationTrace], None] | None = None) -> ExplorationTrace:
+def explore_frontier(
+    agent, view: MapView, budget: int, seed: int = 0, on_step: Callable[[ExplorationTrace], None] | None = None
+) -> ExplorationTrace:
     """Two phases. Frontiers: go to the nearest reachable edge of the seen floor and look
     around, until none is left. Close looks: the explored channel counts floor seen from 5 m
     away, where a cup is a few pixels or hidden behind a counter's edge, so then go to the
@@ -144,6 +161,7 @@ def explore_frontier(agent, view: MapView, budget: int, seed: int = 0,
             _act(agent, view, "RotateRight", trace, wide)
             if on_step:
                 on_step(trace)
+
     _to_horizon(agent, view, trace, NEAR_HORIZON, budget)
     scan()
     _to_horizon(agent, view, trace, SCAN_HORIZON, budget)
@@ -164,7 +182,7 @@ def explore_frontier(agent, view: MapView, budget: int, seed: int = 0,
             trav = nav.traversible(obstacle, (pose.x, pose.z), explored, relax)
             targets = target_of(obstacle, explored) & trav
             for r, c in scanned:  # do not go back to where a scan has been done
-                targets[max(0, r - 10):r + 11, max(0, c - 10):c + 11] = False
+                targets[max(0, r - 10) : r + 11, max(0, c - 10) : c + 11] = False
             targets = _components(targets, MIN_FRONTIER_CELLS)
             best = _nearest(nav, trav, here, targets, MIN_FRONTIER_M)
             if best is not None:
@@ -185,7 +203,7 @@ def explore_frontier(agent, view: MapView, budget: int, seed: int = 0,
                 break
             nav, relax, trav, (tr, tc) = chosen
             goal = np.zeros(trav.shape, dtype=bool)
-            goal[max(0, tr - 6):tr + 7, max(0, tc - 6):tc + 7] = True  # within 0.3 m of the target
+            goal[max(0, tr - 6) : tr + 7, max(0, tc - 6) : tc + 7] = True  # within 0.3 m of the target
             _goto_region(agent, view, nav, goal, trace, budget, on_step, relax)
             scanned.append(view.frame.cell(agent.last.pose.x, agent.last.pose.z))
             scanned.append((tr, tc))

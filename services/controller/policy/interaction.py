@@ -2,6 +2,7 @@
 the depth to a 3-D centroid, the instance of a class nearest to where the map put it, and a
 pixel inside its mask to interact with (FILM interacts by a pixel of the target's mask). Also
 facing: the heading and camera pitch that bring a point into the middle of the view."""
+
 from __future__ import annotations
 
 import math
@@ -47,8 +48,9 @@ def seen_instances(obs, intr: Intrinsics) -> list[SeenInstance]:
     return out
 
 
-def choose(instances: list[SeenInstance], object_class: str, near: tuple[float, float, float] | None,
-           max_distance: float = 1.5) -> SeenInstance | None:
+def choose(
+    instances: list[SeenInstance], object_class: str, near: tuple[float, float, float] | None, max_distance: float = 1.5
+) -> SeenInstance | None:
     """The visible instance of the class within reach that is nearest `near` (the mapped
     position), or the largest when there is no such hint."""
     cands = [s for s in instances if s.object_class == object_class and s.distance <= max_distance]

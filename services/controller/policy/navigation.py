@@ -5,6 +5,7 @@ free (optimism finds paths through unexplored space); cells where a move was blo
 marked as obstacles, so the agent routes around what it bumped into, and cells it has stood on
 are free whatever the depth says (a counter's overhang or a box's bounding volume can cover
 floor the robot stands on)."""
+
 from __future__ import annotations
 
 import math
@@ -14,28 +15,12 @@ import cv2
 import numpy as np
 import skfmm
 
+from ...common.grid import GridFrame
+
 STEP_M = 0.25
 AGENT_RADIUS_M = 0.15  # obstacles are grown by this much before planning (bumps are marked as they happen)
-ESCAPE_M = 1.0         # when boxed in by the map, obstacles this near are doubted (the agent got here)
+ESCAPE_M = 1.0  # when boxed in by the map, obstacles this near are doubted (the agent got here)
 HEADINGS = (0, 90, 180, 270)
-
-
-@dataclass
-class GridFrame:
-    """The map's geometry: world (x, z) metres to (row, col) cells and back."""
-    origin_x: float
-    origin_z: float
-    cell_m: float
-    size: int
-
-    def cell(self, x: float, z: float) -> tuple[int, int]:
-        return int(math.floor((z - self.origin_z) / self.cell_m)), int(math.floor((x - self.origin_x) / self.cell_m))
-
-    def world(self, r: float, c: float) -> tuple[float, float]:
-        return self.origin_x + (c + 0.5) * self.cell_m, self.origin_z + (r + 0.5) * self.cell_m
-
-    def inside(self, r: int, c: int) -> bool:
-        return 0 <= r < self.size and 0 <= c < self.size
 
 
 def heading_vector(rotation: float) -> tuple[float, float]:
@@ -48,7 +33,7 @@ class Navigator:
     frame: GridFrame
     collisions: np.ndarray = field(default=None)  # cells marked blocked by failed moves
     radius_m: float = AGENT_RADIUS_M
-    visited: np.ndarray = field(default=None)     # cells the agent has stood on
+    visited: np.ndarray = field(default=None)  # cells the agent has stood on
 
     def __post_init__(self) -> None:
         if self.collisions is None:
@@ -61,10 +46,15 @@ class Navigator:
         the squares of two positions a step apart touch)."""
         r, c = self.frame.cell(x, z)
         if self.frame.inside(r, c):
-            self.visited[max(0, r - 3):r + 4, max(0, c - 3):c + 4] = True
+            self.visited[max(0, r - 3) : r + 4, max(0, c - 3) : c + 4] = True
 
-    def traversible(self, obstacle: np.ndarray, agent_xz: tuple[float, float],
-                    explored: np.ndarray | None = None, relax_m: float = 0.0) -> np.ndarray:
+    def traversible(
+        self,
+        obstacle: np.ndarray,
+        agent_xz: tuple[float, float],
+        explored: np.ndarray | None = None,
+        relax_m: float = 0.0,
+    ) -> np.ndarray:
         """Free cells: not within the agent's radius of an obstacle, not bumped into, and, when
         `explored` is given, seen (unknown space is then not trusted: a bump costs a failure).
         Cells stood on are free; with relax_m, so are obstacles that near the agent."""
@@ -75,12 +65,12 @@ class Navigator:
         if relax_m > 0:
             k = int(round(relax_m / self.frame.cell_m))
             obstacle = obstacle.copy()
-            obstacle[max(0, r - k):r + k + 1, max(0, c - k):c + k + 1] = False
+            obstacle[max(0, r - k) : r + k + 1, max(0, c - k) : c + k + 1] = False
         blocked = cv2.dilate(obstacle.astype(np.uint8), kernel) > 0
         if explored is not None:
             blocked |= ~explored
         k = 2  # the agent stands where it stands, whatever the dilation says; bumps still count
-        blocked[max(0, r - k):r + k + 1, max(0, c - k):c + k + 1] = False
+        blocked[max(0, r - k) : r + k + 1, max(0, c - k) : c + k + 1] = False
         blocked &= ~self.visited
         blocked |= self.collisions
         return ~blocked
@@ -136,7 +126,7 @@ class Navigator:
         for t in np.linspace(0.15, STEP_M, 4):
             r, c = self.frame.cell(x + hx * t, z + hz * t)
             if self.frame.inside(r, c):
-                self.collisions[max(0, r - 1):r + 2, max(0, c - 1):c + 2] = True
+                self.collisions[max(0, r - 1) : r + 2, max(0, c - 1) : c + 2] = True
 
     def segment_free(self, trav: np.ndarray, x: float, z: float, rotation: float) -> bool:
         hx, hz = heading_vector(rotation)

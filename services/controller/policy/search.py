@@ -1,6 +1,7 @@
 """The semantic search prior: where objects of a class tend to be, as the receptacle classes the
 train split's experts picked them up from (FILM's prior, learned from demonstrations instead of
 hand-set). Given the receptacles on the map, it ranks where to look for an unmapped object."""
+
 from __future__ import annotations
 
 import json

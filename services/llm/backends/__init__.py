@@ -2,6 +2,7 @@
 GenerateRequest and answers a GenerateResponse, so the service, the tools and the tests speak
 the same contract; constrained output (json_schema or choices) is guaranteed by every backend:
 locally by constrained decoding, remotely by the endpoint's structured output and a check."""
+
 from __future__ import annotations
 
 import json
@@ -53,15 +54,19 @@ def checked_output(node, text: str, source: str) -> str:
     return text
 
 
-def make_backend(name: str, model: str = "", base_url: str = "", api_key_env: str = "OPENAI_API_KEY",
-                 cache_dir: Path | None = None) -> GenerateBackend:
+def make_backend(
+    name: str, model: str = "", base_url: str = "", api_key_env: str = "OPENAI_API_KEY", cache_dir: Path | None = None
+) -> GenerateBackend:
     if name == "transformers":
         from .local import TransformersBackend
+
         return TransformersBackend(model, cache_dir)
     if name == "vllm":
         from .vllm import VllmBackend
+
         return VllmBackend(model)
     if name == "openai":
         from .openai import OpenAIBackend
+
         return OpenAIBackend(base_url, model, api_key_env)
     raise BackendError(f"unknown llm backend {name!r}; backends are transformers, vllm, openai")

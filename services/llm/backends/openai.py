@@ -3,6 +3,7 @@ Constrained output goes as the endpoint's structured output (`response_format` w
 schema; vLLM's `guided_choice` for a list), and the answer is checked against the same
 automaton the local backend decodes with: an endpoint that ignores the constraint gets a clear
 error, never a string outside the schema."""
+
 from __future__ import annotations
 
 import json
@@ -42,15 +43,21 @@ class OpenAIBackend:
 
     def generate(self, req: llm_pb2.GenerateRequest) -> llm_pb2.GenerateResponse:
         node = constraint_of(req)
-        body: dict = {"model": self.model, "max_tokens": int(req.max_tokens or 128),
-                      "temperature": float(req.temperature), "top_p": float(req.top_p or 1.0)}
+        body: dict = {
+            "model": self.model,
+            "max_tokens": int(req.max_tokens or 128),
+            "temperature": float(req.temperature),
+            "top_p": float(req.top_p or 1.0),
+        }
         if req.seed:
             body["seed"] = int(req.seed)
         if req.stop:
             body["stop"] = list(req.stop)
         if req.json_schema:
-            body["response_format"] = {"type": "json_schema",
-                                       "json_schema": {"name": "output", "schema": json.loads(req.json_schema), "strict": True}}
+            body["response_format"] = {
+                "type": "json_schema",
+                "json_schema": {"name": "output", "schema": json.loads(req.json_schema), "strict": True},
+            }
         elif req.choices:
             body["guided_choice"] = list(req.choices)
         if req.messages:
@@ -69,9 +76,13 @@ class OpenAIBackend:
         if node is not None:
             text = checked_output(node, text, self.base_url)
         usage = data.get("usage") or {}
-        return llm_pb2.GenerateResponse(text=text, prompt_tokens=int(usage.get("prompt_tokens", 0)),
-                                        completion_tokens=int(usage.get("completion_tokens", 0)), backend=self.name,
-                                        finish_reason=str(choice.get("finish_reason") or "stop"))
+        return llm_pb2.GenerateResponse(
+            text=text,
+            prompt_tokens=int(usage.get("prompt_tokens", 0)),
+            completion_tokens=int(usage.get("completion_tokens", 0)),
+            backend=self.name,
+            finish_reason=str(choice.get("finish_reason") or "stop"),
+        )
 
     def embed(self, texts: list[str], model: str) -> list[list[float]]:
         data = post_json(f"{self.base_url}/embeddings", {"model": model or self.model, "input": texts}, self.api_key)

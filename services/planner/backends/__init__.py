@@ -1,18 +1,14 @@
-"""HTN search backends behind one interface: Aries (through unified-planning) and PANDA."""
+"""HTN search backends behind one interface: the in-process total-order search, Aries (through
+unified-planning) and PANDA."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 from typing import Protocol
 
-PLAN, UNSOLVABLE, TIMEOUT, ERROR = "PLAN", "UNSOLVABLE", "TIMEOUT", "ERROR"
+from ...common.contracts import ERROR, PLAN, TIMEOUT, UNSOLVABLE, TreeNode
 
-
-@dataclass
-class TreeNode:
-    task: str
-    args: tuple[str, ...]
-    method: str = ""                              # "" for a primitive action
-    children: list[int] = field(default_factory=list)
+__all__ = ["ERROR", "PLAN", "TIMEOUT", "UNSOLVABLE", "Backend", "SearchResult", "TreeNode"]
 
 
 @dataclass
@@ -20,7 +16,7 @@ class SearchResult:
     outcome: str
     reason: str = ""
     actions: list[tuple[str, tuple[str, ...]]] = field(default_factory=list)  # primitive (name, HDDL args)
-    tree: list[TreeNode] = field(default_factory=list)                          # tree[0] is the root
+    tree: list[TreeNode] = field(default_factory=list)  # tree[0] is the root
     seconds: float = 0.0
 
 

@@ -3,6 +3,7 @@ gRPC protocol. Each search slot keeps one Aries server process in its own proces
 search that outlives its deadline (or is cancelled) has its process group killed and the slot
 gets a fresh server. Problems are built as unified-planning objects from the domain parsed
 once, never re-parsed from text."""
+
 from __future__ import annotations
 
 import os
@@ -19,14 +20,20 @@ import grpc
 from . import ERROR, PLAN, TIMEOUT, UNSOLVABLE, SearchResult, TreeNode
 
 _STATUS = {
-    "SOLVED_SATISFICING": PLAN, "SOLVED_OPTIMALLY": PLAN,
-    "UNSOLVABLE_PROVEN": UNSOLVABLE, "UNSOLVABLE_INCOMPLETELY": UNSOLVABLE,
-    "TIMEOUT": TIMEOUT, "MEMOUT": ERROR, "INTERNAL_ERROR": ERROR, "UNSUPPORTED_PROBLEM": ERROR,
+    "SOLVED_SATISFICING": PLAN,
+    "SOLVED_OPTIMALLY": PLAN,
+    "UNSOLVABLE_PROVEN": UNSOLVABLE,
+    "UNSOLVABLE_INCOMPLETELY": UNSOLVABLE,
+    "TIMEOUT": TIMEOUT,
+    "MEMOUT": ERROR,
+    "INTERNAL_ERROR": ERROR,
+    "UNSUPPORTED_PROBLEM": ERROR,
 }
 
 
 def aries_executable() -> Path:
     import up_aries
+
     exe = Path(up_aries.__file__).parent / "bin" / "up-aries_linux_amd64"
     if not exe.is_file():
         raise FileNotFoundError(f"the Aries binary is missing from the up-aries wheel ({exe})")
@@ -44,9 +51,13 @@ class AriesServer:
 
     def __init__(self, executable: Path):
         self.port = _free_port()
-        self.proc = subprocess.Popen([str(executable), "serve", "--address", f"127.0.0.1:{self.port}"],
-                                     stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                                     start_new_session=True)  # its own process group: killable as one
+        self.proc = subprocess.Popen(
+            [str(executable), "serve", "--address", f"127.0.0.1:{self.port}"],
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+            start_new_session=True,
+        )  # its own process group: killable as one
         self.channel = grpc.insecure_channel(f"127.0.0.1:{self.port}")
         try:
             grpc.channel_ready_future(self.channel).result(timeout=10)
@@ -54,6 +65,7 @@ class AriesServer:
             self.kill()
             raise RuntimeError("the Aries server did not start within 10 s") from None
         from unified_planning.grpc.generated import unified_planning_pb2_grpc
+
         self.stub = unified_planning_pb2_grpc.UnifiedPlanningStub(self.channel)
 
     def alive(self) -> bool:
@@ -75,6 +87,7 @@ class AriesBackend:
         import unified_planning.engines  # noqa: F401  (proto_reader needs it imported first)
         from unified_planning.grpc.proto_reader import ProtobufReader
         from unified_planning.grpc.proto_writer import ProtobufWriter
+
         self.executable = aries_executable()
         self._writer, self._reader = ProtobufWriter(), ProtobufReader()
         self._idle: queue.LifoQueue[AriesServer] = queue.LifoQueue()
@@ -107,6 +120,7 @@ class AriesBackend:
 
     def solve(self, domain, problem, timeout_s: float, cancelled=None) -> SearchResult:
         from unified_planning.grpc.generated import unified_planning_pb2 as proto
+
         start = time.perf_counter()
         try:
             up_problem = domain.to_up(problem)
@@ -124,17 +138,21 @@ class AriesBackend:
             if time.perf_counter() >= deadline:
                 call.cancel()
                 self._forget(server)  # kill the search itself, not just stop waiting for it
-                return SearchResult(TIMEOUT, f"no plan within {timeout_s:.3g} s; search killed",
-                                    seconds=time.perf_counter() - start)
+                return SearchResult(
+                    TIMEOUT, f"no plan within {timeout_s:.3g} s; search killed", seconds=time.perf_counter() - start
+                )
             time.sleep(0.002)
         try:
             response = call.result()
         except grpc.RpcError as exc:
             self._forget(server)
             if exc.code() == grpc.StatusCode.DEADLINE_EXCEEDED:
-                return SearchResult(TIMEOUT, f"no plan within {timeout_s:.3g} s; search killed",
-                                    seconds=time.perf_counter() - start)
-            return SearchResult(ERROR, f"Aries failed: {exc.code().name} {exc.details()}", seconds=time.perf_counter() - start)
+                return SearchResult(
+                    TIMEOUT, f"no plan within {timeout_s:.3g} s; search killed", seconds=time.perf_counter() - start
+                )
+            return SearchResult(
+                ERROR, f"Aries failed: {exc.code().name} {exc.details()}", seconds=time.perf_counter() - start
+            )
         self._idle.put(server)
         seconds = time.perf_counter() - start
         try:
@@ -144,7 +162,9 @@ class AriesBackend:
         outcome = _STATUS.get(result.status.name, ERROR)
         if outcome != PLAN:
             logs = " ".join(m.message for m in getattr(result, "log_messages", None) or [])[:300]
-            return SearchResult(outcome, f"Aries: {result.status.name.lower()}{'; ' + logs if logs else ''}", seconds=seconds)
+            return SearchResult(
+                outcome, f"Aries: {result.status.name.lower()}{'; ' + logs if logs else ''}", seconds=seconds
+            )
         actions = [(a.action.name, tuple(str(x) for x in a.actual_parameters)) for a in result.plan.action_plan.actions]
         return SearchResult(PLAN, "", actions, decomposition_tree(up_problem, result.plan), seconds)
 

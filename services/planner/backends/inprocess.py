@@ -7,6 +7,7 @@ preconditions bind it (the receptacle a knife is put down on). Goals are checked
 network is empty. The search checks its deadline every few hundred expansions and stops there:
 it is pure Python without blocking calls, so the check always comes. Measured beside Aries in
 docs/planner.md; it must agree with Aries on every benchmark problem (tests)."""
+
 from __future__ import annotations
 
 import itertools
@@ -95,21 +96,34 @@ def compile_domain(base) -> Compiled:
                 raise ValueError(f"action {a.name}: only plain effects are supported")
             atom = (e.fluent.fluent().name, tuple(_ref(x) for x in e.fluent.args))
             (adds if e.value.bool_constant_value() else dels).append(atom)
-        c.actions[a.name] = _Action(a.name, [(p.name, p.type.name) for p in a.parameters],
-                                    _conj([_formula(p) for p in a.preconditions]), adds, dels)
+        c.actions[a.name] = _Action(
+            a.name,
+            [(p.name, p.type.name) for p in a.parameters],
+            _conj([_formula(p) for p in a.preconditions]),
+            adds,
+            dels,
+        )
     for m in base.methods:
         subs = []
         for st in m.subtasks:
             target = st.task
             subs.append((target.name, tuple(_ref(x) for x in st.parameters)))
-        c.methods.setdefault(m.achieved_task.task.name, []).append(_Method(
-            m.name, m.achieved_task.task.name, tuple("?" + p.name for p in m.achieved_task.parameters),
-            [(p.name, p.type.name) for p in m.parameters], _conj([_formula(p) for p in m.preconditions]), subs))
+        c.methods.setdefault(m.achieved_task.task.name, []).append(
+            _Method(
+                m.name,
+                m.achieved_task.task.name,
+                tuple("?" + p.name for p in m.achieved_task.parameters),
+                [(p.name, p.type.name) for p in m.parameters],
+                _conj([_formula(p) for p in m.preconditions]),
+                subs,
+            )
+        )
     return c
 
 
 class _Var:
     """An open parameter: bound later, by whatever binds it first."""
+
     __slots__ = ("type", "id")
     _ids = itertools.count()
 
@@ -190,6 +204,7 @@ class Search:
                         break
                 if ok:
                     yield from join(i + 1, nb)
+
         # most bound atoms first
         atoms.sort(key=lambda g: sum(isinstance(self._val(env.get(r, r), b), _Var) for r in g[2]))
         yield from join(0, b)
@@ -256,7 +271,7 @@ class Search:
         for m in self.c.methods.get(name, []):
             env = {}
             fresh = {}
-            for (p, t) in m.params:
+            for p, t in m.params:
                 env[f"?{p}"] = fresh[p] = _Var(t)
             nb = dict(b)
             ok = True
@@ -316,9 +331,13 @@ class InProcessBackend:
             search = Search(comp, problem.objects, init, goals, start + timeout_s)
             found = search.run(problem.task)
         except _Deadline:
-            return SearchResult(TIMEOUT, f"no plan within {timeout_s:.3g} s; search stopped", seconds=time.perf_counter() - start)
+            return SearchResult(
+                TIMEOUT, f"no plan within {timeout_s:.3g} s; search stopped", seconds=time.perf_counter() - start
+            )
         except (ValueError, KeyError, RecursionError) as exc:
-            return SearchResult(ERROR, f"in-process planner: {type(exc).__name__}: {exc}", seconds=time.perf_counter() - start)
+            return SearchResult(
+                ERROR, f"in-process planner: {type(exc).__name__}: {exc}", seconds=time.perf_counter() - start
+            )
         seconds = time.perf_counter() - start
         if found is None:
             return SearchResult(UNSOLVABLE, "in-process planner: no decomposition reaches the goal", seconds=seconds)

@@ -12,6 +12,7 @@ The engine prints a plan in the IPC 2020 HTN format between `==>` and `<==`:
     6 gotolocation countertop_1 -> goto 0
     <==
 """
+
 from __future__ import annotations
 
 import os
@@ -43,7 +44,7 @@ def parse_ipc_plan(text: str) -> tuple[list[tuple[str, tuple[str, ...]]], list[T
     if "==>" not in text:
         raise ValueError("no plan (no `==>` block) in PANDA's output")
     block = text.split("==>", 1)[1].split("<==", 1)[0]
-    lines = [l.strip() for l in block.strip().splitlines() if l.strip()]
+    lines = [ln.strip() for ln in block.strip().splitlines() if ln.strip()]
     actions: dict[int, tuple[str, tuple[str, ...]]] = {}
     order: list[int] = []
     roots: list[int] = []
@@ -86,8 +87,9 @@ class PandaBackend:
 
     def command(self, workdir: Path) -> list[str]:
         p, g, e = (self.bin[n] for n in BINARIES)
-        script = (f'"{p}" domain.hddl problem.hddl problem.parsed && '
-                  f'"{g}" problem.parsed problem.psas && "{e}" problem.psas')
+        script = (
+            f'"{p}" domain.hddl problem.hddl problem.parsed && "{g}" problem.parsed problem.psas && "{e}" problem.psas'
+        )
         return ["bash", "-c", script]
 
     def solve(self, domain, problem, timeout_s: float, cancelled=None) -> SearchResult:
@@ -96,15 +98,25 @@ class PandaBackend:
             work = Path(tmp)
             (work / "domain.hddl").write_text(domain.text)
             (work / "problem.hddl").write_text(problem.to_hddl(domain.info.name))
-            proc = subprocess.Popen(self.command(work), cwd=work, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-                                    stderr=subprocess.STDOUT, text=True, start_new_session=True)
+            proc = subprocess.Popen(
+                self.command(work),
+                cwd=work,
+                stdin=subprocess.DEVNULL,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.STDOUT,
+                text=True,
+                start_new_session=True,
+            )
             deadline = start + timeout_s
             while proc.poll() is None:
                 if time.perf_counter() >= deadline or (cancelled is not None and cancelled()):
                     os.killpg(proc.pid, signal.SIGKILL)
                     proc.wait()
-                    why = "cancelled by the caller" if cancelled is not None and cancelled() else \
-                        f"no plan within {timeout_s:.3g} s; search killed"
+                    why = (
+                        "cancelled by the caller"
+                        if cancelled is not None and cancelled()
+                        else f"no plan within {timeout_s:.3g} s; search killed"
+                    )
                     return SearchResult(TIMEOUT if "killed" in why else ERROR, why, seconds=time.perf_counter() - start)
                 time.sleep(0.005)
             out = proc.stdout.read() if proc.stdout else ""

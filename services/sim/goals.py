@@ -1,33 +1,15 @@
 """ALFRED's goal conditions. Each returns (conditions met, conditions in all); task success
 is all met, goal-condition success their fraction."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
-from ...common.alfred import PddlParams
-from .shapes import sliced_class
+from ..common.goal import FormalGoal
 
 if TYPE_CHECKING:
     from .world import World
-
-
-@dataclass(frozen=True)
-class GoalSpec:
-    task_type: str
-    object: str
-    parent: str = ""
-    mrecep: str = ""
-    toggle: str = ""
-    sliced: bool = False
-
-    @classmethod
-    def from_pddl(cls, task_type: str, p: PddlParams) -> "GoalSpec":
-        return cls(task_type, p.object_target, p.parent_target, p.mrecep_target, p.toggle_target, p.object_sliced)
-
-    @property
-    def object_class(self) -> str:
-        return sliced_class(self.object) if self.sliced else self.object
 
 
 @dataclass(frozen=True)
@@ -44,13 +26,13 @@ class GoalScore:
         return self.met / self.total if self.total else 0.0
 
 
-def _parent_cls(world: "World", oid: str) -> str:
+def _parent_cls(world: World, oid: str) -> str:
     o = world.state.objects.get(oid)
     p = world.state.objects.get(o.parent) if o and o.parent else None
     return p.cls if p else ""
 
 
-def goal_conditions(goal: GoalSpec, world: "World") -> GoalScore:
+def goal_conditions(goal: FormalGoal, world: World) -> GoalScore:
     objs = world.state.objects.values()
     cls = goal.object_class
     targets = [o for o in objs if o.cls == cls]
@@ -77,8 +59,11 @@ def goal_conditions(goal: GoalSpec, world: "World") -> GoalScore:
         held = world.state.objects.get(world.state.holding) if world.state.holding else None
         met += bool(held is not None and held.cls == cls)
     elif t in ("pick_clean_then_place_in_recep", "pick_heat_then_place_in_recep", "pick_cool_then_place_in_recep"):
-        changed = {"pick_clean_then_place_in_recep": world.state.cleaned, "pick_heat_then_place_in_recep": world.state.heated,
-                   "pick_cool_then_place_in_recep": world.state.cooled}[t]
+        changed = {
+            "pick_clean_then_place_in_recep": world.state.cleaned,
+            "pick_heat_then_place_in_recep": world.state.heated,
+            "pick_cool_then_place_in_recep": world.state.cooled,
+        }[t]
         done = {o.id for o in targets if o.id in changed}
         total += 3
         met += bool(in_parent) + bool(done) + bool(in_parent & done)

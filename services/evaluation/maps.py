@@ -4,6 +4,7 @@ frame goes into a semantic map. Scored after the fact against the simulator's tr
 the goal object and the goal receptacle (or lamp, or movable receptacle) are in the map's
 inventory (the dissertation's measure), how far each mapped instance is from the nearest true
 object of its class, the share of the reachable floor seen, and the time of a map update."""
+
 from __future__ import annotations
 
 import time
@@ -13,11 +14,11 @@ import numpy as np
 
 from ..common.alfred import load_ontology
 from ..controller.policy.exploration import explore
-from ..controller.sim.agent import AgentInterface
-from ..controller.sim.knowledge import GRID_M, load_split
-from ..controller.sim.world import World
-from .mapping import MapFeed, SemanticMap, render_png
-from .segmentation import GroundTruth, NoiseModel, Noisy
+from ..sim.agent import AgentInterface
+from ..sim.knowledge import GRID_M, load_split
+from ..sim.world import World
+from ..vision.mapping import MapFeed, SemanticMap, render_png
+from ..vision.segmentation import GroundTruth, NoiseModel, Noisy
 
 CHECKPOINT_EVERY = 25
 LOCATED_M = 0.5  # a target is located when a mapped instance of its class is this near a true one
@@ -32,8 +33,9 @@ def _pct(values: list[float], q: float) -> float | None:
     return round(float(np.percentile(values, q)), 4) if values else None
 
 
-def map_episode(traj, kb, ontology, explore_kind: str, steps: int, noise: NoiseModel | None, seed: int = 0,
-                png: Path | None = None) -> dict:
+def map_episode(
+    traj, kb, ontology, explore_kind: str, steps: int, noise: NoiseModel | None, seed: int = 0, png: Path | None = None
+) -> dict:
     world = World(traj, kb)
     agent = AgentInterface(world, render=True)
     classes = sorted(ontology.world_classes)
@@ -61,12 +63,21 @@ def map_episode(traj, kb, ontology, explore_kind: str, steps: int, noise: NoiseM
     def on_step(trace) -> None:
         if trace.steps % CHECKPOINT_EVERY == 0:
             have = seen_classes()
-            checkpoints.append({"step": trace.steps, "coverage": round(coverage(), 4),
-                                "targets_found": all(c in have for c in wanted),
-                                "classes_found": len(have)})
+            checkpoints.append(
+                {
+                    "step": trace.steps,
+                    "coverage": round(coverage(), 4),
+                    "targets_found": all(c in have for c in wanted),
+                    "classes_found": len(have),
+                }
+            )
+
     trace = explore(explore_kind, agent, feed, steps, seed, on_step)
-    final = {"coverage": round(coverage(), 4), "targets_found": all(c in seen_classes() for c in wanted),
-             "classes_found": len(seen_classes())}
+    final = {
+        "coverage": round(coverage(), 4),
+        "targets_found": all(c in seen_classes() for c in wanted),
+        "classes_found": len(seen_classes()),
+    }
     last = checkpoints[-1]["step"] if checkpoints else 0
     for s in range(last + CHECKPOINT_EVERY, steps + 1, CHECKPOINT_EVERY):  # a finished run keeps its map
         checkpoints.append({"step": s, **final})
@@ -85,17 +96,37 @@ def map_episode(traj, kb, ontology, explore_kind: str, steps: int, noise: NoiseM
     located = all(nearest.get(c, np.inf) <= LOCATED_M for c in wanted)
     if png is not None:
         render_png(smap, png, trace.positions)
-    return {"trajectory": traj.path, "task_type": traj.task_type, "targets": wanted,
-            "targets_found": all(c in have for c in wanted), "targets_located": located,
-            "missing": [c for c in wanted if c not in have],
-            "instances": len(inventory), "position_errors_m": errors, "coverage": round(coverage(), 4),
-            "steps": trace.steps, "frame_ms": feed.update_ms, "checkpoints": checkpoints}
+    return {
+        "trajectory": traj.path,
+        "task_type": traj.task_type,
+        "targets": wanted,
+        "targets_found": all(c in have for c in wanted),
+        "targets_located": located,
+        "missing": [c for c in wanted if c not in have],
+        "instances": len(inventory),
+        "position_errors_m": errors,
+        "coverage": round(coverage(), 4),
+        "steps": trace.steps,
+        "frame_ms": feed.update_ms,
+        "checkpoints": checkpoints,
+    }
 
 
-def map_eval(data_dir: Path, alfred_root: Path, cache_dir: Path | None, explore_kind: str = "frontier",
-             steps: int = 300, noise: str = "", limit: int | None = None, seed: int = 0, png_dir: Path | None = None,
-             pngs: int = 5, progress: bool = True) -> dict:
+def map_eval(
+    data_dir: Path,
+    alfred_root: Path,
+    cache_dir: Path | None,
+    explore_kind: str = "frontier",
+    steps: int = 300,
+    noise: str = "",
+    limit: int | None = None,
+    seed: int = 0,
+    png_dir: Path | None = None,
+    pngs: int = 5,
+    progress: bool = True,
+) -> dict:
     from tqdm import tqdm
+
     ontology = load_ontology(alfred_root)
     trajs, kb = load_split(data_dir, alfred_root, cache_dir)
     if limit is not None and limit < len(trajs):
@@ -124,17 +155,30 @@ def map_eval(data_dir: Path, alfred_root: Path, cache_dir: Path | None, explore_
             missing[c] = missing.get(c, 0) + 1
     n = len(episodes)
     return {
-        "episodes": n, "explore": explore_kind, "steps": steps, "noise": noise or "none", "data": str(data_dir),
+        "episodes": n,
+        "explore": explore_kind,
+        "steps": steps,
+        "noise": noise or "none",
+        "data": str(data_dir),
         "targets_found_rate": round(sum(ep["targets_found"] for ep in episodes) / n, 4),
         "targets_located_rate": round(sum(ep["targets_located"] for ep in episodes) / n, 4),
-        "by_task_type": {t: {"episodes": len(v), "targets_found_rate": round(sum(v) / len(v), 4)} for t, v in sorted(by_type.items())},
+        "by_task_type": {
+            t: {"episodes": len(v), "targets_found_rate": round(sum(v) / len(v), 4)} for t, v in sorted(by_type.items())
+        },
         "position_error_m": {"p50": _pct(errors, 50), "p90": _pct(errors, 90), "instances": len(errors)},
         "coverage": round(float(np.mean([ep["coverage"] for ep in episodes])), 4),
         "frame_ms": {"p50": _pct(frame_ms, 50), "p95": _pct(frame_ms, 95)},
-        "by_step": {s: {"coverage": round(float(np.mean(v["coverage"])), 4),
-                        "targets_found_rate": round(float(np.mean(v["targets_found"])), 4)} for s, v in sorted(curve.items())},
+        "by_step": {
+            s: {
+                "coverage": round(float(np.mean(v["coverage"])), 4),
+                "targets_found_rate": round(float(np.mean(v["targets_found"])), 4),
+            }
+            for s, v in sorted(curve.items())
+        },
         "most_missed": dict(sorted(missing.items(), key=lambda kv: -kv[1])[:10]),
         "seconds": round(time.perf_counter() - t0, 1),
-        "episodes_detail": [{k: v for k, v in ep.items() if k not in ("frame_ms", "position_errors_m", "checkpoints")}
-                            for ep in episodes],
+        "episodes_detail": [
+            {k: v for k, v in ep.items() if k not in ("frame_ms", "position_errors_m", "checkpoints")}
+            for ep in episodes
+        ],
     }

@@ -1,6 +1,7 @@
 """`htnlift plan-eval`: for each trajectory, the oracle's scene and the ground-truth goal make a
 problem; the plan is executed in the simulator (navigation by teleport to the target) and the
 episode scored with ALFRED's goal conditions."""
+
 from __future__ import annotations
 
 import time
@@ -12,20 +13,13 @@ import numpy as np
 from tqdm import tqdm
 
 from ..common.alfred import Trajectory
-from ..common.pb import common_pb2
-from ..controller.sim.goals import GoalSpec
-from ..controller.sim.knowledge import KnowledgeBase, load_split
-from ..controller.sim.oracle import Oracle
-from ..controller.sim.world import World
-from .backends import PLAN, TIMEOUT
-from .engine import PlannerEngine, PlanOutcome
-from .problem import SLICED_SUFFIX
-
-
-def ground_truth_goal(traj: Trajectory) -> common_pb2.FormalGoal:
-    p = traj.pddl_params
-    return common_pb2.FormalGoal(task_type=traj.task_type, object=p.object_target, parent=p.parent_target,
-                                 mrecep=p.mrecep_target, toggle=p.toggle_target, sliced=p.object_sliced)
+from ..common.goal import FormalGoal
+from ..planner.backends import PLAN, TIMEOUT
+from ..planner.engine import PlannerEngine, PlanOutcome
+from ..planner.problem import SLICED_SUFFIX
+from ..sim.knowledge import KnowledgeBase, load_split
+from ..sim.oracle import Oracle
+from ..sim.world import World
 
 
 @dataclass
@@ -58,8 +52,11 @@ def execute_by_teleport(oracle: Oracle, steps) -> StepFailure | None:
         target = concrete(args[0]) if args else ""
         if action == "GotoLocation":
             place = target
-            while place in world.state.objects and world.hidden(world.state.objects[place]) and \
-                    world.state.objects[place].parent:  # inside a closed receptacle: go to the receptacle
+            while (
+                place in world.state.objects
+                and world.hidden(world.state.objects[place])
+                and world.state.objects[place].parent
+            ):  # inside a closed receptacle: go to the receptacle
                 place = world.state.objects[place].parent
             if place and not oracle.teleport_to_view(place):
                 return StepFailure(i, action, target, "no reachable place from which it is visible")
@@ -89,23 +86,43 @@ class EpisodeResult:
     failure: dict | None = field(default=None)
 
 
-def evaluate_trajectory(traj: Trajectory, kb: KnowledgeBase, engine: PlannerEngine, backend: str,
-                        timeout_s: float) -> EpisodeResult:
+def evaluate_trajectory(
+    traj: Trajectory, kb: KnowledgeBase, engine: PlannerEngine, backend: str, timeout_s: float
+) -> EpisodeResult:
     world = World(traj, kb)
-    oracle = Oracle(world, GoalSpec.from_pddl(traj.task_type, traj.pddl_params))
-    out: PlanOutcome = engine.plan(ground_truth_goal(traj), oracle.scene_description(), backend=backend, timeout_s=timeout_s)
+    oracle = Oracle(world, FormalGoal.from_trajectory(traj))
+    out: PlanOutcome = engine.plan(
+        FormalGoal.from_trajectory(traj), oracle.scene_description(), backend=backend, timeout_s=timeout_s
+    )
     failure = None
     success = False
     if out.outcome == PLAN:
         fail = execute_by_teleport(oracle, out.steps)
         failure = vars(fail) if fail else None
         success = oracle.score().success
-    return EpisodeResult(traj.path, traj.task_type, out.outcome, out.reason, success, out.search_seconds,
-                         out.domain, len(out.steps), failure)
+    return EpisodeResult(
+        traj.path,
+        traj.task_type,
+        out.outcome,
+        out.reason,
+        success,
+        out.search_seconds,
+        out.domain,
+        len(out.steps),
+        failure,
+    )
 
 
-def plan_eval(engine: PlannerEngine, data_dir: Path, alfred_root: Path, cache_dir: Path | None, backend: str = "aries",
-              timeout_s: float = 5.0, limit: int | None = None, progress: bool = True) -> dict:
+def plan_eval(
+    engine: PlannerEngine,
+    data_dir: Path,
+    alfred_root: Path,
+    cache_dir: Path | None,
+    backend: str,
+    timeout_s: float,
+    limit: int | None = None,
+    progress: bool = True,
+) -> dict:
     trajs, kb = load_split(data_dir, alfred_root, cache_dir)
     chosen = trajs[:limit] if limit else trajs
     results = []
@@ -115,7 +132,9 @@ def plan_eval(engine: PlannerEngine, data_dir: Path, alfred_root: Path, cache_di
     return summarize(results, timeout_s, backend, engine, time.perf_counter() - t0)
 
 
-def summarize(results: list[EpisodeResult], timeout_s: float, backend: str, engine: PlannerEngine, elapsed: float) -> dict:
+def summarize(
+    results: list[EpisodeResult], timeout_s: float, backend: str, engine: PlannerEngine, elapsed: float
+) -> dict:
     by_type: dict[str, list[EpisodeResult]] = defaultdict(list)
     for r in results:
         by_type[r.task_type].append(r)
@@ -127,14 +146,27 @@ def summarize(results: list[EpisodeResult], timeout_s: float, backend: str, engi
         "domains_version": engine.registry.version.version if engine.registry.version else "",
         "timeout_s": timeout_s,
         "success_rate": sum(r.success for r in results) / n if n else 0.0,
-        "by_task_type": {t: {"episodes": len(rs), "success_rate": sum(r.success for r in rs) / len(rs),
-                             "outcomes": dict(Counter(r.outcome for r in rs))} for t, rs in sorted(by_type.items())},
+        "by_task_type": {
+            t: {
+                "episodes": len(rs),
+                "success_rate": sum(r.success for r in rs) / len(rs),
+                "outcomes": dict(Counter(r.outcome for r in rs)),
+            }
+            for t, rs in sorted(by_type.items())
+        },
         "outcomes": dict(Counter(r.outcome for r in results)),
-        "search_seconds": {"p50": float(np.percentile(secs, 50)), "p95": float(np.percentile(secs, 95)),
-                           "p99": float(np.percentile(secs, 99)), "max": float(secs.max())},
+        "search_seconds": {
+            "p50": float(np.percentile(secs, 50)),
+            "p95": float(np.percentile(secs, 95)),
+            "p99": float(np.percentile(secs, 99)),
+            "max": float(secs.max()),
+        },
         "overruns": sum(r.search_seconds > timeout_s + 1.0 for r in results),
         "timeouts": sum(r.outcome == TIMEOUT for r in results),
-        "failures": [{"episode": r.episode, "outcome": r.outcome, "reason": r.reason, "execution": r.failure}
-                     for r in results if not r.success][:200],
+        "failures": [
+            {"episode": r.episode, "outcome": r.outcome, "reason": r.reason, "execution": r.failure}
+            for r in results
+            if not r.success
+        ][:200],
         "seconds": round(elapsed, 1),
     }

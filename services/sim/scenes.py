@@ -1,14 +1,15 @@
 """Building one episode's world from a trajectory directory: the knowledge of its floor plan
 comes from the data directory the trajectory lies in (its split)."""
+
 from __future__ import annotations
 
 from pathlib import Path
 
 import cv2
 
-from ...common.alfred import load_ontology
-from ...common.alfred.loader import TRAJ_FILE, find_trajectories, load_trajectory
-from ...common.config import Config
+from ..common.alfred import load_ontology
+from ..common.alfred.loader import TRAJ_FILE, find_trajectories, load_trajectory
+from ..common.config import Config
 from .knowledge import KnowledgeBase, agent_path
 from .render import topdown
 from .world import World
@@ -27,8 +28,13 @@ def world_for(traj_path: Path, config: Config) -> World:
     data_dir = split_dir_of(Path(traj.path))
     peers = [load_trajectory(p) for p in find_trajectories(data_dir)]
     same_plan = [t for t in peers if t.floor_plan == traj.floor_plan]
-    kb = KnowledgeBase(data_dir, config.alfred_path, load_ontology(config.alfred_path),
-                       cache_dir=config.cache_path, trajectories=same_plan)
+    kb = KnowledgeBase(
+        data_dir,
+        config.alfred_path,
+        load_ontology(config.alfred_path),
+        cache_dir=config.cache_path,
+        trajectories=same_plan,
+    )
     return World(traj, kb)
 
 

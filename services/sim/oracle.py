@@ -1,18 +1,20 @@
 """The evaluator's side of the world: full state, ground-truth scene descriptions, goal
 scoring, and teleporting (plan-eval's navigation). A runtime agent gets only
 `agent.AgentInterface`, which holds no reference to this."""
+
 from __future__ import annotations
 
 import math
 
-from ...common.pb import common_pb2
-from .goals import GoalScore, GoalSpec, goal_conditions
+from ..common.goal import FormalGoal
+from ..common.pb import common_pb2
+from .goals import GoalScore, goal_conditions
 from .knowledge import GRID_M
 from .world import World
 
 
 class Oracle:
-    def __init__(self, world: World, goal: GoalSpec):
+    def __init__(self, world: World, goal: FormalGoal):
         self._world = world
         self.goal = goal
 
@@ -29,10 +31,19 @@ class Oracle:
         a = w.state.agent
         scene = common_pb2.SceneDescription(
             holding_id=w.state.holding or "",
-            agent=common_pb2.AgentPose(x=a.x, y=a.y, z=a.z, rotation=a.rotation, horizon=a.horizon))
+            agent=common_pb2.AgentPose(x=a.x, y=a.y, z=a.z, rotation=a.rotation, horizon=a.horizon),
+        )
         for o in w.state.objects.values():
-            scene.objects.add(id=o.id, object_class=o.cls, x=float(o.pos[0]), y=float(o.pos[1]), z=float(o.pos[2]),
-                              parent_id=o.parent or "", is_open=o.is_open, is_on=o.is_on)
+            scene.objects.add(
+                id=o.id,
+                object_class=o.cls,
+                x=float(o.pos[0]),
+                y=float(o.pos[1]),
+                z=float(o.pos[2]),
+                parent_id=o.parent or "",
+                is_open=o.is_open,
+                is_on=o.is_on,
+            )
         return scene
 
     def teleport_to_view(self, object_id: str, max_range: float | None = None) -> bool:

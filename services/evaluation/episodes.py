@@ -5,8 +5,10 @@ afterwards: task success, goal-condition success, their path-length-weighted ver
 first stage that went wrong (judged against the truth after the fact: a wrong goal parsed, a
 target never mapped, no plan or a plan that does not reach the goal, a step that failed).
 
-`run_scored_episode` is the one implementation: the in-process evaluation calls it with
-in-process engines, and the controller service with clients of the running services."""
+`score_episode` is the one scoring: `run_scored_episode` (in-process engines) uses it, and the
+CLI gives it to the controller service, which runs the episode with clients of the running
+services and calls it on the simulated world afterwards."""
+
 from __future__ import annotations
 
 import json
@@ -15,13 +17,12 @@ from collections import Counter, defaultdict
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from ..llm.learned import label_of
-from ..llm.parsers import fields_of
-from .episode import EpisodeLimits, EpisodeRunner, Runtime
-from .sim.agent import AgentInterface
-from .sim.goals import GoalSpec, path_weighted
-from .sim.oracle import Oracle
-from .sim.world import World
+from ..common.goal import FormalGoal
+from ..controller.episode import EpisodeLimits, EpisodeOutcome, EpisodeRunner, Runtime
+from ..sim.agent import AgentInterface
+from ..sim.goals import path_weighted
+from ..sim.oracle import Oracle
+from ..sim.world import World
 
 STAGES = ("language", "vision", "planning", "control", "none")
 
@@ -53,7 +54,7 @@ class EpisodeReport:
 def attribute(out, truth: dict, wanted: list[str], success: bool) -> str:
     if success:
         return "none"
-    if out.goal is None or fields_of(out.goal) != truth:
+    if out.goal is None or out.goal.fields() != truth:
         return "language"
     if any(c not in out.mapped_classes for c in wanted):
         return "vision"
@@ -62,31 +63,51 @@ def attribute(out, truth: dict, wanted: list[str], success: bool) -> str:
     return "control"
 
 
-def run_scored_episode(traj, annotation: int, kb, make_runtime, limits: EpisodeLimits | None = None,
-                       episode_id: str = "", on_event=None) -> EpisodeReport:
+def run_scored_episode(
+    traj, annotation: int, kb, make_runtime, limits: EpisodeLimits | None = None, episode_id: str = "", on_event=None
+) -> EpisodeReport:
     world = World(traj, kb)
     agent = AgentInterface(world, render=True)
     runtime: Runtime = make_runtime(agent, episode_id)
     ann = traj.annotations[annotation]
     t0 = time.perf_counter()
     out = EpisodeRunner(agent, runtime, limits, on_event).run(ann.task_desc, tuple(ann.high_descs))
-    seconds = time.perf_counter() - t0
-    spec = GoalSpec.from_pddl(traj.task_type, traj.pddl_params)
+    return score_episode(traj, annotation, world, agent, out, time.perf_counter() - t0)
+
+
+def score_episode(traj, annotation: int, world: World, agent, out: EpisodeOutcome, seconds: float) -> EpisodeReport:
+    """The episode's report: the oracle's judgement of the world afterwards, and the first stage
+    that went wrong, judged against the truth (the runner never saw either)."""
+    ann = traj.annotations[annotation]
+    spec = FormalGoal.from_trajectory(traj)
     score = Oracle(world, spec).score()  # after the fact: the runner never saw the oracle
-    truth = label_of(traj)
+    truth = spec.fields()
     p = traj.pddl_params
     wanted = [c for c in (p.object_target, p.parent_target, p.mrecep_target, p.toggle_target) if c]
     expert = len(traj.low_actions)
     stage = attribute(out, truth, wanted, score.success)
     return EpisodeReport(
-        episode=episode_name(traj, annotation), trajectory=traj.path, annotation=annotation,
-        task_type=traj.task_type, instruction=ann.task_desc, success=score.success, goal_condition=score.fraction,
+        episode=episode_name(traj, annotation),
+        trajectory=traj.path,
+        annotation=annotation,
+        task_type=traj.task_type,
+        instruction=ann.task_desc,
+        success=score.success,
+        goal_condition=score.fraction,
         plw_success=path_weighted(float(score.success), expert, agent.steps),
-        plw_goal_condition=path_weighted(score.fraction, expert, agent.steps), failure_stage=stage,
-        reason=out.reason, steps=agent.steps, failures=agent.failures, expert_steps=expert,
-        goal=fields_of(out.goal) if out.goal is not None else {}, truth=truth,
-        plan=[[a, list(args)] for a, args in out.plan], actions=[asdict(a) for a in out.actions],
-        seconds=round(seconds, 2), path=out.path)
+        plw_goal_condition=path_weighted(score.fraction, expert, agent.steps),
+        failure_stage=stage,
+        reason=out.reason,
+        steps=agent.steps,
+        failures=agent.failures,
+        expert_steps=expert,
+        goal=out.goal.fields() if out.goal is not None else {},
+        truth=truth,
+        plan=[[a, list(args)] for a, args in out.plan],
+        actions=[asdict(a) for a in out.actions],
+        seconds=round(seconds, 2),
+        path=out.path,
+    )
 
 
 def episode_name(traj, annotation: int) -> str:
@@ -110,6 +131,7 @@ def summarize(reports: list[EpisodeReport], seconds: float) -> dict:
     def mean(xs) -> float:
         xs = list(xs)
         return round(sum(xs) / len(xs), 4) if xs else 0.0
+
     stages = Counter(r.failure_stage for r in reports)
     return {
         "episodes": n,
@@ -117,8 +139,14 @@ def summarize(reports: list[EpisodeReport], seconds: float) -> dict:
         "goal_condition_rate": mean(r.goal_condition for r in reports),
         "plw_success_rate": mean(r.plw_success for r in reports),
         "plw_goal_condition_rate": mean(r.plw_goal_condition for r in reports),
-        "by_task_type": {t: {"episodes": len(rs), "success_rate": mean(r.success for r in rs),
-                             "goal_condition_rate": mean(r.goal_condition for r in rs)} for t, rs in sorted(by_type.items())},
+        "by_task_type": {
+            t: {
+                "episodes": len(rs),
+                "success_rate": mean(r.success for r in rs),
+                "goal_condition_rate": mean(r.goal_condition for r in rs),
+            }
+            for t, rs in sorted(by_type.items())
+        },
         "failure_stage": {s: stages.get(s, 0) for s in STAGES},
         "episodes_per_hour": round(n / seconds * 3600, 1) if seconds > 0 else None,
         "mean_steps": mean(r.steps for r in reports),
@@ -140,21 +168,35 @@ def write_report(report_dir: Path, summary: dict, reports: list[EpisodeReport], 
         for r in reports:
             fh.write(json.dumps(asdict(r)) + "\n")
     (report_dir / "summary.json").write_text(json.dumps(summary, indent=2))
-    lines = ["# Episodes: instruction to scored outcome", "",
-             (f"Regenerate with `{command}`. " if command else "") +
-             f"{summary['episodes']} episodes (every annotation of every trajectory) of `{label}`; "
-             f"{summary['episodes_per_hour']} episodes/hour on this machine (2 cores), mean {summary['mean_steps']} steps. "
-             "Each episode: parse the goal sentence and steps (learned parser, grounded in the mapped receptacles), "
-             "frontier exploration, the map's inventory, an HTN plan from the learned domains, execution by fast "
-             "marching and pixel-targeted interaction; scored by the simulator's oracle afterwards.", "",
-             "| method | SR | GC | PLW SR | PLW GC |", "| --- | ---: | ---: | ---: | ---: |",
-             f"| htnlift, this simulator | {summary['success_rate']:.1%} | {summary['goal_condition_rate']:.1%} | "
-             f"{summary['plw_success_rate']:.1%} | {summary['plw_goal_condition_rate']:.1%} |"]
+    lines = [
+        "# Episodes: instruction to scored outcome",
+        "",
+        (f"Regenerate with `{command}`. " if command else "")
+        + f"{summary['episodes']} episodes (every annotation of every trajectory) of `{label}`; "
+        f"{summary['episodes_per_hour']} episodes/hour on this machine (2 cores), mean {summary['mean_steps']} steps. "
+        "Each episode: parse the goal sentence and steps (learned parser, grounded in the mapped receptacles), "
+        "frontier exploration, the map's inventory, an HTN plan from the learned domains, execution by fast "
+        "marching and pixel-targeted interaction; scored by the simulator's oracle afterwards.",
+        "",
+        "| method | SR | GC | PLW SR | PLW GC |",
+        "| --- | ---: | ---: | ---: | ---: |",
+        f"| htnlift, this simulator | {summary['success_rate']:.1%} | {summary['goal_condition_rate']:.1%} | "
+        f"{summary['plw_success_rate']:.1%} | {summary['plw_goal_condition_rate']:.1%} |",
+    ]
     for name, sr, gc in PUBLISHED:
-        lines.append(f"| {name}, AI2-THOR (published) | {sr:.1f}% | {f'{gc:.1f}%' if gc is not None else '-'} | - | - |")
-    lines += ["", "Published figures are from AI2-THOR on ALFRED's test splits, not this simulator: a comparison of scale, "
-              "not a like-for-like one.", "", "## By task type", "", "| task type | episodes | SR | GC |",
-              "| --- | ---: | ---: | ---: |"]
+        lines.append(
+            f"| {name}, AI2-THOR (published) | {sr:.1f}% | {f'{gc:.1f}%' if gc is not None else '-'} | - | - |"
+        )
+    lines += [
+        "",
+        "Published figures are from AI2-THOR on ALFRED's test splits, not this simulator: a comparison of scale, "
+        "not a like-for-like one.",
+        "",
+        "## By task type",
+        "",
+        "| task type | episodes | SR | GC |",
+        "| --- | ---: | ---: | ---: |",
+    ]
     for t, v in summary["by_task_type"].items():
         lines.append(f"| {t} | {v['episodes']} | {v['success_rate']:.1%} | {v['goal_condition_rate']:.1%} |")
     lines += ["", "## Where failed episodes went wrong first", "", "| stage | episodes |", "| --- | ---: |"]
@@ -167,6 +209,7 @@ def write_report(report_dir: Path, summary: dict, reports: list[EpisodeReport], 
 def _bars(summary: dict, path: Path) -> None:
     import cv2
     import numpy as np
+
     types = list(summary["by_task_type"])
     W, H, pad = 900, 60 + 50 * len(types), 280
     img = np.full((H, W, 3), 255, np.uint8)
@@ -177,7 +220,10 @@ def _bars(summary: dict, path: Path) -> None:
         for j, (key, colour) in enumerate((("success_rate", (60, 140, 40)), ("goal_condition_rate", (200, 150, 60)))):
             w = int((W - pad - 80) * v[key])
             cv2.rectangle(img, (pad, y + j * 18), (pad + w, y + j * 18 + 14), colour, -1)
-            cv2.putText(img, f"{v[key]:.0%}", (pad + w + 5, y + j * 18 + 12), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
-    cv2.putText(img, "green: task success, blue: goal conditions", (10, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
+            cv2.putText(
+                img, f"{v[key]:.0%}", (pad + w + 5, y + j * 18 + 12), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1
+            )
+    cv2.putText(
+        img, "green: task success, blue: goal conditions", (10, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1
+    )
     cv2.imwrite(str(path), img)
-

@@ -4,41 +4,13 @@ It is all a runtime agent (the controller) gets. It keeps the world in a closure
 attribute the agent has no business reading, exposes no state, object ids or goal, and
 targets interactions by a pixel of the current frame or an instance id of its segmentation,
 the way a robot would point at what it sees."""
+
 from __future__ import annotations
 
-from dataclasses import dataclass
-
-import numpy as np
-
-from ...common.camera import CAMERA_HEIGHT_ABOVE_AGENT_M, Intrinsics
+from ..common.camera import Intrinsics
+from ..common.contracts import Observation, Pose
 from .render import Renderer
 from .world import ACTIONS, INTERACT_ACTIONS, World
-
-
-@dataclass(frozen=True)
-class Pose:
-    x: float
-    y: float          # agent height; the camera is CAMERA_HEIGHT_ABOVE_AGENT_M above
-    z: float
-    rotation: float
-    horizon: float
-
-    @property
-    def camera_y(self) -> float:
-        return self.y + CAMERA_HEIGHT_ABOVE_AGENT_M
-
-
-@dataclass(frozen=True)
-class Observation:
-    step: int
-    pose: Pose
-    depth: np.ndarray | None         # (H, W) float32 metres, z-depth
-    instance_ids: np.ndarray | None  # (H, W) int32; 0 = structure
-    classes: dict[int, str]          # instance id -> class for the instances in view
-    action: str = ""
-    success: bool = True
-    reason: str = ""                 # why the last action failed
-    holding: bool = False            # whether something is in hand (the gripper knows)
 
 
 class AgentInterface:
@@ -56,10 +28,16 @@ class AgentInterface:
         a = st.agent
         frame = self.__renderer.render() if self.render else None
         return Observation(
-            step=st.steps, pose=Pose(a.x, a.y, a.z, a.rotation, a.horizon),
-            depth=frame.depth if frame else None, instance_ids=frame.instance_ids if frame else None,
-            classes=dict(frame.classes) if frame else {}, action=action, success=success, reason=reason,
-            holding=st.holding is not None)
+            step=st.steps,
+            pose=Pose(a.x, a.y, a.z, a.rotation, a.horizon),
+            depth=frame.depth if frame else None,
+            instance_ids=frame.instance_ids if frame else None,
+            classes=dict(frame.classes) if frame else {},
+            action=action,
+            success=success,
+            reason=reason,
+            holding=st.holding is not None,
+        )
 
     @property
     def last(self) -> Observation:
@@ -81,7 +59,9 @@ class AgentInterface:
         object_id = ""
         if action in INTERACT_ACTIONS:
             if not self.render:
-                raise ValueError("interaction targets are pixels or instances of a frame: create the interface with render=True")
+                raise ValueError(
+                    "interaction targets are pixels or instances of a frame: create the interface with render=True"
+                )
             if pixel is not None:
                 object_id = self.__renderer.object_at(int(pixel[0]), int(pixel[1])) or ""
             elif instance is not None:
@@ -92,6 +72,8 @@ class AgentInterface:
                 st.failures += 1
                 self._last = self._observe(action, False, "no-object-at-target")
                 return self._last
-        result = self.__world.step(action, object_id=object_id, receptacle_id=object_id if action == "PutObject" else "")
+        result = self.__world.step(
+            action, object_id=object_id, receptacle_id=object_id if action == "PutObject" else ""
+        )
         self._last = self._observe(action, result.success, result.reason)
         return self._last

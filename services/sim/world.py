@@ -4,24 +4,33 @@ Interaction needs the target in view (inside the camera frustum), within 1.5 m o
 (to the nearest point of its box), and not inside a closed openable receptacle. Occlusion is
 drawn by the renderer but not checked for actions, so that results do not depend on whether
 frames are rendered."""
+
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass, field
-from typing import Iterable
 
 import numpy as np
 
-from ...common.alfred import Ontology, Trajectory, class_of, format_id, pivot_of
-from ...common.alfred.ids import suffix_of
-from ...common.camera import CAMERA_HEIGHT_ABOVE_AGENT_M, Intrinsics, camera_axes, project, world_to_camera
+from ..common.alfred import Ontology, Trajectory, class_of, format_id, pivot_of
+from ..common.alfred.hddl import KNIVES
+from ..common.alfred.ids import suffix_of
+from ..common.camera import CAMERA_HEIGHT_ABOVE_AGENT_M, Intrinsics, camera_axes, project, world_to_camera
+from ..common.goal import sliced_class
 from .knowledge import GRID_M, Box, FloorPlanKnowledge, KnowledgeBase, grid_cell, receptacle_cost
-from ...common.alfred.hddl import KNIVES
-from .shapes import CAPTURE_RADIUS_M, RECEPTACLE_KIND, SLICES, size_of, sliced_class
+from .shapes import CAPTURE_RADIUS_M, RECEPTACLE_KIND, SLICES, size_of
 
 NAV_ACTIONS = ("MoveAhead", "RotateLeft", "RotateRight", "LookUp", "LookDown")
-INTERACT_ACTIONS = ("PickupObject", "PutObject", "OpenObject", "CloseObject", "ToggleObjectOn",
-                    "ToggleObjectOff", "SliceObject")
+INTERACT_ACTIONS = (
+    "PickupObject",
+    "PutObject",
+    "OpenObject",
+    "CloseObject",
+    "ToggleObjectOn",
+    "ToggleObjectOff",
+    "SliceObject",
+)
 ACTIONS = NAV_ACTIONS + INTERACT_ACTIONS
 HORIZON_MIN, HORIZON_MAX = -30.0, 60.0
 
@@ -30,9 +39,9 @@ HORIZON_MIN, HORIZON_MAX = -30.0, 60.0
 class WorldObject:
     id: str
     cls: str
-    pos: np.ndarray          # box centre, metres
-    size: np.ndarray         # full extents (x, y, z)
-    id_pivot: np.ndarray     # the position its id encodes (a slice keeps its whole's)
+    pos: np.ndarray  # box centre, metres
+    size: np.ndarray  # full extents (x, y, z)
+    id_pivot: np.ndarray  # the position its id encodes (a slice keeps its whole's)
     static: bool
     pivot: np.ndarray | None = None  # where it stands (a basin's own, not its sink's); default id_pivot
     pickupable: bool = False
@@ -71,8 +80,8 @@ class AgentState:
 class ActionResult:
     action: str
     success: bool
-    reason: str = ""        # why it failed, "" on success
-    object_id: str = ""     # the object acted on
+    reason: str = ""  # why it failed, "" on success
+    object_id: str = ""  # the object acted on
 
 
 @dataclass
@@ -83,7 +92,7 @@ class WorldState:
     cleaned: set[str] = field(default_factory=set)
     heated: set[str] = field(default_factory=set)
     cooled: set[str] = field(default_factory=set)
-    sliced: set[str] = field(default_factory=set)   # ids of wholes that were sliced
+    sliced: set[str] = field(default_factory=set)  # ids of wholes that were sliced
     steps: int = 0
     failures: int = 0
 
@@ -116,8 +125,11 @@ class World:
     def _build(self, traj: Trajectory) -> None:
         objs = self.state.objects
         for s in self.know.statics.values():
-            objs[s.id] = self._flags(WorldObject(s.id, s.cls, s.box.center, s.box.half * 2, s.id_pivot.copy(),
-                                                 static=True, pivot=s.pivot.copy()))
+            objs[s.id] = self._flags(
+                WorldObject(
+                    s.id, s.cls, s.box.center, s.box.half * 2, s.id_pivot.copy(), static=True, pivot=s.pivot.copy()
+                )
+            )
         for pose in traj.scene.object_poses:
             cls = pose.object_class
             oid = format_id(cls, pose.x, pose.y, pose.z)
@@ -144,7 +156,9 @@ class World:
         if kind in ("surface", "shelf") and r.static:
             return Box((b.lo[0], b.hi[1] - 0.06, b.lo[2]), (b.hi[0], b.hi[1] + 0.45, b.hi[2]))
         if not r.static:  # movable receptacles: objects sit on or in them
-            return Box((b.lo[0] - 0.03, b.lo[1] - 0.04, b.lo[2] - 0.03), (b.hi[0] + 0.03, b.hi[1] + 0.2, b.hi[2] + 0.03))
+            return Box(
+                (b.lo[0] - 0.03, b.lo[1] - 0.04, b.lo[2] - 0.03), (b.hi[0] + 0.03, b.hi[1] + 0.2, b.hi[2] + 0.03)
+            )
         return b
 
     def _infer_parent(self, o: WorldObject) -> str | None:
@@ -153,7 +167,9 @@ class World:
             if r is o or not r.receptacle or not self.ontology.accepts(r.cls, o.cls):
                 continue
             if r.static:
-                c = receptacle_cost(o.cls, o.pos, r.cls, r.pivot, self.support_region(r), self.kb.prior(r.cls), self.ontology)
+                c = receptacle_cost(
+                    o.cls, o.pos, r.cls, r.pivot, self.support_region(r), self.kb.prior(r.cls), self.ontology
+                )
                 prior = self.kb.prior(r.cls)
                 dy = o.pos[1] - r.pivot[1]
                 c += 2 * (max(0.0, prior.dy_lo - dy) + max(0.0, dy - prior.dy_hi))
@@ -278,7 +294,9 @@ class World:
         elif action in ("RotateLeft", "RotateRight"):
             a.rotation = (a.rotation + (-90 if action == "RotateLeft" else 90)) % 360
         else:
-            h = a.horizon + (self.ontology.horizon_step_deg if action == "LookDown" else -self.ontology.horizon_step_deg)
+            h = a.horizon + (
+                self.ontology.horizon_step_deg if action == "LookDown" else -self.ontology.horizon_step_deg
+            )
             if not HORIZON_MIN - 1e-6 <= h <= HORIZON_MAX + 1e-6:
                 return ActionResult(action, False, "horizon-limit")
             a.horizon = h
@@ -286,7 +304,9 @@ class World:
 
     def _check_visible(self, action: str, o: WorldObject) -> ActionResult | None:
         if self.hidden(o):
-            return ActionResult(action, False, "inside-closed-receptacle" if o.id != self.state.holding else "held", o.id)
+            return ActionResult(
+                action, False, "inside-closed-receptacle" if o.id != self.state.holding else "held", o.id
+            )
         if self.distance(o) > self.ontology.visibility_m:
             return ActionResult(action, False, "out-of-range", o.id)
         if not self.in_view(o):
@@ -302,7 +322,9 @@ class World:
     def _carry(self, oid: str) -> None:
         a = self.state.agent
         r = math.radians(a.rotation)
-        self._move_tree(self.state.objects[oid], np.array([a.x + 0.3 * math.sin(r), a.y + 0.3, a.z + 0.3 * math.cos(r)]))
+        self._move_tree(
+            self.state.objects[oid], np.array([a.x + 0.3 * math.sin(r), a.y + 0.3, a.z + 0.3 * math.cos(r)])
+        )
 
     def _PickupObject(self, o: WorldObject) -> ActionResult:
         st = self.state

@@ -1,4 +1,5 @@
 """`htnlift bench world`: the simulator's measured results, written to docs/world.md."""
+
 from __future__ import annotations
 
 import os
@@ -41,7 +42,9 @@ def _failures(report: dict) -> list[str]:
     return rows
 
 
-def bench_world(alfred_root: Path, cache_dir: Path, out: Path, train_sample: int = 1000, render_episodes: int = 20) -> dict:
+def bench_world(
+    alfred_root: Path, cache_dir: Path, out: Path, train_sample: int = 1000, render_episodes: int = 20
+) -> dict:
     splits = alfred_root / "json_2.1.0"
     t0 = time.time()
     vs = replay(splits / "valid_seen", alfred_root, cache_dir)
@@ -52,7 +55,7 @@ def bench_world(alfred_root: Path, cache_dir: Path, out: Path, train_sample: int
         "",
         f"Regenerate with `{COMMAND}` (took {time.time() - t0:.0f} s). Machine: {_machine()}.",
         "",
-        "Every trajectory's expert `low_actions` are replayed in the simulator (`services/controller/sim/`)",
+        "Every trajectory's expert `low_actions` are replayed in the simulator (`services/sim/`)",
         "and scored with ALFRED's goal conditions. The simulator is this project's own, not AI2-THOR.",
         "",
         f"## valid_seen: all {vs['episodes']} trajectories",

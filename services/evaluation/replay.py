@@ -1,6 +1,7 @@
 """Replay the expert's low-level actions of every trajectory in the simulator and score them
 (`htnlift replay`). Also measures how often the world's inferred starting receptacle of each
 object agrees with the receptacle the expert plan picks it from."""
+
 from __future__ import annotations
 
 import random
@@ -12,10 +13,11 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from ...common.alfred import Trajectory
-from .goals import GoalSpec, goal_conditions
-from .knowledge import KnowledgeBase, load_split, named_receptacle
-from .world import World
+from ..common.alfred import Trajectory
+from ..common.goal import FormalGoal
+from ..sim.goals import goal_conditions
+from ..sim.knowledge import KnowledgeBase, load_split, named_receptacle
+from ..sim.world import World
 
 
 @dataclass
@@ -51,8 +53,11 @@ def inference_agreement(world: World, traj: Trajectory) -> tuple[int, int, list[
         parent = world.state.objects.get(parent_id) if parent_id else None
         cls, pivot = named
         # a movable receptacle may have moved before its contents are picked: compare the class then
-        ok = parent is not None and parent.cls == cls and (
-            not parent.static or float(np.max(np.abs(parent.pivot - pivot))) <= 0.06)
+        ok = (
+            parent is not None
+            and parent.cls == cls
+            and (not parent.static or float(np.max(np.abs(parent.pivot - pivot))) <= 0.06)
+        )
         agreed += ok
         if not ok:
             misses.append({"object": oid, "inferred": parent_id or "", "named": f"{cls}@{np.round(pivot, 2).tolist()}"})
@@ -63,7 +68,8 @@ def replay_trajectory(traj: Trajectory, kb: KnowledgeBase, render: bool = False)
     world = World(traj, kb)
     renderer = None
     if render:
-        from .render import Renderer
+        from ..sim.render import Renderer
+
         renderer = Renderer(world)
     checked, agreed, misses = inference_agreement(world, traj)
     failures = []
@@ -72,14 +78,34 @@ def replay_trajectory(traj: Trajectory, kb: KnowledgeBase, render: bool = False)
         if renderer is not None:
             renderer.render()
         if not r.success and len(failures) < 3:
-            failures.append({"step": i, "action": a.action, "reason": r.reason, "object": a.receptacle_object_id or a.object_id})
-    score = goal_conditions(GoalSpec.from_pddl(traj.task_type, traj.pddl_params), world)
-    return EpisodeReplay(traj.path, traj.task_type, score.success, score.met, score.total, len(traj.low_actions),
-                         failures, checked, agreed, misses)
+            failures.append(
+                {"step": i, "action": a.action, "reason": r.reason, "object": a.receptacle_object_id or a.object_id}
+            )
+    score = goal_conditions(FormalGoal.from_trajectory(traj), world)
+    return EpisodeReplay(
+        traj.path,
+        traj.task_type,
+        score.success,
+        score.met,
+        score.total,
+        len(traj.low_actions),
+        failures,
+        checked,
+        agreed,
+        misses,
+    )
 
 
-def replay(data_dir: Path, alfred_root: Path, cache_dir: Path | None, limit: int | None = None,
-           sample: int | None = None, seed: int = 0, render: bool = False, progress: bool = True) -> dict:
+def replay(
+    data_dir: Path,
+    alfred_root: Path,
+    cache_dir: Path | None,
+    limit: int | None = None,
+    sample: int | None = None,
+    seed: int = 0,
+    render: bool = False,
+    progress: bool = True,
+) -> dict:
     t0 = time.perf_counter()
     trajs, kb = load_split(data_dir, alfred_root, cache_dir, progress)
     setup_s = time.perf_counter() - t0
@@ -102,26 +128,49 @@ def summarize(episodes: list[EpisodeReplay], elapsed_s: float, setup_s: float, r
         by_type[e.task_type].append(e)
     steps = sum(e.steps for e in episodes)
     failed = [e for e in episodes if not e.success]
-    causes = Counter((f["action"], f["reason"]) if e.failures else ("goal", "conditions-unmet")
-                     for e in failed for f in (e.failures[:1] or [{}]))
+    causes = Counter(
+        (f["action"], f["reason"]) if e.failures else ("goal", "conditions-unmet")
+        for e in failed
+        for f in (e.failures[:1] or [{}])
+    )
     checked = sum(e.inference_checked for e in episodes)
     agreed = sum(e.inference_agreed for e in episodes)
     n = len(episodes)
     return {
         "episodes": n,
         "success_rate": sum(e.success for e in episodes) / n if n else 0.0,
-        "goal_condition_rate": (sum(e.goal_conditions_met / e.goal_conditions_total for e in episodes) / n) if n else 0.0,
-        "by_task_type": {t: {"episodes": len(es), "success_rate": sum(e.success for e in es) / len(es)}
-                         for t, es in sorted(by_type.items())},
-        "failures": [{"episode": e.episode, **(e.failures[0] if e.failures else
-                      {"step": e.steps, "action": "End", "reason": f"goal conditions {e.goal_conditions_met}/{e.goal_conditions_total}"})}
-                     for e in failed],
+        "goal_condition_rate": (sum(e.goal_conditions_met / e.goal_conditions_total for e in episodes) / n)
+        if n
+        else 0.0,
+        "by_task_type": {
+            t: {"episodes": len(es), "success_rate": sum(e.success for e in es) / len(es)}
+            for t, es in sorted(by_type.items())
+        },
+        "failures": [
+            {
+                "episode": e.episode,
+                **(
+                    e.failures[0]
+                    if e.failures
+                    else {
+                        "step": e.steps,
+                        "action": "End",
+                        "reason": f"goal conditions {e.goal_conditions_met}/{e.goal_conditions_total}",
+                    }
+                ),
+            }
+            for e in failed
+        ],
         "failure_causes": {f"{a}: {r}": c for (a, r), c in causes.most_common()},
         "steps_per_second": steps / elapsed_s if elapsed_s else 0.0,
         "rendered": render,
         "primitive_steps": steps,
         "seconds": round(elapsed_s, 2),
         "setup_seconds": round(setup_s, 2),
-        "receptacle_inference": {"checked": checked, "agreed": agreed, "agreement": agreed / checked if checked else 0.0,
-                                 "misses": [m | {"episode": e.episode} for e in episodes for m in e.inference_misses][:50]},
+        "receptacle_inference": {
+            "checked": checked,
+            "agreed": agreed,
+            "agreement": agreed / checked if checked else 0.0,
+            "misses": [m | {"episode": e.episode} for e in episodes for m in e.inference_misses][:50],
+        },
     }

@@ -6,6 +6,7 @@ the furniture's footprints with holes filled. Floor (y = 0) and ceiling are plan
 ray-cast exactly through the shared camera model, so depth is consistent from step to step:
 back-projecting a pixel's depth from any pose lands on the same box face.
 """
+
 from __future__ import annotations
 
 import math
@@ -15,7 +16,7 @@ import cv2
 import numpy as np
 from scipy import ndimage
 
-from ...common.camera import Intrinsics, project, world_to_camera
+from ..common.camera import Intrinsics, project, world_to_camera
 from .knowledge import GRID_M, Box
 from .world import World
 
@@ -54,17 +55,21 @@ def wall_boxes(world: World) -> list[Box]:
             while k + 1 < ring.shape[1] and ring[i, k + 1]:
                 k += 1
             x = (i + ox) * GRID_M
-            boxes.append(Box((x - GRID_M / 2, 0.0, (j + oz) * GRID_M - GRID_M / 2),
-                             (x + GRID_M / 2, WALL_HEIGHT_M, (k + oz) * GRID_M + GRID_M / 2)))
+            boxes.append(
+                Box(
+                    (x - GRID_M / 2, 0.0, (j + oz) * GRID_M - GRID_M / 2),
+                    (x + GRID_M / 2, WALL_HEIGHT_M, (k + oz) * GRID_M + GRID_M / 2),
+                )
+            )
             j = k + 1
     return boxes
 
 
 @dataclass
 class Frame:
-    depth: np.ndarray         # float32 (H, W) metres, z-depth
+    depth: np.ndarray  # float32 (H, W) metres, z-depth
     instance_ids: np.ndarray  # int32 (H, W), 0 = walls, floor, ceiling
-    classes: dict[int, str]   # instance id -> class, for the ids in this frame
+    classes: dict[int, str]  # instance id -> class, for the ids in this frame
 
 
 class Renderer:
@@ -92,7 +97,9 @@ class Renderer:
 
     def _rect(self, box: Box, eye: np.ndarray, axes: np.ndarray) -> tuple[int, int, int, int] | None:
         lo, hi = np.array(box.lo), np.array(box.hi)
-        corners = np.array([[(hi if a & 1 else lo)[0], (hi if a & 2 else lo)[1], (hi if a & 4 else lo)[2]] for a in range(8)])
+        corners = np.array(
+            [[(hi if a & 1 else lo)[0], (hi if a & 2 else lo)[1], (hi if a & 4 else lo)[2]] for a in range(8)]
+        )
         cam = world_to_camera(corners, eye, axes)
         front = cam[:, 2] > NEAR_M
         if not front.any():
@@ -123,8 +130,11 @@ class Renderer:
         hi = np.array([o.box.hi for o in shown]).reshape(-1, 3)
         fixture = np.array([o.static and not o.pickupable and not o.openable for o in shown], dtype=bool)
         tol = 0.02
-        encloses = ((lo[None, :, :] <= lo[:, None, :] + tol).all(-1) & (hi[None, :, :] >= hi[:, None, :] - tol).all(-1)
-                    & fixture[None, :])  # [i, j]: j's box holds i's
+        encloses = (
+            (lo[None, :, :] <= lo[:, None, :] + tol).all(-1)
+            & (hi[None, :, :] >= hi[:, None, :] - tol).all(-1)
+            & fixture[None, :]
+        )  # [i, j]: j's box holds i's
         np.fill_diagonal(encloses, False)
         out = []
         for i, o in enumerate(shown):
@@ -187,8 +197,9 @@ class Renderer:
         return self.last
 
 
-def topdown(world: World, path: list[tuple[float, float]] | None = None, px_per_m: int = 60,
-            walls: list[Box] | None = None) -> np.ndarray:
+def topdown(
+    world: World, path: list[tuple[float, float]] | None = None, px_per_m: int = 60, walls: list[Box] | None = None
+) -> np.ndarray:
     """A BGR picture of the scene from above: walls, reachable cells, receptacles, objects,
     the agent and its path."""
     walls = walls if walls is not None else wall_boxes(world)

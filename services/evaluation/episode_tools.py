@@ -1,5 +1,6 @@
 """`htnlift run` and `htnlift eval`: one implementation of an episode (evaluate.run_scored_episode)
 driven in-process or by the running controller service."""
+
 from __future__ import annotations
 
 import json
@@ -9,17 +10,31 @@ from pathlib import Path
 
 from ..common.pb import controller_pb2, controller_pb2_grpc
 from ..common.rpc import channel
-from .episode import EpisodeLimits
-from .evaluate import EpisodeReport, episodes_of, run_scored_episode, summarize, write_report
-from .sim.knowledge import load_split
-from .sim.scenes import split_dir_of
+from ..controller.episode import EpisodeLimits
+from ..sim.knowledge import load_split
+from ..sim.scenes import split_dir_of
+from .episodes import EpisodeReport, episodes_of, run_scored_episode, summarize, write_report
 
 
-def _remote_episode(stub, traj, annotation: int, data_dir: str, explore_steps: int = 0,
-                    instruction: str = "", steps: tuple[str, ...] = ()) -> EpisodeReport:
+def _remote_episode(
+    stub,
+    traj,
+    annotation: int,
+    data_dir: str,
+    explore_steps: int = 0,
+    instruction: str = "",
+    steps: tuple[str, ...] = (),
+) -> EpisodeReport:
     import grpc
-    req = controller_pb2.RunEpisodeRequest(instruction=instruction, steps=list(steps), scene_path=str(Path(traj.path).parent),
-                                           annotation=annotation, data_dir=data_dir, explore_steps=explore_steps)
+
+    req = controller_pb2.RunEpisodeRequest(
+        instruction=instruction,
+        steps=list(steps),
+        scene_path=str(Path(traj.path).parent),
+        annotation=annotation,
+        data_dir=data_dir,
+        explore_steps=explore_steps,
+    )
     try:
         resp = stub.RunEpisode(req, timeout=1800)
     except grpc.RpcError as exc:
@@ -29,6 +44,7 @@ def _remote_episode(stub, traj, annotation: int, data_dir: str, explore_steps: i
 
 def eval_command(args, config) -> int:
     from tqdm import tqdm
+
     data = Path(args.data).resolve()
     trajs, kb = load_split(data, config.alfred_path, config.cache_path)
     eps = episodes_of(trajs, args.limit)
@@ -42,7 +58,8 @@ def eval_command(args, config) -> int:
         run = lambda t, i: _remote_episode(stub, t, i, str(data), args.explore_steps)  # noqa: E731
         stack = None
     else:
-        from .runtime import LocalStack
+        from ..controller.runtime import LocalStack
+
         stack = LocalStack(config, Path(args.domains) if args.domains else None)
         run = lambda t, i: run_scored_episode(t, i, kb, stack.make_runtime, limits)  # noqa: E731
     try:
@@ -58,10 +75,20 @@ def eval_command(args, config) -> int:
     if args.json:
         out = Path(args.json)
         out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(summary | {"episodes_detail": [
-            {k: v for k, v in asdict(r).items() if k not in ("actions", "path")} for r in reports]}, indent=2))
+        out.write_text(
+            json.dumps(
+                summary
+                | {
+                    "episodes_detail": [
+                        {k: v for k, v in asdict(r).items() if k not in ("actions", "path")} for r in reports
+                    ]
+                },
+                indent=2,
+            )
+        )
     if args.report:
         import sys
+
         shown = [a if not a.startswith("/") else Path(a).name for a in sys.argv[1:]]
         write_report(Path(args.report), summary, reports, data.name, "htnlift " + " ".join(shown))
     print(json.dumps(summary, indent=2))
@@ -70,14 +97,16 @@ def eval_command(args, config) -> int:
 
 def run_command(args, config) -> int:
     from ..common.alfred.loader import load_trajectory
-    from .service import trajectory_file
+    from ..controller.service import trajectory_file
+
     traj = load_trajectory(trajectory_file(args.scene))
     data = args.data or str(split_dir_of(Path(traj.path)))
     if args.in_process:
         import dataclasses
 
         from ..common.alfred.records import Annotation
-        from .runtime import LocalStack
+        from ..controller.runtime import LocalStack
+
         traj = dataclasses.replace(traj, annotations=(Annotation(args.instruction, tuple(args.step)),))
         _, kb = load_split(Path(data), config.alfred_path, config.cache_path)
         stack = LocalStack(config, Path(args.domains) if args.domains else None)
@@ -90,20 +119,34 @@ def run_command(args, config) -> int:
         report = _remote_episode(stub, traj, 0, data, instruction=args.instruction, steps=tuple(args.step))
     png = Path(args.png) if args.png else config.run_path / f"run-{Path(traj.path).parent.name}.png"
     _draw(traj, report, config, png)
-    print(json.dumps({"goal": report.goal, "plan": report.plan,
-                      "actions": [f"{a['action']} {a['target']} {'ok' if a['success'] else 'FAILED ' + a['reason']}"
-                                  for a in report.actions],
-                      "success": report.success, "goal_condition": report.goal_condition,
-                      "failure_stage": report.failure_stage, "reason": report.reason, "steps": report.steps,
-                      "png": str(png)}, indent=2))
+    print(
+        json.dumps(
+            {
+                "goal": report.goal,
+                "plan": report.plan,
+                "actions": [
+                    f"{a['action']} {a['target']} {'ok' if a['success'] else 'FAILED ' + a['reason']}"
+                    for a in report.actions
+                ],
+                "success": report.success,
+                "goal_condition": report.goal_condition,
+                "failure_stage": report.failure_stage,
+                "reason": report.reason,
+                "steps": report.steps,
+                "png": str(png),
+            },
+            indent=2,
+        )
+    )
     return 0 if report.success else 1
 
 
 def _draw(traj, report: EpisodeReport, config, png: Path) -> None:
     import cv2
 
-    from .sim.render import topdown
-    from .sim.scenes import world_for
+    from ..sim.render import topdown
+    from ..sim.scenes import world_for
+
     world = world_for(Path(traj.path), config)
     png.parent.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(png), topdown(world, path=[tuple(p) for p in report.path]))

@@ -9,6 +9,7 @@ instance boxes are then fitted to the objects the floor plan's trajectories put 
 receptacle. The expert plans of the data being evaluated are never read for this; they only
 serve to report how often the inference agrees with them (`inference_agreement`).
 """
+
 from __future__ import annotations
 
 import json
@@ -19,9 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ...common.alfred import Ontology, Trajectory, class_of, data_hash, load_layout, pivot_of
-from ...common.alfred.ids import format_id, same_object
-from ...common.alfred.loader import find_trajectories, load_trajectory
+from ..common.alfred import Ontology, Trajectory, class_of, data_hash, load_layout, pivot_of
+from ..common.alfred.ids import format_id, same_object
+from ..common.alfred.loader import find_trajectories, load_trajectory
 from .shapes import MIN_FOOTPRINT, MIN_HEIGHT, RECEPTACLE_KIND, size_of
 
 GRID_M = 0.25
@@ -42,7 +43,7 @@ class Box:
         return (np.array(self.hi) - np.array(self.lo)) / 2
 
     @staticmethod
-    def around(center, size) -> "Box":
+    def around(center, size) -> Box:
         c, h = np.asarray(center, float), np.asarray(size, float) / 2
         return Box(tuple(c - h), tuple(c + h))
 
@@ -56,7 +57,7 @@ class Box:
 @dataclass(frozen=True)
 class ReceptaclePrior:
     half_xz: float  # objects on it lie within this of the pivot, horizontally (p90)
-    dy_lo: float    # and between these heights relative to the pivot (p3, p97)
+    dy_lo: float  # and between these heights relative to the pivot (p3, p97)
     dy_hi: float
     dy_med: float
     samples: int
@@ -69,6 +70,7 @@ MOVABLE_PRIOR = ReceptaclePrior(0.14, -0.06, 0.2, 0.03, 0)
 @dataclass
 class TrainKnowledge:
     """What the world takes from the train split's expert demonstrations (class level only)."""
+
     priors: dict[str, ReceptaclePrior]
     # (object class, receptacle class) pairs experts put that the ontology's lists leave out:
     # the lists are for sampling goals, and miss where a knife is put down after slicing.
@@ -106,8 +108,11 @@ def learn_train_knowledge(trajectories, ontology: Ontology) -> TrainKnowledge:
             continue
         priors[rcls] = ReceptaclePrior(
             half_xz=float(max(np.percentile(np.abs(a[:, [0, 2]]), 90), 0.1)),
-            dy_lo=float(np.percentile(a[:, 1], 3)) - 0.05, dy_hi=float(np.percentile(a[:, 1], 97)) + 0.05,
-            dy_med=float(np.median(a[:, 1])), samples=len(a))
+            dy_lo=float(np.percentile(a[:, 1], 3)) - 0.05,
+            dy_hi=float(np.percentile(a[:, 1], 97)) + 0.05,
+            dy_med=float(np.median(a[:, 1])),
+            samples=len(a),
+        )
     return TrainKnowledge(priors, frozenset(extra))
 
 
@@ -118,14 +123,20 @@ def load_train_knowledge(alfred_root: Path, ontology: Ontology, cache_dir: Path 
     cache = cache_dir / f"world-train-knowledge-v{PRIOR_VERSION}-{key}.json" if cache_dir else None
     if cache and cache.exists():
         data = json.loads(cache.read_text())
-        return TrainKnowledge({k: ReceptaclePrior(**v) for k, v in data["priors"].items()},
-                              frozenset(tuple(p) for p in data["extra_accepts"]))
+        return TrainKnowledge(
+            {k: ReceptaclePrior(**v) for k, v in data["priors"].items()},
+            frozenset(tuple(p) for p in data["extra_accepts"]),
+        )
     tk = learn_train_knowledge((load_trajectory(p) for p in find_trajectories(train)), ontology)
     if cache:
         cache.parent.mkdir(parents=True, exist_ok=True)
         tmp = cache.with_suffix(".tmp")
-        tmp.write_text(json.dumps({"priors": {k: vars(v) for k, v in tk.priors.items()},
-                                   "extra_accepts": sorted(tk.extra_accepts)}, indent=1))
+        tmp.write_text(
+            json.dumps(
+                {"priors": {k: vars(v) for k, v in tk.priors.items()}, "extra_accepts": sorted(tk.extra_accepts)},
+                indent=1,
+            )
+        )
         tmp.replace(cache)
     return tk
 
@@ -176,8 +187,15 @@ def grid_cell(x: float, z: float) -> tuple[int, int]:
     return round(x / GRID_M), round(z / GRID_M)
 
 
-def receptacle_cost(obj_cls: str, p: np.ndarray, rcls: str, pivot: np.ndarray, box: Box | None,
-                    prior: ReceptaclePrior, ontology: Ontology) -> float:
+def receptacle_cost(
+    obj_cls: str,
+    p: np.ndarray,
+    rcls: str,
+    pivot: np.ndarray,
+    box: Box | None,
+    prior: ReceptaclePrior,
+    ontology: Ontology,
+) -> float:
     """How unlikely it is that an object at p starts in or on this receptacle (inf: cannot)."""
     if not ontology.accepts(rcls, obj_cls):
         return math.inf
@@ -223,7 +241,7 @@ def _fit_box(rec: StaticObject, contents: list[tuple[str, np.ndarray]], prior: R
 class FloorPlanKnowledge:
     floor_plan: str
     statics: dict[str, StaticObject]
-    reachable: set[tuple[int, int]]          # grid cells (x/0.25, z/0.25)
+    reachable: set[tuple[int, int]]  # grid cells (x/0.25, z/0.25)
     doorless: set[str] = field(default_factory=set)  # openable class, but used unopened: no door
     interaction_poses: dict[str, tuple[float, float, int, int]] = field(default_factory=dict)
 
@@ -234,8 +252,15 @@ class FloorPlanKnowledge:
 class KnowledgeBase:
     """Floor-plan knowledge for every floor plan of a data directory, built once."""
 
-    def __init__(self, data_dir: Path, alfred_root: Path, ontology: Ontology, cache_dir: Path | None = None,
-                 train: TrainKnowledge | None = None, trajectories: list[Trajectory] | None = None):
+    def __init__(
+        self,
+        data_dir: Path,
+        alfred_root: Path,
+        ontology: Ontology,
+        cache_dir: Path | None = None,
+        train: TrainKnowledge | None = None,
+        trajectories: list[Trajectory] | None = None,
+    ):
         self.ontology = ontology
         self.train = train if train is not None else load_train_knowledge(alfred_root, ontology, cache_dir)
         self.priors = self.train.priors
@@ -258,7 +283,10 @@ class KnowledgeBase:
 
     def accepts(self, receptacle_cls: str, object_cls: str) -> bool:
         """Whether the world lets an object be put in a receptacle."""
-        return self.ontology.accepts(receptacle_cls, object_cls) or (object_cls, receptacle_cls) in self.train.extra_accepts
+        return (
+            self.ontology.accepts(receptacle_cls, object_cls)
+            or (object_cls, receptacle_cls) in self.train.extra_accepts
+        )
 
     def is_static(self, cls: str) -> bool:
         return cls not in self.ontology.pickupable and cls not in self.ontology.movable_receptacles
@@ -323,7 +351,9 @@ class KnowledgeBase:
                 if a.action == "OpenObject":
                     opened.add(a.object_id)
                 elif a.action == "PutObject" and class_of(a.receptacle_object_id) in openable:
-                    s = self._static_at(know, class_of(a.receptacle_object_id), np.array(pivot_of(a.receptacle_object_id)))
+                    s = self._static_at(
+                        know, class_of(a.receptacle_object_id), np.array(pivot_of(a.receptacle_object_id))
+                    )
                     if s and a.receptacle_object_id not in opened and s.id not in opened:
                         out.add(s.id)
             opened.clear()
@@ -343,8 +373,11 @@ class KnowledgeBase:
         for a in t.low_actions:
             if a.high_idx > high_idx:
                 break
-            if a.action == "OpenObject" and class_of(a.object_id) == s.cls and \
-                    np.max(np.abs(np.array(pivot_of(a.object_id)) - s.pivot)) <= 0.011:
+            if (
+                a.action == "OpenObject"
+                and class_of(a.object_id) == s.cls
+                and np.max(np.abs(np.array(pivot_of(a.object_id)) - s.pivot)) <= 0.011
+            ):
                 return True
         return False
 
@@ -387,7 +420,8 @@ def load_split(data_dir: Path, alfred_root: Path, cache_dir: Path | None, progre
     """Every trajectory under data_dir and the knowledge of its floor plans, read once."""
     from tqdm import tqdm
 
-    from ...common.alfred import load_ontology
+    from ..common.alfred import load_ontology
+
     paths = find_trajectories(data_dir)
     if not paths:
         raise FileNotFoundError(f"no traj_data.json under {data_dir}")

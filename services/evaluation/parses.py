@@ -2,17 +2,18 @@
 compared with the trajectory's ground truth (task_type and pddl_params). The parser sees the
 goal sentence, optionally the steps, and optionally the classes of the scene (one entry per
 object instance, plus the floor plan's fixed receptacles): never the goal, the type or the plan."""
+
 from __future__ import annotations
 
 import time
 from collections import Counter, defaultdict
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 from ..common.alfred.layouts import scene_classes
 from ..common.alfred.loader import iter_trajectories
-from .learned import FIELDS, label_of
-from .parsers import Instruction, InstructionError, ParseResult, fields_of
+from ..common.contracts import Instruction, InstructionError, ParseResult
+from ..common.goal import FIELDS, FormalGoal
 
 ParseFn = Callable[[Instruction], ParseResult]
 
@@ -21,7 +22,7 @@ def annotations(data_dir: Path, alfred_root: Path, with_steps: bool, with_scene:
     """(Instruction, truth) for every annotation, in a fixed order."""
     out = []
     for traj in iter_trajectories(data_dir):
-        truth = label_of(traj)
+        truth = FormalGoal.from_trajectory(traj).fields()
         scene = scene_classes(traj, alfred_root) if with_scene else ()
         for a in traj.annotations:
             out.append((Instruction(a.task_desc, tuple(a.high_descs) if with_steps else (), scene), truth))
@@ -33,12 +34,21 @@ def annotations(data_dir: Path, alfred_root: Path, with_steps: bool, with_scene:
     return out
 
 
-def parse_eval(parse: ParseFn, parser_name: str, data_dir: Path, alfred_root: Path, inputs: str = "goal+steps",
-               with_scene: bool = True, limit: int | None = None, progress: bool = True) -> dict:
+def parse_eval(
+    parse: ParseFn,
+    parser_name: str,
+    data_dir: Path,
+    alfred_root: Path,
+    inputs: str = "goal+steps",
+    with_scene: bool = True,
+    limit: int | None = None,
+    progress: bool = True,
+) -> dict:
     if inputs not in ("goal", "goal+steps"):
         raise ValueError(f"inputs are goal or goal+steps, not {inputs!r}")
     items = annotations(data_dir, alfred_root, inputs == "goal+steps", with_scene, limit)
     from tqdm import tqdm
+
     field_right = Counter()
     by_type: dict[str, list[bool]] = defaultdict(list)
     confusion = Counter()
@@ -52,7 +62,7 @@ def parse_eval(parse: ParseFn, parser_name: str, data_dir: Path, alfred_root: Pa
             rejected[exc.code] += 1
             by_type[truth["task_type"]].append(False)
             continue
-        got = fields_of(result.goal)
+        got = result.goal.fields()
         ok = True
         for f in FIELDS:
             if got[f] == truth[f]:
@@ -65,13 +75,21 @@ def parse_eval(parse: ParseFn, parser_name: str, data_dir: Path, alfred_root: Pa
     seconds = time.perf_counter() - t0
     n = len(items)
     return {
-        "annotations": n, "parser": parser_name, "inputs": inputs, "scene_grounding": with_scene,
+        "annotations": n,
+        "parser": parser_name,
+        "inputs": inputs,
+        "scene_grounding": with_scene,
         "data": str(data_dir),
         "exact_match": round(sum(sum(v) for v in by_type.values()) / n, 4),
         "by_field": {f: round(field_right[f] / n, 4) for f in FIELDS},
-        "by_task_type": {t: {"annotations": len(v), "exact_match": round(sum(v) / len(v), 4)}
-                         for t, v in sorted(by_type.items())},
+        "by_task_type": {
+            t: {"annotations": len(v), "exact_match": round(sum(v) / len(v), 4)} for t, v in sorted(by_type.items())
+        },
         "instructions_per_second": round(n / seconds, 2) if seconds > 0 else None,
-        "confusion": [{"field": f, "truth": a, "predicted": b, "count": c} for (f, a, b), c in confusion.most_common(15)],
-        "low_confidence": low, "rejected": dict(rejected), "seconds": round(seconds, 1),
+        "confusion": [
+            {"field": f, "truth": a, "predicted": b, "count": c} for (f, a, b), c in confusion.most_common(15)
+        ],
+        "low_confidence": low,
+        "rejected": dict(rejected),
+        "seconds": round(seconds, 1),
     }

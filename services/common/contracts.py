@@ -1,0 +1,157 @@
+"""The contracts between the stages of an episode: what the controller asks of language, the
+map and the planner, and what it gets from the robot (the agent). Each has an in-process
+implementation and a client of its running service; both satisfy the same Protocol, so one
+EpisodeRunner drives either. The data they exchange is defined here once."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from .camera import CAMERA_HEIGHT_ABOVE_AGENT_M, Intrinsics
+from .goal import FormalGoal
+from .grid import GridFrame
+
+# language ---------------------------------------------------------------------------------
+
+
+class InstructionError(ValueError):
+    """Input no parser should try: `code` is empty | too_long | bad_scene | bad_parser."""
+
+    def __init__(self, code: str, message: str) -> None:
+        super().__init__(message)
+        self.code = code
+
+
+@dataclass(frozen=True)
+class Instruction:
+    goal: str
+    steps: tuple[str, ...] = ()
+    scene_classes: tuple[str, ...] = ()  # one entry per instance seen (counts matter); () = unknown
+
+
+@dataclass(frozen=True)
+class ParseResult:
+    goal: FormalGoal
+    template: dict
+
+
+class Language(Protocol):
+    def parse(self, ins: Instruction, parser: str = "") -> ParseResult: ...
+
+
+# planning ---------------------------------------------------------------------------------
+
+PLAN, UNSOLVABLE, TIMEOUT, ERROR = "PLAN", "UNSOLVABLE", "TIMEOUT", "ERROR"
+
+
+class PlannerBusy(RuntimeError):
+    """Every search slot is taken."""
+
+
+@dataclass
+class TreeNode:
+    """A node of a plan's decomposition tree: a compound task and its method, or a primitive."""
+
+    task: str
+    args: tuple[str, ...]
+    method: str = ""  # "" for a primitive action
+    children: list[int] = field(default_factory=list)
+
+
+@dataclass
+class PlanOutcome:
+    outcome: str  # PLAN | UNSOLVABLE | TIMEOUT | ERROR
+    reason: str
+    steps: list[tuple[str, tuple[str, ...]]] = field(default_factory=list)  # (ALFRED action, scene ids)
+    primitives: list[tuple[str, tuple[str, ...]]] = field(default_factory=list)  # (HDDL action, HDDL args)
+    tree: list[TreeNode] = field(default_factory=list)
+    search_seconds: float = 0.0
+    backend: str = ""
+    domain: str = ""
+    version: str = ""
+    names: dict[str, str] = field(default_factory=dict)  # HDDL name -> scene id
+
+
+class Planner(Protocol):
+    def plan(
+        self,
+        goal: FormalGoal,
+        scene: Any,
+        backend: str = "",
+        timeout_s: float = 0.0,
+        cancelled: Callable[[], bool] | None = None,
+    ) -> PlanOutcome:
+        """A plan for goal in scene (a common.proto SceneDescription) within timeout_s."""
+        ...
+
+    def close(self) -> None: ...
+
+
+# the robot --------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Pose:
+    x: float
+    y: float  # agent height; the camera is CAMERA_HEIGHT_ABOVE_AGENT_M above
+    z: float
+    rotation: float
+    horizon: float
+
+    @property
+    def camera_y(self) -> float:
+        return self.y + CAMERA_HEIGHT_ABOVE_AGENT_M
+
+
+@dataclass(frozen=True)
+class Observation:
+    step: int
+    pose: Pose
+    depth: np.ndarray | None  # (H, W) float32 metres, z-depth
+    instance_ids: np.ndarray | None  # (H, W) int32; 0 = structure
+    classes: dict[int, str]  # instance id -> class for the instances in view
+    action: str = ""
+    success: bool = True
+    reason: str = ""  # why the last action failed
+    holding: bool = False  # whether something is in hand (the gripper knows)
+
+
+class Agent(Protocol):
+    """A robot, or the simulator standing in for one: primitive actions in, observations out."""
+
+    intrinsics: Intrinsics
+
+    @property
+    def last(self) -> Observation: ...
+
+    @property
+    def steps(self) -> int: ...
+
+    @property
+    def failures(self) -> int: ...
+
+    def act(self, action: str, pixel: tuple[int, int] | None = None, instance: int | None = None) -> Observation: ...
+
+
+# the map ----------------------------------------------------------------------------------
+
+
+class MapView(Protocol):
+    """One episode's semantic map: fed with observations, read as boolean layers on its grid
+    and as an inventory of mapped objects (common.proto SceneObject-like records)."""
+
+    frame: GridFrame
+
+    def update(self, obs: Observation) -> None: ...
+
+    def layers(self) -> tuple[np.ndarray, np.ndarray]:
+        """(obstacle, explored) boolean layers."""
+        ...
+
+    def class_layer(self, cls: str) -> np.ndarray: ...
+
+    def inventory(self, on_threshold_m: float = 0.25) -> Sequence[Any]: ...

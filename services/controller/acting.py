@@ -1,0 +1,104 @@
+"""Acting within an episode's budgets: every primitive action goes through `Actor.act`, which
+feeds the map, records the action and the path, teaches navigation what a bump or a stand
+taught, and stops the episode when ALFRED's step or failure budget is spent."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from ..common.contracts import Agent, MapView
+from ..common.goal import FormalGoal
+from .policy.navigation import Navigator
+
+WIDE_BERTH_M = 0.3
+
+
+@dataclass
+class EpisodeLimits:
+    max_steps: int = 1000
+    max_failures: int = 10
+    explore_steps: int = 300
+    replans: int = 3
+    search_receptacles: int = 4
+    explore: str = "frontier"
+
+
+@dataclass
+class ActionRecord:
+    action: str
+    target: str
+    success: bool
+    reason: str = ""
+
+
+@dataclass
+class EpisodeOutcome:
+    goal: FormalGoal | None = None
+    plan: list[tuple[str, tuple[str, ...]]] = field(default_factory=list)
+    actions: list[ActionRecord] = field(default_factory=list)
+    stage: str = "language"  # the stage the episode ended in
+    reason: str = ""
+    plan_outcome: str = ""
+    plan_completed: bool = False
+    mapped_classes: set[str] = field(default_factory=set)
+    path: list[tuple[float, float]] = field(default_factory=list)
+    seconds: dict[str, float] = field(default_factory=dict)
+    replans: int = 0
+
+
+class BudgetExceeded(Exception):
+    pass
+
+
+class StepFailed(Exception):
+    pass
+
+
+class Actor:
+    """The agent, this episode's map and navigation, under the episode's budgets."""
+
+    def __init__(self, agent: Agent, mapview: MapView, limits: EpisodeLimits, out: EpisodeOutcome) -> None:
+        self.agent, self.mapview, self.limits, self.out = agent, mapview, limits, out
+        self.nav = Navigator(mapview.frame)
+        # wide berth first: the floor near furniture is where moves are refused (a bump is a failure)
+        self.wide_nav = Navigator(
+            mapview.frame, collisions=self.nav.collisions, visited=self.nav.visited, radius_m=WIDE_BERTH_M
+        )
+
+    def act(self, action: str, target: str = "", pixel=None):
+        if self.agent.steps >= self.limits.max_steps:
+            raise BudgetExceeded(f"step budget of {self.limits.max_steps} spent")
+        before = self.agent.last.pose
+        obs = self.agent.act(action, pixel=pixel)
+        self.mapview.update(obs)
+        self.out.actions.append(ActionRecord(action, target, obs.success, obs.reason))
+        self.out.path.append((obs.pose.x, obs.pose.z))
+        self.nav.record(before, action, obs)
+        if self.agent.failures >= self.limits.max_failures:
+            raise BudgetExceeded(f"failure budget of {self.limits.max_failures} spent")
+        return obs
+
+
+class ExploringView:
+    """The map view exploration writes to, with the episode's budgets and records applied."""
+
+    def __init__(self, actor: Actor) -> None:
+        self.actor = actor
+        self.frame = actor.mapview.frame
+        self.before = None
+
+    def update(self, obs) -> None:
+        a = self.actor
+        a.mapview.update(obs)
+        if obs.action:
+            a.out.actions.append(ActionRecord(obs.action, "explore", obs.success, obs.reason))
+            a.out.path.append((obs.pose.x, obs.pose.z))
+        a.nav.record(self.before, obs.action, obs)  # the task's navigation learns from exploring too
+        self.before = obs.pose
+        if a.agent.steps >= a.limits.max_steps:
+            raise BudgetExceeded(f"step budget of {a.limits.max_steps} spent exploring")
+        if a.agent.failures >= a.limits.max_failures:
+            raise BudgetExceeded(f"failure budget of {a.limits.max_failures} spent exploring")
+
+    def layers(self):
+        return self.actor.mapview.layers()

@@ -1,0 +1,97 @@
+"""What the controller believes about the scene: the objects mapped (with what it opened and
+where it put things, which the map cannot tell), what it holds, and the scene description
+the planner gets."""
+
+from __future__ import annotations
+
+from collections import Counter
+
+from ..common.pb import common_pb2
+from .acting import StepFailed
+
+
+class Belief:
+    def __init__(self, openable: frozenset[str]) -> None:
+        self.openable = openable
+        self.holding: str = ""
+        self.opened: set[str] = set()
+        self.placed: dict[str, str] = {}  # object -> receptacle it was put in: the map keeps where it was
+        self.objects: dict[str, common_pb2.SceneObject] = {}
+
+    def refresh(self, inventory) -> None:
+        """Take in a fresh inventory of the map."""
+        classes = {o.id: o.object_class for o in inventory}
+
+        def parent(o) -> str:
+            # a thing that was seen is not inside something closed: "in" a closed cabinet by
+            # distance means beside it
+            p = o.parent_id
+            return "" if p and classes.get(p) in self.openable and p not in self.opened else p
+
+        self.objects = {
+            o.id: common_pb2.SceneObject(
+                id=o.id,
+                object_class=o.object_class,
+                x=o.x,
+                y=o.y,
+                z=o.z,
+                parent_id=parent(o),
+                is_open=o.id in self.opened,
+            )
+            for o in inventory
+        }
+        for oid, rid in self.placed.items():
+            self.move(oid, rid)
+
+    def move(self, oid: str, rid: str) -> None:
+        """Object oid is where receptacle rid is (both map ids, no slice suffix)."""
+        o, r = self.objects.get(oid), self.objects.get(rid)
+        if o is not None and r is not None:
+            o.x, o.y, o.z, o.parent_id = r.x, r.y, r.z, r.id
+
+    def target_of(self, sid: str) -> tuple[str, tuple[float, float, float]]:
+        """(class, mapped position) of a plan argument; a slice placeholder `<id>|<Class>` is a
+        piece of that class where the whole was."""
+        base, _, piece = sid.partition("|")
+        o = self.objects.get(base)
+        if o is None:
+            raise StepFailed(f"{sid} is not on the map")
+        return (piece or o.object_class), (o.x, o.y, o.z)
+
+    def acted(self, action: str, args: tuple[str, ...]) -> None:
+        """What a successful plan step changed."""
+        if action == "PickupObject":
+            self.holding = args[0]
+            self.placed.pop(args[0].partition("|")[0], None)
+        elif action == "PutObject":
+            self.holding = ""
+            oid, rid = args[0].partition("|")[0], args[1].partition("|")[0]
+            self.placed[oid] = rid
+            self.move(oid, rid)
+        elif action == "OpenObject":
+            self.opened.add(args[0])
+        elif action == "CloseObject":
+            self.opened.discard(args[0])
+
+    def scene(self, p) -> common_pb2.SceneDescription:
+        """The planner's view of the scene, with the agent at pose p."""
+        scene = common_pb2.SceneDescription(
+            holding_id=self.holding,
+            agent=common_pb2.AgentPose(x=p.x, y=p.y, z=p.z, rotation=p.rotation, horizon=p.horizon),
+        )
+        for o in self.objects.values():
+            scene.objects.append(o)
+        if self.holding and self.holding not in self.objects:
+            cls = self.holding.split("_")[0]
+            scene.objects.add(id=self.holding, object_class=cls, x=p.x, y=p.y, z=p.z)
+        return scene
+
+
+def grounding_classes(inventory, pickupable: frozenset[str]) -> tuple[str, ...]:
+    """Scene classes for parsing: the furniture and receptacles mapped (these are seen when
+    they are there), and every pickupable class at least twice, since small things may be out of
+    sight (inside a closed fridge) and must not be ruled out; as often as it was mapped when that
+    is more (the parser weighs candidates by their instance counts)."""
+    fixed = sorted({o.object_class for o in inventory} - pickupable)
+    mapped = Counter(o.object_class for o in inventory if o.object_class in pickupable)
+    return tuple(fixed) + tuple(c for c in sorted(pickupable) for _ in range(max(2, mapped[c])))

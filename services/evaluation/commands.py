@@ -1,0 +1,142 @@
+"""The evaluation's subcommands: replay, plan-eval, parse-eval, map-eval, topdown, bench (and
+eval and run, in episode_tools.py). Each is a function (args, config) -> exit code."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from ..common.output import write_json
+from .episode_tools import eval_command, run_command
+
+__all__ = ["bench", "eval_command", "map_eval", "parse_eval", "plan_eval", "replay", "run_command", "topdown"]
+
+
+def replay(args, config) -> int:
+    from .replay import replay as replay_split
+
+    report = replay_split(
+        Path(args.data),
+        config.alfred_path,
+        config.cache_path,
+        limit=args.limit,
+        sample=args.sample,
+        seed=args.seed,
+        render=args.render,
+    )
+    write_json(args.json, report)
+    summary = {k: report[k] for k in ("episodes", "success_rate", "goal_condition_rate", "steps_per_second")}
+    summary["by_task_type"] = {t: round(v["success_rate"], 4) for t, v in report["by_task_type"].items()}
+    summary["failure_causes"] = report["failure_causes"]
+    summary["receptacle_inference_agreement"] = round(report["receptacle_inference"]["agreement"], 4)
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
+def plan_eval(args, config) -> int:
+    from .plans import plan_eval as evaluate
+
+    if args.through_stack:
+        from ..planner.client import RemotePlanner
+
+        engine = RemotePlanner(config.planner.target)
+    else:
+        from ..planner.client import local_planner
+
+        config.planner.domains = str(Path(args.domains).resolve())
+        engine = local_planner(config, strict=True)
+    try:
+        report = evaluate(
+            engine,
+            Path(args.data),
+            config.alfred_path,
+            config.cache_path,
+            backend=args.backend,
+            timeout_s=args.timeout or config.planner.timeout_s,
+            limit=args.limit,
+        )
+    finally:
+        engine.close()
+    write_json(args.json, report)
+    print(json.dumps({k: v for k, v in report.items() if k != "failures"}, indent=2))
+    return 0
+
+
+def parse_eval(args, config) -> int:
+    from ..llm.commands import language_for
+    from .parses import parse_eval as evaluate
+
+    engine = language_for(args, config)
+    name = args.parser or config.llm.parser
+    report = evaluate(
+        lambda ins: engine.parse(ins, name),
+        name,
+        Path(args.data),
+        config.alfred_path,
+        inputs=args.inputs,
+        with_scene=not args.no_scene,
+        limit=args.limit,
+    )
+    report["through_stack"] = bool(args.through_stack)
+    write_json(args.json, report)
+    print(json.dumps({k: v for k, v in report.items() if k != "confusion"}, indent=2))
+    return 0
+
+
+def map_eval(args, config) -> int:
+    from .maps import map_eval as evaluate
+
+    if args.steps < 1:
+        raise ValueError("--steps must be at least 1")
+    report = evaluate(
+        Path(args.data),
+        config.alfred_path,
+        config.cache_path,
+        args.explore,
+        args.steps,
+        args.noise,
+        args.limit,
+        args.seed,
+        Path(args.png_dir) if args.png_dir else None,
+    )
+    write_json(args.json, report)
+    print(json.dumps({k: v for k, v in report.items() if k not in ("episodes_detail", "by_step")}, indent=2))
+    return 0
+
+
+def topdown(args, config) -> int:
+    from ..sim.scenes import draw_scene
+
+    draw_scene(Path(args.scene), config, Path(args.out), after_expert=args.after_expert)
+    print(f"wrote {args.out}")
+    return 0
+
+
+def bench(args, config) -> int:
+    out = Path(args.out) if args.out else Path("docs") / f"{args.target}.md"
+    if args.target == "world":
+        from .bench_world import bench_world
+
+        bench_world(config.alfred_path, config.cache_path, out)
+    elif args.target == "planner":
+        from .bench_planner import bench_planner
+
+        bench_planner(config, Path(args.domains) if args.domains else config.resolve(config.planner.domains), out)
+    elif args.target == "language":
+        from .bench_language import bench_language
+
+        bench_language(config, out)
+    elif args.target == "language-selection":
+        from .parser_selection import bench_language_selection
+
+        bench_language_selection(config, out)
+    elif args.target == "vision":
+        from .bench_vision import bench_vision
+
+        bench_vision(config, out)
+    else:
+        from .bench_learner import bench_learner
+
+        bench_learner(config, out)
+    print(f"wrote {out}")
+    return 0

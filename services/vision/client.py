@@ -1,0 +1,108 @@
+"""The vision service as other services and tools reach it: `local_map` (an in-process map of
+one episode, the default of every tool) or `RemoteMap` (the running service's map, fed with
+camera frames over the bus); both satisfy `common.contracts.MapView`."""
+
+from __future__ import annotations
+
+import time
+
+import grpc
+import numpy as np
+
+from ..common.bus import camera_key
+from ..common.grid import GridFrame
+from ..common.messages import AgentPose, CameraFrame
+from ..common.pb import vision_pb2, vision_pb2_grpc
+from ..common.rpc import channel
+from .mapping import MapFeed, MapSpec, SemanticMap
+
+
+def local_map(
+    classes, start_xz: tuple[float, float], receptacles: frozenset[str], placeable: frozenset[str]
+) -> MapFeed:
+    """A map of one episode, centred on where the agent starts."""
+    return MapFeed(SemanticMap(classes, start_xz), receptacles=receptacles, placeable=placeable)
+
+
+class RemoteMap:
+    """The vision service's map of this episode: frames go out on the bus; reads wait until the
+    service has taken in every frame sent, so decisions see the same map as in-process."""
+
+    def __init__(
+        self,
+        bus,
+        vision_target: str,
+        robot: str,
+        episode_id: str,
+        start_xz: tuple[float, float],
+        sync_timeout_s: float = 20.0,
+    ) -> None:
+        self.bus, self.robot, self.episode_id = bus, robot, episode_id
+        self.stub = vision_pb2_grpc.VisionStub(channel(vision_target))
+        self.key = vision_pb2.MapKey(robot=robot, episode_id=episode_id)
+        spec = MapSpec()
+        half = spec.extent_m / 2
+        self.frame = GridFrame(start_xz[0] - half, start_xz[1] - half, spec.cell_m, spec.size)
+        self.sent = 0
+        self.sync_timeout_s = sync_timeout_s
+
+    def update(self, obs) -> None:
+        if obs.depth is None:
+            return
+        p = obs.pose
+        self.bus.publish(
+            camera_key(self.robot),
+            CameraFrame(
+                self.robot,
+                self.episode_id,
+                obs.step,
+                AgentPose(p.x, p.y, p.z, p.rotation, p.horizon),
+                obs.depth.astype(np.float32),
+                obs.instance_ids.astype(np.int32),
+                dict(obs.classes),
+                time.time(),
+            ),
+        )
+        self.sent += 1
+
+    def _get(self, channel_name: str) -> vision_pb2.GetMapResponse:
+        deadline = time.monotonic() + self.sync_timeout_s
+        while True:
+            try:
+                resp = self.stub.GetMap(vision_pb2.GetMapRequest(key=self.key, channel=channel_name), timeout=10)
+                if resp.step >= self.sent:
+                    return resp
+            except grpc.RpcError as exc:
+                if exc.code() != grpc.StatusCode.NOT_FOUND:
+                    raise
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"the vision service has not taken in {self.sent} frames of {self.episode_id}")
+            time.sleep(0.005)
+
+    def _layer(self, channel_name: str) -> np.ndarray:
+        resp = self._get(channel_name)
+        return np.frombuffer(resp.data, dtype=np.uint8).reshape(resp.size, resp.size) > 0
+
+    def layers(self) -> tuple[np.ndarray, np.ndarray]:
+        return self._layer("obstacle"), self._layer("explored")
+
+    def class_layer(self, cls: str) -> np.ndarray:
+        try:
+            return self._layer(cls)
+        except grpc.RpcError as exc:
+            if exc.code() == grpc.StatusCode.INVALID_ARGUMENT:  # a class the map has no channel for
+                return np.zeros((self.frame.size, self.frame.size), dtype=bool)
+            raise
+
+    def inventory(self, on_threshold_m: float = 0.25):
+        self._get("explored")
+        resp = self.stub.GetInventory(
+            vision_pb2.GetInventoryRequest(key=self.key, on_threshold_m=on_threshold_m), timeout=30
+        )
+        return list(resp.scene.objects)
+
+    def reset(self) -> None:
+        try:
+            self.stub.Reset(vision_pb2.ResetRequest(key=self.key), timeout=10)
+        except grpc.RpcError:
+            pass
