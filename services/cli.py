@@ -261,24 +261,34 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if args.alfred_root:
         config.alfred_root = args.alfred_root
-    from .common.contracts import InstructionError
-    from .llm.backends import BackendError
-    from .llm.client import LlmServiceError
-
     try:
         if args.command == "serve":
             return serve(args, config)
         module, _, function = COMMANDS[args.command].partition(":")
         return getattr(importlib.import_module(f"{__package__}.{module}"), function)(args, config)
-    except InstructionError as exc:
-        print(f"htnlift {args.command}: {exc.code}: {exc}", file=sys.stderr)
-        return 2
-    except (FileNotFoundError, ValueError) as exc:  # bad input: a clear message, not a traceback
+    except Exception as exc:
+        code = _exit_code(exc)
+        if code is None:
+            raise
         print(f"htnlift {args.command}: {exc}", file=sys.stderr)
+        return code
+
+
+def _exit_code(exc: Exception) -> int | None:
+    """2 for bad input, 1 for a backend or service that failed; None: a bug, shown as is. (The
+    error types are imported here, not at start: the router and services must start fast.)"""
+    from .common.contracts import InstructionError
+    from .llm.backends import BackendError
+    from .llm.client import LlmServiceError
+
+    if isinstance(exc, InstructionError):
+        exc.args = (f"{exc.code}: {exc}",)
         return 2
-    except (BackendError, LlmServiceError) as exc:
-        print(f"htnlift {args.command}: {exc}", file=sys.stderr)
+    if isinstance(exc, (FileNotFoundError, ValueError)):  # bad input: a clear message, not a traceback
+        return 2
+    if isinstance(exc, (BackendError, LlmServiceError)):
         return 1
+    return None
 
 
 if __name__ == "__main__":
