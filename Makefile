@@ -4,11 +4,12 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STUBS  := services/common/pb/common_pb2.py
 
-.PHONY: help setup protos up down status lint test clean
+.PHONY: help setup protos panda up down status lint test clean
 .DEFAULT_GOAL := help
 
 help:
 	@echo "make setup   create $(VENV), install htnlift with its test extras, generate gRPC stubs"
+	@echo "make panda   build PANDA (parser, grounder, engine) from PANDA_SRC (default ../shared/vendor/pandapi) into ~/.cache/htnlift/panda"
 	@echo "make up      start the Zenoh router and the five services in the background (supervised)"
 	@echo "make down    stop them"
 	@echo "make status  health, pid, uptime and restarts of each service"
@@ -31,6 +32,9 @@ $(STUBS): $(wildcard protos/*.proto) $(VENV)/.installed
 
 protos: $(VENV)/.installed
 	$(BIN)/python -m htnlift.common.protogen
+
+panda:
+	bash deploy/panda/build.sh $(PANDA_SRC)
 
 up: setup
 	$(BIN)/htnlift up

@@ -211,6 +211,29 @@ def _parser() -> argparse.ArgumentParser:
     )
     bp.add_argument("--domains", default="", help="planner: the learned domains (default: planner.domains)")
     bp.add_argument("--out", help="the Markdown report (default docs/<target>.md)")
+    pl = sub.add_parser(
+        "plan",
+        help="plan any HDDL domain and problem (total order, IPC 2020 HDDL)",
+        description="Plans a user's own HDDL domain and problem with one backend under a hard deadline and "
+        "prints the plan in the IPC 2020 HTN plan format (primitive actions, root, and every decomposition). "
+        "Outcomes: PLAN, UNSOLVABLE, TIMEOUT, ERROR, or UNSUPPORTED with the construct the backend lacks. "
+        "Exit 0 on PLAN, 1 otherwise.",
+    )
+    pl.add_argument("domain", help="the domain file (.hddl)")
+    pl.add_argument("problem", help="the problem file (.hddl)")
+    pl.add_argument("--backend", default="", help="inprocess, aries or panda (default: planner.backend)")
+    pl.add_argument("--timeout", type=float, help="hard deadline, seconds (default: planner.timeout_s, 5)")
+    pl.add_argument("--out", help="write the plan here instead of printing it")
+    pl.add_argument("--through-stack", action="store_true", help="ask the running planner service (PlanHDDL)")
+    vf = sub.add_parser(
+        "verify",
+        help="check a plan with PANDA's verifier (pandaPIparser -v)",
+        description="Runs PANDA's independent verifier on a plan in the IPC 2020 HTN format and says valid, or "
+        "why not. Needs PANDA's binaries (`make panda`). Exit 0 when valid.",
+    )
+    vf.add_argument("domain", help="the domain file (.hddl)")
+    vf.add_argument("problem", help="the problem file (.hddl)")
+    vf.add_argument("plan", help="the plan file (IPC 2020 HTN plan format)")
     hp = sub.add_parser("health", help="exit 0 when a service answers SERVING (for container health checks)")
     hp.add_argument("service", choices=SERVICE_NAMES)
     hp.add_argument("--timeout", type=float, default=2.0)
@@ -230,6 +253,8 @@ COMMANDS = {
     "parse": "llm.commands:parse",
     "generate": "llm.commands:generate",
     "replay": "evaluation.commands:replay",
+    "plan": "planner.commands:plan",
+    "verify": "planner.commands:verify",
     "plan-eval": "evaluation.commands:plan_eval",
     "parse-eval": "evaluation.commands:parse_eval",
     "map-eval": "evaluation.commands:map_eval",

@@ -1,12 +1,15 @@
-"""The PANDA backend: its command line and its reading of the IPC 2020 plan format; a real run
-whenever PANDA's binaries are on the PATH (PANDA is not on any package registry)."""
+"""The PANDA backend: its command line and its reading of the IPC 2020 plan format and of its
+runs; real runs on the learned ALFRED schema with the binaries `make panda` builds (PANDA is on
+no package registry; the tests skip with the reason when it has not been built)."""
 
 from __future__ import annotations
 
+import time
+
 import pytest
 
-from htnlift.planner.backends import ERROR, PLAN, UNSOLVABLE
-from htnlift.planner.backends.panda import PandaBackend, find_panda, interpret_output, parse_ipc_plan
+from htnlift.planner.backends import ERROR, PLAN, TIMEOUT, UNSOLVABLE
+from htnlift.planner.backends.panda import PandaBackend, find_panda, interpret_run, parse_ipc_plan
 
 # the IPC 2020 HTN plan format, as pandaPIengine prints it (ids, actions, root, decompositions)
 IPC_PLAN = """Searching with ...
@@ -42,28 +45,32 @@ def test_reads_the_ipc_plan_format():
     assert tree[kids[1].children[0]].task == "pickup" and tree[kids[1].children[0]].method == ""
 
 
-def test_interprets_outcomes():
-    assert interpret_output(IPC_PLAN, 0, 0.1).outcome == PLAN
-    assert interpret_output("Grounding...\nProblem unsolvable\n", 0, 0.1).outcome == UNSOLVABLE
-    bad = interpret_output("Segmentation fault\n", 139, 0.1)
-    assert bad.outcome == ERROR and "139" in bad.reason
-    assert interpret_output("==>\n0 navigate\nroot x\n<==", 0, 0.1).outcome == ERROR  # malformed plan
+def test_interprets_runs():
+    plan = IPC_PLAN[IPC_PLAN.index("==>") :]
+    assert interpret_run(0, {"engine": "Found a solution"}, plan, 0.1).outcome == PLAN
+    unsolvable = interpret_run(0, {"grounder": "", "engine": "Problem is unsolvable"}, "", 0.1)
+    assert unsolvable.outcome == UNSOLVABLE
+    crashed = interpret_run(103, {"engine": "Segmentation fault"}, "", 0.1)
+    assert crashed.outcome == ERROR and "engine" in crashed.reason and "Segmentation" in crashed.reason
+    assert interpret_run(0, {}, "==>\n0 navigate\nroot x\n<==", 0.1).outcome == ERROR  # malformed plan
 
 
-def test_command_line(tmp_path):
+def test_command_line_writes_each_step_to_its_own_file(tmp_path):
     bins = {n: f"/opt/panda/{n}" for n in ("pandaPIparser", "pandaPIgrounder", "pandaPIengine")}
-    cmd = PandaBackend(bins).command(tmp_path)
+    cmd = PandaBackend(bins).command()
     assert cmd[:2] == ["bash", "-c"]
-    assert cmd[2] == (
-        '"/opt/panda/pandaPIparser" domain.hddl problem.hddl problem.parsed && '
-        '"/opt/panda/pandaPIgrounder" problem.parsed problem.psas && "/opt/panda/pandaPIengine" problem.psas'
-    )
+    script = cmd[2]
+    assert '"/opt/panda/pandaPIparser" domain.hddl problem.hddl problem.parsed > parser.log' in script
+    assert "\"/opt/panda/pandaPIengine\" '--gValue=none' '--heuristic=rc2(add)' problem.psas > engine.log" in script
+    assert '"/opt/panda/pandaPIparser" -c engine.log plan.txt' in script  # the plan converted, not read raw
     assert find_panda(str(tmp_path)) is None  # no binaries there
 
 
-@pytest.mark.skipif(find_panda() is None, reason="PANDA's binaries are not on the PATH")
-def test_real_panda_solves_a_problem(tmp_path):  # pragma: no cover - only where PANDA is installed
+@pytest.mark.skipif(find_panda() is None, reason="PANDA's binaries are missing: run `make panda`")
+def test_real_panda_solves_a_learned_schema_problem_and_its_actions_are_alfred_actions(tmp_path):
     from htnlift.common.alfred import load_ontology
+    from htnlift.common.alfred.hddl import EXECUTION
+    from htnlift.common.goal import FormalGoal
     from htnlift.planner.domains import parse_domain
     from htnlift.planner.problem import build_problem
 
@@ -75,5 +82,13 @@ def test_real_panda_solves_a_problem(tmp_path):  # pragma: no cover - only where
     d = write_domains(tmp_path / "v1", ont)
     dom = parse_domain(d / "pick_and_place_simple.hddl", "pick_and_place_simple", ont)
     req = _request()
-    res = PandaBackend(find_panda()).solve(dom, build_problem(req.goal, req.scene, dom.info, ont), 30)
+    backend = PandaBackend(find_panda())
+    res = backend.solve(dom, build_problem(FormalGoal.from_proto(req.goal), req.scene, dom.info, ont), 30)
     assert res.outcome == PLAN and res.actions
+    assert all(name in EXECUTION for name, _args in res.actions)  # no compiled pseudo-actions
+    assert res.tree[0].children  # the decomposition came back too
+    cut = build_problem(FormalGoal.from_proto(req.goal), req.scene, dom.info, ont)
+    cut.init = [f for f in cut.init if f[0] != "at"]  # the agent is nowhere: nothing can start
+    t0 = time.perf_counter()
+    hopeless = backend.solve(dom, cut, 2.0)  # PANDA's progression search seldom proves unsolvability
+    assert hopeless.outcome in (UNSOLVABLE, TIMEOUT) and time.perf_counter() - t0 < 2.5, hopeless.reason

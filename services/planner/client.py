@@ -9,7 +9,9 @@ from ..common.contracts import PlannerBusy, PlanOutcome
 from ..common.goal import as_proto
 from ..common.pb import planner_pb2, planner_pb2_grpc
 from ..common.rpc import channel
+from .backends.panda import parse_ipc_plan
 from .convert import from_response
+from .engine import HddlOutcome
 from .engine import make_engine as local_planner
 
 __all__ = ["PlannerBusy", "PlanOutcome", "RemotePlanner", "local_planner"]
@@ -36,6 +38,23 @@ class RemotePlanner:
             return PlanOutcome("ERROR", f"planner service: {exc.code().name} {exc.details()}", backend=backend)
         out = from_response(resp)
         self.default_backend = out.backend or self.default_backend
+        return out
+
+    def plan_hddl(self, domain: str, problem: str, backend: str = "", timeout_s: float = 0.0) -> HddlOutcome:
+        """A user's own HDDL domain and problem through the service's PlanHDDL."""
+        req = planner_pb2.PlanHDDLRequest(domain=domain, problem=problem, backend=backend, timeout_s=timeout_s)
+        try:
+            resp = self._stub.PlanHDDL(req, timeout=(timeout_s or 30.0) + self.margin, wait_for_ready=True)
+        except grpc.RpcError as exc:
+            if exc.code() == grpc.StatusCode.RESOURCE_EXHAUSTED:
+                raise PlannerBusy(exc.details()) from None
+            if exc.code() == grpc.StatusCode.INVALID_ARGUMENT:
+                raise ValueError(exc.details()) from None
+            return HddlOutcome("ERROR", f"planner service: {exc.code().name} {exc.details()}", backend)
+        out = HddlOutcome(planner_pb2.PlanOutcome.Name(resp.outcome), resp.reason, resp.backend, resp.plan)
+        if resp.plan:
+            out.actions = parse_ipc_plan(resp.plan)[0]
+        out.search_seconds = resp.search_seconds
         return out
 
     def close(self) -> None:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass, field
 
 from prometheus_client import Counter, Gauge, Histogram
 
@@ -36,6 +37,18 @@ OVERRUNS = Counter(
 )
 INFLIGHT = Gauge("htnlift_planner_inflight", "searches running now")
 MAX_BINDINGS = 3  # alternative role bindings tried after an unsolvable one
+
+
+@dataclass
+class HddlOutcome:
+    """The answer to a user's HDDL problem: the plan in the IPC 2020 HTN format when PLAN."""
+
+    outcome: str  # PLAN | UNSOLVABLE | TIMEOUT | ERROR | UNSUPPORTED
+    reason: str
+    backend: str
+    plan: str = ""
+    actions: list[tuple[str, tuple[str, ...]]] = field(default_factory=list)
+    search_seconds: float = 0.0
 
 
 def to_steps(actions, names: dict[str, str]) -> list[tuple[str, tuple[str, ...]]]:
@@ -151,6 +164,50 @@ class PlannerEngine:
                 if res.outcome != UNSOLVABLE:
                     return self._record(out, timeout_s, time.perf_counter() - start)
         return self._record(last, timeout_s, time.perf_counter() - start)
+
+    def plan_hddl(
+        self,
+        domain_text: str,
+        problem_text: str,
+        backend: str = "",
+        timeout_s: float = 0.0,
+        cancelled: Callable[[], bool] | None = None,
+    ) -> HddlOutcome:
+        """A user's own HDDL domain and problem, with the same slots, deadlines and metrics as
+        `plan` (domain label "hddl": user text never becomes a label)."""
+        from . import hddl
+
+        if not self._slots.acquire(blocking=False):
+            raise PlannerBusy("every search slot is busy")
+        INFLIGHT.inc()
+        name = backend or self.default_backend
+        timeout_s = timeout_s or self.default_timeout_s
+        start = time.perf_counter()
+        try:
+            chosen = self.backends.get(name)
+            if chosen is None:
+                out = HddlOutcome(ERROR, f"unknown backend {name!r}; have {', '.join(sorted(self.backends))}", name)
+            else:
+                res = hddl.solve(chosen, domain_text, problem_text, timeout_s, cancelled)
+                out = HddlOutcome(res.outcome, res.reason, name, actions=res.actions)
+                if res.outcome == PLAN:
+                    try:
+                        out.plan = hddl.ipc_plan(res.actions, res.tree, hddl.original_case(domain_text, problem_text))
+                    except ValueError as exc:
+                        out = HddlOutcome(ERROR, f"{name}: {exc}", name)
+        finally:
+            INFLIGHT.dec()
+            self._slots.release()
+        elapsed = time.perf_counter() - start
+        out.search_seconds = elapsed
+        SEARCH_SECONDS.labels(name, "hddl", out.outcome).observe(elapsed)
+        if out.outcome == TIMEOUT:
+            TIMEOUTS.labels(name, "hddl").inc()
+        elif out.outcome in (ERROR, "UNSUPPORTED"):
+            ERRORS.labels(name, "hddl").inc()
+        if elapsed > timeout_s + 1.0:
+            OVERRUNS.labels(name).inc()
+        return out
 
     def _record(self, out: PlanOutcome, timeout_s: float, elapsed: float) -> PlanOutcome:
         out.search_seconds = elapsed

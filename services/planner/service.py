@@ -13,6 +13,7 @@ from ..common.messages import DomainVersionAnnounced
 from ..common.pb import planner_pb2, planner_pb2_grpc
 from ..common.rpc import registration
 from ..common.service import ServiceContext, ServiceSpec
+from . import hddl
 from .convert import to_response
 from .domains import DomainError
 from .engine import PlannerEngine, make_engine
@@ -23,11 +24,15 @@ class PlannerServicer(planner_pb2_grpc.PlannerServicer):
         self.engine = engine
         self.default_timeout_s = default_timeout_s
 
-    def Plan(self, request, context):
+    def _timeout(self, request, context) -> float:
         timeout = request.timeout_s or self.default_timeout_s
         remaining = context.time_remaining()
         if remaining is not None:  # the caller's gRPC deadline bounds the search too
             timeout = min(timeout, max(remaining - 0.05, 0.01))
+        return timeout
+
+    def Plan(self, request, context):
+        timeout = self._timeout(request, context)
         if not request.goal.task_type:
             context.abort(grpc.StatusCode.INVALID_ARGUMENT, "goal.task_type is empty")
         try:
@@ -41,6 +46,34 @@ class PlannerServicer(planner_pb2_grpc.PlannerServicer):
         except PlannerBusy as exc:
             context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED, str(exc))
         return to_response(out)
+
+    def PlanHDDL(self, request, context):
+        timeout = self._timeout(request, context)
+        if request.backend and request.backend not in hddl.BACKENDS:
+            context.abort(
+                grpc.StatusCode.INVALID_ARGUMENT,
+                f"backend {request.backend!r}; backends are {', '.join(hddl.BACKENDS)}",
+            )
+        try:
+            hddl.check_text(request.domain, request.problem)
+        except hddl.Unsupported:
+            pass  # answered below as UNSUPPORTED, like any other construct a backend lacks
+        except ValueError as exc:
+            context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(exc))
+        try:
+            out = self.engine.plan_hddl(
+                request.domain, request.problem, request.backend, timeout, cancelled=lambda: not context.is_active()
+            )
+        except PlannerBusy as exc:
+            context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED, str(exc))
+        return planner_pb2.PlanHDDLResponse(
+            outcome=planner_pb2.PlanOutcome.Value(out.outcome),
+            reason=out.reason,
+            plan=out.plan,
+            search_seconds=out.search_seconds,
+            backend=out.backend,
+            actions=len(out.actions),
+        )
 
     def ListDomains(self, request, context):
         reg = self.engine.registry

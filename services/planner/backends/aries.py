@@ -119,14 +119,25 @@ class AriesBackend:
             self._idle.put(self._take())
 
     def solve(self, domain, problem, timeout_s: float, cancelled=None) -> SearchResult:
-        from unified_planning.grpc.generated import unified_planning_pb2 as proto
-
+        """A problem of a learned ALFRED domain (a LoadedDomain and a ProblemIR)."""
         start = time.perf_counter()
         try:
             up_problem = domain.to_up(problem)
-            request = proto.PlanRequest(problem=self._writer.convert(up_problem), engine_options={"optimal": "false"})
         except Exception as exc:  # a domain and problem that do not fit together
             return SearchResult(ERROR, f"cannot build the problem: {exc}", seconds=time.perf_counter() - start)
+        return self.solve_up(up_problem, timeout_s, cancelled, start)
+
+    def solve_up(self, up_problem, timeout_s: float, cancelled=None, start: float | None = None) -> SearchResult:
+        """Any unified-planning hierarchical problem; the deadline is start + timeout_s (start:
+        when the caller's clock started, default now)."""
+        from unified_planning.grpc.generated import unified_planning_pb2 as proto
+
+        start = time.perf_counter() if start is None else start
+        timeout_s = max(timeout_s, 0.001)
+        try:
+            request = proto.PlanRequest(problem=self._writer.convert(up_problem), engine_options={"optimal": "false"})
+        except Exception as exc:  # a construct the protocol cannot carry
+            return SearchResult(ERROR, f"cannot send the problem to Aries: {exc}", seconds=time.perf_counter() - start)
         server = self._take()
         call = server.stub.planOneShot.future(request, timeout=max(timeout_s - (time.perf_counter() - start), 0.001))
         deadline = start + timeout_s

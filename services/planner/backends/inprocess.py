@@ -105,7 +105,7 @@ def compile_domain(base) -> Compiled:
         )
     for m in base.methods:
         subs = []
-        for st in m.subtasks:
+        for st in total_order(m, f"method {m.name}"):
             target = st.task
             subs.append((target.name, tuple(_ref(x) for x in st.parameters)))
         c.methods.setdefault(m.achieved_task.task.name, []).append(
@@ -119,6 +119,19 @@ def compile_domain(base) -> Compiled:
             )
         )
     return c
+
+
+def total_order(network, what: str) -> list:
+    """The subtasks of a method or task network in their total order (`:ordered-subtasks`, or
+    `:subtasks` with `:ordering` constraints that order them all)."""
+    subs = list(network.subtasks)
+    if len(subs) < 2:
+        return subs
+    order = network.total_order()
+    if order is None:
+        raise ValueError(f"{what}: its subtasks are only partially ordered (total order only)")
+    by_id = {st.identifier: st for st in subs}
+    return [by_id[i] for i in order]
 
 
 class _Var:
@@ -188,6 +201,7 @@ class Search:
                     yield from join(i + 1, b)
                 return
             for fact in state:
+                self._tick()
                 if fact[0] != pred or len(fact) != len(vals) + 1:
                     continue
                 nb = b
@@ -217,15 +231,36 @@ class Search:
                 if isinstance(x, _Var) and x not in open_vars:
                     open_vars.append(x)
         for combo in itertools.product(*[self.by_type.get(v.type, []) for v in open_vars]):
+            self._tick()
             nb = {**b, **dict(zip(open_vars, combo))}
             if all(self._holds(g, env, nb, state) for g in rest):
                 yield nb
 
     # -- search ------------------------------------------------------------------------------
     def run(self, root: tuple[str, tuple[str, ...]]):
+        return self.run_network([root])
+
+    def run_network(self, tasks: list[tuple[str, tuple[str, ...]]]):
+        """(plan, tree, bindings) for the ordered initial tasks, or None. Every argument in the
+        tree is bound: one still open when the plan is found (nothing constrains it) takes the
+        first object of its type."""
         nodes: list[TreeNode] = [TreeNode("root", ())]
-        result = self._seek([(root[0], tuple(root[1]), 0)], {}, self.state0, [], nodes, 0)
-        return result
+        result = self._seek([(name, tuple(args), 0) for name, args in tasks], {}, self.state0, [], nodes, 0)
+        if result is None:
+            return None
+        plan, nodes, b = result
+        b = dict(b)
+        for n in nodes:
+            n.args = tuple(self._ground(a, b) for a in n.args)
+        return plan, nodes, b
+
+    def _ground(self, x, b: dict) -> str:
+        x = self._val(x, b)
+        if isinstance(x, _Var):
+            pick = (self.by_type.get(x.type) or [""])[0]
+            b[x] = pick
+            return pick
+        return str(x)
 
     def _tick(self) -> None:
         self.expansions += 1
@@ -253,6 +288,7 @@ class Search:
                 else:
                     choices, opens = [()], []
                 for combo in choices:
+                    self._tick()
                     fb = {**nb, **dict(zip(opens, combo))}
                     g = tuple(self._val(a, fb) for a in args)
                     genv = {f"?{p}": a for (p, _t), a in zip(act.params, g)}
@@ -289,7 +325,7 @@ class Search:
                 continue
             for mb in self._bindings(m.pre, env, nb, state):
                 idx = len(nodes)
-                nodes.append(TreeNode(name, tuple(str(self._val(a, mb)) for a in args), m.name))
+                nodes.append(TreeNode(name, tuple(self._val(a, mb) for a in args), m.name))  # bound at the end
                 nodes[parent].children.append(idx)
                 subs = [(t, tuple(env.get(x, x) for x in xs), idx) for t, xs in m.subtasks]
                 found = self._seek(subs + rest, mb, state, plan, nodes, depth + 1)
@@ -329,7 +365,7 @@ class InProcessBackend:
             init = {(p, *a) for p, a in problem.init}
             goals = [(p, *a) for p, a in problem.goals]
             search = Search(comp, problem.objects, init, goals, start + timeout_s)
-            found = search.run(problem.task)
+            found = search.run_network([problem.task])
         except _Deadline:
             return SearchResult(
                 TIMEOUT, f"no plan within {timeout_s:.3g} s; search stopped", seconds=time.perf_counter() - start
@@ -346,3 +382,20 @@ class InProcessBackend:
 
     def close(self) -> None:
         self._compiled.clear()
+
+
+def search_tasks(comp: Compiled, objects, init, goals, tasks, deadline: float) -> SearchResult:
+    """Any total-order problem: the initial tasks in order, goal facts (may be none) checked at
+    the end."""
+    start = time.perf_counter()
+    try:
+        found = Search(comp, objects, set(init), list(goals), deadline).run_network(tasks)
+    except _Deadline:
+        return SearchResult(TIMEOUT, "no plan by the deadline; search stopped", seconds=time.perf_counter() - start)
+    except RecursionError as exc:
+        return SearchResult(ERROR, f"in-process planner: {exc}", seconds=time.perf_counter() - start)
+    seconds = time.perf_counter() - start
+    if found is None:
+        return SearchResult(UNSOLVABLE, "in-process planner: no decomposition of the tasks", seconds=seconds)
+    plan, nodes, _b = found
+    return SearchResult(PLAN, "", [(n, tuple(str(x) for x in a)) for n, a in plan], nodes, seconds)

@@ -1,8 +1,11 @@
-"""PANDA (pandaPIparser, pandaPIgrounder, pandaPIengine), the dissertation's planner: used when
-its binaries are configured (`planner.panda_bin_dir`) or on the PATH. PANDA is not on any
-package registry. The three steps run as one process group, killed at the deadline.
+"""PANDA (pandaPIparser, pandaPIgrounder, pandaPIengine), the dissertation's planner, as entered
+in the IPC 2023 HTN track. It is built from source by `make panda` (deploy/panda/build.sh) into
+a cache outside the clone; `planner.panda_bin_dir`, the PATH, or that cache supply the binaries.
 
-The engine prints a plan in the IPC 2020 HTN format between `==>` and `<==`:
+One search runs parse, ground, search and plan conversion as one process group, killed at the
+deadline. Output goes to files, not pipes, so a verbose engine can never block on a full pipe.
+The engine's raw plan names compiled artefacts (method-precondition pseudo-actions), so it is
+converted by `pandaPIparser -c` into the IPC 2020 HTN plan format, which is read here:
 
     ==>
     0 navigate start countertop_1
@@ -26,17 +29,27 @@ from pathlib import Path
 from . import ERROR, PLAN, TIMEOUT, UNSOLVABLE, SearchResult, TreeNode
 
 BINARIES = ("pandaPIparser", "pandaPIgrounder", "pandaPIengine")
+# where `make panda` puts its build (<cache>/<source hash>/bin, <cache>/current the last one)
+PANDA_CACHE = Path(os.environ.get("HTNLIFT_PANDA_CACHE", "~/.cache/htnlift/panda")).expanduser()
+# The engine's search, chosen by measurement (docs/hddl.md): greedy best-first search on the
+# relaxed composition heuristic rc2 with add, PANDA's IPC 2023 agile configuration.
+ENGINE_ARGS = ("--gValue=none", "--heuristic=rc2(add)")
+MAX_OUTPUT_BYTES = 4 << 20  # of a log or plan read back; more is cut (a plan is far smaller)
 
 
 def find_panda(bin_dir: str = "") -> dict[str, str] | None:
-    """The three binaries, from bin_dir or the PATH; None when any is missing."""
-    found = {}
-    for name in BINARIES:
-        path = str(Path(bin_dir) / name) if bin_dir else shutil.which(name)
-        if not path or not os.access(path, os.X_OK):
-            return None
-        found[name] = path
-    return found
+    """The three binaries: from bin_dir when it is set, else the PATH, else the build cache;
+    None when any is missing."""
+
+    def complete(paths: dict[str, str | None]) -> dict[str, str] | None:
+        ok = all(p and os.access(p, os.X_OK) for p in paths.values())
+        return {k: str(v) for k, v in paths.items()} if ok else None
+
+    if bin_dir:
+        return complete({n: str(Path(bin_dir) / n) for n in BINARIES})
+    return complete({n: shutil.which(n) for n in BINARIES}) or complete(
+        {n: str(PANDA_CACHE / "current" / "bin" / n) for n in BINARIES}
+    )
 
 
 def parse_ipc_plan(text: str) -> tuple[list[tuple[str, tuple[str, ...]]], list[TreeNode]]:
@@ -82,57 +95,91 @@ def parse_ipc_plan(text: str) -> tuple[list[tuple[str, tuple[str, ...]]], list[T
 class PandaBackend:
     name = "panda"
 
-    def __init__(self, binaries: dict[str, str]):
+    def __init__(self, binaries: dict[str, str], engine_args: tuple[str, ...] = ENGINE_ARGS):
         self.bin = binaries
+        self.engine_args = tuple(engine_args)
 
-    def command(self, workdir: Path) -> list[str]:
+    def command(self) -> list[str]:
+        """Parse, ground, search, convert: each step's output in its own file of the work dir."""
         p, g, e = (self.bin[n] for n in BINARIES)
+        engine = " ".join(f"'{a}'" for a in self.engine_args)
         script = (
-            f'"{p}" domain.hddl problem.hddl problem.parsed && "{g}" problem.parsed problem.psas && "{e}" problem.psas'
+            f'"{p}" domain.hddl problem.hddl problem.parsed > parser.log 2>&1 || exit 101\n'
+            f'"{g}" -q problem.parsed problem.psas > grounder.log 2>&1 || exit 102\n'
+            f'"{e}" {engine} problem.psas > engine.log 2>&1 || exit 103\n'
+            f'grep -q "^==>" engine.log || exit 0\n'
+            f'"{p}" -c engine.log plan.txt > convert.log 2>&1 || exit 104\n'
         )
         return ["bash", "-c", script]
 
     def solve(self, domain, problem, timeout_s: float, cancelled=None) -> SearchResult:
+        """A problem of a learned ALFRED domain (a LoadedDomain and a ProblemIR)."""
+        return self.solve_text(domain.text, problem.to_hddl(domain.info.name), timeout_s, cancelled)
+
+    def solve_text(self, domain_text: str, problem_text: str, timeout_s: float, cancelled=None) -> SearchResult:
+        """Any HDDL domain and problem, as text."""
         start = time.perf_counter()
         with tempfile.TemporaryDirectory(prefix="htnlift-panda-") as tmp:
             work = Path(tmp)
-            (work / "domain.hddl").write_text(domain.text)
-            (work / "problem.hddl").write_text(problem.to_hddl(domain.info.name))
+            (work / "domain.hddl").write_text(domain_text)
+            (work / "problem.hddl").write_text(problem_text)
             proc = subprocess.Popen(
-                self.command(work),
+                self.command(),
                 cwd=work,
                 stdin=subprocess.DEVNULL,
-                stdout=subprocess.PIPE,
-                stderr=subprocess.STDOUT,
-                text=True,
-                start_new_session=True,
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+                start_new_session=True,  # its own process group: killed as one
             )
             deadline = start + timeout_s
-            while proc.poll() is None:
-                if time.perf_counter() >= deadline or (cancelled is not None and cancelled()):
+            try:
+                while proc.poll() is None:
+                    if cancelled is not None and cancelled():
+                        return SearchResult(ERROR, "cancelled by the caller", seconds=time.perf_counter() - start)
+                    if time.perf_counter() >= deadline:
+                        return SearchResult(
+                            TIMEOUT,
+                            f"no plan within {timeout_s:.3g} s; search killed",
+                            seconds=time.perf_counter() - start,
+                        )
+                    time.sleep(0.005)
+            finally:
+                if proc.poll() is None:
                     os.killpg(proc.pid, signal.SIGKILL)
                     proc.wait()
-                    why = (
-                        "cancelled by the caller"
-                        if cancelled is not None and cancelled()
-                        else f"no plan within {timeout_s:.3g} s; search killed"
-                    )
-                    return SearchResult(TIMEOUT if "killed" in why else ERROR, why, seconds=time.perf_counter() - start)
-                time.sleep(0.005)
-            out = proc.stdout.read() if proc.stdout else ""
-        seconds = time.perf_counter() - start
-        return interpret_output(out, proc.returncode, seconds)
+            seconds = time.perf_counter() - start
+            logs = {name: _read(work / f"{name}.log") for name in ("parser", "grounder", "engine", "convert")}
+            plan = _read(work / "plan.txt")
+        return interpret_run(proc.returncode, logs, plan, seconds)
+
+    def close(self) -> None:
+        """Nothing outlives a search: each runs in its own process group, killed at its end."""
 
 
-def interpret_output(out: str, returncode: int, seconds: float) -> SearchResult:
-    if "==>" in out:
+def _read(path: Path) -> str:
+    try:
+        with path.open("rb") as fh:
+            return fh.read(MAX_OUTPUT_BYTES).decode(errors="replace")
+    except FileNotFoundError:
+        return ""
+
+
+def _tail(text: str, lines: int = 3) -> str:
+    return " ".join(text.strip().splitlines()[-lines:])[:300]
+
+
+def interpret_run(returncode: int, logs: dict[str, str], plan: str, seconds: float) -> SearchResult:
+    """The outcome of one run from its exit code, its logs and the converted plan."""
+    step = {101: "parser", 102: "grounder", 103: "engine", 104: "convert"}.get(returncode)
+    if step is not None:
+        return SearchResult(ERROR, f"PANDA's {step} exited with an error: {_tail(logs[step])}", seconds=seconds)
+    if "==>" in plan:
         try:
-            actions, tree = parse_ipc_plan(out)
+            actions, tree = parse_ipc_plan(plan)
         except (ValueError, IndexError) as exc:
             return SearchResult(ERROR, f"cannot read PANDA's plan: {exc}", seconds=seconds)
         return SearchResult(PLAN, "", actions, tree, seconds)
-    low = out.lower()
-    if "unsolvable" in low or "no solution" in low:
+    said = (logs.get("grounder", "") + logs.get("engine", "")).lower()
+    if "unsolvable" in said or "no solution" in said:
         return SearchResult(UNSOLVABLE, "PANDA: proven unsolvable", seconds=seconds)
-    tail = " ".join(out.strip().splitlines()[-3:])[:300]
-    return SearchResult(ERROR, f"PANDA exited with {returncode}: {tail}", seconds=seconds)
+    return SearchResult(ERROR, f"PANDA gave no plan: {_tail(logs.get('engine', ''))}", seconds=seconds)

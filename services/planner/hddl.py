@@ -1,0 +1,260 @@
+"""Any HDDL domain and problem (total order, IPC 2020 HDDL), not only the learned ALFRED ones:
+read, planned by any backend under a hard deadline, and the plan written in the IPC 2020 HTN
+plan format (primitive actions, `root`, and every decomposition `task args -> method subtasks`)
+that PANDA's verifier reads.
+
+- `inprocess` reads the files with unified-planning and searches in a child process of a
+  fork server, killed at the deadline (pure Python cannot be interrupted from outside);
+- `aries` reads them with unified-planning and searches in its own killable server;
+- `panda` reads the text itself (so it takes HDDL that unified-planning refuses).
+
+What a backend cannot take (a partial-order network, a `forall` goal, a name that is both a
+type and an object) is UNSUPPORTED with the construct named, never a crash."""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import re
+import signal
+import subprocess
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from ..common.contracts import ERROR, TIMEOUT, TreeNode
+from .backends import SearchResult
+from .backends.inprocess import total_order
+
+UNSUPPORTED = "UNSUPPORTED"
+BACKENDS = ("inprocess", "aries", "panda")
+MAX_TEXT_BYTES = 16 << 20  # a domain or a problem; IPC 2020's largest problems are under 4 MiB
+CHILD_GRACE_S = 0.2  # the in-process child gets this long past its deadline to report, then is killed
+
+
+class Unsupported(ValueError):
+    """The input uses a construct the backend does not support; the message names it."""
+
+
+def domain_name(text: str) -> str:
+    m = re.search(r"\(\s*define\s*\(\s*domain\s+([^\s()]+)", text, re.I)
+    return m.group(1).lower() if m else ""
+
+
+def check_text(domain_text: str, problem_text: str) -> None:
+    """Refuse what no backend should parse: empty or oversized input."""
+    for what, text in (("domain", domain_text), ("problem", problem_text)):
+        if not text.strip():
+            raise ValueError(f"the {what} is empty")
+        if len(text.encode()) > MAX_TEXT_BYTES:
+            raise ValueError(f"the {what} has {len(text.encode())} bytes; the limit is {MAX_TEXT_BYTES}")
+
+
+def read_up(domain_text: str, problem_text: str):
+    """The unified-planning HierarchicalProblem of the two texts."""
+    from unified_planning.io import PDDLReader
+
+    from .domains import _quiet_up
+
+    _quiet_up()
+    import unified_planning.shortcuts as ups
+
+    ups.get_environment().error_used_name = False  # HDDL allows a type and an object of one name
+    with tempfile.TemporaryDirectory(prefix="htnlift-hddl-") as tmp:
+        d, p = Path(tmp) / "domain.hddl", Path(tmp) / "problem.hddl"
+        d.write_text(domain_text)
+        p.write_text(problem_text)
+        try:
+            return PDDLReader().parse_problem(str(d), str(p))
+        except Exception as exc:  # the reader's own words name the construct
+            raise Unsupported(f"unified-planning's HDDL reader refuses it: {type(exc).__name__}: {exc}") from None
+
+
+@dataclass
+class GroundProblem:
+    """What the in-process search takes: objects, initial facts, goal facts, the initial tasks."""
+
+    objects: list[tuple[str, str]]
+    init: set[tuple[str, ...]]
+    goals: list[tuple[str, ...]]
+    tasks: list[tuple[str, tuple[str, ...]]]
+
+
+def ground_problem(up) -> GroundProblem:
+    objects = [(o.name, o.type.name) for o in up.all_objects]
+    init = set()
+    for fluent, value in up.explicit_initial_values.items():
+        if not fluent.is_fluent_exp() or not value.is_bool_constant():
+            raise Unsupported(f"an initial value that is not a boolean fact: {fluent} = {value}")
+        if value.bool_constant_value():
+            init.add((fluent.fluent().name, *(str(a) for a in fluent.args)))
+    goals = []
+    for g in up.goals:
+        for atom in g.args if g.is_and() else [g]:
+            if not atom.is_fluent_exp() or not all(a.is_object_exp() for a in atom.args):
+                kind = "forall" if atom.is_forall() else "exists" if atom.is_exists() else str(atom)
+                raise Unsupported(f"a goal that is not a conjunction of ground facts: {kind}")
+            goals.append((atom.fluent().name, *(str(a) for a in atom.args)))
+    if up.task_network.variables:
+        raise Unsupported("an initial task network with parameters")
+    try:
+        ordered = total_order(up.task_network, "the initial task network")
+    except ValueError as exc:
+        raise Unsupported(str(exc)) from None
+    tasks = [(st.task.name, tuple(str(a) for a in st.parameters)) for st in ordered]
+    return GroundProblem(objects, init, goals, tasks)
+
+
+def _inprocess(domain_text: str, problem_text: str, timeout_s: float, send) -> None:
+    """The child's work: read, compile and search, then send (outcome, reason, actions, tree)."""
+    from .backends.inprocess import compile_domain, search_tasks
+
+    start = time.perf_counter()
+    try:
+        up = read_up(domain_text, problem_text)
+        try:
+            comp = compile_domain(up)
+        except ValueError as exc:
+            raise Unsupported(str(exc)) from None
+        gp = ground_problem(up)
+        res = search_tasks(comp, gp.objects, gp.init, gp.goals, gp.tasks, start + timeout_s)
+        send((res.outcome, res.reason, res.actions, [(n.task, n.args, n.method, n.children) for n in res.tree]))
+    except Unsupported as exc:
+        send((UNSUPPORTED, str(exc), [], []))
+    except Exception as exc:  # a bug or a malformed input: an answer, not a dead child
+        send((ERROR, f"in-process planner: {type(exc).__name__}: {exc}", [], []))
+
+
+def _child(domain_text: str, problem_text: str, timeout_s: float, conn) -> None:
+    os.setpgid(0, 0)
+    _inprocess(domain_text, problem_text, timeout_s, conn.send)
+    conn.close()
+
+
+_CONTEXT = None
+
+
+def _context():
+    """A fork server, started once: children forked from it carry no gRPC threads."""
+    global _CONTEXT
+    if _CONTEXT is None:
+        ctx = multiprocessing.get_context("forkserver")
+        ctx.set_forkserver_preload(
+            ["htnlift.planner.hddl", "htnlift.planner.backends.inprocess", "unified_planning.io"]
+        )
+        _CONTEXT = ctx
+    return _CONTEXT
+
+
+def solve_inprocess(domain_text: str, problem_text: str, timeout_s: float, cancelled=None) -> SearchResult:
+    start = time.perf_counter()
+    ctx = _context()
+    parent, child = ctx.Pipe(duplex=False)
+    proc = ctx.Process(target=_child, args=(domain_text, problem_text, timeout_s, child), daemon=True)
+    proc.start()
+    child.close()
+    deadline = start + timeout_s
+    try:
+        while True:
+            if parent.poll(0.005):
+                try:
+                    outcome, reason, actions, tree = parent.recv()
+                except EOFError:
+                    return SearchResult(ERROR, "the in-process search died", seconds=time.perf_counter() - start)
+                nodes = [TreeNode(t, tuple(a), m, list(c)) for t, a, m, c in tree]
+                return SearchResult(
+                    outcome, reason, [(n, tuple(a)) for n, a in actions], nodes, time.perf_counter() - start
+                )
+            if cancelled is not None and cancelled():
+                return SearchResult(ERROR, "cancelled by the caller", seconds=time.perf_counter() - start)
+            if time.perf_counter() > deadline + CHILD_GRACE_S or not proc.is_alive() and not parent.poll(0):
+                why = f"no plan within {timeout_s:.3g} s; search killed" if proc.is_alive() else "the search died"
+                return SearchResult(TIMEOUT if proc.is_alive() else ERROR, why, seconds=time.perf_counter() - start)
+    finally:
+        if proc.is_alive():
+            try:
+                os.killpg(proc.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+        proc.join(timeout=1)
+        parent.close()
+
+
+def solve(backend, domain_text: str, problem_text: str, timeout_s: float, cancelled=None) -> SearchResult:
+    """One search of any HDDL problem by backend (an object with `name`), within timeout_s."""
+    start = time.perf_counter()
+    try:
+        check_text(domain_text, problem_text)
+        if backend.name == "panda":
+            return backend.solve_text(domain_text, problem_text, timeout_s, cancelled)
+        if backend.name == "inprocess":
+            return solve_inprocess(domain_text, problem_text, timeout_s, cancelled)
+        up = read_up(domain_text, problem_text)
+        left = timeout_s - (time.perf_counter() - start)
+        if left <= 0:
+            return SearchResult(
+                TIMEOUT, f"reading the problem took the whole {timeout_s:.3g} s", seconds=time.perf_counter() - start
+            )
+        return backend.solve_up(up, left, cancelled)
+    except Unsupported as exc:
+        return SearchResult(UNSUPPORTED, str(exc), seconds=time.perf_counter() - start)
+
+
+# the IPC 2020 HTN plan format --------------------------------------------------------------
+
+
+def original_case(*texts: str):
+    """unified-planning lowercases names, PANDA's verifier does not: each name back as written."""
+    spelled: dict[str, str] = {}
+    for text in texts:
+        for word in re.findall(r"[A-Za-z][\w\-]*", text):
+            spelled.setdefault(word.lower(), word)
+    return lambda name: spelled.get(name.lower(), name)
+
+
+def ipc_plan(actions: list[tuple[str, tuple[str, ...]]], tree: list[TreeNode], spell=lambda name: name) -> str:
+    """The plan as PANDA's verifier reads it: primitives numbered in plan order, then the
+    compound tasks; `root` names the top tasks. tree[0] is the root; leaves are primitives, and
+    a depth-first walk meets them in plan order (total order). spell: each name as written."""
+    leaves: list[int] = []
+
+    def walk(i: int) -> None:
+        for c in tree[i].children:
+            if tree[c].method or tree[c].children:
+                walk(c)
+            else:
+                leaves.append(c)
+
+    walk(0)
+    if [(tree[i].task, tuple(tree[i].args)) for i in leaves] != [(a, tuple(x)) for a, x in actions]:
+        raise ValueError("the decomposition tree's primitives are not the plan's actions")
+    ids = {node: k for k, node in enumerate(leaves)}
+    for i in range(1, len(tree)):
+        if i not in ids:
+            ids[i] = len(ids)
+    lines = ["==>"]
+    lines += [" ".join([str(k), *map(spell, (a, *x))]) for k, (a, x) in enumerate(actions)]
+    lines.append(" ".join(["root", *(str(ids[c]) for c in tree[0].children)]))
+    for i in sorted((i for i in range(1, len(tree)) if i not in leaves), key=lambda i: ids[i]):
+        n = tree[i]
+        head = map(spell, (n.task, *n.args, "->", n.method))
+        lines.append(" ".join([str(ids[i]), *head, *(str(ids[c]) for c in n.children)]))
+    lines.append("<==")
+    return "\n".join(lines) + "\n"
+
+
+def verify(parser_bin: str, domain: Path, problem: Path, plan: Path, timeout_s: float = 120.0) -> tuple[bool, str]:
+    """PANDA's verifier (`pandaPIparser -v`) on a plan: (valid, what it said)."""
+    try:
+        run = subprocess.run(
+            [parser_bin, "-v", str(domain), str(problem), str(plan)],
+            capture_output=True,
+            text=True,
+            timeout=timeout_s,
+            start_new_session=True,
+        )
+    except subprocess.TimeoutExpired:
+        return False, f"the verifier did not answer within {timeout_s:.0f} s"
+    said = re.sub(r"\x1b\[[0-9;]*m", "", (run.stdout + run.stderr)[-4000:])  # it colours its verdict
+    return "Plan verification result: true" in said, said.strip()

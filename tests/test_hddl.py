@@ -1,0 +1,196 @@
+"""Any HDDL problem: IPC 2020 domains planned by every backend, each plan checked by PANDA's
+independent verifier; constructs a backend lacks answered UNSUPPORTED with their name; the
+in-process search killed at its deadline; `htnlift plan` and `verify`; PlanHDDL through a
+running planner service, with its limits."""
+
+from __future__ import annotations
+
+import multiprocessing
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import grpc
+import pytest
+
+from htnlift.common.config import load_config
+from htnlift.common.pb import planner_pb2, planner_pb2_grpc
+from htnlift.planner import hddl
+from htnlift.planner.backends.panda import find_panda
+from htnlift.planner.engine import make_engine
+
+from .helpers import PROJECT_ROOT, clean_env, spawn, stop, wait_serving, write_stack_config
+
+IPC = PROJECT_ROOT.parent / "shared" / "ipc2020" / "total-order"
+needs_ipc = pytest.mark.skipif(not IPC.is_dir(), reason=f"the IPC 2020 domains are not at {IPC}")
+needs_panda = pytest.mark.skipif(find_panda() is None, reason="PANDA's binaries are missing: run `make panda`")
+pytestmark = [needs_ipc, pytest.mark.timeout(600)]
+BACKENDS = ("inprocess", "aries", "panda")
+
+FORALL_DOMAIN = """(define (domain tiny) (:requirements :typing :hierarchy :universal-preconditions)
+  (:types thing) (:predicates (done ?x - thing))
+  (:task finish :parameters (?x - thing))
+  (:method finish-it :parameters (?x - thing) :task (finish ?x) :ordered-subtasks (and (mark ?x)))
+  (:action mark :parameters (?x - thing) :precondition () :effect (done ?x)))"""
+FORALL_PROBLEM = """(define (problem p) (:domain tiny) (:objects a b - thing)
+  (:htn :ordered-subtasks (and (finish a))) (:init) (:goal (forall (?x - thing) (done ?x))))"""
+PARTIAL_DOMAIN = FORALL_DOMAIN.replace(
+    ":ordered-subtasks (and (mark ?x))", ":subtasks (and (t1 (mark ?x)) (t2 (mark ?x)))"
+)
+PARTIAL_PROBLEM = FORALL_PROBLEM.replace("(:goal (forall (?x - thing) (done ?x)))", "(:goal (done a))")
+
+
+def _files(domain: str, problem: str) -> tuple[Path, Path]:
+    return IPC / domain / "domain.hddl", IPC / domain / problem
+
+
+@pytest.fixture(scope="module")
+def engine():
+    eng = make_engine(load_config(None, env={}))
+    yield eng
+    eng.close()
+
+
+def _plan(engine, backend: str, d: Path, p: Path, timeout_s: float = 20.0):
+    return engine.plan_hddl(d.read_text(), p.read_text(), backend, timeout_s)
+
+
+@needs_panda
+@pytest.mark.parametrize(
+    "domain,problem",
+    [("Childsnack", "p01.hddl"), ("Depots", "p01.hddl"), ("Barman-BDI", "pfile01.hddl"), ("Transport", "pfile01.hddl")],
+)
+def test_every_backend_plans_and_the_verifier_accepts_every_plan(engine, tmp_path, domain, problem):
+    d, p = _files(domain, problem)
+    verifier = find_panda()["pandaPIparser"]
+    for backend in BACKENDS:
+        out = _plan(engine, backend, d, p)
+        assert out.outcome == "PLAN", (backend, out.reason)
+        plan = tmp_path / f"{backend}.plan"
+        plan.write_text(out.plan)
+        ok, said = hddl.verify(verifier, d, p, plan)
+        assert ok, (backend, said[-1500:])
+        assert out.actions and out.plan.startswith("==>") and "\nroot " in out.plan
+
+
+def test_the_in_process_tree_carries_no_unbound_variable(engine):
+    """Depots' methods have parameters only a later primitive binds: each is bound in the tree."""
+    d, p = _files("Depots", "p01.hddl")
+    out = _plan(engine, "inprocess", d, p)
+    assert out.outcome == "PLAN"
+    objects = set(p.read_text().lower().split())
+    for line in out.plan.splitlines():
+        if "->" in line:
+            args = line.split("->")[0].split()[2:]
+            assert all(a.lower() in objects or a.lower().startswith(("truck", "hoist")) for a in args), line
+            assert not any(a.startswith("_") for a in args), line
+
+
+@pytest.mark.parametrize("backend", ["inprocess", "aries"])
+def test_constructs_a_backend_lacks_are_unsupported_and_named(engine, backend):
+    out = engine.plan_hddl(FORALL_DOMAIN, FORALL_PROBLEM, backend, 10)
+    if backend == "inprocess":
+        assert out.outcome == "UNSUPPORTED" and "forall" in out.reason
+    else:  # Aries may take the quantified goal; then no plan reaches it (only a is marked)
+        assert out.outcome in ("UNSUPPORTED", "UNSOLVABLE", "ERROR"), out.reason
+    partial = engine.plan_hddl(PARTIAL_DOMAIN, PARTIAL_PROBLEM, "inprocess", 10)
+    assert partial.outcome == "UNSUPPORTED" and "partially ordered" in partial.reason
+    broken = engine.plan_hddl("(define (domain", PARTIAL_PROBLEM, backend, 10)
+    assert broken.outcome == "UNSUPPORTED" and "reader" in broken.reason
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_no_search_outlives_its_deadline(engine, backend):
+    if backend == "panda" and find_panda() is None:
+        pytest.skip("PANDA's binaries are missing: run `make panda`")
+    d, p = _files("Hiking", "p01.hddl")  # the in-process planner and Aries find nothing here for minutes
+    t0 = time.perf_counter()
+    out = _plan(engine, backend, d, p, timeout_s=1.0)
+    took = time.perf_counter() - t0
+    assert took < 1.5, (backend, took, out.outcome)
+    assert out.outcome in ("TIMEOUT", "PLAN"), out.reason
+    assert not [c for c in multiprocessing.active_children() if c.is_alive()]
+
+
+def test_htnlift_plan_and_verify_on_the_command_line(tmp_path):
+    d, p = _files("Childsnack", "p01.hddl")
+    out = tmp_path / "plan.txt"
+    run = subprocess.run(
+        [sys.executable, "-m", "htnlift.cli", "plan", str(d), str(p), "--backend", "inprocess", "--out", str(out)],
+        cwd=PROJECT_ROOT,
+        env=clean_env(),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert run.returncode == 0 and "PLAN (inprocess" in run.stderr, run.stderr
+    assert out.read_text().startswith("==>")
+    missing = subprocess.run(
+        [sys.executable, "-m", "htnlift.cli", "plan", str(d), str(tmp_path / "none.hddl")],
+        cwd=PROJECT_ROOT,
+        env=clean_env(),
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert missing.returncode == 2 and "is not a file" in missing.stderr
+    if find_panda() is None:
+        return
+    ok = subprocess.run(
+        [sys.executable, "-m", "htnlift.cli", "verify", str(d), str(p), str(out)],
+        cwd=PROJECT_ROOT,
+        env=clean_env(),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert ok.returncode == 0 and ok.stdout.startswith("valid"), ok.stdout + ok.stderr
+    bad = tmp_path / "bad.txt"
+    bad.write_text(out.read_text().replace("\nroot", "\n999 make_sandwich sandw1 bread1 content1\nroot", 1))
+    no = subprocess.run(
+        [sys.executable, "-m", "htnlift.cli", "verify", str(d), str(p), str(bad)],
+        cwd=PROJECT_ROOT,
+        env=clean_env(),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert no.returncode == 1 and no.stdout.startswith("invalid"), no.stdout
+
+
+@pytest.fixture
+def planner(tmp_path):
+    path, cfg = write_stack_config(tmp_path, planner={"domains": str(tmp_path / "none"), "timeout_s": 5})
+    router = spawn(["router"], path, log=tmp_path / "router.log")
+    proc = spawn(["serve", "planner"], path, log=tmp_path / "planner.log")
+    try:
+        wait_serving(cfg.planner.target, proc, timeout_s=60)
+        with grpc.insecure_channel(cfg.planner.target) as ch:
+            yield planner_pb2_grpc.PlannerStub(ch), cfg
+    finally:
+        stop(proc)
+        stop(router)
+
+
+def test_plan_hddl_through_the_service_with_its_limits(planner):
+    stub, cfg = planner
+    d, p = _files("Childsnack", "p01.hddl")
+    req = planner_pb2.PlanHDDLRequest(domain=d.read_text(), problem=p.read_text(), backend="inprocess", timeout_s=20)
+    resp = stub.PlanHDDL(req, timeout=60)
+    assert resp.outcome == planner_pb2.PLAN and resp.actions > 0 and resp.plan.startswith("==>")
+    unsupported = stub.PlanHDDL(
+        planner_pb2.PlanHDDLRequest(domain=FORALL_DOMAIN, problem=FORALL_PROBLEM, backend="inprocess"), timeout=60
+    )
+    assert unsupported.outcome == planner_pb2.UNSUPPORTED and "forall" in unsupported.reason
+    for bad, why in (
+        (planner_pb2.PlanHDDLRequest(domain="", problem=p.read_text()), "empty"),
+        (planner_pb2.PlanHDDLRequest(domain="x" * (hddl.MAX_TEXT_BYTES + 1), problem="y"), "limit"),
+        (planner_pb2.PlanHDDLRequest(domain="d", problem="p", backend="../../bin/sh"), "backends are"),
+    ):
+        with pytest.raises(grpc.RpcError) as err:
+            stub.PlanHDDL(bad, timeout=30)
+        assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT and why in err.value.details()
+    metrics = urllib.request.urlopen(f"http://127.0.0.1:{cfg.planner.metrics_port}/metrics", timeout=5).read().decode()
+    assert 'htnlift_planner_search_seconds_count{backend="inprocess",domain="hddl",outcome="PLAN"} 1.0' in metrics
