@@ -96,6 +96,12 @@ def _parser() -> argparse.ArgumentParser:
     lp.add_argument(
         "--through-stack", action="store_true", help="ask the running llm service for keyphrases and embeddings"
     )
+    lp.add_argument(
+        "--faithful",
+        action="store_true",
+        help="the dissertation's unpruned domains: keep every recipe and common method the merge finds, and name "
+        "roles from NL2FL of each annotation instead of ALFRED's pddl_params",
+    )
     lp.add_argument("--announce", action="store_true", help="announce the new version on the bus (planners load it)")
     lp.add_argument("--json", metavar="OUT", help="write the run's summary as JSON")
     pa = sub.add_parser(
@@ -204,13 +210,17 @@ def _parser() -> argparse.ArgumentParser:
     bp = sub.add_parser("bench", help="regenerate a measured report in docs/")
     bp.add_argument(
         "target",
-        choices=["world", "planner", "learner", "vision", "language", "language-selection"],
+        choices=["world", "planner", "learner", "vision", "language", "language-selection", "hddl"],
         help="world: expert replay and simulator speed; planner: plan-eval and scaling; "
+        "hddl: the IPC 2020 domains with every backend, plans verified by PANDA; "
         "learner: clustering tables; vision: map update time; language: parse-eval of every parser; "
         "language-selection: the learned parser's parts, measured on held-out parts of the train split",
     )
     bp.add_argument("--domains", default="", help="planner: the learned domains (default: planner.domains)")
     bp.add_argument("--out", help="the Markdown report (default docs/<target>.md)")
+    bp.add_argument("--ipc", default="../shared/ipc2020/total-order", help="hddl: the IPC 2020 domain folders")
+    bp.add_argument("--per-domain", type=int, default=5, help="hddl: an even sample of N problems per domain (0: all)")
+    bp.add_argument("--timeout", type=float, default=10.0, help="hddl: the hard timeout of every search (default 10)")
     pl = sub.add_parser(
         "plan",
         help="plan any HDDL domain and problem (total order, IPC 2020 HDDL)",

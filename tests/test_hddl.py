@@ -114,49 +114,32 @@ def test_no_search_outlives_its_deadline(engine, backend):
     assert not [c for c in multiprocessing.active_children() if c.is_alive()]
 
 
+def _cli(*args: str, timeout: int = 120) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "htnlift.cli", *args],
+        cwd=PROJECT_ROOT,
+        env=clean_env(),
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+
+
 def test_htnlift_plan_and_verify_on_the_command_line(tmp_path):
     d, p = _files("Childsnack", "p01.hddl")
     out = tmp_path / "plan.txt"
-    run = subprocess.run(
-        [sys.executable, "-m", "htnlift.cli", "plan", str(d), str(p), "--backend", "inprocess", "--out", str(out)],
-        cwd=PROJECT_ROOT,
-        env=clean_env(),
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    run = _cli("plan", str(d), str(p), "--backend", "inprocess", "--out", str(out))
     assert run.returncode == 0 and "PLAN (inprocess" in run.stderr, run.stderr
     assert out.read_text().startswith("==>")
-    missing = subprocess.run(
-        [sys.executable, "-m", "htnlift.cli", "plan", str(d), str(tmp_path / "none.hddl")],
-        cwd=PROJECT_ROOT,
-        env=clean_env(),
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    missing = _cli("plan", str(d), str(tmp_path / "none.hddl"))
     assert missing.returncode == 2 and "is not a file" in missing.stderr
     if find_panda() is None:
         return
-    ok = subprocess.run(
-        [sys.executable, "-m", "htnlift.cli", "verify", str(d), str(p), str(out)],
-        cwd=PROJECT_ROOT,
-        env=clean_env(),
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    ok = _cli("verify", str(d), str(p), str(out))
     assert ok.returncode == 0 and ok.stdout.startswith("valid"), ok.stdout + ok.stderr
     bad = tmp_path / "bad.txt"
     bad.write_text(out.read_text().replace("\nroot", "\n999 make_sandwich sandw1 bread1 content1\nroot", 1))
-    no = subprocess.run(
-        [sys.executable, "-m", "htnlift.cli", "verify", str(d), str(p), str(bad)],
-        cwd=PROJECT_ROOT,
-        env=clean_env(),
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    no = _cli("verify", str(d), str(p), str(bad))
     assert no.returncode == 1 and no.stdout.startswith("invalid"), no.stdout
 
 

@@ -173,3 +173,53 @@ def test_learner_service_learns_and_announces(sample, tmp_path):
     finally:
         stop(proc)
         stop(router)
+
+
+def test_faithful_domains_keep_every_recipe_and_parse_in_pandas_parser(sample, tmp_path):
+    """--faithful: the dissertation's unpruned domains (every recipe, roles from NL2FL) are at
+    least as large as the pruned ones, and PANDA's own parser reads both."""
+    from htnlift.planner.backends.panda import find_panda
+
+    pruned, _ = _learn(sample, tmp_path / "pruned")
+    faithful, _ = _learn(sample, tmp_path / "faithful", "--faithful")
+    assert faithful["options"]["faithful"] and not pruned["options"]["faithful"]
+    assert faithful["recipes"] > pruned["recipes"]
+    panda = find_panda()
+    if panda is None:
+        pytest.skip("PANDA's binaries are missing: run `make panda`")
+    for store in (tmp_path / "pruned", tmp_path / "faithful"):
+        version = resolve(store)
+        for hddl in sorted(version.directory.glob("*.hddl")):
+            parsed = tmp_path / "parsed"
+            run = subprocess.run(
+                [panda["pandaPIparser"], str(hddl), str(_empty_problem(hddl, tmp_path)), str(parsed)],
+                capture_output=True,
+                text=True,
+                timeout=120,
+            )
+            assert run.returncode == 0 and parsed.exists(), (hddl.name, run.stdout[-800:] + run.stderr[-800:])
+
+
+def _empty_problem(domain_file, tmp_path):
+    """A problem with no objects and the domain's top task left out: enough for the parser to
+    read the domain."""
+    import re
+
+    name = re.search(r"\(define \(domain ([^\s)]+)", domain_file.read_text()).group(1)
+    p = tmp_path / f"{domain_file.stem}-problem.hddl"
+    p.write_text(f"(define (problem p) (:domain {name}) (:objects) (:htn :ordered-subtasks (and)) (:init))\n")
+    return p
+
+
+def test_nl2fl_roles_are_the_templates_object_and_location():
+    from htnlift.learner.construct import nl2fl_goal
+
+    assert nl2fl_goal(("Apple", "Microwave"), "Put the apple in the microwave.") == (
+        "Apple",
+        "Microwave",
+        "",
+        "",
+        False,
+    )
+    assert nl2fl_goal(("Bread",), "Cut the bread with a knife.")[4] is True
+    assert nl2fl_goal((), "Do it.") == ("", "", "", "", False)

@@ -15,6 +15,7 @@ from ..common.domain_store import resolve
 from ..common.goal import FormalGoal
 from ..planner.backends.aries import AriesBackend
 from ..planner.backends.inprocess import InProcessBackend
+from ..planner.backends.panda import find_panda
 from ..planner.domains import parse_domain
 from ..planner.engine import make_engine
 from ..planner.problem import build_problem
@@ -116,10 +117,10 @@ def scaling(
     return rows
 
 
-def bench_planner(config, domains: Path, out: Path) -> None:
-    t0 = time.time()
+def _plan_eval_all(config, domains: Path, backends) -> dict:
+    """plan-eval of valid_seen with each backend on one domain store."""
     reports = {}
-    for backend in ("inprocess", "aries"):
+    for backend in backends:
         config.planner.domains = str(domains)
         engine = make_engine(config, strict=True)
         try:
@@ -133,8 +134,32 @@ def bench_planner(config, domains: Path, out: Path) -> None:
             )
         finally:
             engine.close()
+    return reports
+
+
+def _faithful(config, tmp: Path) -> tuple[Path, dict]:
+    """The dissertation's unpruned domains (`htnlift learn --faithful`), learned from train."""
+    from ..learner.pipeline import LearnOptions, learn
+
+    store = tmp / "faithful"
+    summary, _version = learn(
+        config.alfred_path / "json_2.1.0" / "train",
+        store,
+        config.alfred_path,
+        config.cache_path,
+        LearnOptions(faithful=True, progress=False),
+    )
+    return store, summary
+
+
+def bench_planner(config, domains: Path, out: Path) -> None:
+    t0 = time.time()
+    backends = ("inprocess", "aries", "panda") if find_panda(config.planner.panda_bin_dir) else ("inprocess", "aries")
+    reports = _plan_eval_all(config, domains, backends)
     tmp = config.run_path / "bench-planner"
     tmp.mkdir(parents=True, exist_ok=True)
+    faithful_store, faithful_summary = _faithful(config, tmp)
+    faithful = _plan_eval_all(config, faithful_store, backends)
     rows = scaling(domains, config.alfred_path, config.cache_path, tmp, timeout_s=config.planner.timeout_s)
     lines = [
         "# The planner: learned domains on valid_seen, and scaling",
@@ -177,6 +202,25 @@ def bench_planner(config, domains: Path, out: Path) -> None:
         f"- `{Path(f['episode']).parent.parent.name}`: {f['outcome']} {f['reason'][:100]} {f['execution'] or ''}"
         for f in fails
     ]
+    lines += [
+        "",
+        "## The dissertation's unpruned domains",
+        "",
+        f"`htnlift learn --faithful` keeps every recipe and common method the merge finds and names roles from NL2FL "
+        f"of each annotation, as the dissertation did: {faithful_summary['recipes']} recipes and "
+        f"{faithful_summary['common_methods']} common methods in 7 domains (the pruned ones above are counted in "
+        "docs/learner.md). The same problems, the same timeout, every backend:",
+        "",
+        "| domains | backend | episodes | success | search p50 | p99 | max | timeouts | overruns |",
+        "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    for label, group in (("pruned", reports), ("faithful", faithful)):
+        for b, r in group.items():
+            s = r["search_seconds"]
+            lines.append(
+                f"| {label} | {b} | {r['episodes']} | {r['success_rate']:.1%} | {s['p50'] * 1000:.1f} ms "
+                f"| {s['p99'] * 1000:.1f} ms | {s['max'] * 1000:.0f} ms | {r['timeouts']} | {r['overruns']} |"
+            )
     lines += [
         "",
         "## Scaling",

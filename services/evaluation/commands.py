@@ -130,6 +130,10 @@ def bench(args, config) -> int:
         from .parser_selection import bench_language_selection
 
         bench_language_selection(config, out)
+    elif args.target == "hddl":
+        from .bench_hddl import bench_hddl
+
+        bench_hddl(Path(args.ipc), out, per_domain=args.per_domain, timeout_s=args.timeout)
     elif args.target == "vision":
         from .bench_vision import bench_vision
 

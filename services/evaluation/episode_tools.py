@@ -1,5 +1,5 @@
-"""`htnlift run` and `htnlift eval`: one implementation of an episode (evaluate.run_scored_episode)
-driven in-process or by the running controller service."""
+"""`htnlift run` and `htnlift eval`: episodes in-process (episodes.run_scored_episode) or through
+the running controller service, scored by the same episodes.score_episode either way."""
 
 from __future__ import annotations
 

@@ -15,7 +15,12 @@ def learn(args, config) -> int:
 
     out = Path(args.out) if args.out else config.resolve(config.planner.domains)
     opts = LearnOptions(
-        variation=args.variation, encoder=args.encoder, algorithm=args.algorithm, k=args.k, seed=args.seed
+        variation=args.variation,
+        encoder=args.encoder,
+        algorithm=args.algorithm,
+        k=args.k,
+        seed=args.seed,
+        faithful=args.faithful,
     )
     if args.encoder == "embed" or args.keyphrases:
         from ..llm.client import RemoteLanguage, local_language

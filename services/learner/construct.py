@@ -6,6 +6,7 @@ sliced, which close cools)."""
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 
 from ..common.alfred import Trajectory, class_of, format_id, pivot_of
@@ -166,13 +167,31 @@ def _label(action: str, oid: str, rid: str, high: str, st: _State) -> Subtask:
     raise ValueError(f"unknown low-level action {action!r}")
 
 
-def hierarchical_methods(traj: Trajectory, classes: frozenset[str], namer) -> list[HierarchicalMethod]:
-    """One method per annotation of the trajectory; namer(goal sentence) -> MethodName."""
+SLICE_WORDS = re.compile(r"\b(slice[sd]?|slicing|cut|knife)\b", re.I)
+
+
+def nl2fl_goal(m_args: tuple[str, ...], sentence: str) -> tuple[str, str, str, str, bool]:
+    """The dissertation's roles (4.6, 4.8.3): the object and the location of the NL2FL template,
+    sliced when the sentence says slice, cut or knife; no movable receptacle or toggle role."""
+    obj = m_args[0] if m_args else ""
+    parent = m_args[-1] if len(m_args) > 1 else ""
+    return (obj, parent, "", "", bool(SLICE_WORDS.search(sentence)))
+
+
+def hierarchical_methods(
+    traj: Trajectory, classes: frozenset[str], namer, roles_from: str = "pddl"
+) -> list[HierarchicalMethod]:
+    """One method per annotation of the trajectory; namer(goal sentence) -> MethodName. The
+    roles of its arguments come from the demonstration's pddl_params, or (roles_from="nl2fl",
+    the dissertation's way) from NL2FL of the annotation's goal sentence."""
+    if roles_from not in ("pddl", "nl2fl"):
+        raise ValueError(f"roles come from pddl or nl2fl, not {roles_from!r}")
     subtasks = simple_methods(traj, classes)
     p = traj.pddl_params
-    goal = (p.object_target, p.parent_target, p.mrecep_target, p.toggle_target, p.object_sliced)
+    truth = (p.object_target, p.parent_target, p.mrecep_target, p.toggle_target, p.object_sliced)
     out = []
     for k, ann in enumerate(traj.annotations):
         name = namer(ann.task_desc)
+        goal = truth if roles_from == "pddl" else nl2fl_goal(tuple(name.m_args), ann.task_desc)
         out.append(HierarchicalMethod(name.m_name, name.m_args, subtasks, traj.path, k, traj.task_type, goal))
     return out

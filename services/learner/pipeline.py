@@ -40,6 +40,9 @@ class LearnOptions:
     seed: int = 0
     min_support: int = 2
     min_share: float = 0.01  # a recipe must cover this share of its cluster
+    # the dissertation's unpruned domains: every recipe and common method the merge finds, and
+    # roles named from NL2FL of the annotation instead of ALFRED's pddl_params
+    faithful: bool = False
     namer: str = "rules"  # how hierarchical methods are named from goal sentences
     progress: bool = True
     embed_fn: Callable | None = field(default=None, repr=False)
@@ -114,7 +117,7 @@ def construct_all(data_dir: Path, alfred_root: Path, cache_dir: Path, opts: Lear
     namer, save = cached_namer(cache_dir / f"nl2fl-{opts.namer}-v{LEARNER_VERSION}.json", classes)
     methods: list[HierarchicalMethod] = []
     for t in tqdm(trajs, desc="construct", unit="traj", disable=not opts.progress):
-        methods += hierarchical_methods(t, classes, namer)
+        methods += hierarchical_methods(t, classes, namer, roles_from="nl2fl" if opts.faithful else "pddl")
     save()
     stages.done()
     return ontology, trajs, methods
@@ -172,7 +175,12 @@ def learn(
         params = [parameterize(methods[i]) for i in idx]
         generals.append(
             generalize(
-                c, mapping[c]["task_type"], params, parameterize(methods[base_i]), opts.min_support, opts.min_share
+                c,
+                mapping[c]["task_type"],
+                params,
+                parameterize(methods[base_i]),
+                1 if opts.faithful else opts.min_support,
+                0.0 if opts.faithful else opts.min_share,
             )
         )
     stages.done()

@@ -1,0 +1,187 @@
+"""`htnlift bench hddl`: the IPC 2020 total-order domains planned by every backend under one
+timeout, every plan checked by PANDA's verifier, written to docs/hddl.md. Coverage counts only
+verified plans; any unverifiable plan, crash or overrun is listed. PANDA runs in two engine
+configurations, so its default is chosen by measurement."""
+
+from __future__ import annotations
+
+import platform
+import statistics
+import tempfile
+import time
+from collections import Counter, defaultdict
+from pathlib import Path
+
+from tqdm import tqdm
+
+from ..common.output import write_json
+from ..planner import hddl
+from ..planner.backends.aries import AriesBackend
+from ..planner.backends.inprocess import InProcessBackend
+from ..planner.backends.panda import ENGINE_ARGS, PandaBackend, find_panda
+
+COMMAND = "htnlift bench hddl"
+OVERRUN_S = 0.5
+# PANDA's engine in its defaults (no search options) beside the IPC 2023 agile configuration
+PANDA_VARIANTS = {"panda": ENGINE_ARGS, "panda-defaults": ()}
+
+
+def problems_of(folder: Path, per_domain: int) -> list[Path]:
+    """An even sample of the folder's problems (every one when per_domain <= 0)."""
+    found = sorted(p for p in folder.glob("*.hddl") if p.name != "domain.hddl")
+    if per_domain <= 0 or len(found) <= per_domain:
+        return found
+    step = len(found) / per_domain
+    return [found[int(i * step)] for i in range(per_domain)]
+
+
+def run_bench(ipc_dir: Path, per_domain: int = 5, timeout_s: float = 10.0, progress: bool = True) -> dict:
+    panda = find_panda()
+    if panda is None:
+        raise FileNotFoundError("PANDA's binaries are missing (its verifier checks every plan): run `make panda`")
+    backends = {"inprocess": InProcessBackend(), "aries": AriesBackend()}
+    backends |= {name: PandaBackend(panda, args) for name, args in PANDA_VARIANTS.items()}
+    domains = sorted(d for d in ipc_dir.iterdir() if (d / "domain.hddl").is_file())
+    if not domains:
+        raise FileNotFoundError(f"no IPC domains (folders with domain.hddl) under {ipc_dir}")
+    jobs = [(d, p) for d in domains for p in problems_of(d, per_domain)]
+    rows = []
+    t0 = time.time()
+    try:
+        with tempfile.TemporaryDirectory(prefix="htnlift-bench-hddl-") as tmp:
+            bar = tqdm(total=len(jobs) * len(backends), desc="bench hddl", unit="run", disable=not progress)
+            for d, p in jobs:
+                dtext, ptext = (d / "domain.hddl").read_text(), p.read_text()
+                spell = hddl.original_case(dtext, ptext)
+                for name, backend in backends.items():
+                    start = time.perf_counter()
+                    try:
+                        res = hddl.solve(backend, dtext, ptext, timeout_s)
+                        outcome, reason = res.outcome, res.reason
+                    except Exception as exc:  # a crash is a finding, not the end of the bench
+                        res, outcome, reason = None, "CRASH", f"{type(exc).__name__}: {exc}"
+                    seconds = time.perf_counter() - start
+                    verified, length = None, 0
+                    if outcome == "PLAN" and res is not None:
+                        length = len(res.actions)
+                        plan = Path(tmp) / "plan.txt"
+                        try:
+                            plan.write_text(hddl.ipc_plan(res.actions, res.tree, spell))
+                            verified, said = hddl.verify(panda["pandaPIparser"], d / "domain.hddl", p, plan)
+                        except ValueError as exc:
+                            verified, said = False, str(exc)
+                        if not verified:
+                            reason = said[-300:]
+                    rows.append(
+                        {
+                            "domain": d.name,
+                            "problem": p.name,
+                            "backend": name,
+                            "outcome": outcome,
+                            "reason": reason[:300],
+                            "seconds": round(seconds, 4),
+                            "length": length,
+                            "verified": verified,
+                            "overrun": seconds > timeout_s + OVERRUN_S,
+                        }
+                    )
+                    bar.update(1)
+            bar.close()
+    finally:
+        for b in backends.values():
+            b.close()
+    return {
+        "timeout_s": timeout_s,
+        "per_domain": per_domain,
+        "problems": len(jobs),
+        "domains": [d.name for d in domains],
+        "backends": list(backends),
+        "seconds": round(time.time() - t0, 1),
+        "runs": rows,
+    }
+
+
+def _pct(xs: list[float], q: float) -> float:
+    xs = sorted(xs)
+    return xs[min(len(xs) - 1, int(q * len(xs)))] if xs else float("nan")
+
+
+def _ms(x: float) -> str:
+    return "-" if x != x else (f"{x * 1000:.0f} ms" if x < 10 else f"{x:.1f} s")
+
+
+def write_report(report: dict, out: Path) -> None:
+    runs, backends = report["runs"], report["backends"]
+    by = defaultdict(list)
+    for r in runs:
+        by[(r["domain"], r["backend"])].append(r)
+    lines = [
+        "# Any HDDL problem: the IPC 2020 total-order domains, every backend, every plan verified",
+        "",
+        f"Regenerate with `{COMMAND}` (took {report['seconds']:.0f} s on this machine: {platform.machine()}, 2 cores). "
+        f"{report['problems']} problems: an even sample of {report['per_domain']} per domain "
+        f"(`--per-domain 0` runs all of them), each with every backend under the same hard timeout of "
+        f"{report['timeout_s']:g} s, end to end (reading the files included). A plan counts only when PANDA's "
+        "verifier (`pandaPIparser -v`) accepts it. `panda` is PANDA's IPC 2023 agile configuration "
+        "(greedy best-first search, `rc2(add)`), `panda-defaults` its engine without search options.",
+        "",
+        "## Coverage (verified plans / problems)",
+        "",
+        "| domain | " + " | ".join(backends) + " |",
+        "| --- | " + " | ".join("---:" for _ in backends) + " |",
+    ]
+    for dom in report["domains"]:
+        cells = []
+        for b in backends:
+            rs = by[(dom, b)]
+            cells.append(f"{sum(bool(r['verified']) for r in rs)}/{len(rs)}")
+        lines.append(f"| {dom} | " + " | ".join(cells) + " |")
+    totals = [
+        f"**{sum(bool(r['verified']) for r in runs if r['backend'] == b)}/{report['problems']}**" for b in backends
+    ]
+    lines.append("| **all** | " + " | ".join(totals) + " |")
+    lines += [
+        "",
+        "## Time and plan length (solved problems), outcomes",
+        "",
+        "| backend | time p50 | time p99 | max time | mean plan length | outcomes | unverifiable | overruns |",
+        "| --- | ---: | ---: | ---: | ---: | --- | ---: | ---: |",
+    ]
+    for b in backends:
+        rs = [r for r in runs if r["backend"] == b]
+        solved = [r for r in rs if r["verified"]]
+        times = [r["seconds"] for r in solved]
+        outcomes = Counter(r["outcome"] for r in rs)
+        bad = sum(r["verified"] is False for r in rs)
+        over = sum(r["overrun"] for r in rs)
+        mean_len = statistics.mean(r["length"] for r in solved) if solved else 0
+        lines.append(
+            f"| {b} | {_ms(_pct(times, 0.5))} | {_ms(_pct(times, 0.99))} | {_ms(max(r['seconds'] for r in rs))} | "
+            f"{mean_len:.1f} | {', '.join(f'{k} {v}' for k, v in sorted(outcomes.items()))} | {bad} | {over} |"
+        )
+    odd = [r for r in runs if r["verified"] is False or r["overrun"] or r["outcome"] in ("ERROR", "CRASH")]
+    lines += ["", "## Errors, unverifiable plans and overruns", ""]
+    if not odd:
+        lines.append("None.")
+    else:
+        lines += ["| domain | problem | backend | outcome | seconds | why |", "| --- | --- | --- | --- | ---: | --- |"]
+        for r in odd:
+            why = r["reason"].replace("|", "/").replace("\n", " ")[:160]
+            lines.append(
+                f"| {r['domain']} | {r['problem']} | {r['backend']} | {r['outcome']} | {r['seconds']:.2f} | {why} |"
+            )
+    unsupported = [r for r in runs if r["outcome"] == "UNSUPPORTED"]
+    if unsupported:
+        lines += ["", "## Unsupported", ""]
+        for (dom, b), n in sorted(Counter((r["domain"], r["backend"]) for r in unsupported).items()):
+            why = next(r["reason"] for r in unsupported if r["domain"] == dom and r["backend"] == b)
+            lines.append(f"- {dom}, {b} ({n}): {why[:200]}")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text("\n".join(lines) + "\n")
+
+
+def bench_hddl(ipc_dir: Path, out: Path, per_domain: int = 5, timeout_s: float = 10.0) -> dict:
+    report = run_bench(ipc_dir, per_domain, timeout_s)
+    write_report(report, out)
+    write_json(out.with_suffix(".json"), report)
+    return report
