@@ -177,3 +177,39 @@ def test_plan_hddl_through_the_service_with_its_limits(planner):
         assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT and why in err.value.details()
     metrics = urllib.request.urlopen(f"http://127.0.0.1:{cfg.planner.metrics_port}/metrics", timeout=5).read().decode()
     assert 'htnlift_planner_search_seconds_count{backend="inprocess",domain="hddl",outcome="PLAN"} 1.0' in metrics
+
+
+@needs_panda
+def test_plans_of_learned_alfred_domains_pass_the_verifier(engine, tmp_path):
+    """The learned domains and the problems the planner builds for valid_seen goals are HDDL that
+    PANDA reads, and every backend's plan for them passes its verifier."""
+    from htnlift.common.alfred import load_ontology
+    from htnlift.common.domain_store import resolve
+    from htnlift.common.goal import FormalGoal
+    from htnlift.planner.domains import DomainRegistry
+    from htnlift.planner.problem import build_problem
+    from htnlift.sim.oracle import Oracle
+
+    from .alfred import ALFRED_ROOT, first_of, world_of
+    from .test_stack_episode import learned_domains
+
+    ontology = load_ontology(ALFRED_ROOT)
+    registry = DomainRegistry(ontology)
+    registry.load(resolve(learned_domains(tmp_path)).directory)
+    verifier = find_panda()["pandaPIparser"]
+    for task_type in ("pick_and_place_simple", "pick_heat_then_place_in_recep", "pick_and_place_with_movable_recep"):
+        traj = first_of(task_type)
+        goal = FormalGoal.from_trajectory(traj)
+        scene = Oracle(world_of(traj), goal).scene_description()
+        dom = registry.for_task(task_type)[0]
+        problem_text = build_problem(goal, scene, dom.info, ontology).to_hddl(dom.info.name)
+        d, p = tmp_path / f"{task_type}-domain.hddl", tmp_path / f"{task_type}-problem.hddl"
+        d.write_text(dom.text)
+        p.write_text(problem_text)
+        for backend in BACKENDS:
+            out = engine.plan_hddl(dom.text, problem_text, backend, 20)
+            assert out.outcome == "PLAN", (task_type, backend, out.reason)
+            plan = tmp_path / f"{task_type}-{backend}.plan"
+            plan.write_text(out.plan)
+            ok, said = hddl.verify(verifier, d, p, plan)
+            assert ok, (task_type, backend, said[-1500:])
