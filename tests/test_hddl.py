@@ -75,6 +75,19 @@ def test_every_backend_plans_and_the_verifier_accepts_every_plan(engine, tmp_pat
         assert out.actions and out.plan.startswith("==>") and "\nroot " in out.plan
 
 
+@needs_panda
+def test_aries_tree_follows_the_ordering_constraints_not_the_declaration_order(engine, tmp_path):
+    """Transport's pfile09 declares its root tasks in one order and `:ordering` puts them in
+    another: the tree's leaves must be the plan's actions in the plan's order."""
+    d, p = _files("Transport", "pfile09.hddl")
+    out = _plan(engine, "aries", d, p, timeout_s=30.0)
+    assert out.outcome == "PLAN", out.reason
+    plan = tmp_path / "aries.plan"
+    plan.write_text(out.plan)
+    ok, said = hddl.verify(find_panda()["pandaPIparser"], d, p, plan)
+    assert ok, said[-1500:]
+
+
 def test_the_in_process_tree_carries_no_unbound_variable(engine):
     """Depots' methods have parameters only a later primitive binds: each is bound in the tree."""
     d, p = _files("Depots", "p01.hddl")

@@ -191,7 +191,11 @@ def decomposition_tree(problem, plan) -> list[TreeNode]:
     """The plan's decomposition as a flat tree, children in their method's order."""
     nodes = [TreeNode("root", ())]
 
-    def ordered(items: dict, order: list[str]) -> list:
+    def ordered(items: dict, network) -> list:
+        # The network's total order, not its declaration order: `:ordering` may reorder them
+        # (the IPC Transport problems do).
+        order = network.total_order() if len(network.subtasks) > 1 else None
+        order = order or [st.identifier for st in network.subtasks]
         rank = {ident: i for i, ident in enumerate(order)}
         return [items[k] for k in sorted(items, key=lambda k: (rank.get(k, len(rank)), k))]
 
@@ -203,13 +207,12 @@ def decomposition_tree(problem, plan) -> list[TreeNode]:
             task_args = tuple(value.get(str(getattr(a, "name", a)), str(a)) for a in m.achieved_task.parameters)
             nodes.append(TreeNode(m.achieved_task.task.name, task_args, m.name))
             nodes[parent].children.append(idx)
-            for child in ordered(instance.decomposition.subtasks, [st.identifier for st in m.subtasks]):
+            for child in ordered(instance.decomposition.subtasks, m):
                 add(child, idx)
         else:
             nodes.append(TreeNode(instance.action.name, tuple(str(a) for a in instance.actual_parameters)))
             nodes[parent].children.append(idx)
 
-    roots = [st.identifier for st in problem.task_network.subtasks]
-    for inst in ordered(plan.decomposition.subtasks, roots):
+    for inst in ordered(plan.decomposition.subtasks, problem.task_network):
         add(inst, 0)
     return nodes
