@@ -84,10 +84,15 @@ class Bus:
         self._publishers: dict[str, Any] = {}
         self._handles: list[Any] = []
 
-    def publish(self, key: str, msg: Any) -> None:
+    def publish(self, key: str, msg: Any, lossless: bool = True) -> None:
+        """Put msg on key. lossless (the default): when the link is congested, wait rather than
+        drop (Zenoh's default is to drop): the controller counts on every camera frame reaching
+        vision, and a dropped frame made episodes stall or differ. Map snapshots, superseded by
+        the next one, pass lossless=False."""
         pub = self._publishers.get(key)
         if pub is None:
-            pub = self._publishers[key] = self.session.declare_publisher(key)
+            congestion = zenoh.CongestionControl.BLOCK if lossless else zenoh.CongestionControl.DROP
+            pub = self._publishers[key] = self.session.declare_publisher(key, congestion_control=congestion)
         pub.put(codec.encode(msg))
 
     def subscribe(self, key: str, callback: Callable[[Any, str], None], expect: type | None = None) -> Any:

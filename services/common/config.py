@@ -58,8 +58,17 @@ class PlannerConfig(ServiceConfig):
     domains: str = ".htnlift/domains"  # a learner store (its LATEST version) or one version directory
     backend: str = "inprocess"  # inprocess (measured fastest, docs/planner.md) | aries | panda
     timeout_s: float = 5.0  # default hard deadline of a search
+    max_timeout_s: float = 120.0  # the longest deadline a request may ask for (larger ones are clamped)
+    max_objects: int = 2000  # objects in a Plan request's scene; more are refused (an ALFRED scene has < 200)
     max_concurrent: int = 2  # searches at once; more get RESOURCE_EXHAUSTED
     panda_bin_dir: str = ""  # PANDA's binaries; "" = look on the PATH
+
+
+@dataclass
+class VisionConfig(ServiceConfig):
+    max_maps: int = 16  # maps kept at once (one per robot and episode); the least recently used goes
+    max_episodes_per_robot: int = 2  # a robot's own older episodes go first: others' maps are not evicted by it
+    map_idle_s: float = 900.0  # a map unused this long is dropped
 
 
 @dataclass
@@ -102,7 +111,7 @@ class Config:
     router: RouterConfig = field(default_factory=RouterConfig)
     supervisor: SupervisorConfig = field(default_factory=SupervisorConfig)
     llm: LlmConfig = field(default_factory=lambda: LlmConfig(grpc_port=50051, metrics_port=9101))
-    vision: ServiceConfig = _service(50052, 9102)
+    vision: VisionConfig = field(default_factory=lambda: VisionConfig(grpc_port=50052, metrics_port=9102))
     planner: PlannerConfig = field(default_factory=lambda: PlannerConfig(grpc_port=50053, metrics_port=9103))
     controller: ServiceConfig = _service(50054, 9104)
     learner: ServiceConfig = _service(50055, 9105)

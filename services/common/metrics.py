@@ -20,6 +20,9 @@ DEPENDENCY_HEALTHY = Gauge(
 BUS_MESSAGES = Counter(
     "htnlift_bus_messages_total", "bus messages by direction and key kind", ["service", "direction", "kind"]
 )
+BUS_DROPPED = Counter(
+    "htnlift_bus_dropped_total", "bus messages refused after decoding, by reason", ["service", "kind", "reason"]
+)
 
 
 def start_metrics(host: str, port: int) -> tuple[object, int]:

@@ -3,6 +3,7 @@ bounded number of concurrent searches."""
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -73,13 +74,22 @@ class PlannerEngine:
         max_concurrent: int,
         default_timeout_s: float,
         default_backend: str,
+        max_timeout_s: float = 120.0,
     ):
         self.ontology = ontology
         self.registry = registry
         self.backends = backends
         self.default_backend = default_backend
         self.default_timeout_s = default_timeout_s
+        self.max_timeout_s = max_timeout_s
         self._slots = threading.BoundedSemaphore(max_concurrent)
+
+    def deadline_s(self, timeout_s: float) -> float:
+        """The search's hard timeout: the default for 0, NaN or a negative value, never more than
+        max_timeout_s (inf included): no request can disable or stretch the deadline."""
+        if math.isnan(timeout_s) or timeout_s <= 0:
+            timeout_s = self.default_timeout_s
+        return min(timeout_s, self.max_timeout_s)
 
     def plan(
         self,
@@ -93,9 +103,7 @@ class PlannerEngine:
             raise PlannerBusy("every search slot is busy")
         INFLIGHT.inc()
         try:
-            return self._plan(
-                goal, scene, backend or self.default_backend, timeout_s or self.default_timeout_s, cancelled
-            )
+            return self._plan(goal, scene, backend or self.default_backend, self.deadline_s(timeout_s), cancelled)
         finally:
             INFLIGHT.dec()
             self._slots.release()
@@ -181,7 +189,7 @@ class PlannerEngine:
             raise PlannerBusy("every search slot is busy")
         INFLIGHT.inc()
         name = backend or self.default_backend
-        timeout_s = timeout_s or self.default_timeout_s
+        timeout_s = self.deadline_s(timeout_s)
         start = time.perf_counter()
         try:
             chosen = self.backends.get(name)
@@ -249,4 +257,5 @@ def make_engine(config: Config, log=None, strict: bool = False) -> PlannerEngine
         max_concurrent=pc.max_concurrent,
         default_timeout_s=pc.timeout_s,
         default_backend=pc.backend,
+        max_timeout_s=pc.max_timeout_s,
     )

@@ -3,6 +3,8 @@ learner's latest domains at start and again whenever a new version is announced 
 
 from __future__ import annotations
 
+import math
+
 import grpc
 
 from ..common.bus import DOMAINS_KEY
@@ -20,12 +22,17 @@ from .engine import PlannerEngine, make_engine
 
 
 class PlannerServicer(planner_pb2_grpc.PlannerServicer):
-    def __init__(self, engine: PlannerEngine, default_timeout_s: float):
+    def __init__(self, engine: PlannerEngine, default_timeout_s: float, max_objects: int = 2000):
         self.engine = engine
         self.default_timeout_s = default_timeout_s
+        self.max_objects = max_objects
 
     def _timeout(self, request, context) -> float:
-        timeout = request.timeout_s or self.default_timeout_s
+        if math.isnan(request.timeout_s) or request.timeout_s < 0:
+            context.abort(
+                grpc.StatusCode.INVALID_ARGUMENT, "timeout_s must be a number >= 0 (0 = the planner's default)"
+            )
+        timeout = self.engine.deadline_s(request.timeout_s)  # inf and huge values clamped to the maximum
         remaining = context.time_remaining()
         if remaining is not None:  # the caller's gRPC deadline bounds the search too
             timeout = min(timeout, max(remaining - 0.05, 0.01))
@@ -35,6 +42,11 @@ class PlannerServicer(planner_pb2_grpc.PlannerServicer):
         timeout = self._timeout(request, context)
         if not request.goal.task_type:
             context.abort(grpc.StatusCode.INVALID_ARGUMENT, "goal.task_type is empty")
+        if len(request.scene.objects) > self.max_objects:
+            context.abort(
+                grpc.StatusCode.INVALID_ARGUMENT,
+                f"too_many_objects: the scene has {len(request.scene.objects)} objects, at most {self.max_objects}",
+            )
         try:
             out = self.engine.plan(
                 FormalGoal.from_proto(request.goal),
@@ -94,7 +106,12 @@ def build(ctx: ServiceContext):
     ctx.bus.subscribe(DOMAINS_KEY, on_domains, expect=DomainVersionAnnounced)
     ctx.on_stop.append(engine.close)
     return [
-        registration(planner_pb2, planner_pb2_grpc, "Planner", PlannerServicer(engine, ctx.config.planner.timeout_s))
+        registration(
+            planner_pb2,
+            planner_pb2_grpc,
+            "Planner",
+            PlannerServicer(engine, ctx.config.planner.timeout_s, ctx.config.planner.max_objects),
+        )
     ]
 
 

@@ -13,9 +13,11 @@ import numpy as np
 from ..common.alfred import load_ontology
 from ..common.bus import ROOT, map_key
 from ..common.messages import CameraFrame, MapSnapshot
+from ..common.metrics import BUS_DROPPED
 from ..common.pb import common_pb2, vision_pb2, vision_pb2_grpc
 from ..common.rpc import registration
 from ..common.service import ServiceContext, ServiceSpec
+from .frames import BoundedMaps, FrameRejected, check_frame, clean_depth
 from .mapping import SemanticMap
 
 SNAPSHOT_PERIOD_S = 1.0
@@ -28,31 +30,51 @@ class VisionServicer(vision_pb2_grpc.VisionServicer):
         self.classes = sorted(ont.world_classes)
         self.receptacles = ont.receptacles
         self.placeable = ont.pickupable | ont.movable_receptacles
-        self.maps: dict[tuple[str, str], SemanticMap] = {}
+        self.frame_size = (ont.frame_w, ont.frame_h)
+        vc = ctx.config.vision
+        self.maps: BoundedMaps[tuple[str, str], SemanticMap] = BoundedMaps(vc.max_maps, vc.map_idle_s)
+        self.per_robot = max(1, vc.max_episodes_per_robot)
         self._lock = threading.Lock()
-        self._published: dict[tuple[str, str], float] = {}
+        self._published: BoundedMaps[tuple[str, str], float] = BoundedMaps(vc.max_maps, vc.map_idle_s)
 
     def on_frame(self, f: CameraFrame, key: str) -> None:
+        try:
+            check_frame(f, key, *self.frame_size)
+        except FrameRejected as exc:  # validated before a map or a table is sized by it
+            BUS_DROPPED.labels("vision", "camera_frame", exc.reason).inc()
+            self.ctx.log.warning("camera frame refused", extra={"key": key, "error": str(exc)})
+            return
         k = (f.robot, f.episode_id)
         with self._lock:
             m = self.maps.get(k)
             if m is None:
-                m = self.maps[k] = SemanticMap(self.classes, (f.pose.x, f.pose.z))
+                own = [key for key in self.maps.keys() if key[0] == f.robot]
+                for old in own[: max(0, len(own) - self.per_robot + 1)]:
+                    self.maps.pop(old)  # this robot's least recent episodes, before anyone else's map
+                m = SemanticMap(self.classes, (f.pose.x, f.pose.z))
+                self.maps.put(k, m)
             m.update(
-                f.depth, f.instance_ids, f.classes, (f.pose.x, f.pose.y, f.pose.z, f.pose.rotation, f.pose.horizon)
+                clean_depth(f.depth),
+                f.instance_ids,
+                f.classes,
+                (f.pose.x, f.pose.y, f.pose.z, f.pose.rotation, f.pose.horizon),
             )
-        now = time.monotonic()
-        if now - self._published.get(k, 0.0) >= SNAPSHOT_PERIOD_S:
-            self._published[k] = now
+            now = time.monotonic()
+            due = now - (self._published.peek(k) or 0.0) >= SNAPSHOT_PERIOD_S
+            if due:
+                self._published.put(k, now)
+        if due:
             self.ctx.bus.publish(
                 map_key(f.robot),
                 MapSnapshot(
                     f.robot, f.episode_id, m.steps, m.spec.cell_m, m.origin[0], m.origin[1], m.channels, m.array()
                 ),
+                lossless=False,
             )
 
     def _map(self, key, context) -> SemanticMap:
-        m = self.maps.get((key.robot, key.episode_id))
+        with self._lock:
+            m = self.maps.get((key.robot, key.episode_id))
         if m is None:
             context.abort(grpc.StatusCode.NOT_FOUND, f"no map for robot {key.robot!r} episode {key.episode_id!r}")
         return m
@@ -88,7 +110,7 @@ class VisionServicer(vision_pb2_grpc.VisionServicer):
 
     def Reset(self, request, context):
         with self._lock:
-            self.maps.pop((request.key.robot, request.key.episode_id), None)
+            self.maps.pop((request.key.robot, request.key.episode_id))
         return vision_pb2.ResetResponse()
 
 

@@ -1,0 +1,134 @@
+"""Hostile camera frames on the bus, against a running vision service: each is refused before
+anything is allocated for it, counted by reason, and an honest robot's frames still map. The
+case of the issue: 202 tiny frames (a 1x1 frame with instance id 2^31-1, a (4000,1,1) depth, 200
+distinct episodes) took the service from 266 MB to 7.5 GB."""
+
+from __future__ import annotations
+
+import re
+import time
+import urllib.request
+
+import grpc
+import numpy as np
+
+from htnlift.common.bus import Bus, camera_key
+from htnlift.common.messages import AgentPose, CameraFrame
+from htnlift.common.pb import vision_pb2, vision_pb2_grpc
+from htnlift.common.rpc import channel, health_status
+from htnlift.sim.render import Renderer
+from htnlift.vision.frames import BoundedMaps
+
+from ..alfred import first_of, needs_alfred, world_of
+from ..helpers import spawn, stop, wait_serving, wait_until, write_stack_config
+
+pytestmark = needs_alfred
+
+
+def _rss_mb(pid: int) -> float:
+    text = open(f"/proc/{pid}/status").read()
+    return int(re.search(r"VmRSS:\s+(\d+) kB", text).group(1)) / 1024
+
+
+def _dropped(cfg) -> dict[str, float]:
+    text = urllib.request.urlopen(f"http://127.0.0.1:{cfg.vision.metrics_port}/metrics", timeout=5).read().decode()
+    return {
+        m.group(1): float(m.group(2))
+        for m in re.finditer(
+            r'htnlift_bus_dropped_total\{kind="camera_frame",reason="(\w+)",service="vision"\} (\S+)', text
+        )
+    }
+
+
+def _one_pixel(ids: np.ndarray, value: int) -> np.ndarray:
+    out = ids.astype(np.int32, copy=True)
+    out[0, 0] = value
+    return out
+
+
+def test_hostile_frames_are_refused_and_maps_are_bounded(tmp_path):
+    path, cfg = write_stack_config(tmp_path, vision={"max_maps": 4, "max_episodes_per_robot": 2, "map_idle_s": 600})
+    router = spawn(["router"], path, log=tmp_path / "router.log")
+    proc = spawn(["serve", "vision"], path, log=tmp_path / "vision.log")
+    try:
+        wait_serving(cfg.vision.target, proc)
+        w = world_of(first_of("pick_and_place_simple"))
+        frame = Renderer(w).render()
+        a = w.state.agent
+        pose = AgentPose(a.x, a.y, a.z, a.rotation, a.horizon)
+        honest = CameraFrame("r1", "e1", 1, pose, frame.depth, frame.instance_ids, frame.classes, time.time())
+        tiny = np.zeros((1, 1), np.float32)
+        hostile = [
+            ("r9", CameraFrame("r9", "e", 1, pose, tiny, np.full((1, 1), 2**31 - 1, np.int32), {2**31 - 1: "Apple"})),
+            ("r9", CameraFrame("r9", "e", 1, pose, np.zeros((4000, 1, 1), np.float32), np.zeros((1, 1), np.int32), {})),
+            ("r9", CameraFrame("r9", "e", 1, pose, frame.depth.astype(np.int64), frame.instance_ids, {})),
+            ("r9", CameraFrame("r9", "e", 1, pose, frame.depth, _one_pixel(frame.instance_ids, 2**31 - 1), {})),
+            ("r9", CameraFrame("r9", "e", 1, pose, frame.depth, np.full_like(frame.instance_ids, 2**30), {})),
+            ("r9", CameraFrame("r9", "e", 1, AgentPose(float("nan"), 0, 0, 0, 0), frame.depth, frame.instance_ids, {})),
+            ("r1", CameraFrame("r9", "e", 1, pose, frame.depth, frame.instance_ids, {})),  # spoofs another robot's key
+            ("r9", CameraFrame("r9", "../../etc", 1, pose, frame.depth, frame.instance_ids, {})),
+        ]
+        with Bus(cfg.bus) as bus, channel(cfg.vision.target) as ch:
+            stub = vision_pb2_grpc.VisionStub(ch)
+            key = vision_pb2.MapKey(robot="r1", episode_id="e1")
+
+            def mapped() -> bool:
+                bus.publish(camera_key("r1"), honest)
+                try:
+                    return stub.GetMap(vision_pb2.GetMapRequest(key=key, channel="explored"), timeout=5).step >= 1
+                except grpc.RpcError:
+                    return False
+
+            wait_until(mapped, 15, "the honest frame mapped", period_s=0.3)
+            # warm: a few episodes, so the baseline includes a full set of maps and an eviction
+            for i in range(4):
+                bus.publish(
+                    camera_key("r2"), CameraFrame("r2", f"warm{i}", 1, pose, frame.depth, frame.instance_ids, {})
+                )
+            time.sleep(2.0)
+            before = _rss_mb(proc.pid)
+            for robot, f in hostile:
+                bus.publish(camera_key(robot), f)
+            # 200 distinct episodes of another robot, each a full valid frame: it keeps only its last two
+            for i in range(200):
+                bus.publish(camera_key("r2"), CameraFrame("r2", f"ep{i}", 1, pose, frame.depth, frame.instance_ids, {}))
+            wait_until(lambda: sum(_dropped(cfg).values()) >= len(hostile), 30, "every hostile frame counted")
+            time.sleep(1.0)
+            drops = _dropped(cfg)
+            assert drops == {
+                "bad_id": 2.0,
+                "bad_shape": 2.0,
+                "bad_dtype": 1.0,
+                "bad_pose": 1.0,
+                "wrong_key": 1.0,
+                "bad_name": 1.0,
+            }, drops
+            assert health_status(cfg.vision.target, timeout_s=2) == "SERVING"
+            grown = _rss_mb(proc.pid) - before
+            assert grown < 200, f"RSS grew {grown:.0f} MB"
+            # the honest robot's map is unchanged in kind and still served; the oldest episodes were evicted
+            assert stub.GetMap(vision_pb2.GetMapRequest(key=key, channel="explored"), timeout=5).step >= 1
+            for i in (0, 1, 2):
+                try:
+                    stub.GetMap(
+                        vision_pb2.GetMapRequest(key=vision_pb2.MapKey(robot="r2", episode_id=f"ep{i}")), timeout=5
+                    )
+                    raise AssertionError(f"ep{i} was kept beyond max_maps")
+                except grpc.RpcError as exc:
+                    assert exc.code() == grpc.StatusCode.NOT_FOUND
+    finally:
+        stop(proc)
+        stop(router)
+
+
+def test_bounded_maps_evict_least_recently_used_and_idle():
+    now = [0.0]
+    maps: BoundedMaps[str, int] = BoundedMaps(2, idle_s=10, clock=lambda: now[0])
+    maps.put("a", 1)
+    maps.put("b", 2)
+    assert maps.get("a") == 1  # a is now the most recent
+    maps.put("c", 3)
+    assert maps.peek("b") is None and maps.peek("a") == 1 and len(maps) == 2
+    now[0] = 11.0
+    maps.put("d", 4)
+    assert len(maps) == 1 and maps.peek("d") == 4 and maps.evicted == 3
