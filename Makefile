@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STUBS  := services/common/pb/common_pb2.py
 
-.PHONY: help setup protos panda up down status lint test clean
+.PHONY: help setup protos panda up down status lint test clean base-image images compose-up compose-down test-compose monitoring
 .DEFAULT_GOAL := help
 
 help:
@@ -15,6 +15,12 @@ help:
 	@echo "make status  health, pid, uptime and restarts of each service"
 	@echo "make lint    ruff (lint and format) and the type check of the shared core and its contracts"
 	@echo "make test    lint, then the test suite (pytest)"
+	@echo "make monitoring   Debian's prometheus and promtool (the monitoring tests use them; as root)"
+	@echo "make base-image   the images' Debian base from debootstrap, for machines with no image registry"
+	@echo "make images       every image (router, five services, prometheus) into the local engine"
+	@echo "make compose-up   start them with compose (host networking; HTNLIFT_COMPOSE=bridge for a bridge)"
+	@echo "make compose-down stop them (volumes kept)"
+	@echo "make test-compose bring the containers up, prove them (deploy/test-compose.sh), take them down"
 
 setup: $(VENV)/.installed $(STUBS)
 
@@ -44,6 +50,33 @@ down:
 
 status:
 	$(BIN)/htnlift status
+
+# Containers (deploy/). compose v2 where present, else Debian's docker-compose (v1).
+COMPOSE_FILE := deploy/compose$(if $(filter bridge,$(HTNLIFT_COMPOSE)),,.host).yaml
+COMPOSE := $(shell docker compose version >/dev/null 2>&1 && echo "docker compose" || echo docker-compose) -p htnlift -f $(COMPOSE_FILE)
+
+# (the package's service is not started: a policy-rc.d refuses it while installing)
+monitoring:
+	@command -v prometheus >/dev/null && command -v promtool >/dev/null || { \
+	  echo "monitoring: installing Debian's prometheus package (prometheus, promtool)"; \
+	  made=; [ -e /usr/sbin/policy-rc.d ] || { printf '#!/bin/sh\nexit 101\n' > /usr/sbin/policy-rc.d; chmod +x /usr/sbin/policy-rc.d; made=1; }; \
+	  apt-get update -q && DEBIAN_FRONTEND=noninteractive apt-get install -y -q --no-install-recommends prometheus; rc=$$?; \
+	  [ -z "$$made" ] || rm -f /usr/sbin/policy-rc.d; exit $$rc; }
+
+base-image:
+	bash deploy/docker/base-image.sh
+
+images: setup
+	PYTHON=$(BIN)/python bash deploy/docker/build-images.sh
+
+compose-up:
+	$(COMPOSE) up -d
+
+compose-down:
+	$(COMPOSE) down
+
+test-compose: setup
+	REPORT=docs/deploy.md PYTHON=$(BIN)/python bash deploy/test-compose.sh
 
 lint: setup
 	$(BIN)/ruff check services tests setup.py

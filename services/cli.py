@@ -244,8 +244,17 @@ def _parser() -> argparse.ArgumentParser:
     vf.add_argument("domain", help="the domain file (.hddl)")
     vf.add_argument("problem", help="the problem file (.hddl)")
     vf.add_argument("plan", help="the plan file (IPC 2020 HTN plan format)")
-    hp = sub.add_parser("health", help="exit 0 when a service answers SERVING (for container health checks)")
-    hp.add_argument("service", choices=SERVICE_NAMES)
+    dm = sub.add_parser(
+        "domains",
+        help="the domain version in force and its domains (exit 1 when none is loaded)",
+        description="In-process: the version the planner would load from planner.domains. With "
+        "--through-stack: the version the running planner service has loaded.",
+    )
+    dm.add_argument("--through-stack", action="store_true", help="ask the running planner service")
+    hp = sub.add_parser(
+        "health", help="exit 0 when a service answers SERVING, or the router accepts (container health checks)"
+    )
+    hp.add_argument("service", choices=(*SERVICE_NAMES, "router"))
     hp.add_argument("--timeout", type=float, default=2.0)
     return p
 
@@ -256,6 +265,7 @@ COMMANDS = {
     "down": "stack.commands:down",
     "status": "stack.commands:status",
     "router": "stack.commands:router",
+    "domains": "planner.commands:domains",
     "supervise": "stack.commands:supervise",
     "config": "stack.commands:show_config",
     "health": "stack.commands:health",

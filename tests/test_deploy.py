@@ -1,9 +1,14 @@
-"""deploy/ cannot run here (no Docker engine): check that every service, port, metric path and
-address it names agrees with the code's configuration."""
+"""deploy/ agrees with the code: every service, port, address, volume, user and metric name the
+compose files, the Dockerfile and the Kubernetes manifests name is the one the code uses. The
+containers themselves are proved by deploy/test-compose.sh (test_compose_stack, when an engine
+runs), Prometheus by test_prometheus.py."""
 
 from __future__ import annotations
 
+import json
 import re
+import shutil
+import subprocess
 from pathlib import Path
 
 import pytest
@@ -11,9 +16,12 @@ import yaml
 
 from htnlift.common.config import SERVICE_NAMES, load_config
 
-DEPLOY = Path(__file__).resolve().parents[1] / "deploy"
+ROOT = Path(__file__).resolve().parents[1]
+DEPLOY = ROOT / "deploy"
 CFG = load_config(None, env={})
 ROUTER_PORT = int(CFG.router.listen[0].rsplit(":", 1)[1])
+STATE = "/var/lib/htnlift"
+UID = "10001"
 
 
 def _k8s_docs():
@@ -23,82 +31,155 @@ def _k8s_docs():
     return docs
 
 
-def test_compose_services_ports_and_health():
-    compose = yaml.safe_load((DEPLOY / "compose.yaml").read_text())["services"]
-    assert set(SERVICE_NAMES) | {"zenoh", "prometheus"} <= set(compose)
-    assert compose["zenoh"]["image"].startswith("eclipse/zenoh:")
-    assert f"tcp/0.0.0.0:{ROUTER_PORT}" in compose["zenoh"]["command"]
+def _compose(name: str) -> dict:
+    return yaml.safe_load((DEPLOY / name).read_text())["services"]
+
+
+def _env(svc: dict) -> dict:
+    return {k: str(v) for k, v in svc.get("environment", {}).items()}
+
+
+@pytest.mark.parametrize("file", ["compose.yaml", "compose.host.yaml"])
+def test_compose_images_health_volumes_and_limits(file):
+    compose = _compose(file)
+    router = "router" if "router" in compose else "zenoh"
+    assert set(SERVICE_NAMES) | {router, "prometheus"} == set(compose)
+    for name, svc in compose.items():
+        assert svc["image"].startswith(f"htnlift/{'router' if name == router else name}:"), name
+        assert "build" not in svc  # images come from make images; nothing is pulled
+        assert svc["restart"] == "unless-stopped" and svc["mem_limit"]
+    assert compose[router]["healthcheck"]["test"] == ["CMD", "htnlift", "health", "router"]
+    assert compose[router]["cpus"]
+    for name in SERVICE_NAMES:
+        svc = compose[name]
+        assert svc["healthcheck"]["test"] == ["CMD", "htnlift", "health", name]
+        # one state volume for all: the learner's new version is the planner's, caches survive
+        assert "htnlift-state:" + STATE in svc["volumes"]
+        assert any(v.endswith(":/data/alfred:ro") for v in svc["volumes"])
+        assert svc["depends_on"][router]["condition"] == "service_healthy"
+    assert set(compose["controller"]["depends_on"]) == {router, "llm", "vision", "planner"}
+
+
+def test_compose_with_a_bridge_publishes_on_loopback_and_names_services():
+    compose = _compose("compose.yaml")
+    assert compose["zenoh"]["environment"]["HTNLIFT_ROUTER__LISTEN"] == f"tcp/0.0.0.0:{ROUTER_PORT}"
     for name in SERVICE_NAMES:
         svc, cfg = compose[name], CFG.service(name)
-        assert svc["restart"] == "unless-stopped"
-        assert svc["build"]["target"] == name
-        assert svc["healthcheck"]["test"] == ["CMD", "htnlift", "health", name]
-        assert svc["environment"][f"HTNLIFT_{name.upper()}__HOST"] == "0.0.0.0"
+        assert _env(svc)[f"HTNLIFT_{name.upper()}__HOST"] == "0.0.0.0"
         published = {int(p.rsplit(":", 1)[1]) for p in svc["ports"]}
         assert published == {cfg.grpc_port, cfg.metrics_port}
         assert all(p.startswith("127.0.0.1:") for p in svc["ports"])  # loopback unless configured
     for dep in ("llm", "vision", "planner"):
-        assert (
-            compose["controller"]["environment"][f"HTNLIFT_{dep.upper()}__ADDRESS"]
-            == f"{dep}:{CFG.service(dep).grpc_port}"
-        )
+        assert _env(compose["controller"])[f"HTNLIFT_{dep.upper()}__ADDRESS"] == f"{dep}:{CFG.service(dep).grpc_port}"
 
 
-def test_prometheus_scrapes_every_metrics_endpoint():
-    prom = yaml.safe_load((DEPLOY / "prometheus.yml").read_text())
-    targets = {}
-    for job in prom["scrape_configs"]:
-        assert job.get("metrics_path", "/metrics") == "/metrics"
-        for sc in job["static_configs"]:
-            for t in sc["targets"]:
-                host, port = t.split(":")
-                targets[host] = int(port)
-    assert targets == {n: CFG.service(n).metrics_port for n in SERVICE_NAMES}
+def test_compose_with_host_networking_binds_loopback_only():
+    compose = _compose("compose.host.yaml")
+    for name, svc in compose.items():
+        assert svc["network_mode"] == "host" and "ports" not in svc, name
+    assert _env(compose["router"])["HTNLIFT_ROUTER__LISTEN"] == f"tcp/127.0.0.1:{ROUTER_PORT}"
+    for name in SERVICE_NAMES:
+        env = _env(compose[name])
+        assert env["HTNLIFT_BUS__CONNECT"] == f"tcp/127.0.0.1:{ROUTER_PORT}"
+        assert all(env[f"HTNLIFT_{s.upper()}__HOST"] == "127.0.0.1" for s in SERVICE_NAMES)
+        for dep in ("llm", "vision", "planner"):
+            assert env[f"HTNLIFT_{dep.upper()}__ADDRESS"] == f"127.0.0.1:{CFG.service(dep).grpc_port}"
+    assert "--web.listen-address=127.0.0.1:9090" in compose["prometheus"]["command"]
+    assert "--config.file=/etc/htnlift-prometheus/host.yml" in compose["prometheus"]["command"]
 
 
-def test_dockerfile_targets():
+def test_dockerfile_targets_users_and_base():
     text = (DEPLOY / "docker" / "Dockerfile").read_text()
+    assert text.startswith("#") and "\nARG BASE=python:3.11-slim\n" in text
     assert f"HTNLIFT_BUS__CONNECT=tcp/zenoh:{ROUTER_PORT}" in text
+    assert f"HTNLIFT_RUN_DIR={STATE}" in text and f"HTNLIFT_PLANNER__DOMAINS={STATE}/domains" in text
+    assert "torch==2.13.0" in text and "--no-index" in text
+    assert not re.search(r"https?://|--index-url|--extra-index-url", text)  # no index named: the host's pip decides
+    stages = {stage: base for base, stage in re.findall(r"^FROM (\S+) AS (\S+)$", text, re.M)}
+    assert stages["runtime"] == "${BASE}" and stages["service"] == "runtime" and stages["router"] == "runtime"
     for name in SERVICE_NAMES:
         cfg = CFG.service(name)
-        stage = re.search(rf"FROM base AS {name}\n(.*?)(?=\nFROM |\Z)", text, re.S)
-        assert stage, name
-        body = stage.group(1)
+        assert stages[name] == "service"
+        body = re.search(rf"FROM service AS {name}\n(.*?)(?=\nFROM |\Z)", text, re.S).group(1)
         assert f"EXPOSE {cfg.grpc_port} {cfg.metrics_port}" in body
         assert f'CMD ["htnlift", "serve", "{name}"]' in body
         assert f'"htnlift", "health", "{name}"' in body
         assert f"HTNLIFT_{name.upper()}__HOST=0.0.0.0" in body
+    for stage in ("service", "router"):
+        body = re.search(rf"FROM runtime AS {stage}\n(.*?)(?=\nFROM |\Z)", text, re.S).group(1)
+        assert f"USER {UID}:{UID}" in body, stage
+    assert "USER prometheus" in text
+    assert "/data/alfred" not in re.sub(r"HTNLIFT_ALFRED_ROOT=/data/alfred|mkdir -p [^\n]*", "", text)
 
 
-def test_k8s_deployments_services_and_autoscalers():
-    docs = _k8s_docs()
-    by_kind = {}
-    for d in docs:
+def test_build_scripts_name_no_registry():
+    for path in (
+        DEPLOY / "docker" / "build-images.sh",
+        DEPLOY / "docker" / "base-image.sh",
+        DEPLOY / "test-compose.sh",
+    ):
+        text = path.read_text()
+        assert not re.search(r"https?://(?!127\.0\.0\.1)", text), path  # the host's settings, never a host name
+        assert subprocess.run(["bash", "-n", str(path)]).returncode == 0, path
+
+
+def test_k8s_deployments_services_volumes_and_security():
+    by_kind: dict = {}
+    for d in _k8s_docs():
         by_kind.setdefault(d["kind"], {})[d["metadata"]["name"]] = d
-    assert set(SERVICE_NAMES) | {"zenoh"} <= set(by_kind["Deployment"]) and set(SERVICE_NAMES) | {"zenoh"} <= set(
-        by_kind["Service"]
-    )
+    assert set(SERVICE_NAMES) | {"zenoh"} == set(by_kind["Deployment"]) == set(by_kind["Service"])
+    claims = by_kind["PersistentVolumeClaim"]
+    assert claims["htnlift-state"]["spec"]["accessModes"] == ["ReadWriteMany"]
+    assert claims["alfred-data"]["spec"]["accessModes"] == ["ReadOnlyMany"]
+    for name in (*SERVICE_NAMES, "zenoh"):
+        pod = by_kind["Deployment"][name]["spec"]["template"]
+        (container,) = pod["spec"]["containers"]
+        assert pod["metadata"]["labels"]["app.kubernetes.io/part-of"] == "htnlift"
+        sec = pod["spec"]["securityContext"]
+        assert sec["runAsNonRoot"] is True and str(sec["runAsUser"]) == UID
+        csec = container["securityContext"]
+        assert csec["allowPrivilegeEscalation"] is False and csec["capabilities"]["drop"] == ["ALL"]
+        limits, requests = container["resources"]["limits"], container["resources"]["requests"]
+        assert {"cpu", "memory"} <= set(limits) and {"cpu", "memory"} <= set(requests), name
+        assert container["readinessProbe"] and container["livenessProbe"]
     for name in SERVICE_NAMES:
         cfg = CFG.service(name)
         pod = by_kind["Deployment"][name]["spec"]["template"]
         (container,) = pod["spec"]["containers"]
+        assert container["image"] == f"htnlift/{name}:0.1.0"
         ports = {p["name"]: p["containerPort"] for p in container["ports"]}
         assert ports == {"grpc": cfg.grpc_port, "metrics": cfg.metrics_port}
         assert container["args"] == ["htnlift", "serve", name]
-        assert container["readinessProbe"]["grpc"]["port"] == cfg.grpc_port
+        assert container["readinessProbe"]["grpc"]["port"] == cfg.grpc_port  # the health service
         ann = pod["metadata"]["annotations"]
         assert ann["prometheus.io/port"] == str(cfg.metrics_port) and ann["prometheus.io/path"] == "/metrics"
         env = {e["name"]: e["value"] for e in container["env"]}
         assert env["HTNLIFT_BUS__CONNECT"] == f"tcp/zenoh:{ROUTER_PORT}"
+        mounts = {m["mountPath"]: m["name"] for m in container["volumeMounts"]}
+        volumes = {v["name"]: v for v in pod["spec"]["volumes"]}
+        assert volumes[mounts[STATE]]["persistentVolumeClaim"]["claimName"] == "htnlift-state"
+        assert volumes[mounts["/data/alfred"]]["persistentVolumeClaim"]["claimName"] == "alfred-data"
         svc_ports = {p["name"]: p["port"] for p in by_kind["Service"][name]["spec"]["ports"]}
         assert svc_ports == {"grpc": cfg.grpc_port, "metrics": cfg.metrics_port}
+    zenoh = by_kind["Deployment"]["zenoh"]["spec"]["template"]["spec"]["containers"][0]
+    assert zenoh["image"] == "htnlift/router:0.1.0" and zenoh["args"] == ["htnlift", "router"]
     assert by_kind["Service"]["zenoh"]["spec"]["ports"][0]["port"] == ROUTER_PORT
     hpas = by_kind["HorizontalPodAutoscaler"]
     assert {h["spec"]["scaleTargetRef"]["name"] for h in hpas.values()} == {"planner", "llm"}
 
 
-@pytest.mark.parametrize("name", SERVICE_NAMES)
-def test_health_command_matches_service(name, tmp_path):
+def test_k8s_network_policy_admits_only_htnlift_and_prometheus():
+    (policy,) = [d for d in _k8s_docs() if d["kind"] == "NetworkPolicy"]
+    spec = policy["spec"]
+    assert spec["podSelector"]["matchLabels"] == {"app.kubernetes.io/part-of": "htnlift"}
+    assert set(spec["policyTypes"]) == {"Ingress", "Egress"}
+    own, scrape = spec["ingress"]
+    assert own["from"] == [{"podSelector": {"matchLabels": {"app.kubernetes.io/part-of": "htnlift"}}}]
+    assert {p["port"] for p in scrape["ports"]} == {CFG.service(n).metrics_port for n in SERVICE_NAMES}
+
+
+@pytest.mark.parametrize("name", [*SERVICE_NAMES, "router"])
+def test_health_command_matches_service(name):
     # the probe the images use is a real subcommand of the CLI
     from htnlift.cli import _parser
 
@@ -106,14 +187,53 @@ def test_health_command_matches_service(name, tmp_path):
     assert args.command == "health" and args.service == name
 
 
-def test_grafana_dashboard_plots_the_planner_metrics():
-    import json
+def test_grafana_dashboard_queries_only_metrics_the_code_exports():
+    from prometheus_client import REGISTRY
 
+    import htnlift.common.metrics  # noqa: F401
+    import htnlift.llm.engine  # noqa: F401
     from htnlift.planner import engine
 
+    exported = set()
+    for family in REGISTRY.collect():
+        kind, base = family.type, family.name
+        if kind == "histogram":
+            exported |= {f"{base}_bucket", f"{base}_count", f"{base}_sum"}
+        elif kind == "counter":
+            exported |= {base, f"{base}_total"}
+        else:
+            exported.add(base)
     dash = json.loads((DEPLOY / "grafana" / "planner-dashboard.json").read_text())
     exprs = " ".join(t["expr"] for p in dash["panels"] for t in p["targets"])
+    used = set(re.findall(r"\bhtnlift_[a-z0-9_]+", exprs))
+    assert used and used <= exported, used - exported
     for metric in (engine.SEARCH_SECONDS, engine.TIMEOUTS, engine.ERRORS, engine.OVERRUNS, engine.INFLIGHT):
-        name = metric._name
-        assert name in exprs, name
-    assert "htnlift_planner_search_seconds_bucket" in exprs
+        assert any(u.startswith(metric._name) for u in used), metric._name
+    alerts = (DEPLOY / "prometheus" / "alerts.yml").read_text()
+    assert set(re.findall(r"\bhtnlift_[a-z0-9_]+", alerts)) <= exported
+
+
+def _engine_runs() -> bool:
+    return (
+        shutil.which("docker") is not None and subprocess.run(["docker", "info"], capture_output=True).returncode == 0
+    )
+
+
+def _images_built() -> bool:
+    version = re.search(r'^version = "(.*)"', (ROOT / "pyproject.toml").read_text(), re.M).group(1)
+    names = [*SERVICE_NAMES, "router", "prometheus"]
+    return all(
+        subprocess.run(["docker", "image", "inspect", f"htnlift/{n}:{version}"], capture_output=True).returncode == 0
+        for n in names
+    )
+
+
+@pytest.mark.timeout(3600)
+def test_compose_stack(tmp_path):
+    """deploy/test-compose.sh against the containers (it brings them up and down itself)."""
+    if not _engine_runs():
+        pytest.skip("no Docker engine answers here (start one: dockerd --bridge=none --iptables=false --ip-masq=false)")
+    if not _images_built():
+        pytest.skip("the images are not built: make base-image images")
+    out = subprocess.run(["bash", str(DEPLOY / "test-compose.sh")], capture_output=True, text=True, timeout=3500)
+    assert out.returncode == 0, out.stderr[-4000:]

@@ -1,4 +1,6 @@
 # htnlift controller: Deployment and Service. gRPC on 50054, Prometheus /metrics on 9104.
+# Non-root (the image's uid 10001), read-only root filesystem; the shared state volume holds the
+# learner's domain store and the caches (storage.yaml).
 apiVersion: apps/v1
 kind: Deployment
 metadata:
@@ -13,6 +15,7 @@ spec:
       labels: {app.kubernetes.io/name: controller, app.kubernetes.io/part-of: htnlift}
       annotations: {prometheus.io/scrape: "true", prometheus.io/port: "9104", prometheus.io/path: /metrics}
     spec:
+      securityContext: {runAsNonRoot: true, runAsUser: 10001, runAsGroup: 10001, fsGroup: 10001, seccompProfile: {type: RuntimeDefault}}
       containers:
         - name: controller
           image: htnlift/controller:0.1.0
@@ -28,13 +31,18 @@ spec:
             - {name: metrics, containerPort: 9104}
           readinessProbe: {grpc: {port: 50054}, periodSeconds: 5}
           livenessProbe: {grpc: {port: 50054}, periodSeconds: 10, failureThreshold: 3, initialDelaySeconds: 30}
+          securityContext: {allowPrivilegeEscalation: false, readOnlyRootFilesystem: true, capabilities: {drop: [ALL]}}
           resources:
             requests: {cpu: "500m", memory: 1Gi}
-            limits: {memory: 1Gi}
-          volumeMounts: [{name: alfred, mountPath: /data/alfred, readOnly: true}]
+            limits: {cpu: "1", memory: 1Gi}
+          volumeMounts:
+            - {name: alfred, mountPath: /data/alfred, readOnly: true}
+            - {name: state, mountPath: /var/lib/htnlift}
+            - {name: tmp, mountPath: /tmp}
       volumes:
-        - name: alfred
-          persistentVolumeClaim: {claimName: alfred-data}
+        - {name: alfred, persistentVolumeClaim: {claimName: alfred-data, readOnly: true}}
+        - {name: state, persistentVolumeClaim: {claimName: htnlift-state}}
+        - {name: tmp, emptyDir: {sizeLimit: 1Gi}}
 ---
 apiVersion: v1
 kind: Service

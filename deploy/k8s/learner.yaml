@@ -1,4 +1,6 @@
 # htnlift learner: Deployment and Service. gRPC on 50055, Prometheus /metrics on 9105.
+# Non-root (the image's uid 10001), read-only root filesystem; the shared state volume holds the
+# learner's domain store and the caches (storage.yaml).
 apiVersion: apps/v1
 kind: Deployment
 metadata:
@@ -13,6 +15,7 @@ spec:
       labels: {app.kubernetes.io/name: learner, app.kubernetes.io/part-of: htnlift}
       annotations: {prometheus.io/scrape: "true", prometheus.io/port: "9105", prometheus.io/path: /metrics}
     spec:
+      securityContext: {runAsNonRoot: true, runAsUser: 10001, runAsGroup: 10001, fsGroup: 10001, seccompProfile: {type: RuntimeDefault}}
       containers:
         - name: learner
           image: htnlift/learner:0.1.0
@@ -26,13 +29,18 @@ spec:
             - {name: metrics, containerPort: 9105}
           readinessProbe: {grpc: {port: 50055}, periodSeconds: 5}
           livenessProbe: {grpc: {port: 50055}, periodSeconds: 10, failureThreshold: 3, initialDelaySeconds: 30}
+          securityContext: {allowPrivilegeEscalation: false, readOnlyRootFilesystem: true, capabilities: {drop: [ALL]}}
           resources:
             requests: {cpu: "2", memory: 8Gi}
-            limits: {memory: 8Gi}
-          volumeMounts: [{name: alfred, mountPath: /data/alfred, readOnly: true}]
+            limits: {cpu: "2", memory: 8Gi}
+          volumeMounts:
+            - {name: alfred, mountPath: /data/alfred, readOnly: true}
+            - {name: state, mountPath: /var/lib/htnlift}
+            - {name: tmp, mountPath: /tmp}
       volumes:
-        - name: alfred
-          persistentVolumeClaim: {claimName: alfred-data}
+        - {name: alfred, persistentVolumeClaim: {claimName: alfred-data, readOnly: true}}
+        - {name: state, persistentVolumeClaim: {claimName: htnlift-state}}
+        - {name: tmp, emptyDir: {sizeLimit: 1Gi}}
 ---
 apiVersion: v1
 kind: Service

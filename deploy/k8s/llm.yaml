@@ -1,4 +1,6 @@
 # htnlift llm: Deployment and Service. gRPC on 50051, Prometheus /metrics on 9101.
+# Non-root (the image's uid 10001), read-only root filesystem; the shared state volume holds the
+# learner's domain store and the caches (storage.yaml).
 apiVersion: apps/v1
 kind: Deployment
 metadata:
@@ -13,6 +15,7 @@ spec:
       labels: {app.kubernetes.io/name: llm, app.kubernetes.io/part-of: htnlift}
       annotations: {prometheus.io/scrape: "true", prometheus.io/port: "9101", prometheus.io/path: /metrics}
     spec:
+      securityContext: {runAsNonRoot: true, runAsUser: 10001, runAsGroup: 10001, fsGroup: 10001, seccompProfile: {type: RuntimeDefault}}
       containers:
         - name: llm
           image: htnlift/llm:0.1.0
@@ -24,14 +27,19 @@ spec:
             - {name: grpc, containerPort: 50051}
             - {name: metrics, containerPort: 9101}
           readinessProbe: {grpc: {port: 50051}, periodSeconds: 5}
-          livenessProbe: {grpc: {port: 50051}, periodSeconds: 10, failureThreshold: 3, initialDelaySeconds: 30}
+          livenessProbe: {grpc: {port: 50051}, periodSeconds: 10, failureThreshold: 3, initialDelaySeconds: 60}
+          securityContext: {allowPrivilegeEscalation: false, readOnlyRootFilesystem: true, capabilities: {drop: [ALL]}}
           resources:
             requests: {cpu: "1", memory: 3Gi}
-            limits: {memory: 3Gi}
-          volumeMounts: [{name: alfred, mountPath: /data/alfred, readOnly: true}]
+            limits: {cpu: "2", memory: 3Gi}
+          volumeMounts:
+            - {name: alfred, mountPath: /data/alfred, readOnly: true}
+            - {name: state, mountPath: /var/lib/htnlift}
+            - {name: tmp, mountPath: /tmp}
       volumes:
-        - name: alfred
-          persistentVolumeClaim: {claimName: alfred-data}
+        - {name: alfred, persistentVolumeClaim: {claimName: alfred-data, readOnly: true}}
+        - {name: state, persistentVolumeClaim: {claimName: htnlift-state}}
+        - {name: tmp, emptyDir: {sizeLimit: 1Gi}}
 ---
 apiVersion: v1
 kind: Service

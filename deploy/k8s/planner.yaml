@@ -1,4 +1,6 @@
 # htnlift planner: Deployment and Service. gRPC on 50053, Prometheus /metrics on 9103.
+# Non-root (the image's uid 10001), read-only root filesystem; the shared state volume holds the
+# learner's domain store and the caches (storage.yaml).
 apiVersion: apps/v1
 kind: Deployment
 metadata:
@@ -13,6 +15,7 @@ spec:
       labels: {app.kubernetes.io/name: planner, app.kubernetes.io/part-of: htnlift}
       annotations: {prometheus.io/scrape: "true", prometheus.io/port: "9103", prometheus.io/path: /metrics}
     spec:
+      securityContext: {runAsNonRoot: true, runAsUser: 10001, runAsGroup: 10001, fsGroup: 10001, seccompProfile: {type: RuntimeDefault}}
       containers:
         - name: planner
           image: htnlift/planner:0.1.0
@@ -25,13 +28,18 @@ spec:
             - {name: metrics, containerPort: 9103}
           readinessProbe: {grpc: {port: 50053}, periodSeconds: 5}
           livenessProbe: {grpc: {port: 50053}, periodSeconds: 10, failureThreshold: 3, initialDelaySeconds: 30}
+          securityContext: {allowPrivilegeEscalation: false, readOnlyRootFilesystem: true, capabilities: {drop: [ALL]}}
           resources:
             requests: {cpu: "1", memory: 2Gi}
-            limits: {memory: 2Gi}
-          volumeMounts: [{name: alfred, mountPath: /data/alfred, readOnly: true}]
+            limits: {cpu: "2", memory: 2Gi}
+          volumeMounts:
+            - {name: alfred, mountPath: /data/alfred, readOnly: true}
+            - {name: state, mountPath: /var/lib/htnlift}
+            - {name: tmp, mountPath: /tmp}
       volumes:
-        - name: alfred
-          persistentVolumeClaim: {claimName: alfred-data}
+        - {name: alfred, persistentVolumeClaim: {claimName: alfred-data, readOnly: true}}
+        - {name: state, persistentVolumeClaim: {claimName: htnlift-state}}
+        - {name: tmp, emptyDir: {sizeLimit: 1Gi}}
 ---
 apiVersion: v1
 kind: Service

@@ -1,6 +1,9 @@
-# Scrapes every htnlift service's /metrics (compose service names; see deploy/k8s for pods).
+# Scrapes every htnlift service's /metrics by service name (compose with a bridge network; see
+# deploy/k8s for pods). host.yml is the same for host networking, where everything is 127.0.0.1.
 global:
   scrape_interval: 5s
+  evaluation_interval: 5s
+rule_files: ["alerts.yml"]
 scrape_configs:
   - job_name: htnlift-llm
     metrics_path: /metrics

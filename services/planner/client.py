@@ -69,3 +69,6 @@ class _RemoteRegistry:
     def version(self):
         resp = self._stub.ListDomains(planner_pb2.ListDomainsRequest(), timeout=5)
         return type("V", (), {"version": resp.version})() if resp.version else None
+
+    def names(self) -> list[str]:
+        return list(self._stub.ListDomains(planner_pb2.ListDomainsRequest(), timeout=5).domains)

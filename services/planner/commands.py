@@ -71,3 +71,25 @@ def verify(args, config) -> int:
     lines = [ln for ln in said.splitlines() if "false" in ln or "not" in ln.lower()]
     print("invalid: " + ("; ".join(lines[-6:]) or said[-500:]))
     return 1
+
+
+def domains(args, config) -> int:
+    """The domain version in force and its domains: the store's (in-process) or what the running
+    planner has loaded (--through-stack)."""
+    import json
+
+    if args.through_stack:
+        from .client import RemotePlanner
+
+        planner = RemotePlanner(config.planner.target)
+    else:
+        from .client import local_planner
+
+        planner = local_planner(config)
+    try:
+        version = planner.registry.version
+        names = planner.registry.names()
+    finally:
+        planner.close()
+    print(json.dumps({"version": version.version if version else "", "domains": sorted(names)}, indent=2))
+    return 0 if version else 1

@@ -26,6 +26,12 @@ def show_config(args, config) -> int:
 
 
 def health(args, config) -> int:
+    if args.service == "router":
+        from .router import router_reachable
+
+        ok = router_reachable(config, timeout_s=args.timeout)
+        print(f"router: {'accepting' if ok else 'not accepting'} on {', '.join(config.router.listen)}")
+        return 0 if ok else 1
     from ..common.rpc import health_status
 
     status = health_status(config.service(args.service).target, timeout_s=args.timeout)
