@@ -39,9 +39,6 @@ docker info >/dev/null 2>&1 || fail "no Docker engine answers (start one: docker
 for t in "${services[@]}" prometheus; do
   docker image inspect "htnlift/$t:$version" >/dev/null 2>&1 || fail "image htnlift/$t:$version is missing: run make images"
 done
-for port in 7447 50051 50052 50053 50054 50055 9101 9102 9103 9104 9105 9090; do
-  if (exec 3<>"/dev/tcp/127.0.0.1/$port") 2>/dev/null; then fail "127.0.0.1:$port is in use (a stack from make up? make down first)"; fi
-done
 
 work=$(mktemp -d /var/tmp/htnlift-test-compose.XXXXXX)
 cleanup() {
@@ -52,6 +49,7 @@ cleanup() {
   fi
   "${compose[@]}" down -v --remove-orphans >/dev/null 2>&1 || true
   rm -rf "$work"
+  if [ -n "${restart_user_stack:-}" ]; then "${user_stack[@]}" up -d >/dev/null 2>&1 || say "could not restart the htnlift stack"; fi
   exit $code
 }
 trap cleanup EXIT
@@ -68,8 +66,25 @@ wait_healthy() {  # wait_healthy SECONDS SERVICE...
   done
 }
 
+# a stack started by `make compose-up` holds the same host ports: stopped here (its volumes
+# kept) and started again at the end
+if [ "${compose[0]}" = docker ]; then user_stack=(docker compose); else user_stack=(docker-compose); fi
+user_stack+=(-p htnlift -f deploy/compose.host.yaml)
+if [ -n "$("${user_stack[@]}" ps -q 2>/dev/null)" ]; then
+  say "stopping the running compose stack (project htnlift; volumes kept) for the test; it is started again after"
+  "${user_stack[@]}" down >/dev/null 2>&1
+  restart_user_stack=1
+fi
+for port in 7447 50051 50052 50053 50054 50055 9101 9102 9103 9104 9105 9090; do
+  if (exec 3<>"/dev/tcp/127.0.0.1/$port") 2>/dev/null; then fail "127.0.0.1:$port is in use (a stack from make up? make down first)"; fi
+done
 "${compose[@]}" down -v --remove-orphans >/dev/null 2>&1 || true
 seed=${SEED_CACHE:-.htnlift/cache}
+if [ "$seed" != none ] && ! compgen -G "$seed/parser-*.pkl" >/dev/null; then
+  # the in-process comparison needs it too: trained once, on the host, then copied in
+  say "no trained parser in $seed: training it in-process first (about 15 minutes on two cores, once)"
+  "$htnlift" parse "Put a washed apple in the fridge." >/dev/null || fail "training the parser"
+fi
 if [ "$seed" != none ] && compgen -G "$seed/parser-*.pkl" >/dev/null; then
   say "seeding the state volume's cache from $seed (the trained parser, converted models, priors)"
   docker volume create "${project}_htnlift-state" >/dev/null
