@@ -22,9 +22,8 @@ from .engine import PlannerEngine, make_engine
 
 
 class PlannerServicer(planner_pb2_grpc.PlannerServicer):
-    def __init__(self, engine: PlannerEngine, default_timeout_s: float, max_objects: int = 2000):
-        self.engine = engine
-        self.default_timeout_s = default_timeout_s
+    def __init__(self, engine: PlannerEngine, max_objects: int = 2000):
+        self.engine = engine  # its deadline_s() holds the default and the maximum timeout
         self.max_objects = max_objects
 
     def _timeout(self, request, context) -> float:
@@ -110,7 +109,7 @@ def build(ctx: ServiceContext):
             planner_pb2,
             planner_pb2_grpc,
             "Planner",
-            PlannerServicer(engine, ctx.config.planner.timeout_s, ctx.config.planner.max_objects),
+            PlannerServicer(engine, ctx.config.planner.max_objects),
         )
     ]
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import threading
 import time
+from dataclasses import dataclass
 
 import grpc
 import numpy as np
@@ -23,6 +24,12 @@ from .mapping import SemanticMap
 SNAPSHOT_PERIOD_S = 1.0
 
 
+@dataclass
+class _Episode:
+    map: SemanticMap
+    published_at: float = 0.0  # monotonic time of its last snapshot on the bus
+
+
 class VisionServicer(vision_pb2_grpc.VisionServicer):
     def __init__(self, ctx: ServiceContext):
         self.ctx = ctx
@@ -32,10 +39,9 @@ class VisionServicer(vision_pb2_grpc.VisionServicer):
         self.placeable = ont.pickupable | ont.movable_receptacles
         self.frame_size = (ont.frame_w, ont.frame_h)
         vc = ctx.config.vision
-        self.maps: BoundedMaps[tuple[str, str], SemanticMap] = BoundedMaps(vc.max_maps, vc.map_idle_s)
+        self.maps: BoundedMaps[tuple[str, str], _Episode] = BoundedMaps(vc.max_maps, vc.map_idle_s)
         self.per_robot = max(1, vc.max_episodes_per_robot)
         self._lock = threading.Lock()
-        self._published: BoundedMaps[tuple[str, str], float] = BoundedMaps(vc.max_maps, vc.map_idle_s)
 
     def on_frame(self, f: CameraFrame, key: str) -> None:
         try:
@@ -46,13 +52,14 @@ class VisionServicer(vision_pb2_grpc.VisionServicer):
             return
         k = (f.robot, f.episode_id)
         with self._lock:
-            m = self.maps.get(k)
-            if m is None:
+            ep = self.maps.get(k)
+            if ep is None:
                 own = [key for key in self.maps.keys() if key[0] == f.robot]
                 for old in own[: max(0, len(own) - self.per_robot + 1)]:
                     self.maps.pop(old)  # this robot's least recent episodes, before anyone else's map
-                m = SemanticMap(self.classes, (f.pose.x, f.pose.z))
-                self.maps.put(k, m)
+                ep = _Episode(SemanticMap(self.classes, (f.pose.x, f.pose.z)))
+                self.maps.put(k, ep)
+            m = ep.map
             m.update(
                 clean_depth(f.depth),
                 f.instance_ids,
@@ -60,9 +67,9 @@ class VisionServicer(vision_pb2_grpc.VisionServicer):
                 (f.pose.x, f.pose.y, f.pose.z, f.pose.rotation, f.pose.horizon),
             )
             now = time.monotonic()
-            due = now - (self._published.peek(k) or 0.0) >= SNAPSHOT_PERIOD_S
+            due = now - ep.published_at >= SNAPSHOT_PERIOD_S
             if due:
-                self._published.put(k, now)
+                ep.published_at = now
         if due:
             self.ctx.bus.publish(
                 map_key(f.robot),
@@ -74,10 +81,10 @@ class VisionServicer(vision_pb2_grpc.VisionServicer):
 
     def _map(self, key, context) -> SemanticMap:
         with self._lock:
-            m = self.maps.get((key.robot, key.episode_id))
-        if m is None:
+            ep = self.maps.get((key.robot, key.episode_id))
+        if ep is None:
             context.abort(grpc.StatusCode.NOT_FOUND, f"no map for robot {key.robot!r} episode {key.episode_id!r}")
-        return m
+        return ep.map
 
     def GetMap(self, request, context):
         m = self._map(request.key, context)
