@@ -12,14 +12,16 @@ import urllib.request
 import grpc
 import numpy as np
 
+from htnlift.common.alfred import load_ontology
 from htnlift.common.bus import Bus, camera_key
 from htnlift.common.messages import AgentPose, CameraFrame
 from htnlift.common.pb import vision_pb2, vision_pb2_grpc
 from htnlift.common.rpc import channel, health_status
 from htnlift.sim.render import Renderer
 from htnlift.vision.frames import BoundedMaps
+from htnlift.vision.mapping import SemanticMap
 
-from ..alfred import first_of, needs_alfred, world_of
+from ..alfred import ALFRED_ROOT, first_of, needs_alfred, world_of
 from ..helpers import spawn, stop, wait_serving, wait_until, write_stack_config
 
 pytestmark = needs_alfred
@@ -38,6 +40,11 @@ def _dropped(cfg) -> dict[str, float]:
             r'htnlift_bus_dropped_total\{kind="camera_frame",reason="(\w+)",service="vision"\} (\S+)', text
         )
     }
+
+
+def _map_mb(n_classes: int) -> float:
+    m = SemanticMap(["c"] * n_classes, (0.0, 0.0))
+    return sum(t.numel() * t.element_size() for t in (m.grid, m.height_sum, m.height_n)) / 2**20
 
 
 def _one_pixel(ids: np.ndarray, value: int) -> np.ndarray:
@@ -80,20 +87,31 @@ def test_hostile_frames_are_refused_and_maps_are_bounded(tmp_path):
                     return False
 
             wait_until(mapped, 15, "the honest frame mapped", period_s=0.3)
-            # warm: a few episodes, so the baseline includes a full set of maps and an eviction
-            for i in range(4):
-                bus.publish(
-                    camera_key("r2"), CameraFrame("r2", f"warm{i}", 1, pose, frame.depth, frame.instance_ids, {})
-                )
-            time.sleep(2.0)
+
+            def episodes(first: int, n: int) -> None:
+                """n distinct episodes of another robot, each one full valid frame; it keeps only its last two.
+                Returns once the last one is mapped, so every frame before it has been handled."""
+                for i in range(first, first + n):
+                    bus.publish(
+                        camera_key("r2"), CameraFrame("r2", f"ep{i}", 1, pose, frame.depth, frame.instance_ids, {})
+                    )
+                last = vision_pb2.MapKey(robot="r2", episode_id=f"ep{first + n - 1}")
+
+                def last_mapped() -> bool:
+                    try:
+                        return stub.GetMap(vision_pb2.GetMapRequest(key=last, channel="explored"), timeout=5).step >= 1
+                    except grpc.RpcError:
+                        return False
+
+                wait_until(last_mapped, 120, f"episode ep{first + n - 1} mapped", period_s=0.5)
+
+            map_mb = _map_mb(len(load_ontology(ALFRED_ROOT).world_classes))
             before = _rss_mb(proc.pid)
             for robot, f in hostile:
                 bus.publish(camera_key(robot), f)
-            # 200 distinct episodes of another robot, each a full valid frame: it keeps only its last two
-            for i in range(200):
-                bus.publish(camera_key("r2"), CameraFrame("r2", f"ep{i}", 1, pose, frame.depth, frame.instance_ids, {}))
+            episodes(0, 100)
+            warmed = _rss_mb(proc.pid)
             wait_until(lambda: sum(_dropped(cfg).values()) >= len(hostile), 30, "every hostile frame counted")
-            time.sleep(1.0)
             drops = _dropped(cfg)
             assert drops == {
                 "bad_id": 2.0,
@@ -104,8 +122,16 @@ def test_hostile_frames_are_refused_and_maps_are_bounded(tmp_path):
                 "bad_name": 1.0,
             }, drops
             assert health_status(cfg.vision.target, timeout_s=2) == "SERVING"
-            grown = _rss_mb(proc.pid) - before
-            assert grown < 200, f"RSS grew {grown:.0f} MB"
+            # The allocator keeps some freed maps' pages (glibc raises its mmap threshold after a free), so
+            # RSS settles a few maps above the start and then stays level (measured: within 2.5 maps over
+            # 1,400 episodes). Keeping the maps of the next 400 episodes would add 400 * map_mb.
+            for b in range(4):
+                episodes(100 + 100 * b, 100)
+            final = _rss_mb(proc.pid)
+            assert final - warmed < 4 * map_mb, (
+                f"RSS grew {final - warmed:.0f} MB over episodes 100-499 (a map is {map_mb:.0f} MB)"
+            )
+            assert final - before < 10 * map_mb, f"RSS grew {final - before:.0f} MB over 500 episodes"
             # the honest robot's map is unchanged in kind and still served; the oldest episodes were evicted
             assert stub.GetMap(vision_pb2.GetMapRequest(key=key, channel="explored"), timeout=5).step >= 1
             for i in (0, 1, 2):
