@@ -109,9 +109,11 @@ def test_hostile_frames_are_refused_and_maps_are_bounded(tmp_path):
             before = _rss_mb(proc.pid)
             for robot, f in hostile:
                 bus.publish(camera_key(robot), f)
+            wait_until(lambda: sum(_dropped(cfg).values()) >= len(hostile), 30, "every hostile frame counted")
+            hostile_mb = _rss_mb(proc.pid) - before
+            assert hostile_mb < 200, f"hostile frames grew RSS by {hostile_mb:.0f} MB"
             episodes(0, 100)
             warmed = _rss_mb(proc.pid)
-            wait_until(lambda: sum(_dropped(cfg).values()) >= len(hostile), 30, "every hostile frame counted")
             drops = _dropped(cfg)
             assert drops == {
                 "bad_id": 2.0,
