@@ -80,12 +80,12 @@ for port in 7447 50051 50052 50053 50054 50055 9101 9102 9103 9104 9105 9090; do
 done
 "${compose[@]}" down -v --remove-orphans >/dev/null 2>&1 || true
 seed=${SEED_CACHE:-.htnlift/cache}
-if [ "$seed" != none ] && ! compgen -G "$seed/parser-*.pkl" >/dev/null; then
+if [ "$seed" != none ] && ! compgen -G "$seed/parser-*/model.json" >/dev/null; then
   # the in-process comparison needs it too: trained once, on the host, then copied in
   say "no trained parser in $seed: training it in-process first (about 15 minutes on two cores, once)"
   "$htnlift" parse "Put a washed apple in the fridge." >/dev/null || fail "training the parser"
 fi
-if [ "$seed" != none ] && compgen -G "$seed/parser-*.pkl" >/dev/null; then
+if [ "$seed" != none ] && compgen -G "$seed/parser-*/model.json" >/dev/null; then
   say "seeding the state volume's cache from $seed (the trained parser, converted models, priors)"
   docker volume create "${project}_htnlift-state" >/dev/null
   docker run --rm --network none -v "${project}_htnlift-state:/var/lib/htnlift" -v "$(cd "$seed" && pwd):/seed:ro" \

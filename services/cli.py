@@ -210,8 +210,9 @@ def _parser() -> argparse.ArgumentParser:
     bp = sub.add_parser("bench", help="regenerate a measured report in docs/")
     bp.add_argument(
         "target",
-        choices=["world", "planner", "learner", "vision", "language", "language-selection", "hddl"],
+        choices=["world", "planner", "learner", "vision", "language", "language-selection", "hddl", "reliability"],
         help="world: expert replay and simulator speed; planner: plan-eval and scaling; "
+        "reliability: hostile input, faults and load against the running processes (from a checkout); "
         "hddl: the IPC 2020 domains with every backend, plans verified by PANDA; "
         "learner: clustering tables; vision: map update time; language: parse-eval of every parser; "
         "language-selection: the learned parser's parts, measured on held-out parts of the train split",
@@ -298,6 +299,9 @@ def serve(args, config) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from .stack.parent import die_with_supervisor
+
+    die_with_supervisor()  # a supervised child does not outlive its supervisor
     args = _parser().parse_args(argv)
     try:
         config = load_config(args.config)
@@ -306,6 +310,14 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if args.alfred_root:
         config.alfred_root = args.alfred_root
+    try:
+        if config.tls.enabled:
+            from .common.rpc import configure_tls
+
+            configure_tls(config.tls)  # every server and channel of this process
+    except ConfigError as exc:
+        print(f"htnlift: configuration error: {exc}", file=sys.stderr)
+        return 2
     try:
         if args.command == "serve":
             return serve(args, config)
@@ -322,16 +334,15 @@ def main(argv: list[str] | None = None) -> int:
 def _exit_code(exc: Exception) -> int | None:
     """2 for bad input, 1 for a backend or service that failed; None: a bug, shown as is. (The
     error types are imported here, not at start: the router and services must start fast.)"""
-    from .common.contracts import InstructionError
+    from .common.contracts import InstructionError, ServiceError
     from .llm.backends import BackendError
-    from .llm.client import LlmServiceError
 
     if isinstance(exc, InstructionError):
         exc.args = (f"{exc.code}: {exc}",)
         return 2
     if isinstance(exc, (FileNotFoundError, ValueError)):  # bad input: a clear message, not a traceback
         return 2
-    if isinstance(exc, (BackendError, LlmServiceError)):
+    if isinstance(exc, (BackendError, ServiceError)):
         return 1
     return None
 

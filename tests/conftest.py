@@ -1,4 +1,11 @@
+"""Shared fixtures. Reliability tests record what they measured (`measured(case, figure)`); with
+HTNLIFT_RELIABILITY_JSON set, the figures and every test's outcome are written there when the
+session ends, for `htnlift bench reliability` to turn into docs/reliability.md."""
+
 from __future__ import annotations
+
+import json
+import os
 
 import pytest
 
@@ -20,3 +27,30 @@ def router(stack_config, tmp_path):
     wait_until(lambda: router_reachable(cfg), 15, "router listening")
     yield proc
     stop(proc)
+
+
+FIGURES: list[dict] = []
+OUTCOMES: dict[str, str] = {}
+
+
+@pytest.fixture
+def measured(request):
+    def record(case: str, figure: str) -> None:
+        FIGURES.append({"test": request.node.nodeid, "case": case, "figure": figure})
+
+    return record
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    outcome = yield
+    rep = outcome.get_result()
+    if rep.when == "call" or (rep.when == "setup" and rep.outcome != "passed"):
+        OUTCOMES[item.nodeid] = rep.outcome
+
+
+def pytest_sessionfinish(session, exitstatus):
+    path = os.environ.get("HTNLIFT_RELIABILITY_JSON")
+    if path:
+        with open(path, "w") as f:
+            json.dump({"figures": FIGURES, "outcomes": OUTCOMES}, f, indent=1)

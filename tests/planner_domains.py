@@ -93,3 +93,17 @@ def write_domains(root: Path, ontology, hard: bool = False, broken: bool = False
         json.dumps({"version": root.name, "domains": {k: {"files": [f"{k}.hddl"]} for k in files}})
     )
     return root
+
+
+def write_store_version(store: Path, ontology, hard: bool = False, broken: bool = False):
+    """The same domains as a version of a real store (write_version: hashes, LATEST)."""
+    import tempfile
+
+    from htnlift.common.domain_store import write_version
+
+    with tempfile.TemporaryDirectory() as tmp:
+        src = write_domains(Path(tmp) / "v", ontology, hard=hard, broken=broken)
+        manifest = json.loads((src / "manifest.json").read_text())
+        files = {p.name: p.read_text() for p in src.glob("*.hddl")}
+    manifest.pop("version")
+    return write_version(store, files, manifest)

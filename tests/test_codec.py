@@ -114,3 +114,91 @@ def test_arrays_round_trip(arr):
     back = codec.decode(codec.encode(snap))
     assert back.data.dtype == arr.dtype and back.data.shape == arr.shape
     assert np.array_equal(back.data, arr, equal_nan=arr.dtype.kind == "f")
+
+
+# Fuzzing: whatever bytes a bus peer sends, decode gives a message whose every field has its
+# declared type, or a CodecError; never another exception, never an array bigger than its bytes.
+
+WIRE = st.recursive(
+    st.none()
+    | st.booleans()
+    | st.integers(min_value=-(2**63), max_value=2**64 - 1)
+    | st.floats()
+    | st.text(max_size=12)
+    | st.binary(max_size=12),
+    lambda inner: (
+        st.lists(inner, max_size=4)
+        | st.dictionaries(st.text(max_size=6) | st.integers(-(2**63), 2**63 - 1), inner, max_size=4)
+    ),
+    max_leaves=12,
+)
+
+
+def _well_typed(value, typ) -> bool:
+    import dataclasses
+    import typing
+
+    origin = typing.get_origin(typ)
+    if dataclasses.is_dataclass(typ):
+        hints = typing.get_type_hints(typ)
+        return type(value) is typ and all(
+            _well_typed(getattr(value, f.name), hints[f.name]) for f in dataclasses.fields(typ)
+        )
+    if origin is list:
+        return isinstance(value, list) and all(_well_typed(v, typing.get_args(typ)[0]) for v in value)
+    if origin is dict:
+        kt, vt = typing.get_args(typ)
+        return isinstance(value, dict) and all(_well_typed(k, kt) and _well_typed(v, vt) for k, v in value.items())
+    if typ is np.ndarray:
+        return isinstance(value, np.ndarray) and value.dtype.kind in "biuf"
+    if typ is float:
+        return type(value) is float
+    if typ is int:
+        return type(value) is int
+    return type(value) is typ
+
+
+def _decoded_or_refused(payload: bytes, name: str) -> None:
+    try:
+        msg = codec.decode(payload)
+    except codec.CodecError:
+        return
+    assert _well_typed(msg, codec.registered_messages()[name]), msg
+
+
+@settings(max_examples=400, deadline=None)
+@given(name=st.sampled_from(sorted(SAMPLES)), data=st.data())
+def test_fuzzed_bodies_decode_well_typed_or_are_refused(name, data):
+    body = codec._to_wire(SAMPLES[name])
+    for key in data.draw(st.lists(st.sampled_from(sorted(body)), max_size=3)):  # some fields replaced
+        body[key] = data.draw(WIRE)
+    if data.draw(st.booleans()):
+        body[data.draw(st.text(max_size=6))] = data.draw(WIRE)  # an unknown field, perhaps
+    if data.draw(st.integers(0, 9)) == 0:
+        body = data.draw(WIRE)  # or no body at all
+    payload = msgpack.packb({"schema": 1, "type": name, "body": body}, default=codec._default, use_bin_type=True)
+    _decoded_or_refused(payload, name)
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    dtype=st.sampled_from(["<f4", "<i4", "|u1", "|b1", "<f8", "|O", "<U8", "|V4", "<c16", "bogus", "<M8[s]"]),
+    shape=st.lists(st.integers(min_value=-2, max_value=2**40), max_size=6),
+    raw=st.binary(max_size=64),
+)
+def test_fuzzed_arrays_are_refused_unless_exactly_right(dtype, shape, raw):
+    ext = msgpack.ExtType(1, msgpack.packb([dtype, shape, raw], use_bin_type=True))
+    body = codec._to_wire(SAMPLES["MapSnapshot"])
+    body["data"] = ext
+    _decoded_or_refused(
+        msgpack.packb({"schema": 1, "type": "MapSnapshot", "body": body}, use_bin_type=True), "MapSnapshot"
+    )
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=200))
+def test_fuzzed_bytes_are_refused(payload):
+    try:
+        codec.decode(payload)
+    except codec.CodecError:
+        pass

@@ -126,7 +126,7 @@ def test_learned_domains_plan_and_execute(sample, tmp_path):
         engine.close()
 
 
-def test_learner_service_learns_and_announces(sample, tmp_path):
+def test_learner_service_learns_and_announces(sample, tmp_path, measured):
     import time
 
     import grpc
@@ -138,7 +138,7 @@ def test_learner_service_learns_and_announces(sample, tmp_path):
 
     from .helpers import spawn, stop, wait_serving, wait_until, write_stack_config
 
-    path, cfg = write_stack_config(tmp_path)
+    path, cfg = write_stack_config(tmp_path, request_roots=[str(tmp_path), str(sample)])
     router = spawn(["router"], path, log=tmp_path / "router.log")
     proc = spawn(["serve", "learner"], path, log=tmp_path / "learner.log")
     heard = []
@@ -170,6 +170,21 @@ def test_learner_service_learns_and_announces(sample, tmp_path):
             with pytest.raises(grpc.RpcError) as bad:
                 stub.Learn(learner_pb2.LearnRequest(data_dir=str(tmp_path / "nowhere")), timeout=10)
             assert bad.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+            # paths and names a caller gives are confined to the configured roots
+            for req, code in [
+                (learner_pb2.LearnRequest(data_dir="/"), "outside_roots"),
+                (learner_pb2.LearnRequest(data_dir=str(tmp_path / ".." / "..")), "outside_roots"),
+                (learner_pb2.LearnRequest(data_dir=str(sample), out_dir="/etc/htnlift"), "outside_roots"),
+                (learner_pb2.LearnRequest(data_dir=str(sample / "d001" / "traj_data.json")), "not_a_directory"),
+            ]:
+                with pytest.raises(grpc.RpcError) as bad:
+                    stub.Learn(req, timeout=10)
+                assert bad.value.code() == grpc.StatusCode.INVALID_ARGUMENT and code in bad.value.details()
+                measured(f"Learn {str(req).strip().replace(chr(10), ', ')[:80]}", f"INVALID_ARGUMENT {code}")
+            with pytest.raises(grpc.RpcError) as bad:
+                stub.GetDomains(learner_pb2.GetDomainsRequest(version="../../../etc"), timeout=5)
+            assert bad.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "bad_name" in bad.value.details()
+            measured("GetDomains version='../../../etc'", "INVALID_ARGUMENT bad_name")
     finally:
         stop(proc)
         stop(router)

@@ -147,3 +147,51 @@ def test_metrics_count_requests_latency_and_tokens(llm):
     assert 'htnlift_llm_requests_total{backend="transformers",outcome="ok",rpc="Generate"}' in text
     assert "htnlift_llm_request_seconds_bucket" in text and "htnlift_llm_tokens_per_second_bucket" in text
     assert 'rpc="ParseInstruction"' in text
+
+
+def test_hostile_generate_and_http_requests_are_refused_and_the_service_keeps_serving(llm, measured):
+    """A schema nested 2,000 deep (once a RecursionError: UNKNOWN), one with a non-integer
+    bound, a Content-Length of a terabyte or of letters: each a clear refusal, at once."""
+    import http.client
+    import time
+
+    from htnlift.common.rpc import health_status
+
+    stub, cfg, _, _, openai_port = llm
+
+    def nested(depth: int) -> str:
+        return '{"type":"array","items":' * depth + '{"type":"null"}' + "}" * depth
+
+    for schema, words in [
+        (nested(2_000), "nests too deep"),  # past the JSON reader's recursion
+        (nested(20), "nests deeper"),  # past the compiler's own bound
+        (nested(4_000), "longer than"),
+        ('{"type":"array","items":{"type":"null"},"maxItems":"9"}', "maxItems"),
+        ('{"type":"array","items":{"type":"null"},"maxItems":100000000}', "bounds"),
+        (json.dumps({"enum": list(range(5000))}), "parts"),
+    ]:
+        with pytest.raises(grpc.RpcError) as err:
+            stub.Generate(llm_pb2.GenerateRequest(prompt="x", max_tokens=4, json_schema=schema), timeout=30)
+        assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT and words in err.value.details()
+    for length, status in [("1000000000000", 413), ("-5", 413), ("abc", 400)]:
+        conn = http.client.HTTPConnection("127.0.0.1", openai_port, timeout=10)
+        start = time.perf_counter()
+        conn.putrequest("POST", "/v1/chat/completions")
+        conn.putheader("Content-Type", "application/json")
+        conn.putheader("Content-Length", length)
+        conn.endheaders()
+        resp = conn.getresponse()
+        assert resp.status == status and time.perf_counter() - start < 2.0
+        conn.close()
+    conn = http.client.HTTPConnection("127.0.0.1", openai_port, timeout=10)
+    conn.request("POST", "/v1/chat/completions", body=b"[1, 2]", headers={"Content-Type": "application/json"})
+    assert conn.getresponse().status == 400
+    conn.close()
+    assert health_status(cfg.llm.target, timeout_s=2) == "SERVING"
+    measured(
+        "Generate with json_schema nested 2,000 / 20 deep, too long, bad bounds, 5,000 enum values",
+        "INVALID_ARGUMENT each (once UNKNOWN: RecursionError)",
+    )
+    measured(
+        "OpenAI API: Content-Length 10^12, -5, letters; a JSON array body", "413, 413, 400, 400 within 2 s; SERVING"
+    )

@@ -3,6 +3,7 @@ pool, metrics, and new domains announced on the bus."""
 
 from __future__ import annotations
 
+import hashlib
 import re
 import threading
 import time
@@ -20,7 +21,7 @@ from htnlift.sim.oracle import Oracle
 
 from .alfred import ALFRED_ROOT, first_of, needs_alfred, world_of
 from .helpers import spawn, stop, wait_serving, wait_until, write_stack_config
-from .planner_domains import write_domains
+from .planner_domains import write_store_version
 
 pytestmark = needs_alfred
 ONT = load_ontology(ALFRED_ROOT)
@@ -29,10 +30,10 @@ ONT = load_ontology(ALFRED_ROOT)
 @pytest.fixture
 def planner(tmp_path):
     store = tmp_path / "domains"
-    write_domains(store / "v1", ONT, hard=True, broken=True)
+    write_store_version(store, ONT, hard=True, broken=True)  # v0001
     # Aries by default here: these tests are about killing a search in its own process group
     path, cfg = write_stack_config(
-        tmp_path, planner={"domains": str(store / "v1"), "max_concurrent": 2, "timeout_s": 5, "backend": "aries"}
+        tmp_path, planner={"domains": str(store), "max_concurrent": 2, "timeout_s": 5, "backend": "aries"}
     )
     router = spawn(["router"], path, log=tmp_path / "router.log")
     proc = spawn(["serve", "planner"], path, log=tmp_path / "planner.log")
@@ -62,7 +63,7 @@ def _metrics(cfg) -> str:
 def test_each_outcome(planner):
     stub, cfg, _store, _ = planner
     ok = stub.Plan(_request(), timeout=30)
-    assert ok.outcome == planner_pb2.PLAN and ok.domain == "pick_and_place_simple" and ok.domain_version == "v1"
+    assert ok.outcome == planner_pb2.PLAN and ok.domain == "pick_and_place_simple" and ok.domain_version == "v0001"
     actions = [s.action for s in ok.steps]
     assert actions[0] == "GotoLocation" and "PickupObject" in actions and actions[-1] == "PutObject"
     inproc = stub.Plan(
@@ -154,19 +155,55 @@ def test_full_pool_answers_resource_exhausted(planner):
         t.join(15)
 
 
-def test_new_domains_announced_on_the_bus_are_loaded(planner):
+def test_new_domains_announced_on_the_bus_are_loaded_and_spoofed_ones_are_not(planner, tmp_path, measured):
+    """Any bus peer can announce: only a newer version inside the planner's own store, whose
+    manifest matches the announced sha256 and whose files match the manifest, is loaded."""
+    import shutil
+
     stub, cfg, store, _ = planner
-    assert stub.ListDomains(planner_pb2.ListDomainsRequest(), timeout=5).version == "v1"
-    v2 = write_domains(store / "v2", ONT)
+
+    def version() -> str:
+        return stub.ListDomains(planner_pb2.ListDomainsRequest(), timeout=5).version
+
+    assert version() == "v0001"
+    v1 = store / "versions" / "v0001"
+    v1_sha = hashlib.sha256((v1 / "manifest.json").read_bytes()).hexdigest()
+    v2 = write_store_version(store, ONT)  # no broken clean domain
+    outside = tmp_path / "elsewhere" / "versions" / "v0009"
+    shutil.copytree(v2.directory, outside)
+    tampered = store / "versions" / "v0003"
+    shutil.copytree(v2.directory, tampered)
+    (tampered / "pick_and_place_simple.hddl").write_text("(define (domain evil))")
+    tampered_sha = hashlib.sha256((tampered / "manifest.json").read_bytes()).hexdigest()
+    spoofed = [
+        DomainVersionAnnounced("v0009", str(outside), v2.manifest_sha256),  # outside the store
+        DomainVersionAnnounced("v0002", str(v2.directory), "0" * 64),  # a wrong sha
+        DomainVersionAnnounced("v0001", str(v1), v1_sha),  # not newer than what is loaded... after v2
+        DomainVersionAnnounced("v0003", str(tampered), tampered_sha),  # a file that fails its hash
+        DomainVersionAnnounced("v0002", str(store / "versions" / ".." / ".." / "elsewhere"), v2.manifest_sha256),
+    ]
     with Bus(cfg.bus) as bus:
+        time.sleep(0.5)  # the subscription reaches the router
+        for msg in spoofed[:2]:
+            bus.publish(DOMAINS_KEY, msg)
 
         def announced():
-            bus.publish(DOMAINS_KEY, DomainVersionAnnounced("v2", str(v2), "0" * 64))
-            return stub.ListDomains(planner_pb2.ListDomainsRequest(), timeout=5).version == "v2"
+            bus.publish(DOMAINS_KEY, DomainVersionAnnounced("v0002", str(v2.directory), v2.manifest_sha256))
+            return version() == "v0002"
 
-        wait_until(announced, 20, "v2 loaded", period_s=0.5)
+        wait_until(announced, 20, "v0002 loaded", period_s=0.5)
+        for msg in spoofed[2:]:
+            bus.publish(DOMAINS_KEY, msg)
+        time.sleep(1.5)
+    assert version() == "v0002"
+    refused = _metrics(cfg)
+    assert 'htnlift_planner_announcements_total{outcome="refused"} 5.0' in refused, refused
+    measured(
+        "5 spoofed domain announcements (outside the store, wrong sha, older, tampered file, traversal)",
+        "all 5 refused and counted; the honest v0002 loaded",
+    )
     again = stub.Plan(_request("pick_clean_then_place_in_recep"), timeout=30)
-    assert again.outcome == planner_pb2.ERROR and "no domain" in again.reason  # v2 has no broken clean domain
+    assert again.outcome == planner_pb2.ERROR and "no domain" in again.reason  # v0002 has no broken clean domain
 
 
 def test_plan_eval_through_the_service_matches_in_process(planner, tmp_path):
@@ -194,4 +231,4 @@ def test_plan_eval_through_the_service_matches_in_process(planner, tmp_path):
         remote.close()
         local.close()
     assert a["outcomes"] == b["outcomes"] == {"PLAN": 4} and a["success_rate"] == b["success_rate"]
-    assert a["backend"] == "aries" and a["domains_version"] == "v1"
+    assert a["backend"] == "aries" and a["domains_version"] == "v0001"

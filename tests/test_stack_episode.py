@@ -1,10 +1,12 @@
 """Episodes through the running stack: the controller as its own process, knowing only the
 router endpoint and the services' addresses, gives the same outcomes as in-process; a planner
-killed during an episode ends it with a clear failure, not a hang."""
+stopped, or vision or llm killed (SIGKILL) during an episode, ends it with a report naming the
+service, within 30 s, not a hang; after the restart the next episode is as it would have been."""
 
 from __future__ import annotations
 
 import json
+import threading
 import time
 from pathlib import Path
 
@@ -119,3 +121,42 @@ def test_killing_the_planner_mid_stack_gives_a_clear_failure(stack):
     wait_serving(cfg.planner.target, procs["planner"], timeout_s=120)
     again = _remote(cfg, traj, i)  # a restarted planner serves the next episode
     assert "UNAVAILABLE" not in again.reason
+
+
+@pytest.fixture(scope="module")
+def expected(stack):
+    """The first episode in-process: what an episode through a healthy stack must give."""
+    *_, domains = stack
+    trajs, kb = load_split(VALID_SEEN, ALFRED_ROOT, load_config(None).cache_path)
+    traj, i = episodes_of(trajs, 1)[0]
+    local = LocalStack(load_config(None), domains)
+    try:
+        return traj, i, run_scored_episode(traj, i, kb, local.make_runtime)
+    finally:
+        local.close()
+
+
+@pytest.mark.parametrize("service,after_s,stage", [("vision", 2.0, "vision"), ("llm", 0.5, "language")])
+def test_a_service_killed_mid_episode_ends_it_with_a_report(stack, expected, service, after_s, stage, measured):
+    cfg, procs, path, tmp, _ = stack
+    traj, i, here = expected
+    killer = threading.Timer(after_s, procs[service].kill)  # SIGKILL: no goodbye
+    t0 = time.monotonic()
+    killer.start()
+    try:
+        resp = _remote(cfg, traj, i, timeout=120)
+    finally:
+        killer.cancel()
+    took = time.monotonic() - t0
+    assert took < after_s + 30, took
+    assert not resp.task_success and resp.failure_stage == stage, (resp.failure_stage, resp.reason)
+    assert f"{service} service" in resp.reason, resp.reason
+    assert resp.steps > 0 and resp.actions  # the steps taken are kept
+    procs[service] = spawn(["serve", service], path, log=tmp / f"{service}-restarted.log")
+    wait_serving(cfg.service(service).target, procs[service], timeout_s=180)
+    again = json.loads(_remote(cfg, traj, i).report_json)  # the next episode, as in-process
+    assert (again["success"], again["failure_stage"]) == (here.success, here.failure_stage)
+    measured(
+        f"SIGKILL of {service} {after_s:g} s into an episode through the stack",
+        f"report in {took:.1f} s: stage {resp.failure_stage}, '{resp.reason[:60]}', {resp.steps} steps kept; after the restart the episode gives what in-process gives",
+    )

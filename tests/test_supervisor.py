@@ -68,3 +68,124 @@ def test_up_kill_restart_down(stack_config):
     pids = [s["pid"] for s in after.values()]
     wait_until(lambda: not any(_alive(p) for p in pids), 15, "all services gone")
     assert _cli(path, "status").returncode == 1
+
+
+def _supervisors(path) -> list[int]:
+    """Supervisor processes of this config (there must never be two)."""
+    found = []
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                cmd = open(f"/proc/{d}/cmdline", "rb").read().split(b"\0")
+            except OSError:
+                continue
+            if b"supervise" in cmd and str(path).encode() in cmd:
+                found.append(int(d))
+    return found
+
+
+def _planner(path):
+    return next(x for x in _status(path)["services"] if x["name"] == "planner")
+
+
+def test_supervisor_restarts_a_hung_service_rotates_logs_is_single_and_takes_its_children_along(tmp_path, measured):
+
+    from .helpers import write_stack_config
+
+    sup = {
+        "services": ["planner"],
+        "health_period_s": 0.5,
+        "health_grace_s": 30.0,
+        "unhealthy_after_s": 2.0,
+        "log_max_bytes": 512,
+        "log_backups": 2,
+    }
+    path, cfg = write_stack_config(tmp_path, supervisor=sup)
+    ups = [
+        subprocess.Popen(
+            [sys.executable, "-m", "htnlift.cli", "--config", str(path), "up"],
+            cwd=PROJECT_ROOT,
+            env=clean_env(),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+        )
+        for _ in range(2)
+    ]  # two `up` at once
+    try:
+        for u in ups:
+            assert u.wait(120) == 0, u.stderr.read().decode()[-2000:]
+        assert len(_supervisors(path)) == 1, _supervisors(path)
+        status = _status(path)
+        assert [s["name"] for s in status["services"]] == ["planner"]
+        first = _planner(path)
+        assert first["healthy"] and first["state"] == "running"
+        os.kill(first["pid"], signal.SIGSTOP)  # alive, answers nothing: hung
+        wait_until(
+            lambda: (lambda p: p["healthy"] and p["pid"] not in (None, first["pid"]))(_planner(path)),
+            30,
+            "the hung planner replaced",
+        )
+        state = json.loads((cfg.run_path / "state.json").read_text())["children"]["planner"]
+        assert state["restarts"] == 1 and state["last_exit"].startswith("restarted: "), state
+        logs = cfg.run_path / "logs"
+        assert (logs / "planner.log.1").is_file() and not (logs / "planner.log.3").exists()
+        assert all(p.stat().st_size < 512 + 65536 for p in logs.glob("planner.log*"))
+        supervisor = _supervisors(path)[0]
+        children = [_planner(path)["pid"], _status(path)["router"]["pid"]]
+        os.kill(supervisor, signal.SIGKILL)  # no chance to stop them itself
+        wait_until(lambda: not any(_alive(p) for p in children), 10, "children gone with their supervisor")
+        measured("two `htnlift up` at once", "one supervisor (run dir lock)")
+        measured("a service hung (SIGSTOP)", f"restarted on failed health: {state['last_exit']}")
+        measured("child logs past log_max_bytes 512", "rotated, 2 backups kept")
+        measured("SIGKILL of the supervisor", "its children gone within 10 s (PR_SET_PDEATHSIG)")
+    finally:
+        _cli(path, "down")
+        for p in _supervisors(path):
+            os.kill(p, signal.SIGKILL)
+
+
+def test_stale_pid_files_are_not_trusted_and_a_crash_loop_is_capped(tmp_path, measured):
+    import socket
+
+    from htnlift.stack.supervisor import PID_FILE, process_cmdline, process_start
+
+    from .helpers import write_stack_config
+
+    taken = socket.socket()
+    taken.bind(("127.0.0.1", 0))  # the planner's port, held: it can never start
+    taken.listen()
+    sup = {"services": ["planner"], "max_restarts": 2, "restart_window_s": 300, "backoff_max_s": 0.5}
+    path, cfg = write_stack_config(tmp_path, supervisor=sup, planner={"grpc_port": taken.getsockname()[1]})
+    foreign = subprocess.Popen(["sleep", "300"], start_new_session=True)
+    try:
+        cfg.run_path.mkdir(parents=True, exist_ok=True)
+        pid_file = cfg.run_path / PID_FILE
+        for record in (
+            str(foreign.pid),  # an old-style bare pid: no proof it is ours
+            json.dumps(
+                {"pid": foreign.pid, "start": process_start(foreign.pid), "cmdline": process_cmdline(foreign.pid)}
+            ),
+            json.dumps({"pid": foreign.pid, "start": 1, "cmdline": "htnlift supervise"}),  # a reused pid
+        ):
+            pid_file.write_text(record)
+            down = _cli(path, "down")
+            assert down.returncode == 0 and "not running" in down.stderr
+            assert foreign.poll() is None  # never signalled
+        up = _cli(path, "up", timeout=60)  # not refused by the stale file; the planner never comes up
+        assert up.returncode == 1
+        wait_until(lambda: _planner(path)["state"] == "crash-loop", 30, "the planner left in its crash loop")
+        p = _planner(path)
+        assert p["restarts"] == 2 and not p["healthy"] and p["pid"] is None
+        assert "crash-loop" in _cli(path, "status").stdout
+        measured(
+            "a pid file naming another process (bare pid, foreign cmdline, reused pid)",
+            "down does not signal it; up is not refused",
+        )
+        measured(
+            "a service that can never start (its port taken), max_restarts 2",
+            "left stopped after 2 restarts; crash-loop in htnlift status",
+        )
+    finally:
+        _cli(path, "down")
+        foreign.kill()
+        taken.close()

@@ -17,12 +17,13 @@ import os
 import socket
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, TypeVar
 
 import zenoh
 
 from . import codec
-from .config import BusConfig
+from .config import BusConfig, ConfigError
 
 log = logging.getLogger(__name__)
 ROOT = "htnlift"
@@ -65,7 +66,31 @@ def zenoh_config(cfg: BusConfig, mode: str | None = None, listen: list[str] | No
         conf.insert_json5("listen/endpoints", json.dumps(endpoints))
     if cfg.connect and (mode or cfg.mode) != "router":
         conf.insert_json5("connect/endpoints", json.dumps(cfg.connect))
+    tls: dict[str, str | bool] = {}
+    if cfg.tls_ca_file:
+        tls["root_ca_certificate"] = _pem(cfg.tls_ca_file)
+    if cfg.tls_cert_file or cfg.tls_key_file:
+        cert, key = _pem(cfg.tls_cert_file), _pem(cfg.tls_key_file)
+        tls.update(listen_certificate=cert, listen_private_key=key, connect_certificate=cert, connect_private_key=key)
+    if cfg.tls_mutual:
+        tls["enable_mtls"] = True
+    if tls:
+        conf.insert_json5("transport/link/tls", json.dumps(tls))
+    if cfg.acl_file:
+        try:
+            acl = json.loads(Path(cfg.acl_file).read_text())
+        except (OSError, ValueError) as exc:
+            raise ConfigError(f"bus.acl_file {cfg.acl_file}: {exc}") from None
+        conf.insert_json5("access_control", json.dumps(acl))
     return conf
+
+
+def _pem(path: str) -> str:
+    """A PEM file's path, checked now: Zenoh would only say the session could not open."""
+    p = Path(path).expanduser().resolve()
+    if not p.is_file():
+        raise ConfigError(f"bus TLS file {path} does not exist")
+    return str(p)
 
 
 @dataclass(frozen=True)

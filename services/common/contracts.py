@@ -15,6 +15,25 @@ from .camera import CAMERA_HEIGHT_ABOVE_AGENT_M, Intrinsics
 from .goal import FormalGoal
 from .grid import GridFrame
 
+# failures of a dependency -------------------------------------------------------------------
+
+TRANSIENT_CODES = frozenset({"UNAVAILABLE", "RESOURCE_EXHAUSTED"})  # worth another try
+
+
+class ServiceError(RuntimeError):
+    """A service an episode depends on failed: the one error type every client raises. `code`
+    is the gRPC status name (or DEADLINE_EXCEEDED for a wait that ran out); `transient` says
+    whether trying again later may succeed."""
+
+    def __init__(self, service: str, code: str, details: str) -> None:
+        super().__init__(f"{service} service: {code} {details}".strip())
+        self.service, self.code, self.details = service, code, details
+
+    @property
+    def transient(self) -> bool:
+        return self.code in TRANSIENT_CODES
+
+
 # language ---------------------------------------------------------------------------------
 
 
@@ -48,8 +67,11 @@ class Language(Protocol):
 PLAN, UNSOLVABLE, TIMEOUT, ERROR = "PLAN", "UNSOLVABLE", "TIMEOUT", "ERROR"
 
 
-class PlannerBusy(RuntimeError):
+class PlannerBusy(ServiceError):
     """Every search slot is taken."""
+
+    def __init__(self, details: str = "every search slot is busy") -> None:
+        super().__init__("planner", "RESOURCE_EXHAUSTED", details)
 
 
 @dataclass

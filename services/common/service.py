@@ -54,8 +54,14 @@ def run_service(spec: ServiceSpec, config: Config) -> int:
     _metrics_server, metrics_port = start_metrics(svc_cfg.host, svc_cfg.metrics_port)
     bus = Bus(config.bus)
     ctx = ServiceContext(spec.name, config, bus, log, stopping)
-    server = RpcServer(spec.name, svc_cfg.host, svc_cfg.grpc_port, spec.build(ctx), workers=svc_cfg.workers)
-    server.start()
+    try:
+        server = RpcServer(spec.name, svc_cfg.host, svc_cfg.grpc_port, spec.build(ctx), workers=svc_cfg.workers)
+        server.start()
+    except Exception as exc:  # a taken port, unreadable models: exit with why, never linger half-started
+        log.error("could not start", extra={"error": f"{type(exc).__name__}: {exc}"})
+        _run_stop_hooks(ctx, log)
+        bus.close()
+        return 1
     instance = instance_id()
     bus.declare_alive(spec.name, instance)
     SERVICE_INFO.labels(spec.name, instance).set(1)
@@ -75,11 +81,15 @@ def run_service(spec: ServiceSpec, config: Config) -> int:
     log.info("stopping")
     SERVICE_INFO.labels(spec.name, instance).set(0)
     server.stop(grace_s=config.supervisor.stop_grace_s / 2)
+    _run_stop_hooks(ctx, log)
+    bus.close()
+    log.info("stopped")
+    return 0
+
+
+def _run_stop_hooks(ctx: ServiceContext, log) -> None:
     for hook in reversed(ctx.on_stop):
         try:
             hook()
         except Exception:
             log.exception("stop hook failed")
-    bus.close()
-    log.info("stopped")
-    return 0

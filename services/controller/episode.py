@@ -14,7 +14,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from ..common.contracts import Agent, Instruction, Language, MapView, Planner
+from ..common.contracts import Agent, Instruction, InstructionError, Language, MapView, Planner, ServiceError
 from ..common.goal import FormalGoal
 from .acting import ActionRecord, Actor, BudgetExceeded, EpisodeLimits, EpisodeOutcome, ExploringView, StepFailed
 from .approach import Approach
@@ -110,6 +110,13 @@ class EpisodeRunner:
             return out
         except BudgetExceeded as exc:
             out.reason = str(exc)
+            return out
+        except ServiceError as exc:  # a dependency failed past its retries: the episode ends, reported
+            out.reason = str(exc)
+            self.on_event("error", {"service": exc.service, "code": exc.code, "stage": out.stage})
+            return out
+        except InstructionError as exc:  # the instruction itself was refused
+            out.reason = f"language: {exc.code}: {exc}"
             return out
 
     def inventory(self) -> list:

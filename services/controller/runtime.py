@@ -55,14 +55,21 @@ class RemoteStack:
     def __init__(self, config, bus) -> None:
         self.config, self.bus = config, bus
         self.ontology = load_ontology(config.alfred_path)
-        self.language = RemoteLanguage(config.llm.target)
-        self.planner = RemotePlanner(config.planner.target)
+        self.language = RemoteLanguage(config.llm.target, retry_s=config.llm.retry_s)
+        self.planner = RemotePlanner(config.planner.target, retry_s=config.planner.retry_s)
         self.prior = load_search_prior(config.alfred_path, config.cache_path)
         self.maps: list[RemoteMap] = []
 
     def make_runtime(self, agent, episode_id: str) -> Runtime:
         start = agent.last.pose
-        view = RemoteMap(self.bus, self.config.vision.target, self.config.robot, episode_id, (start.x, start.z))
+        view = RemoteMap(
+            self.bus,
+            self.config.vision.target,
+            self.config.robot,
+            episode_id,
+            (start.x, start.z),
+            retry_s=self.config.vision.retry_s,
+        )
         self.maps.append(view)
         return Runtime(
             self.language,

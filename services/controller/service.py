@@ -23,6 +23,7 @@ from ..common.alfred.loader import AlfredFormatError, load_trajectory
 from ..common.alfred.records import Annotation
 from ..common.bus import episode_key
 from ..common.messages import EpisodeEvent
+from ..common.paths import PathRefused, confine
 from ..common.pb import controller_pb2, controller_pb2_grpc
 from ..common.rpc import registration
 from ..common.service import ServiceContext, ServiceSpec
@@ -72,8 +73,20 @@ class ControllerServicer(controller_pb2_grpc.ControllerServicer):
         return publish
 
     def RunEpisode(self, request, context):
-        try:
-            traj = load_trajectory(trajectory_file(request.scene_path))
+        cc, roots = self.ctx.config.controller, self.ctx.config.request_root_paths
+        if request.max_steps > cc.max_steps or request.max_failures > cc.max_failures:
+            context.abort(
+                grpc.StatusCode.INVALID_ARGUMENT,
+                f"too_large: at most {cc.max_steps} steps and {cc.max_failures} failures (controller config)",
+            )
+        if request.explore_steps > cc.max_steps:
+            context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"too_large: at most {cc.max_steps} exploration steps")
+        try:  # a scene and a data directory only inside the configured roots
+            scene = confine(trajectory_file(request.scene_path), roots, max_bytes=cc.max_scene_bytes)
+            data_dir = str(confine(request.data_dir, roots, kind="dir")) if request.data_dir else ""
+            traj = load_trajectory(scene)
+        except PathRefused as exc:
+            context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"scene {request.scene_path!r}: {exc}")
         except (AlfredFormatError, FileNotFoundError, ValueError) as exc:
             context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"scene {request.scene_path!r}: {exc}")
         if request.annotation >= len(traj.annotations):
@@ -88,7 +101,7 @@ class ControllerServicer(controller_pb2_grpc.ControllerServicer):
         episode_id = f"ep-{uuid.uuid4().hex[:12]}"
         ann = traj.annotations[request.annotation]
         with self._lock:
-            world = World(traj, self._knowledge(request.data_dir, traj))
+            world = World(traj, self._knowledge(data_dir, traj))
             agent = AgentInterface(world, render=True)
             publish = self._publisher(episode_id, agent)
             publish("start", {"instruction": ann.task_desc})

@@ -134,6 +134,10 @@ def bench(args, config) -> int:
         from .bench_hddl import bench_hddl
 
         bench_hddl(Path(args.ipc), out, per_domain=args.per_domain, timeout_s=args.timeout)
+    elif args.target == "reliability":
+        from .bench_reliability import bench_reliability
+
+        bench_reliability(out)
     elif args.target == "vision":
         from .bench_vision import bench_vision
 

@@ -9,7 +9,7 @@ from dataclasses import asdict
 from pathlib import Path
 
 from ..common.pb import controller_pb2, controller_pb2_grpc
-from ..common.rpc import channel
+from ..common.rpc import call, channel
 from ..controller.episode import EpisodeLimits
 from ..sim.knowledge import load_split
 from ..sim.scenes import split_dir_of
@@ -35,10 +35,11 @@ def _remote_episode(
         data_dir=data_dir,
         explore_steps=explore_steps,
     )
-    try:
-        resp = stub.RunEpisode(req, timeout=1800)
-    except grpc.RpcError as exc:
-        raise RuntimeError(f"controller service: {exc.code().name} {exc.details()}") from None
+
+    def refused(exc: grpc.RpcError) -> Exception | None:  # the request itself: a clear bad-input error
+        return ValueError(f"controller: {exc.details()}") if exc.code() == grpc.StatusCode.INVALID_ARGUMENT else None
+
+    resp = call("controller", stub.RunEpisode, req, 1800.0, passthrough=refused)
     return EpisodeReport(**json.loads(resp.report_json))
 
 

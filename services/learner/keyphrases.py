@@ -7,10 +7,10 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+from ..common.json_cache import read_json_cache, write_json_cache
 from ..common.pb import llm_pb2
 
 PROMPT = """What is the unique action between each of these sentences? For a given user query, provide a comprehensive set of keyphrases that could describe this query's intent. These keyphrases should be distinct from those that might describe queries with different intents. Generate the set of keyphrases as a JSON-formatted list.
@@ -44,19 +44,14 @@ def keyphrases(
     sentences: Sequence[str], generate: GenerateFn, cache_file: Path | None = None, progress: bool = False
 ) -> dict[str, list[str]]:
     """sentence -> keyphrases for the distinct sentences, from the cache where it has them."""
-    cache: dict[str, list[str]] = {}
-    if cache_file is not None and cache_file.exists():
-        cache = json.loads(cache_file.read_text())
+    cache: dict[str, list[str]] = read_json_cache(cache_file) or {}
     todo = [s for s in dict.fromkeys(sentences) if s not in cache]
     from tqdm import tqdm
 
     for i, s in enumerate(tqdm(todo, desc="keyphrases", unit="sentence", disable=not progress)):
         cache[s] = [k.strip() for k in json.loads(generate(keyphrase_request(s)).text) if k.strip()]
         if cache_file is not None and (i % 20 == 19 or i == len(todo) - 1):  # nothing lost on a crash
-            cache_file.parent.mkdir(parents=True, exist_ok=True)
-            tmp = cache_file.with_suffix(f".tmp{os.getpid()}")
-            tmp.write_text(json.dumps(cache))
-            tmp.replace(cache_file)
+            write_json_cache(cache_file, cache)
     return {s: cache[s] for s in sentences}
 
 

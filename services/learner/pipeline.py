@@ -19,6 +19,7 @@ from tqdm import tqdm
 from ..common.alfred import data_hash, load_ontology
 from ..common.alfred.loader import find_trajectories, load_trajectory
 from ..common.domain_store import DomainVersion, write_version
+from ..common.json_cache import read_json_cache, write_json_cache
 from ..llm.client import MethodName, name_method
 from . import cluster as clu
 from .construct import HierarchicalMethod, hierarchical_methods
@@ -66,10 +67,7 @@ class Stages:
 
 def cached_namer(cache_file: Path, classes: frozenset[str]) -> tuple[Callable[[str], MethodName], Callable[[], None]]:
     """NL2FL of goal sentences, kept in a JSON file so a rerun does not reparse."""
-    try:
-        cache = json.loads(cache_file.read_text())
-    except (OSError, ValueError):
-        cache = {}
+    cache = read_json_cache(cache_file) or {}
     fresh = {"n": 0}
 
     def namer(text: str) -> MethodName:
@@ -82,10 +80,7 @@ def cached_namer(cache_file: Path, classes: frozenset[str]) -> tuple[Callable[[s
 
     def save() -> None:
         if fresh["n"]:
-            cache_file.parent.mkdir(parents=True, exist_ok=True)
-            tmp = cache_file.with_suffix(".tmp")
-            tmp.write_text(json.dumps(cache))
-            tmp.replace(cache_file)
+            write_json_cache(cache_file, cache)
 
     return namer, save
 

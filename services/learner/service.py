@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import re
 import threading
 import uuid
 from pathlib import Path
@@ -12,10 +13,13 @@ import grpc
 from ..common.bus import DOMAINS_KEY
 from ..common.domain_store import DomainStoreError, resolve, sha256_file
 from ..common.messages import DomainVersionAnnounced
+from ..common.paths import PathRefused, checked_name, confine
 from ..common.pb import learner_pb2, learner_pb2_grpc
 from ..common.rpc import registration
 from ..common.service import ServiceContext, ServiceSpec
 from .pipeline import LearnOptions, learn
+
+VERSION_NAME = re.compile(r"v\d{4,8}")  # the store's versions: v0001, v0002, ...
 
 
 class LearnerServicer(learner_pb2_grpc.LearnerServicer):
@@ -26,10 +30,12 @@ class LearnerServicer(learner_pb2_grpc.LearnerServicer):
         self.default_out = ctx.config.resolve(ctx.config.planner.domains)
 
     def Learn(self, request, context):
-        data = Path(request.data_dir or self.ctx.config.alfred_path / "json_2.1.0" / "train")
-        out = Path(request.out_dir) if request.out_dir else self.default_out
-        if not data.is_dir():
-            context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"data directory not found: {data}")
+        roots = self.ctx.config.request_root_paths
+        try:  # a caller names data and a store only inside the configured roots
+            data = confine(request.data_dir or self.ctx.config.alfred_path / "json_2.1.0" / "train", roots, kind="dir")
+            out = confine(request.out_dir, roots, kind="dir", must_exist=False) if request.out_dir else self.default_out
+        except PathRefused as exc:
+            context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"{exc}")
         with self._lock:
             if any(j["state"] in ("queued", "running") for j in self.jobs.values()):
                 context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED, "a learning job is already running")
@@ -77,6 +83,11 @@ class LearnerServicer(learner_pb2_grpc.LearnerServicer):
         return learner_pb2.StatusResponse(job_id=request.job_id, **job)
 
     def GetDomains(self, request, context):
+        if request.version:
+            try:
+                checked_name(request.version, VERSION_NAME, "version")
+            except PathRefused as exc:
+                context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(exc))
         target = self.default_out / "versions" / request.version if request.version else self.default_out
         try:
             version = resolve(target)

@@ -10,17 +10,17 @@ from collections.abc import Callable, Sequence
 import grpc
 import numpy as np
 
-from ..common.contracts import Instruction, InstructionError, ParseResult
+from ..common.contracts import Instruction, InstructionError, ParseResult, ServiceError
 from ..common.goal import FormalGoal
 from ..common.pb import llm_pb2, llm_pb2_grpc
-from ..common.rpc import channel
+from ..common.rpc import call, channel
 from .embed import EMBED_INSTRUCTION, instruct, minilm_encoder
 from .engine import LanguageEngine as local_language
 from .nl2fl import MethodName, name_method
 
 __all__ = [
     "EMBED_INSTRUCTION",
-    "LlmServiceError",
+    "ServiceError",
     "MethodName",
     "RemoteLanguage",
     "instruct",
@@ -31,25 +31,25 @@ __all__ = [
 ]
 
 
-class LlmServiceError(RuntimeError):
-    pass
+def _instruction_error(exc: grpc.RpcError) -> Exception | None:
+    if exc.code() != grpc.StatusCode.INVALID_ARGUMENT:
+        return None
+    code, _, message = (exc.details() or "").partition(": ")
+    return InstructionError(code, message)
 
 
 class RemoteLanguage:
-    """generate / embed / parse / classify through the llm service's RPCs."""
+    """generate / embed / parse / classify through the llm service's RPCs. A refused input is an
+    InstructionError; every other failure a ServiceError naming the llm service, a transient one
+    retried for retry_s first."""
 
-    def __init__(self, target: str, timeout_s: float = 300.0) -> None:
-        self.target, self.timeout_s = target, timeout_s
+    def __init__(self, target: str, timeout_s: float = 300.0, retry_s: float = 15.0) -> None:
+        self.target, self.timeout_s, self.retry_s = target, timeout_s, retry_s
         self.stub = llm_pb2_grpc.LlmStub(channel(target))
 
     def _rpc(self, method: str, request):
-        try:
-            return getattr(self.stub, method)(request, timeout=self.timeout_s)
-        except grpc.RpcError as exc:
-            if exc.code() == grpc.StatusCode.INVALID_ARGUMENT:
-                code, _, message = (exc.details() or "").partition(": ")
-                raise InstructionError(code, message) from None
-            raise LlmServiceError(f"llm service at {self.target}: {exc.code().name} {exc.details()}") from None
+        rpc = getattr(self.stub, method)
+        return call("llm", rpc, request, self.timeout_s, retry_s=self.retry_s, passthrough=_instruction_error)
 
     def generate(self, req: llm_pb2.GenerateRequest) -> llm_pb2.GenerateResponse:
         return self._rpc("Generate", req)

@@ -69,7 +69,17 @@ class Arr:
     max_items: int
 
 
-def compile_schema(schema: dict) -> object:
+MAX_SCHEMA_DEPTH = 16  # nesting of objects and arrays; deeper is refused, not recursed into
+MAX_SCHEMA_NODES = 2000  # properties, items and enum values in all
+
+
+def compile_schema(schema: dict, _depth: int = 0, _count: list[int] | None = None) -> object:
+    count = _count if _count is not None else [0]
+    count[0] += 1
+    if _depth > MAX_SCHEMA_DEPTH:
+        raise SchemaError(f"the schema nests deeper than {MAX_SCHEMA_DEPTH}")
+    if count[0] > MAX_SCHEMA_NODES:
+        raise SchemaError(f"the schema has more than {MAX_SCHEMA_NODES} parts")
     if not isinstance(schema, dict):
         raise SchemaError(f"a schema is an object, got {type(schema).__name__}")
     unknown = set(schema) - SUPPORTED
@@ -78,8 +88,11 @@ def compile_schema(schema: dict) -> object:
     if "const" in schema:
         return Lit((json.dumps(schema["const"], separators=(",", ":")),))
     if "enum" in schema:
-        if not schema["enum"]:
-            raise SchemaError("enum is empty")
+        if not isinstance(schema["enum"], list) or not schema["enum"]:
+            raise SchemaError("enum is an empty or not a list")
+        count[0] += len(schema["enum"])
+        if count[0] > MAX_SCHEMA_NODES:
+            raise SchemaError(f"the schema has more than {MAX_SCHEMA_NODES} parts")
         opts = tuple(dict.fromkeys(json.dumps(v, separators=(",", ":")) for v in schema["enum"]))
         for o in opts:
             if "\\" in o:
@@ -90,16 +103,16 @@ def compile_schema(schema: dict) -> object:
         props = schema.get("properties", {})
         if not isinstance(props, dict):
             raise SchemaError("properties must be an object")
-        return Obj(tuple((json.dumps(k), compile_schema(v)) for k, v in props.items()))
+        return Obj(tuple((json.dumps(k), compile_schema(v, _depth + 1, count)) for k, v in props.items()))
     if typ == "array":
         if "items" not in schema:
             raise SchemaError("an array needs items")
-        lo, hi = int(schema.get("minItems", 0)), int(schema.get("maxItems", 8))
-        if lo < 0 or hi < lo:
-            raise SchemaError(f"bad array bounds {lo}..{hi}")
-        return Arr(compile_schema(schema["items"]), lo, hi)
+        lo, hi = _int(schema.get("minItems", 0), "minItems"), _int(schema.get("maxItems", 8), "maxItems")
+        if lo < 0 or hi < lo or hi > 1024:
+            raise SchemaError(f"bad array bounds {lo}..{hi} (at most 1024 items)")
+        return Arr(compile_schema(schema["items"], _depth + 1, count), lo, hi)
     if typ == "string":
-        return Str(max(1, min(int(schema.get("maxLength", MAX_STRING)), 4096)))
+        return Str(max(1, min(_int(schema.get("maxLength", MAX_STRING), "maxLength"), 4096)))
     if typ in ("integer", "number"):
         return Num(typ == "integer")
     if typ == "boolean":
@@ -107,6 +120,12 @@ def compile_schema(schema: dict) -> object:
     if typ == "null":
         return Lit(("null",))
     raise SchemaError(f"unsupported or missing type: {typ!r}")
+
+
+def _int(value, what: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise SchemaError(f"{what} must be an integer, got {value!r:.40}")
+    return value
 
 
 def choices_node(choices: Sequence[str]) -> Lit:

@@ -18,8 +18,6 @@ from __future__ import annotations
 import hashlib
 import logging
 import math
-import os
-import pickle
 import re
 from collections import Counter
 from collections.abc import Iterable, Sequence
@@ -34,6 +32,7 @@ from ..common.alfred.loader import data_hash, iter_trajectories
 from ..common.alfred.records import TASK_TYPES
 from ..common.goal import FIELDS, FormalGoal
 from .goal_encoder import GoalEncoder, train_goal_encoder
+from .parser_store import CorruptParser, load_parser, save_parser
 
 log = logging.getLogger(__name__)
 INPUTS = ("goal", "goal+steps")
@@ -358,17 +357,15 @@ def load_learned_parser(
     if not train_dir.is_dir():
         raise FileNotFoundError(f"the learned parser trains on {train_dir}, which does not exist")
     key = f"{data_hash(train_dir)[:16]}-s{seed}-v{MODEL_VERSION}"
-    path = Path(cache_dir) / f"parser-{key}.pkl" if cache_dir else None
+    path = Path(cache_dir) / f"parser-{key}" if cache_dir else None
     if path is not None and path.exists():
-        with path.open("rb") as fh:
-            return pickle.load(fh)
+        try:
+            return load_parser(path)
+        except CorruptParser as exc:  # truncated, altered or half-written: trained again
+            log.warning("the cached learned parser is unreadable; training it again: %s", exc)
     model = train_learned_parser(train_dir, seed, progress=progress)
     if path is not None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(f".tmp{os.getpid()}")
-        with tmp.open("wb") as fh:
-            pickle.dump(model, fh, protocol=pickle.HIGHEST_PROTOCOL)
-        tmp.replace(path)
+        save_parser(model, path)
     return model
 
 

@@ -40,8 +40,13 @@ def request_of(body: dict) -> llm_pb2.GenerateRequest:
     return req
 
 
+MAX_BODY_BYTES = 1024 * 1024  # a request body; an instruction is at most llm.max_input_chars
+
+
 def serve_openai(engine, host: str, port: int) -> ThreadingHTTPServer:
     class Handler(BaseHTTPRequestHandler):
+        timeout = 30  # a client that sends nothing for this long loses its connection (and thread)
+
         def log_message(self, *args) -> None:  # requests are counted by the engine's metrics instead
             pass
 
@@ -53,6 +58,9 @@ def serve_openai(engine, host: str, port: int) -> ThreadingHTTPServer:
             self.end_headers()
             self.wfile.write(raw)
 
+        def _error(self, code: int, message: str, kind: str) -> None:
+            self._send(code, {"error": {"message": message, "type": kind}})
+
         def do_GET(self) -> None:
             if self.path.rstrip("/") == "/v1/models":
                 self._send(200, {"object": "list", "data": [{"id": engine.backend_name, "object": "model"}]})
@@ -61,7 +69,18 @@ def serve_openai(engine, host: str, port: int) -> ThreadingHTTPServer:
 
         def do_POST(self) -> None:
             try:
-                body = json.loads(self.rfile.read(int(self.headers.get("Content-Length", 0))) or b"{}")
+                length = int(self.headers.get("Content-Length", "0"))
+            except ValueError:
+                self._error(400, "Content-Length is not a number", "invalid_request_error")
+                return
+            if length < 0 or length > MAX_BODY_BYTES:
+                self.close_connection = True  # the body is not read: the connection cannot be reused
+                self._error(413, f"a body of at most {MAX_BODY_BYTES} bytes", "too_large")
+                return
+            try:
+                body = json.loads(self.rfile.read(length) or b"{}")
+                if not isinstance(body, dict):
+                    raise ValueError("the body must be a JSON object")
                 route = self.path.rstrip("/")
                 if route == "/v1/embeddings":
                     texts = body.get("input", [])
@@ -103,7 +122,7 @@ def serve_openai(engine, host: str, port: int) -> ThreadingHTTPServer:
                         },
                     },
                 )
-            except (json.JSONDecodeError, InstructionError, SchemaError, ValueError) as exc:
+            except (json.JSONDecodeError, InstructionError, SchemaError, ValueError, TypeError, RecursionError) as exc:
                 self._send(400, {"error": {"message": str(exc), "type": "invalid_request_error"}})
             except BackendError as exc:
                 self._send(503, {"error": {"message": str(exc), "type": "backend_error"}})

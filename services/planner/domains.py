@@ -10,7 +10,15 @@ from pathlib import Path
 
 from ..common.alfred import Ontology
 from ..common.alfred.hddl import ROLES, TOP_TASK
-from ..common.domain_store import DomainVersion, resolve, sha256_file
+from ..common.domain_store import (
+    MANIFEST,
+    VERSION_NAME,
+    DomainStoreError,
+    DomainVersion,
+    resolve,
+    sha256_file,
+    version_number,
+)
 from .problem import DomainInfo, ProblemIR
 
 log = logging.getLogger(__name__)
@@ -121,3 +129,30 @@ class DomainRegistry:
     def names(self) -> list[str]:
         with self._lock:
             return [d.info.name for ds in self._by_type.values() for d in ds]
+
+
+def announced_directory(
+    directory: str, version: str, manifest_sha256: str, configured: Path, current: str
+) -> Path | None:
+    """The version directory an announcement asks the planner to load, after checking it: the
+    named version of the planner's own store (configured: the store, or a version in it), newer
+    than the current one, its manifest matching the announced sha256. None: that version is the
+    one loaded already. DomainStoreError says why an announcement is refused."""
+    configured = Path(configured).resolve()
+    store = configured.parent.parent if (configured / MANIFEST).is_file() else configured
+    if not VERSION_NAME.fullmatch(version or ""):
+        raise DomainStoreError(f"{version[:40]!r} is not a version name")
+    where = Path(directory).resolve()
+    if where != store / "versions" / version:
+        raise DomainStoreError(f"{directory[:200]} is not version {version} of the store {store}")
+    if version == current:
+        return None
+    if version_number(version) <= version_number(current):
+        raise DomainStoreError(f"{version} is not newer than {current}")
+    try:
+        sha = sha256_file(where / MANIFEST)
+    except OSError as exc:
+        raise DomainStoreError(f"cannot read the manifest of {version}: {exc}") from None
+    if sha != manifest_sha256:
+        raise DomainStoreError(f"the manifest of {version} does not match the announced sha256")
+    return where

@@ -13,7 +13,6 @@ type and an object) is UNSUPPORTED with the construct named, never a crash."""
 
 from __future__ import annotations
 
-import multiprocessing
 import os
 import re
 import signal
@@ -24,13 +23,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ..common.contracts import ERROR, TIMEOUT, TreeNode
-from .backends import SearchResult
+from .backends import SearchResult, workers
 from .backends.inprocess import total_order
 
 UNSUPPORTED = "UNSUPPORTED"
 BACKENDS = ("inprocess", "aries", "panda")
 MAX_TEXT_BYTES = 16 << 20  # a domain or a problem; IPC 2020's largest problems are under 4 MiB
-CHILD_GRACE_S = 0.2  # the in-process child gets this long past its deadline to report, then is killed
+CHILD_GRACE_S = workers.GRACE_S  # past its deadline, the child gets this long to report, then is killed
 
 
 class Unsupported(ValueError):
@@ -132,24 +131,9 @@ def _child(domain_text: str, problem_text: str, timeout_s: float, conn) -> None:
     conn.close()
 
 
-_CONTEXT = None
-
-
-def _context():
-    """A fork server, started once: children forked from it carry no gRPC threads."""
-    global _CONTEXT
-    if _CONTEXT is None:
-        ctx = multiprocessing.get_context("forkserver")
-        ctx.set_forkserver_preload(
-            ["htnlift.planner.hddl", "htnlift.planner.backends.inprocess", "unified_planning.io"]
-        )
-        _CONTEXT = ctx
-    return _CONTEXT
-
-
 def solve_inprocess(domain_text: str, problem_text: str, timeout_s: float, cancelled=None) -> SearchResult:
     start = time.perf_counter()
-    ctx = _context()
+    ctx = workers.context()
     parent, child = ctx.Pipe(duplex=False)
     proc = ctx.Process(target=_child, args=(domain_text, problem_text, timeout_s, child), daemon=True)
     proc.start()

@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 
 import grpc
+from prometheus_client import Counter
 
 from ..common.bus import DOMAINS_KEY
 from ..common.contracts import PlannerBusy
@@ -17,7 +18,7 @@ from ..common.rpc import registration
 from ..common.service import ServiceContext, ServiceSpec
 from . import hddl
 from .convert import to_response
-from .domains import DomainError
+from .domains import DomainError, announced_directory
 from .engine import PlannerEngine, make_engine
 
 
@@ -93,14 +94,24 @@ class PlannerServicer(planner_pb2_grpc.PlannerServicer):
 
 def build(ctx: ServiceContext):
     engine = make_engine(ctx.config, ctx.log)
-    if engine.default_backend == "aries":  # otherwise its servers start on first use
-        engine.backends["aries"].warm(min(2, ctx.config.planner.max_concurrent))
+    default = engine.backends.get(engine.default_backend)
+    if hasattr(default, "warm"):  # the default backend's processes start now; the others on first use
+        default.warm(min(2, ctx.config.planner.max_concurrent))
+
+    configured = ctx.config.resolve(ctx.config.planner.domains)
 
     def on_domains(msg: DomainVersionAnnounced, key: str) -> None:
+        current = engine.registry.version.version if engine.registry.version else ""
         try:
-            engine.registry.load(msg.directory)
+            directory = announced_directory(msg.directory, msg.version, msg.manifest_sha256, configured, current)
+            if directory is None:
+                ANNOUNCEMENTS.labels("current").inc()
+                return
+            engine.registry.load(directory)
+            ANNOUNCEMENTS.labels("loaded").inc()
         except (DomainStoreError, DomainError) as exc:
-            ctx.log.error("announced domains could not be loaded", extra={"version": msg.version, "error": str(exc)})
+            ANNOUNCEMENTS.labels("refused").inc()
+            ctx.log.error("announced domains refused", extra={"version": msg.version[:40], "error": str(exc)})
 
     ctx.bus.subscribe(DOMAINS_KEY, on_domains, expect=DomainVersionAnnounced)
     ctx.on_stop.append(engine.close)
@@ -114,4 +125,7 @@ def build(ctx: ServiceContext):
     ]
 
 
+ANNOUNCEMENTS = Counter(
+    "htnlift_planner_announcements_total", "domain versions announced on the bus, by what the planner did", ["outcome"]
+)
 SPEC = ServiceSpec("planner", build)

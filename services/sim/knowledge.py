@@ -12,7 +12,7 @@ serve to report how often the inference agrees with them (`inference_agreement`)
 
 from __future__ import annotations
 
-import json
+import logging
 import math
 from collections import defaultdict
 from dataclasses import dataclass, field
@@ -23,6 +23,7 @@ import numpy as np
 from ..common.alfred import Ontology, Trajectory, class_of, data_hash, load_layout, pivot_of
 from ..common.alfred.ids import format_id, same_object
 from ..common.alfred.loader import find_trajectories, load_trajectory
+from ..common.json_cache import read_json_cache, write_json_cache
 from .shapes import MIN_FOOTPRINT, MIN_HEIGHT, RECEPTACLE_KIND, size_of
 
 GRID_M = 0.25
@@ -121,23 +122,20 @@ def load_train_knowledge(alfred_root: Path, ontology: Ontology, cache_dir: Path 
     train = Path(alfred_root) / "json_2.1.0" / "train"
     key = data_hash(train)[:16]
     cache = cache_dir / f"world-train-knowledge-v{PRIOR_VERSION}-{key}.json" if cache_dir else None
-    if cache and cache.exists():
-        data = json.loads(cache.read_text())
-        return TrainKnowledge(
-            {k: ReceptaclePrior(**v) for k, v in data["priors"].items()},
-            frozenset(tuple(p) for p in data["extra_accepts"]),
-        )
+    data = read_json_cache(cache)
+    if data is not None:
+        try:
+            return TrainKnowledge(
+                {k: ReceptaclePrior(**v) for k, v in data["priors"].items()},
+                frozenset(tuple(p) for p in data["extra_accepts"]),
+            )
+        except (KeyError, TypeError, AttributeError) as exc:
+            logging.getLogger(__name__).warning("cache %s is malformed; learning it again: %s", cache, exc)
     tk = learn_train_knowledge((load_trajectory(p) for p in find_trajectories(train)), ontology)
     if cache:
-        cache.parent.mkdir(parents=True, exist_ok=True)
-        tmp = cache.with_suffix(".tmp")
-        tmp.write_text(
-            json.dumps(
-                {"priors": {k: vars(v) for k, v in tk.priors.items()}, "extra_accepts": sorted(tk.extra_accepts)},
-                indent=1,
-            )
+        write_json_cache(
+            cache, {"priors": {k: vars(v) for k, v in tk.priors.items()}, "extra_accepts": sorted(tk.extra_accepts)}, 1
         )
-        tmp.replace(cache)
     return tk
 
 

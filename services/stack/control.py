@@ -12,10 +12,20 @@ import time
 from dataclasses import asdict, dataclass
 
 from ..common.bus import Bus
-from ..common.config import SERVICE_NAMES, Config
+from ..common.config import Config
 from ..common.rpc import health_status
 from .router import router_reachable
-from .supervisor import PID_FILE, STATE_FILE, child_argv, tail
+from .supervisor import (
+    EXIT_LOCKED,
+    PID_FILE,
+    STATE_FILE,
+    child_argv,
+    process_start,
+    read_pid_file,
+    same_process,
+    supervised_names,
+    tail,
+)
 
 
 @dataclass
@@ -27,26 +37,17 @@ class ServiceStatus:
     restarts: int
     health: str
     on_bus: bool
-
-
-def _pid_alive(pid: int | None) -> bool:
-    if not pid:
-        return False
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
+    state: str = ""  # the supervisor's view: running | backoff | crash-loop | stopped
 
 
 def supervisor_pid(config: Config) -> int | None:
-    try:
-        pid = int((config.run_path / PID_FILE).read_text())
-    except (OSError, ValueError):
-        return None
-    return pid if _pid_alive(pid) else None
+    """The running supervisor's pid: the pid file's process, if it is still that process."""
+    return read_pid_file(config.run_path / PID_FILE, "supervise")
+
+
+def _live_pid(child: dict) -> int | None:
+    pid, start = child.get("pid"), child.get("start")
+    return pid if same_process(pid, start) else None
 
 
 def _read_state(config: Config) -> dict:
@@ -68,9 +69,9 @@ def stack_status(config: Config, check_bus: bool = True) -> dict:
         except Exception:  # the bus is reported as absent rather than failing status
             on_bus = set()
     services = []
-    for name in SERVICE_NAMES:
+    for name in supervised_names(config):
         child = state["children"].get(name, {})
-        pid = child.get("pid") if _pid_alive(child.get("pid")) else None
+        pid = _live_pid(child)
         health = health_status(config.service(name).target, timeout_s=1.0)
         services.append(
             ServiceStatus(
@@ -81,6 +82,7 @@ def stack_status(config: Config, check_bus: bool = True) -> dict:
                 restarts=int(child.get("restarts", 0)),
                 health=health,
                 on_bus=name in on_bus,
+                state=child.get("state", "") if pid or child.get("state") == "crash-loop" else "stopped",
             )
         )
     router = state["children"].get("router", {})
@@ -88,7 +90,7 @@ def stack_status(config: Config, check_bus: bool = True) -> dict:
         "services": [asdict(s) for s in services],
         "router": {
             "reachable": router_up,
-            "pid": router.get("pid") if _pid_alive(router.get("pid")) else None,
+            "pid": _live_pid(router),
             "restarts": int(router.get("restarts", 0)),
             "listen": config.router.listen,
         },
@@ -97,10 +99,10 @@ def stack_status(config: Config, check_bus: bool = True) -> dict:
 
 
 def format_status(status: dict) -> str:
-    rows = [f"{'service':<11} {'health':<12} {'pid':>7} {'uptime_s':>9} {'restarts':>8}  bus"]
+    rows = [f"{'service':<11} {'health':<12} {'state':<10} {'pid':>7} {'uptime_s':>9} {'restarts':>8}  bus"]
     for s in status["services"]:
         rows.append(
-            f"{s['name']:<11} {s['health']:<12} {s['pid'] or '-':>7} "
+            f"{s['name']:<11} {s['health']:<12} {s['state'] or '-':<10} {s['pid'] or '-':>7} "
             f"{s['uptime_s'] if s['uptime_s'] is not None else '-':>9} {s['restarts']:>8}  "
             f"{'yes' if s['on_bus'] else 'no'}"
         )
@@ -133,6 +135,13 @@ def up(config: Config, config_path: str | None, out=sys.stderr) -> int:
         if all(s["healthy"] for s in status["services"]):
             print(format_status(stack_status(config)), file=out)
             return 0
+        if any(s["state"] == "crash-loop" for s in status["services"]):
+            break  # it will not come up by waiting: say so now
+        if proc is not None and proc.poll() == EXIT_LOCKED:  # another `up` won the race: wait on its stack
+            print("another supervisor started this stack meanwhile; waiting for it", file=out)
+            proc = None
+            time.sleep(0.5)  # it writes its pid file right after taking the lock
+            continue
         if (proc.poll() is not None) if proc else not supervisor_pid(config):
             break
         time.sleep(0.5)
@@ -148,11 +157,12 @@ def down(config: Config, out=sys.stderr) -> int:
     if not pid:
         print("stack is not running", file=out)
         return 0
+    start = process_start(pid)
     os.kill(pid, signal.SIGTERM)
     deadline = time.time() + config.supervisor.stop_grace_s * 2 + 5
-    while time.time() < deadline and _pid_alive(pid):
+    while time.time() < deadline and same_process(pid, start):
         time.sleep(0.2)
-    if _pid_alive(pid):
+    if same_process(pid, start):  # still our supervisor (its pid was checked, never a reused one)
         print(f"supervisor {pid} did not stop; killing its process group", file=out)
         os.killpg(os.getpgid(pid), signal.SIGKILL)
     print("stack stopped", file=out)

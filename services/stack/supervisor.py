@@ -1,14 +1,21 @@
-"""Keeps the router and the five services running as separate OS processes.
+"""Keeps the router and the services running as separate OS processes.
 
 A child that exits is started again after a backoff that doubles from
 `supervisor.backoff_initial_s` up to `backoff_max_s` and resets once the child has stayed up
-`stable_after_s`. Every exit is logged with its cause and the tail of the child's log. The
+`stable_after_s`; one that restarts more than `max_restarts` times in `restart_window_s` is
+left stopped, in the crash-loop state `htnlift status` shows. A service alive but not SERVING
+for `unhealthy_after_s` is killed and restarted like one that died. Children die with the
+supervisor (PR_SET_PDEATHSIG), their output goes to logs rotated by size, and the supervisor
+holds a lock on the run dir, so two never supervise one stack. Pid files record each process's
+start time and command line: a pid reused by another process is never mistaken for ours. The
 state (pids, start times, restarts) is written atomically to `<run_dir>/state.json` after
 every change, for `htnlift status`.
 """
 
 from __future__ import annotations
 
+import fcntl
+import json
 import logging
 import os
 import signal
@@ -16,16 +23,113 @@ import subprocess
 import sys
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..common.config import SERVICE_NAMES, Config
 from ..common.logs import setup_logging
 from ..common.output import write_json
+from ..common.rpc import health_status
+from .parent import PARENT_ENV
 
 log = logging.getLogger("htnlift.supervisor")
 STATE_FILE = "state.json"
 PID_FILE = "supervisor.pid"
+LOCK_FILE = "supervisor.lock"
+EXIT_LOCKED = 3  # another supervisor holds the run dir
+
+
+# -- processes we can recognise -------------------------------------------------------------
+
+
+def process_start(pid: int) -> int | None:
+    """A live process's start time (clock ticks since boot, /proc/<pid>/stat field 22)."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+        return int(stat.rsplit(")", 1)[1].split()[19])
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def process_cmdline(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace").strip()
+    except OSError:
+        return ""
+
+
+def same_process(pid: int | None, start: int | None, marker: str = "") -> bool:
+    """True when pid is still the process recorded (same start time; marker in its command line)."""
+    if not pid or start is None:
+        return False
+    if process_start(pid) != start:
+        return False
+    return not marker or marker in process_cmdline(pid)
+
+
+def write_pid_file(path: Path) -> None:
+    pid = os.getpid()
+    write_json(path, {"pid": pid, "start": process_start(pid), "cmdline": process_cmdline(pid)})
+
+
+def read_pid_file(path: Path, marker: str) -> int | None:
+    """The recorded pid when that very process still runs; None for a stale or foreign record."""
+    try:
+        rec = json.loads(path.read_text())
+        pid, start = int(rec["pid"]), int(rec["start"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    return pid if same_process(pid, start, marker) else None
+
+
+# -- logs -------------------------------------------------------------------------------------
+
+
+class RotatingLog:
+    """Bytes appended to path; past max_bytes the file becomes path.1 (path.1 -> path.2, ...)."""
+
+    def __init__(self, path: Path, max_bytes: int, backups: int) -> None:
+        self.path, self.max_bytes, self.backups = path, max_bytes, backups
+        self._lock = threading.Lock()
+        self._fh = path.open("ab")
+
+    def write(self, data: bytes) -> None:
+        with self._lock:
+            self._fh.write(data)
+            self._fh.flush()
+            if self.max_bytes and self._fh.tell() >= self.max_bytes:
+                self._rotate()
+
+    def _rotate(self) -> None:
+        self._fh.close()
+        for i in range(self.backups - 1, 0, -1):
+            older = self.path.with_name(f"{self.path.name}.{i}")
+            if older.exists():
+                os.replace(older, self.path.with_name(f"{self.path.name}.{i + 1}"))
+        if self.backups > 0:
+            os.replace(self.path, self.path.with_name(f"{self.path.name}.1"))
+        else:
+            self.path.unlink(missing_ok=True)
+        self._fh = self.path.open("ab")
+
+    def close(self) -> None:
+        with self._lock:
+            self._fh.close()
+
+
+def _pump(stream, sink: RotatingLog) -> None:
+    """A child's output into its log until the child closes it."""
+    fd = stream.fileno()
+    while True:
+        try:
+            chunk = os.read(fd, 65536)
+        except OSError:
+            break
+        if not chunk:
+            break
+        sink.write(chunk)
+    stream.close()
 
 
 @dataclass
@@ -34,11 +138,17 @@ class Child:
     argv: list[str]
     proc: subprocess.Popen | None = None
     started_at: float = 0.0
+    start_ticks: int | None = None
     restarts: int = 0
     backoff_s: float = 0.0
     next_start: float = 0.0
     last_exit: str = ""
     log_path: Path = field(default_factory=Path)
+    state: str = "starting"  # running | backoff | crash-loop | stopped
+    recent_exits: deque = field(default_factory=deque)
+    unhealthy_since: float = 0.0
+    served: bool = False  # has answered SERVING since its start
+    kill_reason: str = ""
 
 
 def exit_cause(returncode: int) -> str:
@@ -67,29 +177,42 @@ def child_argv(kind: str, config_path: str | None) -> list[str]:
     return argv + (["router"] if kind == "router" else ["serve", kind])
 
 
+def supervised_names(config: Config) -> tuple[str, ...]:
+    names = tuple(config.supervisor.services) or SERVICE_NAMES
+    unknown = [n for n in names if n not in SERVICE_NAMES]
+    if unknown:
+        raise ValueError(f"supervisor.services names unknown services {unknown}; services are {list(SERVICE_NAMES)}")
+    return names
+
+
 class Supervisor:
-    def __init__(self, config: Config, config_path: str | None = None, names: tuple[str, ...] = SERVICE_NAMES):
+    def __init__(self, config: Config, config_path: str | None = None, names: tuple[str, ...] | None = None):
         self.config = config
         self.run_dir = config.run_path
         self.logs = self.run_dir / "logs"
         self.logs.mkdir(parents=True, exist_ok=True)
+        names = names if names is not None else supervised_names(config)
         self.children = [
             Child(n, child_argv(n, config_path), log_path=self.logs / f"{n}.log") for n in ("router", *names)
         ]
         self.stopping = threading.Event()
         self.started_at = time.time()
+        self._sinks: dict[str, RotatingLog] = {}
 
     # -- state ---------------------------------------------------------------------------
     def state(self) -> dict:
         return {
             "supervisor_pid": os.getpid(),
+            "supervisor_start": process_start(os.getpid()),
             "started_at": self.started_at,
             "children": {
                 c.name: {
                     "pid": c.proc.pid if c.proc and c.proc.poll() is None else None,
+                    "start": c.start_ticks if c.proc and c.proc.poll() is None else None,
                     "started_at": c.started_at,
                     "restarts": c.restarts,
                     "last_exit": c.last_exit,
+                    "state": c.state,
                 }
                 for c in self.children
             },
@@ -100,9 +223,21 @@ class Supervisor:
 
     # -- children ------------------------------------------------------------------------
     def _start(self, child: Child) -> None:
-        with child.log_path.open("ab") as out:
-            child.proc = subprocess.Popen(child.argv, stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT)
+        sink = self._sinks.get(child.name)
+        if sink is None:
+            sup = self.config.supervisor
+            sink = self._sinks[child.name] = RotatingLog(child.log_path, sup.log_max_bytes, sup.log_backups)
+        child.proc = subprocess.Popen(
+            child.argv,
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            env={**os.environ, PARENT_ENV: str(os.getpid())},
+        )
+        threading.Thread(target=_pump, args=(child.proc.stdout, sink), daemon=True, name=f"log-{child.name}").start()
         child.started_at = time.time()
+        child.start_ticks = process_start(child.proc.pid)
+        child.state, child.unhealthy_since, child.kill_reason, child.served = "running", 0.0, "", False
         log.info("started", extra={"child": child.name, "pid": child.proc.pid, "restarts": child.restarts})
 
     def _reap(self, child: Child, now: float) -> None:
@@ -111,17 +246,55 @@ class Supervisor:
             if child.proc and now - child.started_at > self.config.supervisor.stable_after_s:
                 child.backoff_s = 0.0
             return
-        cause = exit_cause(rc)
+        cause = child.kill_reason or exit_cause(rc)
         child.last_exit = cause
         child.proc = None
         sup = self.config.supervisor
+        child.recent_exits.append(now)
+        while child.recent_exits and now - child.recent_exits[0] > sup.restart_window_s:
+            child.recent_exits.popleft()
+        if len(child.recent_exits) > sup.max_restarts:
+            child.state, child.next_start = "crash-loop", float("inf")
+            log.error(
+                "child keeps dying; left stopped (htnlift down && htnlift up to try again)",
+                extra={"child": child.name, "cause": cause, "exits": len(child.recent_exits)},
+            )
+            return
         child.backoff_s = sup.backoff_initial_s if child.backoff_s == 0 else min(child.backoff_s * 2, sup.backoff_max_s)
         child.next_start = now + child.backoff_s
         child.restarts += 1
+        child.state = "backoff"
         log.warning(
             "child died; restarting",
             extra={"child": child.name, "cause": cause, "backoff_s": child.backoff_s, "log_tail": tail(child.log_path)},
         )
+
+    def check_health(self, now: float) -> None:
+        """Kill a service that is alive but has not been SERVING for unhealthy_after_s: hung."""
+        sup = self.config.supervisor
+        for child in self.children[1:]:
+            proc = child.proc
+            if proc is None or proc.poll() is not None:
+                continue
+            status = health_status(self.config.service(child.name).target, timeout_s=1.0)
+            if status == "SERVING":
+                child.unhealthy_since, child.served = 0.0, True
+                continue
+            if not child.served and now - child.started_at < sup.health_grace_s:
+                continue  # still starting: not a fault yet
+            child.unhealthy_since = child.unhealthy_since or now
+            if now - child.unhealthy_since >= sup.unhealthy_after_s and child.proc is proc:
+                child.kill_reason = f"restarted: {status} for {now - child.unhealthy_since:.0f} s"
+                log.warning("child unhealthy; killing it", extra={"child": child.name, "health": status})
+                proc.kill()
+
+    def _health_loop(self) -> None:
+        period = self.config.supervisor.health_period_s
+        while not self.stopping.wait(period):
+            try:
+                self.check_health(time.time())
+            except Exception:  # a probe that fails is no reason to stop probing
+                log.exception("health check failed")
 
     def step(self) -> bool:
         """One supervision pass; True when anything changed."""
@@ -129,9 +302,9 @@ class Supervisor:
         changed = False
         for child in self.children:
             if child.proc is not None:
-                before = child.restarts
+                before = (child.restarts, child.state)
                 self._reap(child, now)
-                changed |= child.restarts != before
+                changed |= (child.restarts, child.state) != before
             if child.proc is None and now >= child.next_start and not self.stopping.is_set():
                 self._start(child)
                 changed = True
@@ -154,12 +327,23 @@ class Supervisor:
                     c.proc.wait()
         for c in self.children:
             c.proc = None
+            c.state = "stopped"
+        for sink in self._sinks.values():
+            sink.close()
 
     def run(self) -> int:
+        lock = os.open(self.run_dir / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            log.error("another supervisor holds this run dir", extra={"run_dir": str(self.run_dir)})
+            os.close(lock)
+            return EXIT_LOCKED
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, lambda *_: self.stopping.set())
-        (self.run_dir / PID_FILE).write_text(str(os.getpid()))
+        write_pid_file(self.run_dir / PID_FILE)
         log.info("supervising", extra={"children": [c.name for c in self.children], "run_dir": str(self.run_dir)})
+        threading.Thread(target=self._health_loop, daemon=True, name="health").start()
         try:
             while not self.stopping.is_set():
                 if self.step():
@@ -170,6 +354,7 @@ class Supervisor:
             self._save()
             (self.run_dir / PID_FILE).unlink(missing_ok=True)
             log.info("stopped")
+            os.close(lock)  # the lock goes last: nothing of this stack is left running
         return 0
 
 

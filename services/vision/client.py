@@ -10,10 +10,11 @@ import grpc
 import numpy as np
 
 from ..common.bus import camera_key
+from ..common.contracts import ServiceError
 from ..common.grid import GridFrame
 from ..common.messages import AgentPose, CameraFrame
 from ..common.pb import vision_pb2, vision_pb2_grpc
-from ..common.rpc import channel
+from ..common.rpc import call, channel
 from .mapping import MapFeed, MapSpec, SemanticMap
 
 
@@ -26,7 +27,9 @@ def local_map(
 
 class RemoteMap:
     """The vision service's map of this episode: frames go out on the bus; reads wait until the
-    service has taken in every frame sent, so decisions see the same map as in-process."""
+    service has taken in every frame sent, so decisions see the same map as in-process. Every
+    failure is a ServiceError naming vision (a restarted service has lost this episode's map:
+    NOT_FOUND after frames were sent is one)."""
 
     def __init__(
         self,
@@ -36,6 +39,7 @@ class RemoteMap:
         episode_id: str,
         start_xz: tuple[float, float],
         sync_timeout_s: float = 20.0,
+        retry_s: float = 15.0,
     ) -> None:
         self.bus, self.robot, self.episode_id = bus, robot, episode_id
         self.stub = vision_pb2_grpc.VisionStub(channel(vision_target))
@@ -44,7 +48,8 @@ class RemoteMap:
         half = spec.extent_m / 2
         self.frame = GridFrame(start_xz[0] - half, start_xz[1] - half, spec.cell_m, spec.size)
         self.sent = 0
-        self.sync_timeout_s = sync_timeout_s
+        self.seen = 0  # the most frames the service has said it took in
+        self.sync_timeout_s, self.retry_s = sync_timeout_s, retry_s
 
     def update(self, obs) -> None:
         if obs.depth is None:
@@ -69,18 +74,39 @@ class RemoteMap:
         deadline = time.monotonic() + self.sync_timeout_s
         while True:
             try:
-                resp = self.stub.GetMap(vision_pb2.GetMapRequest(key=self.key, channel=channel_name), timeout=10)
+                resp = call(
+                    "vision",
+                    self.stub.GetMap,
+                    vision_pb2.GetMapRequest(key=self.key, channel=channel_name),
+                    10.0,
+                    retry_s=self.retry_s,
+                    passthrough=_no_map_yet,
+                )
+                if resp.step < self.seen:
+                    raise self._lost()
+                self.seen = resp.step
                 if resp.step >= self.sent:
                     return resp
-            except grpc.RpcError as exc:
-                if exc.code() != grpc.StatusCode.NOT_FOUND:
-                    raise
+            except _NoMapYet:
+                if self.seen:
+                    raise self._lost() from None
+                # else its first frame is still on the way
             if time.monotonic() > deadline:
-                raise TimeoutError(f"the vision service has not taken in {self.sent} frames of {self.episode_id}")
+                raise ServiceError(
+                    "vision",
+                    "DEADLINE_EXCEEDED",
+                    f"has not taken in the {self.sent} frames of {self.episode_id} in {self.sync_timeout_s:.0f} s",
+                )
             time.sleep(0.005)
+
+    def _lost(self) -> ServiceError:
+        return ServiceError("vision", "DATA_LOSS", f"lost the map of {self.episode_id} (restarted, or evicted)")
 
     def _layer(self, channel_name: str) -> np.ndarray:
         resp = self._get(channel_name)
+        if resp.size != self.frame.size or len(resp.data) != resp.size * resp.size:
+            why = f"a {channel_name} layer of {len(resp.data)} bytes for size {resp.size}"
+            raise ServiceError("vision", "DATA_LOSS", why)
         return np.frombuffer(resp.data, dtype=np.uint8).reshape(resp.size, resp.size) > 0
 
     def layers(self) -> tuple[np.ndarray, np.ndarray]:
@@ -89,15 +115,19 @@ class RemoteMap:
     def class_layer(self, cls: str) -> np.ndarray:
         try:
             return self._layer(cls)
-        except grpc.RpcError as exc:
-            if exc.code() == grpc.StatusCode.INVALID_ARGUMENT:  # a class the map has no channel for
+        except ServiceError as exc:
+            if exc.code == "INVALID_ARGUMENT":  # a class the map has no channel for
                 return np.zeros((self.frame.size, self.frame.size), dtype=bool)
             raise
 
     def inventory(self, on_threshold_m: float = 0.25):
         self._get("explored")
-        resp = self.stub.GetInventory(
-            vision_pb2.GetInventoryRequest(key=self.key, on_threshold_m=on_threshold_m), timeout=30
+        resp = call(
+            "vision",
+            self.stub.GetInventory,
+            vision_pb2.GetInventoryRequest(key=self.key, on_threshold_m=on_threshold_m),
+            30.0,
+            retry_s=self.retry_s,
         )
         return list(resp.scene.objects)
 
@@ -106,3 +136,11 @@ class RemoteMap:
             self.stub.Reset(vision_pb2.ResetRequest(key=self.key), timeout=10)
         except grpc.RpcError:
             pass
+
+
+class _NoMapYet(Exception):
+    pass
+
+
+def _no_map_yet(exc: grpc.RpcError) -> Exception | None:
+    return _NoMapYet() if exc.code() == grpc.StatusCode.NOT_FOUND else None

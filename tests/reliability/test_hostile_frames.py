@@ -53,7 +53,7 @@ def _one_pixel(ids: np.ndarray, value: int) -> np.ndarray:
     return out
 
 
-def test_hostile_frames_are_refused_and_maps_are_bounded(tmp_path):
+def test_hostile_frames_are_refused_and_maps_are_bounded(tmp_path, measured):
     path, cfg = write_stack_config(tmp_path, vision={"max_maps": 4, "max_episodes_per_robot": 2, "map_idle_s": 600})
     router = spawn(["router"], path, log=tmp_path / "router.log")
     proc = spawn(["serve", "vision"], path, log=tmp_path / "vision.log")
@@ -112,6 +112,10 @@ def test_hostile_frames_are_refused_and_maps_are_bounded(tmp_path):
             wait_until(lambda: sum(_dropped(cfg).values()) >= len(hostile), 30, "every hostile frame counted")
             hostile_mb = _rss_mb(proc.pid) - before
             assert hostile_mb < 200, f"hostile frames grew RSS by {hostile_mb:.0f} MB"
+            measured(
+                "8 hostile camera frames on the bus (bad ids, shapes, dtype, pose, key, name)",
+                f"all 8 dropped and counted by reason; RSS +{hostile_mb:.0f} MB; SERVING",
+            )
             episodes(0, 100)
             warmed = _rss_mb(proc.pid)
             drops = _dropped(cfg)
@@ -134,6 +138,10 @@ def test_hostile_frames_are_refused_and_maps_are_bounded(tmp_path):
                 f"RSS grew {final - warmed:.0f} MB over episodes 100-499 (a map is {map_mb:.0f} MB)"
             )
             assert final - before < 10 * map_mb, f"RSS grew {final - before:.0f} MB over 500 episodes"
+            measured(
+                "500 distinct episodes of one robot (max_maps 4)",
+                f"RSS +{final - warmed:.0f} MB after the first 100 (a map is {map_mb:.0f} MB); oldest maps evicted; the honest robot's map kept",
+            )
             # the honest robot's map is unchanged in kind and still served; the oldest episodes were evicted
             assert stub.GetMap(vision_pb2.GetMapRequest(key=key, channel="explored"), timeout=5).step >= 1
             for i in (0, 1, 2):

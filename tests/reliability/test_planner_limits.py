@@ -52,25 +52,30 @@ def _hard(timeout_s: float, backend: str) -> planner_pb2.PlanRequest:
 
 
 @pytest.mark.parametrize("timeout_s", [math.nan, -1.0, -math.inf])
-def test_nan_and_negative_timeouts_are_refused(planner, timeout_s):
+def test_nan_and_negative_timeouts_are_refused(planner, timeout_s, measured):
     with pytest.raises(grpc.RpcError) as err:
         planner.Plan(_hard(timeout_s, "inprocess"), timeout=10)
     assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "timeout_s" in err.value.details()
+    measured(f"Plan with timeout_s={timeout_s}", "INVALID_ARGUMENT")
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("timeout_s", [math.inf, 1e12])
-def test_unbounded_timeouts_are_clamped_to_the_maximum(planner, backend, timeout_s):
+def test_unbounded_timeouts_are_clamped_to_the_maximum(planner, backend, timeout_s, measured):
     start = time.perf_counter()
     out = planner.Plan(_hard(timeout_s, backend), timeout=60)  # no gRPC deadline to lean on
     took = time.perf_counter() - start
     assert out.backend == backend
     assert took < MAX_TIMEOUT_S + 0.5, (out.outcome, out.reason, took)
+    measured(
+        f"{backend}: a hard search with timeout_s={timeout_s:g} (max_timeout_s {MAX_TIMEOUT_S})",
+        f"{planner_pb2.PlanOutcome.Name(out.outcome)} after {took:.2f} s",
+    )
     if out.outcome == planner_pb2.TIMEOUT:
         assert f"{MAX_TIMEOUT_S:.3g} s" in out.reason
 
 
-def test_a_50k_object_scene_is_refused_and_the_planner_keeps_serving(planner):
+def test_a_50k_object_scene_is_refused_and_the_planner_keeps_serving(planner, measured):
     req = _hard(1.0, "inprocess")
     for i in range(50_000):
         req.scene.objects.add(id=f"Apple|{i}", object_class="Apple", x=0.0, y=0.0, z=0.0)
@@ -78,6 +83,11 @@ def test_a_50k_object_scene_is_refused_and_the_planner_keeps_serving(planner):
     with pytest.raises(grpc.RpcError) as err:
         planner.Plan(req, timeout=30)
     assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "too_many_objects" in err.value.details()
-    assert time.perf_counter() - start < 2.0
+    took = time.perf_counter() - start
+    assert took < 2.0
+    measured(
+        "a Plan request with a 50,000-object scene",
+        f"INVALID_ARGUMENT too_many_objects in {took:.2f} s; the next request served",
+    )
     ok = planner.Plan(_hard(0.2, "inprocess"), timeout=10)
     assert ok.outcome in (planner_pb2.TIMEOUT, planner_pb2.PLAN, planner_pb2.UNSOLVABLE)

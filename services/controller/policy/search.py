@@ -4,13 +4,12 @@ hand-set). Given the receptacles on the map, it ranks where to look for an unmap
 
 from __future__ import annotations
 
-import json
-import os
 from collections import Counter, defaultdict
 from dataclasses import dataclass
 from pathlib import Path
 
 from ...common.alfred.loader import data_hash, iter_trajectories
+from ...common.json_cache import read_json_cache, write_json_cache
 
 
 @dataclass
@@ -44,12 +43,10 @@ def load_search_prior(alfred_root: Path, cache_dir: Path | None) -> SearchPrior:
     """Learned on <alfred_root>/json_2.1.0/train, cached under its hash."""
     train = Path(alfred_root) / "json_2.1.0" / "train"
     path = Path(cache_dir) / f"search-prior-{data_hash(train)[:16]}.json" if cache_dir else None
-    if path is not None and path.exists():
-        return SearchPrior(json.loads(path.read_text()))
+    counts = read_json_cache(path)
+    if counts is not None:
+        return SearchPrior(counts)
     prior = learn_search_prior(iter_trajectories(train))
     if path is not None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(f".tmp{os.getpid()}")
-        tmp.write_text(json.dumps(prior.counts))
-        tmp.replace(path)
+        write_json_cache(path, prior.counts)
     return prior

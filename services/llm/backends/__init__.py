@@ -24,15 +24,22 @@ class GenerateBackend(Protocol):
     def generate(self, req: llm_pb2.GenerateRequest) -> llm_pb2.GenerateResponse: ...
 
 
+MAX_SCHEMA_CHARS = 64 * 1024
+
+
 def constraint_of(req: llm_pb2.GenerateRequest):
     """The compiled constraint of a request, or None. SchemaError on a bad schema."""
     if req.json_schema and req.choices:
         raise SchemaError("give json_schema or choices, not both")
     if req.json_schema:
+        if len(req.json_schema) > MAX_SCHEMA_CHARS:
+            raise SchemaError(f"json_schema is longer than {MAX_SCHEMA_CHARS} characters")
         try:
             schema = json.loads(req.json_schema)
         except json.JSONDecodeError as exc:
             raise SchemaError(f"json_schema is not JSON: {exc}") from None
+        except RecursionError:
+            raise SchemaError("json_schema nests too deep") from None
         return compile_schema(schema)
     if req.choices:
         return choices_node(list(req.choices))

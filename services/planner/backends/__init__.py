@@ -3,6 +3,7 @@ unified-planning) and PANDA."""
 
 from __future__ import annotations
 
+import shutil
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -29,3 +30,11 @@ class Backend(Protocol):
         ...
 
     def close(self) -> None: ...
+
+
+def dies_with_parent(argv: list[str]) -> list[str]:
+    """argv run so that it is killed when the thread that started it dies (util-linux's
+    setpriv --pdeathsig): a planner killed with SIGKILL leaves no solver behind. preexec_fn
+    would do the same but is unsafe in a process with threads."""
+    setpriv = shutil.which("setpriv")
+    return [setpriv, "--pdeathsig", "KILL", "--", *argv] if setpriv else argv

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import grpc
 
-from . import ERROR, PLAN, TIMEOUT, UNSOLVABLE, SearchResult, TreeNode
+from . import ERROR, PLAN, TIMEOUT, UNSOLVABLE, SearchResult, TreeNode, dies_with_parent
 
 _STATUS = {
     "SOLVED_SATISFICING": PLAN,
@@ -52,7 +52,7 @@ class AriesServer:
     def __init__(self, executable: Path):
         self.port = _free_port()
         self.proc = subprocess.Popen(
-            [str(executable), "serve", "--address", f"127.0.0.1:{self.port}"],
+            dies_with_parent([str(executable), "serve", "--address", f"127.0.0.1:{self.port}"]),
             stdin=subprocess.DEVNULL,
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,

@@ -4,14 +4,16 @@ forward decomposition (SHOP-style) over ground facts.
 Method and action parameters are bound by joining their preconditions' positive atoms with the
 state; a parameter nothing binds yet stays open and is bound where a later primitive's
 preconditions bind it (the receptacle a knife is put down on). Goals are checked when the task
-network is empty. The search checks its deadline every few hundred expansions and stops there:
-it is pure Python without blocking calls, so the check always comes. Measured beside Aries in
-docs/planner.md; it must agree with Aries on every benchmark problem (tests)."""
+network is empty. The search checks its deadline every few hundred expansions, in the binding
+loops too, and stops there; it runs in a worker process (workers.py) that is killed should it
+not. Measured beside Aries in docs/planner.md; it must agree with Aries on every benchmark problem (tests)."""
 
 from __future__ import annotations
 
 import itertools
+import threading
 import time
+from collections import OrderedDict
 from dataclasses import dataclass, field
 
 from . import ERROR, PLAN, TIMEOUT, UNSOLVABLE, SearchResult, TreeNode
@@ -351,37 +353,68 @@ def _refs(f: tuple):
 
 
 class InProcessBackend:
+    """The search above, run in killable worker processes (workers.py). Domains are compiled
+    here once, keyed by their text's sha256 (an id() would be reused by Python), and sent to a
+    worker the first time it searches one."""
+
     name = "inprocess"
+    MAX_COMPILED = 64
 
     def __init__(self):
-        self._compiled: dict[int, Compiled] = {}
+        from .workers import WorkerPool
+
+        self._compiled: OrderedDict[str, Compiled] = OrderedDict()
+        self._lock = threading.Lock()
+        self.pool = WorkerPool()
+
+    def _compile(self, domain) -> Compiled:
+        key = domain.sha256
+        with self._lock:
+            comp = self._compiled.get(key)
+            if comp is not None:
+                self._compiled.move_to_end(key)
+                return comp
+        comp = compile_domain(domain.base)
+        with self._lock:
+            self._compiled[key] = comp
+            while len(self._compiled) > self.MAX_COMPILED:
+                self._compiled.popitem(last=False)
+        return comp
+
+    def warm(self, n: int) -> None:
+        self.pool.warm(n)
 
     def solve(self, domain, problem, timeout_s: float, cancelled=None) -> SearchResult:
         start = time.perf_counter()
         try:
-            comp = self._compiled.get(id(domain.base))
-            if comp is None:
-                comp = self._compiled[id(domain.base)] = compile_domain(domain.base)
-            init = {(p, *a) for p, a in problem.init}
-            goals = [(p, *a) for p, a in problem.goals]
-            search = Search(comp, problem.objects, init, goals, start + timeout_s)
-            found = search.run_network([problem.task])
-        except _Deadline:
-            return SearchResult(
-                TIMEOUT, f"no plan within {timeout_s:.3g} s; search stopped", seconds=time.perf_counter() - start
-            )
-        except (ValueError, KeyError, RecursionError) as exc:
+            comp = self._compile(domain)
+        except (ValueError, KeyError) as exc:
             return SearchResult(
                 ERROR, f"in-process planner: {type(exc).__name__}: {exc}", seconds=time.perf_counter() - start
             )
-        seconds = time.perf_counter() - start
-        if found is None:
-            return SearchResult(UNSOLVABLE, "in-process planner: no decomposition reaches the goal", seconds=seconds)
-        plan, nodes, b = found
-        return SearchResult(PLAN, "", [(n, tuple(str(x) for x in a)) for n, a in plan], nodes, seconds)
+        init = [(p, *a) for p, a in problem.init]
+        goals = [(p, *a) for p, a in problem.goals]
+        try:
+            worker = self.pool.take()
+        except (RuntimeError, OSError) as exc:
+            return SearchResult(ERROR, f"in-process planner: {exc}", seconds=time.perf_counter() - start)
+        reusable = False
+        try:
+            res, reusable = worker.search(
+                domain.sha256, comp, list(problem.objects), init, goals, [problem.task], timeout_s, cancelled, start
+            )
+        finally:
+            self.pool.give_back(worker, reusable)
+        if res.outcome == UNSOLVABLE:
+            res.reason = "in-process planner: no decomposition reaches the goal"
+        elif res.outcome == TIMEOUT and res.reason.startswith("no plan by the deadline"):
+            res.reason = f"no plan within {timeout_s:.3g} s; search stopped"
+        return res
 
     def close(self) -> None:
-        self._compiled.clear()
+        self.pool.close()
+        with self._lock:
+            self._compiled.clear()
 
 
 def search_tasks(comp: Compiled, objects, init, goals, tasks, deadline: float) -> SearchResult:

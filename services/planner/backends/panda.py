@@ -26,7 +26,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from . import ERROR, PLAN, TIMEOUT, UNSOLVABLE, SearchResult, TreeNode
+from . import ERROR, PLAN, TIMEOUT, UNSOLVABLE, SearchResult, TreeNode, dies_with_parent
 
 BINARIES = ("pandaPIparser", "pandaPIgrounder", "pandaPIengine")
 # where `make panda` puts its build (<cache>/<source hash>/bin, <cache>/current the last one)
@@ -103,12 +103,14 @@ class PandaBackend:
         """Parse, ground, search, convert: each step's output in its own file of the work dir."""
         p, g, e = (self.bin[n] for n in BINARIES)
         engine = " ".join(f"'{a}'" for a in self.engine_args)
+        # each step dies with the shell, as the shell dies with the planner (dies_with_parent)
+        w = " ".join(f"'{a}'" for a in dies_with_parent([]))
         script = (
-            f'"{p}" domain.hddl problem.hddl problem.parsed > parser.log 2>&1 || exit 101\n'
-            f'"{g}" -q problem.parsed problem.psas > grounder.log 2>&1 || exit 102\n'
-            f'"{e}" {engine} problem.psas > engine.log 2>&1 || exit 103\n'
+            f'{w} "{p}" domain.hddl problem.hddl problem.parsed > parser.log 2>&1 || exit 101\n'
+            f'{w} "{g}" -q problem.parsed problem.psas > grounder.log 2>&1 || exit 102\n'
+            f'{w} "{e}" {engine} problem.psas > engine.log 2>&1 || exit 103\n'
             f'grep -q "^==>" engine.log || exit 0\n'
-            f'"{p}" -c engine.log plan.txt > convert.log 2>&1 || exit 104\n'
+            f'{w} "{p}" -c engine.log plan.txt > convert.log 2>&1 || exit 104\n'
         )
         return ["bash", "-c", script]
 
@@ -124,7 +126,7 @@ class PandaBackend:
             (work / "domain.hddl").write_text(domain_text)
             (work / "problem.hddl").write_text(problem_text)
             proc = subprocess.Popen(
-                self.command(),
+                dies_with_parent(self.command()),
                 cwd=work,
                 stdin=subprocess.DEVNULL,
                 stdout=subprocess.DEVNULL,

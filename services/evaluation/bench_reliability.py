@@ -1,0 +1,94 @@
+"""`htnlift bench reliability`: the reliability suite run against real routers, services and
+planners on loopback (the same tests `make test` runs), every measured figure collected, and
+docs/reliability.md written from them: each hostile input tried, each fault injected, the load
+held, and what was measured. Runs from a source checkout (the tests are not installed)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+COMMAND = "htnlift bench reliability --out docs/reliability.md"
+# the reliability suite, and the reliability cases that live beside the tests of their service
+TESTS = [
+    "tests/reliability",
+    "tests/test_codec.py",
+    "tests/test_llm_service.py::test_hostile_generate_and_http_requests_are_refused_and_the_service_keeps_serving",
+    "tests/test_planner_service.py::test_new_domains_announced_on_the_bus_are_loaded_and_spoofed_ones_are_not",
+    "tests/test_learner_pipeline.py::test_learner_service_learns_and_announces",
+    "tests/test_supervisor.py",
+    "tests/test_stack_episode.py::test_killing_the_planner_mid_stack_gives_a_clear_failure",
+    "tests/test_stack_episode.py::test_a_service_killed_mid_episode_ends_it_with_a_report",
+]
+NOT_COVERED = [
+    "A 500-episode soak through the stack (flat RSS and file descriptors): not run yet; the vision "
+    "service's bounded maps are measured over 500 episodes of frames instead.",
+    "SIGKILL (not SIGTERM) of the planner leaves its Aries server processes (their own process groups) "
+    "running until the planner's next start; SIGTERM stops them.",
+]
+
+
+def project_root() -> Path:
+    root = Path(__file__).resolve().parents[2]
+    if not (root / "tests" / "reliability").is_dir():
+        raise FileNotFoundError(f"the reliability suite is not here ({root / 'tests'}): run from a source checkout")
+    return root
+
+
+def bench_reliability(out: Path) -> dict:
+    root = project_root()
+    start = time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp:
+        results = Path(tmp) / "reliability.json"
+        env = {**os.environ, "HTNLIFT_RELIABILITY_JSON": str(results)}
+        proc = subprocess.run(
+            [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *TESTS], cwd=root, env=env
+        )
+        if not results.is_file():
+            raise RuntimeError(f"the reliability suite wrote no results (pytest exit {proc.returncode})")
+        data = json.loads(results.read_text())
+    data["seconds"] = time.perf_counter() - start
+    data["exit"] = proc.returncode
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(render(data))
+    return data
+
+
+def render(data: dict) -> str:
+    outcomes: dict[str, str] = data["outcomes"]
+    passed = sum(o == "passed" for o in outcomes.values())
+    lines = [
+        "# Reliability: hostile input, faults and load",
+        "",
+        f"Regenerate with `{COMMAND}` (took {data['seconds']:.0f} s on this machine, 2 cores; run it alone). "
+        "Every row is measured by a test of the suite against real processes on 127.0.0.1: a Zenoh router, "
+        "the services as their own processes, real planners and real ALFRED data. "
+        f"{passed} of {len(outcomes)} tests passed.",
+        "",
+        "| case | measured | test |",
+        "| --- | --- | --- |",
+    ]
+    for f in data["figures"]:
+        status = outcomes.get(f["test"], "?")
+        mark = "" if status == "passed" else f" **{status.upper()}**"
+        name = f["test"].split("::", 1)[-1]
+        lines.append(f"| {_cell(f['case'])} | {_cell(f['figure'])}{mark} | `{_cell(name)}` |")
+    measured = {f["test"] for f in data["figures"]}
+    rest = [t for t in outcomes if t not in measured]
+    if rest:
+        lines += ["", "Tests with no figure of their own (fuzzing and unit cases):", ""]
+        lines += [f"- `{t}`: {outcomes[t]}" for t in rest]
+    failed = [t for t, o in outcomes.items() if o != "passed"]
+    if failed:
+        lines += ["", "## Not passing", ""] + [f"- `{t}`: {outcomes[t]}" for t in failed]
+    lines += ["", "## Not covered yet", ""] + [f"- {n}" for n in NOT_COVERED]
+    return "\n".join(lines) + "\n"
+
+
+def _cell(text: str) -> str:
+    return str(text).replace("|", "\\|").replace("\n", " ")
