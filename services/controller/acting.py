@@ -44,6 +44,7 @@ class EpisodeOutcome:
     path: list[tuple[float, float]] = field(default_factory=list)
     seconds: dict[str, float] = field(default_factory=dict)
     replans: int = 0
+    fault: str = ""  # the service whose failure ended the episode ("" when none did)
 
 
 class BudgetExceeded(Exception):

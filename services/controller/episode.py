@@ -112,7 +112,7 @@ class EpisodeRunner:
             out.reason = str(exc)
             return out
         except ServiceError as exc:  # a dependency failed past its retries: the episode ends, reported
-            out.reason = str(exc)
+            out.reason, out.fault = str(exc), exc.service
             self.on_event("error", {"service": exc.service, "code": exc.code, "stage": out.stage})
             return out
         except InstructionError as exc:  # the instruction itself was refused

@@ -54,6 +54,8 @@ class EpisodeReport:
 def attribute(out, truth: dict, wanted: list[str], success: bool) -> str:
     if success:
         return "none"
+    if out.fault:  # a service failed: the stage it failed in, whatever else was right so far
+        return out.stage
     if out.goal is None or out.goal.fields() != truth:
         return "language"
     if any(c not in out.mapped_classes for c in wanted):
