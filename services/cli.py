@@ -210,8 +210,12 @@ def _parser() -> argparse.ArgumentParser:
     bp = sub.add_parser("bench", help="regenerate a measured report in docs/")
     bp.add_argument(
         "target",
-        choices=["world", "planner", "learner", "vision", "language", "language-selection", "hddl", "reliability"],
+        choices=[
+            *("world", "planner", "learner", "vision", "language", "language-selection", "hddl"),
+            *("reliability", "soak"),
+        ],
         help="world: expert replay and simulator speed; planner: plan-eval and scaling; "
+        "soak: --episodes N through the running stack (htnlift up first), memory and file descriptors sampled; "
         "reliability: hostile input, faults and load against the running processes (from a checkout); "
         "hddl: the IPC 2020 domains with every backend, plans verified by PANDA; "
         "learner: clustering tables; vision: map update time; language: parse-eval of every parser; "
@@ -222,6 +226,8 @@ def _parser() -> argparse.ArgumentParser:
     bp.add_argument("--ipc", default="../shared/ipc2020/total-order", help="hddl: the IPC 2020 domain folders")
     bp.add_argument("--per-domain", type=int, default=5, help="hddl: an even sample of N problems per domain (0: all)")
     bp.add_argument("--timeout", type=float, default=10.0, help="hddl: the hard timeout of every search (default 10)")
+    bp.add_argument("--episodes", type=int, default=500, help="soak: how many episodes (default 500)")
+    bp.add_argument("--data", default="", help="soak: the trajectories to cycle through (required for soak)")
     pl = sub.add_parser(
         "plan",
         help="plan any HDDL domain and problem (total order, IPC 2020 HDDL)",

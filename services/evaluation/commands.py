@@ -134,6 +134,12 @@ def bench(args, config) -> int:
         from .bench_hddl import bench_hddl
 
         bench_hddl(Path(args.ipc), out, per_domain=args.per_domain, timeout_s=args.timeout)
+    elif args.target == "soak":
+        from .bench_soak import bench_soak
+
+        if not args.data:
+            raise ValueError("bench soak needs --data DIR (the trajectories to run)")
+        bench_soak(config, Path(args.data), args.episodes, out)
     elif args.target == "reliability":
         from .bench_reliability import bench_reliability
 
