@@ -1,5 +1,5 @@
 """Shared fixtures. Reliability tests record what they measured (`measured(case, figure)`); with
-HTNLIFT_RELIABILITY_JSON set, the figures and every test's outcome are written there when the
+RELIABILITY_JSON set, the figures and every test's outcome are written there when the
 session ends, for `htnlift bench reliability` to turn into docs/reliability.md."""
 
 from __future__ import annotations
@@ -50,7 +50,7 @@ def pytest_runtest_makereport(item, call):
 
 
 def pytest_sessionfinish(session, exitstatus):
-    path = os.environ.get("HTNLIFT_RELIABILITY_JSON")
+    path = os.environ.get("RELIABILITY_JSON")
     if path:
         with open(path, "w") as f:
             json.dump({"figures": FIGURES, "outcomes": OUTCOMES}, f, indent=1)

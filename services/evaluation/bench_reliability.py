@@ -26,10 +26,8 @@ TESTS = [
     "tests/test_stack_episode.py::test_a_service_killed_mid_episode_ends_it_with_a_report",
 ]
 NOT_COVERED = [
-    "A 500-episode soak through the stack (flat RSS and file descriptors): not run yet; the vision "
-    "service's bounded maps are measured over 500 episodes of frames instead.",
-    "SIGKILL (not SIGTERM) of the planner leaves its Aries server processes (their own process groups) "
-    "running until the planner's next start; SIGTERM stops them.",
+    "The long soak through the stack is a bench of its own (`htnlift bench soak`, docs/soak.md): "
+    "hundreds of episodes take most of an hour here.",
 ]
 
 
@@ -45,13 +43,15 @@ def bench_reliability(out: Path) -> dict:
     start = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
         results = Path(tmp) / "reliability.json"
-        env = {**os.environ, "HTNLIFT_RELIABILITY_JSON": str(results)}
+        env = {**os.environ, "RELIABILITY_JSON": str(results)}
         proc = subprocess.run(
             [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *TESTS], cwd=root, env=env
         )
-        if not results.is_file():
-            raise RuntimeError(f"the reliability suite wrote no results (pytest exit {proc.returncode})")
+        if proc.returncode not in (0, 1) or not results.is_file():  # 1: some failed, reported; else: it did not run
+            raise RuntimeError(f"the reliability suite did not run (pytest exit {proc.returncode}); no report written")
         data = json.loads(results.read_text())
+        if not data["outcomes"]:
+            raise RuntimeError("the reliability suite ran no tests; no report written")
     data["seconds"] = time.perf_counter() - start
     data["exit"] = proc.returncode
     out.parent.mkdir(parents=True, exist_ok=True)

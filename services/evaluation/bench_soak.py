@@ -46,6 +46,7 @@ def bench_soak(config: Config, data: Path, episodes: int, out: Path, every: int 
     stub = controller_pb2_grpc.ControllerStub(channel(config.controller.target))
     samples = [{"episode": 0, **{n: _sample(p) for n, p in pids.items()}}]
     done, ok, errors = 0, 0, []
+    result: dict = {}
     start = time.perf_counter()
     for k in tqdm(range(episodes), desc="soak", unit="episode"):
         traj, i = pool[(k * 7919) % len(pool)]  # a fixed stride through every annotation
@@ -57,16 +58,17 @@ def bench_soak(config: Config, data: Path, episodes: int, out: Path, every: int 
         done += 1
         if done % every == 0 or done == episodes:
             samples.append({"episode": done, **{n: _sample(p) for n, p in pids.items()}})
-    result = {
-        "episodes": done,
-        "successes": ok,
-        "errors": errors,
-        "seconds": time.perf_counter() - start,
-        "pids_unchanged": _service_pids(config) == pids,
-        "samples": samples,
-    }
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(render(result, list(pids)))
+            result = {
+                "episodes": done,
+                "planned": episodes,
+                "successes": ok,
+                "errors": errors,
+                "seconds": time.perf_counter() - start,
+                "pids_unchanged": _service_pids(config) == pids,
+                "samples": samples,
+            }
+            out.parent.mkdir(parents=True, exist_ok=True)
+            out.write_text(render(result, list(pids)))  # after every sample: a stopped soak keeps its figures
     return result
 
 
@@ -77,7 +79,8 @@ def render(r: dict, names: list[str]) -> str:
         "# Soak: episodes through the running stack",
         "",
         f"Regenerate with `{COMMAND}` (took {r['seconds'] / 60:.0f} min on this machine, 2 cores, alone). "
-        f"{r['episodes']} episodes through the controller service; {r['successes']} succeeded; "
+        f"{r['episodes']} of {r['planned']} planned episodes through the controller service; "
+        f"{r['successes']} succeeded; "
         f"{len(r['errors'])} ended in an error of the call itself. "
         f"The services were never restarted during the run: {'yes' if r['pids_unchanged'] else 'NO'}.",
         "",

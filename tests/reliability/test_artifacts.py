@@ -38,22 +38,29 @@ def test_a_writer_killed_at_any_moment_leaves_the_last_good_version(tmp_path, me
     _write(str(store), "good", 0)
     ctx = multiprocessing.get_context("spawn")
     rng = random.Random(7)
+    t = time.perf_counter()
+    whole = ctx.Process(target=_write, args=(str(store), "whole", 30))
+    whole.start()
+    whole.join()
+    full_s = time.perf_counter() - t  # a writer's whole life, start to LATEST
     versions = set()
-    for i in range(12):
+    for i in range(16):
         proc = ctx.Process(target=_write, args=(str(store), f"w{i}", 30))
         proc.start()
-        time.sleep(rng.uniform(0.0, 0.6))  # anywhere from before the first byte to after LATEST
+        time.sleep(rng.uniform(0.0, 1.2 * full_s))  # anywhere from before the first byte to after LATEST
         os.kill(proc.pid, signal.SIGKILL)
         proc.join()
         v = resolve(store)  # verifies every hash: a torn version would fail here
-        assert json.loads((v.directory / "b.json").read_text())["tag"] in {"good"} | {f"w{j}" for j in range(i + 1)}
+        assert json.loads((v.directory / "b.json").read_text())["tag"] in {"good", "whole"} | {
+            f"w{j}" for j in range(i + 1)
+        }
         versions.add(v.version)
     _write(str(store), "after", 0)  # the next writer removes what the killed ones left
     leftovers = [p.name for p in [*store.iterdir(), *(store / "versions").iterdir()] if ".tmp-" in p.name]
     assert leftovers == [] and resolve(store).manifest["files"]
     measured(
-        "a learner writing a 30 MB version SIGKILLed 12 times at random moments",
-        f"the store verified after every kill ({len(versions)} distinct good versions seen); leftovers removed by the next writer",
+        f"a learner writing a 30 MB version (a {full_s:.1f} s write) SIGKILLed 16 times at random moments",
+        f"the store verified after every kill ({len(versions)} distinct versions in force); leftovers removed by the next writer",
     )
 
 
