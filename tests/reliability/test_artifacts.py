@@ -21,7 +21,8 @@ import pytest
 from htnlift.common.domain_store import LATEST, DomainStoreError, resolve, write_version
 from htnlift.common.json_cache import read_json_cache, write_json_cache
 
-from ..helpers import PROJECT_CACHE
+from ..alfred import needs_alfred
+from ..helpers import PROJECT_CACHE, ensure_trained_parser
 
 
 def _files(tag: str, mb: int = 0) -> dict[str, str]:
@@ -120,12 +121,14 @@ def test_json_caches_that_are_truncated_or_wrong_read_as_absent(tmp_path, measur
 
 
 def _cached_parser() -> Path:
+    ensure_trained_parser()  # trained once into the shared cache (minutes on a fresh clone), as the llm tests need
     found = sorted(p for p in PROJECT_CACHE.glob("parser-*") if (p / "model.json").is_file())
-    if not found:
-        pytest.skip("no trained parser in the project cache yet (the llm tests train it)")
+    assert found, f"no parser cache in the safe format under {PROJECT_CACHE}"
     return found[-1]
 
 
+@needs_alfred
+@pytest.mark.timeout(1200)  # a fresh clone trains the parser here first
 def test_the_parser_cache_holds_no_code_and_reads_back_identical(tmp_path):
     from htnlift.llm.parser_store import load_parser, save_parser
 
@@ -141,6 +144,8 @@ def test_the_parser_cache_holds_no_code_and_reads_back_identical(tmp_path):
         )
 
 
+@needs_alfred
+@pytest.mark.timeout(1200)
 @pytest.mark.parametrize("damage", ["truncate_arrays", "alter_encoder", "pickle_as_model", "drop_file"])
 def test_a_damaged_parser_cache_is_reported_corrupt(tmp_path, damage, measured):
     from htnlift.llm.parser_store import CorruptParser, load_parser
