@@ -139,7 +139,11 @@ def expected(stack):
 # the stage vision fails in depends on when its next read comes; the llm is used in one stage only
 @pytest.mark.parametrize(
     "service,after_s,stages",
-    [("vision", 2.0, ("vision", "language", "planning", "control")), ("llm", 0.5, ("language",))],
+    [
+        ("vision", 2.0, ("vision", "language", "planning", "control")),
+        ("llm", 0.5, ("language",)),
+        ("planner", 0.5, ("planning",)),
+    ],
 )
 def test_a_service_killed_mid_episode_ends_it_with_a_report(stack, expected, service, after_s, stages, measured):
     cfg, procs, path, tmp, _ = stack

@@ -28,6 +28,8 @@ TESTS = [
 NOT_COVERED = [
     "The long soak through the stack is a bench of its own (`htnlift bench soak`, docs/soak.md): "
     "hundreds of episodes take most of an hour here.",
+    "Sixteen concurrent maximum-size requests are measured against the planner only; the other services "
+    "share the same admission control (common/rpc.py) but are not measured under it.",
 ]
 
 

@@ -17,7 +17,7 @@ from ..sim.knowledge import load_split
 from .episode_tools import _remote_episode
 from .episodes import episodes_of
 
-COMMAND = "htnlift up && htnlift bench soak --episodes 500 --out docs/soak.md"
+COMMAND = "htnlift up && htnlift bench soak --data ../shared/alfred/json_2.1.0/valid_seen --episodes 500"
 
 
 def _sample(pid: int) -> tuple[float, int]:
