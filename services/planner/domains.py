@@ -108,7 +108,8 @@ class DomainRegistry:
         errors: dict[str, str] = {}
         for task_type in version.task_types:
             for f in version.domain_files(task_type):
-                key = f"{sha256_file(f)}:{task_type}"
+                # resolve() verified the manifest's hashes: use them rather than reading each file again
+                key = f"{version.manifest.get('files', {}).get(f.name) or sha256_file(f)}:{task_type}"
                 dom = self._cache.get(key)
                 if dom is None:
                     try:

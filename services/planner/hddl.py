@@ -29,7 +29,6 @@ from .backends.inprocess import total_order
 UNSUPPORTED = "UNSUPPORTED"
 BACKENDS = ("inprocess", "aries", "panda")
 MAX_TEXT_BYTES = 16 << 20  # a domain or a problem; IPC 2020's largest problems are under 4 MiB
-CHILD_GRACE_S = workers.GRACE_S  # past its deadline, the child gets this long to report, then is killed
 
 
 class Unsupported(ValueError):
@@ -152,7 +151,7 @@ def solve_inprocess(domain_text: str, problem_text: str, timeout_s: float, cance
                 )
             if cancelled is not None and cancelled():
                 return SearchResult(ERROR, "cancelled by the caller", seconds=time.perf_counter() - start)
-            if time.perf_counter() > deadline + CHILD_GRACE_S or not proc.is_alive() and not parent.poll(0):
+            if time.perf_counter() > deadline + workers.GRACE_S or not proc.is_alive() and not parent.poll(0):
                 why = f"no plan within {timeout_s:.3g} s; search killed" if proc.is_alive() else "the search died"
                 return SearchResult(TIMEOUT if proc.is_alive() else ERROR, why, seconds=time.perf_counter() - start)
     finally:
