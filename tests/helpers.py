@@ -8,14 +8,17 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+import grpc
 import yaml
 
 from htnlift.common.config import SERVICE_NAMES, Config, load_config
-from htnlift.common.rpc import health_status
+from htnlift.common.rpc import channel, health_status
 
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
 PROJECT_CACHE = load_config(None, env={}).cache_path
@@ -102,3 +105,36 @@ def ensure_trained_parser() -> None:
     from htnlift.llm.learned import load_learned_parser
 
     load_learned_parser(load_config(None, env={}).alfred_path, PROJECT_CACHE)
+
+
+def burst(target: str, call: Callable[[grpc.Channel], str], n: int = 16) -> tuple[list[str], list[float]]:
+    """n callers at once, each on its own channel; returns their status codes and how long
+    each health check took while any of them was still waiting."""
+    codes: list[str] = []
+    health_s: list[float] = []
+    ready = threading.Barrier(n)
+
+    def one(_i: int) -> None:
+        with channel(target) as ch:
+            grpc.channel_ready_future(ch).result(timeout=10)
+            ready.wait()
+            try:
+                codes.append(call(ch))
+            except grpc.RpcError as exc:
+                codes.append(exc.code().name)
+
+    with ThreadPoolExecutor(n) as pool:
+        futures = [pool.submit(one, i) for i in range(n)]
+        while not all(f.done() for f in futures):
+            start = time.perf_counter()
+            status = health_status(target, timeout_s=5)
+            health_s.append(time.perf_counter() - start)
+            assert status == "SERVING", status
+            time.sleep(0.1)
+        for f in futures:
+            f.result()
+    return codes, health_s
+
+
+def tally(codes: list[str]) -> str:
+    return ", ".join(f"{codes.count(c)} {c}" for c in sorted(set(codes)))

@@ -4,6 +4,7 @@ taught, and stops the episode when ALFRED's step or failure budget is spent."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from ..common.contracts import Agent, MapView
@@ -11,6 +12,10 @@ from ..common.goal import FormalGoal
 from .policy.navigation import Navigator
 
 WIDE_BERTH_M = 0.3
+
+
+def _never() -> bool:
+    return False
 
 
 @dataclass
@@ -21,6 +26,9 @@ class EpisodeLimits:
     replans: int = 3
     search_receptacles: int = 4
     explore: str = "frontier"
+    # asked before every action: a caller that went away (an RPC cancelled or past its
+    # deadline) stops its episode at the next step instead of holding the controller
+    cancelled: Callable[[], bool] = field(default=_never, repr=False, compare=False)
 
 
 @dataclass
@@ -51,6 +59,13 @@ class BudgetExceeded(Exception):
     pass
 
 
+class EpisodeCancelled(BudgetExceeded):
+    """The caller is gone: the episode ends at its next action, with what it did so far."""
+
+    def __init__(self) -> None:
+        super().__init__("cancelled: the caller went away")
+
+
 class StepFailed(Exception):
     pass
 
@@ -67,6 +82,8 @@ class Actor:
         )
 
     def act(self, action: str, target: str = "", pixel=None):
+        if self.limits.cancelled():
+            raise EpisodeCancelled()
         if self.agent.steps >= self.limits.max_steps:
             raise BudgetExceeded(f"step budget of {self.limits.max_steps} spent")
         before = self.agent.last.pose
@@ -100,6 +117,8 @@ class ExploringView:
             raise BudgetExceeded(f"step budget of {a.limits.max_steps} spent exploring")
         if a.agent.failures >= a.limits.max_failures:
             raise BudgetExceeded(f"failure budget of {a.limits.max_failures} spent exploring")
+        if a.limits.cancelled():
+            raise EpisodeCancelled()
 
     def layers(self):
         return self.actor.mapview.layers()

@@ -95,12 +95,18 @@ class ControllerServicer(controller_pb2_grpc.ControllerServicer):
             anns = list(traj.annotations)
             anns[request.annotation] = Annotation(request.instruction, tuple(request.steps))
             traj = dataclasses.replace(traj, annotations=tuple(anns))
-        limits = EpisodeLimits(max_steps=request.max_steps or 1000, max_failures=request.max_failures or 10)
+        limits = EpisodeLimits(
+            max_steps=request.max_steps or 1000,
+            max_failures=request.max_failures or 10,
+            cancelled=lambda: not context.is_active(),
+        )
         if request.explore_steps:
             limits.explore_steps = request.explore_steps
         episode_id = f"ep-{uuid.uuid4().hex[:12]}"
         ann = traj.annotations[request.annotation]
         with self._lock:
+            if not context.is_active():  # gone while it waited for the episode before it
+                context.abort(grpc.StatusCode.CANCELLED, "the caller went away before the episode started")
             world = World(traj, self._knowledge(data_dir, traj))
             agent = AgentInterface(world, render=True)
             publish = self._publisher(episode_id, agent)

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import os
 import time
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import grpc
@@ -20,7 +19,7 @@ from htnlift.common.rpc import health_status
 from htnlift.sim.oracle import Oracle
 
 from ..alfred import ALFRED_ROOT, first_of, needs_alfred, world_of
-from ..helpers import spawn, stop, wait_serving, write_stack_config
+from ..helpers import burst, spawn, stop, tally, wait_serving, write_stack_config
 from ..planner_domains import write_domains
 
 pytestmark = needs_alfred
@@ -97,33 +96,18 @@ def test_sixteen_maximum_size_requests_at_once_and_health_still_answers(tmp_path
         req = planner_pb2.PlanRequest(goal=goal.to_proto(), scene=scene, timeout_s=3.0, backend="inprocess")
         for i in range(cfg.planner.max_objects - len(scene.objects)):  # the largest scene a request may send
             req.scene.objects.add(id=f"Apple|{i}", object_class="Apple", x=float(i % 40), y=0.0, z=float(i // 40))
-        codes: list[str] = []
-        health_s: list[float] = []
 
-        def one(_i: int) -> None:
-            with grpc.insecure_channel(cfg.planner.target) as ch:
-                try:
-                    out = planner_pb2_grpc.PlannerStub(ch).Plan(req, timeout=30)
-                    codes.append(planner_pb2.PlanOutcome.Name(out.outcome))
-                except grpc.RpcError as exc:
-                    codes.append(exc.code().name)
+        def largest_plan(ch: grpc.Channel) -> str:
+            out = planner_pb2_grpc.PlannerStub(ch).Plan(req, timeout=30)
+            return planner_pb2.PlanOutcome.Name(out.outcome)
 
-        with ThreadPoolExecutor(16) as pool:
-            futures = [pool.submit(one, i) for i in range(16)]
-            time.sleep(0.3)
-            while not all(f.done() for f in futures):
-                start = time.perf_counter()
-                status = health_status(cfg.planner.target, timeout_s=5)
-                health_s.append(time.perf_counter() - start)
-                assert status == "SERVING"
-                time.sleep(0.1)
+        codes, health_s = burst(cfg.planner.target, largest_plan)
         assert len(codes) == 16 and "RESOURCE_EXHAUSTED" in codes, codes
         assert set(codes) <= {"RESOURCE_EXHAUSTED", "TIMEOUT", "PLAN", "UNSOLVABLE"}, codes
         assert health_s and max(health_s) < 1.0, health_s
-        tally = ", ".join(f"{codes.count(c)} {c}" for c in sorted(set(codes)))
         measured(
             "16 concurrent 2,000-object Plan requests",
-            f"{tally}; health answered in at most {max(health_s) * 1000:.0f} ms",
+            f"{tally(codes)}; health answered in at most {max(health_s) * 1000:.0f} ms",
         )
     finally:
         stop(proc)
