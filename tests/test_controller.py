@@ -258,3 +258,15 @@ def test_map_eval_reports_targets_errors_coverage_and_draws_maps(tmp_path):
     assert 0.3 < r["coverage"] <= 1 and r["frame_ms"]["p50"] > 0
     assert sorted(p.name for p in tmp_path.glob("*.png")) == ["map-000.png", "map-001.png"]
     assert r["by_step"] and all(0 <= v["coverage"] <= 1 for v in r["by_step"].values())
+
+
+def test_a_cancelled_episode_stops_at_its_next_action(stack):
+    """A caller that went away (the RPC's context no longer active) ends the episode at once,
+    in exploration or in the plan, with what it did so far."""
+    traj = first_of("pick_and_place_simple")
+    for after in (5, 100):  # while exploring, and (past its 96 exploring steps) while acting
+        agent = AgentInterface(world_of(traj))
+        limits = EpisodeLimits(cancelled=lambda a=agent, n=after: a.steps >= n)
+        out = EpisodeRunner(agent, stack.make_runtime(agent, "t"), limits).run(traj.annotations[1].task_desc)
+        assert out.reason == "cancelled: the caller went away" and not out.plan_completed, out.reason
+        assert agent.steps == after, agent.steps
