@@ -234,6 +234,7 @@ def test_unreachable_targets_end_in_a_clear_failure_not_a_hang(stack):
     runner = EpisodeRunner(agent, rt, EpisodeLimits(max_steps=60, explore_steps=20))
     out = runner.run("Put the pineapple on the moon.", ())
     assert out.reason and out.stage in ("planning", "control", "vision", "language")
+    assert str(StepFailed("could not reach Fridge_21 (2.88 m away)", 2)) == "could not reach Fridge_21 (2.88 m away)"
     assert agent.steps <= 60
     with pytest.raises(StepFailed):
         runner.belief.target_of("Nothing_99")

@@ -67,7 +67,12 @@ class EpisodeCancelled(BudgetExceeded):
 
 
 class StepFailed(Exception):
-    pass
+    """A step that could not be done: StepFailed(reason) or StepFailed(reason, index of the step
+    in the plan). Its text is the reason alone (a report says "could not reach Fridge_21 (2.88 m
+    away)", not the arguments' tuple)."""
+
+    def __str__(self) -> str:
+        return str(self.args[0]) if self.args else "a step failed"
 
 
 class Actor:
