@@ -138,6 +138,12 @@ def _parser() -> argparse.ArgumentParser:
     ev.add_argument(
         "--through-stack", action="store_true", help="parse with the running llm service instead of in-process"
     )
+    ev.add_argument(
+        "--concurrency",
+        type=int,
+        default=1,
+        help="parses in flight at once (1-64; a batching backend such as vllm answers them together)",
+    )
     ev.add_argument("--json", metavar="OUT", help="write the report as JSON")
     ge = sub.add_parser(
         "generate",
@@ -212,13 +218,15 @@ def _parser() -> argparse.ArgumentParser:
         "target",
         choices=[
             *("world", "planner", "learner", "vision", "language", "language-selection", "hddl"),
-            *("reliability", "soak"),
+            *("reliability", "soak", "llm"),
         ],
         help="world: expert replay and simulator speed; planner: plan-eval and scaling; "
         "soak: --episodes N through the running stack (htnlift up first), memory and file descriptors sampled; "
         "reliability: hostile input, faults and load against the running processes (from a checkout); "
         "hddl: the IPC 2020 domains with every backend, plans verified by PANDA; "
         "learner: clustering tables; vision: map update time; language: parse-eval of every parser; "
+        "llm: transformers against vLLM at 1, 4 and 16 requests in flight, and the dissertation's pipeline on "
+        "every valid_seen annotation (from the venv with vLLM: make vllm); "
         "language-selection: the learned parser's parts, measured on held-out parts of the train split",
     )
     bp.add_argument("--domains", default="", help="planner: the learned domains (default: planner.domains)")

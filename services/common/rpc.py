@@ -24,6 +24,13 @@ MESSAGE_OPTIONS = [
     ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
     ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
 ]
+KEEPALIVE_MS = 30000  # channels ping an idle or long-waiting connection this often
+# a server takes those pings: by default it allows one per 5 minutes without data and answers a
+# third early one with GOAWAY ("too many pings"), which ends every call longer than a minute
+SERVER_KEEPALIVE = [
+    ("grpc.http2.min_recv_ping_interval_without_data_ms", KEEPALIVE_MS // 2),
+    ("grpc.keepalive_permit_without_calls", 1),
+]
 # Servicer registrations: (add_XServicer_to_server, servicer, full service name)
 Registration = tuple[Callable[[object, grpc.Server], None], object, str]
 
@@ -85,7 +92,7 @@ class RpcServer:
             maximum_concurrent_rpcs=workers * 8,  # beyond this even health is refused: a bound on the queue
             # grpc defaults to SO_REUSEPORT: a second server on a taken port would silently
             # share it. A taken port must fail the start instead.
-            options=[("grpc.so_reuseport", 0), *MESSAGE_OPTIONS],
+            options=[("grpc.so_reuseport", 0), *MESSAGE_OPTIONS, *SERVER_KEEPALIVE],
         )
         self.health = health.HealthServicer()
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self.server)
@@ -116,7 +123,7 @@ class RpcServer:
 
 
 def channel(target: str) -> grpc.Channel:
-    options = [("grpc.enable_retries", 1), ("grpc.keepalive_time_ms", 30000), *MESSAGE_OPTIONS]
+    options = [("grpc.enable_retries", 1), ("grpc.keepalive_time_ms", KEEPALIVE_MS), *MESSAGE_OPTIONS]
     if _TLS:
         return grpc.secure_channel(target, _TLS.client, options=options)
     return grpc.insecure_channel(target, options=options)

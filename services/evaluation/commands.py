@@ -76,8 +76,10 @@ def parse_eval(args, config) -> int:
         inputs=args.inputs,
         with_scene=not args.no_scene,
         limit=args.limit,
+        concurrency=args.concurrency,
     )
     report["through_stack"] = bool(args.through_stack)
+    report["concurrency"] = args.concurrency
     write_json(args.json, report)
     print(json.dumps({k: v for k, v in report.items() if k != "confusion"}, indent=2))
     return 0
@@ -144,6 +146,10 @@ def bench(args, config) -> int:
         from .bench_reliability import bench_reliability
 
         bench_reliability(out)
+    elif args.target == "llm":
+        from .bench_llm import bench_llm
+
+        bench_llm(config, out)
     elif args.target == "vision":
         from .bench_vision import bench_vision
 

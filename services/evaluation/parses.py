@@ -8,6 +8,7 @@ from __future__ import annotations
 import time
 from collections import Counter, defaultdict
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from ..common.alfred.layouts import scene_classes
@@ -43,6 +44,7 @@ def parse_eval(
     with_scene: bool = True,
     limit: int | None = None,
     progress: bool = True,
+    concurrency: int = 1,
 ) -> dict:
     if inputs not in ("goal", "goal+steps"):
         raise ValueError(f"inputs are goal or goal+steps, not {inputs!r}")
@@ -54,24 +56,38 @@ def parse_eval(
     confusion = Counter()
     rejected = Counter()
     low = 0
-    t0 = time.perf_counter()
-    for ins, truth in tqdm(items, desc=f"parse-eval {parser_name}", unit="ann", disable=not progress):
+    if not 1 <= concurrency <= 64:
+        raise ValueError(f"concurrency is 1 to 64, not {concurrency}")
+
+    def attempt(ins):
         try:
-            result = parse(ins)
+            return parse(ins)
         except InstructionError as exc:
-            rejected[exc.code] += 1
-            by_type[truth["task_type"]].append(False)
-            continue
-        got = result.goal.fields()
-        ok = True
-        for f in FIELDS:
-            if got[f] == truth[f]:
-                field_right[f] += 1
-            else:
-                ok = False
-                confusion[(f, truth[f], got[f])] += 1
-        low += result.goal.confidence < 0.3
-        by_type[truth["task_type"]].append(ok)
+            return exc
+
+    t0 = time.perf_counter()
+    # with concurrency > 1 the parses are in flight together (a batching backend answers them
+    # in one pass); the results are taken in the annotations' order either way
+    with ThreadPoolExecutor(concurrency) as pool:
+        results = pool.map(attempt, [ins for ins, _ in items])
+        bar = tqdm(total=len(items), desc=f"parse-eval {parser_name}", unit="ann", disable=not progress)
+        for result, (_ins, truth) in zip(results, items):
+            bar.update()
+            if isinstance(result, InstructionError):
+                rejected[result.code] += 1
+                by_type[truth["task_type"]].append(False)
+                continue
+            got = result.goal.fields()
+            ok = True
+            for f in FIELDS:
+                if got[f] == truth[f]:
+                    field_right[f] += 1
+                else:
+                    ok = False
+                    confusion[(f, truth[f], got[f])] += 1
+            low += result.goal.confidence < 0.3
+            by_type[truth["task_type"]].append(ok)
+        bar.close()
     seconds = time.perf_counter() - t0
     n = len(items)
     return {

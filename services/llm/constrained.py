@@ -122,6 +122,28 @@ def compile_schema(schema: dict, _depth: int = 0, _count: list[int] | None = Non
     raise SchemaError(f"unsupported or missing type: {typ!r}")
 
 
+def strict_schema(schema: dict) -> dict:
+    """The schema as the automaton reads it, for an engine that enforces JSON Schema itself:
+    every property required and no others (the automaton emits all of them), and the default
+    string and array bounds made explicit. Call it on a schema compile_schema accepted."""
+    out = {k: v for k, v in schema.items() if k not in ("title", "description", "$schema")}
+    typ = schema.get("type")
+    if "const" in schema or "enum" in schema:
+        return out
+    if typ == "object":
+        props = schema.get("properties", {})
+        out["properties"] = {k: strict_schema(v) for k, v in props.items()}
+        out["required"] = list(props)
+        out["additionalProperties"] = False
+    elif typ == "array":
+        out["items"] = strict_schema(schema["items"])
+        out.setdefault("maxItems", 8)
+    elif typ == "string":
+        out["maxLength"] = max(1, min(schema.get("maxLength", MAX_STRING), 4096))
+        out["pattern"] = '^[^"\\\\]*$'  # no escapes, as the automaton writes strings
+    return out
+
+
 def _int(value, what: str) -> int:
     if isinstance(value, bool) or not isinstance(value, int):
         raise SchemaError(f"{what} must be an integer, got {value!r:.40}")

@@ -108,6 +108,10 @@ the template should be
   Landmark: dresser
 only output the answer in JSON format"""
 TEMPLATE_EXAMPLE = "Pick up the empty toilet paper roll from the floor."
+# The dissertation sends this one example sentence after the system prompt (section 4.5, "we
+# include an example sentence"); it is sent as one shot, with the template the system prompt
+# asks for as its answer, so the goal that follows is read the same way.
+TEMPLATE_EXAMPLE_ANSWER = '{"Action": "pick up", "Object": "empty toilet paper roll", "From": "the floor"}'
 TASK_SYSTEM = """You are a system that identifies tasks given an instruction. the tasks are
 as follows:
 1.HeatandPlace (tasks that involve a heated object or a microwave or
@@ -141,6 +145,16 @@ def chat(system: str, user: str) -> list[llm_pb2.ChatMessage]:
     return [llm_pb2.ChatMessage(role="system", content=system), llm_pb2.ChatMessage(role="user", content=user)]
 
 
+def template_messages(goal: str) -> list[llm_pb2.ChatMessage]:
+    """The dissertation's template prompt: its system prompt, the one-shot example, the goal."""
+    return [
+        llm_pb2.ChatMessage(role="system", content=TEMPLATE_SYSTEM),
+        llm_pb2.ChatMessage(role="user", content=TEMPLATE_EXAMPLE),
+        llm_pb2.ChatMessage(role="assistant", content=TEMPLATE_EXAMPLE_ANSWER),
+        llm_pb2.ChatMessage(role="user", content=goal),
+    ]
+
+
 class DissertationParser:
     name = "dissertation"
 
@@ -149,9 +163,7 @@ class DissertationParser:
 
     def parse(self, ins: Instruction) -> ParseResult:
         raw = self.generate(
-            llm_pb2.GenerateRequest(
-                messages=chat(TEMPLATE_SYSTEM, ins.goal), max_tokens=self.max_tokens, temperature=0.0
-            )
+            llm_pb2.GenerateRequest(messages=template_messages(ins.goal), max_tokens=self.max_tokens, temperature=0.0)
         ).text
         confidence = 1.0
         try:

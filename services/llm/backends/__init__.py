@@ -46,6 +46,19 @@ def constraint_of(req: llm_pb2.GenerateRequest):
     return None
 
 
+def prompt_token_ids(tokenizer, req: llm_pb2.GenerateRequest) -> list[int]:
+    """The request's prompt as token ids: its chat messages through the model's chat template
+    (with the assistant's turn opened), else its plain prompt. One rendering for every local
+    backend, so they see the same tokens."""
+    if req.messages:
+        msgs = [{"role": m.role or "user", "content": m.content} for m in req.messages]
+        ids = tokenizer.apply_chat_template(msgs, add_generation_prompt=True, tokenize=True)
+        if hasattr(ids, "input_ids") or isinstance(ids, dict):
+            ids = ids["input_ids"]
+        return list(ids)
+    return list(tokenizer(req.prompt)["input_ids"])
+
+
 def checked_output(node, text: str, source: str) -> str:
     """A remote backend's answer held to the constraint: compacted JSON if that is what the
     endpoint sent with spaces, else a BackendError."""
@@ -71,7 +84,7 @@ def make_backend(
     if name == "vllm":
         from .vllm import VllmBackend
 
-        return VllmBackend(model)
+        return VllmBackend(model, cache_dir)
     if name == "openai":
         from .openai import OpenAIBackend
 

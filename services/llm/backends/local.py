@@ -20,7 +20,7 @@ import numpy as np
 
 from ...common.pb import llm_pb2
 from .. import constrained
-from . import BackendError, constraint_of
+from . import BackendError, constraint_of, prompt_token_ids
 
 log = logging.getLogger(__name__)
 SMOLLM2_GGUF = "SmolLM2-135M-Instruct.Q4_1.gguf"
@@ -34,6 +34,12 @@ def smollm2_location() -> tuple[Path, str]:
     if not (folder / SMOLLM2_GGUF).exists():
         raise BackendError(f"{folder / SMOLLM2_GGUF} is missing")
     return folder, SMOLLM2_GGUF
+
+
+def dequantized_dir(cache_dir: Path, src: Path, gguf: str) -> Path:
+    """Where the dequantized weights of a GGUF model are kept (safetensors, config, tokenizer)."""
+    stamp = hashlib.sha256(f"{(src / gguf).stat().st_size}:{gguf}".encode()).hexdigest()[:12]
+    return Path(cache_dir) / "models" / f"{Path(gguf).stem}-{stamp}"
 
 
 class TransformersBackend:
@@ -53,10 +59,7 @@ class TransformersBackend:
                 raise BackendError(f"model {model!r} not found (offline: give a local directory)")
         else:
             src, gguf = smollm2_location()
-        cached = None
-        if gguf and cache_dir is not None:
-            stamp = hashlib.sha256(f"{(src / gguf).stat().st_size}:{gguf}".encode()).hexdigest()[:12]
-            cached = Path(cache_dir) / "models" / f"{Path(gguf).stem}-{stamp}"
+        cached = dequantized_dir(cache_dir, src, gguf) if gguf and cache_dir is not None else None
         if cached is not None and (cached / "model.safetensors").exists():
             self.tokenizer, self.model = self._load_cached(cached)
         else:
@@ -102,18 +105,9 @@ class TransformersBackend:
         load_model(model, str(cached / "model.safetensors"))
         return AutoTokenizer.from_pretrained(cached), model
 
-    def _prompt_ids(self, req: llm_pb2.GenerateRequest) -> list[int]:
-        if req.messages:
-            msgs = [{"role": m.role or "user", "content": m.content} for m in req.messages]
-            ids = self.tokenizer.apply_chat_template(msgs, add_generation_prompt=True, tokenize=True)
-            if hasattr(ids, "input_ids") or isinstance(ids, dict):
-                ids = ids["input_ids"]
-            return list(ids)
-        return self.tokenizer(req.prompt)["input_ids"]
-
     def generate(self, req: llm_pb2.GenerateRequest) -> llm_pb2.GenerateResponse:
         node = constraint_of(req)
-        prompt = self._prompt_ids(req)
+        prompt = prompt_token_ids(self.tokenizer, req)
         max_tokens = int(req.max_tokens or 128)
         rng = np.random.default_rng(req.seed or 0)
         torch = self._torch

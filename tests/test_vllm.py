@@ -1,0 +1,124 @@
+"""The llm service with llm.backend=vllm: vLLM's real engine (its CPU build here) serving
+SmolLM2-135M-Instruct. Generate keeps to a JSON schema and to a choice list (checked by the
+project's automaton), greedy text equals the transformers backend's on the same tokens,
+concurrent requests are answered together, and ParseInstruction --parser llm and the
+OpenAI-compatible face work through it. Runs where the extra is installed (`make test-vllm`)."""
+
+from __future__ import annotations
+
+import json
+import time
+import urllib.request
+from concurrent.futures import ThreadPoolExecutor
+
+import pytest
+
+from htnlift.common.pb import llm_pb2, llm_pb2_grpc
+from htnlift.common.rpc import channel
+from htnlift.llm.constrained import accepts, compile_schema
+
+from .alfred import needs_alfred
+from .helpers import ensure_trained_parser, free_port, spawn, stop, wait_serving, write_stack_config
+
+vllm = pytest.importorskip("vllm", reason="vLLM is not installed here: `make test-vllm` installs it and runs these")
+pytestmark = [needs_alfred, pytest.mark.timeout(1200)]  # the first start compiles the model (minutes)
+SCHEMA = {
+    "type": "object",
+    "properties": {
+        "action": {"enum": ["PickupObject", "PutObject", "HeatObject"]},
+        "object": {"type": "string", "maxLength": 24},
+        "sliced": {"type": "boolean"},
+        "count": {"type": "integer"},
+    },
+}
+
+
+@pytest.fixture(scope="module")
+def service(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("vllm")
+    ensure_trained_parser()
+    openai_port = free_port()
+    path, cfg = write_stack_config(tmp, llm={"backend": "vllm", "openai_port": openai_port, "workers": 20})
+    router = spawn(["router"], path, log=tmp / "router.log")
+    proc = spawn(["serve", "llm"], path, log=tmp / "llm.log")
+    try:
+        wait_serving(cfg.llm.target, proc, timeout_s=900)
+        with channel(cfg.llm.target) as ch:
+            yield llm_pb2_grpc.LlmStub(ch), cfg, openai_port
+    finally:
+        stop(proc)
+        stop(router)
+
+
+def chat(text: str) -> list[llm_pb2.ChatMessage]:
+    return [llm_pb2.ChatMessage(role="user", content=text)]
+
+
+def test_generate_keeps_to_a_schema_and_to_choices(service):
+    stub, *_ = service
+    resp = stub.Generate(
+        llm_pb2.GenerateRequest(
+            messages=chat("Heat an apple in the microwave. Give the action as JSON."),
+            max_tokens=64,
+            json_schema=json.dumps(SCHEMA),
+        ),
+        timeout=300,
+    )
+    assert resp.backend == "vllm", resp
+    assert accepts(compile_schema(SCHEMA), resp.text), resp.text
+    assert set(json.loads(resp.text)) == set(SCHEMA["properties"])
+    pick = stub.Generate(
+        llm_pb2.GenerateRequest(
+            messages=chat("Which is a fruit?"), max_tokens=8, choices=["Apple", "Mug", "Book"], temperature=0.8, seed=5
+        ),
+        timeout=120,
+    )
+    assert pick.text in ("Apple", "Mug", "Book")
+
+
+def test_greedy_text_equals_the_transformers_backend(service):
+    from htnlift.llm.backends.local import TransformersBackend
+
+    stub, cfg, _ = service
+    req = llm_pb2.GenerateRequest(prompt="The capital of France is", max_tokens=12, temperature=0.0)
+    served = stub.Generate(req, timeout=120)
+    local = TransformersBackend("", cfg.cache_path).generate(req)
+    assert served.text.strip() == local.text.strip(), (served.text, local.text)
+
+
+def test_concurrent_requests_share_the_engine(service):
+    """Sixteen requests at once take far less than sixteen one after another."""
+    stub, *_ = service
+    req = llm_pb2.GenerateRequest(prompt="A robot in a kitchen", max_tokens=32, temperature=0.0)
+    stub.Generate(req, timeout=120)
+    t = time.perf_counter()
+    one = stub.Generate(req, timeout=120)
+    single_s = time.perf_counter() - t
+    t = time.perf_counter()
+    with ThreadPoolExecutor(16) as pool:
+        outs = list(pool.map(lambda _i: stub.Generate(req, timeout=300), range(16)))
+    together_s = time.perf_counter() - t
+    # (greedy text may differ in a batch: a batch's reductions round differently in bfloat16)
+    assert all(o.completion_tokens >= 1 and o.backend == "vllm" for o in [one, *outs])
+    assert together_s < 16 * single_s / 3, (together_s, single_s)
+
+
+def test_parse_instruction_with_the_llm_parser(service):
+    stub, *_ = service
+    out = stub.ParseInstruction(
+        llm_pb2.ParseInstructionRequest(goal="Put a chilled apple on the counter.", parser="llm"), timeout=600
+    )
+    assert out.parser == "llm" and out.goal.task_type, out
+
+
+def test_openai_compatible_face(service):
+    _, _, port = service
+    body = json.dumps(
+        {"messages": [{"role": "user", "content": "Name a fruit."}], "max_tokens": 8, "temperature": 0}
+    ).encode()
+    req = urllib.request.Request(
+        f"http://127.0.0.1:{port}/v1/chat/completions", data=body, headers={"Content-Type": "application/json"}
+    )
+    with urllib.request.urlopen(req, timeout=120) as resp:
+        answer = json.loads(resp.read())
+    assert answer["choices"][0]["message"]["content"].strip()
