@@ -106,7 +106,7 @@ lint: setup
 	$(BIN)/mypy services/common
 
 test: setup lint
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q --durations=20
 
 clean:
 	-$(BIN)/htnlift down

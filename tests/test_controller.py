@@ -271,3 +271,27 @@ def test_a_cancelled_episode_stops_at_its_next_action(stack):
         out = EpisodeRunner(agent, stack.make_runtime(agent, "t"), limits).run(traj.annotations[1].task_desc)
         assert out.reason == "cancelled: the caller went away" and not out.plan_completed, out.reason
         assert agent.steps == after, agent.steps
+
+
+def test_an_instruction_of_ones_own_is_scored_against_its_parsed_goal(stack):
+    """`htnlift run "my own instruction"`: no annotation describes it, so the episode is judged
+    against the goal parsed from it, not the trajectory's; no parsed goal is a language failure."""
+    import dataclasses
+
+    from htnlift.evaluation.episodes import score_episode
+
+    traj = first_of("pick_and_place_simple")
+    world = world_of(traj)
+    agent = AgentInterface(world)
+    out = EpisodeRunner(agent, stack.make_runtime(agent, "t"), EpisodeLimits()).run(traj.annotations[1].task_desc)
+    truth = FormalGoal.from_trajectory(traj)
+    assert out.goal.fields() == truth.fields() and score_episode(traj, 1, world, agent, out, 1.0).success
+    own = score_episode(traj, 1, world, agent, out, 1.0, goal_of_instruction=True)
+    assert own.success and own.scored_against == "instruction" and own.truth == truth.fields()
+    elsewhere = dataclasses.replace(
+        out, goal=dataclasses.replace(truth, parent="Fridge")
+    )  # asked: the book in a fridge
+    other = score_episode(traj, 1, world, agent, elsewhere, 1.0, goal_of_instruction=True)
+    assert not other.success and other.truth["parent"] == "Fridge"
+    unparsed = score_episode(traj, 1, world, agent, dataclasses.replace(out, goal=None), 1.0, goal_of_instruction=True)
+    assert not unparsed.success and unparsed.failure_stage == "language"

@@ -7,6 +7,7 @@ import json
 import shutil
 import subprocess
 import sys
+import time
 from collections import defaultdict
 
 import pytest
@@ -238,3 +239,40 @@ def test_nl2fl_roles_are_the_templates_object_and_location():
     )
     assert nl2fl_goal(("Bread",), "Cut the bread with a knife.")[4] is True
     assert nl2fl_goal((), "Do it.") == ("", "", "", "", False)
+
+
+def test_a_learner_with_an_empty_store_learns_the_default_domains_on_start(sample, tmp_path):
+    """learner.learn_on_empty_store (on by default): a fresh `make up` gets domains with no
+    `htnlift learn`. Here the ALFRED root's train split is the sample."""
+    from htnlift.common.domain_store import resolve
+
+    from .helpers import spawn, stop, wait_serving, wait_until, write_stack_config
+
+    root = tmp_path / "alfred"
+    (root / "json_2.1.0").mkdir(parents=True)
+    (root / "json_2.1.0" / "train").symlink_to(sample)
+    for name in ("layouts", "ontology.json"):
+        (root / name).symlink_to(ALFRED_ROOT / name)
+    store = tmp_path / "store"
+    path, cfg = write_stack_config(
+        tmp_path, alfred_root=str(root), planner={"domains": str(store)}, learner={"learn_on_empty_store": True}
+    )
+    router = spawn(["router"], path, log=tmp_path / "router.log")
+    try:
+        proc = spawn(["serve", "learner"], path, log=tmp_path / "learner.log")
+        try:
+            wait_serving(cfg.learner.target, proc)
+            wait_until(lambda: (store / "LATEST").exists(), 300, "the default domains learned", period_s=0.5)
+            assert resolve(store).version == "v0001"
+        finally:
+            stop(proc)
+        # a store that has a version is left alone
+        proc = spawn(["serve", "learner"], path, log=tmp_path / "learner-2.log")
+        try:
+            wait_serving(cfg.learner.target, proc)
+            time.sleep(2)
+            assert resolve(store).version == "v0001" and not (store / "versions" / "v0002").exists()
+        finally:
+            stop(proc)
+    finally:
+        stop(router)

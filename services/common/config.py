@@ -136,6 +136,13 @@ def _service(grpc_port: int, metrics_port: int) -> Any:
 
 
 @dataclass
+class LearnerConfig(ServiceConfig):
+    # a learner whose store has no version yet learns the default domains (from the ALFRED
+    # train split) when it starts, so a fresh `make up` can plan without `htnlift learn`
+    learn_on_empty_store: bool = True
+
+
+@dataclass
 class Config:
     robot: str = "robot0"
     alfred_root: str = "../shared/alfred"  # relative paths are taken from the working directory
@@ -154,7 +161,7 @@ class Config:
     vision: VisionConfig = field(default_factory=lambda: VisionConfig(grpc_port=50052, metrics_port=9102))
     planner: PlannerConfig = field(default_factory=lambda: PlannerConfig(grpc_port=50053, metrics_port=9103))
     controller: ControllerConfig = field(default_factory=lambda: ControllerConfig(grpc_port=50054, metrics_port=9104))
-    learner: ServiceConfig = _service(50055, 9105)
+    learner: LearnerConfig = field(default_factory=lambda: LearnerConfig(grpc_port=50055, metrics_port=9105))
 
     def service(self, name: str) -> ServiceConfig:
         if name not in SERVICE_NAMES:

@@ -36,7 +36,8 @@ from .runtime import RemoteStack
 
 # (trajectory, annotation, world, agent, outcome, seconds) -> a report with success,
 # goal_condition, failure_stage, reason, steps (and anything else, as JSON)
-Scorer = Callable[[Any, int, World, AgentInterface, EpisodeOutcome, float], Any]
+# (trajectory, annotation, world, agent, outcome, seconds, judged against the parsed goal) -> report
+Scorer = Callable[[Any, int, World, AgentInterface, EpisodeOutcome, float, bool], Any]
 
 
 def trajectory_file(scene_path: str) -> Path:
@@ -91,6 +92,9 @@ class ControllerServicer(controller_pb2_grpc.ControllerServicer):
             context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"scene {request.scene_path!r}: {exc}")
         if request.annotation >= len(traj.annotations):
             context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"the scene has {len(traj.annotations)} annotations")
+        # an instruction of the caller's own that no annotation has: the trajectory's goal does not
+        # describe it, so it is scored against the goal parsed from it
+        own_goal = bool(request.instruction) and request.instruction not in [a.task_desc for a in traj.annotations]
         if request.instruction:  # an instruction of the caller's own instead of the annotation's
             anns = list(traj.annotations)
             anns[request.annotation] = Annotation(request.instruction, tuple(request.steps))
@@ -127,7 +131,7 @@ class ControllerServicer(controller_pb2_grpc.ControllerServicer):
             failure_stage=out.stage if not out.plan_completed else "none",
         )
         if self.scorer is not None:
-            report = self.scorer(traj, request.annotation, world, agent, out, seconds)
+            report = self.scorer(traj, request.annotation, world, agent, out, seconds, own_goal)
             resp.episode_id, resp.task_success = report.episode, report.success
             resp.goal_condition_success, resp.failure_stage = report.goal_condition, report.failure_stage
             resp.report_json = json.dumps(asdict(report))

@@ -102,6 +102,7 @@ def run_command(args, config) -> int:
 
     traj = load_trajectory(trajectory_file(args.scene))
     data = args.data or str(split_dir_of(Path(traj.path)))
+    own_goal = args.instruction not in [a.task_desc for a in traj.annotations]
     if args.in_process:
         import dataclasses
 
@@ -112,7 +113,7 @@ def run_command(args, config) -> int:
         _, kb = load_split(Path(data), config.alfred_path, config.cache_path)
         stack = LocalStack(config, Path(args.domains) if args.domains else None)
         try:
-            report = run_scored_episode(traj, 0, kb, stack.make_runtime)
+            report = run_scored_episode(traj, 0, kb, stack.make_runtime, goal_of_instruction=own_goal)
         finally:
             stack.close()
     else:
@@ -130,6 +131,11 @@ def run_command(args, config) -> int:
                     for a in report.actions
                 ],
                 "success": report.success,
+                "scored_against": (
+                    "the goal parsed from the instruction given (no annotation of the scene says it)"
+                    if report.scored_against == "instruction"
+                    else "the trajectory's goal (the instruction is one of its annotations)"
+                ),
                 "goal_condition": report.goal_condition,
                 "failure_stage": report.failure_stage,
                 "reason": report.reason,

@@ -49,6 +49,9 @@ class EpisodeReport:
     actions: list = field(default_factory=list)
     seconds: float = 0.0
     path: list = field(default_factory=list)
+    # "trajectory": judged against the trajectory's goal (pddl_params); "instruction": against
+    # the goal parsed from an instruction of the user's own, the only formal goal it has
+    scored_against: str = "trajectory"
 
 
 def attribute(out, truth: dict, wanted: list[str], success: bool) -> str:
@@ -66,7 +69,14 @@ def attribute(out, truth: dict, wanted: list[str], success: bool) -> str:
 
 
 def run_scored_episode(
-    traj, annotation: int, kb, make_runtime, limits: EpisodeLimits | None = None, episode_id: str = "", on_event=None
+    traj,
+    annotation: int,
+    kb,
+    make_runtime,
+    limits: EpisodeLimits | None = None,
+    episode_id: str = "",
+    on_event=None,
+    goal_of_instruction: bool = False,
 ) -> EpisodeReport:
     world = World(traj, kb)
     agent = AgentInterface(world, render=True)
@@ -74,30 +84,36 @@ def run_scored_episode(
     ann = traj.annotations[annotation]
     t0 = time.perf_counter()
     out = EpisodeRunner(agent, runtime, limits, on_event).run(ann.task_desc, tuple(ann.high_descs))
-    return score_episode(traj, annotation, world, agent, out, time.perf_counter() - t0)
+    return score_episode(traj, annotation, world, agent, out, time.perf_counter() - t0, goal_of_instruction)
 
 
-def score_episode(traj, annotation: int, world: World, agent, out: EpisodeOutcome, seconds: float) -> EpisodeReport:
+def score_episode(
+    traj, annotation: int, world: World, agent, out: EpisodeOutcome, seconds: float, goal_of_instruction: bool = False
+) -> EpisodeReport:
     """The episode's report: the oracle's judgement of the world afterwards, and the first stage
-    that went wrong, judged against the truth (the runner never saw either)."""
+    that went wrong, judged against the truth (the runner never saw either). With
+    goal_of_instruction (an instruction of the user's own, which the trajectory's goal does not
+    describe) the truth is the goal parsed from it: no goal parsed is a language failure."""
     ann = traj.annotations[annotation]
-    spec = FormalGoal.from_trajectory(traj)
-    score = Oracle(world, spec).score()  # after the fact: the runner never saw the oracle
-    truth = spec.fields()
-    p = traj.pddl_params
-    wanted = [c for c in (p.object_target, p.parent_target, p.mrecep_target, p.toggle_target) if c]
+    spec = out.goal if goal_of_instruction else FormalGoal.from_trajectory(traj)
+    if spec is not None:
+        score = Oracle(world, spec).score()  # after the fact: the runner never saw the oracle
+        success, fraction, truth = score.success, score.fraction, spec.fields()
+        wanted = [c for c in (spec.object, spec.parent, spec.mrecep, spec.toggle) if c]
+    else:
+        success, fraction, truth, wanted = False, 0.0, {}, []
     expert = len(traj.low_actions)
-    stage = attribute(out, truth, wanted, score.success)
+    stage = attribute(out, truth, wanted, success)
     return EpisodeReport(
         episode=episode_name(traj, annotation),
         trajectory=traj.path,
         annotation=annotation,
         task_type=traj.task_type,
         instruction=ann.task_desc,
-        success=score.success,
-        goal_condition=score.fraction,
-        plw_success=path_weighted(float(score.success), expert, agent.steps),
-        plw_goal_condition=path_weighted(score.fraction, expert, agent.steps),
+        success=success,
+        goal_condition=fraction,
+        plw_success=path_weighted(float(success), expert, agent.steps),
+        plw_goal_condition=path_weighted(fraction, expert, agent.steps),
         failure_stage=stage,
         reason=out.reason,
         steps=agent.steps,
@@ -109,6 +125,7 @@ def score_episode(traj, annotation: int, world: World, agent, out: EpisodeOutcom
         actions=[asdict(a) for a in out.actions],
         seconds=round(seconds, 2),
         path=out.path,
+        scored_against="instruction" if goal_of_instruction else "trajectory",
     )
 
 

@@ -36,13 +36,38 @@ class LearnerServicer(learner_pb2_grpc.LearnerServicer):
             out = confine(request.out_dir, roots, kind="dir", must_exist=False) if request.out_dir else self.default_out
         except PathRefused as exc:
             context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"{exc}")
+        job_id = self._start(data, out, request.seed)
+        if job_id is None:
+            context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED, "a learning job is already running")
+        return learner_pb2.LearnResponse(job_id=job_id)
+
+    def _start(self, data: Path, out: Path, seed: int) -> str | None:
+        """A learning job in the background; None when one is already running."""
         with self._lock:
             if any(j["state"] in ("queued", "running") for j in self.jobs.values()):
-                context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED, "a learning job is already running")
+                return None
             job_id = uuid.uuid4().hex[:12]
             self.jobs[job_id] = {"state": "queued", "stage": "", "progress": 0.0, "version": "", "error": ""}
-        threading.Thread(target=self._run, args=(job_id, data, out, request.seed), daemon=True).start()
-        return learner_pb2.LearnResponse(job_id=job_id)
+        threading.Thread(target=self._run, args=(job_id, data, out, seed), daemon=True).start()
+        return job_id
+
+    def learn_if_empty(self) -> None:
+        """A store with no version yet gets the default domains, learned from the train split."""
+        try:
+            resolve(self.default_out)
+            return
+        except DomainStoreError:
+            pass
+        data = self.ctx.config.alfred_path / "json_2.1.0" / "train"
+        if not data.is_dir():
+            self.ctx.log.warning(
+                "the domain store is empty and there is no train split to learn from", extra={"data": str(data)}
+            )
+            return
+        job_id = self._start(data, self.default_out, 0)
+        self.ctx.log.info(
+            "the domain store is empty: learning the default domains", extra={"job": job_id, "data": str(data)}
+        )
 
     def _run(self, job_id: str, data: Path, out: Path, seed: int) -> None:
         job = self.jobs[job_id]
@@ -103,6 +128,11 @@ class LearnerServicer(learner_pb2_grpc.LearnerServicer):
         )
 
 
-SPEC = ServiceSpec(
-    "learner", lambda ctx: [registration(learner_pb2, learner_pb2_grpc, "Learner", LearnerServicer(ctx))]
-)
+def build(ctx: ServiceContext):
+    servicer = LearnerServicer(ctx)
+    if ctx.config.learner.learn_on_empty_store:
+        servicer.learn_if_empty()
+    return [registration(learner_pb2, learner_pb2_grpc, "Learner", servicer)]
+
+
+SPEC = ServiceSpec("learner", build)
