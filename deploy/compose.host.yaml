@@ -7,7 +7,7 @@
 # one the planner loads, and caches (the trained parser) survive restarts.
 x-alfred: &alfred ${ALFRED_DATA:-../../shared/alfred}:/data/alfred:ro
 x-env: &env
-  HTNLIFT_LEARNER__LEARN_ON_EMPTY_STORE: ${HTNLIFT_LEARN_ON_EMPTY_STORE:-true}  # a fresh volume gets the default domains
+  HTNLIFT_LEARNER__LEARN_ON_EMPTY_STORE: ${LEARN_ON_EMPTY_STORE:-true}  # a fresh volume gets the default domains
   HTNLIFT_BUS__CONNECT: tcp/127.0.0.1:7447
   HTNLIFT_LLM__HOST: 127.0.0.1
   HTNLIFT_VISION__HOST: 127.0.0.1

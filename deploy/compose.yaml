@@ -67,7 +67,7 @@ services:
     environment:  # a fresh volume gets the default domains on the first start
       HTNLIFT_LEARNER__HOST: 0.0.0.0
       HTNLIFT_LLM__ADDRESS: llm:50051
-      HTNLIFT_LEARNER__LEARN_ON_EMPTY_STORE: ${HTNLIFT_LEARN_ON_EMPTY_STORE:-true}
+      HTNLIFT_LEARNER__LEARN_ON_EMPTY_STORE: ${LEARN_ON_EMPTY_STORE:-true}
     ports: ["127.0.0.1:50055:50055", "127.0.0.1:9105:9105"]
     healthcheck: {test: ["CMD", "htnlift", "health", "learner"], interval: 10s, timeout: 5s, retries: 3, start_period: 30s}
     mem_limit: 8g

@@ -31,7 +31,7 @@ htnlift=$(dirname "$python")/htnlift
 episodes=${EPISODES:-5}
 export ALFRED_DATA=$(cd "${ALFRED_DATA:-../shared/alfred}" && pwd)
 # the learner's own first-start learning is off here: step 2 proves a version the test asks for
-export HTNLIFT_LEARN_ON_EMPTY_STORE=false
+export LEARN_ON_EMPTY_STORE=false  # (a compose variable: HTNLIFT_* would be read as htnlift config)
 project=htnlift-test
 if docker compose version >/dev/null 2>&1; then compose=(docker compose); else compose=(docker-compose); fi
 compose+=(-p "$project" -f deploy/compose.host.yaml)
