@@ -93,6 +93,7 @@ class AriesBackend:
         self._idle: queue.LifoQueue[AriesServer] = queue.LifoQueue()
         self._lock = threading.Lock()
         self._all: set[AriesServer] = set()
+        self._closed = False
         self.slots = slots
 
     def _take(self) -> AriesServer:
@@ -112,6 +113,24 @@ class AriesBackend:
         with self._lock:
             self._all.discard(server)
         server.kill()
+
+    def _replace(self) -> None:
+        """A fresh server in the background for the one a killed search took: the next search
+        finds it ready instead of paying Aries's start-up against its own deadline."""
+
+        def start() -> None:
+            try:
+                server = AriesServer(self.executable)
+            except Exception:  # the next search starts its own and reports why
+                return
+            with self._lock:
+                if self._closed:
+                    server.kill()
+                    return
+                self._all.add(server)
+            self._idle.put(server)
+
+        threading.Thread(target=start, name="aries-spare", daemon=True).start()
 
     def warm(self, n: int) -> None:
         """Start n servers ahead of the first request."""
@@ -145,10 +164,12 @@ class AriesBackend:
             if cancelled is not None and cancelled():
                 call.cancel()
                 self._forget(server)
+                self._replace()
                 return SearchResult(ERROR, "cancelled by the caller", seconds=time.perf_counter() - start)
             if time.perf_counter() >= deadline:
                 call.cancel()
                 self._forget(server)  # kill the search itself, not just stop waiting for it
+                self._replace()
                 return SearchResult(
                     TIMEOUT, f"no plan within {timeout_s:.3g} s; search killed", seconds=time.perf_counter() - start
                 )
@@ -181,6 +202,7 @@ class AriesBackend:
 
     def close(self) -> None:
         with self._lock:
+            self._closed = True
             servers = list(self._all)
             self._all.clear()
         for s in servers:
