@@ -5,6 +5,7 @@ running planner service, with its limits."""
 
 from __future__ import annotations
 
+import gc
 import multiprocessing
 import subprocess
 import sys
@@ -119,9 +120,17 @@ def test_no_search_outlives_its_deadline(engine, backend):
     if backend == "panda" and find_panda() is None:
         pytest.skip("PANDA's binaries are missing: run `make panda`")
     d, p = _files("Hiking", "p01.hddl")  # the in-process planner and Aries find nothing here for minutes
-    t0 = time.perf_counter()
-    out = _plan(engine, backend, d, p, timeout_s=1.0)
-    took = time.perf_counter() - t0
+    # This process holds gigabytes of earlier tests' objects: a full collection set off by reading
+    # the HDDL here (Aries's path reads it in this process) would be charged to the search. Frozen,
+    # they are not scanned; a planner service's heap is a fraction of this.
+    gc.collect()
+    gc.freeze()
+    try:
+        t0 = time.perf_counter()
+        out = _plan(engine, backend, d, p, timeout_s=1.0)
+        took = time.perf_counter() - t0
+    finally:
+        gc.unfreeze()
     assert took < 1.5, (backend, took, out.outcome)
     assert out.outcome in ("TIMEOUT", "PLAN"), out.reason
     assert not [c for c in multiprocessing.active_children() if c.is_alive()]
