@@ -94,7 +94,23 @@ def _parser() -> argparse.ArgumentParser:
         help="append LLM keyphrases to the method sentences (the dissertation's prompt; cached per sentence)",
     )
     lp.add_argument(
-        "--through-stack", action="store_true", help="ask the running llm service for keyphrases and embeddings"
+        "--namer",
+        default="rules",
+        choices=["rules", "llm"],
+        help="how hierarchical methods are named from their goal sentences: rules (word rules, default) or llm "
+        "(NL2FL by the LLM's template prompt with its one-shot sentence, as the dissertation does; cached per "
+        "sentence, model and prompt)",
+    )
+    lp.add_argument(
+        "--concurrency",
+        type=int,
+        default=16,
+        help="LLM names and keyphrases asked at once (default 16; vLLM batches them, transformers serves one by one)",
+    )
+    lp.add_argument(
+        "--through-stack",
+        action="store_true",
+        help="ask the running llm service for names, keyphrases and embeddings",
     )
     lp.add_argument(
         "--faithful",
@@ -203,6 +219,12 @@ def _parser() -> argparse.ArgumentParser:
     ev2.add_argument("--through-stack", action="store_true")
     ev2.add_argument("--domains", default="", help="in-process: the learned domains (default planner.domains)")
     ev2.add_argument("--explore-steps", type=int, default=0, help="exploration budget per episode (default 300)")
+    ev2.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="in-process: run episodes in N processes, each with its own stack (default 1; one per core)",
+    )
     ev2.add_argument("--json", metavar="OUT", help="write the summary and every episode as JSON")
     ev2.add_argument(
         "--report", metavar="DIR", help="write report.md (the dissertation's table 5.10 shape), PNG bars, episode logs"
@@ -226,7 +248,8 @@ def _parser() -> argparse.ArgumentParser:
         "hddl: the IPC 2020 domains with every backend, plans verified by PANDA; "
         "learner: clustering tables; vision: map update time; language: parse-eval of every parser; "
         "llm: transformers against vLLM at 1, 4 and 16 requests in flight, and the dissertation's pipeline on "
-        "every valid_seen annotation (from the venv with vLLM: make vllm); "
+        "every valid_seen annotation, and the learner with LLM names and keyphrases on the train split (from the venv "
+        "with vLLM: make vllm); "
         "language-selection: the learned parser's parts, measured on held-out parts of the train split",
     )
     bp.add_argument("--domains", default="", help="planner: the learned domains (default: planner.domains)")

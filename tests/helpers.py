@@ -10,8 +10,9 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from pathlib import Path
 
 import grpc
@@ -139,3 +140,48 @@ def burst(target: str, call: Callable[[grpc.Channel], str], n: int = 16) -> tupl
 
 def tally(codes: list[str]) -> str:
     return ", ".join(f"{codes.count(c)} {c}" for c in sorted(set(codes)))
+
+
+@contextmanager
+def serving_llm(tmp: Path, timeout_s: float = 90, **llm: object) -> Iterator[tuple]:
+    """A router and the llm service (settings `llm` over the test defaults, an OpenAI port of its
+    own) as processes; yields (Llm stub, config, config path, OpenAI port)."""
+    from htnlift.common.pb import llm_pb2_grpc
+
+    ensure_trained_parser()
+    openai_port = free_port()
+    path, cfg = write_stack_config(tmp, llm={"openai_port": openai_port, **llm})
+    router = spawn(["router"], path, log=tmp / "router.log")
+    proc = spawn(["serve", "llm"], path, log=tmp / "llm.log")
+    try:
+        wait_serving(cfg.llm.target, proc, timeout_s=timeout_s)
+        with channel(cfg.llm.target) as ch:
+            yield llm_pb2_grpc.LlmStub(ch), cfg, path, openai_port
+    finally:
+        stop(proc)
+        stop(router)
+
+
+def chat(text: str):
+    """One user message."""
+    from htnlift.common.pb import llm_pb2
+
+    return [llm_pb2.ChatMessage(role="user", content=text)]
+
+
+def publish_until_mapped(bus, stub, frame: Callable[[], object], timeout_s: float = 20) -> None:
+    """Publish camera frames (made by `frame`, a CameraFrame each time) until the vision service
+    has mapped one: a subscription made just now may miss the first frames."""
+    from htnlift.common.bus import camera_key
+    from htnlift.common.pb import vision_pb2
+
+    def mapped() -> bool:
+        f = frame()
+        bus.publish(camera_key(f.robot), f)
+        key = vision_pb2.MapKey(robot=f.robot, episode_id=f.episode_id)
+        try:
+            return stub.GetMap(vision_pb2.GetMapRequest(key=key, channel="explored"), timeout=5).step >= 1
+        except grpc.RpcError:
+            return False
+
+    wait_until(mapped, timeout_s, "a frame mapped", period_s=0.3)

@@ -276,3 +276,45 @@ def test_a_learner_with_an_empty_store_learns_the_default_domains_on_start(sampl
             stop(proc)
     finally:
         stop(router)
+
+
+def test_the_llm_namer_names_methods_by_nl2fl_of_the_goal_and_loses_nothing_on_a_crash(tmp_path):
+    """`learn --namer llm`: each distinct goal sentence is asked once of the real model (the
+    template prompt with its one-shot sentence), the names' arguments are ALFRED classes, a run
+    that dies part-way keeps the answers it had, and a rerun asks only for the rest."""
+    from htnlift.common.config import load_config
+    from htnlift.learner.pipeline import LearnOptions, Stages, construct_all, names_cache_file
+    from htnlift.llm.engine import LanguageEngine
+
+    data = tmp_path / "train"
+    for i, p in enumerate(find_trajectories(ALFRED_ROOT / "json_2.1.0" / "train")[:2]):
+        (data / f"t{i}").mkdir(parents=True)
+        shutil.copy(p, data / f"t{i}" / "traj_data.json")
+    engine = LanguageEngine(load_config(None))
+    asked: list[str] = []
+
+    def generate(req):
+        asked.append(req.messages[-1].content)
+        if len(asked) == 3:
+            raise RuntimeError("the backend died")
+        return engine.generate(req)
+
+    cache = names_cache_file(tmp_path, "llm", "smollm2")
+    opts = LearnOptions(namer="llm", namer_fn=generate, namer_cache=cache, llm_concurrency=1, progress=False)
+    with pytest.raises(RuntimeError, match="died"):
+        construct_all(data, ALFRED_ROOT, tmp_path, opts, Stages(False))
+    assert len(json.loads(cache.read_text())) == 2  # the two answers before the crash are kept
+
+    asked.clear()
+    opts.namer_fn = lambda req: asked.append(req.messages[-1].content) or engine.generate(req)
+    ontology, trajs, methods = construct_all(data, ALFRED_ROOT, tmp_path, opts, Stages(False))
+    goals = {a.task_desc for t in trajs for a in t.annotations}
+    assert len(asked) == len(goals) - 2 and len(set(asked)) == len(asked)
+    classes = ontology.objects | ontology.receptacles
+    assert all(set(m.m_args) <= classes for m in methods)
+    assert sum(bool(m.m_name) for m in methods) >= len(methods) // 2  # most answers are templates
+    assert set(json.loads(cache.read_text())) == goals
+
+    opts.namer_fn = lambda req: pytest.fail("asked again")
+    _o, _t, again = construct_all(data, ALFRED_ROOT, tmp_path, opts, Stages(False))
+    assert [(m.m_name, m.m_args) for m in again] == [(m.m_name, m.m_args) for m in methods]

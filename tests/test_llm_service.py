@@ -11,13 +11,13 @@ import grpc
 import numpy as np
 import pytest
 
-from htnlift.common.pb import llm_pb2, llm_pb2_grpc
+from htnlift.common.pb import llm_pb2
 from htnlift.llm.client import RemoteLanguage
 from htnlift.llm.constrained import accepts, compile_schema
 from htnlift.llm.parsers import Instruction, InstructionError
 
 from .alfred import needs_alfred
-from .helpers import ensure_trained_parser, free_port, spawn, stop, wait_serving, write_stack_config
+from .helpers import chat, serving_llm, spawn, stop, wait_serving, write_stack_config
 
 pytestmark = [needs_alfred, pytest.mark.timeout(1200)]  # the first run trains the parser (minutes)
 SCHEMA = {
@@ -34,22 +34,8 @@ SCHEMA = {
 @pytest.fixture(scope="module")
 def llm(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("llm")
-    ensure_trained_parser()
-    openai_port = free_port()
-    path, cfg = write_stack_config(tmp, llm={"openai_port": openai_port})
-    router = spawn(["router"], path, log=tmp / "router.log")
-    proc = spawn(["serve", "llm"], path, log=tmp / "llm.log")
-    try:
-        wait_serving(cfg.llm.target, proc, timeout_s=90)
-        with grpc.insecure_channel(cfg.llm.target) as ch:
-            yield llm_pb2_grpc.LlmStub(ch), cfg, tmp, path, openai_port
-    finally:
-        stop(proc)
-        stop(router)
-
-
-def chat(text: str) -> list[llm_pb2.ChatMessage]:
-    return [llm_pb2.ChatMessage(role="user", content=text)]
+    with serving_llm(tmp) as (stub, cfg, path, openai_port):
+        yield stub, cfg, tmp, path, openai_port
 
 
 def test_transformers_backend_generates_and_keeps_to_the_schema(llm):

@@ -168,3 +168,31 @@ def test_a_service_killed_mid_episode_ends_it_with_a_report(stack, expected, ser
         f"SIGKILL of {service} {after_s:g} s into an episode through the stack",
         f"report in {took:.1f} s: stage {resp.failure_stage}, '{resp.reason[:60]}', {resp.steps} steps kept; after the restart the episode gives what in-process gives",
     )
+
+
+def test_eval_in_worker_processes_gives_the_same_episodes_as_one_process(tmp_path):
+    """`htnlift eval --workers 2`: each worker process has its own in-process stack; the reports,
+    every action included, are those of one process, in the same order."""
+    import subprocess
+    import sys
+
+    ensure_trained_parser()
+    domains = learned_domains(tmp_path)
+    logs = {}
+    for workers in (1, 2):
+        out = tmp_path / f"w{workers}"
+        p = subprocess.run(
+            [sys.executable, "-m", "htnlift.cli", "eval", "--data", str(VALID_SEEN), "--limit", "4"]
+            + ["--workers", str(workers), "--domains", str(domains), "--report", str(out)],
+            capture_output=True,
+            text=True,
+            timeout=900,
+        )
+        assert p.returncode == 0, p.stderr[-2000:]
+        logs[workers] = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+        assert json.loads((out / "summary.json").read_text())["workers"] == workers
+    assert len(logs[1]) == 4
+    drop = ("seconds",)  # wall-clock time is the only thing allowed to differ
+    assert [{k: v for k, v in r.items() if k not in drop} for r in logs[2]] == [
+        {k: v for k, v in r.items() if k not in drop} for r in logs[1]
+    ]

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from htnlift.common.alfred import load_ontology
-from htnlift.common.bus import Bus, camera_key
+from htnlift.common.bus import Bus
 from htnlift.common.camera import camera_axes
 from htnlift.common.messages import AgentPose, CameraFrame
 from htnlift.common.pb import vision_pb2, vision_pb2_grpc
@@ -19,7 +19,7 @@ from htnlift.sim.render import Renderer
 from htnlift.vision.mapping import SemanticMap
 
 from .alfred import ALFRED_ROOT, first_of, needs_alfred, world_of
-from .helpers import spawn, stop, wait_serving, wait_until, write_stack_config
+from .helpers import publish_until_mapped, spawn, stop, wait_serving, write_stack_config
 
 pytestmark = needs_alfred
 ONT = load_ontology(ALFRED_ROOT)
@@ -98,20 +98,12 @@ def test_frames_over_the_bus_reach_the_service(tmp_path):
                 stub.GetMap(vision_pb2.GetMapRequest(key=key), timeout=5)
             assert err.value.code() == grpc.StatusCode.NOT_FOUND
 
-            def send_and_check() -> bool:
+            def frame() -> CameraFrame:
                 f = r.render()
-                bus.publish(
-                    camera_key("r1"),
-                    CameraFrame(
-                        "r1", "e1", w.state.steps, AgentPose(*_pose(a)), f.depth, f.instance_ids, f.classes, time.time()
-                    ),
-                )
-                try:
-                    return stub.GetMap(vision_pb2.GetMapRequest(key=key, channel="explored"), timeout=5).step >= 1
-                except grpc.RpcError:
-                    return False
+                pose = AgentPose(*_pose(a))
+                return CameraFrame("r1", "e1", w.state.steps, pose, f.depth, f.instance_ids, f.classes, time.time())
 
-            wait_until(send_and_check, 15, "the service mapped a frame", period_s=0.3)
+            publish_until_mapped(bus, stub, frame, 15)
             resp = stub.GetMap(vision_pb2.GetMapRequest(key=key), timeout=5)
             grid = np.frombuffer(resp.data, np.uint8).reshape(len(resp.channels), resp.size, resp.size)
             assert resp.size == 240 and grid[list(resp.channels).index("explored")].sum() > 100

@@ -13,12 +13,11 @@ from concurrent.futures import ThreadPoolExecutor
 
 import pytest
 
-from htnlift.common.pb import llm_pb2, llm_pb2_grpc
-from htnlift.common.rpc import channel
+from htnlift.common.pb import llm_pb2
 from htnlift.llm.constrained import accepts, compile_schema
 
 from .alfred import needs_alfred
-from .helpers import ensure_trained_parser, free_port, spawn, stop, wait_serving, write_stack_config
+from .helpers import chat, serving_llm
 
 vllm = pytest.importorskip("vllm", reason="vLLM is not installed here: `make test-vllm` installs it and runs these")
 pytestmark = [needs_alfred, pytest.mark.timeout(1200)]  # the first start compiles the model (minutes)
@@ -35,23 +34,13 @@ SCHEMA = {
 
 @pytest.fixture(scope="module")
 def service(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("vllm")
-    ensure_trained_parser()
-    openai_port = free_port()
-    path, cfg = write_stack_config(tmp, llm={"backend": "vllm", "openai_port": openai_port, "workers": 20})
-    router = spawn(["router"], path, log=tmp / "router.log")
-    proc = spawn(["serve", "llm"], path, log=tmp / "llm.log")
-    try:
-        wait_serving(cfg.llm.target, proc, timeout_s=900)
-        with channel(cfg.llm.target) as ch:
-            yield llm_pb2_grpc.LlmStub(ch), cfg, openai_port
-    finally:
-        stop(proc)
-        stop(router)
-
-
-def chat(text: str) -> list[llm_pb2.ChatMessage]:
-    return [llm_pb2.ChatMessage(role="user", content=text)]
+    with serving_llm(tmp_path_factory.mktemp("vllm"), timeout_s=900, backend="vllm", workers=20) as (
+        stub,
+        cfg,
+        _p,
+        port,
+    ):
+        yield stub, cfg, port
 
 
 def test_generate_keeps_to_a_schema_and_to_choices(service):

@@ -36,3 +36,57 @@ def write_json_cache(path: Path, data: Any, indent: int | None = None) -> None:
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
+
+
+def fill_cache(
+    keys,
+    compute,
+    cache: dict,
+    cache_file: Path | None,
+    *,
+    concurrency: int = 1,
+    desc: str = "",
+    progress: bool = False,
+    save_every: int = 20,
+) -> int:
+    """cache[k] = compute(k) for each distinct key not cached yet, `concurrency` calls in flight
+    (a batching backend such as vLLM serves them together), the file rewritten every
+    `save_every` answers and on any failure, so a crash loses at most that many. Returns how
+    many were computed."""
+    from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
+
+    from tqdm import tqdm
+
+    if concurrency < 1:
+        raise ValueError(f"concurrency must be at least 1, not {concurrency}")
+    todo = [k for k in dict.fromkeys(keys) if k not in cache]
+    done = 0
+
+    def save() -> None:
+        if cache_file is not None and done:
+            write_json_cache(cache_file, cache)
+
+    bar = tqdm(total=len(todo), desc=desc, unit="item", disable=not progress)
+    pending: dict = {}
+    it = iter(todo)
+    try:
+        with ThreadPoolExecutor(max_workers=concurrency) as pool:
+            while True:
+                while len(pending) < concurrency:  # at most `concurrency` calls queued: bounded
+                    k = next(it, None)
+                    if k is None:
+                        break
+                    pending[pool.submit(compute, k)] = k
+                if not pending:
+                    break
+                finished, _ = wait(pending, return_when=FIRST_COMPLETED)
+                for f in finished:
+                    cache[pending.pop(f)] = f.result()
+                    done += 1
+                    bar.update(1)
+                    if done % save_every == 0:
+                        save()
+    finally:
+        bar.close()
+        save()
+    return done

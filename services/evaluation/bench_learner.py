@@ -90,25 +90,30 @@ def solve_train_problems(version, config, per_type: int = 50) -> dict:
     return out
 
 
+def with_keyphrases(
+    methods, truth, generate, cache_file: Path, concurrency: int = 1
+) -> tuple[clu.ClusterScores, dict[str, list[str]], list[str], float]:
+    """The dissertation's `neither` sentences with its LLM keyphrases appended (cached per
+    sentence), MiniLM, k-means k=7: scores, keyphrases, sentences, seconds asking."""
+    from ..learner.keyphrases import keyphrases
+
+    S = [sentence(m, "neither") for m in methods]
+    t = time.time()
+    kp = keyphrases(S, generate, cache_file, progress=True, concurrency=concurrency)
+    took = time.time() - t
+    xk = clu.embed([f"{s} {' '.join(kp[s])}".replace("_", " ") for s in S], clu.minilm_encoder)
+    return clu.scores(xk, clu.kmeans(xk, 7, 0), truth), kp, S, took
+
+
 def keyphrase_table(config, methods, truth, X, km) -> list[str]:
     """Table 5.5: the dissertation's `neither` sentences with and without LLM keyphrases (its
     prompt, through the configured LLM backend, cached per sentence), MiniLM, k-means k=7."""
-    from ..learner.keyphrases import cache_file_for, keyphrases
+    from ..learner.keyphrases import cache_file_for
     from ..llm.engine import LanguageEngine
 
     engine = LanguageEngine(config)
-    S = [sentence(m, "neither") for m in methods]
-    t = time.time()
-    kp = keyphrases(
-        S,
-        engine.generate,
-        cache_file_for(config.cache_path, config.llm.backend + config.llm.model, "neither"),
-        progress=True,
-    )
-    took = time.time() - t
-    augmented = [f"{s} {' '.join(kp[s])}".replace("_", " ") for s in S]
-    xk = clu.embed(augmented, clu.minilm_encoder)
-    with_kp = clu.scores(xk, clu.kmeans(xk, 7, 0), truth)
+    cache_file = cache_file_for(config.cache_path, config.llm.backend + config.llm.model, "neither")
+    with_kp, kp, S, took = with_keyphrases(methods, truth, engine.generate, cache_file)
     sample = sorted(set(S))[:3]
     lines = [
         "",

@@ -43,17 +43,50 @@ def _remote_episode(
     return EpisodeReport(**json.loads(resp.report_json))
 
 
-def eval_command(args, config) -> int:
-    from tqdm import tqdm
+_WORKER: dict = {}  # one per worker process: its own in-process stack and the split
 
-    data = Path(args.data).resolve()
+
+def _start_worker(config, domains: Path | None, data: Path, limits: EpisodeLimits) -> None:
+    import atexit
+
+    import torch
+
+    from ..controller.runtime import LocalStack
+
+    torch.set_num_threads(1)  # one core per worker: workers, not threads, share the machine
     trajs, kb = load_split(data, config.alfred_path, config.cache_path)
-    eps = episodes_of(trajs, args.limit)
-    limits = EpisodeLimits()
-    if args.explore_steps:
-        limits.explore_steps = args.explore_steps
-    reports = []
-    t0 = time.perf_counter()
+    stack = LocalStack(config, domains)
+    atexit.register(stack.close)  # the planner's subprocesses end with the worker
+    _WORKER.update(stack=stack, kb=kb, trajs={t.path: t for t in trajs}, limits=limits)
+
+
+def _worker_episode(path: str, annotation: int) -> EpisodeReport:
+    w = _WORKER
+    return run_scored_episode(w["trajs"][path], annotation, w["kb"], w["stack"].make_runtime, w["limits"])
+
+
+def _run_in_workers(eps, workers: int, config, domains, data: Path, limits, on_report) -> list[EpisodeReport]:
+    """The episodes in `workers` processes, each with its own stack; reports in the episodes'
+    order. An episode is a function of its inputs, so the split between workers changes nothing."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures.process import BrokenProcessPool
+
+    reports: list[EpisodeReport | None] = [None] * len(eps)
+    ctx = multiprocessing.get_context("spawn")  # no fork of a process holding threads and torch
+    with ProcessPoolExecutor(workers, ctx, initializer=_start_worker, initargs=(config, domains, data, limits)) as pool:
+        futures = {pool.submit(_worker_episode, t.path, i): k for k, (t, i) in enumerate(eps)}
+        try:
+            for f in as_completed(futures):
+                reports[futures[f]] = f.result()
+                on_report(reports[futures[f]])
+        except BrokenProcessPool as exc:
+            raise RuntimeError(f"an eval worker died ({exc}); see its output above") from None
+    return reports
+
+
+def _run_here(eps, args, config, kb, data: Path, limits, on_report) -> list[EpisodeReport]:
+    """The episodes one by one, in this process or through the running controller."""
     if args.through_stack:
         stub = controller_pb2_grpc.ControllerStub(channel(config.controller.target))
         run = lambda t, i: _remote_episode(stub, t, i, str(data), args.explore_steps)  # noqa: E731
@@ -63,16 +96,49 @@ def eval_command(args, config) -> int:
 
         stack = LocalStack(config, Path(args.domains) if args.domains else None)
         run = lambda t, i: run_scored_episode(t, i, kb, stack.make_runtime, limits)  # noqa: E731
+    reports = []
     try:
-        bar = tqdm(eps, desc="eval", unit="ep")
-        for traj, i in bar:
+        for traj, i in eps:
             reports.append(run(traj, i))
-            bar.set_postfix(success=f"{sum(r.success for r in reports) / len(reports):.0%}")
+            on_report(reports[-1])
     finally:
         if stack is not None:
             stack.close()
+    return reports
+
+
+def eval_command(args, config) -> int:
+    from tqdm import tqdm
+
+    data = Path(args.data).resolve()
+    trajs, kb = load_split(data, config.alfred_path, config.cache_path)
+    eps = episodes_of(trajs, args.limit)
+    limits = EpisodeLimits()
+    if args.explore_steps:
+        limits.explore_steps = args.explore_steps
+    if args.workers < 1:
+        raise ValueError(f"--workers must be at least 1, not {args.workers}")
+    if args.workers > 1 and args.through_stack:
+        raise ValueError("--workers runs in-process stacks; through the stack, run more controller replicas instead")
+    t0 = time.perf_counter()
+    bar = tqdm(total=len(eps), desc="eval" + (f" ({args.workers} workers)" if args.workers > 1 else ""), unit="ep")
+    succeeded = []
+
+    def done(r: EpisodeReport) -> None:
+        succeeded.append(r.success)
+        bar.update(1)
+        bar.set_postfix(success=f"{sum(succeeded) / len(succeeded):.0%}")
+
+    try:
+        if args.workers > 1:
+            domains = Path(args.domains).resolve() if args.domains else None
+            reports = _run_in_workers(eps, args.workers, config, domains, data, limits, done)
+        else:
+            reports = _run_here(eps, args, config, kb, data, limits, done)
+    finally:
+        bar.close()
     summary = summarize(reports, time.perf_counter() - t0)
-    summary["data"], summary["through_stack"] = str(data), bool(args.through_stack)
+    summary["data"], summary["through_stack"], summary["workers"] = str(data), bool(args.through_stack), args.workers
     if args.json:
         out = Path(args.json)
         out.parent.mkdir(parents=True, exist_ok=True)

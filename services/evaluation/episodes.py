@@ -192,7 +192,9 @@ def write_report(report_dir: Path, summary: dict, reports: list[EpisodeReport], 
         "",
         (f"Regenerate with `{command}`. " if command else "")
         + f"{summary['episodes']} episodes (every annotation of every trajectory) of `{label}`; "
-        f"{summary['episodes_per_hour']} episodes/hour on this machine (2 cores), mean {summary['mean_steps']} steps. "
+        f"{summary['episodes_per_hour']} episodes/hour on this machine (2 cores"
+        + (f", {summary['workers']} worker processes" if summary.get("workers", 1) > 1 else "")
+        + f"), mean {summary['mean_steps']} steps. "
         "Each episode: parse the goal sentence and steps (learned parser, grounded in the mapped receptacles), "
         "frontier exploration, the map's inventory, an HTN plan from the learned domains, execution by fast "
         "marching and pixel-targeted interaction; scored by the simulator's oracle afterwards.",

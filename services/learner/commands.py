@@ -21,11 +21,18 @@ def learn(args, config) -> int:
         k=args.k,
         seed=args.seed,
         faithful=args.faithful,
+        namer=args.namer,
+        llm_concurrency=args.concurrency,
     )
-    if args.encoder == "embed" or args.keyphrases:
+    if args.encoder == "embed" or args.keyphrases or args.namer == "llm":
         from ..llm.client import RemoteLanguage, local_language
 
         language = RemoteLanguage(config.llm.target) if args.through_stack else local_language(config)
+        if args.namer == "llm":
+            from .pipeline import names_cache_file
+
+            opts.namer_fn = language.generate
+            opts.namer_cache = names_cache_file(config.cache_path, "llm", config.llm.backend + config.llm.model)
         if args.encoder == "embed":
             opts.embed_fn = language.embed
         if args.keyphrases:

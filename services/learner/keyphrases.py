@@ -10,7 +10,7 @@ import json
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-from ..common.json_cache import read_json_cache, write_json_cache
+from ..common.json_cache import fill_cache, read_json_cache
 from ..common.pb import llm_pb2
 
 PROMPT = """What is the unique action between each of these sentences? For a given user query, provide a comprehensive set of keyphrases that could describe this query's intent. These keyphrases should be distinct from those that might describe queries with different intents. Generate the set of keyphrases as a JSON-formatted list.
@@ -41,17 +41,19 @@ def keyphrase_request(sentence: str) -> llm_pb2.GenerateRequest:
 
 
 def keyphrases(
-    sentences: Sequence[str], generate: GenerateFn, cache_file: Path | None = None, progress: bool = False
+    sentences: Sequence[str],
+    generate: GenerateFn,
+    cache_file: Path | None = None,
+    progress: bool = False,
+    concurrency: int = 1,
 ) -> dict[str, list[str]]:
     """sentence -> keyphrases for the distinct sentences, from the cache where it has them."""
     cache: dict[str, list[str]] = read_json_cache(cache_file) or {}
-    todo = [s for s in dict.fromkeys(sentences) if s not in cache]
-    from tqdm import tqdm
 
-    for i, s in enumerate(tqdm(todo, desc="keyphrases", unit="sentence", disable=not progress)):
-        cache[s] = [k.strip() for k in json.loads(generate(keyphrase_request(s)).text) if k.strip()]
-        if cache_file is not None and (i % 20 == 19 or i == len(todo) - 1):  # nothing lost on a crash
-            write_json_cache(cache_file, cache)
+    def ask(s: str) -> list[str]:
+        return [k.strip() for k in json.loads(generate(keyphrase_request(s)).text) if k.strip()]
+
+    fill_cache(sentences, ask, cache, cache_file, concurrency=concurrency, desc="keyphrases", progress=progress)
     return {s: cache[s] for s in sentences}
 
 

@@ -7,6 +7,7 @@ parses; a run that fails or is interrupted leaves the last good version in force
 
 from __future__ import annotations
 
+import hashlib
 import json
 import time
 from collections.abc import Callable
@@ -19,7 +20,7 @@ from tqdm import tqdm
 from ..common.alfred import data_hash, load_ontology
 from ..common.alfred.loader import find_trajectories, load_trajectory
 from ..common.domain_store import DomainVersion, write_version
-from ..common.json_cache import read_json_cache, write_json_cache
+from ..common.json_cache import fill_cache, read_json_cache
 from ..llm.client import MethodName, name_method
 from . import cluster as clu
 from .construct import HierarchicalMethod, hierarchical_methods
@@ -44,7 +45,10 @@ class LearnOptions:
     # the dissertation's unpruned domains: every recipe and common method the merge finds, and
     # roles named from NL2FL of the annotation instead of ALFRED's pddl_params
     faithful: bool = False
-    namer: str = "rules"  # how hierarchical methods are named from goal sentences
+    namer: str = "rules"  # how hierarchical methods are named from goal sentences: rules | llm
+    namer_fn: Callable | None = field(default=None, repr=False)  # namer llm: a Generate backend
+    namer_cache: Path | None = None  # namer llm: names_cache_file(cache_dir, "llm", model)
+    llm_concurrency: int = 16  # names and keyphrases asked at once (vLLM batches them)
     progress: bool = True
     embed_fn: Callable | None = field(default=None, repr=False)
     keyphrases: dict[str, list[str]] | None = field(default=None, repr=False)  # sentence -> LLM keyphrases
@@ -65,24 +69,41 @@ class Stages:
         self.seconds[self._name] = round(time.perf_counter() - self._t, 2)
 
 
-def cached_namer(cache_file: Path, classes: frozenset[str]) -> tuple[Callable[[str], MethodName], Callable[[], None]]:
-    """NL2FL of goal sentences, kept in a JSON file so a rerun does not reparse."""
+def names_cache_file(cache_dir: Path, namer: str, model: str = "") -> Path:
+    """Where NL2FL names of goal sentences are kept: per namer, and for the LLM per model and prompt."""
+    if namer == "rules":
+        return Path(cache_dir) / f"nl2fl-rules-v{LEARNER_VERSION}.json"
+    from ..llm.parsers import TEMPLATE_EXAMPLE, TEMPLATE_EXAMPLE_ANSWER, TEMPLATE_SYSTEM
+
+    prompt = "|".join((model, TEMPLATE_SYSTEM, TEMPLATE_EXAMPLE, TEMPLATE_EXAMPLE_ANSWER))
+    return Path(cache_dir) / f"nl2fl-llm-{hashlib.sha256(prompt.encode()).hexdigest()[:12]}.json"
+
+
+def goal_namer(
+    goals: list[str], classes: frozenset[str], opts: LearnOptions, cache_file: Path
+) -> Callable[[str], MethodName]:
+    """NL2FL names for every distinct goal sentence (dissertation 4.6: a hierarchical method is
+    named by NL2FL of its goal sentence), by the word rules or by the LLM's template prompt
+    (`opts.namer_fn`, `opts.llm_concurrency` in flight), kept in a JSON file so a rerun, or a
+    run after a crash, does not ask again."""
+    if opts.namer == "rules":
+        compute, concurrency = (lambda g: _as_json(name_method(g, classes))), 1
+    elif opts.namer == "llm":
+        if opts.namer_fn is None:
+            raise ValueError("namer 'llm' needs a Generate backend (namer_fn)")
+        from ..llm.parsers import llm_method_name
+
+        compute = lambda g: _as_json(llm_method_name(g, opts.namer_fn, classes)[1])  # noqa: E731
+        concurrency = opts.llm_concurrency
+    else:
+        raise ValueError(f"unknown namer {opts.namer!r}; namers are rules and llm")
     cache = read_json_cache(cache_file) or {}
-    fresh = {"n": 0}
+    fill_cache(goals, compute, cache, cache_file, concurrency=concurrency, desc="names", progress=opts.progress)
+    return lambda g: MethodName(cache[g][0], tuple(cache[g][1]))
 
-    def namer(text: str) -> MethodName:
-        hit = cache.get(text)
-        if hit is None:
-            m = name_method(text, classes)
-            cache[text] = hit = [m.m_name, list(m.m_args)]
-            fresh["n"] += 1
-        return MethodName(hit[0], tuple(hit[1]))
 
-    def save() -> None:
-        if fresh["n"]:
-            write_json_cache(cache_file, cache)
-
-    return namer, save
+def _as_json(m: MethodName) -> list:
+    return [m.m_name, list(m.m_args)]
 
 
 def encode(sentences: list[str], opts: LearnOptions) -> np.ndarray:
@@ -109,11 +130,11 @@ def construct_all(data_dir: Path, alfred_root: Path, cache_dir: Path, opts: Lear
     trajs = [load_trajectory(p) for p in tqdm(paths, desc="load", unit="traj", disable=not opts.progress)]
     stages.done()
     stages.start("construct")
-    namer, save = cached_namer(cache_dir / f"nl2fl-{opts.namer}-v{LEARNER_VERSION}.json", classes)
+    goals = [a.task_desc for t in trajs for a in t.annotations]
+    namer = goal_namer(goals, classes, opts, opts.namer_cache or names_cache_file(cache_dir, opts.namer))
     methods: list[HierarchicalMethod] = []
     for t in tqdm(trajs, desc="construct", unit="traj", disable=not opts.progress):
         methods += hierarchical_methods(t, classes, namer, roles_from="nl2fl" if opts.faithful else "pddl")
-    save()
     stages.done()
     return ontology, trajs, methods
 
@@ -126,7 +147,9 @@ def cluster_methods(methods: list[HierarchicalMethod], opts: LearnOptions, stage
     if opts.keyphrase_fn is not None and opts.keyphrases is None:
         from .keyphrases import keyphrases
 
-        opts.keyphrases = keyphrases(sentences, opts.keyphrase_fn, opts.keyphrase_cache, progress=opts.progress)
+        opts.keyphrases = keyphrases(
+            sentences, opts.keyphrase_fn, opts.keyphrase_cache, progress=opts.progress, concurrency=opts.llm_concurrency
+        )
     X = encode(sentences, opts)
     stages.done()
     stages.start("cluster")
@@ -201,10 +224,12 @@ def learn(
     summary = {
         "demonstrations": len(trajs),
         "methods": len(methods),
+        "unnamed_methods": sum(not m.m_name for m in methods),  # goal sentences no template was read from
         "options": {
             k: v
             for k, v in vars(opts).items()
-            if k not in ("embed_fn", "keyphrases", "keyphrase_fn", "keyphrase_cache", "progress")
+            if k not in ("embed_fn", "keyphrases", "keyphrase_fn", "keyphrase_cache", "progress", "namer_fn")
+            and k not in ("namer_cache", "llm_concurrency")
         }
         | {"keyphrases": bool(opts.keyphrases)},
         "clustering": sc.as_dict() | {"task_types": {str(k): v for k, v in mapping.items()}},

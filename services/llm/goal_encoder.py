@@ -108,9 +108,12 @@ def train_goal_encoder(
     epochs: int = 3,
     batch_size: int = 32,
     progress: bool = False,
+    finetune: bool = True,
 ) -> GoalEncoder:
-    """Fine-tune on (sentence, {field: value}) pairs. Reproducible from the seed on one machine
-    (shuffling, head initialization and dropout all draw from it)."""
+    """Fine-tune on (sentence, {field: value}) pairs; with finetune=False only the heads are
+    trained, on the pretrained encoder's pooled sentences (one forward pass, about a minute
+    here, instead of twelve). Reproducible from the seed on one machine (shuffling, head
+    initialization and dropout all draw from it)."""
     import torch
 
     if not texts:
@@ -120,6 +123,10 @@ def train_goal_encoder(
     targets = {f: torch.tensor([index[f][lab[f]] for lab in labels]) for f in fields}
     torch.manual_seed(seed)
     net, tok = _network({f: len(v) for f, v in values.items()}), _tokenizer()
+    if not finetune:
+        _train_heads(net, tok, texts, targets, seed, progress)
+        state = {k: v.detach().clone() for k, v in net.state_dict().items()}
+        return GoalEncoder(values, state)
     opt = torch.optim.AdamW(
         [{"params": net.encoder.parameters(), "lr": 5e-5}, {"params": net.heads.parameters(), "lr": 1e-3}],
         weight_decay=0.01,
@@ -157,3 +164,42 @@ def train_goal_encoder(
     net.eval()
     state = {k: v.detach().clone() for k, v in net.state_dict().items()}
     return GoalEncoder(values, state)
+
+
+HEAD_EPOCHS = 30
+
+
+def _train_heads(net, tok, texts: Sequence[str], targets: dict, seed: int, progress: bool) -> None:
+    """The linear heads alone, on the frozen encoder's mean-pooled sentences (computed once)."""
+    import torch
+    from tqdm import tqdm
+
+    net.eval()
+    pooled = []
+    with torch.no_grad():
+        for k in tqdm(range(0, len(texts), 256), desc="encoding goal sentences", unit="batch", disable=not progress):
+            enc = tok(
+                [t or " " for t in texts[k : k + 256]],
+                padding=True,
+                truncation=True,
+                max_length=MAX_TOKENS,
+                return_tensors="pt",
+            )
+            hidden = net.encoder(**enc).last_hidden_state
+            mask = enc["attention_mask"].unsqueeze(-1).to(hidden.dtype)
+            pooled.append((hidden * mask).sum(1) / mask.sum(1).clamp(min=1.0))
+    X = torch.cat(pooled)
+    opt = torch.optim.AdamW(net.heads.parameters(), lr=1e-2, weight_decay=0.01)
+    loss_fn = torch.nn.CrossEntropyLoss()
+    dropout = torch.nn.Dropout(FIELD_DROPOUT)
+    rng = np.random.default_rng(seed)
+    for _ in range(HEAD_EPOCHS):
+        order = torch.from_numpy(rng.permutation(len(texts)))
+        for k in range(0, len(texts), 256):
+            idx = order[k : k + 256]
+            z = dropout(X[idx])
+            loss = sum(loss_fn(head(z), targets[f][idx]) for f, head in net.heads.items())
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+    net.eval()

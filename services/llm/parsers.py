@@ -155,6 +155,22 @@ def template_messages(goal: str) -> list[llm_pb2.ChatMessage]:
     ]
 
 
+def llm_method_name(
+    goal: str, generate: GenerateFn, classes: frozenset[str], max_tokens: int = 64
+) -> tuple[dict, nl2fl.MethodName]:
+    """NL2FL as published: the template prompt with its one-shot sentence, free generation, JSON
+    repair, formalize and parameterize. An answer no repair makes into a template gives ({}, an
+    empty name)."""
+    raw = generate(
+        llm_pb2.GenerateRequest(messages=template_messages(goal), max_tokens=max_tokens, temperature=0.0)
+    ).text
+    try:
+        template = nl2fl.repair_json(raw)
+        return template, nl2fl.parameterize(template, classes)
+    except nl2fl.TemplateError:
+        return {}, nl2fl.MethodName("", ())
+
+
 class DissertationParser:
     name = "dissertation"
 
@@ -162,15 +178,8 @@ class DissertationParser:
         self.generate, self.classes, self.max_tokens = generate, classes, max_tokens
 
     def parse(self, ins: Instruction) -> ParseResult:
-        raw = self.generate(
-            llm_pb2.GenerateRequest(messages=template_messages(ins.goal), max_tokens=self.max_tokens, temperature=0.0)
-        ).text
-        confidence = 1.0
-        try:
-            template = nl2fl.repair_json(raw)
-            method = nl2fl.parameterize(template, self.classes)
-        except nl2fl.TemplateError:
-            template, method, confidence = {}, nl2fl.MethodName("", ()), 0.0
+        template, method = llm_method_name(ins.goal, self.generate, self.classes, self.max_tokens)
+        confidence = 1.0 if template else 0.0
         answer = self.generate(
             llm_pb2.GenerateRequest(messages=chat(TASK_SYSTEM, ins.goal), max_tokens=16, temperature=0.0)
         ).text

@@ -11,7 +11,7 @@ from pathlib import Path
 import grpc
 import pytest
 
-from htnlift.common.bus import Bus, camera_key
+from htnlift.common.bus import Bus
 from htnlift.common.messages import AgentPose, CameraFrame
 from htnlift.common.pb import (
     controller_pb2,
@@ -27,7 +27,17 @@ from htnlift.common.rpc import channel, health_status
 from htnlift.sim.render import Renderer
 
 from ..alfred import ALFRED_ROOT, VALID_SEEN, first_of, needs_alfred, world_of
-from ..helpers import burst, ensure_trained_parser, spawn, stop, tally, wait_serving, wait_until, write_stack_config
+from ..helpers import (
+    burst,
+    ensure_trained_parser,
+    publish_until_mapped,
+    spawn,
+    stop,
+    tally,
+    wait_serving,
+    wait_until,
+    write_stack_config,
+)
 
 pytestmark = [needs_alfred, pytest.mark.timeout(900)]
 BURST = 16  # concurrent callers (helpers.burst's default)
@@ -70,14 +80,9 @@ def test_vision_full_maps(stack, measured):
     with Bus(cfg.bus) as bus, channel(cfg.vision.target) as ch:
         stub = vision_pb2_grpc.VisionStub(ch)
 
-        def mapped() -> bool:
-            bus.publish(camera_key("burst"), CameraFrame("burst", "e1", 1, pose, frame.depth, frame.instance_ids, {}))
-            try:
-                return stub.GetMap(vision_pb2.GetMapRequest(key=key, channel="explored"), timeout=5).step >= 1
-            except grpc.RpcError:
-                return False
-
-        wait_until(mapped, 20, "a frame mapped", period_s=0.3)
+        publish_until_mapped(
+            bus, stub, lambda: CameraFrame("burst", "e1", 1, pose, frame.depth, frame.instance_ids, {}), 20
+        )
         whole = stub.GetMap(vision_pb2.GetMapRequest(key=key), timeout=10)
 
     def full_map(ch: grpc.Channel) -> str:  # every channel: the largest answer vision gives
