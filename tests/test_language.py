@@ -177,6 +177,17 @@ def test_completion_finishes_any_prefix():
         assert accepts(node, doc[:i] + constrained.completion(state))
 
 
+
+def test_another_engines_cut_off_answer_is_finished_as_ours_would_be():
+    """vLLM's grammar lets whitespace in between JSON tokens and stops at the budget mid-item:
+    the answer is compacted (whitespace inside strings kept) and finished by the shortest ending."""
+    node = compile_schema({"type": "array", "items": {"type": "string", "maxLength": 24}, "maxItems": 4})
+    cut = '["look at a cd" \n, \n"by the  lamp" \n, \n"look'
+    assert constrained.finish(node, cut) == '["look at a cd","by the  lamp","look"]'
+    assert constrained.finish(node, '["a","b"]') == '["a","b"]'
+    assert constrained.finish(node, '{"a":') is None  # not a prefix of the language at all
+
+
 # The dissertation's post-processing (section 4.5) ------------------------------------------------
 
 
@@ -305,16 +316,17 @@ def _small_train(n: int = 400):
     return ex
 
 
-def test_learned_parser_training_is_reproducible_from_a_seed():
+@pytest.mark.parametrize("finetune", [False, True], ids=["encoder heads", "fine-tuned encoder"])
+def test_learned_parser_training_is_reproducible_from_a_seed(finetune):
     ex = _small_train(150)
-    a = learned.train_learned_parser(ALFRED, seed=3, examples=ex)
-    b = learned.train_learned_parser(ALFRED, seed=3, examples=ex)
-    assert a.goal_encoder is not None  # the fine-tuned encoder is part of what is reproduced
+    a = learned.train_learned_parser(ALFRED, seed=3, examples=ex, finetune_encoder=finetune)
+    b = learned.train_learned_parser(ALFRED, seed=3, examples=ex, finetune_encoder=finetune)
+    assert a.goal_encoder is not None and a.goal_encoder.finetuned == finetune  # the encoder is reproduced too
     goals, steps = [e.goal for e in ex[:40]], [e.steps for e in ex[:40]]
     for with_steps in (False, True):
         assert a.probabilities(goals, steps, with_steps) == b.probabilities(goals, steps, with_steps)
     assert a.count_ratios == b.count_ratios and a.data_hash == b.data_hash
-    c = learned.train_learned_parser(ALFRED, seed=4, examples=ex)
+    c = learned.train_learned_parser(ALFRED, seed=4, examples=ex, finetune_encoder=finetune)
     assert c.probabilities(goals, steps, False) != a.probabilities(goals, steps, False)
 
 

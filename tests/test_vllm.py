@@ -56,6 +56,15 @@ def test_generate_keeps_to_a_schema_and_to_choices(service):
     assert resp.backend == "vllm", resp
     assert accepts(compile_schema(SCHEMA), resp.text), resp.text
     assert set(json.loads(resp.text)) == set(SCHEMA["properties"])
+    short = stub.Generate(  # a budget too small for the document: ended as the transformers backend ends it
+        llm_pb2.GenerateRequest(
+            messages=chat("Heat an apple in the microwave. Give the action as JSON."),
+            max_tokens=6,
+            json_schema=json.dumps(SCHEMA),
+        ),
+        timeout=300,
+    )
+    assert short.finish_reason == "length" and accepts(compile_schema(SCHEMA), short.text), short.text
     pick = stub.Generate(
         llm_pb2.GenerateRequest(
             messages=chat("Which is a fruit?"), max_tokens=8, choices=["Apple", "Mug", "Book"], temperature=0.8, seed=5

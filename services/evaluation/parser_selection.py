@@ -7,7 +7,8 @@ were chosen, measured only on held-out parts of the train split (valid_seen neve
 
 For each, the parts are trained on the rest and added one at a time: the steps' pick-ups and
 put-downs read on their own, the scene's instance counts, the fine-tuned goal encoder at several
-shares of the mix. It takes about half an hour (two encoder fine-tunings)."""
+shares of the mix, and heads trained on the pretrained encoder (the default) at several shares. It
+takes about half an hour (two encoder fine-tunings)."""
 
 from __future__ import annotations
 
@@ -23,6 +24,7 @@ from ..llm.goal_encoder import train_goal_encoder
 COMMAND = "htnlift bench language-selection"
 HELD_SHARE = 0.15
 MIXES = (0.3, 0.5, 0.7)
+STEP_MIXES = (0.1, 0.2, 0.3)  # with the steps the regression carries most: smaller shares
 
 
 def holdouts(groups: list[tuple[str, str, list]], seed: int = 0) -> dict[str, tuple[list, list]]:
@@ -63,6 +65,7 @@ def bench_language_selection(config, out: Path, seed: int = 0) -> dict:
     ]
     results: dict[str, list] = {}
     sizes: dict[str, tuple[int, int]] = {}
+    heads_s: dict[str, float] = {}
     for split, (train, held) in holdouts(groups, seed).items():
         rows = results[split] = []
         sizes[split] = (len(train), len(held))
@@ -72,6 +75,12 @@ def bench_language_selection(config, out: Path, seed: int = 0) -> dict:
             [e.goal for e in train], [e.labels for e in train], learned.FIELDS, seed=seed, progress=True
         )
         P_enc = encoder.probabilities(goals)
+        t = time.time()
+        heads = train_goal_encoder(
+            [e.goal for e in train], [e.labels for e in train], learned.FIELDS, seed=seed, finetune=False
+        )
+        heads_s[split] = time.time() - t
+        P_heads = heads.probabilities(goals)
         P_goal = learned.fit_field_models(train, use_steps=False, seed=seed).probabilities(goals, steps)
         rows.append(("goal", "regression", score(held, P_goal, None)))
         rows.append(("goal", "regression, counts", score(held, P_goal, ratios)))
@@ -79,6 +88,10 @@ def bench_language_selection(config, out: Path, seed: int = 0) -> dict:
         for w in MIXES:
             mixed = [learned.mix_geometric(a, b, w) for a, b in zip(P_enc, P_goal)]
             rows.append(("goal", f"regression and encoder ({w:.0%} encoder), counts", score(held, mixed, ratios)))
+        rows.append(("goal", "encoder heads alone, counts", score(held, P_heads, ratios)))
+        for w in MIXES:
+            mixed = [learned.mix_geometric(a, b, w) for a, b in zip(P_heads, P_goal)]
+            rows.append(("goal", f"regression and encoder heads ({w:.0%}), counts", score(held, mixed, ratios)))
         P_v3 = learned.fit_field_models(train, use_steps=True, seed=seed, step_structure=False).probabilities(
             goals, steps
         )
@@ -91,6 +104,15 @@ def bench_language_selection(config, out: Path, seed: int = 0) -> dict:
         rows.append(
             ("goal+steps", f"pick-ups and put-downs and encoder ({w:.0%} encoder), counts", score(held, mixed, ratios))
         )
+        for w in STEP_MIXES:
+            mixed = [learned.mix_geometric(a, b, w) for a, b in zip(P_heads, P_steps)]
+            rows.append(
+                (
+                    "goal+steps",
+                    f"pick-ups and put-downs and encoder heads ({w:.0%}), counts",
+                    score(held, mixed, ratios),
+                )
+            )
     took = round(time.time() - t0)
     lines = [
         "# Language: how the learned parser's parts were chosen",
@@ -102,7 +124,11 @@ def bench_language_selection(config, out: Path, seed: int = 0) -> dict:
         "against its own scene's classes. Exact match means all six fields right. `counts` weighs each "
         "candidate object and movable receptacle by how many instances of it the scene holds "
         "(`learned.count_likelihood_ratios`); `encoder` is the fine-tuned goal encoder (`goal_encoder.py`), "
-        "mixed geometrically with the regression. What the parser uses is set in `learned.ENCODER_WEIGHT`.",
+        "mixed geometrically with the regression; `encoder heads` are heads trained on the pretrained encoder "
+        f"(`finetune=False`: {heads_s['floor plans']:.0f} s to train here, against about twelve minutes to "
+        "fine-tune), the default since the first parse should not wait on fine-tuning; fine-tuning is the "
+        "option `llm.finetune_goal_encoder`. What the parser uses is set in `learned.ENCODER_WEIGHT`, chosen "
+        "on the floor plans.",
         "",
     ]
     for split in ("trials", "floor plans"):

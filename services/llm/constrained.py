@@ -376,6 +376,36 @@ def accepts(node: object, text: str) -> bool:
     return done(feed_text(start(node), text))
 
 
+def finish(node: object, prefix: str) -> str | None:
+    """A prefix of the language completed by its shortest ending (what `decode` appends when the
+    budget runs out), or None when it is no such prefix, even with the whitespace between JSON
+    tokens (which other engines' grammars allow and ours does not) taken out."""
+    for text in (prefix, _without_whitespace_between_tokens(prefix)):
+        state = feed_text(start(node), text)
+        if state is not None:
+            return text if done(state) else text + completion(state)
+    return None
+
+
+def _without_whitespace_between_tokens(text: str) -> str:
+    out, in_string, escaped = [], False, False
+    for ch in text:
+        if in_string:
+            out.append(ch)
+            if escaped:
+                escaped = False
+            elif ch == "\\":
+                escaped = True
+            elif ch == '"':
+                in_string = False
+        elif ch == '"':
+            out.append(ch)
+            in_string = True
+        elif not ch.isspace():
+            out.append(ch)
+    return "".join(out)
+
+
 # The decoder ---------------------------------------------------------------------------------
 
 

@@ -77,7 +77,12 @@ class LanguageEngine:
     def learned_model(self) -> learned.LearnedParserModel:
         with self._lock:
             if self._learned is None:
-                self._learned = learned.load_learned_parser(self.config.alfred_path, self.cache_dir, progress=True)
+                self._learned = learned.load_learned_parser(
+                    self.config.alfred_path,
+                    self.cache_dir,
+                    progress=True,
+                    finetune_encoder=self.cfg.finetune_goal_encoder,
+                )
             return self._learned
 
     def parser(self, name: str = "") -> Parser:

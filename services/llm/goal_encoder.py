@@ -6,7 +6,10 @@ Words alone leave a goal sentence ambiguous more often than the steps do ("a chi
 "a heated mug", "a rinsed fork"), and a bag of n-grams does not carry what a paraphrase shares;
 fine-tuned, the encoder reads the goal sentence better than TF-IDF with logistic regression, and
 the mix of the two better than either (docs/language-selection.md). On two CPU cores it
-fine-tunes on the train split in about twelve minutes."""
+fine-tunes on the train split in about twelve minutes. Trained heads on the pretrained encoder
+(`finetune=False`, about a minute) read it almost as well once mixed with the regression, and are
+the default (docs/language-selection.md); fine-tuning is the optional refinement
+(`llm.finetune_goal_encoder`)."""
 
 from __future__ import annotations
 
@@ -62,6 +65,7 @@ class GoalEncoder:
     values: dict  # field -> tuple of values, in head order
     state: dict  # the network's weights (CPU tensors)
     max_length: int = MAX_TOKENS
+    finetuned: bool = True  # False: the pretrained encoder with trained heads (train_goal_encoder finetune=False)
     _loaded: tuple | None = field(default=None, repr=False, compare=False)
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False, compare=False)
 
@@ -126,7 +130,7 @@ def train_goal_encoder(
     if not finetune:
         _train_heads(net, tok, texts, targets, seed, progress)
         state = {k: v.detach().clone() for k, v in net.state_dict().items()}
-        return GoalEncoder(values, state)
+        return GoalEncoder(values, state, finetuned=False)
     opt = torch.optim.AdamW(
         [{"params": net.encoder.parameters(), "lr": 5e-5}, {"params": net.heads.parameters(), "lr": 1e-3}],
         weight_decay=0.01,
@@ -175,11 +179,12 @@ def _train_heads(net, tok, texts: Sequence[str], targets: dict, seed: int, progr
     from tqdm import tqdm
 
     net.eval()
-    pooled = []
+    distinct = sorted(set(texts), key=lambda t: (len(t), t))  # each once, batched by length: little padding
+    pooled = torch.empty(len(distinct), net.encoder.config.hidden_size)
     with torch.no_grad():
-        for k in tqdm(range(0, len(texts), 256), desc="encoding goal sentences", unit="batch", disable=not progress):
+        for k in tqdm(range(0, len(distinct), 256), desc="encoding goal sentences", unit="batch", disable=not progress):
             enc = tok(
-                [t or " " for t in texts[k : k + 256]],
+                [t or " " for t in distinct[k : k + 256]],
                 padding=True,
                 truncation=True,
                 max_length=MAX_TOKENS,
@@ -187,8 +192,9 @@ def _train_heads(net, tok, texts: Sequence[str], targets: dict, seed: int, progr
             )
             hidden = net.encoder(**enc).last_hidden_state
             mask = enc["attention_mask"].unsqueeze(-1).to(hidden.dtype)
-            pooled.append((hidden * mask).sum(1) / mask.sum(1).clamp(min=1.0))
-    X = torch.cat(pooled)
+            pooled[k : k + 256] = (hidden * mask).sum(1) / mask.sum(1).clamp(min=1.0)
+    row = {t: i for i, t in enumerate(distinct)}
+    X = pooled[torch.tensor([row[t] for t in texts])]
     opt = torch.optim.AdamW(net.heads.parameters(), lr=1e-2, weight_decay=0.01)
     loss_fn = torch.nn.CrossEntropyLoss()
     dropout = torch.nn.Dropout(FIELD_DROPOUT)

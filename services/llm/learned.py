@@ -36,14 +36,15 @@ from .parser_store import CorruptParser, load_parser, save_parser
 
 log = logging.getLogger(__name__)
 INPUTS = ("goal", "goal+steps")
-MODEL_VERSION = 4  # bump when features or decoding change, so caches are rebuilt
+MODEL_VERSION = 5  # bump when features or decoding change, so caches are rebuilt
 PICKUP = re.compile(r"\b(pick|take|grab|get|remove|lift|retrieve|collect)\b", re.I)
 PUTDOWN = re.compile(r"\b(put|place|set|drop|insert|leave|deposit)\b", re.I)
 COUNTED_FIELDS = ("object", "mrecep")  # movable things, whose instance count in a scene varies
 MAX_COUNT = 4  # counts of 4 or more share one likelihood ratio
-# The fine-tuned goal encoder's share of the (geometric) mix with the regression, per input;
-# chosen on held-out parts of the train split (docs/language-selection.md).
-ENCODER_WEIGHT = {"goal": 0.7, "goal+steps": 0.3}
+# The goal encoder's share of the (geometric) mix with the regression, per input, for the
+# fine-tuned encoder and for heads on the pretrained one; chosen on the train split's held-out
+# floor plans (docs/language-selection.md).
+ENCODER_WEIGHT = {"finetuned": {"goal": 0.7, "goal+steps": 0.3}, "heads": {"goal": 0.5, "goal+steps": 0.2}}
 
 
 @dataclass(frozen=True)
@@ -140,29 +141,52 @@ def fit_field_models(
     n_jobs: int = 2,
     step_structure: bool = True,
 ) -> FieldModels:
+    return fit_field_models_together(examples, [(use_steps, step_structure)], seed, C, n_jobs)[0]
+
+
+def fit_field_models_together(
+    examples: Sequence[Example], kinds: Sequence[tuple[bool, bool]], seed: int = 0, C: float = 10.0, n_jobs: int = 2
+) -> list[FieldModels]:
+    """FieldModels for each (use_steps, step_structure), their regressions fitted in one pool of
+    n_jobs threads, the fields with the most values first: the object's regression alone takes
+    about as long as the rest of an input's together, so one pool keeps both cores busy."""
     from joblib import Parallel, delayed
     from scipy.sparse import hstack
     from sklearn.feature_extraction.text import TfidfVectorizer
+
+    designs = []
+    for use_steps, step_structure in kinds:
+        views = [_views(e.goal, e.steps, use_steps, step_structure) for e in examples]
+        vectorizers = {}
+        for k in views[0]:
+            vectorizers[k] = (
+                TfidfVectorizer(analyzer="char_wb", ngram_range=(2, 5), sublinear_tf=True, min_df=3)
+                if k == "goal_chars"
+                else TfidfVectorizer(ngram_range=(1, 2), sublinear_tf=True, min_df=2)
+            )
+        X = hstack([vec.fit_transform([v[k] for v in views]) for k, vec in vectorizers.items()]).tocsr()
+        designs.append((vectorizers, X))
+    labels = {f: [e.labels[f] for e in examples] for f in FIELDS}
+
+    jobs = sorted(((d, f) for d in range(len(kinds)) for f in FIELDS), key=lambda j: -len(set(labels[j[1]])))
+    fitted: dict[int, dict] = {d: {} for d in range(len(kinds))}
+    # processes: lbfgs on sparse matrices holds the GIL for much of its time, so threads barely overlap
+    for d, f, model in Parallel(n_jobs=n_jobs)(
+        delayed(_fit_field)(d, f, designs[d][1], labels[f], C, seed) for d, f in jobs
+    ):
+        fitted[d][f] = model
+    return [
+        FieldModels(use_steps, designs[d][0], {f: fitted[d][f] for f in FIELDS}, step_structure)
+        for d, (use_steps, step_structure) in enumerate(kinds)
+    ]
+
+
+def _fit_field(d: int, f: str, X, y: list[str], C: float, seed: int):
     from sklearn.linear_model import LogisticRegression
 
-    views = [_views(e.goal, e.steps, use_steps, step_structure) for e in examples]
-    vectorizers = {}
-    for k in views[0]:
-        vectorizers[k] = (
-            TfidfVectorizer(analyzer="char_wb", ngram_range=(2, 5), sublinear_tf=True, min_df=3)
-            if k == "goal_chars"
-            else TfidfVectorizer(ngram_range=(1, 2), sublinear_tf=True, min_df=2)
-        )
-    X = hstack([vec.fit_transform([v[k] for v in views]) for k, vec in vectorizers.items()]).tocsr()
-
-    def fit(f: str):
-        y = [e.labels[f] for e in examples]
-        if len(set(y)) < 2:  # a field the data never varies
-            return f, ConstantField(y[0])
-        return f, LogisticRegression(C=C, max_iter=3000, random_state=seed).fit(X, y)
-
-    fitted = Parallel(n_jobs=n_jobs, prefer="threads")(delayed(fit)(f) for f in FIELDS)
-    return FieldModels(use_steps, vectorizers, dict(fitted), step_structure)
+    if len(set(y)) < 2:  # a field the data never varies
+        return d, f, ConstantField(y[0])
+    return d, f, LogisticRegression(C=C, max_iter=3000, random_state=seed).fit(X, y)
 
 
 # Joint decoding -----------------------------------------------------------------------------
@@ -299,8 +323,12 @@ class LearnedParserModel:
         """Each instruction's field distributions: the regression's, mixed with the goal
         encoder's where it has a share."""
         P = self.models(with_steps).probabilities(goals, steps)
-        w = ENCODER_WEIGHT["goal+steps" if with_steps else "goal"]
-        if self.goal_encoder is None or w <= 0:
+        if self.goal_encoder is None:
+            return P
+        w = ENCODER_WEIGHT["finetuned" if self.goal_encoder.finetuned else "heads"][
+            "goal+steps" if with_steps else "goal"
+        ]
+        if w <= 0:
             return P
         return [mix_geometric(e, p, w) for e, p in zip(self.goal_encoder.probabilities(goals), P)]
 
@@ -325,20 +353,33 @@ def mix_geometric(a: dict, b: dict, w: float) -> dict:
 
 
 def train_learned_parser(
-    train_dir: Path, seed: int = 0, examples: Sequence[Example] | None = None, progress: bool = False
+    train_dir: Path,
+    seed: int = 0,
+    examples: Sequence[Example] | None = None,
+    progress: bool = False,
+    finetune_encoder: bool = False,
 ) -> LearnedParserModel:
+    """The regressions and the goal encoder: its heads on the pretrained encoder (about two
+    minutes in all on two cores), or with finetune_encoder the whole encoder fine-tuned (about
+    fifteen)."""
     examples = list(examples) if examples is not None else train_examples(train_dir)
     if not examples:
         raise ValueError(f"no training annotations under {train_dir}")
-    by_inputs = {}
-    for inputs in INPUTS:
-        if progress:
-            log.info("training the learned parser (%s) on %d annotations", inputs, len(examples))
-        by_inputs[inputs] = fit_field_models(examples, use_steps=inputs == "goal+steps", seed=seed)
+    if progress:
+        log.info("training the learned parser (%s) on %d annotations", ", ".join(INPUTS), len(examples))
+    # one pool for both inputs' regressions; the encoder after it (beside it, the two contend for the cores)
+    by_inputs = dict(
+        zip(INPUTS, fit_field_models_together(examples, [(i == "goal+steps", True) for i in INPUTS], seed))
+    )
     encoder = None
-    if any(w > 0 for w in ENCODER_WEIGHT.values()):
+    if any(w > 0 for w in ENCODER_WEIGHT["finetuned" if finetune_encoder else "heads"].values()):
         encoder = train_goal_encoder(
-            [e.goal for e in examples], [e.labels for e in examples], FIELDS, seed=seed, progress=progress
+            [e.goal for e in examples],
+            [e.labels for e in examples],
+            FIELDS,
+            seed=seed,
+            progress=progress,
+            finetune=finetune_encoder,
         )
     vocab = frozenset(w for e in examples for w in re.findall(r"[a-z]+", e.goal.lower()))
     digest = hashlib.sha256(
@@ -348,22 +389,26 @@ def train_learned_parser(
 
 
 def load_learned_parser(
-    alfred_root: Path, cache_dir: Path | None, seed: int = 0, progress: bool = False
+    alfred_root: Path,
+    cache_dir: Path | None,
+    seed: int = 0,
+    progress: bool = False,
+    finetune_encoder: bool = False,
 ) -> LearnedParserModel:
     """The parser trained on `<alfred_root>/json_2.1.0/train`, from the cache when the data's
-    hash, the seed and the model version match; trained (about fifteen minutes on two cores,
-    most of it fine-tuning the goal encoder) otherwise."""
+    hash, the seed, the model version and the encoder's training match; trained otherwise
+    (train_learned_parser)."""
     train_dir = Path(alfred_root) / "json_2.1.0" / "train"
     if not train_dir.is_dir():
         raise FileNotFoundError(f"the learned parser trains on {train_dir}, which does not exist")
-    key = f"{data_hash(train_dir)[:16]}-s{seed}-v{MODEL_VERSION}"
+    key = f"{data_hash(train_dir)[:16]}-s{seed}-v{MODEL_VERSION}" + ("-finetuned" if finetune_encoder else "")
     path = Path(cache_dir) / f"parser-{key}" if cache_dir else None
     if path is not None and path.exists():
         try:
             return load_parser(path)
         except CorruptParser as exc:  # truncated, altered or half-written: trained again
             log.warning("the cached learned parser is unreadable; training it again: %s", exc)
-    model = train_learned_parser(train_dir, seed, progress=progress)
+    model = train_learned_parser(train_dir, seed, progress=progress, finetune_encoder=finetune_encoder)
     if path is not None:
         save_parser(model, path)
     return model

@@ -89,7 +89,11 @@ def save_parser(model, directory: Path) -> None:
             from safetensors.torch import save_file as save_tensors
 
             save_tensors({k: v.contiguous() for k, v in enc.state.items()}, str(tmp / ENCODER))
-            meta["encoder"] = {"values": {f: list(v) for f, v in enc.values.items()}, "max_length": enc.max_length}
+            meta["encoder"] = {
+                "values": {f: list(v) for f, v in enc.values.items()},
+                "max_length": enc.max_length,
+                "finetuned": enc.finetuned,
+            }
             meta["files"][ENCODER] = _sha(tmp / ENCODER)
         (tmp / MODEL).write_text(json.dumps(meta))
         for p in tmp.iterdir():
@@ -138,7 +142,10 @@ def load_parser(directory: Path):
 
             e = meta["encoder"]
             encoder = GoalEncoder(
-                {f: tuple(v) for f, v in e["values"].items()}, load_tensors(str(directory / ENCODER)), e["max_length"]
+                {f: tuple(v) for f, v in e["values"].items()},
+                load_tensors(str(directory / ENCODER)),
+                e["max_length"],
+                bool(e["finetuned"]),
             )
         return LearnedParserModel(
             meta["data_hash"],
