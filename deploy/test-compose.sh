@@ -19,7 +19,7 @@
 #   REPORT: write what was measured to this Markdown file (make test-compose: docs/deploy.md),
 #   SEED_CACHE: a cache directory (the trained parser, converted models, priors) copied into the
 #   fresh state volume (default .htnlift/cache when it holds a trained parser; SEED_CACHE=none
-#   trains the parser in the llm container on the first parse: about 15 minutes on two cores,
+#   trains the parser in the llm container on the first parse: about 2 minutes on two cores,
 #   during which the episodes wait).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -84,7 +84,7 @@ done
 seed=${SEED_CACHE:-.htnlift/cache}
 if [ "$seed" != none ] && ! compgen -G "$seed/parser-*/model.json" >/dev/null; then
   # the in-process comparison needs it too: trained once, on the host, then copied in
-  say "no trained parser in $seed: training it in-process first (about 15 minutes on two cores, once)"
+  say "no trained parser in $seed: training it in-process first (about 2 minutes on two cores, once)"
   "$htnlift" parse "Put a washed apple in the fridge." >/dev/null || fail "training the parser"
 fi
 if [ "$seed" != none ] && compgen -G "$seed/parser-*/model.json" >/dev/null; then

@@ -177,7 +177,6 @@ def test_completion_finishes_any_prefix():
         assert accepts(node, doc[:i] + constrained.completion(state))
 
 
-
 def test_another_engines_cut_off_answer_is_finished_as_ours_would_be():
     """vLLM's grammar lets whitespace in between JSON tokens and stops at the budget mid-item:
     the answer is compacted (whitespace inside strings kept) and finished by the shortest ending."""
@@ -185,7 +184,11 @@ def test_another_engines_cut_off_answer_is_finished_as_ours_would_be():
     cut = '["look at a cd" \n, \n"by the  lamp" \n, \n"look'
     assert constrained.finish(node, cut) == '["look at a cd","by the  lamp","look"]'
     assert constrained.finish(node, '["a","b"]') == '["a","b"]'
+    assert constrained.finish(node, '["caf\\u00e9 t') == '["café t"]'
     assert constrained.finish(node, '{"a":') is None  # not a prefix of the language at all
+    from htnlift.llm.backends import checked_output
+
+    assert checked_output(node, '[ "caf\\u00e9" ]', "vllm") == '["café"]'
 
 
 # The dissertation's post-processing (section 4.5) ------------------------------------------------

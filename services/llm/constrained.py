@@ -11,6 +11,7 @@ compact JSON (no whitespace), and strings take no escapes."""
 from __future__ import annotations
 
 import json
+import re
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -379,8 +380,10 @@ def accepts(node: object, text: str) -> bool:
 def finish(node: object, prefix: str) -> str | None:
     """A prefix of the language completed by its shortest ending (what `decode` appends when the
     budget runs out), or None when it is no such prefix, even with the whitespace between JSON
-    tokens (which other engines' grammars allow and ours does not) taken out."""
-    for text in (prefix, _without_whitespace_between_tokens(prefix)):
+    tokens and the \\u escapes (which other engines' grammars allow and ours does not) taken out."""
+    compact = _without_whitespace_between_tokens(prefix)
+    unescaped = re.sub(r"\\u([0-9a-fA-F]{4})", lambda m: chr(int(m.group(1), 16)), compact)  # "\u0101" -> "ā"
+    for text in (prefix, compact, unescaped):
         state = feed_text(start(node), text)
         if state is not None:
             return text if done(state) else text + completion(state)

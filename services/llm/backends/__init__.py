@@ -61,12 +61,12 @@ def prompt_token_ids(tokenizer, req: llm_pb2.GenerateRequest) -> list[int]:
 
 def checked_output(node, text: str, source: str) -> str:
     """A remote backend's answer held to the constraint: compacted JSON if that is what the
-    endpoint sent with spaces, else a BackendError."""
+    endpoint sent with spaces or escapes, else a BackendError."""
     text = text.strip()
     if node is None or constrained.accepts(node, text):
         return text
     try:
-        text = json.dumps(json.loads(text), separators=(",", ":"))
+        text = json.dumps(json.loads(text), separators=(",", ":"), ensure_ascii=False)  # "\u0101" -> "ā"
     except json.JSONDecodeError:
         pass
     if not constrained.accepts(node, text):
