@@ -65,7 +65,6 @@ def bench_language_selection(config, out: Path, seed: int = 0) -> dict:
     ]
     results: dict[str, list] = {}
     sizes: dict[str, tuple[int, int]] = {}
-    heads_s: dict[str, float] = {}
     for split, (train, held) in holdouts(groups, seed).items():
         rows = results[split] = []
         sizes[split] = (len(train), len(held))
@@ -75,11 +74,9 @@ def bench_language_selection(config, out: Path, seed: int = 0) -> dict:
             [e.goal for e in train], [e.labels for e in train], learned.FIELDS, seed=seed, progress=True
         )
         P_enc = encoder.probabilities(goals)
-        t = time.time()
         heads = train_goal_encoder(
             [e.goal for e in train], [e.labels for e in train], learned.FIELDS, seed=seed, finetune=False
         )
-        heads_s[split] = time.time() - t
         P_heads = heads.probabilities(goals)
         P_goal = learned.fit_field_models(train, use_steps=False, seed=seed).probabilities(goals, steps)
         rows.append(("goal", "regression", score(held, P_goal, None)))
@@ -125,10 +122,10 @@ def bench_language_selection(config, out: Path, seed: int = 0) -> dict:
         "candidate object and movable receptacle by how many instances of it the scene holds "
         "(`learned.count_likelihood_ratios`); `encoder` is the fine-tuned goal encoder (`goal_encoder.py`), "
         "mixed geometrically with the regression; `encoder heads` are heads trained on the pretrained encoder "
-        f"(`finetune=False`: {heads_s['floor plans']:.0f} s to train here, against about twelve minutes to "
-        "fine-tune), the default since the first parse should not wait on fine-tuning; fine-tuning is the "
-        "option `llm.finetune_goal_encoder`. What the parser uses is set in `learned.ENCODER_WEIGHT`, chosen "
-        "on the floor plans.",
+        "(`finetune=False`; the whole first training then takes about two minutes, against about fifteen with "
+        "fine-tuning: `docs/language.md`), the default since the first parse should not wait on fine-tuning; "
+        "fine-tuning is the option `llm.finetune_goal_encoder`. What the parser uses is set in "
+        "`learned.ENCODER_WEIGHT`, chosen on the floor plans.",
         "",
     ]
     for split in ("trials", "floor plans"):
