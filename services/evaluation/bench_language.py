@@ -34,10 +34,29 @@ HEADER = [
 ]
 
 
+def first_training_s(config) -> float:
+    """The learned parser's first use on a fresh clone: trained on the train split and saved, in
+    an empty cache; the result is kept in the real cache when that has none."""
+    import shutil
+    import tempfile
+
+    from ..llm.learned import load_learned_parser
+
+    with tempfile.TemporaryDirectory() as tmp:
+        t = time.perf_counter()
+        load_learned_parser(config.alfred_path, Path(tmp), finetune_encoder=config.llm.finetune_goal_encoder)
+        took = time.perf_counter() - t
+        for d in Path(tmp).glob("parser-*"):
+            if not (config.cache_path / d.name).exists():
+                shutil.copytree(d, config.cache_path / d.name)
+    return took
+
+
 def bench_language(config, out: Path, llm_sample: int = LLM_SAMPLE) -> dict:
     data = config.alfred_path / "json_2.1.0" / "valid_seen"
     engine = LanguageEngine(config)
     t0 = time.time()
+    trained_s = first_training_s(config)
     results = {}
 
     def run(key, parser, inputs, scene=True, limit=None):
@@ -81,6 +100,15 @@ def bench_language(config, out: Path, llm_sample: int = LLM_SAMPLE) -> dict:
         "scene (one per object instance plus the floor plan's fixed receptacles, what a robot knows after looking "
         "around). They never see the goal, the task type or the plan. The learned parser is trained only on "
         "`json_2.1.0/train` (cached under the data's hash).",
+        "",
+        f"First use: the learned parser trained and saved in {trained_s:.0f} s here, into an empty cache (what a "
+        "fresh clone's first parse waits for; the goal encoder "
+        + (
+            "fine-tuned, `llm.finetune_goal_encoder`)."
+            if config.llm.finetune_goal_encoder
+            else "with trained heads "
+            "on the pretrained encoder, the default; fine-tuning it takes about 13 minutes more)."
+        ),
         "",
         "## Every annotation of valid_seen",
         "",
