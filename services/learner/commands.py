@@ -28,6 +28,8 @@ def learn(args, config) -> int:
         from ..llm.client import RemoteLanguage, local_language
 
         language = RemoteLanguage(config.llm.target) if args.through_stack else local_language(config)
+        if args.through_stack:  # no more at once than the service admits (it refuses the rest, RESOURCE_EXHAUSTED)
+            opts.llm_concurrency = min(opts.llm_concurrency, max(1, config.llm.workers - 2))
         if args.namer == "llm":
             from .pipeline import names_cache_file
 
