@@ -172,9 +172,13 @@ def test_a_service_killed_mid_episode_ends_it_with_a_report(stack, expected, ser
 
 def test_eval_in_worker_processes_gives_the_same_episodes_as_one_process(tmp_path):
     """`htnlift eval --workers 2`: each worker process has its own in-process stack; the reports,
-    every action included, are those of one process, in the same order."""
+    every action included, are those of one process, in the same order. Every process has the
+    same hash seed: an episode still depends on it (which of two like objects is taken, issue 18),
+    which this test found and which is not what it measures."""
     import subprocess
     import sys
+
+    from .helpers import clean_env
 
     ensure_trained_parser()
     domains = learned_domains(tmp_path)
@@ -187,6 +191,7 @@ def test_eval_in_worker_processes_gives_the_same_episodes_as_one_process(tmp_pat
             capture_output=True,
             text=True,
             timeout=900,
+            env=clean_env(PYTHONHASHSEED="0"),  # inherited by the spawned workers
         )
         assert p.returncode == 0, p.stderr[-2000:]
         logs[workers] = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]

@@ -73,9 +73,9 @@ def names_cache_file(cache_dir: Path, namer: str, model: str = "") -> Path:
     """Where NL2FL names of goal sentences are kept: per namer, and for the LLM per model and prompt."""
     if namer == "rules":
         return Path(cache_dir) / f"nl2fl-rules-v{LEARNER_VERSION}.json"
-    from ..llm.parsers import TEMPLATE_EXAMPLE, TEMPLATE_EXAMPLE_ANSWER, TEMPLATE_SYSTEM
+    from ..llm.client import TEMPLATE_PROMPT
 
-    prompt = "|".join((model, TEMPLATE_SYSTEM, TEMPLATE_EXAMPLE, TEMPLATE_EXAMPLE_ANSWER))
+    prompt = "|".join((model, TEMPLATE_PROMPT))
     return Path(cache_dir) / f"nl2fl-llm-{hashlib.sha256(prompt.encode()).hexdigest()[:12]}.json"
 
 
@@ -91,7 +91,7 @@ def goal_namer(
     elif opts.namer == "llm":
         if opts.namer_fn is None:
             raise ValueError("namer 'llm' needs a Generate backend (namer_fn)")
-        from ..llm.parsers import llm_method_name
+        from ..llm.client import llm_method_name
 
         compute = lambda g: _as_json(llm_method_name(g, opts.namer_fn, classes)[1])  # noqa: E731
         concurrency = opts.llm_concurrency

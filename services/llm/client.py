@@ -17,11 +17,17 @@ from ..common.rpc import call, channel
 from .embed import EMBED_INSTRUCTION, instruct, minilm_encoder
 from .engine import LanguageEngine as local_language
 from .nl2fl import MethodName, name_method
+from .parsers import TEMPLATE_EXAMPLE, TEMPLATE_EXAMPLE_ANSWER, TEMPLATE_SYSTEM, llm_method_name
+
+# what the LLM namer's answers depend on besides the model: a cache of its names is keyed by it
+TEMPLATE_PROMPT = "|".join((TEMPLATE_SYSTEM, TEMPLATE_EXAMPLE, TEMPLATE_EXAMPLE_ANSWER))
 
 __all__ = [
     "EMBED_INSTRUCTION",
     "ServiceError",
     "MethodName",
+    "TEMPLATE_PROMPT",
+    "llm_method_name",
     "RemoteLanguage",
     "instruct",
     "local_language",
