@@ -318,3 +318,17 @@ def test_the_llm_namer_names_methods_by_nl2fl_of_the_goal_and_loses_nothing_on_a
     opts.namer_fn = lambda req: pytest.fail("asked again")
     _o, _t, again = construct_all(data, ALFRED_ROOT, tmp_path, opts, Stages(False))
     assert [(m.m_name, m.m_args) for m in again] == [(m.m_name, m.m_args) for m in methods]
+
+
+def test_a_names_cache_with_entries_of_the_wrong_shape_names_them_again(tmp_path):
+    """The names cache is input: entries that are not [name, [args]] are derived again, not used."""
+    from htnlift.learner.pipeline import LearnOptions, goal_namer
+
+    classes = frozenset(load_ontology(ALFRED_ROOT).world_classes)
+    goals = ["Put an apple in the fridge.", "Look at a book under the lamp.", "Rinse a mug."]
+    cache = tmp_path / "names.json"
+    cache.write_text(json.dumps({goals[0]: "rm -rf /", goals[1]: [1, [2]], goals[2]: ["rinse", ["Mug"]]}))
+    namer = goal_namer(goals, classes, LearnOptions(progress=False), cache)
+    assert namer(goals[0]).m_args == ("Apple", "Fridge") and namer(goals[1]).m_name == "look"
+    assert namer(goals[2]).m_args == ("Mug",)  # a good entry is kept
+    assert all(isinstance(v[0], str) for v in json.loads(cache.read_text()).values())

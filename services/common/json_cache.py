@@ -48,18 +48,20 @@ def fill_cache(
     desc: str = "",
     progress: bool = False,
     save_every: int = 20,
+    valid=lambda value: True,
 ) -> int:
     """cache[k] = compute(k) for each distinct key not cached yet, `concurrency` calls in flight
     (a batching backend such as vLLM serves them together), the file rewritten every
     `save_every` answers and on any failure, so a crash loses at most that many. Returns how
-    many were computed."""
+    many were computed. A cached value that is not `valid` (the file is input: anyone may have
+    written it) is computed again."""
     from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 
     from tqdm import tqdm
 
     if concurrency < 1:
         raise ValueError(f"concurrency must be at least 1, not {concurrency}")
-    todo = [k for k in dict.fromkeys(keys) if k not in cache]
+    todo = [k for k in dict.fromkeys(keys) if k not in cache or not valid(cache[k])]
     done = 0
 
     def save() -> None:

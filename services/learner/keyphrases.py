@@ -53,7 +53,16 @@ def keyphrases(
     def ask(s: str) -> list[str]:
         return [k.strip() for k in json.loads(generate(keyphrase_request(s)).text) if k.strip()]
 
-    fill_cache(sentences, ask, cache, cache_file, concurrency=concurrency, desc="keyphrases", progress=progress)
+    fill_cache(
+        sentences,
+        ask,
+        cache,
+        cache_file,
+        concurrency=concurrency,
+        desc="keyphrases",
+        progress=progress,
+        valid=lambda v: isinstance(v, list) and all(isinstance(k, str) for k in v),
+    )
     return {s: cache[s] for s in sentences}
 
 

@@ -98,8 +98,20 @@ def goal_namer(
     else:
         raise ValueError(f"unknown namer {opts.namer!r}; namers are rules and llm")
     cache = read_json_cache(cache_file) or {}
-    fill_cache(goals, compute, cache, cache_file, concurrency=concurrency, desc="names", progress=opts.progress)
+    fill_cache(
+        goals, compute, cache, cache_file, concurrency=concurrency, desc="names", progress=opts.progress, valid=_is_name
+    )
     return lambda g: MethodName(cache[g][0], tuple(cache[g][1]))
+
+
+def _is_name(v) -> bool:
+    return (
+        isinstance(v, list)
+        and len(v) == 2
+        and isinstance(v[0], str)
+        and isinstance(v[1], list)
+        and all(isinstance(a, str) for a in v[1])
+    )
 
 
 def _as_json(m: MethodName) -> list:

@@ -44,12 +44,17 @@ def _network(sizes: dict[str, int]):
             self.dropout = torch.nn.Dropout(FIELD_DROPOUT)
 
         def forward(self, batch):
-            hidden = self.encoder(**batch).last_hidden_state
-            mask = batch["attention_mask"].unsqueeze(-1).to(hidden.dtype)
-            pooled = self.dropout((hidden * mask).sum(1) / mask.sum(1).clamp(min=1.0))
+            pooled = self.dropout(_mean_pooled(self.encoder, batch))
             return {f: head(pooled) for f, head in self.heads.items()}
 
     return FieldHeads()
+
+
+def _mean_pooled(encoder, batch):
+    """The encoder's token states averaged over each sentence's real tokens."""
+    hidden = encoder(**batch).last_hidden_state
+    mask = batch["attention_mask"].unsqueeze(-1).to(hidden.dtype)
+    return (hidden * mask).sum(1) / mask.sum(1).clamp(min=1.0)
 
 
 def _tokenizer():
@@ -190,9 +195,7 @@ def _train_heads(net, tok, texts: Sequence[str], targets: dict, seed: int, progr
                 max_length=MAX_TOKENS,
                 return_tensors="pt",
             )
-            hidden = net.encoder(**enc).last_hidden_state
-            mask = enc["attention_mask"].unsqueeze(-1).to(hidden.dtype)
-            pooled[k : k + 256] = (hidden * mask).sum(1) / mask.sum(1).clamp(min=1.0)
+            pooled[k : k + 256] = _mean_pooled(net.encoder, enc)
     row = {t: i for i, t in enumerate(distinct)}
     X = pooled[torch.tensor([row[t] for t in texts])]
     opt = torch.optim.AdamW(net.heads.parameters(), lr=1e-2, weight_decay=0.01)

@@ -59,10 +59,13 @@ def prompt_token_ids(tokenizer, req: llm_pb2.GenerateRequest) -> list[int]:
     return list(tokenizer(req.prompt)["input_ids"])
 
 
-def checked_output(node, text: str, source: str) -> str:
+def checked_output(node, text: str, source: str, cut_off: bool = False) -> str:
     """A remote backend's answer held to the constraint: compacted JSON if that is what the
-    endpoint sent with spaces or escapes, else a BackendError."""
+    endpoint sent with spaces or escapes; one cut off by its token budget finished as the
+    transformers backend finishes it; else a BackendError."""
     text = text.strip()
+    if cut_off and node is not None:
+        text = constrained.finish(node, text) or text
     if node is None or constrained.accepts(node, text):
         return text
     try:

@@ -74,7 +74,7 @@ class OpenAIBackend:
         except (KeyError, IndexError, TypeError):
             raise BackendError(f"{self.base_url}: unexpected answer {str(data)[:200]}") from None
         if node is not None:
-            text = checked_output(node, text, self.base_url)
+            text = checked_output(node, text, self.base_url, cut_off=choice.get("finish_reason") == "length")
         usage = data.get("usage") or {}
         return llm_pb2.GenerateResponse(
             text=text,

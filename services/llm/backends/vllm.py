@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from ...common.pb import llm_pb2
-from ..constrained import finish, strict_schema
+from ..constrained import strict_schema
 from . import BackendError, checked_output, constraint_of, prompt_token_ids
 
 log = logging.getLogger(__name__)
@@ -144,9 +144,7 @@ class VllmBackend:
         comp = job.output.outputs[0]
         text = comp.text
         if node is not None:
-            if comp.finish_reason == "length":  # out of budget mid-document: ended as the transformers backend ends it
-                text = finish(node, text.strip()) or text
-            text = checked_output(node, text, "vllm")
+            text = checked_output(node, text, "vllm", cut_off=comp.finish_reason == "length")
         return llm_pb2.GenerateResponse(
             text=text,
             prompt_tokens=len(prompt),
