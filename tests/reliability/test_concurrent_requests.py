@@ -64,6 +64,10 @@ def stack(tmp_path_factory):
     try:
         for name in ("llm", "vision", "planner", "controller", "learner"):
             wait_serving(cfg.service(name).target, procs[name], timeout_s=180)
+        # the llm service loads (on a fresh clone: converts) its model after it first answers health;
+        # one token waits for that, so no burst below shares the two cores with it
+        with channel(cfg.llm.target) as ch:
+            llm_pb2_grpc.LlmStub(ch).Generate(llm_pb2.GenerateRequest(prompt="Hi", max_tokens=1), timeout=300)
         yield cfg, tmp
     finally:
         for p in procs.values():
