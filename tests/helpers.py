@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import gc
 import os
 import signal
 import socket
@@ -125,17 +126,29 @@ def burst(target: str, call: Callable[[grpc.Channel], str], n: int = 16) -> tupl
             except grpc.RpcError as exc:
                 codes.append(exc.code().name)
 
-    with ThreadPoolExecutor(n) as pool:
-        futures = [pool.submit(one, i) for i in range(n)]
-        while not all(f.done() for f in futures):
-            start = time.perf_counter()
-            status = health_status(target, timeout_s=5)
-            health_s.append(time.perf_counter() - start)
-            assert status == "SERVING", status
-            time.sleep(0.1)
-        for f in futures:
-            f.result()
+    # Late in a whole run this process holds gigabytes of earlier tests' objects; a full collection
+    # set off by the answers arriving would be charged to a health check. Frozen, they are not scanned.
+    gc.collect()
+    gc.freeze()
+    try:
+        with ThreadPoolExecutor(n) as pool:
+            futures = [pool.submit(one, i) for i in range(n)]
+            while not all(f.done() for f in futures):
+                start = time.perf_counter()
+                status = health_status(target, timeout_s=5)
+                health_s.append(time.perf_counter() - start)
+                assert status == "SERVING", status
+                time.sleep(0.1)
+            for f in futures:
+                f.result()
+    finally:
+        gc.unfreeze()
     return codes, health_s
+
+
+# A service whose health waited behind its work would answer after a whole request (seconds to
+# minutes here); on two loaded cores a free health thread still answers well within this.
+HEALTH_UNDER_LOAD_S = 2.0
 
 
 def tally(codes: list[str]) -> str:

@@ -125,6 +125,7 @@ def test_no_search_outlives_its_deadline(engine, backend):
     # they are not scanned; a planner service's heap is a fraction of this.
     gc.collect()
     gc.freeze()
+    before = _children()  # earlier tests' pools (joblib keeps its workers a while) are not this search's
     try:
         t0 = time.perf_counter()
         out = _plan(engine, backend, d, p, timeout_s=1.0)
@@ -133,7 +134,13 @@ def test_no_search_outlives_its_deadline(engine, backend):
         gc.unfreeze()
     assert took < 1.5, (backend, took, out.outcome)
     assert out.outcome in ("TIMEOUT", "PLAN"), out.reason
-    assert not [c for c in multiprocessing.active_children() if c.is_alive()]
+    assert not _children() - before, "a child process of the search outlived it"
+
+
+def _children() -> set[int]:
+    """This process's live multiprocessing children (Aries's servers are a pool that outlives any
+    one search by design; a killed one is replaced)."""
+    return {c.pid for c in multiprocessing.active_children() if c.is_alive()}
 
 
 def _cli(*args: str, timeout: int = 120) -> subprocess.CompletedProcess:

@@ -148,7 +148,7 @@ def fit_field_models_together(
     examples: Sequence[Example], kinds: Sequence[tuple[bool, bool]], seed: int = 0, C: float = 10.0, n_jobs: int = 2
 ) -> list[FieldModels]:
     """FieldModels for each (use_steps, step_structure), their regressions fitted in one pool of
-    n_jobs threads, the fields with the most values first: the object's regression alone takes
+    n_jobs processes, the fields with the most values first: the object's regression alone takes
     about as long as the rest of an input's together, so one pool keeps both cores busy."""
     from joblib import Parallel, delayed
     from scipy.sparse import hstack
@@ -170,8 +170,9 @@ def fit_field_models_together(
 
     jobs = sorted(((d, f) for d in range(len(kinds)) for f in FIELDS), key=lambda j: -len(set(labels[j[1]])))
     fitted: dict[int, dict] = {d: {} for d in range(len(kinds))}
-    # processes: lbfgs on sparse matrices holds the GIL for much of its time, so threads barely overlap
-    for d, f, model in Parallel(n_jobs=n_jobs)(
+    # processes: lbfgs on sparse matrices holds the GIL for much of its time, so threads barely overlap.
+    # joblib keeps its workers for the next call; there is none soon, so they leave once idle a while.
+    for d, f, model in Parallel(n_jobs=n_jobs, backend="loky", idle_worker_timeout=20)(
         delayed(_fit_field)(d, f, designs[d][1], labels[f], C, seed) for d, f in jobs
     ):
         fitted[d][f] = model

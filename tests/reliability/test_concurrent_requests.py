@@ -28,6 +28,7 @@ from htnlift.sim.render import Renderer
 
 from ..alfred import ALFRED_ROOT, VALID_SEEN, first_of, needs_alfred, world_of
 from ..helpers import (
+    HEALTH_UNDER_LOAD_S,
     burst,
     ensure_trained_parser,
     publish_until_mapped,
@@ -96,7 +97,7 @@ def test_vision_full_maps(stack, measured):
 
     codes, health_s = burst(cfg.vision.target, full_map)
     assert len(codes) == BURST and set(codes) <= {"OK", "RESOURCE_EXHAUSTED"}, codes
-    assert max(health_s, default=0) < 1.0, health_s
+    assert max(health_s, default=0) < HEALTH_UNDER_LOAD_S, health_s
     measured(
         f"16 concurrent full-map GetMap requests ({len(whole.data) / 1e6:.1f} MB each)",
         f"{tally(codes)}; health answered in at most {max(health_s, default=0) * 1000:.0f} ms",
@@ -122,7 +123,7 @@ def test_controller_longest_episodes(stack, measured):
     codes, health_s = burst(cfg.controller.target, longest_episode)
     assert len(codes) == BURST and "RESOURCE_EXHAUSTED" in codes, codes
     assert set(codes) <= {"OK", "RESOURCE_EXHAUSTED", "DEADLINE_EXCEEDED"}, codes
-    assert max(health_s) < 1.0, health_s
+    assert max(health_s) < HEALTH_UNDER_LOAD_S, health_s
     # the callers that gave up stop their episodes: the controller is free again within seconds
     stub = controller_pb2_grpc.ControllerStub(channel(cfg.controller.target))
     short = controller_pb2.RunEpisodeRequest(
@@ -160,7 +161,7 @@ def test_llm_longest_generations(stack, measured):
     codes, health_s = burst(cfg.llm.target, longest_generation)
     assert len(codes) == BURST and "RESOURCE_EXHAUSTED" in codes, codes
     assert set(codes) <= {"OK", "RESOURCE_EXHAUSTED"}, codes
-    assert max(health_s) < 1.0, health_s
+    assert max(health_s) < HEALTH_UNDER_LOAD_S, health_s
     with channel(cfg.llm.target) as ch:
         honest = llm_pb2_grpc.LlmStub(ch).ParseInstruction(
             llm_pb2.ParseInstructionRequest(goal="Put a clean apple in the fridge."), timeout=60
@@ -183,14 +184,14 @@ def test_learner_whole_train_jobs(stack, measured):
     codes, health_s = burst(cfg.learner.target, whole_train)
     # one job runs; every other caller is told at once that one is running
     assert codes.count("OK") == 1 and codes.count("RESOURCE_EXHAUSTED") == BURST - 1, codes
-    assert max(health_s, default=0) < 1.0, health_s
+    assert max(health_s, default=0) < HEALTH_UNDER_LOAD_S, health_s
     busy_health: list[float] = []
     for _ in range(20):  # while the job learns, on both cores
         start = time.perf_counter()
         assert health_status(cfg.learner.target, timeout_s=5) == "SERVING"
         busy_health.append(time.perf_counter() - start)
         time.sleep(0.1)
-    assert max(busy_health) < 1.0, busy_health
+    assert max(busy_health) < HEALTH_UNDER_LOAD_S, busy_health
     measured(
         "16 concurrent Learn requests over the whole train split",
         f"{tally(codes)}; health at most {max(health_s + busy_health) * 1000:.0f} ms while the job runs",
