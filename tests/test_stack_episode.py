@@ -23,7 +23,7 @@ from .alfred import ALFRED_ROOT, VALID_SEEN, needs_alfred
 from .helpers import ensure_trained_parser, spawn, stop, wait_serving, write_stack_config
 
 pytestmark = [needs_alfred, pytest.mark.timeout(1200)]  # the first run trains the parser (minutes)
-EPISODES = 3
+EPISODES = 20  # issue 18: an episode is the same function of its inputs both ways, for 20 of them
 DOMAINS = load_config(None).resolve(load_config(None).planner.domains)
 
 
@@ -172,9 +172,9 @@ def test_a_service_killed_mid_episode_ends_it_with_a_report(stack, expected, ser
 
 def test_eval_in_worker_processes_gives_the_same_episodes_as_one_process(tmp_path):
     """`htnlift eval --workers 2`: each worker process has its own in-process stack; the reports,
-    every action included, are those of one process, in the same order. Every process has the
-    same hash seed: an episode still depends on it (which of two like objects is taken, issue 18),
-    which this test found and which is not what it measures."""
+    every action included, are those of one process, in the same order. The two runs have
+    different hash seeds: nothing in an episode may depend on the order of a set of strings (the
+    in-process planner's joins once did, and took one butter knife or the other)."""
     import subprocess
     import sys
 
@@ -191,7 +191,7 @@ def test_eval_in_worker_processes_gives_the_same_episodes_as_one_process(tmp_pat
             capture_output=True,
             text=True,
             timeout=900,
-            env=clean_env(PYTHONHASHSEED="0"),  # inherited by the spawned workers
+            env=clean_env(PYTHONHASHSEED=str(workers)),  # inherited by the spawned workers
         )
         assert p.returncode == 0, p.stderr[-2000:]
         logs[workers] = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]

@@ -149,6 +149,37 @@ class _Var:
         return f"_{self.type}{self.id}"
 
 
+class _State:
+    """The facts that hold: a set to test them, and per predicate a tuple of its facts to join
+    with. The tuples' order is fixed (sorted at the start, then kept, additions sorted at the
+    end), so which of two like objects the search binds first never depends on string hashing,
+    as iterating the set would."""
+
+    __slots__ = ("facts", "by_pred")
+
+    def __init__(self, facts: frozenset, by_pred: dict[str, tuple]):
+        self.facts, self.by_pred = facts, by_pred
+
+    @classmethod
+    def of(cls, init) -> _State:
+        by_pred: dict[str, list] = {}
+        for fact in sorted(set(init)):
+            by_pred.setdefault(fact[0], []).append(fact)
+        return cls(frozenset(init), {k: tuple(v) for k, v in by_pred.items()})
+
+    def __contains__(self, fact: tuple) -> bool:
+        return fact in self.facts
+
+    def after(self, dels: set, adds: set) -> _State:
+        facts = (self.facts - dels) | adds
+        by_pred = dict(self.by_pred)
+        for pred in {f[0] for f in dels} | {f[0] for f in adds}:
+            kept = tuple(f for f in self.by_pred.get(pred, ()) if f in facts)
+            new = sorted(f for f in adds if f[0] == pred and f not in self.facts)
+            by_pred[pred] = kept + tuple(new)
+        return _State(facts, by_pred)
+
+
 class Search:
     def __init__(self, comp: Compiled, objects: list[tuple[str, str]], init, goals, deadline: float):
         self.c = comp
@@ -160,7 +191,7 @@ class Search:
         self.goals = goals
         self.deadline = deadline
         self.expansions = 0
-        self.state0 = frozenset(init)
+        self.state0 = _State.of(init)
 
     # -- bindings ----------------------------------------------------------------------------
     @staticmethod
@@ -172,7 +203,7 @@ class Search:
     def _fits(self, obj: str, var: _Var) -> bool:
         return var.type in self.types.get(obj, ())
 
-    def _holds(self, f: tuple, env: dict, b: dict, state: frozenset) -> bool:
+    def _holds(self, f: tuple, env: dict, b: dict, state: _State) -> bool:
         k = f[0]
         if k == "and":
             return all(self._holds(g, env, b, state) for g in f[1])
@@ -186,7 +217,7 @@ class Search:
             return self._val(env.get(f[1], f[1]), b) == self._val(env.get(f[2], f[2]), b)
         return k == "true"
 
-    def _bindings(self, f: tuple, env: dict, b: dict, state: frozenset):
+    def _bindings(self, f: tuple, env: dict, b: dict, state: _State):
         """Every extension of b under which f holds: positive atoms joined with the state,
         then what is still open and needed enumerated by type."""
         atoms = [g for g in (f[1] if f[0] == "and" else [f]) if g[0] == "atom"]
@@ -202,9 +233,9 @@ class Search:
                 if (pred, *vals) in state:
                     yield from join(i + 1, b)
                 return
-            for fact in state:
+            for fact in state.by_pred.get(pred, ()):
                 self._tick()
-                if fact[0] != pred or len(fact) != len(vals) + 1:
+                if len(fact) != len(vals) + 1:
                     continue
                 nb = b
                 ok = True
@@ -225,7 +256,7 @@ class Search:
         atoms.sort(key=lambda g: sum(isinstance(self._val(env.get(r, r), b), _Var) for r in g[2]))
         yield from join(0, b)
 
-    def _close(self, rest: list, env: dict, b: dict, state: frozenset):
+    def _close(self, rest: list, env: dict, b: dict, state: _State):
         open_vars = []
         for g in rest:
             for v in _refs(g):
@@ -296,7 +327,7 @@ class Search:
                     genv = {f"?{p}": a for (p, _t), a in zip(act.params, g)}
                     dels = {(p, *(genv.get(x, x) for x in xs)) for p, xs in act.dele}
                     adds = {(p, *(genv.get(x, x) for x in xs)) for p, xs in act.add}
-                    new_state = (state - dels) | adds
+                    new_state = state.after(dels, adds)
                     idx = len(nodes)
                     nodes.append(TreeNode(name, g))
                     nodes[parent].children.append(idx)
