@@ -295,3 +295,16 @@ def test_an_instruction_of_ones_own_is_scored_against_its_parsed_goal(stack):
     assert not other.success and other.truth["parent"] == "Fridge"
     unparsed = score_episode(traj, 1, world, agent, dataclasses.replace(out, goal=None), 1.0, goal_of_instruction=True)
     assert not unparsed.success and unparsed.failure_stage == "language"
+
+
+def test_exploration_keeps_half_the_failure_budget_for_the_task(stack):
+    """In this valid_seen episode the explorer bumped into unmapped furniture ten times, which
+    ended the episode before its goal was parsed; it stops at half the budget and goes on."""
+    from htnlift.controller.acting import exploration_failures
+
+    traj = next(t for t in valid_seen() if "trial_T20190907_074425_330493" in t.path)
+    limits = EpisodeLimits()
+    report = run_scored_episode(traj, 0, knowledge(), stack.make_runtime, limits)
+    bumps = [a for a in report.actions if a["target"] == "explore" and not a["success"]]
+    assert len(bumps) == exploration_failures(limits) == 5
+    assert "spent exploring" not in report.reason and report.goal  # parsed, with the map it had

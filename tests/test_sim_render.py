@@ -104,10 +104,25 @@ def test_agent_interface_hides_the_world():
     assert obs.success and obs.depth is None and obs.step == 1
 
 
-def test_topdown_picture():
+def test_topdown_picture_labels_the_plans_objects_and_has_a_legend():
+    from htnlift.sim.render import PLAN_BGR, RECEPTACLE_BGR, _legend
+
     w = world_of(first_of("pick_and_place_simple"))
-    img = topdown(w, path=[(w.state.agent.x, w.state.agent.z), (w.state.agent.x + 0.5, w.state.agent.z)])
-    assert img.ndim == 3 and img.shape[2] == 3 and img.shape[0] > 50 and (img != 255).any()
+    path = [(w.state.agent.x, w.state.agent.z), (w.state.agent.x + 0.5, w.state.agent.z)]
+    plain = topdown(w, path=path)
+    assert plain.ndim == 3 and plain.shape[2] == 3 and plain.shape[0] > 50 and (plain != 255).any()
+
+    def pixels(img, bgr) -> int:
+        return int((img == np.array(bgr, np.uint8)).all(-1).sum())
+
+    assert pixels(plain, PLAN_BGR) == 0
+    legend = _legend(plain.shape[1], with_plan=False)  # under the map, a swatch (13 x 11 inside its border) per colour
+    assert (plain[-len(legend) :] == legend).all() and pixels(legend, RECEPTACLE_BGR) >= 143
+    obj = next(o for o in w.state.objects.values() if not o.static)
+    labelled = topdown(w, path=path, labels={"Thing_0": (obj.pos[0], obj.pos[2])})
+    with_plan = _legend(plain.shape[1], with_plan=True)
+    assert (labelled[-len(with_plan) :] == with_plan).all() and pixels(with_plan, PLAN_BGR) >= 143
+    assert pixels(labelled[: -len(with_plan)], PLAN_BGR) > 60  # the ring and the name on the map
 
 
 def test_topdown_command(tmp_path):

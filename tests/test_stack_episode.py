@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import threading
 import time
+from collections import Counter
 from pathlib import Path
 
 import grpc
@@ -170,6 +171,25 @@ def test_a_service_killed_mid_episode_ends_it_with_a_report(stack, expected, ser
     )
 
 
+def test_failure_causes_name_what_went_wrong_in_words_shared_by_like_failures():
+    from htnlift.evaluation.episodes import EpisodeReport, cause_of
+
+    def report(stage: str, reason: str, **kw) -> EpisodeReport:
+        return EpisodeReport(
+            "e", "t", 0, "pick_and_place_simple", "i", False, 0.0, 0.0, 0.0, stage, reason, 9, 0, 9, **kw
+        )
+
+    truth = {"task_type": "pick_and_place_simple", "object": "Apple", "parent": "Fridge", "sliced": False}
+    wrong = dict(truth, object="Tomato", parent="Sink")
+    assert cause_of(report("language", "plan executed", goal=wrong, truth=truth)) == "wrong object, parent"
+    assert cause_of(report("language", "no goal parsed", truth=truth)) == "no goal: no goal parsed"
+    a = cause_of(report("control", "could not reach Fridge_21 (2.88 m away)"))
+    b = cause_of(report("control", "could not reach Microwave_3 (1.5 m away)"))
+    assert a == b == "could not reach <object> (N m away)"
+    ran = report("planning", "plan executed", plan=[["PickupObject", ["Apple_0"]]])
+    assert cause_of(ran) == "the plan ran and missed the goal"
+
+
 def test_eval_in_worker_processes_gives_the_same_episodes_as_one_process(tmp_path):
     """`htnlift eval --workers 2`: each worker process has its own in-process stack; the reports,
     every action included, are those of one process, in the same order. The two runs have
@@ -195,7 +215,12 @@ def test_eval_in_worker_processes_gives_the_same_episodes_as_one_process(tmp_pat
         )
         assert p.returncode == 0, p.stderr[-2000:]
         logs[workers] = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
-        assert json.loads((out / "summary.json").read_text())["workers"] == workers
+        summary = json.loads((out / "summary.json").read_text())
+        assert summary["workers"] == workers
+        failed = [r for r in logs[workers] if not r["success"]]
+        causes = summary["failure_causes"]  # every failed episode has one cause, under its stage
+        assert {s: sum(c.values()) for s, c in causes.items()} == dict(Counter(r["failure_stage"] for r in failed))
+        assert ("## Causes, by stage" in (out / "report.md").read_text()) == bool(failed)
     assert len(logs[1]) == 4
     drop = ("seconds",)  # wall-clock time is the only thing allowed to differ
     assert [{k: v for k, v in r.items() if k not in drop} for r in logs[2]] == [

@@ -50,6 +50,7 @@ class EpisodeOutcome:
     plan_completed: bool = False
     mapped_classes: set[str] = field(default_factory=set)
     path: list[tuple[float, float]] = field(default_factory=list)
+    plan_objects: dict[str, tuple[float, float]] = field(default_factory=dict)  # the plan's objects, mapped (x, z)
     seconds: dict[str, float] = field(default_factory=dict)
     replans: int = 0
     fault: str = ""  # the service whose failure ended the episode ("" when none did)
@@ -102,6 +103,17 @@ class Actor:
         return obs
 
 
+class ExplorationStopped(Exception):
+    """Exploration spent its share of the failure budget: the task goes on with the map so far."""
+
+
+def exploration_failures(limits: EpisodeLimits) -> int:
+    """Failed actions exploration may spend: half the episode's, the rest kept for the task.
+    Bumping into unmapped furniture is exploration's own failure; spending the whole budget on it
+    ended episodes that had mapped what their goal needed."""
+    return limits.max_failures // 2
+
+
 class ExploringView:
     """The map view exploration writes to, with the episode's budgets and records applied."""
 
@@ -122,6 +134,8 @@ class ExploringView:
             raise BudgetExceeded(f"step budget of {a.limits.max_steps} spent exploring")
         if a.agent.failures >= a.limits.max_failures:
             raise BudgetExceeded(f"failure budget of {a.limits.max_failures} spent exploring")
+        if a.agent.failures >= exploration_failures(a.limits):
+            raise ExplorationStopped(f"{a.agent.failures} failed actions while exploring")
         if a.limits.cancelled():
             raise EpisodeCancelled()
 

@@ -16,7 +16,16 @@ from dataclasses import dataclass
 
 from ..common.contracts import Agent, Instruction, InstructionError, Language, MapView, Planner, ServiceError
 from ..common.goal import FormalGoal
-from .acting import ActionRecord, Actor, BudgetExceeded, EpisodeLimits, EpisodeOutcome, ExploringView, StepFailed
+from .acting import (
+    ActionRecord,
+    Actor,
+    BudgetExceeded,
+    EpisodeLimits,
+    EpisodeOutcome,
+    ExplorationStopped,
+    ExploringView,
+    StepFailed,
+)
 from .approach import Approach
 from .belief import Belief, grounding_classes
 from .execution import Execution
@@ -75,7 +84,10 @@ class EpisodeRunner:
         try:
             t = time.perf_counter()
             out.stage = "vision"
-            explore(self.limits.explore, self.agent, ExploringView(self.actor), self.limits.explore_steps)
+            try:
+                explore(self.limits.explore, self.agent, ExploringView(self.actor), self.limits.explore_steps)
+            except ExplorationStopped as stopped:
+                self.on_event("explored", {"stopped": str(stopped)})
             out.seconds["explore"] = round(time.perf_counter() - t, 2)
             t = time.perf_counter()
             inventory = self.inventory()
@@ -133,5 +145,10 @@ class EpisodeRunner:
             self.out.reason = f"planner: {out.outcome} {out.reason}".strip()
             return None
         self.out.plan = list(out.steps)
+        for _action, args in out.steps:  # where the map put them, for the picture of the episode
+            for a in args:
+                o = self.belief.objects.get(a)
+                if o is not None:
+                    self.out.plan_objects.setdefault(a, (round(o.x, 2), round(o.z, 2)))
         self.on_event("plan", {"steps": len(out.steps)})
         return list(out.steps)

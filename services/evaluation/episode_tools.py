@@ -222,4 +222,8 @@ def _draw(traj, report: EpisodeReport, config, png: Path) -> None:
 
     world = world_for(Path(traj.path), config)
     png.parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(png), topdown(world, path=[tuple(p) for p in report.path]))
+    picture = topdown(
+        world, path=[tuple(p) for p in report.path], labels={k: tuple(v) for k, v in report.plan_objects.items()}
+    )
+    if not cv2.imwrite(str(png), picture):
+        raise OSError(f"could not write the picture {png}")

@@ -12,6 +12,7 @@ services and calls it on the simulated world afterwards."""
 from __future__ import annotations
 
 import json
+import re
 import time
 from collections import Counter, defaultdict
 from dataclasses import asdict, dataclass, field
@@ -25,6 +26,7 @@ from ..sim.oracle import Oracle
 from ..sim.world import World
 
 STAGES = ("language", "vision", "planning", "control", "none")
+CAUSES_SHOWN = 6  # per stage in report.md; summary.json has them all
 
 
 @dataclass
@@ -49,6 +51,7 @@ class EpisodeReport:
     actions: list = field(default_factory=list)
     seconds: float = 0.0
     path: list = field(default_factory=list)
+    plan_objects: dict = field(default_factory=dict)  # each object the plan names: where the map put it, [x, z]
     # "trajectory": judged against the trajectory's goal (pddl_params); "instruction": against
     # the goal parsed from an instruction of the user's own, the only formal goal it has
     scored_against: str = "trajectory"
@@ -125,6 +128,7 @@ def score_episode(
         actions=[asdict(a) for a in out.actions],
         seconds=round(seconds, 2),
         path=out.path,
+        plan_objects={k: list(v) for k, v in out.plan_objects.items()},
         scored_against="instruction" if goal_of_instruction else "trajectory",
     )
 
@@ -139,6 +143,22 @@ def episodes_of(trajs, limit: int | None = None) -> list[tuple[object, int]]:
         stride = len(eps) / limit  # evenly spread over the split, so every task type is in
         eps = [eps[int(i * stride)] for i in range(limit)]
     return eps
+
+
+_OBJECT_ID = re.compile(r"\b[A-Z][A-Za-z]*_\d+(?:\|[A-Za-z]+)?")
+_NUMBER = re.compile(r"\d+(?:\.\d+)?")
+
+
+def cause_of(r: EpisodeReport) -> str:
+    """What went wrong in a failed episode, in words shared by like failures (object names and
+    figures taken out): for language, which of the goal's fields were wrong."""
+    if r.failure_stage == "language" and r.goal:
+        wrong = [f for f in r.truth if r.goal.get(f) != r.truth.get(f)]
+        return "wrong " + ", ".join(wrong) if wrong else "a goal of the wrong shape"
+    if r.failure_stage == "planning" and r.plan and r.reason == "plan executed":
+        return "the plan ran and missed the goal"
+    reason = r.reason if r.failure_stage != "language" else f"no goal: {r.reason}"
+    return _NUMBER.sub("N", _OBJECT_ID.sub("<object>", reason))[:100]
 
 
 def summarize(reports: list[EpisodeReport], seconds: float) -> dict:
@@ -167,6 +187,11 @@ def summarize(reports: list[EpisodeReport], seconds: float) -> dict:
             for t, rs in sorted(by_type.items())
         },
         "failure_stage": {s: stages.get(s, 0) for s in STAGES},
+        "failure_causes": {
+            s: dict(Counter(cause_of(r) for r in reports if r.failure_stage == s).most_common())
+            for s in STAGES
+            if s != "none" and stages.get(s)
+        },
         "episodes_per_hour": round(n / seconds * 3600, 1) if seconds > 0 else None,
         "mean_steps": mean(r.steps for r in reports),
         "seconds": round(seconds, 1),
@@ -222,6 +247,12 @@ def write_report(report_dir: Path, summary: dict, reports: list[EpisodeReport], 
         lines.append(f"| {t} | {v['episodes']} | {v['success_rate']:.1%} | {v['goal_condition_rate']:.1%} |")
     lines += ["", "## Where failed episodes went wrong first", "", "| stage | episodes |", "| --- | ---: |"]
     lines += [f"| {s} | {n} |" for s, n in summary["failure_stage"].items()]
+    causes = summary.get("failure_causes", {})
+    if causes:
+        lines += ["", "## Causes, by stage (the most common of each)", "", "| stage | cause | episodes |"]
+        lines += ["| --- | --- | ---: |"]
+        for s, counted in causes.items():
+            lines += [f"| {s} | {c.replace('|', '/')} | {n} |" for c, n in list(counted.items())[:CAUSES_SHOWN]]
     lines += ["", "![by task type](by_task_type.png)", "", "Per-episode logs: `episodes.jsonl`.", ""]
     (report_dir / "report.md").write_text("\n".join(lines))
     _bars(summary, report_dir / "by_task_type.png")

@@ -197,11 +197,21 @@ class Renderer:
         return self.last
 
 
+WALL_BGR, REACHABLE_BGR = (90, 90, 90), (235, 235, 235)
+RECEPTACLE_BGR, OPENABLE_BGR, OBJECT_BGR = (180, 220, 250), (150, 200, 150), (40, 90, 220)
+PATH_BGR, AGENT_BGR, PLAN_BGR = (200, 60, 60), (200, 40, 40), (0, 150, 0)
+
+
 def topdown(
-    world: World, path: list[tuple[float, float]] | None = None, px_per_m: int = 60, walls: list[Box] | None = None
+    world: World,
+    path: list[tuple[float, float]] | None = None,
+    px_per_m: int = 60,
+    walls: list[Box] | None = None,
+    labels: dict[str, tuple[float, float]] | None = None,
 ) -> np.ndarray:
     """A BGR picture of the scene from above: walls, reachable cells, receptacles, objects,
-    the agent and its path."""
+    the agent and its path; each of `labels` (a name and where it is, x and z) ringed and named;
+    a legend under it."""
     walls = walls if walls is not None else wall_boxes(world)
     xs = [b.lo[0] for b in walls] + [b.hi[0] for b in walls]
     zs = [b.lo[2] for b in walls] + [b.hi[2] for b in walls]
@@ -217,21 +227,57 @@ def topdown(
         cv2.rectangle(img, to_px(b.lo[0], b.hi[2]), to_px(b.hi[0], b.lo[2]), color, thickness)
 
     for cx, cz in world.know.reachable:
-        fill(Box((cx * GRID_M - 0.1, 0, cz * GRID_M - 0.1), (cx * GRID_M + 0.1, 0, cz * GRID_M + 0.1)), (235, 235, 235))
+        fill(Box((cx * GRID_M - 0.1, 0, cz * GRID_M - 0.1), (cx * GRID_M + 0.1, 0, cz * GRID_M + 0.1)), REACHABLE_BGR)
     for b in walls:
-        fill(b, (90, 90, 90))
+        fill(b, WALL_BGR)
     for o in world.state.objects.values():
         if o.static and o.receptacle:
-            fill(o.box, (180, 220, 250) if not o.openable else (150, 200, 150))
+            fill(o.box, RECEPTACLE_BGR if not o.openable else OPENABLE_BGR)
             fill(o.box, (60, 60, 60), 1)
     for o in world.state.objects.values():
         if not o.static and not world.hidden(o):
-            cv2.circle(img, to_px(o.pos[0], o.pos[2]), 3, (40, 90, 220), -1)
+            cv2.circle(img, to_px(o.pos[0], o.pos[2]), 3, OBJECT_BGR, -1)
     if path and len(path) > 1:
-        cv2.polylines(img, [np.array([to_px(x, z) for x, z in path], np.int32)], False, (200, 60, 60), 2)
+        cv2.polylines(img, [np.array([to_px(x, z) for x, z in path], np.int32)], False, PATH_BGR, 2)
     a = world.state.agent
     r = math.radians(a.rotation)
     tip = to_px(a.x + 0.25 * math.sin(r), a.z + 0.25 * math.cos(r))
-    cv2.circle(img, to_px(a.x, a.z), 7, (200, 40, 40), -1)
-    cv2.line(img, to_px(a.x, a.z), tip, (200, 40, 40), 3)
-    return img
+    cv2.circle(img, to_px(a.x, a.z), 7, AGENT_BGR, -1)
+    cv2.line(img, to_px(a.x, a.z), tip, AGENT_BGR, 3)
+    for name, (x, z) in sorted((labels or {}).items()):
+        u, v = to_px(x, z)
+        cv2.circle(img, (u, v), 8, PLAN_BGR, 2)
+        cv2.putText(img, name, (u + 10, v + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, PLAN_BGR, 1, cv2.LINE_AA)
+    return np.vstack([img, _legend(Wp, bool(labels))])
+
+
+def _legend(width: int, with_plan: bool) -> np.ndarray:
+    """Rows of swatches and what they mean, as wide as the map (wrapped to fit)."""
+    entries = [
+        ("wall", WALL_BGR),
+        ("reachable", REACHABLE_BGR),
+        ("receptacle", RECEPTACLE_BGR),
+        ("openable", OPENABLE_BGR),
+        ("object", OBJECT_BGR),
+        ("path", PATH_BGR),
+        ("agent", AGENT_BGR),
+    ] + ([("plan's objects, as mapped", PLAN_BGR)] if with_plan else [])
+    font, scale = cv2.FONT_HERSHEY_SIMPLEX, 0.4
+    rows: list[list[tuple[str, tuple, int]]] = [[]]
+    used = 0
+    for text, color in entries:
+        w = 22 + cv2.getTextSize(text, font, scale, 1)[0][0] + 12
+        if rows[-1] and used + w > width:
+            rows.append([])
+            used = 0
+        rows[-1].append((text, color, w))
+        used += w
+    panel = np.full((18 * len(rows) + 6, width, 3), 255, np.uint8)
+    for i, row in enumerate(rows):
+        u, v = 4, 16 + 18 * i
+        for text, color, w in row:
+            cv2.rectangle(panel, (u, v - 10), (u + 14, v + 2), color, -1)
+            cv2.rectangle(panel, (u, v - 10), (u + 14, v + 2), (60, 60, 60), 1)
+            cv2.putText(panel, text, (u + 20, v), font, scale, (30, 30, 30), 1, cv2.LINE_AA)
+            u += w
+    return panel
