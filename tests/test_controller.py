@@ -308,3 +308,10 @@ def test_exploration_keeps_half_the_failure_budget_for_the_task(stack):
     bumps = [a for a in report.actions if a["target"] == "explore" and not a["success"]]
     assert len(bumps) == exploration_failures(limits) == 5
     assert "spent exploring" not in report.reason and report.goal  # parsed, with the map it had
+
+
+def test_a_failure_budget_of_one_is_not_spent_before_exploring():
+    from htnlift.controller.acting import exploration_failures
+
+    assert exploration_failures(EpisodeLimits(max_failures=1)) == 1
+    assert exploration_failures(EpisodeLimits(max_failures=0)) == 1  # the whole budget's check comes first

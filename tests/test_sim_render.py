@@ -180,3 +180,21 @@ def test_fixtures_inside_a_counters_bounding_box_are_drawn():
         if face(w, o, max_range=1.5):
             drawn += (r.render().instance_ids == r.instance_id(o.id)).sum() > 20
     assert drawn >= len(fixtures) / 2, (drawn, len(fixtures))  # on the counter's faces, not behind its box
+
+
+def test_picture_labels_from_a_report_keep_only_short_names_at_finite_places():
+    from htnlift.evaluation.episode_tools import MAX_LABELS, picture_labels
+
+    hostile = {
+        "Apple_0": [1.0, 2.5],
+        "": [0, 0],
+        "x" * 65: [0, 0],
+        "Nan_1": [float("nan"), 0],
+        "Far_1": [1e9, 0],
+        "Word_1": ["a", 0],
+        "Bool_1": [True, 0],
+        "Three_1": [1, 2, 3],
+    }
+    assert picture_labels(hostile) == {"Apple_0": (1.0, 2.5)}
+    assert picture_labels(["not", "a", "dict"]) == {}
+    assert len(picture_labels({f"O_{i}": [0, 0] for i in range(10_000)})) == MAX_LABELS

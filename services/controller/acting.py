@@ -110,8 +110,9 @@ class ExplorationStopped(Exception):
 def exploration_failures(limits: EpisodeLimits) -> int:
     """Failed actions exploration may spend: half the episode's, the rest kept for the task.
     Bumping into unmapped furniture is exploration's own failure; spending the whole budget on it
-    ended episodes that had mapped what their goal needed."""
-    return limits.max_failures // 2
+    ended episodes that had mapped what their goal needed. At least one: with a budget of one,
+    exploration must not stop before it has failed at all."""
+    return max(1, limits.max_failures // 2)
 
 
 class ExploringView:

@@ -214,6 +214,29 @@ def run_command(args, config) -> int:
     return 0 if report.success else 1
 
 
+MAX_LABELS = 32  # a plan names a handful of objects; more is not a plan's
+
+
+def picture_labels(plan_objects) -> dict[str, tuple[float, float]]:
+    """The plan's objects to name in the picture, from a report that may have come over an RPC:
+    only short names at finite positions within 100 m, at most MAX_LABELS; anything else is left out."""
+    import math
+
+    labels: dict[str, tuple[float, float]] = {}
+    if not isinstance(plan_objects, dict):
+        return labels
+    for name, xz in plan_objects.items():
+        if len(labels) >= MAX_LABELS:
+            break
+        if not (isinstance(name, str) and 0 < len(name) <= 64 and isinstance(xz, (list, tuple)) and len(xz) == 2):
+            continue
+        if all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and abs(v) <= 100 for v in xz
+        ):
+            labels[name] = (float(xz[0]), float(xz[1]))
+    return labels
+
+
 def _draw(traj, report: EpisodeReport, config, png: Path) -> None:
     import cv2
 
@@ -222,8 +245,6 @@ def _draw(traj, report: EpisodeReport, config, png: Path) -> None:
 
     world = world_for(Path(traj.path), config)
     png.parent.mkdir(parents=True, exist_ok=True)
-    picture = topdown(
-        world, path=[tuple(p) for p in report.path], labels={k: tuple(v) for k, v in report.plan_objects.items()}
-    )
+    picture = topdown(world, path=[tuple(p) for p in report.path], labels=picture_labels(report.plan_objects))
     if not cv2.imwrite(str(png), picture):
         raise OSError(f"could not write the picture {png}")

@@ -247,7 +247,9 @@ def topdown(
     for name, (x, z) in sorted((labels or {}).items()):
         u, v = to_px(x, z)
         cv2.circle(img, (u, v), 8, PLAN_BGR, 2)
-        cv2.putText(img, name, (u + 10, v + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, PLAN_BGR, 1, cv2.LINE_AA)
+        width = cv2.getTextSize(name, cv2.FONT_HERSHEY_SIMPLEX, 0.4, 1)[0][0]
+        left = u + 10 if u + 10 + width <= Wp else max(0, u - 10 - width)  # on the map, not off its edge
+        cv2.putText(img, name, (left, v + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, PLAN_BGR, 1, cv2.LINE_AA)
     return np.vstack([img, _legend(Wp, bool(labels))])
 
 
