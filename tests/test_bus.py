@@ -5,10 +5,13 @@ from __future__ import annotations
 import subprocess
 import sys
 import threading
+import time
 
 import numpy as np
+import pytest
 
-from htnlift.common.bus import Bus, camera_key
+from htnlift.common.bus import Bus, BusUnavailable, camera_key
+from htnlift.common.config import ConfigError
 from htnlift.common.messages import CameraFrame
 
 from .helpers import PROJECT_ROOT, clean_env, spawn, stop, wait_serving, wait_until
@@ -66,3 +69,43 @@ def test_liveliness_lists_who_is_up(stack_config, router, tmp_path):
             wait_until(lambda: "learner" not in {a.name for a in bus.alive()}, 15, "learner token gone")
     finally:
         stop(proc)
+
+
+def test_a_client_started_before_its_router_connects_once_it_is_up(stack_config, tmp_path):
+    """Services and their router start at once (make up, compose, a robot reconnecting): a
+    client retries its endpoints for bus.connect_timeout_s instead of exiting at once."""
+    path, cfg = stack_config
+    opened: list[Bus] = []
+    errors: list[BaseException] = []
+
+    def open_bus():
+        try:
+            opened.append(Bus(cfg.bus))
+        except BaseException as exc:  # noqa: BLE001 - reported by the assertion below
+            errors.append(exc)
+
+    opener = threading.Thread(target=open_bus)
+    opener.start()
+    time.sleep(1.5)  # the client's first tries find nothing
+    router = spawn(["router"], path, log=tmp_path / "router.log")
+    try:
+        opener.join(cfg.bus.connect_timeout_s + 5)
+        assert not errors, errors
+        assert opened, "the client did not connect"
+        opened[0].close()
+    finally:
+        stop(router)
+
+
+def test_no_router_is_a_clear_error_within_the_connect_timeout(stack_config):
+    _, cfg = stack_config
+    cfg.bus.connect_timeout_s = 1.0
+    t0 = time.monotonic()
+    with pytest.raises(
+        BusUnavailable, match=r"could not open the bus \(client mode, tcp/127\.0\.0\.1:\d+\) within 1 s"
+    ):
+        Bus(cfg.bus)
+    assert time.monotonic() - t0 < 5
+    cfg.bus.connect_timeout_s = float("nan")
+    with pytest.raises(ConfigError, match="bus.connect_timeout_s must be between 0 and 3600"):
+        Bus(cfg.bus)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import socket
 from collections.abc import Callable
@@ -28,6 +29,9 @@ from .config import BusConfig, ConfigError
 log = logging.getLogger(__name__)
 ROOT = "htnlift"
 RESERVED_ROBOT_NAMES = {"fleet", "svc"}
+MAX_CONNECT_TIMEOUT_S = 3600.0
+# Retry the connect endpoints soon and then every 2 s, until bus.connect_timeout_s is spent.
+CONNECT_RETRY = {"period_init_ms": 250, "period_max_ms": 2000, "period_increase_factor": 2}
 T = TypeVar("T")
 
 
@@ -66,6 +70,12 @@ def zenoh_config(cfg: BusConfig, mode: str | None = None, listen: list[str] | No
         conf.insert_json5("listen/endpoints", json.dumps(endpoints))
     if cfg.connect and (mode or cfg.mode) != "router":
         conf.insert_json5("connect/endpoints", json.dumps(cfg.connect))
+        if not (math.isfinite(cfg.connect_timeout_s) and 0 <= cfg.connect_timeout_s <= MAX_CONNECT_TIMEOUT_S):
+            raise ConfigError(
+                f"bus.connect_timeout_s must be between 0 and {MAX_CONNECT_TIMEOUT_S:g}, got {cfg.connect_timeout_s}"
+            )
+        conf.insert_json5("connect/timeout_ms", json.dumps(int(cfg.connect_timeout_s * 1000)))
+        conf.insert_json5("connect/retry", json.dumps(CONNECT_RETRY))
     tls: dict[str, str | bool] = {}
     if cfg.tls_ca_file:
         tls["root_ca_certificate"] = _pem(cfg.tls_ca_file)
@@ -93,6 +103,10 @@ def _pem(path: str) -> str:
     return str(p)
 
 
+class BusUnavailable(RuntimeError):
+    """The Zenoh session could not be opened: no router answered at the connect endpoints."""
+
+
 @dataclass(frozen=True)
 class AliveService:
     name: str
@@ -105,7 +119,15 @@ class Bus:
     def __init__(self, cfg: BusConfig) -> None:
         zenoh.init_log_from_env_or("error")
         self.cfg = cfg
-        self.session = zenoh.open(zenoh_config(cfg))
+        conf = zenoh_config(cfg)
+        try:
+            self.session = zenoh.open(conf)
+        except zenoh.ZError as exc:
+            where = ", ".join(cfg.connect) if cfg.mode != "router" else "its listen endpoints"
+            raise BusUnavailable(
+                f"could not open the bus ({cfg.mode} mode, {where}) within {cfg.connect_timeout_s:g} s"
+                f" (bus.connect_timeout_s): {str(exc).split(' at ')[0]}"
+            ) from None
         self._publishers: dict[str, Any] = {}
         self._handles: list[Any] = []
 

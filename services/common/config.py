@@ -35,6 +35,9 @@ class BusConfig:
     connect: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
     listen: list[str] = field(default_factory=list)
     multicast_scouting: bool = False  # off: a stack on one host must not join another's
+    # How long a client or peer keeps retrying its connect endpoints at start before it gives
+    # up (Zenoh's client default is one try: a service started beside its router lost the race).
+    connect_timeout_s: float = 10.0
     # Zenoh over TLS: endpoints tls/<host>:<port>; PEM files. The router listens with cert and
     # key; clients verify it with ca_file, and present their own cert and key when mutual.
     tls_ca_file: str = ""

@@ -19,16 +19,20 @@ from .contracts import ServiceError
 from .metrics import RPC_REQUESTS, RPC_SECONDS
 
 HEALTH_SERVICE = health.SERVICE_NAME
-MAX_MESSAGE_BYTES = 64 * 1024 * 1024  # a full semantic map (C+2 channels of 240 x 240) is about 7 MB
+MAX_MESSAGE_BYTES = 64 * 1024 * 1024  # a full semantic map (C+2 channels of 320 x 320) is about 12 MB
 MESSAGE_OPTIONS = [
     ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
     ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
 ]
 KEEPALIVE_MS = 30000  # channels ping an idle or long-waiting connection this often
 # a server takes those pings: by default it allows one per 5 minutes without data and answers a
-# third early one with GOAWAY ("too many pings"), which ends every call longer than a minute
+# third early one with GOAWAY ("too many pings"), which ends every call longer than a minute.
+# No strikes at all: while vLLM compiled on both cores for four minutes, the llm server sent
+# GOAWAY to a client pinging every 30 s and ended its first generation (pings read late on a
+# busy machine look early); answering a ping allocates nothing
 SERVER_KEEPALIVE = [
     ("grpc.http2.min_recv_ping_interval_without_data_ms", KEEPALIVE_MS // 2),
+    ("grpc.http2.max_ping_strikes", 0),
     ("grpc.keepalive_permit_without_calls", 1),
 ]
 # Servicer registrations: (add_XServicer_to_server, servicer, full service name)

@@ -9,8 +9,8 @@ import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from .bus import Bus, instance_id
-from .config import Config
+from .bus import Bus, BusUnavailable, instance_id
+from .config import Config, ConfigError
 from .logs import setup_logging
 from .metrics import DEPENDENCY_HEALTHY, SERVICE_INFO, start_metrics
 from .rpc import Registration, RpcServer, health_status
@@ -52,7 +52,11 @@ def run_service(spec: ServiceSpec, config: Config) -> int:
         signal.signal(sig, lambda signum, _frame: stopping.set())
 
     _metrics_server, metrics_port = start_metrics(svc_cfg.host, svc_cfg.metrics_port)
-    bus = Bus(config.bus)
+    try:
+        bus = Bus(config.bus)
+    except (BusUnavailable, ConfigError) as exc:  # exit with why; the supervisor restarts us
+        log.error("could not start", extra={"error": str(exc)})
+        return 1
     ctx = ServiceContext(spec.name, config, bus, log, stopping)
     try:
         server = RpcServer(spec.name, svc_cfg.host, svc_cfg.grpc_port, spec.build(ctx), workers=svc_cfg.workers)
