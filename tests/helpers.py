@@ -223,3 +223,24 @@ def publish_until_mapped(bus, stub, frame: Callable[[], object], timeout_s: floa
             return False
 
     wait_until(mapped, timeout_s, "a frame mapped", period_s=0.3)
+
+
+def wait_map_settled(stub, key, timeout_s: float = 20, quiet_s: float = 1.0) -> int:
+    """Wait until the vision service has taken in every frame in flight: its map's step count
+    unchanged for quiet_s (publish_until_mapped leaves frames queued, and each one integrated
+    adds obstacle votes). Returns the step count."""
+    from htnlift.common.pb import vision_pb2
+
+    def step() -> int:
+        return stub.GetMap(vision_pb2.GetMapRequest(key=key, channel="explored"), timeout=5).step
+
+    last, since = step(), time.monotonic()
+    deadline = since + timeout_s
+    while time.monotonic() < deadline:
+        time.sleep(0.2)
+        now = step()
+        if now != last:
+            last, since = now, time.monotonic()
+        elif time.monotonic() - since >= quiet_s:
+            return now
+    raise AssertionError(f"the map was still changing after {timeout_s} s (step {last})")

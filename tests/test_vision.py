@@ -16,9 +16,9 @@ from htnlift.common.messages import AgentPose, CameraFrame
 from htnlift.common.pb import vision_pb2, vision_pb2_grpc
 from htnlift.common.rpc import channel
 from htnlift.sim.render import Renderer
-from htnlift.vision.mapping import SemanticMap
+from htnlift.vision.mapping import MapSpec, SemanticMap
 
-from .alfred import ALFRED_ROOT, first_of, needs_alfred, world_of
+from .alfred import ALFRED_ROOT, first_of, needs_alfred, valid_seen, world_of
 from .helpers import publish_until_mapped, spawn, stop, wait_serving, write_stack_config
 
 pytestmark = needs_alfred
@@ -120,7 +120,7 @@ def test_frames_over_the_bus_reach_the_service(tmp_path):
             publish_until_mapped(bus, stub, frame, 15)
             resp = stub.GetMap(vision_pb2.GetMapRequest(key=key), timeout=5)
             grid = np.frombuffer(resp.data, np.uint8).reshape(len(resp.channels), resp.size, resp.size)
-            assert resp.size == 240 and grid[list(resp.channels).index("explored")].sum() > 100
+            assert resp.size == MapSpec().size and grid[list(resp.channels).index("explored")].sum() > 100
             inv = stub.GetInventory(vision_pb2.GetInventoryRequest(key=key), timeout=5)
             assert len(inv.scene.objects) >= 1
             stub.Reset(vision_pb2.ResetRequest(key=key), timeout=5)
@@ -129,3 +129,21 @@ def test_frames_over_the_bus_reach_the_service(tmp_path):
     finally:
         stop(proc)
         stop(router)
+
+
+@needs_alfred
+def test_the_map_covers_every_scene_from_its_start():
+    """The map is centred on the start pose: every object of each floor plan of valid_seen,
+    box and all, must fall inside it (FILM's 12 m left a living room's lamp off the map)."""
+    spec, half = MapSpec(), MapSpec().extent_m / 2
+    seen: set[str] = set()
+    for traj in valid_seen():
+        if traj.scene.floor_plan in seen:
+            continue
+        seen.add(traj.scene.floor_plan)
+        w = world_of(traj)
+        a = w.state.agent
+        for o in w.state.objects.values():
+            reach = max(abs(o.pos[0] - a.x), abs(o.pos[2] - a.z)) + max(o.size[0], o.size[2]) / 2
+            assert reach < half - spec.cell_m, f"{traj.scene.floor_plan}: {o.id} is {reach:.2f} m from the start"
+    assert len(seen) > 20

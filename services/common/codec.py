@@ -17,7 +17,7 @@ import numpy as np
 
 SCHEMA_VERSION = 1
 _NDARRAY_EXT = 1
-MAX_PAYLOAD_BYTES = 64 * 1024 * 1024  # a camera frame is ~1.5 MB, a full map snapshot ~7 MB
+MAX_PAYLOAD_BYTES = 64 * 1024 * 1024  # a camera frame is ~1.5 MB, a full map snapshot ~12 MB
 MAX_ARRAY_DIMS = 4
 _ARRAY_KINDS = "biuf"  # bool, signed, unsigned, float: never objects, strings or structured records
 _REGISTRY: dict[str, type] = {}

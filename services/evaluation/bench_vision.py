@@ -14,7 +14,7 @@ from ..common.alfred import load_ontology
 from ..sim.knowledge import load_split
 from ..sim.render import Renderer
 from ..sim.world import World
-from ..vision.mapping import SemanticMap
+from ..vision.mapping import MapSpec, SemanticMap
 
 COMMAND = "htnlift bench vision --out docs/vision.md"
 RANDOM_SAMPLE = 60  # random exploration is a baseline; its runs take the full budget, so a sample
@@ -122,7 +122,7 @@ def bench_vision(config, out: Path, episodes: int = 20) -> dict:
         f"{os.cpu_count()} cores; torch on {result['device']}.",
         "",
         f"One update projects a 300x300 z-depth frame with its instance segmentation into the "
-        f"{len(classes) + 2} x 240 x 240 map (5 cm cells). Frames rendered along the expert paths of {episodes} "
+        f"{len(classes) + 2} x {MapSpec().size} x {MapSpec().size} map (5 cm cells). Frames rendered along the expert paths of {episodes} "
         "valid_seen episodes; the time is the update alone.",
         "",
         "| frames | p50 | p95 | max |",

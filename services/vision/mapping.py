@@ -30,7 +30,9 @@ OBSTACLE_MIN_SHARE = 0.2
 
 @dataclass(frozen=True)
 class MapSpec:
-    size: int = 240  # M cells per side
+    # M cells per side: 16 m at 5 cm, centred on the start pose. 12 m (FILM's 240) left objects
+    # of 18 of 324 train trajectories (a living room's lamp, 6.6 m from the start) off the map
+    size: int = 320
     cell_m: float = 0.05
 
     @property

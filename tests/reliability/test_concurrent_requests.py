@@ -35,6 +35,7 @@ from ..helpers import (
     spawn,
     stop,
     tally,
+    wait_map_settled,
     wait_serving,
     wait_until,
     write_stack_config,
@@ -88,6 +89,7 @@ def test_vision_full_maps(stack, measured):
         publish_until_mapped(
             bus, stub, lambda: CameraFrame("burst", "e1", 1, pose, frame.depth, frame.instance_ids, {}), 20
         )
+        wait_map_settled(stub, key)
         whole = stub.GetMap(vision_pb2.GetMapRequest(key=key), timeout=10)
 
     def full_map(ch: grpc.Channel) -> str:  # every channel: the largest answer vision gives
