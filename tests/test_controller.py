@@ -21,7 +21,7 @@ from htnlift.sim.agent import AgentInterface
 from htnlift.vision.mapping import MapFeed, SemanticMap
 from htnlift.vision.segmentation import NoiseModel
 
-from .alfred import ALFRED_ROOT, first_of, knowledge, needs_alfred, valid_seen, world_of
+from .alfred import ALFRED_ROOT, by_class, first_of, knowledge, needs_alfred, valid_seen, world_of
 from .alfred import VALID_SEEN as VALID_SEEN_DIR
 
 pytestmark = [needs_alfred, pytest.mark.timeout(1200)]  # the first run trains the parser (minutes)
@@ -141,6 +141,41 @@ def test_small_targets_are_approached_in_line_with_a_heading():
     aligned = _aligned_cells(frame, (60, 60), 1.5, 1.5)
     assert aligned[frame.cell(1.5, 0.5)] and aligned[frame.cell(0.5, 1.5)]  # straight south and west of it
     assert not aligned[frame.cell(0.5, 0.5)]  # on the diagonal: out of view after a turn
+
+
+def test_a_slice_put_in_a_receptacle_is_looked_for_there_not_where_the_loaf_was():
+    """A cooled bread slice is taken back out of the fridge it was put in: the belief knows it is
+    there (a slice placeholder is the piece put there), and of the slices in view only one near
+    the fridge is it, not another slice of the loaf on the counter within reach."""
+    from htnlift.common.pb import common_pb2
+    from htnlift.controller.belief import Belief
+    from htnlift.controller.policy.interaction import SeenInstance, choose
+
+    belief = Belief(frozenset({"Fridge"}))
+    inventory = [
+        common_pb2.SceneObject(id="Bread_0", object_class="Bread", x=-0.56, y=1.0, z=5.93),
+        common_pb2.SceneObject(id="Fridge_21", object_class="Fridge", x=-0.52, y=0.86, z=3.82),
+        common_pb2.SceneObject(id="CounterTop_12", object_class="CounterTop", x=-0.3, y=0.9, z=4.97),
+    ]
+    belief.refresh(inventory)
+    assert belief.container_of("Bread_0|BreadSliced") is None
+    belief.acted("PickupObject", ("Bread_0|BreadSliced",))
+    belief.acted("PutObject", ("Bread_0|BreadSliced", "Fridge_21"))
+    belief.refresh(inventory)  # a fresh map still has the loaf's slices where they were cut
+    assert belief.container_of("Bread_0|BreadSliced").id == "Fridge_21"
+    cls, pos = belief.target_of("Bread_0|BreadSliced")
+    assert cls == "BreadSliced" and (pos[0], pos[2]) == (-0.52, 3.82)
+
+    def seen(x, z, distance):
+        none = np.zeros((0, 2))
+        return SeenInstance(1, "BreadSliced", (x, 1.0, z), (10, 10), 50, distance, none, none)
+
+    on_counter, in_fridge = seen(-0.6, 4.9, 0.9), seen(-0.35, 3.57, 1.2)
+    assert choose([on_counter], "BreadSliced", pos, max_distance=1.45) is on_counter  # nearest the target, no limit
+    assert choose([on_counter], "BreadSliced", pos, max_distance=1.45, within_m=1.0) is None
+    assert choose([on_counter, in_fridge], "BreadSliced", pos, max_distance=1.45, within_m=1.0) is in_fridge
+    belief.acted("PickupObject", ("Bread_0|BreadSliced",))
+    assert belief.container_of("Bread_0|BreadSliced") is None  # taken out: no longer there
 
 
 def test_search_prior_sends_the_agent_to_a_likely_receptacle():
@@ -336,3 +371,36 @@ def test_a_failure_budget_of_one_is_not_spent_before_exploring():
 
     assert exploration_failures(EpisodeLimits(max_failures=1)) == 1
     assert exploration_failures(EpisodeLimits(max_failures=0)) == 1  # the whole budget's check comes first
+
+
+def test_a_parse_the_searched_map_cannot_serve_gives_way_to_one_it_can(stack):
+    """Language that recovers: "cup" said of the only drinking vessel in a bedroom, a mug. The
+    first parse needs a Cup; none is mapped or found by the search, so the parse grounded in
+    what is mapped (a Mug) replaces it, the episode says so, and the trajectory's goal is met."""
+    from htnlift.evaluation.episodes import score_episode
+
+    traj = next(t for t in valid_seen() if "pick_and_place_simple-Mug-None-Dresser-311" in t.path)
+    world = world_of(traj)
+    assert not by_class(world, "Cup")
+    agent = AgentInterface(world)
+    events: list[tuple[str, dict]] = []
+    runner = EpisodeRunner(agent, stack.make_runtime(agent, "t"), EpisodeLimits(), lambda k, d: events.append((k, d)))
+    out = runner.run("Put the cup on the dresser.")
+    assert out.reparsed_from.get("object") == "Cup" and out.goal.object == "Mug"
+    assert ("reparsed", {"because": "the first parse needs what is not mapped", "changed": {"object": "Mug"}}) in events
+    report = score_episode(traj, 0, world, agent, out, 1.0)
+    assert report.success and report.reparsed_from["object"] == "Cup"
+
+
+def test_a_right_first_parse_replaced_for_want_of_its_classes_is_a_vision_failure():
+    """The map bent a right parse (the lamp it names was never mapped): the first stage that
+    went wrong is vision, not the language the replacement parse was scored on."""
+    from htnlift.controller.acting import EpisodeOutcome
+    from htnlift.evaluation.episodes import attribute
+
+    truth = FormalGoal("look_at_obj_in_light", "Statue", toggle="FloorLamp").fields()
+    out = EpisodeOutcome(goal=FormalGoal("pick_and_place_simple", "Statue", "CoffeeTable"), reparsed_from=truth)
+    assert attribute(out, truth, ["Statue", "FloorLamp"], success=False) == "vision"
+    wrong_first = dict(truth, toggle="DeskLamp")
+    out.reparsed_from = wrong_first
+    assert attribute(out, truth, ["Statue", "FloorLamp"], success=False) == "language"

@@ -12,6 +12,9 @@ from ..common.goal import FormalGoal
 from .policy.navigation import Navigator
 
 WIDE_BERTH_M = 0.3
+# last, a narrow berth: a fitted furniture box 0.14 m from floor the agent may stand on closes a
+# gap at the agent's own radius, and the 0.25 m moves cannot follow the field's way around it
+NARROW_BERTH_M = 0.05
 
 
 def _never() -> bool:
@@ -55,6 +58,9 @@ class EpisodeOutcome:
     seconds: dict[str, float] = field(default_factory=dict)
     replans: int = 0
     fault: str = ""  # the service whose failure ended the episode ("" when none did)
+    # the first parse's fields, when it needed what the searched map lacks and the parse
+    # grounded in what is mapped replaced it (empty when the first parse stood)
+    reparsed_from: dict[str, object] = field(default_factory=dict)
 
 
 class BudgetExceeded(Exception):
@@ -86,6 +92,9 @@ class Actor:
         # wide berth first: the floor near furniture is where moves are refused (a bump is a failure)
         self.wide_nav = Navigator(
             mapview.frame, collisions=self.nav.collisions, visited=self.nav.visited, radius_m=WIDE_BERTH_M
+        )
+        self.narrow_nav = Navigator(
+            mapview.frame, collisions=self.nav.collisions, visited=self.nav.visited, radius_m=NARROW_BERTH_M
         )
 
     def act(self, action: str, target: str = "", pixel=None):

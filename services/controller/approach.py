@@ -24,6 +24,17 @@ SMALL_TARGET_M = 0.6  # small target lies this near one of the four headings
 # same standpoint again sees the same occluder or the same empty patch of the map
 ELSEWHERE_M = 0.75
 MISSES_KEPT = 8  # standpoints remembered per target
+# when the target is not found from a standpoint beyond reach (the region around it could not
+# be reached, so the approach stopped within its slack), step straight toward it this many
+# times at most over floor the map shows free, then look again
+CLOSE_IN_STEPS = 3
+# a thing this controller put inside a receptacle rests at its middle, not at the near side it was
+# put through: to take it out again, step this near the receptacle's mapped position (a bread
+# slice in a fridge's bottom was 1.84 m from where the agent put it in, out of ALFRED's reach)
+PUT_INSIDE_REACH_M = 0.9
+# the piece looked for in a receptacle it was put in is one seen this near the receptacle's
+# mapped position: the other slices of a loaf, on the counter, are not it
+IN_CONTAINER_M = 1.0
 
 
 class Approach:
@@ -34,9 +45,9 @@ class Approach:
     def goto(self, sid: str) -> None:
         a = self.actor
         cls, pos = self.belief.target_of(sid)
-        o = self.belief.objects.get(sid.partition("|")[0])
+        o = self.belief.container_of(sid) or self.belief.objects.get(sid.partition("|")[0])
         mv = a.mapview
-        layer = mv.class_layer(o.object_class if o is not None else cls)
+        layer = mv.class_layer(o.object_class if o is not None else cls)  # a put thing is where its receptacle is
         r, c = mv.frame.cell(pos[0], pos[2])
         region = _component_near(layer, r, c) if layer.any() else np.zeros_like(layer)
         if not region.any():
@@ -50,43 +61,15 @@ class Approach:
         if (max(np.ptp(rr_), np.ptp(cc_)) + 1) * mv.frame.cell_m <= SMALL_TARGET_M:
             goals.insert(0, goal & _aligned_cells(mv.frame, layer.shape, pos[0], pos[2]))
         for _ in range(3):  # re-plan the path after bumping into things
-            obstacle, explored = mv.layers()
-            p = a.agent.last.pose
-            r0, c0 = mv.frame.cell(p.x, p.z)
-            speed = a.nav.speed(obstacle)
-            found = False
-            for nav in (a.wide_nav, a.nav):  # seen floor first, clear of furniture first
-                trav = nav.traversible(obstacle, (p.x, p.z), explored)
-                for g in goals:  # in line with the target first, then anywhere near it
-                    dist = nav.distance_field(trav, g, speed)
-                    if np.isfinite(dist[r0, c0]):
-                        goal, found = g, True
-                        break
-                if found:
-                    break
-            if not np.isfinite(dist[r0, c0]):  # then through unknown space
-                trav = a.nav.traversible(obstacle, (p.x, p.z))
-                dist = a.nav.distance_field(trav, goal, speed)
-            if not np.isfinite(dist[r0, c0]) and a.nav.boxed_in(trav, (p.x, p.z)):  # walled in by the map
-                trav = a.nav.traversible(obstacle, (p.x, p.z), relax_m=ESCAPE_M)
-                dist = a.nav.distance_field(trav, goal)
-            log.debug(
-                "goto %s: goal cells %d reachable %d, distance here %.2f",
-                sid,
-                int(goal.sum()),
-                int((goal & trav).sum()),
-                float(dist[r0, c0]) if mv.frame.inside(r0, c0) else -1,
-            )
             blocked = False
-            for _ in range(120):
+            for goal, trav, dist in self._fields(goals):
+                blocked = self._walk(sid, trav, dist)
                 p = a.agent.last.pose
-                act = a.nav.next_action(dist, trav, p.x, p.z, p.rotation)
-                if act is None:
+                rr, cc = mv.frame.cell(p.x, p.z)
+                if blocked or (mv.frame.inside(rr, cc) and goal[rr, cc]):
                     break
-                obs = a.act(act, sid)
-                if act == "MoveAhead" and not obs.success:
-                    blocked = True
-                    break
+                # stopped short of the goal: a field's way through a gap the 0.25 m moves cannot
+                # follow (a wide berth left the agent in a pocket); the next field may not
             if not blocked:
                 break
         p = a.agent.last.pose
@@ -96,6 +79,59 @@ class Approach:
             if d > radius_m + 0.5:
                 raise StepFailed(f"could not reach {sid} ({d:.2f} m away)")
         self.face(common_pb2.SceneObject(x=pos[0], y=pos[1], z=pos[2]))
+
+    def _fields(self, goals: list[np.ndarray]):
+        """(goal, traversible, distance field) to walk by, most preferred first: a wide berth over
+        seen floor, then the agent's own radius, then a narrow berth, each toward the in-line goal cells first; then
+        through unknown space; then, walled in by the map, with obstacles relaxed. Each is made
+        from where the agent stands when it is asked for, and given only when it reaches the
+        goal from there, except a last one when none did (walked, it stops at once or edges
+        toward the reachable part, and the caller reports the target out of reach)."""
+        a, mv = self.actor, self.actor.mapview
+        obstacle, explored = mv.layers()
+        speed = a.nav.speed(obstacle)
+
+        def here() -> tuple[tuple[float, float], tuple[int, int] | None]:
+            p = a.agent.last.pose
+            rc = mv.frame.cell(p.x, p.z)
+            return (p.x, p.z), (rc if mv.frame.inside(*rc) else None)
+
+        def reaches(dist: np.ndarray, rc: tuple[int, int] | None) -> bool:
+            return rc is not None and bool(np.isfinite(dist[rc]))
+
+        given = False
+        for nav in (a.wide_nav, a.nav, a.narrow_nav):  # seen floor first, clear of furniture first
+            for g in goals:  # in line with the target first, then anywhere near it
+                xz, rc = here()
+                trav = nav.traversible(obstacle, xz, explored)
+                dist = nav.distance_field(trav, g, speed)
+                if reaches(dist, rc):
+                    given = True
+                    yield g, trav, dist
+        goal = goals[-1]
+        xz, rc = here()
+        trav = a.nav.traversible(obstacle, xz)  # then through unknown space
+        dist = a.nav.distance_field(trav, goal, speed)
+        if reaches(dist, rc):
+            yield goal, trav, dist
+        elif a.nav.boxed_in(trav, xz):  # walled in by the map
+            trav = a.nav.traversible(obstacle, xz, relax_m=ESCAPE_M)
+            yield goal, trav, a.nav.distance_field(trav, goal)
+        elif not given:
+            yield goal, trav, dist
+
+    def _walk(self, sid: str, trav: np.ndarray, dist: np.ndarray) -> bool:
+        """Down the field until its goal or a local minimum; True when a move was refused."""
+        a = self.actor
+        for _ in range(120):
+            p = a.agent.last.pose
+            act = a.nav.next_action(dist, trav, p.x, p.z, p.rotation)
+            if act is None:
+                return False
+            obs = a.act(act, sid)
+            if act == "MoveAhead" and not obs.success:
+                return True
+        return False
 
     def _elsewhere(self, sid: str, goal: np.ndarray) -> np.ndarray:
         """The goal cells away from where the target was not found from, when any are left."""
@@ -120,11 +156,12 @@ class Approach:
         for act in pitch_actions(p.horizon, want):
             a.act(act)
 
-    def interact(self, action: str, sid: str) -> bool:
+    def interact(self, action: str, sid: str, closed_in: bool = False) -> bool:
         """Find the target in view (trying other pitches, then the neighbouring headings) and
-        act on a pixel of its mask."""
+        act on a pixel of its mask; from beyond reach, step closer and look once more."""
         a = self.actor
         cls, pos = self.belief.target_of(sid)
+        container = self.belief.container_of(sid)
         intr = a.agent.intrinsics
         tries = [(0, 0), (0, 15), (0, -15), (0, 30), (0, -30), (90, 0), (-90, 0)]
         base_h = a.agent.last.pose.horizon
@@ -134,7 +171,13 @@ class Approach:
             want = min(max(base_h + dh, -30.0), 60.0)
             for act in pitch_actions(a.agent.last.pose.horizon, want):
                 a.act(act)
-            seen = choose(seen_instances(a.agent.last, intr), cls, pos, max_distance=1.45)
+            seen = choose(
+                seen_instances(a.agent.last, intr),
+                cls,
+                pos,
+                max_distance=1.45,
+                within_m=IN_CONTAINER_M if container is not None else None,
+            )
             if seen is not None:
                 obs = a.act(action, sid, pixel=seen.pixel)
                 if obs.success or (action == "OpenObject" and obs.reason == "already-open"):
@@ -143,9 +186,32 @@ class Approach:
                     return False
             if turn:
                 a.act("RotateLeft" if turn > 0 else "RotateRight")
+        if not closed_in and self.close_in(pos, PUT_INSIDE_REACH_M if container is not None else REACH_M):
+            return self.interact(action, sid, closed_in=True)
         p = a.agent.last.pose
         self.missed_from[sid] = (self.missed_from.get(sid, []) + [(p.x, p.z)])[-MISSES_KEPT:]
         return False
+
+    def close_in(self, pos: tuple[float, float, float], reach_m: float = REACH_M) -> bool:
+        """Step toward a target beyond reach_m while the map shows the way ahead free; True
+        when the agent moved (then it faces the target again)."""
+        a = self.actor
+        moved = False
+        for _ in range(CLOSE_IN_STEPS):
+            p = a.agent.last.pose
+            if math.hypot(pos[0] - p.x, pos[2] - p.z) <= reach_m:
+                break
+            for act in turn_actions(p.rotation, heading_to(p.x, p.z, pos[0], pos[2])):
+                a.act(act)
+            p = a.agent.last.pose
+            obstacle, explored = a.mapview.layers()
+            trav = a.nav.traversible(obstacle, (p.x, p.z), explored)
+            if not a.nav.segment_free(trav, p.x, p.z, p.rotation) or not a.act("MoveAhead").success:
+                break
+            moved = True
+        if moved:
+            self.face(common_pb2.SceneObject(x=pos[0], y=pos[1], z=pos[2]))
+        return moved
 
 
 def _aligned_cells(frame, shape: tuple[int, int], x: float, z: float) -> np.ndarray:

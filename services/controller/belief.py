@@ -50,6 +50,12 @@ class Belief:
         if o is not None and r is not None:
             o.x, o.y, o.z, o.parent_id = r.x, r.y, r.z, r.id
 
+    def container_of(self, sid: str) -> common_pb2.SceneObject | None:
+        """The receptacle this controller put the plan argument in, when it did (a slice
+        placeholder is the piece it put there, not the others where the whole was)."""
+        rid = self.placed.get(sid.partition("|")[0])
+        return self.objects.get(rid) if rid else None
+
     def target_of(self, sid: str) -> tuple[str, tuple[float, float, float]]:
         """(class, mapped position) of a plan argument; a slice placeholder `<id>|<Class>` is a
         piece of that class where the whole was."""

@@ -11,7 +11,6 @@ in-process engines or the running services (runtime.py)."""
 from __future__ import annotations
 
 import time
-from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -30,7 +29,7 @@ from .acting import (
 from .approach import Approach
 from .belief import Belief, grounding_classes
 from .execution import Execution
-from .object_search import ObjectSearch, needed_classes
+from .object_search import ObjectSearch, needed_classes, needs_met
 from .policy.exploration import explore
 from .policy.search import SearchPrior
 
@@ -110,6 +109,7 @@ class EpisodeRunner:
             )
             out.stage = "vision"
             self.search.search_missing(out.goal)
+            out.goal = self._reparse_if_unmapped(instruction, steps, out.goal)
             out.stage = "planning"
             for attempt in range(self.limits.replans + 1):
                 out.replans = attempt
@@ -163,13 +163,33 @@ class EpisodeRunner:
                 self.out.stage = "vision"
                 return  # the parse after exploring says why
             self.out.stage = "vision"  # back to exploring (an llm failure above left it at language)
-            mapped = Counter(o.object_class for o in inv)
-            if goal.fields() == free[0].fields() and all(
-                sum(mapped[c] for c in alternatives) >= count for alternatives, count in needed_classes(goal)
-            ):
+            if goal.fields() == free[0].fields() and needs_met(goal, (o.object_class for o in inv)):
                 raise ExplorationStopped(f"what the goal needs is mapped after {trace.steps} steps")
 
         return check
+
+    def _reparse_if_unmapped(self, instruction: str, steps: tuple[str, ...], goal: FormalGoal) -> FormalGoal:
+        """Language that recovers: when the map, searched, still lacks what the parse needs, the
+        most likely parse among those the mapped scene allows (the joint decoder grounded in the
+        mapped classes only, with no allowance for unseen small things), if that one's needs are
+        mapped. A parse whose classes are missing has no plan, so this never costs a goal that
+        had one; it turns "pan" said of a pot, or a lamp of the other kind, into the goal meant."""
+        if self._mapped_for(goal):
+            return goal
+        mapped = tuple(o.object_class for o in self.inventory())
+        if not mapped:
+            return goal
+        self.out.stage = "language"
+        alternative = self.rt.language.parse(Instruction(instruction, tuple(steps), mapped), self.rt.parser).goal
+        if alternative.fields() == goal.fields() or not self._mapped_for(alternative):
+            return goal
+        self.out.reparsed_from = goal.fields()
+        changed = {k: v for k, v in alternative.fields().items() if goal.fields()[k] != v}
+        self.on_event("reparsed", {"because": "the first parse needs what is not mapped", "changed": changed})
+        return alternative
+
+    def _mapped_for(self, goal: FormalGoal) -> bool:
+        return needs_met(goal, (o.object_class for o in self.belief.objects.values()))
 
     def inventory(self) -> list:
         inv = self.rt.mapview.inventory()

@@ -4,7 +4,8 @@ experts found such things, opening what opens; bounded."""
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections import Counter
+from collections.abc import Callable, Iterable
 
 from ..common.alfred.hddl import BASINS, COOLERS, FAUCETS, HEATERS, KNIVES
 from ..common.goal import FormalGoal
@@ -69,6 +70,13 @@ class ObjectSearch:
                         break
                 if have():
                     break
+
+
+def needs_met(goal: FormalGoal, classes: Iterable[str]) -> bool:
+    """Whether objects of these classes (one entry per object) are all that a plan for the goal
+    needs on the map."""
+    have = Counter(classes)
+    return all(sum(have[c] for c in alternatives) >= count for alternatives, count in needed_classes(goal))
 
 
 def needed_classes(goal: FormalGoal) -> list[tuple[frozenset[str], int]]:

@@ -57,6 +57,7 @@ class EpisodeReport:
     # the goal parsed from an instruction of the user's own, the only formal goal it has
     scored_against: str = "trajectory"
     perception: str = "gt"  # what the robot's perception made of its frames (sim/perception.py)
+    reparsed_from: dict = field(default_factory=dict)  # the first parse, when the map replaced it
 
 
 def attribute(out, truth: dict, wanted: list[str], success: bool) -> str:
@@ -64,6 +65,8 @@ def attribute(out, truth: dict, wanted: list[str], success: bool) -> str:
         return "none"
     if out.fault:  # a service failed: the stage it failed in, whatever else was right so far
         return out.stage
+    if out.reparsed_from and out.reparsed_from == truth:  # the first parse was right; the map lacked its classes
+        return "vision"
     if out.goal is None or out.goal.fields() != truth:
         return "language"
     if any(c not in out.mapped_classes for c in wanted):
@@ -132,6 +135,7 @@ def score_episode(
         seconds=round(seconds, 2),
         path=out.path,
         plan_objects={k: list(v) for k, v in out.plan_objects.items()},
+        reparsed_from=dict(out.reparsed_from),
         scored_against="instruction" if goal_of_instruction else "trajectory",
     )
 
@@ -158,6 +162,8 @@ def cause_of(r: EpisodeReport) -> str:
     if r.failure_stage == "language" and r.goal:
         wrong = [f for f in r.truth if r.goal.get(f) != r.truth.get(f)]
         return "wrong " + ", ".join(wrong) if wrong else "a goal of the wrong shape"
+    if r.failure_stage == "vision" and r.reparsed_from:
+        return "what the right parse needs was not mapped, so it was reparsed to what was"
     if r.failure_stage == "planning" and r.plan and r.reason == "plan executed":
         return "the plan ran and missed the goal"
     reason = r.reason if r.failure_stage != "language" else f"no goal: {r.reason}"

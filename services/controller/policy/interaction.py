@@ -31,8 +31,8 @@ class SeenInstance:
     pixels: int
     distance: float  # on the floor plane, agent to the nearest of its points (ALFRED's reach is horizontal)
     # interior pixels (row, col) and where each lies on the floor plane (x, z): where to point
-    candidates: np.ndarray = field(default=None, repr=False, compare=False)
-    candidates_xz: np.ndarray = field(default=None, repr=False, compare=False)
+    candidates: np.ndarray = field(repr=False, compare=False)
+    candidates_xz: np.ndarray = field(repr=False, compare=False)
 
 
 def seen_instances(obs, intr: Intrinsics) -> list[SeenInstance]:
@@ -60,8 +60,11 @@ def seen_instances(obs, intr: Intrinsics) -> list[SeenInstance]:
         k = int(np.argmin((rr - rr.mean()) ** 2 + (cc - cc.mean()) ** 2))
         inner = cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8), iterations=INTERIOR_PX) > 0
         inner &= smooth > MIN_DEPTH_M
-        ir, ic, Q = (*np.nonzero(inner), None) if inner.any() else (rr, cc, P)
-        Q = smooth_pts[ir, ic] if Q is None else Q
+        if inner.any():
+            ir, ic = np.nonzero(inner)
+            Q = smooth_pts[ir, ic]
+        else:  # too thin to have an interior: its own pixels, unsmoothed
+            ir, ic, Q = rr, cc, P
         dist = float(np.min(np.hypot(Q[:, 0] - p.x, Q[:, 2] - p.z)))
         keep = np.linspace(0, len(ir) - 1, min(len(ir), POINTING_CANDIDATES)).astype(int)
         out.append(
@@ -80,11 +83,17 @@ def seen_instances(obs, intr: Intrinsics) -> list[SeenInstance]:
 
 
 def choose(
-    instances: list[SeenInstance], object_class: str, near: tuple[float, float, float] | None, max_distance: float = 1.5
+    instances: list[SeenInstance],
+    object_class: str,
+    near: tuple[float, float, float] | None,
+    max_distance: float = 1.5,
+    within_m: float | None = None,
 ) -> SeenInstance | None:
     """The visible instance of the class within reach that is nearest `near` (the mapped
-    position), or the largest when there is no such hint."""
+    position), or the largest when there is no such hint; with within_m, only one that near it."""
     cands = [s for s in instances if s.object_class == object_class and s.distance <= max_distance]
+    if within_m is not None and near is not None:
+        cands = [s for s in cands if math.hypot(s.centroid[0] - near[0], s.centroid[2] - near[2]) <= within_m]
     if not cands:
         return None
     if near is None:
