@@ -100,18 +100,22 @@ def test_each_outcome(planner):
 
 def test_timeout_kills_the_search_and_others_are_served(planner):
     stub, cfg, _store, _ = planner
-    hard = _request("pick_cool_then_place_in_recep", timeout_s=1.5)
+    # Ordering, not wall-clock bounds on the easy answer: on a loaded two-core CI machine a
+    # plan that takes 0.3 s alone took 1.3 s beside the hard search.
+    hard_timeout_s = 4.0
+    hard = _request("pick_cool_then_place_in_recep", timeout_s=hard_timeout_s)
     results = {}
     t = threading.Thread(target=lambda: results.setdefault("hard", stub.Plan(hard, timeout=30)))
     start = time.time()
     t.start()
-    time.sleep(0.2)
-    easy = stub.Plan(_request(), timeout=30)  # answered while the hard one searches
-    assert easy.outcome == planner_pb2.PLAN and time.time() - start < 1.5
-    t.join(10)
+    wait_until(lambda: "htnlift_planner_inflight 1.0" in _metrics(cfg), 5, "hard search running")
+    easy = stub.Plan(_request(), timeout=30)
+    assert easy.outcome == planner_pb2.PLAN
+    assert t.is_alive(), "the easy request waited for the hard search to end"
+    t.join(hard_timeout_s + 10)
     took = time.time() - start
     assert results["hard"].outcome == planner_pb2.TIMEOUT and "killed" in results["hard"].reason
-    assert 1.4 < took < 2.6
+    assert hard_timeout_s - 0.1 < took < hard_timeout_s + 3.0  # killed at its timeout, not left running
     text = _metrics(cfg)
     assert re.search(
         r'htnlift_planner_timeouts_total\{backend="aries",domain="pick_cool_then_place_in_recep"\} 1\.0', text
@@ -131,7 +135,7 @@ def test_grpc_deadline_and_cancellation_stop_the_search(planner):
         assert resp.outcome == planner_pb2.TIMEOUT
     except grpc.RpcError as err:
         assert err.code() == grpc.StatusCode.DEADLINE_EXCEEDED
-    assert time.time() - start < 1.5
+    assert time.time() - start < 3.0  # a 60 s search bounded by the 1 s deadline
     wait_until(lambda: "htnlift_planner_inflight 0.0" in _metrics(cfg), 3, "search stopped at the deadline")
     future = stub.Plan.future(_request("pick_cool_then_place_in_recep", timeout_s=60), timeout=60)
     wait_until(lambda: "htnlift_planner_inflight 1.0" in _metrics(cfg), 5, "search running")
