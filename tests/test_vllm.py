@@ -7,7 +7,6 @@ OpenAI-compatible face work through it. Runs where the extra is installed (`make
 from __future__ import annotations
 
 import json
-import time
 import urllib.request
 from concurrent.futures import ThreadPoolExecutor
 
@@ -84,21 +83,34 @@ def test_greedy_text_equals_the_transformers_backend(service):
     assert served.text.strip() == local.text.strip(), (served.text, local.text)
 
 
+def _batch_histogram(metrics_port: int) -> dict[str, float]:
+    """htnlift_llm_batch_requests's cumulative buckets ('le' to count) and its count, from /metrics."""
+    text = urllib.request.urlopen(f"http://127.0.0.1:{metrics_port}/metrics", timeout=5).read().decode()
+    out = {}
+    for line in text.splitlines():
+        if line.startswith('htnlift_llm_batch_requests_bucket{le="'):
+            out[line.split('"')[1]] = float(line.rsplit(" ", 1)[1])
+        elif line.startswith("htnlift_llm_batch_requests_count"):
+            out["count"] = float(line.rsplit(" ", 1)[1])
+    return out
+
+
 def test_concurrent_requests_share_the_engine(service):
-    """Sixteen requests at once take far less than sixteen one after another."""
-    stub, *_ = service
+    """Sixteen requests at once are advanced together in the engine's steps, not one after another
+    (judged by the batch sizes the engine reports, not by wall clock, which a loaded machine skews)."""
+    stub, cfg, _ = service
     req = llm_pb2.GenerateRequest(prompt="A robot in a kitchen", max_tokens=32, temperature=0.0)
-    stub.Generate(req, timeout=120)
-    t = time.perf_counter()
     one = stub.Generate(req, timeout=120)
-    single_s = time.perf_counter() - t
-    t = time.perf_counter()
+    before = _batch_histogram(cfg.llm.metrics_port)
     with ThreadPoolExecutor(16) as pool:
         outs = list(pool.map(lambda _i: stub.Generate(req, timeout=300), range(16)))
-    together_s = time.perf_counter() - t
+    after = _batch_histogram(cfg.llm.metrics_port)
     # (greedy text may differ in a batch: a batch's reductions round differently in bfloat16)
     assert all(o.completion_tokens >= 1 and o.backend == "vllm" for o in [one, *outs])
-    assert together_s < 16 * single_s / 3, (together_s, single_s)
+    steps = after["count"] - before["count"]
+    steps_of_more_than_4 = steps - (after["4.0"] - before["4.0"])
+    # one after another would be 16 x 32 steps of one request each; together, most steps carry many
+    assert steps < 16 * 32 / 2 and steps_of_more_than_4 >= 16, (before, after)
 
 
 def test_parse_instruction_with_the_llm_parser(service):

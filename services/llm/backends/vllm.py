@@ -19,6 +19,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from prometheus_client import Histogram
+
 from ...common.pb import llm_pb2
 from ..constrained import strict_schema
 from . import BackendError, checked_output, constraint_of, prompt_token_ids
@@ -27,6 +29,11 @@ log = logging.getLogger(__name__)
 MAX_WAITING = 64  # requests queued for the engine thread beyond this are refused (the service admits fewer)
 MAX_MODEL_LEN = 4096  # prompt and completion tokens of one request: bounds the KV cache a request may take
 WAIT_S = 600.0  # the longest a request waits for its answer before the backend gives up on it
+BATCH_REQUESTS = Histogram(
+    "htnlift_llm_batch_requests",
+    "requests the vllm engine advanced together in one step",
+    buckets=(1, 2, 4, 8, 16, 32, 64),
+)
 
 
 def vllm_model_dir(cache_dir: Path) -> Path:
@@ -177,6 +184,7 @@ class VllmBackend:
                         job.done.set()
                         continue
                     running[rid] = job
+                BATCH_REQUESTS.observe(len(running))
                 for out in engine.step():
                     if out.finished and out.request_id in running:
                         job = running.pop(out.request_id)
