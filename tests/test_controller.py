@@ -178,6 +178,51 @@ def test_a_slice_put_in_a_receptacle_is_looked_for_there_not_where_the_loaf_was(
     assert belief.container_of("Bread_0|BreadSliced") is None  # taken out: no longer there
 
 
+def test_the_first_of_two_put_down_is_not_taken_again_and_the_second_goes_where_it_went():
+    """Pick two: the noisy map has a duplicate of the first candle where it was taken from, and
+    the first, put down beside that, must not be taken again as the second; nor is one seen as a
+    candle within the uncertain disc of one put down unseen. The second goes to the receptacle
+    the first went into: to where the first lies, not to the mapped middle of a region that
+    the map made of two cabinets."""
+    from htnlift.common.pb import common_pb2
+    from htnlift.controller.belief import Belief
+    from htnlift.controller.policy.interaction import SeenInstance, choose
+
+    belief = Belief(frozenset({"Cabinet"}))
+    inventory = [
+        common_pb2.SceneObject(id="Candle_5", object_class="Candle", x=0.6, y=1.0, z=4.32),
+        common_pb2.SceneObject(id="Candle_6", object_class="Candle", x=1.03, y=1.0, z=4.38),
+        common_pb2.SceneObject(id="SoapBar_7", object_class="SoapBar", x=3.0, y=1.0, z=1.0),
+        common_pb2.SceneObject(id="Cabinet_19", object_class="Cabinet", x=-0.12, y=0.28, z=2.8),
+    ]
+    belief.refresh(inventory)
+    assert belief.target_of("Cabinet_19") == ("Cabinet", (-0.12, 0.28, 2.8))
+    belief.acted("PickupObject", ("Candle_5",))
+    belief.put_down["Candle_5"] = (0.21, 3.58, 0.3)  # seen there after the put
+    belief.acted("PutObject", ("Candle_5", "Cabinet_19"))
+    belief.refresh(inventory)
+    assert belief.put_down_others("Candle_6", "Candle") == [(0.21, 3.58, 0.3)]
+    assert belief.put_down_others("Candle_5", "Candle") == []  # itself: taking it out again is right
+    assert belief.put_down_others("SoapBar_7", "SoapBar") == []
+    cls, pos = belief.target_of("Cabinet_19")
+    assert cls == "Cabinet" and (pos[0], pos[2]) == (0.21, 3.58)  # where the first went
+
+    def seen(x, z, distance):
+        none = np.zeros((0, 2))
+        return SeenInstance(1, "Candle", (x, 1.0, z), (10, 10), 50, distance, none, none)
+
+    first, second = seen(0.25, 3.62, 0.6), seen(1.0, 4.9, 1.3)
+    avoid = belief.put_down_others("Candle_6", "Candle")
+    target = belief.target_of("Candle_6")[1]
+    assert choose([first], "Candle", target, max_distance=1.45) is first  # without the memory: taken again
+    assert choose([first], "Candle", target, max_distance=1.45, avoid=avoid) is None
+    assert choose([first, second], "Candle", target, max_distance=1.45, avoid=avoid) is second
+    assert choose([first], "Candle", target, max_distance=1.45, avoid=[(0.5, 3.9, 0.6)]) is None  # unseen: wider
+    belief.acted("PickupObject", ("Candle_5",))
+    assert belief.put_down_others("Candle_6", "Candle") == []  # taken back: it lies nowhere now
+    assert belief.target_of("Cabinet_19")[1] == (-0.12, 0.28, 2.8)
+
+
 def test_search_prior_sends_the_agent_to_a_likely_receptacle():
     prior = learn_search_prior(valid_seen())
     eggs = prior.where("Egg")

@@ -12,7 +12,16 @@ from ..common.camera import CAMERA_HEIGHT_ABOVE_AGENT_M
 from ..common.pb import common_pb2
 from .acting import Actor, StepFailed
 from .belief import Belief
-from .policy.interaction import choose, heading_to, horizon_to, pitch_actions, seen_instances, turn_actions
+from .policy.interaction import (
+    SeenInstance,
+    choose,
+    heading_to,
+    horizon_to,
+    pitch_actions,
+    pointed_xz,
+    seen_instances,
+    turn_actions,
+)
 from .policy.navigation import ESCAPE_M, disk
 
 log = logging.getLogger(__name__)
@@ -35,6 +44,15 @@ PUT_INSIDE_REACH_M = 0.9
 # the piece looked for in a receptacle it was put in is one seen this near the receptacle's
 # mapped position: the other slices of a loaf, on the counter, are not it
 IN_CONTAINER_M = 1.0
+# a thing seen this near where this controller put down another of its class is that other one:
+# the noisy map's duplicate of the first of two candles lies where the first was taken from,
+# and the first, put down beside it, was taken again. Seen after the put, it is where it was
+# seen; unseen (a detector misses small things), it lies near the point aimed at, not on it
+PUT_DOWN_SEEN_M = 0.3
+PUT_DOWN_UNSEEN_M = 0.6
+# a receptacle something was put in is approached at the part of its mapped region this near
+# where that went (a map region of two cabinets side by side is one instance)
+PUT_AGAIN_M = 0.5
 
 
 class Approach:
@@ -50,6 +68,9 @@ class Approach:
         layer = mv.class_layer(o.object_class if o is not None else cls)  # a put thing is where its receptacle is
         r, c = mv.frame.cell(pos[0], pos[2])
         region = _component_near(layer, r, c) if layer.any() else np.zeros_like(layer)
+        if region.any() and self.belief.put_into(sid):  # the part of it where the last one went
+            part = region & disk(layer.shape, np.array([[r, c]]), PUT_AGAIN_M / mv.frame.cell_m)
+            region = part if part.any() else region
         if not region.any():
             region[max(0, r - 1) : r + 2, max(0, c - 1) : c + 2] = True
         radius_m = REACH_M
@@ -162,6 +183,7 @@ class Approach:
         a = self.actor
         cls, pos = self.belief.target_of(sid)
         container = self.belief.container_of(sid)
+        avoid = self.belief.put_down_others(sid, cls) if action == "PickupObject" else []
         intr = a.agent.intrinsics
         tries = [(0, 0), (0, 15), (0, -15), (0, 30), (0, -30), (90, 0), (-90, 0)]
         base_h = a.agent.last.pose.horizon
@@ -171,15 +193,19 @@ class Approach:
             want = min(max(base_h + dh, -30.0), 60.0)
             for act in pitch_actions(a.agent.last.pose.horizon, want):
                 a.act(act)
+            in_view = seen_instances(a.agent.last, intr)
             seen = choose(
-                seen_instances(a.agent.last, intr),
+                in_view,
                 cls,
                 pos,
                 max_distance=1.45,
                 within_m=IN_CONTAINER_M if container is not None else None,
+                avoid=avoid,
             )
             if seen is not None:
                 obs = a.act(action, sid, pixel=seen.pixel)
+                if obs.success and action == "PutObject":
+                    self._remember_put_down(pointed_xz(seen), in_view)
                 if obs.success or (action == "OpenObject" and obs.reason == "already-open"):
                     return True  # open already (the map cannot tell): the plan goes on
                 if obs.reason not in ("not-in-view", "out-of-range", "no-object-at-target"):
@@ -191,6 +217,36 @@ class Approach:
         p = a.agent.last.pose
         self.missed_from[sid] = (self.missed_from.get(sid, []) + [(p.x, p.z)])[-MISSES_KEPT:]
         return False
+
+    def _remember_put_down(self, aimed: tuple[float, float], before: list[SeenInstance]) -> None:
+        """Note where the thing in hand lies now it is put down: the instance of its class that
+        the put brought into view (nearest the aimed point when several did); else the one seen
+        nearest the aimed point, or that point itself when none is in sight (inside a box). A
+        thing put on a surface need not come to rest at the pixel aimed at."""
+        held = self.belief.holding
+        if not held:
+            return
+        cls = self.belief.class_of(held)
+
+        def xz(s: SeenInstance) -> tuple[float, float]:
+            return s.centroid[0], s.centroid[2]
+
+        def gap(p: tuple[float, float], q: tuple[float, float]) -> float:
+            return math.hypot(p[0] - q[0], p[1] - q[1])
+
+        was = [xz(s) for s in before if s.object_class == cls]
+        now = [
+            xz(s) for s in seen_instances(self.actor.agent.last, self.actor.agent.intrinsics) if s.object_class == cls
+        ]
+        new = [p for p in now if all(gap(p, q) > PUT_DOWN_SEEN_M for q in was)]
+        near = min(now, key=lambda p: gap(p, aimed), default=None)
+        if new:
+            x, z = min(new, key=lambda p: gap(p, aimed))
+            self.belief.put_down[held] = (x, z, PUT_DOWN_SEEN_M)
+        elif near is not None and gap(near, aimed) <= PUT_DOWN_UNSEEN_M:
+            self.belief.put_down[held] = (near[0], near[1], PUT_DOWN_SEEN_M)
+        else:
+            self.belief.put_down[held] = (aimed[0], aimed[1], PUT_DOWN_UNSEEN_M)
 
     def close_in(self, pos: tuple[float, float, float], reach_m: float = REACH_M) -> bool:
         """Step toward a target beyond reach_m while the map shows the way ahead free; True

@@ -17,6 +17,10 @@ class Belief:
         self.holding: str = ""
         self.opened: set[str] = set()
         self.placed: dict[str, str] = {}  # object -> receptacle it was put in: the map keeps where it was
+        # plan argument -> where it lies once put down, and how sure of that the controller is:
+        # (x, z, radius in m). Of two alike things, the one put down already is not the next one to
+        # take (the noisy map's duplicate of it lies where it was taken from)
+        self.put_down: dict[str, tuple[float, float, float]] = {}
         self.objects: dict[str, common_pb2.SceneObject] = {}
 
     def refresh(self, inventory) -> None:
@@ -56,13 +60,34 @@ class Belief:
         rid = self.placed.get(sid.partition("|")[0])
         return self.objects.get(rid) if rid else None
 
+    def put_down_others(self, sid: str, object_class: str) -> list[tuple[float, float, float]]:
+        """Where the things of this class that this controller put down lie (x, z, radius), but
+        for sid itself."""
+        return [p for other, p in self.put_down.items() if other != sid and self.class_of(other) == object_class]
+
+    def put_into(self, rid: str) -> list[tuple[float, float]]:
+        """Where the things this controller put in receptacle rid lie (x, z): a second one goes
+        to the same receptacle, not to another one the map took for part of it."""
+        base = rid.partition("|")[0]
+        return [(x, z) for sid, (x, z, _r) in self.put_down.items() if self.placed.get(sid.partition("|")[0]) == base]
+
+    def class_of(self, sid: str) -> str:
+        """The class of a plan argument (a slice placeholder's is its piece's)."""
+        base, _, piece = sid.partition("|")
+        o = self.objects.get(base)
+        return piece or (o.object_class if o is not None else base.split("_")[0])
+
     def target_of(self, sid: str) -> tuple[str, tuple[float, float, float]]:
         """(class, mapped position) of a plan argument; a slice placeholder `<id>|<Class>` is a
-        piece of that class where the whole was."""
+        piece of that class where the whole was; a receptacle this controller put things in is
+        where it put the last one (the noisy map makes one instance of two cabinets side by side,
+        and the second of two soap bottles went into the other cabinet)."""
         base, _, piece = sid.partition("|")
         o = self.objects.get(base)
         if o is None:
             raise StepFailed(f"{sid} is not on the map")
+        if not piece and (earlier := self.put_into(base)):
+            return o.object_class, (earlier[-1][0], o.y, earlier[-1][1])
         return (piece or o.object_class), (o.x, o.y, o.z)
 
     def acted(self, action: str, args: tuple[str, ...]) -> None:
@@ -70,6 +95,7 @@ class Belief:
         if action == "PickupObject":
             self.holding = args[0]
             self.placed.pop(args[0].partition("|")[0], None)
+            self.put_down.pop(args[0], None)
         elif action == "PutObject":
             self.holding = ""
             oid, rid = args[0].partition("|")[0], args[1].partition("|")[0]

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import cv2
@@ -88,10 +89,14 @@ def choose(
     near: tuple[float, float, float] | None,
     max_distance: float = 1.5,
     within_m: float | None = None,
+    avoid: Sequence[tuple[float, float, float]] = (),
 ) -> SeenInstance | None:
     """The visible instance of the class within reach that is nearest `near` (the mapped
-    position), or the largest when there is no such hint; with within_m, only one that near it."""
+    position), or the largest when there is no such hint; with within_m, only one that near it;
+    never one whose centroid lies within an avoided disc (x, z, radius)."""
     cands = [s for s in instances if s.object_class == object_class and s.distance <= max_distance]
+    if avoid:
+        cands = [s for s in cands if all(math.hypot(s.centroid[0] - x, s.centroid[2] - z) > r for x, z, r in avoid)]
     if within_m is not None and near is not None:
         cands = [s for s in cands if math.hypot(s.centroid[0] - near[0], s.centroid[2] - near[2]) <= within_m]
     if not cands:
@@ -109,6 +114,15 @@ def pointing_near(seen: SeenInstance, near: tuple[float, float, float]) -> SeenI
         return seen
     k = int(np.argmin(np.hypot(seen.candidates_xz[:, 0] - near[0], seen.candidates_xz[:, 1] - near[2])))
     return dataclasses.replace(seen, pixel=(int(seen.candidates[k, 0]), int(seen.candidates[k, 1])))
+
+
+def pointed_xz(seen: SeenInstance) -> tuple[float, float]:
+    """Where on the floor plane the pixel pointed at lies (the centroid when it is not an interior one)."""
+    if seen.candidates is not None and len(seen.candidates):
+        hit = np.nonzero((seen.candidates[:, 0] == seen.pixel[0]) & (seen.candidates[:, 1] == seen.pixel[1]))[0]
+        if len(hit):
+            return float(seen.candidates_xz[hit[0], 0]), float(seen.candidates_xz[hit[0], 1])
+    return seen.centroid[0], seen.centroid[2]
 
 
 def heading_to(x: float, z: float, tx: float, tz: float) -> float:
