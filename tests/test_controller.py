@@ -449,3 +449,46 @@ def test_a_right_first_parse_replaced_for_want_of_its_classes_is_a_vision_failur
     wrong_first = dict(truth, toggle="DeskLamp")
     out.reparsed_from = wrong_first
     assert attribute(out, truth, ["Statue", "FloorLamp"], success=False) == "language"
+
+
+def test_a_cup_in_a_closed_wall_cabinet_is_found_by_the_search(stack):
+    """FloorPlan26's cabinets hang on the wall above the counters, out of every exploring view
+    (those look down); this train task's only cup is inside one, closed. The search, re-ranked
+    after each visit, opens the cabinets that visiting the fridge, the microwave and the counters
+    mapped, and finds the cup. It remembers what it searched by place, not by the map's
+    instance ids (renumbered as the map grows), so it opens nothing twice."""
+    from htnlift.controller.acting import ExploringView
+    from htnlift.sim.knowledge import load_split
+    from htnlift.sim.world import World
+
+    from .alfred import CACHE
+
+    name = "pick_and_place_with_movable_recep-Fork-Cup-SinkBasin-26/trial_T20190908_005603_789152"
+    (traj,), kb = load_split(ALFRED_ROOT / "json_2.1.0" / "train" / name, ALFRED_ROOT, CACHE)
+    world = World(traj, kb)
+    (cup,) = [o for o in world.state.objects.values() if o.cls == "Cup"]
+    assert cup.parent.startswith("Cabinet") and cup.pos[1] > 1.5 and not world.state.objects[cup.parent].is_open
+    agent = AgentInterface(world)
+    runner = EpisodeRunner(agent, stack.make_runtime(agent, "t"), EpisodeLimits())
+    explore("frontier", agent, ExploringView(runner.actor), 300)
+    runner.inventory()
+    assert "Cup" not in {o.object_class for o in runner.belief.objects.values()}  # nothing explored saw it
+    runner.search.search_missing(FormalGoal("pick_and_place_with_movable_recep", "Fork", "SinkBasin", mrecep="Cup"))
+    assert "Cup" in {o.object_class for o in runner.belief.objects.values()}
+    opened = [a for a in runner.out.actions if a.action == "OpenObject"]
+    assert any(a.success and a.target.startswith("Cabinet") for a in opened)
+    assert not any(a.reason == "already-open" for a in opened)
+
+
+def test_cabinets_stay_possible_for_the_parse_while_none_is_mapped_above_a_mapped_counter():
+    """Wall cabinets hang above the exploring views: with a counter mapped and no cabinet, a
+    parse may still say "cabinet"; without a counter (a bedroom) it may not."""
+    from htnlift.common.pb import common_pb2
+    from htnlift.controller.belief import grounding_classes
+
+    def mapped(*classes):
+        return [common_pb2.SceneObject(id=f"{c}_{i}", object_class=c) for i, c in enumerate(classes)]
+
+    assert "Cabinet" in grounding_classes(mapped("CounterTop", "Fridge"), ONT.pickupable)
+    assert "Cabinet" not in grounding_classes(mapped("Bed", "Dresser"), ONT.pickupable)
+    assert grounding_classes(mapped("CounterTop", "Cabinet"), ONT.pickupable).count("Cabinet") == 1
