@@ -126,10 +126,15 @@ def grounding_classes(inventory, pickupable: frozenset[str]) -> tuple[str, ...]:
     sight (inside a closed fridge) and must not be ruled out; as often as it was mapped when that
     is more (the parser weighs candidates by their instance counts). While no lamp is mapped,
     both kinds stay possible: a lamp in a dark corner is often seen last, and ruling lamps out
-    turned look-at goals into pick-and-place ones (the search then looks for the lamp)."""
+    turned look-at goals into pick-and-place ones (the search then looks for the lamp). While no
+    cabinet is mapped and a counter is, cabinets stay possible too: wall cabinets hang above the
+    counters, above every exploring view (those look down), and ruling them out turned "put it in
+    the cabinet" into a drawer or the microwave (the search looks along the counters for them)."""
     fixed = {o.object_class for o in inventory} - pickupable
     if not fixed & LAMPS:
         fixed |= LAMPS
+    if "CounterTop" in fixed:
+        fixed.add("Cabinet")
     fixed = sorted(fixed)
     mapped = Counter(o.object_class for o in inventory if o.object_class in pickupable)
     return tuple(fixed) + tuple(c for c in sorted(pickupable) for _ in range(max(2, mapped[c])))
