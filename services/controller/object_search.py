@@ -47,7 +47,7 @@ class ObjectSearch:
         """Visit likely receptacles one at a time, re-ranked after each visit: a visit maps what
         stands around it (the upper cabinets above a counter, never in the exploring views, which
         look down), and a receptacle class mapped on the way is searched in its turn. Up to
-        `search_receptacles` classes by the prior, two instances each, nearest first; then, the
+        `search_receptacles` classes by the prior, INSTANCES_PER_CLASS each, nearest first; then, the
         experts' prior being silent on the rest, the closed receptacles mapped and not searched
         (a cup in a drawer)."""
         a, openable = self.actor, self.belief.openable
@@ -86,7 +86,7 @@ class ObjectSearch:
                 if o.object_class == cls and all(math.hypot(o.x - x, o.z - z) > SAME_RECEPTACLE_M for x, z in done)
             ]
             if left:
-                return min(left, key=lambda o: (o.x - p.x) ** 2 + (o.z - p.z) ** 2)
+                return min(left, key=lambda o: math.hypot(o.x - p.x, o.z - p.z))
         return None
 
     def _visit(self, rec, fixture: bool, have: Callable[[], bool]) -> None:
