@@ -77,9 +77,23 @@ def test_inventory_in_on_relation():
     m.grid[c, 100:110, 100:130] = 1  # a counter
     m.grid[a, 104:106, 112:114] = 1  # an apple on it
     m.grid[b, 200:202, 200:202] = 1  # a book far away
+    m.height_n[[c, a, b]] = m.grid[[c, a, b]].float() * 10  # each cell seen ten times
     objs = {o.object_class: o for o in m.objects(ONT.receptacles, PLACEABLE)}
     assert objs["Apple"].parent_id == objs["CounterTop"].id
     assert objs["Book"].parent_id == "" and objs["CounterTop"].parent_id == ""
+
+
+def test_a_few_scattered_points_of_a_class_are_no_instance():
+    """An estimated depth scatters a mask's pixels; each scattered group is no object."""
+    m = SemanticMap(CLASSES, (0.0, 0.0))
+    pot = m.index["Pot"]
+    m.grid[pot, 60:64, 60:64] = 1
+    m.height_n[pot, 60:64, 60:64] = 5  # 80 points: the pot
+    for r in (90, 120, 150):
+        m.grid[pot, r, r] = 1
+        m.height_n[pot, r, r] = 3  # three points each, far from it
+    found = [(o.object_class, o.cells) for o in m.objects(ONT.receptacles, PLACEABLE)]
+    assert found == [("Pot", 16)]
 
 
 def test_a_region_seen_mostly_as_an_alike_class_is_that_class_only():

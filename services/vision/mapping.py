@@ -20,6 +20,12 @@ MAX_RANGE_M = 5.0  # depth beyond this is too coarse to map
 # a region mapped as a class that was seen as an alike class (common/alfred/confusable.py) far
 # more often is the detector's confusion: under this share of the two, it is no object
 MIN_CLASS_SHARE = 0.3
+# a region with fewer points of its class than this is speckle, not an object: a depth estimate
+# scatters a mask's pixels (and a dilated mask's rim) over cells far apart, and each scattered
+# group became an instance. On 40 train episodes' noisy maps, 80% of 8809 instances were 0.5 m
+# or more from any true object of their class; under 20 points: 30% of 1577, and 92.4% against
+# 94.0% of what the ground-truth map locates kept. Ground-truth maps lose 1.6% of their instances
+MIN_INSTANCE_POINTS = 20
 OBSTACLE_BAND_M = (0.15, 1.9)  # heights that block the agent (above the floor, below the camera)
 # a cell is an obstacle once this many of its points lay in the band and they are at least this
 # share of its points on the floor or in the band: an estimated depth puts a few floor points in
@@ -144,6 +150,8 @@ class SemanticMap:
             n, labels = cv2.connectedComponents(grid[c], connectivity=8)
             for k in range(1, n):
                 rr, qq = np.nonzero(labels == k)
+                if hn[c, rr, qq].sum() < MIN_INSTANCE_POINTS:
+                    continue  # speckle
                 if rivals and _outvoted(hn, c, rivals, rr, qq):
                     continue  # seen as an alike class far more often: the detector's confusion, not an object
                 wx, wz = self.cell_to_world(rr.mean(), qq.mean())
