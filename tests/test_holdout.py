@@ -15,7 +15,7 @@ from htnlift.common.domain_store import resolve
 from htnlift.controller.policy.search import learn_search_prior
 from htnlift.sim.knowledge import learn_train_knowledge
 
-from .alfred import ALFRED_ROOT, needs_alfred
+from .alfred import ALFRED_ROOT, VALID_SEEN, needs_alfred
 from .helpers import PROJECT_CACHE, run_cli
 
 pytestmark = [needs_alfred, pytest.mark.timeout(1200)]
@@ -85,3 +85,9 @@ def test_holdout_eval_refuses_what_it_cannot_honour(extra):
 def test_eval_needs_data_or_a_holdout():
     p = run_cli(["eval"], 120)
     assert p.returncode == 2 and "--holdout-floorplans N" in p.stderr, p.stderr[-1000:]
+
+
+def test_eval_without_domains_says_so_before_any_worker_starts(tmp_path):
+    p = run_cli(["eval", "--data", str(VALID_SEEN), "--domains", str(tmp_path), "--workers", "2", "--limit", "2"], 300)
+    assert p.returncode == 2 and "no domains to plan with" in p.stderr and "htnlift learn" in p.stderr, p.stderr[-1000:]
+    assert "worker died" not in p.stderr

@@ -122,6 +122,17 @@ def _run_here(eps, args, config, kb, data: Path, limits, perception: str, on_rep
     return reports
 
 
+def _check_domains(store: Path) -> None:
+    from ..common.domain_store import DomainStoreError, resolve
+
+    try:
+        resolve(store)
+    except DomainStoreError as exc:
+        raise DomainStoreError(
+            f"no domains to plan with: {exc}; learn them with `htnlift learn --data <the train split>` or give --domains"
+        ) from None
+
+
 def eval_command(args, config) -> int:
     from tqdm import tqdm
 
@@ -147,6 +158,8 @@ def eval_command(args, config) -> int:
         raise ValueError(f"--workers must be at least 1, not {args.workers}")
     if args.workers > 1 and args.through_stack:
         raise ValueError("--workers runs in-process stacks; through the stack, run more controller replicas instead")
+    if not args.through_stack:  # every in-process stack loads them: a missing store is said once, before any episode
+        _check_domains(Path(args.domains).resolve() if args.domains else config.resolve(config.planner.domains))
     perceptions = list(dict.fromkeys(args.perception))  # each once, in the order given
     summaries, reports = {}, []
     for perception in perceptions:  # the same episodes under each perception: one report row each
