@@ -22,9 +22,8 @@ MAX_RANGE_M = 5.0  # depth beyond this is too coarse to map
 MIN_CLASS_SHARE = 0.3
 # a region with fewer points of its class than this is speckle, not an object: a depth estimate
 # scatters a mask's pixels (and a dilated mask's rim) over cells far apart, and each scattered
-# group became an instance. On 40 train episodes' noisy maps, 80% of 8809 instances were 0.5 m
-# or more from any true object of their class; under 20 points: 30% of 1577, and 92.4% against
-# 94.0% of what the ground-truth map locates kept. Ground-truth maps lose 1.6% of their instances
+# group became an instance (a one-off look at 40 train episodes: most noisy instances lay far from
+# any true object of their class). What the rule does end to end is in docs/eval-holdout
 MIN_INSTANCE_POINTS = 20
 OBSTACLE_BAND_M = (0.15, 1.9)  # heights that block the agent (above the floor, below the camera)
 # a cell is an obstacle once this many of its points lay in the band and they are at least this
