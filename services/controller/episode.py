@@ -33,6 +33,7 @@ from .object_search import ObjectSearch, needed_classes, needs_met
 from .policy.exploration import explore
 from .policy.search import SearchPrior
 
+PARSES_KEPT = 32  # an episode's parses remembered, by instruction and scene
 MAPPED_CHECK_STEPS = 20  # how often exploration asks whether the goal's classes are all mapped
 
 __all__ = [
@@ -80,6 +81,17 @@ class EpisodeRunner:
         self.approach = Approach(self.actor, self.belief)
         self.execution = Execution(self.actor, self.belief, self.approach)
         self.search = ObjectSearch(self.actor, self.belief, self.approach, runtime.prior, self.inventory)
+        self._parses: dict[Instruction, FormalGoal] = {}
+
+    def _parse(self, instruction: str, steps: tuple[str, ...], scene: tuple[str, ...]) -> FormalGoal:
+        """The goal parsed from the instruction in a scene; the parser is a function of these,
+        and exploration asks again every few steps while the map's classes stay the same."""
+        key = Instruction(instruction, tuple(steps), tuple(scene))
+        if key not in self._parses:
+            if len(self._parses) >= PARSES_KEPT:
+                self._parses.pop(next(iter(self._parses)))
+            self._parses[key] = self.rt.language.parse(key, self.rt.parser).goal
+        return self._parses[key]
 
     def run(self, instruction: str, steps: tuple[str, ...] = ()) -> EpisodeOutcome:
         out = self.out
@@ -100,9 +112,7 @@ class EpisodeRunner:
             t = time.perf_counter()
             inventory = self.inventory()
             out.stage = "language"
-            out.goal = self.rt.language.parse(
-                Instruction(instruction, tuple(steps), grounding_classes(inventory, self.rt.pickupable)), self.rt.parser
-            ).goal
+            out.goal = self._parse(instruction, steps, grounding_classes(inventory, self.rt.pickupable))
             out.seconds["language"] = round(time.perf_counter() - t, 2)
             self.on_event(
                 "goal", {"task_type": out.goal.task_type, "object": out.goal.object, "parent": out.goal.parent}
@@ -157,8 +167,8 @@ class EpisodeRunner:
             self.out.stage = "language"  # these parses are language's: an llm failure here is a language one
             try:
                 if not free:
-                    free.append(self.rt.language.parse(Instruction(instruction, tuple(steps), ()), self.rt.parser).goal)
-                goal = self.rt.language.parse(Instruction(instruction, tuple(steps), scene), self.rt.parser).goal
+                    free.append(self._parse(instruction, steps, ()))
+                goal = self._parse(instruction, steps, scene)
             except InstructionError:
                 self.out.stage = "vision"
                 return  # the parse after exploring says why
@@ -180,7 +190,7 @@ class EpisodeRunner:
         if not mapped:
             return goal
         self.out.stage = "language"
-        alternative = self.rt.language.parse(Instruction(instruction, tuple(steps), mapped), self.rt.parser).goal
+        alternative = self._parse(instruction, steps, mapped)
         if alternative.fields() == goal.fields() or not self._mapped_for(alternative):
             return goal
         self.out.reparsed_from = goal.fields()

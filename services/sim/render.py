@@ -25,6 +25,8 @@ WALL_HEIGHT_M = 2.8
 MAX_DEPTH_M = 12.0
 NEAR_M = 0.02
 _EDGES = [(a, b) for a in range(8) for b in range(a + 1, 8) if bin(a ^ b).count("1") == 1]
+_EDGE_A, _EDGE_B = np.array([a for a, _ in _EDGES]), np.array([b for _, b in _EDGES])
+_CORNER_BITS = np.array([[a & 1, a & 2, a & 4] for a in range(8)], dtype=bool)  # corner a: hi on axis k if bit k
 
 
 def wall_boxes(world: World) -> list[Box]:
@@ -95,29 +97,36 @@ class Renderer:
     def object_of_instance(self, instance: int) -> str | None:
         return self._last_owner.get(int(instance))
 
-    def _rect(self, box: Box, eye: np.ndarray, axes: np.ndarray) -> tuple[int, int, int, int] | None:
-        lo, hi = np.array(box.lo), np.array(box.hi)
-        corners = np.array(
-            [[(hi if a & 1 else lo)[0], (hi if a & 2 else lo)[1], (hi if a & 4 else lo)[2]] for a in range(8)]
-        )
+    def _rects(self, lo: np.ndarray, hi: np.ndarray, eye: np.ndarray, axes: np.ndarray) -> np.ndarray:
+        """(N, 4) pixel rectangles r0, r1, c0, c1 bounding each box's projection (its edges
+        clipped at the near plane), empty (r0 >= r1 or c0 >= c1) when it is out of view. All
+        boxes at once: per box, this is most of a frame's cost."""
+        corners = np.where(_CORNER_BITS[None], hi[:, None, :], lo[:, None, :])  # (N, 8, 3)
         cam = world_to_camera(corners, eye, axes)
-        front = cam[:, 2] > NEAR_M
-        if not front.any():
-            return None
-        pts = [cam[front]]
-        if not front.all():  # clip the box's edges at the near plane
-            for a, b in _EDGES:
-                if front[a] != front[b]:
-                    t = (NEAR_M - cam[a, 2]) / (cam[b, 2] - cam[a, 2])
-                    pts.append((cam[a] + t * (cam[b] - cam[a]))[None])
-        px = project(np.concatenate(pts), self.intr)
-        c0, r0 = np.floor(px.min(axis=0)).astype(int)
-        c1, r1 = np.ceil(px.max(axis=0)).astype(int)
-        c0, r0 = max(c0, 0), max(r0, 0)
-        c1, r1 = min(c1 + 1, self.intr.width), min(r1 + 1, self.intr.height)
-        if c0 >= c1 or r0 >= r1:
-            return None
-        return r0, r1, c0, c1
+        z = cam[..., 2]
+        front = z > NEAR_M
+        a, b = cam[:, _EDGE_A], cam[:, _EDGE_B]  # (N, 12, 3): each edge's ends
+        crossing = front[:, _EDGE_A] != front[:, _EDGE_B]
+        with np.errstate(divide="ignore", invalid="ignore"):  # an edge not crossing: unused below
+            t = (NEAR_M - a[..., 2]) / (b[..., 2] - a[..., 2])
+            clipped = a + t[..., None] * (b - a)
+        pts = np.concatenate([cam, clipped], axis=1)  # (N, 20, 3)
+        use = np.concatenate([front, crossing], axis=1)
+        zs = np.where(use, pts[..., 2], 1.0)
+        col = pts[..., 0] / zs * self.intr.focal + self.intr.width / 2
+        row = -pts[..., 1] / zs * self.intr.focal + self.intr.height / 2
+        c0 = np.floor(np.where(use, col, np.inf).min(axis=1))
+        r0 = np.floor(np.where(use, row, np.inf).min(axis=1))
+        c1 = np.ceil(np.where(use, col, -np.inf).max(axis=1)) + 1
+        r1 = np.ceil(np.where(use, row, -np.inf).max(axis=1)) + 1
+        seen = front.any(axis=1)
+        W, H = self.intr.width, self.intr.height
+        out = np.zeros((len(lo), 4), dtype=np.int64)
+        out[seen, 0] = np.clip(r0[seen], 0, H)
+        out[seen, 1] = np.clip(r1[seen], 0, H)
+        out[seen, 2] = np.clip(c0[seen], 0, W)
+        out[seen, 3] = np.clip(c1[seen], 0, W)
+        return out
 
     def _drawables(self) -> list[tuple[Box, str, tuple[str, ...]]]:
         """(box, object id, ids it shows through) for everything drawn, containers before
@@ -165,11 +174,11 @@ class Renderer:
         ids = {oid: self.instance_id(oid) for _b, oid, _a in items if oid}
         with np.errstate(divide="ignore"):
             inv = [np.ascontiguousarray(1.0 / rays[..., k]) for k in range(3)]  # once per frame
-        for box, oid, ancestors in items:
-            rect = self._rect(box, eye, axes)
-            if rect is None:
+        lo = np.array([b.lo for b, _o, _a in items], dtype=float).reshape(-1, 3)
+        hi = np.array([b.hi for b, _o, _a in items], dtype=float).reshape(-1, 3)
+        for (box, oid, ancestors), (r0, r1, c0, c1) in zip(items, self._rects(lo, hi, eye, axes).tolist()):
+            if r0 >= r1 or c0 >= c1:
                 continue
-            r0, r1, c0, c1 = rect
             tmin = tmax = None
             with np.errstate(invalid="ignore"):
                 for k in range(3):
@@ -189,7 +198,7 @@ class Renderer:
             if closer.any():
                 cur_d[closer] = tmin[closer]
                 owner[r0:r1, c0:c1][closer] = ids[oid] if oid else 0
-        present = {int(i) for i in np.unique(owner)} - {0}
+        present = set(np.flatnonzero(np.bincount(owner.ravel(), minlength=1)).tolist()) - {0}
         by_id = {v: k for k, v in ids.items()}
         self._last_owner = {i: by_id[i] for i in present}
         classes = {i: w.state.objects[by_id[i]].cls for i in present}

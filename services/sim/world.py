@@ -58,9 +58,15 @@ class WorldObject:
         if self.pivot is None:
             self.pivot = self.id_pivot
 
+    # the box of the last pos and size it was asked for: rendering asks for every box every frame
+    _box: tuple[bytes, Box] | None = field(default=None, init=False, repr=False, compare=False)
+
     @property
     def box(self) -> Box:
-        return Box.around(self.pos, self.size)
+        key = self.pos.tobytes() + self.size.tobytes()
+        if self._box is None or self._box[0] != key:
+            self._box = (key, Box.around(self.pos, self.size))
+        return self._box[1]
 
 
 @dataclass

@@ -5,6 +5,8 @@ explored channel. Maps accumulate over an episode. torch, on the GPU when there 
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass
 
 import cv2
@@ -97,34 +99,35 @@ class SemanticMap:
         axes = torch.as_tensor(camera_axes(rot, hor), dtype=torch.float32, device=self.device)
         d = torch.as_tensor(depth, dtype=torch.float32, device=self.device)
         pts = eye + (self._rays * d[..., None]) @ axes  # (H, W, 3) world points
-        valid = (d > MIN_DEPTH_M) & (d < MAX_RANGE_M)
         M, cell = self.spec.size, self.spec.cell_m
         ix = torch.floor((pts[..., 0] - self.origin[0]) / cell).long()
         iz = torch.floor((pts[..., 2] - self.origin[1]) / cell).long()
-        valid &= (ix >= 0) & (ix < M) & (iz >= 0) & (iz < M)
+        valid = (d > MIN_DEPTH_M) & (d < MAX_RANGE_M) & (ix >= 0) & (ix < M) & (iz >= 0) & (iz < M)
+        # every pixel that lands on the map, once, in row-major order: a flat cell index each
+        cells = (iz * M + ix)[valid]
+        h = pts[..., 1][valid]
         C = len(self.classes)
-        self.grid[C + 1, iz[valid], ix[valid]] = 1
-        h = pts[..., 1]
-        blocks = valid & (h > OBSTACLE_BAND_M[0]) & (h < OBSTACLE_BAND_M[1])
-        floor = valid & (h <= OBSTACLE_BAND_M[0])
-        for counts, where in ((self.obstacle_n, blocks), (self.floor_n, floor)):
-            r, q = iz[where], ix[where]
-            counts.index_put_((r, q), torch.ones_like(r, dtype=torch.int32), accumulate=True)
+        self.grid[C + 1].view(-1)[cells] = 1
+        blocks = (h > OBSTACLE_BAND_M[0]) & (h < OBSTACLE_BAND_M[1])
+        floor = h <= OBSTACLE_BAND_M[0]
+        for counts, where in ((self.obstacle_n, blocks), (self.floor_n, floor)):  # counts: bincount is exact
+            counts += torch.bincount(cells[where], minlength=M * M).view(M, M).to(counts.dtype)
         votes = self.obstacle_n
         self.grid[C] = ((votes >= OBSTACLE_MIN_POINTS) & (votes >= OBSTACLE_MIN_SHARE * (votes + self.floor_n))).to(
             torch.uint8
         )
-        ids = torch.as_tensor(instance_ids.astype(np.int64), device=self.device)
-        lut = torch.full((int(ids.max().item()) + 1 if ids.numel() else 1,), -1, dtype=torch.long, device=self.device)
+        ids = torch.as_tensor(np.asarray(instance_ids), device=self.device)[valid].long()
+        top = int(ids.max().item()) if ids.numel() else 0
+        lut = torch.full((max(top, 0) + 1,), -1, dtype=torch.long, device=self.device)
         for inst, cls in classes.items():
             if cls in self.index and 0 <= inst < lut.numel():
                 lut[inst] = self.index[cls]
-        ch = lut[ids]
-        seen = valid & (ch >= 0)
-        c, r, q = ch[seen], iz[seen], ix[seen]
-        self.grid[c, r, q] = 1
-        self.height_sum.index_put_((c, r, q), h[seen], accumulate=True)
-        self.height_n.index_put_((c, r, q), torch.ones_like(h[seen]), accumulate=True)
+        ch = torch.where(ids >= 0, lut[ids.clamp(min=0)], -1)  # a negative id is no instance
+        seen = ch >= 0  # a pixel of a mapped class
+        at = ch[seen] * (M * M) + cells[seen]  # flat index into (class, row, col)
+        self.grid.view(-1)[at] = 1
+        self.height_sum.view(-1).index_put_((at,), h[seen], accumulate=True)
+        self.height_n.view(-1).index_put_((at,), torch.ones_like(h[seen]), accumulate=True)
         self.steps += 1
 
     def cell_to_world(self, r: float, q: float) -> tuple[float, float]:
@@ -146,9 +149,11 @@ class SemanticMap:
             if not grid[c].any():
                 continue
             rivals = [self.index[a] for a in sorted(alike(cls)) if a in self.index]
-            n, labels = cv2.connectedComponents(grid[c], connectivity=8)
+            n, labels, stats, _ = cv2.connectedComponentsWithStats(grid[c], connectivity=8)
             for k in range(1, n):
-                rr, qq = np.nonzero(labels == k)
+                q0, r0, w, h = stats[k, :4]  # the region's bounding box: its cells, found in it
+                rr, qq = np.nonzero(labels[r0 : r0 + h, q0 : q0 + w] == k)
+                rr, qq = rr + r0, qq + q0
                 if hn[c, rr, qq].sum() < MIN_INSTANCE_POINTS:
                     continue  # speckle
                 if rivals and _outvoted(hn, c, rivals, rr, qq):
@@ -163,15 +168,20 @@ class SemanticMap:
                 out.append(o)
                 continue
             best, dist = "", on_threshold_m
+            lo, hi = cells.min(axis=0), cells.max(axis=0)
             for r, rcells in recs:
                 if r.id == o.id:
                     continue
-                gap = (
-                    np.min(np.linalg.norm((rcells[:, None, :] - cells[None, :, :]).reshape(-1, 2), axis=1))
-                    * self.spec.cell_m
-                    if len(rcells) * len(cells) < 400_000
-                    else np.hypot(r.x - o.x, r.z - o.z)
-                )
+                if len(rcells) * len(cells) < 400_000:
+                    # the bounding boxes' gap is at most the cells' own: farther than the nearest
+                    # so far, they cannot be nearer (most pairs end here)
+                    apart = np.maximum(0, np.maximum(rcells.min(axis=0) - hi, lo - rcells.max(axis=0)))
+                    if math.hypot(*apart.tolist()) * self.spec.cell_m > dist:
+                        continue
+                    gap = np.min(np.linalg.norm((rcells[:, None, :] - cells[None, :, :]).reshape(-1, 2), axis=1))
+                    gap *= self.spec.cell_m
+                else:
+                    gap = np.hypot(r.x - o.x, r.z - o.z)
                 if gap <= dist:
                     best, dist = r.id, gap
             out.append(MappedObject(o.id, o.object_class, o.x, o.y, o.z, o.cells, best))

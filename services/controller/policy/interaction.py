@@ -49,20 +49,32 @@ def seen_instances(obs, intr: Intrinsics) -> list[SeenInstance]:
     smooth = cv2.medianBlur(depth.astype(np.float32), 5)
     smooth_pts = eye + (intr.rays * smooth[..., None]) @ axes
     out = []
+    has_depth = depth > MIN_DEPTH_M  # a pixel with no depth says nothing of where
+    smooth_has_depth = smooth > MIN_DEPTH_M
     for inst, cls in obs.classes.items():
-        mask = (obs.instance_ids == inst) & (depth > MIN_DEPTH_M)  # a pixel with no depth says nothing of where
+        whole = obs.instance_ids == inst
+        rows, cols = np.flatnonzero(whole.any(axis=1)), np.flatnonzero(whole.any(axis=0))
+        if rows.size == 0:
+            continue
+        # the mask's bounding box and a margin the erosion below reaches across: the same
+        # pixels as the whole frame's, for a fraction of the work
+        r0, c0 = max(int(rows[0]) - INTERIOR_PX - 1, 0), max(int(cols[0]) - INTERIOR_PX - 1, 0)
+        box = np.s_[r0 : int(rows[-1]) + INTERIOR_PX + 2, c0 : int(cols[-1]) + INTERIOR_PX + 2]
+        mask = whole[box] & has_depth[box]
         n = int(mask.sum())
         if n == 0:
             continue
         rr, cc = np.nonzero(mask)
+        rr, cc = rr + r0, cc + c0
         P = pts[rr, cc]
         centre = P.mean(axis=0)
         # the mask pixel nearest the mask's own centre: inside the mask even when it is concave
         k = int(np.argmin((rr - rr.mean()) ** 2 + (cc - cc.mean()) ** 2))
         inner = cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8), iterations=INTERIOR_PX) > 0
-        inner &= smooth > MIN_DEPTH_M
+        inner &= smooth_has_depth[box]
         if inner.any():
             ir, ic = np.nonzero(inner)
+            ir, ic = ir + r0, ic + c0
             Q = smooth_pts[ir, ic]
         else:  # too thin to have an interior: its own pixels, unsmoothed
             ir, ic, Q = rr, cc, P
