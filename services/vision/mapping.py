@@ -173,12 +173,17 @@ class SemanticMap:
                 if r.id == o.id:
                     continue
                 if len(rcells) * len(cells) < 400_000:
-                    # the bounding boxes' gap is at most the cells' own: farther than the nearest
-                    # so far, they cannot be nearer (most pairs end here)
-                    apart = np.maximum(0, np.maximum(rcells.min(axis=0) - hi, lo - rcells.max(axis=0)))
-                    if math.hypot(*apart.tolist()) * self.spec.cell_m > dist:
+                    # only cells within the nearest distance so far of the other's bounding box
+                    # can be a nearer pair: the rest are left out (exact, and most pairs end here)
+                    reach = math.ceil(dist / self.spec.cell_m)
+                    near_r = rcells[((rcells >= lo - reach) & (rcells <= hi + reach)).all(axis=1)]
+                    if not len(near_r):
                         continue
-                    gap = np.min(np.linalg.norm((rcells[:, None, :] - cells[None, :, :]).reshape(-1, 2), axis=1))
+                    rlo, rhi = near_r.min(axis=0), near_r.max(axis=0)
+                    near_o = cells[((cells >= rlo - reach) & (cells <= rhi + reach)).all(axis=1)]
+                    if not len(near_o):
+                        continue
+                    gap = np.min(np.linalg.norm((near_r[:, None, :] - near_o[None, :, :]).reshape(-1, 2), axis=1))
                     gap *= self.spec.cell_m
                 else:
                     gap = np.hypot(r.x - o.x, r.z - o.z)
