@@ -198,3 +198,31 @@ def test_picture_labels_from_a_report_keep_only_short_names_at_finite_places():
     assert picture_labels(hostile) == {"Apple_0": (1.0, 2.5)}
     assert picture_labels(["not", "a", "dict"]) == {}
     assert len(picture_labels({f"O_{i}": [0, 0] for i in range(10_000)})) == MAX_LABELS
+
+
+def test_each_boxs_rectangle_holds_every_pixel_that_sees_it():
+    """The renderer ray-casts a box only inside its projected rectangle: a pixel whose ray hits
+    the box outside it would be lost, boxes reaching behind the camera included."""
+    w = world_of(first_of("pick_and_place_simple"))
+    r = Renderer(w)
+    rng = np.random.default_rng(0)
+    eye, axes = w.camera()
+    rays = w.intr.rays @ axes
+    centres = eye + rng.uniform(-1.5, 1.5, (300, 3))
+    sizes = rng.uniform(0.05, 2.0, (300, 3))
+    lo, hi = centres - sizes / 2, centres + sizes / 2
+    rects = r._rects(lo, hi, eye, axes)
+    straddling = 0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / rays
+        for (r0, r1, c0, c1), blo, bhi in zip(rects, lo, hi):
+            a, b = (blo - eye) * inv, (bhi - eye) * inv
+            tmin = np.minimum(a, b).max(axis=-1)
+            tmax = np.maximum(a, b).min(axis=-1)
+            hit = (tmax >= tmin) & (tmin > 0.02)
+            inside = np.zeros_like(hit)
+            inside[r0:r1, c0:c1] = True
+            assert not (hit & ~inside).any()
+            corners = np.array([[(bhi if k & m else blo)[i] for i, m in enumerate((1, 2, 4))] for k in range(8)])
+            straddling += bool(hit.any()) and bool(((corners - eye) @ axes[2] < 0.02).any())
+    assert straddling >= 5  # boxes with corners behind the near plane were among them

@@ -112,9 +112,9 @@ class Renderer:
             clipped = a + t[..., None] * (b - a)
         pts = np.concatenate([cam, clipped], axis=1)  # (N, 20, 3)
         use = np.concatenate([front, crossing], axis=1)
-        zs = np.where(use, pts[..., 2], 1.0)
-        col = pts[..., 0] / zs * self.intr.focal + self.intr.width / 2
-        row = -pts[..., 1] / zs * self.intr.focal + self.intr.height / 2
+        pts[..., 2] = np.where(use, pts[..., 2], 1.0)  # points left out still project, harmlessly
+        px = project(pts.reshape(-1, 3), self.intr).reshape(len(lo), pts.shape[1], 2)
+        col, row = px[..., 0], px[..., 1]
         c0 = np.floor(np.where(use, col, np.inf).min(axis=1))
         r0 = np.floor(np.where(use, row, np.inf).min(axis=1))
         c1 = np.ceil(np.where(use, col, -np.inf).max(axis=1)) + 1

@@ -6,7 +6,6 @@ explored channel. Maps accumulate over an episode. torch, on the GPU when there 
 from __future__ import annotations
 
 import math
-
 from dataclasses import dataclass
 
 import cv2

@@ -20,7 +20,10 @@ from collections import OrderedDict
 from . import ERROR, TIMEOUT, SearchResult
 
 GRACE_S = 0.2  # past its deadline, a worker gets this long to report before it is killed
-START_TIMEOUT_S = 30.0  # a worker that cannot answer a ping in this long is dead
+# a worker that cannot answer a ping in this long is hung (one that died answers at once: its
+# pipe closes). The first includes the fork server's imports: beside two busy eval workers on
+# two cores that took over 30 s, and the episode then failed at planning for the machine's load
+START_TIMEOUT_S = 120.0
 DOMAINS_PER_WORKER = 32  # compiled domains a worker keeps (least recently used dropped)
 PARENT_POLL_S = 0.2  # how often a worker checks that its planner is still alive
 
@@ -105,9 +108,15 @@ class SearchWorker:
         child.close()
         self.domains: OrderedDict[str, None] = OrderedDict()  # keys the worker holds, in its LRU order
         self.conn.send(("ping",))
-        if not self.conn.poll(START_TIMEOUT_S) or self.conn.recv() != "pong":
+        try:
+            started = self.conn.poll(START_TIMEOUT_S) and self.conn.recv() == "pong"
+        except (EOFError, OSError):  # it died starting
+            started = False
+        if not started:
             self.kill()
-            raise RuntimeError(f"an in-process search worker did not start within {START_TIMEOUT_S:.0f} s")
+            raise RuntimeError(
+                f"an in-process search worker did not start (it exited, or gave no answer in {START_TIMEOUT_S:.0f} s)"
+            )
 
     @property
     def pid(self) -> int | None:
