@@ -155,7 +155,6 @@ class EpisodeRunner:
         map's classes; once it is the goal parsed without them (the map has not bent the parse)
         and the map holds every class it needs, more exploring would only cost steps (FILM
         explores until its goal is found, not for a fixed budget)."""
-        free: list = []
         checked = [0]
 
         def check(trace) -> None:
@@ -166,14 +165,13 @@ class EpisodeRunner:
             scene = grounding_classes(inv, self.rt.pickupable)
             self.out.stage = "language"  # these parses are language's: an llm failure here is a language one
             try:
-                if not free:
-                    free.append(self._parse(instruction, steps, ()))
+                free = self._parse(instruction, steps, ())  # remembered after the first check
                 goal = self._parse(instruction, steps, scene)
             except InstructionError:
                 self.out.stage = "vision"
                 return  # the parse after exploring says why
             self.out.stage = "vision"  # back to exploring (an llm failure above left it at language)
-            if goal.fields() == free[0].fields() and needs_met(goal, (o.object_class for o in inv)):
+            if goal.fields() == free.fields() and needs_met(goal, (o.object_class for o in inv)):
                 raise ExplorationStopped(f"what the goal needs is mapped after {trace.steps} steps")
 
         return check
