@@ -29,6 +29,12 @@ from .shapes import MIN_FOOTPRINT, MIN_HEIGHT, RECEPTACLE_KIND, size_of
 
 GRID_M = 0.25
 PRIOR_VERSION = 2
+# THOR lists a position as reachable only where the agent's capsule touches no collider, so
+# nothing the agent would walk into lies nearer a reachable position than this (an assumption:
+# the capsule's radius is not in the data; 0.2 m keeps the navigator's 0.15 m berth clear).
+AGENT_CLEARANCE_M = 0.2
+BODY_HEIGHT_M = 1.9  # boxes wholly above this are over the agent's head
+MIN_CLIPPED_SIDE_M = 0.1
 
 
 @dataclass(frozen=True)
@@ -234,6 +240,55 @@ def _fit_box(rec: StaticObject, contents: list[tuple[str, np.ndarray]], prior: R
     return Box((x0, lo, z0), (x1, hi, z1))
 
 
+def clear_of_cells(box: Box, cells: list[tuple[float, float]], clearance: float = AGENT_CLEARANCE_M) -> Box:
+    """The box with its footprint cut back, one side at a time and the cheapest side first,
+    until no cell centre (x, z) outside it lies within clearance of it horizontally. A fitted
+    box is a guess at the furniture's extent; reachable positions say where it cannot be. So a
+    side moves at most the clearance. A cell inside the footprint is left alone (the inner
+    corner of an L-shaped counter, which one box cannot mend), and so is one that could only
+    be cleared by shrinking a side below MIN_CLIPPED_SIDE_M."""
+    if box.lo[1] >= BODY_HEIGHT_M:
+        return box
+    x0, y0, z0 = box.lo
+    x1, y1, z1 = box.hi
+    cells = [(x, z) for x, z in cells if x0 - clearance < x < x1 + clearance and z0 - clearance < z < z1 + clearance]
+    for _ in range(len(cells)):
+        worst = None
+        for x, z in cells:
+            dx, dz = max(x0 - x, 0.0, x - x1), max(z0 - z, 0.0, z - z1)
+            if 0 < dx * dx + dz * dz < clearance * clearance:
+                worst = (x, z)
+                break
+        if worst is None:
+            break
+        x, z = worst
+        # the four cuts that free the cell, by the share of the footprint each removes
+        cuts = [
+            ((x + clearance - x0) / (x1 - x0), "x0", x + clearance),
+            ((x1 - (x - clearance)) / (x1 - x0), "x1", x - clearance),
+            ((z + clearance - z0) / (z1 - z0), "z0", z + clearance),
+            ((z1 - (z - clearance)) / (z1 - z0), "z1", z - clearance),
+        ]
+        done = False
+        for _share, side, v in sorted(cuts):
+            nx0, nx1, nz0, nz1 = x0, x1, z0, z1
+            if side == "x0":
+                nx0 = v
+            elif side == "x1":
+                nx1 = v
+            elif side == "z0":
+                nz0 = v
+            else:
+                nz1 = v
+            if nx1 - nx0 >= MIN_CLIPPED_SIDE_M and nz1 - nz0 >= MIN_CLIPPED_SIDE_M:
+                x0, x1, z0, z1 = nx0, nx1, nz0, nz1
+                done = True
+                break
+        if not done:
+            cells = [c for c in cells if c != worst]
+    return Box((x0, y0, z0), (x1, y1, z1))
+
+
 @dataclass
 class FloorPlanKnowledge:
     floor_plan: str
@@ -400,6 +455,9 @@ class KnowledgeBase:
                 w, h, d = size_of(s.cls)
                 lift = h / 2 if s.cls in ("DeskLamp", "FloorLamp") else 0.0
                 s.box = Box.around(s.pivot + np.array([0, lift, 0]), (w, h, d))
+        centres = [(cx * GRID_M, cz * GRID_M) for cx, cz in sorted(know.reachable)]
+        for s in know.statics.values():
+            s.box = clear_of_cells(s.box, centres)
 
 
 def named_receptacle(step_planner_action: dict) -> tuple[str, np.ndarray] | None:
