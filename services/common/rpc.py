@@ -25,6 +25,10 @@ MESSAGE_OPTIONS = [
     ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
 ]
 KEEPALIVE_MS = 30000  # channels ping an idle or long-waiting connection this often
+# a channel whose server went away tries again at most this long apart: gRPC's default grows to
+# 120 s, so a controller that kept calling a planner while it restarted (a minute on a loaded
+# machine) waited out its next call's deadline for a reconnect the restarted planner was ready for
+MAX_RECONNECT_BACKOFF_MS = 2000
 # a server takes those pings: by default it allows one per 5 minutes without data and answers a
 # third early one with GOAWAY ("too many pings"), which ends every call longer than a minute.
 # No strikes at all: while vLLM compiled on both cores for four minutes, the llm server sent
@@ -127,7 +131,12 @@ class RpcServer:
 
 
 def channel(target: str) -> grpc.Channel:
-    options = [("grpc.enable_retries", 1), ("grpc.keepalive_time_ms", KEEPALIVE_MS), *MESSAGE_OPTIONS]
+    options = [
+        ("grpc.enable_retries", 1),
+        ("grpc.keepalive_time_ms", KEEPALIVE_MS),
+        ("grpc.max_reconnect_backoff_ms", MAX_RECONNECT_BACKOFF_MS),
+        *MESSAGE_OPTIONS,
+    ]
     if _TLS:
         return grpc.secure_channel(target, _TLS.client, options=options)
     return grpc.insecure_channel(target, options=options)
