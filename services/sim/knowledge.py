@@ -262,26 +262,20 @@ def clear_of_cells(box: Box, cells: list[tuple[float, float]], clearance: float 
         if worst is None:
             break
         x, z = worst
-        # the four cuts that free the cell, by the share of the footprint each removes
+        # the four cuts that free the cell, (share of the footprint removed, side, new value);
+        # sides index (x0, x1, z0, z1)
+        foot = (x0, x1, z0, z1)
         cuts = [
-            ((x + clearance - x0) / (x1 - x0), "x0", x + clearance),
-            ((x1 - (x - clearance)) / (x1 - x0), "x1", x - clearance),
-            ((z + clearance - z0) / (z1 - z0), "z0", z + clearance),
-            ((z1 - (z - clearance)) / (z1 - z0), "z1", z - clearance),
+            ((x + clearance - x0) / (x1 - x0), 0, x + clearance),
+            ((x1 - (x - clearance)) / (x1 - x0), 1, x - clearance),
+            ((z + clearance - z0) / (z1 - z0), 2, z + clearance),
+            ((z1 - (z - clearance)) / (z1 - z0), 3, z - clearance),
         ]
         done = False
         for _share, side, v in sorted(cuts):
-            nx0, nx1, nz0, nz1 = x0, x1, z0, z1
-            if side == "x0":
-                nx0 = v
-            elif side == "x1":
-                nx1 = v
-            elif side == "z0":
-                nz0 = v
-            else:
-                nz1 = v
-            if nx1 - nx0 >= MIN_CLIPPED_SIDE_M and nz1 - nz0 >= MIN_CLIPPED_SIDE_M:
-                x0, x1, z0, z1 = nx0, nx1, nz0, nz1
+            cut = foot[:side] + (v,) + foot[side + 1 :]
+            if cut[1] - cut[0] >= MIN_CLIPPED_SIDE_M and cut[3] - cut[2] >= MIN_CLIPPED_SIDE_M:
+                x0, x1, z0, z1 = cut
                 done = True
                 break
         if not done:
