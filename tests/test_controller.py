@@ -223,6 +223,23 @@ def test_the_first_of_two_put_down_is_not_taken_again_and_the_second_goes_where_
     assert belief.target_of("Cabinet_19")[1] == (-0.12, 0.28, 2.8)
 
 
+def test_a_put_into_what_was_opened_aims_where_it_was_opened():
+    """The noisy map makes one instance of two cabinets side by side; the put into it aims at
+    the point the cabinet was opened at, not the mapped middle (the closed one beside it), and
+    once something went in, at where that went."""
+    from htnlift.common.pb import common_pb2
+    from htnlift.controller.belief import Belief
+
+    belief = Belief(frozenset({"Cabinet"}))
+    belief.refresh([common_pb2.SceneObject(id="Cabinet_4", object_class="Cabinet", x=1.0, y=0.4, z=2.0)])
+    assert belief.target_of("Cabinet_4") == ("Cabinet", (1.0, 0.4, 2.0))
+    belief.opened_at["Cabinet_4"] = (1.4, 2.1)
+    assert belief.target_of("Cabinet_4") == ("Cabinet", (1.4, 0.4, 2.1))
+    belief.put_down["Cup_2"] = (1.35, 2.2, 0.3)
+    belief.placed["Cup_2"] = "Cabinet_4"
+    assert belief.target_of("Cabinet_4") == ("Cabinet", (1.35, 0.4, 2.2))
+
+
 def test_search_prior_sends_the_agent_to_a_likely_receptacle():
     prior = learn_search_prior(valid_seen())
     eggs = prior.where("Egg")
@@ -305,6 +322,98 @@ def test_a_failed_step_is_recovered_or_re_planned(stack):
     out = runner.run(traj.annotations[0].task_desc, traj.annotations[0].high_descs)
     assert calls["n"] >= 3 and out.plan_completed
     assert any(a.action == "RotateLeft" for a in out.actions)  # the sidestep
+
+
+def test_a_target_nothing_of_its_class_is_found_at_is_given_up_for_another_instance(stack):
+    """A noisy map's phantom: the candle the plan names is where no candle is ever found (every
+    pick-up of it fails as not in view). After the retries, the plan takes the nearest other
+    mapped candle instead, says so, and the trajectory's goal (a candle on the toilet, any
+    candle) is met; the one given up stays out of the belief, whatever id the map gives it next."""
+    from htnlift.evaluation.episodes import score_episode
+
+    traj = next(t for t in valid_seen() if "pick_and_place_simple-Candle-None-Toilet-407" in t.path)
+    world = world_of(traj)
+    assert len(by_class(world, "Candle")) >= 2
+    agent = AgentInterface(world)
+    runner = EpisodeRunner(agent, stack.make_runtime(agent, "t"), EpisodeLimits())
+    real = runner.approach.interact
+    phantom: list[str] = []
+
+    def never_there(action, sid, **kw):
+        if action == "PickupObject":
+            phantom[:] = phantom or [sid]  # the first candle the plan names
+            if sid == phantom[0]:
+                return False
+        return real(action, sid, **kw)
+
+    runner.approach.interact = never_there
+    out = runner.run(traj.annotations[0].task_desc, traj.annotations[0].high_descs)
+    (given_up, taken), *_ = out.retargeted
+    assert given_up == phantom[0] and taken != given_up and taken.startswith("Candle_")
+    assert out.plan_completed and runner.belief.holding == ""
+    assert score_episode(traj, 0, world, agent, out, 1.0).success
+    (cls, x, z), *_ = runner.belief.given_up
+    runner.inventory()  # the map numbers its instances afresh: the one given up is left out by place
+    candles = [o for o in runner.belief.objects.values() if o.object_class == "Candle"]
+    assert cls == "Candle" and candles and all(np.hypot(o.x - x, o.z - z) > 0.5 for o in candles)
+
+
+def test_a_thing_one_frame_labels_a_book_is_not_taken_where_the_map_saw_a_laptop(stack):
+    """A detector labels a laptop a book in one frame of twenty; of seven views tried, one may.
+    The sighting is checked against the map's votes where it is pointed at: a laptop's place is
+    not a book's, a book's place is, and furniture (not checked: its votes stack) is taken."""
+    from htnlift.controller.policy.interaction import SeenInstance
+
+    traj = first_of("pick_and_place_simple")
+    agent = AgentInterface(world_of(traj))
+    runner = EpisodeRunner(agent, stack.make_runtime(agent, "t"), EpisodeLimits())
+    feed = runner.actor.mapview
+    frame, m = feed.frame, feed.map
+    laptop_at, book_at = frame.cell(1.0, 1.0), frame.cell(2.0, 1.0)
+    for (r, c), cls in ((laptop_at, "Laptop"), (book_at, "Book")):
+        m.height_n[m.index[cls], r - 3 : r + 4, c - 3 : c + 4] = 20
+    m.height_n[m.index["Book"], laptop_at[0] - 3 : laptop_at[0] + 4, laptop_at[1] - 3 : laptop_at[1] + 4] = 1
+
+    def seen(inst, cls, x, z):
+        return SeenInstance(inst, cls, (x, 0.8, z), (10, 10), 200, 1.0, np.zeros((0, 2)), np.zeros((0, 2)))
+
+    on_laptop, on_book = seen(1, "Book", 1.0, 1.0), seen(2, "Book", 2.0, 1.0)
+    choose = runner.approach._choose_confirmed
+    assert choose([on_laptop], "Book", (1.0, 0.8, 1.0), False, []) is None
+    assert choose([on_laptop, on_book], "Book", (1.0, 0.8, 1.0), False, []) is on_book
+    desk = seen(3, "Desk", 1.0, 1.0)
+    m.height_n[m.index["SideTable"], laptop_at[0] - 3 : laptop_at[0] + 4, laptop_at[1] - 3 : laptop_at[1] + 4] = 50
+    assert choose([desk], "Desk", (1.0, 0.8, 1.0), False, []) is desk
+
+
+def test_a_target_a_step_already_acted_on_is_not_swapped(stack):
+    """The fridge opened is the one to put into: a failed put into it is not retargeted to
+    another fridge, and neither is a target whose class has no other mapped instance."""
+    from htnlift.common.pb import common_pb2
+
+    traj = first_of("pick_and_place_simple")
+    agent = AgentInterface(world_of(traj))
+    runner = EpisodeRunner(agent, stack.make_runtime(agent, "t"), EpisodeLimits())
+    runner.belief.refresh(
+        [
+            common_pb2.SceneObject(id="Fridge_1", object_class="Fridge", x=1.0, z=1.0),
+            common_pb2.SceneObject(id="Fridge_2", object_class="Fridge", x=3.0, z=1.0),
+            common_pb2.SceneObject(id="Apple_3", object_class="Apple", x=0.0, z=0.0),
+        ]
+    )
+    plan = [
+        ("GotoLocation", ("Fridge_1",)),
+        ("OpenObject", ("Fridge_1",)),
+        ("GotoLocation", ("Fridge_1",)),
+        ("PutObject", ("Apple_3", "Fridge_1")),
+    ]
+    assert runner.execution.retarget(plan, 3) is None
+    assert runner.execution.retarget(plan[2:], 1) == [
+        ("GotoLocation", ("Fridge_2",)),
+        ("PutObject", ("Apple_3", "Fridge_2")),
+    ]
+    assert runner.execution.retarget([("PickupObject", ("Apple_3",))], 0) is None  # the only apple
+    assert [o.id for o in runner.belief.alternatives("Fridge_2")] == []  # Fridge_1 was given up
 
 
 def test_unreachable_targets_end_in_a_clear_failure_not_a_hang(stack):

@@ -110,6 +110,22 @@ def test_a_region_seen_mostly_as_an_alike_class_is_that_class_only():
     assert found == sorted([("Cup", round(near, 1)), ("Cup", round(far, 1)), ("Mug", round(far, 1))])
 
 
+def test_a_sighting_is_confirmed_where_the_map_saw_its_class_and_not_where_it_saw_an_alike_one():
+    """The map's check of one frame's label: a book seen where a laptop was seen nine times as
+    often is not confirmed, nor in the cells around it; where books were seen, it is; a class
+    with no alike class (a toilet) is confirmed everywhere, and so is a cell nobody saw."""
+    m = SemanticMap(CLASSES, (0.0, 0.0))
+    book, laptop = m.index["Book"], m.index["Laptop"]
+    m.height_n[laptop, 50:60, 50:60], m.height_n[book, 50:60, 50:60] = 9, 1  # the laptop
+    m.height_n[book, 80:84, 80:84] = 6  # a book
+    m.height_n[laptop, 80:84, 84:90] = 6  # beside a laptop
+    confirmed = m.confirmed("Book")
+    assert not confirmed[50:60, 50:60].any() and not confirmed[49, 49]
+    assert confirmed[80:84, 80:83].all() and not confirmed[80:84, 86:90].any()
+    assert confirmed[200, 200] and m.confirmed("Laptop")[50:60, 50:60].all()
+    assert m.confirmed("Toilet").all() and m.confirmed("NoSuchClass").all()
+
+
 def test_frames_over_the_bus_reach_the_service(tmp_path):
     path, cfg = write_stack_config(tmp_path)
     router = spawn(["router"], path, log=tmp_path / "router.log")
@@ -137,6 +153,11 @@ def test_frames_over_the_bus_reach_the_service(tmp_path):
             assert resp.size == MapSpec().size and grid[list(resp.channels).index("explored")].sum() > 100
             inv = stub.GetInventory(vision_pb2.GetInventoryRequest(key=key), timeout=5)
             assert len(inv.scene.objects) >= 1
+            confirmed = stub.GetMap(vision_pb2.GetMapRequest(key=key, channel="confirmed:Mug"), timeout=5)
+            assert list(confirmed.channels) == ["confirmed:Mug"] and len(confirmed.data) == resp.size**2
+            with pytest.raises(grpc.RpcError) as err:
+                stub.GetMap(vision_pb2.GetMapRequest(key=key, channel="confirmed:Unicorn"), timeout=5)
+            assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT
             stub.Reset(vision_pb2.ResetRequest(key=key), timeout=5)
             with pytest.raises(grpc.RpcError):
                 stub.GetMap(vision_pb2.GetMapRequest(key=key), timeout=5)

@@ -61,6 +61,9 @@ class EpisodeOutcome:
     # the first parse's fields, when it needed what the searched map lacks and the parse
     # grounded in what is mapped replaced it (empty when the first parse stood)
     reparsed_from: dict[str, object] = field(default_factory=dict)
+    # (given up, taken instead): plan targets that kept failing, swapped for another mapped
+    # instance of their class
+    retargeted: list[tuple[str, str]] = field(default_factory=list)
 
 
 class BudgetExceeded(Exception):

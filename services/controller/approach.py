@@ -56,8 +56,13 @@ PUT_AGAIN_M = 0.5
 
 
 class Approach:
-    def __init__(self, actor: Actor, belief: Belief) -> None:
+    def __init__(self, actor: Actor, belief: Belief, checked: frozenset[str] = frozenset()) -> None:
         self.actor, self.belief = actor, belief
+        # classes whose sighting in one frame is checked against the map's votes before acting on
+        # it: the small things a detector mixes up (a laptop labelled a book in one frame of
+        # seven tried was taken for it); furniture is not, since a drawer under a cabinet shares
+        # the cabinet's cells, and the votes there are the cabinet's
+        self.checked = checked
         self.missed_from: dict[str, list[tuple[float, float]]] = {}  # target -> where interacting failed
 
     def goto(self, sid: str) -> None:
@@ -194,19 +199,14 @@ class Approach:
             for act in pitch_actions(a.agent.last.pose.horizon, want):
                 a.act(act)
             in_view = seen_instances(a.agent.last, intr)
-            seen = choose(
-                in_view,
-                cls,
-                pos,
-                max_distance=1.45,
-                within_m=IN_CONTAINER_M if container is not None else None,
-                avoid=avoid,
-            )
+            seen = self._choose_confirmed(in_view, cls, pos, container is not None, avoid)
             if seen is not None:
                 obs = a.act(action, sid, pixel=seen.pixel)
                 if obs.success and action == "PutObject":
                     self._remember_put_down(pointed_xz(seen), in_view)
                 if obs.success or (action == "OpenObject" and obs.reason == "already-open"):
+                    if action == "OpenObject":  # what goes in goes where it was opened
+                        self.belief.opened_at[sid] = pointed_xz(seen)
                     return True  # open already (the map cannot tell): the plan goes on
                 if obs.reason not in ("not-in-view", "out-of-range", "no-object-at-target"):
                     return False
@@ -217,6 +217,25 @@ class Approach:
         p = a.agent.last.pose
         self.missed_from[sid] = (self.missed_from.get(sid, []) + [(p.x, p.z)])[-MISSES_KEPT:]
         return False
+
+    def _choose_confirmed(self, in_view: list[SeenInstance], cls: str, pos, in_container: bool, avoid):
+        """The instance to act on (policy.interaction.choose), but for one pointed at where the
+        map saw an alike class far more often than cls: then the next such instance, or None."""
+        within = IN_CONTAINER_M if in_container else None
+        confirmed = None
+        for _ in range(len(in_view) + 1):
+            seen = choose(in_view, cls, pos, max_distance=1.45, within_m=within, avoid=avoid)
+            if seen is None or cls not in self.checked:
+                return seen
+            if confirmed is None:
+                confirmed = self.actor.mapview.confirmed_layer(cls)
+            frame = self.actor.mapview.frame
+            r, c = frame.cell(*pointed_xz(seen))
+            if not frame.inside(r, c) or confirmed[r, c]:
+                return seen
+            log.debug("%s in view at %s is outvoted on the map: not acted on", cls, pointed_xz(seen))
+            in_view = [s for s in in_view if s.instance != seen.instance]
+        return None
 
     def _remember_put_down(self, aimed: tuple[float, float], before: list[SeenInstance]) -> None:
         """Note where the thing in hand lies now it is put down: the instance of its class that

@@ -4,11 +4,14 @@ the planner gets."""
 
 from __future__ import annotations
 
+import math
 from collections import Counter
 
 from ..common.alfred.hddl import LAMPS
 from ..common.pb import common_pb2
 from .acting import StepFailed
+
+GIVEN_UP_M = 0.5  # a mapped instance this near one given up on is the same thing
 
 
 class Belief:
@@ -22,6 +25,13 @@ class Belief:
         # take (the noisy map's duplicate of it lies where it was taken from)
         self.put_down: dict[str, tuple[float, float, float]] = {}
         self.objects: dict[str, common_pb2.SceneObject] = {}
+        # plan argument -> the point (x, z) it was opened at: the put into it aims there, since
+        # the noisy map makes one instance of two cabinets side by side, and the put into its
+        # mapped middle went into the closed one beside the one opened
+        self.opened_at: dict[str, tuple[float, float]] = {}
+        # (class, x, z) of instances given up on: nothing of the class was found there, so
+        # the map's instance there (under any id a later inventory gives it) is left out
+        self.given_up: list[tuple[str, float, float]] = []
 
     def refresh(self, inventory) -> None:
         """Take in a fresh inventory of the map."""
@@ -44,9 +54,28 @@ class Belief:
                 is_open=o.id in self.opened,
             )
             for o in inventory
+            if not self._given_up(o) or o.id == self.holding
         }
         for oid, rid in self.placed.items():
             self.move(oid, rid)
+
+    def _given_up(self, o) -> bool:
+        return any(c == o.object_class and math.hypot(o.x - x, o.z - z) <= GIVEN_UP_M for c, x, z in self.given_up)
+
+    def give_up(self, oid: str) -> None:
+        """Leave the instance oid out from here on (kept in this belief's objects until the next
+        inventory: the running plan may still name it)."""
+        o = self.objects.get(oid)
+        if o is not None:
+            self.given_up.append((o.object_class, o.x, o.z))
+
+    def alternatives(self, oid: str) -> list[common_pb2.SceneObject]:
+        """The other mapped instances of oid's class, but those given up on."""
+        o = self.objects.get(oid)
+        if o is None:
+            return []
+        same = (x for x in self.objects.values() if x.object_class == o.object_class and x.id != oid)
+        return [x for x in same if not self._given_up(x)]
 
     def move(self, oid: str, rid: str) -> None:
         """Object oid is where receptacle rid is (both map ids, no slice suffix)."""
@@ -81,13 +110,17 @@ class Belief:
         """(class, mapped position) of a plan argument; a slice placeholder `<id>|<Class>` is a
         piece of that class where the whole was; a receptacle this controller put things in is
         where it put the last one (the noisy map makes one instance of two cabinets side by side,
-        and the second of two soap bottles went into the other cabinet)."""
+        and the second of two soap bottles went into the other cabinet), one it opened is where
+        it opened it."""
         base, _, piece = sid.partition("|")
         o = self.objects.get(base)
         if o is None:
             raise StepFailed(f"{sid} is not on the map")
         if not piece and (earlier := self.put_into(base)):
             return o.object_class, (earlier[-1][0], o.y, earlier[-1][1])
+        if not piece and base in self.opened_at:
+            x, z = self.opened_at[base]
+            return o.object_class, (x, o.y, z)
         return (piece or o.object_class), (o.x, o.y, o.z)
 
     def acted(self, action: str, args: tuple[str, ...]) -> None:

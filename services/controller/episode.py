@@ -78,7 +78,7 @@ class EpisodeRunner:
         self.on_event = on_event or (lambda kind, data: None)
         self.actor = Actor(agent, runtime.mapview, self.limits, self.out)
         self.belief = Belief(runtime.openable)
-        self.approach = Approach(self.actor, self.belief)
+        self.approach = Approach(self.actor, self.belief, runtime.pickupable)
         self.execution = Execution(self.actor, self.belief, self.approach)
         self.search = ObjectSearch(self.actor, self.belief, self.approach, runtime.prior, self.inventory)
         self._parses: dict[Instruction, FormalGoal] = {}

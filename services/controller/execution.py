@@ -1,11 +1,19 @@
 """Executing a plan, with recovery: each step's navigation goes where the next interaction can
-be done; a failed step gets a sidestep and a retry from the failed step."""
+be done; a failed step gets a sidestep and a retry from the failed step; a target that keeps
+failing is given up for another mapped instance of its class."""
 
 from __future__ import annotations
+
+import math
 
 from .acting import Actor, StepFailed
 from .approach import Approach
 from .belief import Belief
+
+# targets given up for another instance of their class, per run of a plan: a noisy map's
+# phantom (another thing's pixels taken for a lamp) is where nothing of the class is found, and
+# the class has a real instance elsewhere on the map
+RETARGETS = 2
 
 
 class Execution:
@@ -14,8 +22,9 @@ class Execution:
 
     def run_with_recovery(self, plan, resumes: int = 2) -> bool:
         """Run the plan; when a step fails, sidestep and resume from the navigation before it
-        (twice at most for one step). False when a step keeps failing."""
-        start, failed_at, tries = 0, -1, 0
+        (twice at most for one step), then give its target up for another instance of the class
+        (RETARGETS times at most). False when a step keeps failing."""
+        start, failed_at, tries, retargets = 0, -1, 0, 0
         while True:
             try:
                 self.run(plan, start)
@@ -26,7 +35,11 @@ class Execution:
                 tries = tries + 1 if k == failed_at else 1
                 failed_at = k
                 if tries > resumes:
-                    return False
+                    if retargets >= RETARGETS or (plan := self.retarget(plan, k)) is None:
+                        return False
+                    retargets, tries, failed_at = retargets + 1, 0, -1
+                    start = k - 1 if k > 0 and plan[k - 1][0] == "GotoLocation" else k
+                    continue
                 self.sidestep()
                 start = k
                 action, args = plan[k]
@@ -35,6 +48,39 @@ class Execution:
                         self.approach.goto(args[1] if action == "PutObject" else args[0])
                     except StepFailed:
                         pass
+
+    def retarget(self, plan, k: int):
+        """The plan with the target of failed step k swapped for the nearest other mapped instance
+        of its class, from the navigation to step k on; None when there is none or the target
+        cannot change (a step before k acted on it: the fridge opened is the one to put into).
+        The instance given up is left out of later plans too."""
+        action, args = plan[k]
+        if action == "GotoLocation":
+            nxt = plan[k + 1] if k + 1 < len(plan) else None
+            if nxt is not None and nxt[0] != "GotoLocation" and nxt[1]:
+                action, args = nxt
+        if not args:
+            return None
+        target = (args[1] if action == "PutObject" else args[0]).partition("|")[0]
+        if any(a != "GotoLocation" and target in (x.partition("|")[0] for x in xs) for a, xs in plan[:k]):
+            return None
+        in_plan = {x.partition("|")[0] for _a, xs in plan for x in xs}
+        p = self.actor.agent.last.pose
+        others = [o for o in self.belief.alternatives(target) if o.id not in in_plan]
+        if not others:  # the only one: a later plan tries it again
+            return None
+        self.belief.give_up(target)
+        best = min(others, key=lambda o: (math.hypot(o.x - p.x, o.z - p.z), o.id))
+        new = best.id
+        self.actor.out.retargeted.append((target, new))
+        self.actor.out.plan_objects.setdefault(new, (round(best.x, 2), round(best.z, 2)))
+
+        def swap(x: str) -> str:
+            base, bar, piece = x.partition("|")
+            return new + bar + piece if base == target else x
+
+        first = k - 1 if k > 0 and plan[k - 1][0] == "GotoLocation" else k  # where the run resumes
+        return plan[:first] + [(a, tuple(swap(x) for x in xs)) for a, xs in plan[first:]]
 
     def sidestep(self) -> None:
         """Step to a side the map shows free and turn back, to see and reach the target from

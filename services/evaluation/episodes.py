@@ -58,6 +58,7 @@ class EpisodeReport:
     scored_against: str = "trajectory"
     perception: str = "gt"  # what the robot's perception made of its frames (sim/perception.py)
     reparsed_from: dict = field(default_factory=dict)  # the first parse, when the map replaced it
+    retargeted: list = field(default_factory=list)  # [given up, taken instead]: targets that kept failing
 
 
 def attribute(out, truth: dict, wanted: list[str], success: bool) -> str:
@@ -136,6 +137,7 @@ def score_episode(
         path=out.path,
         plan_objects={k: list(v) for k, v in out.plan_objects.items()},
         reparsed_from=dict(out.reparsed_from),
+        retargeted=[list(pair) for pair in out.retargeted],
         scored_against="instruction" if goal_of_instruction else "trajectory",
     )
 
@@ -203,6 +205,12 @@ def summarize(reports: list[EpisodeReport], seconds: float) -> dict:
         },
         "episodes_per_hour": round(n / seconds * 3600, 1) if seconds > 0 else None,
         "mean_steps": mean(r.steps for r in reports),
+        # episodes that gave a failing target up for another instance of its class, and how
+        # many of those succeeded
+        "retargeted": {
+            "episodes": sum(1 for r in reports if r.retargeted),
+            "succeeded": sum(1 for r in reports if r.retargeted and r.success),
+        },
         "seconds": round(seconds, 1),
     }
 
@@ -275,6 +283,18 @@ def write_report(report_dir: Path, summary: dict, reports: list[EpisodeReport], 
     lines += ["", "## Where failed episodes went wrong first", ""]
     lines += ["| stage | " + " | ".join(names) + " |", "| --- |" + " ---: |" * len(names)]
     lines += [f"| {st} | " + " | ".join(str(rows[p]["failure_stage"][st]) for p in names) + " |" for st in STAGES]
+    if any("retargeted" in rows[p] for p in names):
+        lines += [
+            "",
+            "Episodes that gave up a target nothing of its class was found at (or could not be reached) "
+            "for another mapped instance of the class: "
+            + "; ".join(
+                f"{p} {rows[p]['retargeted']['episodes']} ({rows[p]['retargeted']['succeeded']} succeeded)"
+                for p in names
+                if "retargeted" in rows[p]
+            )
+            + ".",
+        ]
     for p in names:
         causes = rows[p].get("failure_causes", {})
         if causes:

@@ -15,7 +15,7 @@ from ..common.grid import GridFrame
 from ..common.messages import AgentPose, CameraFrame
 from ..common.pb import vision_pb2, vision_pb2_grpc
 from ..common.rpc import call, channel
-from .mapping import MapFeed, MapSpec, SemanticMap
+from .mapping import CONFIRMED, MapFeed, MapSpec, SemanticMap
 
 
 def local_map(
@@ -118,6 +118,14 @@ class RemoteMap:
         except ServiceError as exc:
             if exc.code == "INVALID_ARGUMENT":  # a class the map has no channel for
                 return np.zeros((self.frame.size, self.frame.size), dtype=bool)
+            raise
+
+    def confirmed_layer(self, cls: str) -> np.ndarray:
+        try:
+            return self._layer(CONFIRMED + cls)
+        except ServiceError as exc:
+            if exc.code == "INVALID_ARGUMENT":  # a class the map has none of: nothing against it
+                return np.ones((self.frame.size, self.frame.size), dtype=bool)
             raise
 
     def inventory(self, on_threshold_m: float = 0.25):

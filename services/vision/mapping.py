@@ -17,6 +17,7 @@ from ..common.camera import CAMERA_HEIGHT_ABOVE_AGENT_M, MIN_DEPTH_M, Intrinsics
 from ..common.grid import GridFrame
 
 OBSTACLE, EXPLORED = "obstacle", "explored"
+CONFIRMED = "confirmed:"  # GetMap's channel "confirmed:<class>": SemanticMap.confirmed(<class>)
 MAX_RANGE_M = 5.0  # depth beyond this is too coarse to map
 # a region mapped as a class that was seen as an alike class (common/alfred/confusable.py) far
 # more often is the detector's confusion: under this share of the two, it is no object
@@ -191,6 +192,25 @@ class SemanticMap:
             out.append(MappedObject(o.id, o.object_class, o.x, o.y, o.z, o.cells, best))
         return out
 
+    def confirmed(self, cls: str) -> np.ndarray:
+        """(M, M) bool: the cells where cls is not outvoted by an alike class (its sightings
+        there, and in the 8 cells around, are at least MIN_CLASS_SHARE of its and the likeliest
+        alike class's); every cell for a class with no alike class mapped, or no channel. What
+        one frame labels a cup is a mug where the map saw a mug far more often."""
+        M = self.spec.size
+        c = self.index.get(cls)
+        rivals = [self.index[a] for a in sorted(alike(cls)) if a in self.index] if c is not None else []
+        if not rivals:
+            return np.ones((M, M), dtype=bool)
+
+        def near(k: int) -> np.ndarray:  # sightings in each cell's 3 x 3 neighbourhood
+            votes = self.height_n[k].cpu().numpy()
+            return cv2.boxFilter(votes, -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT)
+
+        own = near(c)
+        rival = np.max([near(r) for r in rivals], axis=0)
+        return own >= MIN_CLASS_SHARE * (own + rival)
+
 
 def _outvoted(hn: np.ndarray, c: int, rivals: list[int], rr: np.ndarray, qq: np.ndarray) -> bool:
     """The region's sightings as class c are under MIN_CLASS_SHARE of its sightings as c or as
@@ -240,6 +260,9 @@ class MapFeed:
     def class_layer(self, cls: str) -> np.ndarray:
         i = self.map.index.get(cls)
         return np.zeros((self.map.spec.size,) * 2, dtype=bool) if i is None else self.map.grid[i].cpu().numpy() > 0
+
+    def confirmed_layer(self, cls: str) -> np.ndarray:
+        return self.map.confirmed(cls)
 
     def inventory(self, on_threshold_m: float = 0.25) -> list[MappedObject]:
         return self.map.objects(self.receptacles, self.placeable, on_threshold_m)

@@ -19,7 +19,7 @@ from ..common.pb import common_pb2, vision_pb2, vision_pb2_grpc
 from ..common.rpc import registration
 from ..common.service import ServiceContext, ServiceSpec
 from .frames import BoundedMaps, FrameRejected, check_frame, clean_depth
-from .mapping import SemanticMap
+from .mapping import CONFIRMED, SemanticMap
 
 SNAPSHOT_PERIOD_S = 1.0
 
@@ -88,23 +88,22 @@ class VisionServicer(vision_pb2_grpc.VisionServicer):
 
     def GetMap(self, request, context):
         m = self._map(request.key, context)
+        if request.channel.startswith(CONFIRMED):  # a layer derived from the votes, not a channel
+            cls = request.channel[len(CONFIRMED) :]
+            if cls not in m.index:
+                context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"no class {cls[:64]!r}")
+            with self._lock:
+                layer = m.confirmed(cls)
+            return _map_response(m, [request.channel], layer.astype(np.uint8)[None])
         with self._lock:
             data = m.array()
         channels = m.channels
         if request.channel:
             if request.channel not in channels:
-                context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"no channel {request.channel!r}")
+                context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"no channel {request.channel[:64]!r}")
             i = channels.index(request.channel)
             data, channels = data[i : i + 1], [request.channel]
-        return vision_pb2.GetMapResponse(
-            size=m.spec.size,
-            cell_m=m.spec.cell_m,
-            origin_x=m.origin[0],
-            origin_z=m.origin[1],
-            channels=channels,
-            data=np.ascontiguousarray(data).tobytes(),
-            step=m.steps,
-        )
+        return _map_response(m, channels, data)
 
     def GetInventory(self, request, context):
         m = self._map(request.key, context)
@@ -119,6 +118,18 @@ class VisionServicer(vision_pb2_grpc.VisionServicer):
         with self._lock:
             self.maps.pop((request.key.robot, request.key.episode_id))
         return vision_pb2.ResetResponse()
+
+
+def _map_response(m: SemanticMap, channels: list[str], data: np.ndarray) -> vision_pb2.GetMapResponse:
+    return vision_pb2.GetMapResponse(
+        size=m.spec.size,
+        cell_m=m.spec.cell_m,
+        origin_x=m.origin[0],
+        origin_z=m.origin[1],
+        channels=channels,
+        data=np.ascontiguousarray(data).tobytes(),
+        step=m.steps,
+    )
 
 
 def build(ctx: ServiceContext):
