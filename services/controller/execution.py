@@ -16,6 +16,22 @@ from .belief import Belief
 RETARGETS = 2
 
 
+def acted_on(action: str, args) -> str:
+    """The plan argument an interaction acts on (a put's is its receptacle)."""
+    return args[1] if action == "PutObject" else args[0]
+
+
+def goto_target(plan, k: int) -> str:
+    """Where the GotoLocation at k goes: to the next interaction's target (a place named by the
+    plan, a long counter or the floor, can be metres from the thing on it), else the place
+    itself; "" when it names none."""
+    nxt = plan[k + 1] if k + 1 < len(plan) else None
+    if nxt is not None and nxt[0] != "GotoLocation" and nxt[1]:
+        return acted_on(*nxt)
+    args = plan[k][1]
+    return args[0] if args and args[0] else ""
+
+
 class Execution:
     def __init__(self, actor: Actor, belief: Belief, approach: Approach) -> None:
         self.actor, self.belief, self.approach = actor, belief, approach
@@ -45,7 +61,7 @@ class Execution:
                 action, args = plan[k]
                 if action != "GotoLocation" and args:  # walk up to what the failed step acts on again
                     try:
-                        self.approach.goto(args[1] if action == "PutObject" else args[0])
+                        self.approach.goto(acted_on(action, args))
                     except StepFailed:
                         pass
 
@@ -55,13 +71,10 @@ class Execution:
         cannot change (a step before k acted on it: the fridge opened is the one to put into).
         The instance given up is left out of later plans too."""
         action, args = plan[k]
-        if action == "GotoLocation":
-            nxt = plan[k + 1] if k + 1 < len(plan) else None
-            if nxt is not None and nxt[0] != "GotoLocation" and nxt[1]:
-                action, args = nxt
-        if not args:
+        failed = goto_target(plan, k) if action == "GotoLocation" else (acted_on(action, args) if args else "")
+        if not failed:
             return None
-        target = (args[1] if action == "PutObject" else args[0]).partition("|")[0]
+        target = failed.partition("|")[0]
         if any(a != "GotoLocation" and target in (x.partition("|")[0] for x in xs) for a, xs in plan[:k]):
             return None
         in_plan = {x.partition("|")[0] for _a, xs in plan for x in xs}
@@ -102,21 +115,16 @@ class Execution:
             if k < start:
                 continue
             if action == "GotoLocation":
-                # go where the next interaction can be done: a place named by the plan (a long
-                # counter, the floor) can be metres from the thing on it
-                nxt = plan[k + 1] if k + 1 < len(plan) else None
                 try:
-                    if nxt is not None and nxt[0] != "GotoLocation" and nxt[1]:
-                        self.approach.goto(nxt[1][1] if nxt[0] == "PutObject" else nxt[1][0])
-                    elif args and args[0]:
-                        self.approach.goto(args[0])
+                    if target := goto_target(plan, k):
+                        self.approach.goto(target)
                 except StepFailed as exc:
                     raise StepFailed(str(exc), k) from None
                 continue
-            acted_on = args[1] if action == "PutObject" else args[0]
-            if not self.approach.interact(action, acted_on):
+            target = acted_on(action, args)
+            if not self.approach.interact(action, target):
                 actions = self.actor.out.actions
                 last = actions[-1] if actions else None
                 why = last.reason if last is not None and not last.success else "not in view"
-                raise StepFailed(f"{action} {acted_on} failed: {why}", k)
+                raise StepFailed(f"{action} {target} failed: {why}", k)
             self.belief.acted(action, args)
