@@ -386,6 +386,59 @@ def test_a_thing_one_frame_labels_a_book_is_not_taken_where_the_map_saw_a_laptop
     assert choose([desk], "Desk", (1.0, 0.8, 1.0), False, []) is desk
 
 
+def test_a_lamp_seen_beyond_reach_is_walked_up_to_by_where_it_was_seen(stack):
+    """A noisy map's region of a floor lamp spreads toward where it was seen from, and the
+    approach to it stood out of the lamp's reach, with the straight step toward it blocked. The
+    lamp in view beyond reach is then walked up to by where it was seen and switched on; a
+    sighting far from where the map has the target, or within reach already, is not followed."""
+    import dataclasses
+    import math
+
+    from htnlift.common.pb import common_pb2
+    from htnlift.controller.approach import INTERACT_M, _far_sighting
+    from htnlift.controller.policy.interaction import seen_instances
+    from htnlift.sim.knowledge import GRID_M
+
+    traj = first_of("look_at_obj_in_light", lambda t: "FloorLamp" in t.path)
+    world = world_of(traj)
+    (lamp,) = by_class(world, "FloorLamp")
+    a = world.state.agent
+
+    def stand(cx: int, cz: int) -> None:
+        a.x, a.z, a.horizon = cx * GRID_M, cz * GRID_M, 15
+        a.rotation = (round(math.degrees(math.atan2(lamp.pos[0] - a.x, lamp.pos[2] - a.z)) / 90) * 90) % 360
+
+    def lamp_seen(agent):
+        return [s for s in seen_instances(agent.last, agent.intrinsics) if s.object_class == "FloorLamp"]
+
+    for cx, cz in sorted(world.know.reachable):  # a standpoint that sees the lamp out of reach
+        stand(cx, cz)
+        if 1.7 <= world.distance(lamp) <= 2.4 and world.in_view(lamp):
+            agent = AgentInterface(world)
+            runner = EpisodeRunner(agent, stack.make_runtime(agent, "t"), EpisodeLimits())
+            for _ in range(4):  # map the room around from here
+                runner.actor.act("RotateRight")
+            obj = common_pb2.SceneObject(
+                id="FloorLamp_1", object_class="FloorLamp", x=lamp.pos[0], y=lamp.pos[1], z=lamp.pos[2]
+            )
+            runner.belief.refresh([obj])
+            runner.approach.face(obj)
+            if lamp_seen(agent):
+                break
+    else:
+        raise AssertionError("no standpoint sees the lamp from beyond its reach")
+    (seen,) = lamp_seen(agent)
+    assert seen.distance > INTERACT_M
+    assert _far_sighting([seen], "FloorLamp", lamp.pos, []) is not None
+    assert _far_sighting([seen], "FloorLamp", (lamp.pos[0] + 3, 0, lamp.pos[2]), []) is None  # another lamp's place
+    assert _far_sighting([seen], "DeskLamp", lamp.pos, []) is None
+    near = dataclasses.replace(seen, distance=1.0)
+    assert _far_sighting([near], "FloorLamp", lamp.pos, []) is None  # in reach: acted on, not walked to
+    runner.approach.close_in = lambda *args, **kw: False  # the straight step toward it is blocked
+    assert runner.approach.interact("ToggleObjectOn", "FloorLamp_1")
+    assert lamp.is_on and world.distance(lamp) <= 1.5
+
+
 def test_a_target_a_step_already_acted_on_is_not_swapped(stack):
     """The fridge opened is the one to put into: a failed put into it is not retargeted to
     another fridge, and neither is a target whose class has no other mapped instance."""

@@ -37,6 +37,14 @@ MISSES_KEPT = 8  # standpoints remembered per target
 # be reached, so the approach stopped within its slack), step straight toward it this many
 # times at most over floor the map shows free, then look again
 CLOSE_IN_STEPS = 3
+# the target seen beyond reach this near where the map has it is the target: when the straight
+# step toward it is blocked, the agent walks around (fast marching) to within SEEN_REACH_M of
+# where it was seen (its pixels' centroid). A noisy map's region of a floor lamp spreads toward
+# where it was seen from, so the approach stood 1.7 m from the lamp, behind a side table
+FAR_SIGHTING_M = 3.0
+FAR_SIGHTING_NEAR_MAP_M = 1.5
+SEEN_REACH_M = 1.0
+INTERACT_M = 1.45  # agent to the nearest seen point of what it acts on (ALFRED's reach is 1.5)
 # a thing this controller put inside a receptacle rests at its middle, not at the near side it was
 # put through: to take it out again, step this near the receptacle's mapped position (a bread
 # slice in a fridge's bottom was 1.84 m from where the agent put it in, out of ALFRED's reach)
@@ -184,7 +192,8 @@ class Approach:
 
     def interact(self, action: str, sid: str, closed_in: bool = False) -> bool:
         """Find the target in view (trying other pitches, then the neighbouring headings) and
-        act on a pixel of its mask; from beyond reach, step closer and look once more."""
+        act on a pixel of its mask; from beyond reach, step closer and look once more (straight
+        toward it, else around to where it was seen)."""
         a = self.actor
         cls, pos = self.belief.target_of(sid)
         container = self.belief.container_of(sid)
@@ -192,6 +201,7 @@ class Approach:
         intr = a.agent.intrinsics
         tries = [(0, 0), (0, 15), (0, -15), (0, 30), (0, -30), (90, 0), (-90, 0)]
         base_h = a.agent.last.pose.horizon
+        far: tuple[float, float, float] | None = None  # where the target was seen beyond reach
         for turn, dh in tries:
             if turn:
                 a.act("RotateRight" if turn > 0 else "RotateLeft")
@@ -210,13 +220,39 @@ class Approach:
                     return True  # open already (the map cannot tell): the plan goes on
                 if obs.reason not in ("not-in-view", "out-of-range", "no-object-at-target"):
                     return False
+            elif far is None:
+                far = _far_sighting(in_view, cls, pos, avoid)
             if turn:
                 a.act("RotateLeft" if turn > 0 else "RotateRight")
         if not closed_in and self.close_in(pos, PUT_INSIDE_REACH_M if container is not None else REACH_M):
             return self.interact(action, sid, closed_in=True)
+        if not closed_in and far is not None and container is None and self.walk_up_to(sid, far):
+            return self.interact(action, sid, closed_in=True)
         p = a.agent.last.pose
         self.missed_from[sid] = (self.missed_from.get(sid, []) + [(p.x, p.z)])[-MISSES_KEPT:]
         return False
+
+    def walk_up_to(self, sid: str, seen: tuple[float, float, float]) -> bool:
+        """Walk by fast marching to within SEEN_REACH_M of where sid was seen (not where the map
+        has it) and face it; True when the agent got there."""
+        a, frame = self.actor, self.actor.mapview.frame
+        r, c = frame.cell(seen[0], seen[2])
+        if not frame.inside(r, c):
+            return False
+        shape = a.mapview.layers()[0].shape
+        at = np.array([[r, c]])
+        goal = disk(shape, at, SEEN_REACH_M / frame.cell_m) & ~disk(shape, at, MIN_STANDOFF_M / frame.cell_m)
+        for _goal, trav, dist in self._fields([goal]):
+            if self._walk(sid, trav, dist):
+                break
+            p = a.agent.last.pose
+            if math.hypot(seen[0] - p.x, seen[2] - p.z) <= SEEN_REACH_M:
+                break
+        p = a.agent.last.pose
+        if math.hypot(seen[0] - p.x, seen[2] - p.z) > SEEN_REACH_M + 0.25:
+            return False
+        self.face(common_pb2.SceneObject(x=seen[0], y=seen[1], z=seen[2]))
+        return True
 
     def _choose_confirmed(self, in_view: list[SeenInstance], cls: str, pos, in_container: bool, avoid):
         """The instance to act on (policy.interaction.choose), but for one pointed at where the
@@ -224,7 +260,7 @@ class Approach:
         within = IN_CONTAINER_M if in_container else None
         confirmed = None
         for _ in range(len(in_view) + 1):
-            seen = choose(in_view, cls, pos, max_distance=1.45, within_m=within, avoid=avoid)
+            seen = choose(in_view, cls, pos, max_distance=INTERACT_M, within_m=within, avoid=avoid)
             if seen is None or cls not in self.checked:
                 return seen
             if confirmed is None:
@@ -287,6 +323,24 @@ class Approach:
         if moved:
             self.face(common_pb2.SceneObject(x=pos[0], y=pos[1], z=pos[2]))
         return moved
+
+
+def _far_sighting(in_view: list[SeenInstance], cls: str, pos, avoid) -> tuple[float, float, float] | None:
+    """The centroid of the instance of cls in view beyond reach, within FAR_SIGHTING_M of the
+    agent and FAR_SIGHTING_NEAR_MAP_M of the mapped position pos (the nearest pos of such, and
+    not where an avoided disc (x, z, radius) is); None when there is none."""
+    near_map = [
+        s
+        for s in in_view
+        if s.object_class == cls
+        and INTERACT_M < s.distance <= FAR_SIGHTING_M
+        and math.hypot(s.centroid[0] - pos[0], s.centroid[2] - pos[2]) <= FAR_SIGHTING_NEAR_MAP_M
+        and all(math.hypot(s.centroid[0] - x, s.centroid[2] - z) > r for x, z, r in avoid)
+    ]
+    if not near_map:
+        return None
+    s = min(near_map, key=lambda s: math.hypot(s.centroid[0] - pos[0], s.centroid[2] - pos[2]))
+    return float(s.centroid[0]), float(s.centroid[1]), float(s.centroid[2])
 
 
 def _aligned_cells(frame, shape: tuple[int, int], x: float, z: float) -> np.ndarray:
