@@ -62,10 +62,27 @@ def _parser() -> argparse.ArgumentParser:
     )
     pe.add_argument(
         "--domains",
-        required=True,
+        default="",
         help="the learner's output directory (its latest good version) or one version directory",
     )
-    pe.add_argument("--data", required=True, help="directory searched for traj_data.json at any depth")
+    pe.add_argument("--data", default="", help="directory searched for traj_data.json at any depth")
+    pe.add_argument(
+        "--holdout-floorplans",
+        type=int,
+        default=0,
+        metavar="N",
+        help="instead of --data and --domains: the trajectories of N train floor plans (chosen by --seed), "
+        "planned with domains learned without them",
+    )
+    pe.add_argument("--seed", type=int, default=0, help="which floor plans --holdout-floorplans holds out")
+    pe.add_argument(
+        "--start-states",
+        action="store_true",
+        help="also plan from start states no demonstration recorded, each made from the trajectory's own scene "
+        "by the simulator's actions: the object inside a closed cabinet or drawer, the appliance (or the "
+        "receptacle) already open, the lamp already on, the object already in hand, one already placed; "
+        "JSON's start_states gives success by each",
+    )
     pe.add_argument("--backend", default="", help="inprocess (default), aries, or panda")
     pe.add_argument(
         "--timeout", type=float, help="hard deadline of each search, seconds (default: planner.timeout_s, 5)"
@@ -269,7 +286,7 @@ def _parser() -> argparse.ArgumentParser:
         "target",
         choices=[
             *("world", "planner", "learner", "vision", "language", "language-selection", "hddl"),
-            *("reliability", "soak", "llm", "perception"),
+            *("reliability", "soak", "llm", "perception", "start-states"),
         ],
         help="world: expert replay and simulator speed; planner: plan-eval and scaling; "
         "soak: --episodes N through the running stack (htnlift up first), memory and file descriptors sampled; "
@@ -280,7 +297,8 @@ def _parser() -> argparse.ArgumentParser:
         "every valid_seen annotation, and the learner with LLM names and keyphrases on the train split (from the venv "
         "with vLLM: make vllm); "
         "language-selection: the learned parser's parts, measured on held-out parts of the train split; "
-        "perception: the noisy perception's parameters and what it does to frames",
+        "perception: the noisy perception's parameters and what it does to frames; "
+        "start-states: plan-eval on the floor-plan holdout from start states no demonstration recorded",
     )
     bp.add_argument("--domains", default="", help="planner: the learned domains (default: planner.domains)")
     bp.add_argument("--out", help="the Markdown report (default docs/<target>.md)")

@@ -34,8 +34,23 @@ def replay(args, config) -> int:
 
 
 def plan_eval(args, config) -> int:
+    from .episode_tools import prepare_holdout
     from .plans import plan_eval as evaluate
 
+    held_out: frozenset[str] = frozenset()
+    if args.holdout_floorplans:
+        if args.data or args.domains or args.through_stack:
+            raise ValueError(
+                "--holdout-floorplans plans the train split's held-out floor plans in-process with the domains "
+                "learned without them: it takes no --data, --domains or --through-stack"
+            )
+        holdout = prepare_holdout(config, args.holdout_floorplans, args.seed, episodes=False)
+        data, args.domains = config.training_split.directory, str(holdout["domains"])
+        held_out = frozenset(holdout["floor_plans"])
+    elif not args.data or not (args.domains or args.through_stack):
+        raise ValueError("give --domains STORE and --data DIR, or --holdout-floorplans N (the floor-plan holdout)")
+    else:
+        data = Path(args.data)
     if args.through_stack:
         from ..planner.client import RemotePlanner
 
@@ -48,15 +63,19 @@ def plan_eval(args, config) -> int:
     try:
         report = evaluate(
             engine,
-            Path(args.data),
+            data,
             config.alfred_path,
             config.cache_path,
             backend=args.backend,
             timeout_s=args.timeout or config.planner.timeout_s,
             limit=args.limit,
+            start_states=args.start_states,
+            held_out=held_out,
         )
     finally:
         engine.close()
+    if held_out:
+        report["holdout"] = {"floor_plans": sorted(held_out), "seed": args.seed}
     write_json(args.json, report)
     print(json.dumps({k: v for k, v in report.items() if k != "failures"}, indent=2))
     return 0
@@ -151,6 +170,10 @@ def bench(args, config) -> int:
         from .bench_llm import bench_llm
 
         bench_llm(config, out)
+    elif args.target == "start-states":
+        from .bench_start_states import bench_start_states
+
+        bench_start_states(config, out)
     elif args.target == "perception":
         from .bench_perception import bench_perception
 

@@ -208,10 +208,11 @@ def eval_command(args, config) -> int:
     return 0
 
 
-def prepare_holdout(config, n: int, seed: int) -> dict:
+def prepare_holdout(config, n: int, seed: int, episodes: bool = True) -> dict:
     """The floor-plan holdout: N of the train split's floor plans, chosen by seed, left out of
     everything learned (config.held_out_floor_plans: the parser and the search prior; the
-    receptacle priors in load_split; the domains learned here into the cache, once per holdout)."""
+    receptacle priors in load_split; the domains learned here into the cache, once per holdout).
+    Without episodes, the domains alone (plan-eval needs no parser or search prior)."""
     from ..common.alfred.training import floor_plans_to_hold_out
     from ..common.domain_store import DomainStoreError, resolve
     from ..controller.policy.search import load_search_prior
@@ -227,6 +228,8 @@ def prepare_holdout(config, n: int, seed: int) -> dict:
     except DomainStoreError:  # none learned for this holdout yet
         print(f"learning the domains without the {n} held-out floor plans into {domains}", flush=True)
         learn(train, domains, config.alfred_path, config.cache_path, LearnOptions(held_out_floor_plans=frozenset(held)))
+    if not episodes:
+        return {"floor_plans": list(held), "domains": domains}
     # trained here once, so the workers load them from the cache instead of each training them
     load_learned_parser(
         config.training_split, config.cache_path, progress=True, finetune_encoder=config.llm.finetune_goal_encoder

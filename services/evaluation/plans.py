@@ -20,6 +20,7 @@ from ..planner.problem import SLICED_SUFFIX
 from ..sim.knowledge import KnowledgeBase, load_split
 from ..sim.oracle import Oracle
 from ..sim.world import World
+from .start_states import RECORDED, START_STATES
 
 
 @dataclass
@@ -84,16 +85,25 @@ class EpisodeResult:
     domain: str
     steps: int
     failure: dict | None = field(default=None)
+    start_state: str = RECORDED
 
 
 def evaluate_trajectory(
-    traj: Trajectory, kb: KnowledgeBase, engine: PlannerEngine, backend: str, timeout_s: float
-) -> EpisodeResult:
+    traj: Trajectory,
+    kb: KnowledgeBase,
+    engine: PlannerEngine,
+    backend: str,
+    timeout_s: float,
+    start_state: str = RECORDED,
+) -> EpisodeResult | None:
+    """Plan the trajectory's goal from its start (or from one of START_STATES made from it),
+    execute and score; None when the scene cannot have that start state."""
     world = World(traj, kb)
-    oracle = Oracle(world, FormalGoal.from_trajectory(traj))
-    out: PlanOutcome = engine.plan(
-        FormalGoal.from_trajectory(traj), oracle.scene_description(), backend=backend, timeout_s=timeout_s
-    )
+    goal = FormalGoal.from_trajectory(traj)
+    oracle = Oracle(world, goal)
+    if start_state != RECORDED and not START_STATES[start_state](oracle, goal):
+        return None
+    out: PlanOutcome = engine.plan(goal, oracle.scene_description(), backend=backend, timeout_s=timeout_s)
     failure = None
     success = False
     if out.outcome == PLAN:
@@ -110,6 +120,7 @@ def evaluate_trajectory(
         out.domain,
         len(out.steps),
         failure,
+        start_state,
     )
 
 
@@ -122,14 +133,68 @@ def plan_eval(
     timeout_s: float,
     limit: int | None = None,
     progress: bool = True,
+    start_states: bool = False,
+    held_out: frozenset[str] = frozenset(),
 ) -> dict:
-    trajs, kb = load_split(data_dir, alfred_root, cache_dir)
+    """Every trajectory under data_dir (with held_out, those of the held-out floor plans of the
+    train split), planned from its start; with start_states, also from each start state of
+    START_STATES its scene can have (the summary's `start_states` gives success by each)."""
+    trajs, kb = load_split(data_dir, alfred_root, cache_dir, held_out=held_out)
     chosen = trajs[:limit] if limit else trajs
-    results = []
+    states = [RECORDED] + (list(START_STATES) if start_states else [])
+    results, varied = [], []
     t0 = time.perf_counter()
     for traj in tqdm(chosen, desc="plan-eval", unit="ep", disable=not progress):
-        results.append(evaluate_trajectory(traj, kb, engine, backend, timeout_s))
-    return summarize(results, timeout_s, backend, engine, time.perf_counter() - t0)
+        for state in states:
+            r = evaluate_trajectory(traj, kb, engine, backend, timeout_s, state)
+            if r is not None:
+                (results if state == RECORDED else varied).append(r)
+    summary = summarize(results, timeout_s, backend, engine, time.perf_counter() - t0)
+    if start_states:
+        summary["start_states"] = by_start_state(results + varied)
+        summary["failures"] += [failure_of(r) for r in varied if not r.success][:200]
+    return summary
+
+
+def failure_of(r: EpisodeResult) -> dict:
+    return {
+        "episode": r.episode,
+        "start_state": r.start_state,
+        "outcome": r.outcome,
+        "reason": r.reason,
+        "execution": r.failure,
+    }
+
+
+def failure_cause(r: EpisodeResult) -> str:
+    """Why a plan did not meet the goal, in a line: the planner's outcome, the step that failed
+    in execution, or a plan that ran to its end short of the goal."""
+    if r.outcome != PLAN:
+        return f"{r.outcome}: {r.reason}"[:100]
+    if r.failure:
+        return f"plan ran, {r.failure['action']} failed: {r.failure['reason']}"
+    return "plan ran and missed the goal"
+
+
+def by_start_state(results: list[EpisodeResult]) -> dict:
+    """Success by start state, by task type within each (the scenes that can have it), and the
+    causes of failure with their counts."""
+    out = {}
+    for state in [RECORDED, *START_STATES]:
+        rs = [r for r in results if r.start_state == state]
+        if not rs:
+            continue
+        types: dict[str, list[EpisodeResult]] = defaultdict(list)
+        for r in rs:
+            types[r.task_type].append(r)
+        out[state] = {
+            "episodes": len(rs),
+            "success_rate": sum(r.success for r in rs) / len(rs),
+            "outcomes": dict(Counter(r.outcome for r in rs)),
+            "by_task_type": {t: round(sum(r.success for r in v) / len(v), 4) for t, v in sorted(types.items())},
+            "causes": dict(Counter(failure_cause(r) for r in rs if not r.success).most_common()),
+        }
+    return out
 
 
 def summarize(
@@ -163,10 +228,6 @@ def summarize(
         },
         "overruns": sum(r.search_seconds > timeout_s + 1.0 for r in results),
         "timeouts": sum(r.outcome == TIMEOUT for r in results),
-        "failures": [
-            {"episode": r.episode, "outcome": r.outcome, "reason": r.reason, "execution": r.failure}
-            for r in results
-            if not r.success
-        ][:200],
+        "failures": [failure_of(r) for r in results if not r.success][:200],
         "seconds": round(elapsed, 1),
     }

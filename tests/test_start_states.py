@@ -1,0 +1,101 @@
+"""Start states no demonstration recorded, made from real scenes by the simulator's own actions,
+and `plan-eval --start-states` planning from them with real learned domains: on the floor-plan
+holdout, success by start state."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from htnlift.common.alfred.training import TrainingSplit, floor_plans_to_hold_out
+from htnlift.common.config import load_config
+from htnlift.common.goal import FormalGoal
+from htnlift.evaluation.plans import evaluate_trajectory
+from htnlift.evaluation.start_states import START_STATES
+from htnlift.planner.engine import make_engine
+from htnlift.sim.oracle import Oracle
+
+from .alfred import ALFRED_ROOT, first_of, knowledge, needs_alfred, world_of
+from .helpers import run_cli
+
+pytestmark = [needs_alfred, pytest.mark.timeout(1200)]
+
+
+def made(task_type: str, state: str, pred=lambda t: True):
+    """(trajectory, world, goal) with the start state made, or None when its scene cannot have it."""
+    traj = first_of(task_type, pred)
+    world = world_of(traj)
+    goal = FormalGoal.from_trajectory(traj)
+    return (traj, world, goal) if START_STATES[state](Oracle(world, goal), goal) else None
+
+
+def objects_of(world, cls):
+    return [o for o in world.state.objects.values() if o.cls == cls]
+
+
+def test_each_start_state_is_the_state_it_names():
+    traj, w, goal = made("pick_and_place_simple", "inside_closed")
+    hidden = [o for o in objects_of(w, goal.object) if w.hidden(o)]
+    assert hidden and all(not w.state.objects[o.parent].is_open for o in hidden)
+    assert w.state.holding is None
+    traj, w, goal = made("pick_heat_then_place_in_recep", "appliance_open")
+    assert all(o.is_open for o in objects_of(w, "Microwave"))
+    assert not w.state.heated  # opening heats nothing
+    traj, w, goal = made("look_at_obj_in_light", "light_on")
+    assert all(o.is_on for o in objects_of(w, goal.toggle))
+    traj, w, goal = made("pick_cool_then_place_in_recep", "in_hand")
+    assert w.state.objects[w.state.holding].cls == goal.object
+    traj, w, goal = made("pick_two_obj_and_place", "one_placed")
+    placed = [o for o in objects_of(w, goal.object) if o.parent and w.state.objects[o.parent].cls == goal.parent]
+    assert len(placed) == 1 and w.state.holding is None
+    assert made("pick_heat_then_place_in_recep", "light_on") is None  # nothing to switch on
+
+
+def test_the_learned_domains_plan_from_start_states_and_the_plans_are_scored(tmp_path):
+    """From a start no expert had (the object already in hand, the fridge already open, the
+    object shut in a cabinet), the learned domains are asked for a plan, which is executed and
+    scored like any other; a start the scene cannot have gives no result, not a failure."""
+    from .test_stack_episode import learned_domains
+
+    cfg = load_config(None)
+    cfg.planner.domains = str(learned_domains(tmp_path))
+    engine = make_engine(cfg, strict=True)
+    try:
+        traj = first_of("pick_cool_then_place_in_recep")
+        recorded = evaluate_trajectory(traj, knowledge(), engine, "", 20.0)
+        assert recorded is not None and recorded.success and recorded.start_state == "recorded"
+        traj = first_of("pick_and_place_simple")
+        for state in ("in_hand", "appliance_open", "inside_closed", "one_placed"):
+            r = evaluate_trajectory(traj, knowledge(), engine, "", 20.0, state)
+            if r is None:
+                continue
+            assert r.start_state == state and r.outcome in ("PLAN", "UNSOLVABLE", "TIMEOUT")
+            assert r.outcome == "PLAN" or not r.success
+        shut = evaluate_trajectory(traj, knowledge(), engine, "", 20.0, "inside_closed")
+        assert shut is not None and shut.success, (shut.outcome, shut.reason, shut.failure)  # open, take, close
+        assert evaluate_trajectory(traj, knowledge(), engine, "", 20.0, "light_on") is None
+    finally:
+        engine.close()
+
+
+def test_plan_eval_on_the_holdout_reports_success_by_start_state(tmp_path):
+    out = tmp_path / "plans.json"
+    args = ["plan-eval", "--holdout-floorplans", "10", "--seed", "0", "--limit", "6", "--start-states"]
+    p = run_cli(args + ["--json", str(out)], 1100)
+    assert p.returncode == 0, p.stderr[-3000:]
+    report = json.loads(out.read_text())
+    held = floor_plans_to_hold_out(TrainingSplit.of(ALFRED_ROOT).directory, 10, 0)
+    assert report["holdout"] == {"floor_plans": sorted(held), "seed": 0}
+    states = report["start_states"]
+    assert states["recorded"]["episodes"] == report["episodes"] == 6
+    assert set(states) <= {"recorded", *START_STATES} and len(states) >= 3
+    assert all(1 <= s["episodes"] <= 6 and 0 <= s["success_rate"] <= 1 for s in states.values())
+    assert all(f["start_state"] for f in report["failures"])
+
+
+def test_plan_eval_refuses_a_holdout_with_data_or_domains():
+    p = run_cli(["plan-eval", "--holdout-floorplans", "2", "--domains", "x"], 120)
+    assert p.returncode == 2 and "takes no --data, --domains or --through-stack" in p.stderr, p.stderr[-1000:]
+    p = run_cli(["plan-eval", "--data", "x"], 120)
+    assert p.returncode == 2 and "--holdout-floorplans N" in p.stderr, p.stderr[-1000:]
