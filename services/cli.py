@@ -19,6 +19,14 @@ PERCEPTION_ARG = dict(
 )
 
 
+def holdout_arguments(parser: argparse.ArgumentParser, help_n: str) -> None:
+    """--holdout-floorplans N and --seed S, as `eval` and `plan-eval` take them."""
+    parser.add_argument("--holdout-floorplans", type=int, default=0, metavar="N", help=help_n)
+    parser.add_argument(
+        "--seed", type=int, default=0, help="which floor plans --holdout-floorplans holds out (default 0)"
+    )
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="htnlift",
@@ -66,15 +74,11 @@ def _parser() -> argparse.ArgumentParser:
         help="the learner's output directory (its latest good version) or one version directory",
     )
     pe.add_argument("--data", default="", help="directory searched for traj_data.json at any depth")
-    pe.add_argument(
-        "--holdout-floorplans",
-        type=int,
-        default=0,
-        metavar="N",
-        help="instead of --data and --domains: the trajectories of N train floor plans (chosen by --seed), "
+    holdout_arguments(
+        pe,
+        "instead of --data and --domains: the trajectories of N train floor plans (chosen by --seed), "
         "planned with domains learned without them",
     )
-    pe.add_argument("--seed", type=int, default=0, help="which floor plans --holdout-floorplans holds out")
     pe.add_argument(
         "--start-states",
         action="store_true",
@@ -242,16 +246,10 @@ def _parser() -> argparse.ArgumentParser:
         "controller service, which uses the running llm, vision and planner.",
     )
     ev2.add_argument("--data", default="", help="directory searched for traj_data.json at any depth")
-    ev2.add_argument(
-        "--holdout-floorplans",
-        type=int,
-        default=0,
-        metavar="N",
-        help="instead of --data: leave N of the train split's floor plans (chosen by --seed) out of the parser, the "
+    holdout_arguments(
+        ev2,
+        "instead of --data: leave N of the train split's floor plans (chosen by --seed) out of the parser, the "
         "search prior, the receptacle priors and the domains, and run their episodes (the estimate of unseen scenes)",
-    )
-    ev2.add_argument(
-        "--seed", type=int, default=0, help="which floor plans --holdout-floorplans leaves out (default 0)"
     )
     ev2.add_argument(
         "--perception",

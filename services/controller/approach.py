@@ -17,6 +17,7 @@ from .policy.interaction import (
     choose,
     heading_to,
     horizon_to,
+    outside,
     pitch_actions,
     pointed_xz,
     seen_instances,
@@ -335,7 +336,7 @@ def _far_sighting(in_view: list[SeenInstance], cls: str, pos, avoid) -> tuple[fl
         if s.object_class == cls
         and INTERACT_M < s.distance <= FAR_SIGHTING_M
         and math.hypot(s.centroid[0] - pos[0], s.centroid[2] - pos[2]) <= FAR_SIGHTING_NEAR_MAP_M
-        and all(math.hypot(s.centroid[0] - x, s.centroid[2] - z) > r for x, z, r in avoid)
+        and outside(s, avoid)
     ]
     if not near_map:
         return None

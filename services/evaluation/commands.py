@@ -34,19 +34,12 @@ def replay(args, config) -> int:
 
 
 def plan_eval(args, config) -> int:
-    from .episode_tools import prepare_holdout
+    from .episode_tools import holdout_of
     from .plans import plan_eval as evaluate
 
     held_out: frozenset[str] = frozenset()
-    if args.holdout_floorplans:
-        if args.data or args.domains or args.through_stack:
-            raise ValueError(
-                "--holdout-floorplans plans the train split's held-out floor plans in-process with the domains "
-                "learned without them: it takes no --data, --domains or --through-stack"
-            )
-        holdout = prepare_holdout(config, args.holdout_floorplans, args.seed, episodes=False)
-        data, args.domains = config.training_split.directory, str(holdout["domains"])
-        held_out = frozenset(holdout["floor_plans"])
+    if (holdout := holdout_of(args, config, episodes=False)) is not None:
+        data, held_out = config.training_split.directory, frozenset(holdout["floor_plans"])
     elif not args.data or not (args.domains or args.through_stack):
         raise ValueError("give --domains STORE and --data DIR, or --holdout-floorplans N (the floor-plan holdout)")
     else:

@@ -136,15 +136,9 @@ def _check_domains(store: Path) -> None:
 def eval_command(args, config) -> int:
     from tqdm import tqdm
 
-    holdout = None
-    if args.holdout_floorplans:
-        if args.data or args.through_stack or args.domains:
-            raise ValueError(
-                "--holdout-floorplans runs the train split's held-out floor plans in-process, with everything "
-                "trained without them: it takes no --data, --domains or --through-stack"
-            )
-        holdout = prepare_holdout(config, args.holdout_floorplans, args.seed)
-        data, args.domains = config.training_split.directory, str(holdout["domains"])
+    holdout = holdout_of(args, config)
+    if holdout is not None:
+        data = config.training_split.directory
     elif not args.data:
         raise ValueError("give --data DIR (a split to run) or --holdout-floorplans N (the floor-plan holdout)")
     else:
@@ -206,6 +200,21 @@ def eval_command(args, config) -> int:
         write_report(Path(args.report), summary, reports, label, "htnlift " + " ".join(shown))
     print(json.dumps(summary, indent=2))
     return 0
+
+
+def holdout_of(args, config, episodes: bool = True) -> dict | None:
+    """The floor-plan holdout the command line asks for, prepared (prepare_holdout), with
+    args.domains set to its domains; None when it asks for none."""
+    if not args.holdout_floorplans:
+        return None
+    if args.data or args.through_stack or args.domains:
+        raise ValueError(
+            "--holdout-floorplans runs the train split's held-out floor plans in-process, with everything "
+            "trained without them: it takes no --data, --domains or --through-stack"
+        )
+    holdout = prepare_holdout(config, args.holdout_floorplans, args.seed, episodes)
+    args.domains = str(holdout["domains"])
+    return holdout
 
 
 def prepare_holdout(config, n: int, seed: int, episodes: bool = True) -> dict:

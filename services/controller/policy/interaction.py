@@ -108,7 +108,7 @@ def choose(
     never one whose centroid lies within an avoided disc (x, z, radius)."""
     cands = [s for s in instances if s.object_class == object_class and s.distance <= max_distance]
     if avoid:
-        cands = [s for s in cands if all(math.hypot(s.centroid[0] - x, s.centroid[2] - z) > r for x, z, r in avoid)]
+        cands = [s for s in cands if outside(s, avoid)]
     if within_m is not None and near is not None:
         cands = [s for s in cands if math.hypot(s.centroid[0] - near[0], s.centroid[2] - near[2]) <= within_m]
     if not cands:
@@ -117,6 +117,11 @@ def choose(
         return max(cands, key=lambda s: s.pixels)
     best = min(cands, key=lambda s: math.hypot(s.centroid[0] - near[0], s.centroid[2] - near[2]))
     return pointing_near(best, near)
+
+
+def outside(seen: SeenInstance, avoid: Sequence[tuple[float, float, float]]) -> bool:
+    """Whether the instance's centroid lies outside every avoided disc (x, z, radius)."""
+    return all(math.hypot(seen.centroid[0] - x, seen.centroid[2] - z) > r for x, z, r in avoid)
 
 
 def pointing_near(seen: SeenInstance, near: tuple[float, float, float]) -> SeenInstance:
