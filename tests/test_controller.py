@@ -324,6 +324,30 @@ def test_a_failed_step_is_recovered_or_re_planned(stack):
     assert any(a.action == "RotateLeft" for a in out.actions)  # the sidestep
 
 
+def test_a_plan_that_fails_with_the_object_in_hand_is_re_planned_from_the_hand(stack):
+    """Every put of the first plan fails, after the pick-up: the episode plans again from where
+    it stands, holding the object (the learned recipes for a start with it in hand; going to
+    what is in hand goes nowhere), and the second plan puts it where the goal wants it."""
+    from htnlift.evaluation.episodes import score_episode
+
+    traj = first_of("pick_and_place_simple")
+    world = world_of(traj)
+    agent = AgentInterface(world)
+    runner = EpisodeRunner(agent, stack.make_runtime(agent, "t"), EpisodeLimits())
+    real = runner.approach.interact
+
+    def first_plan_cannot_put(action, sid, **kw):
+        if action == "PutObject" and runner.out.replans == 0:
+            return False
+        return real(action, sid, **kw)
+
+    runner.approach.interact = first_plan_cannot_put
+    out = runner.run(traj.annotations[0].task_desc, traj.annotations[0].high_descs)
+    assert out.replans == 1 and out.plan_completed, out.reason
+    assert runner.belief.holding == ""
+    assert score_episode(traj, 0, world, agent, out, 1.0).success
+
+
 def test_a_target_nothing_of_its_class_is_found_at_is_given_up_for_another_instance(stack):
     """A noisy map's phantom: the candle the plan names is where no candle is ever found (every
     pick-up of it fails as not in view). After the retries, the plan takes the nearest other

@@ -8,7 +8,8 @@ import pytest
 from htnlift.common.alfred import Trajectory, load_ontology
 from htnlift.learner.cluster import cluster_task_types, purity, scores
 from htnlift.learner.construct import hierarchical_methods, simple_methods
-from htnlift.learner.generalize import CommonRef, GeneralMethod, generalize, longest_common_run, merge
+from htnlift.learner.generalize import CommonRef, GeneralMethod, Recipe, generalize, longest_common_run, merge
+from htnlift.learner.hddl_writer import Variant, holding_recipes, skip_achieved, with_done
 from htnlift.learner.parameterize import Call, ParamMethod, parameterize
 from htnlift.learner.sentences import sentence
 from htnlift.llm.nl2fl import MethodName, formalize, name_method, repair_json
@@ -210,6 +211,55 @@ def test_rare_methods_are_left_out():
     )
     g = generalize(0, "t", [a] * 50 + [odd], base=a, min_support=2)
     assert len(g.recipes) == 1 and g.recipes[0].support == 50
+
+
+def test_a_step_already_done_is_skipped_with_its_effects_as_preconditions():
+    """The demonstrations all start with an empty hand and shut appliances; the variant without
+    its first primitive, for a start where that primitive's effects hold, comes from the
+    schema's effects alone."""
+    heat = Variant(
+        "HeatObject",
+        (("?o", "thing"), ("?microwave", "microwave"), ("?c2", "thing")),
+        (("in", ("?microwave", "?c2")),),
+        (("open", ("?microwave",)), ("put", ("?o", "?microwave", "?c2")), ("close", ("?microwave",))),
+    )
+    done = skip_achieved(heat)
+    assert done.primitives == heat.primitives[1:]
+    assert done.preconditions == (("in", ("?microwave", "?c2")), ("is-open", ("?microwave",)))
+    pick = Variant(
+        "PickupObject", (("?o", "thing"), ("?r", "thing")), (("in", ("?o", "?r")),), (("pickup", ("?o", "?r")),)
+    )
+    done = skip_achieved(pick)
+    assert done.primitives == () and done.preconditions == (("holding", ("?o",)),) and done.params == (("?o", "thing"),)
+    # closing makes nothing true: that it is done cannot be stated, so no variant
+    shut = Variant("PickupObject", pick.params, pick.preconditions, (("close", ("?o",)), ("pickup", ("?o", "?r"))))
+    assert skip_achieved(shut) is None
+    # the close after the pickup names where it was picked from, which only the pickup tied down
+    from_box = Variant("PickupObject", pick.params, pick.preconditions, (("pickup", ("?o", "?r")), ("close", ("?r",))))
+    assert skip_achieved(from_box) is None
+    assert with_done([pick, from_box, pick]) == [pick, from_box, pick, skip_achieved(pick)]
+
+
+def test_a_recipe_for_a_start_with_the_object_in_hand():
+    g = GeneralMethod(0, "t")
+    g.commons["common0"] = [Call("GotoLocation", ("?loc1",)), Call("PickupObject", ("?obj",))]
+    body = [
+        CommonRef("common0", ("?loc1", "?obj")),
+        Call("GotoLocation", ("?parent",)),
+        Call("PutObject", ("?obj", "?parent")),
+    ]
+    g.recipes.append(Recipe("recipe0", body, (("in", ("?obj", "?loc1")),), (), (), 5))
+    # sliced where it lies, not picked up: held, it has no recipe
+    sliced = [Call("GotoLocation", ("?obj",)), Call("SliceObject", ("?obj",))]
+    g.recipes.append(Recipe("recipe1", sliced, (("in", ("?obj", "?loc1")),), (), (), 3))
+    (held,) = holding_recipes(g, ("obj", "parent"))
+    assert held.name == "recipe0-holding0" and held.preconditions == (("holding", ("?obj",)),)
+    # where it lay served only as where to go for the pickup: it becomes the object itself
+    assert held.body[0] == CommonRef("common0", ("?obj", "?obj")) and held.body[1:] == body[1:]
+    # a place a role names stays, only the precondition changes
+    g.recipes[:] = [Recipe("recipe0", body, (("in", ("?obj", "?parent")),), (), (), 5)]
+    (held,) = holding_recipes(g, ("obj", "parent"))
+    assert held.body == body and held.preconditions == (("holding", ("?obj",)),)
 
 
 def test_cluster_metrics_and_mapping():

@@ -28,10 +28,13 @@ DOMAINS = load_config(None).resolve(load_config(None).planner.domains)
 
 
 def learned_domains(tmp: Path) -> Path:
-    """The default store when it has a version; else domains learned here from the train split."""
-    if (DOMAINS / "LATEST").exists():
+    """The default store when it has a version this learner wrote; else domains learned here
+    from the train split."""
+    from htnlift.common.domain_store import resolve
+    from htnlift.learner.pipeline import LearnOptions, learn, outdated
+
+    if (DOMAINS / "LATEST").exists() and not outdated(resolve(DOMAINS)):
         return DOMAINS
-    from htnlift.learner.pipeline import LearnOptions, learn
 
     cfg = load_config(None)
     learn(

@@ -55,7 +55,8 @@ def test_each_start_state_is_the_state_it_names():
 def test_the_learned_domains_plan_from_start_states_and_the_plans_are_scored(tmp_path):
     """From a start no expert had (the object already in hand, the fridge already open, the
     object shut in a cabinet), the learned domains are asked for a plan, which is executed and
-    scored like any other; a start the scene cannot have gives no result, not a failure."""
+    scored like any other, and succeeds; a start the scene cannot have gives no result, not a
+    failure."""
     from .test_stack_episode import learned_domains
 
     cfg = load_config(None)
@@ -75,6 +76,14 @@ def test_the_learned_domains_plan_from_start_states_and_the_plans_are_scored(tmp
         shut = evaluate_trajectory(traj, knowledge(), engine, "", 20.0, "inside_closed")
         assert shut is not None and shut.success, (shut.outcome, shut.reason, shut.failure)  # open, take, close
         assert evaluate_trajectory(traj, knowledge(), engine, "", 20.0, "light_on") is None
+        # learned for starts the demonstrations never had: a step's work already done is skipped
+        for task_type, state in (
+            ("pick_cool_then_place_in_recep", "in_hand"),
+            ("pick_heat_then_place_in_recep", "appliance_open"),
+            ("look_at_obj_in_light", "light_on"),
+        ):
+            r = evaluate_trajectory(first_of(task_type), knowledge(), engine, "", 20.0, state)
+            assert r is not None and r.success, (task_type, state, r and (r.outcome, r.reason, r.failure))
     finally:
         engine.close()
 

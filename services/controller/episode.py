@@ -133,8 +133,6 @@ class EpisodeRunner:
                     out.plan_completed = True
                     out.reason = "plan executed"
                     return out
-                if self.belief.holding:  # the domains start from an empty hand: no fresh plan from here
-                    return out
                 self.on_event("replan", {"reason": out.reason})
                 out.stage = "planning"
             out.stage = "control"

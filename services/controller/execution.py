@@ -116,7 +116,8 @@ class Execution:
                 continue
             if action == "GotoLocation":
                 try:
-                    if target := goto_target(plan, k):
+                    target = goto_target(plan, k)
+                    if target and target != self.belief.holding:  # going to what is in hand goes nowhere
                         self.approach.goto(target)
                 except StepFailed as exc:
                     raise StepFailed(str(exc), k) from None

@@ -225,13 +225,14 @@ def prepare_holdout(config, n: int, seed: int, episodes: bool = True) -> dict:
     from ..common.alfred.training import floor_plans_to_hold_out
     from ..common.domain_store import DomainStoreError, resolve
     from ..controller.policy.search import load_search_prior
-    from ..learner.pipeline import LearnOptions, learn
+    from ..learner.pipeline import LEARNER_VERSION, LearnOptions, learn
     from ..llm.learned import load_learned_parser
 
     train = config.training_split.directory
     held = floor_plans_to_hold_out(train, n, seed)
     config.held_out_floor_plans = list(held)
-    domains = config.cache_path / "holdout-domains" / config.training_split.key()
+    # keyed by the learner's version too: domains an older learner wrote are not reused
+    domains = config.cache_path / "holdout-domains" / f"{config.training_split.key()}-v{LEARNER_VERSION}"
     try:
         resolve(domains)
     except DomainStoreError:  # none learned for this holdout yet

@@ -52,6 +52,8 @@ def execute_by_teleport(oracle: Oracle, steps) -> StepFailure | None:
     for i, (action, args) in enumerate(steps):
         target = concrete(args[0]) if args else ""
         if action == "GotoLocation":
+            if target and target == world.state.holding:
+                continue  # going to what is in hand goes nowhere (a recipe for a start holding it)
             place = target
             while (
                 place in world.state.objects

@@ -20,14 +20,17 @@ from ..common.alfred.hddl import (
     TOP_TASK,
     domain_text,
     hddl_name,
+    primitive_effects,
     type_of,
 )
 from ..common.alfred.ids import same_object
 from .construct import SimpleMethod
-from .generalize import CommonRef, GeneralMethod
+from .generalize import CommonRef, GeneralMethod, Recipe
+from .parameterize import Call
 
 MIN_VARIANT_SUPPORT = 20  # a variant seen fewer times is noise; rare but real ones (slices) are seen more
 MAX_VARIANTS = 12
+EFFECTS = primitive_effects()
 
 
 @dataclass(frozen=True)
@@ -124,6 +127,83 @@ def learn_variants(steps: list[SimpleMethod]) -> dict[str, list[tuple[Variant, i
     return out
 
 
+def skip_achieved(v: Variant) -> Variant | None:
+    """The variant for a start where its first primitive's effects already hold (an appliance
+    already open, a lamp already on, the object already in hand): the same primitives without
+    the first, with those effects as preconditions in place of what it consumed. None when the
+    first primitive makes nothing true (a close, a toggle-off: their being done cannot be
+    stated as a positive fact) or the variant is that primitive alone and makes nothing to keep."""
+    first, args = v.primitives[0]
+    adds, deletes = EFFECTS[first].bound(args)
+    if not adds:
+        return None
+    rest = v.primitives[1:]
+    head = [a.split()[0] for a in COMPOUND_TASKS[v.task]]
+    used = set(head) | {a for _p, xs in rest for a in xs}
+    pre = [f for f in v.preconditions if f not in deletes and set(f[1]) <= used]
+    pre += [f for f in adds if f not in pre]
+    bound = set(head) | {a for _p, xs in pre for a in xs}
+    if not {a for _p, xs in rest for a in xs} <= bound:
+        return None  # a later step names what only the skipped one tied down (where it was picked from)
+    params = tuple((x, t) for x, t in v.params if x in bound)
+    return Variant(v.task, params, tuple(pre), rest)
+
+
+def with_done(variants: list[Variant]) -> list[Variant]:
+    """Each task's learned variants followed by their skip_achieved forms (deduplicated): the
+    demonstrations all start with the hand empty and appliances shut, so without these a start
+    where a step's work is already done has no decomposition."""
+    out = list(variants)
+    for v in variants:
+        d = skip_achieved(v)
+        if d is not None and all((d.preconditions, d.primitives) != (o.preconditions, o.primitives) for o in out):
+            out.append(d)
+    return out
+
+
+def expand(body, commons: GeneralMethod) -> list[Call]:
+    """A recipe body's compound-task calls with its common methods inlined."""
+    out: list[Call] = []
+    for t in body:
+        if isinstance(t, CommonRef):
+            sub = dict(zip(commons.common_params(t.name), t.args))
+            out += [
+                Call(c.task, tuple(sub.get(a, a) for a in c.args)) for c in expand(commons.commons[t.name], commons)
+            ]
+        else:
+            out.append(t)
+    return out
+
+
+def holding_recipes(general: GeneralMethod, roles: tuple[str, ...]) -> list[Recipe]:
+    """For each recipe and each object whose first use in it (beyond going to it) is picking it
+    up from where the recipe's `in` precondition has it, the same recipe for a start with that
+    object already in hand: `(holding ?x)` in place of `(in ?x ?loc)`. When ?loc served only as where to go for the
+    pickup, it becomes ?x itself (going to what is held is going nowhere) rather than a free
+    variable the planner would ground over every object."""
+    out: list[Recipe] = []
+    role_vars = {f"?{r}" for r in roles}
+    for r in general.recipes:
+        calls = expand(r.body, general)
+        for k, (pred, (x, loc)) in enumerate((p, a) for p, a in r.preconditions if p == "in" and len(a) == 2):
+            first = next((c for c in calls if x in c.args and c.task != "GotoLocation"), None)
+            if first is None or first != Call("PickupObject", (x,)):
+                continue
+            pre = [f for f in r.preconditions if f != (pred, (x, loc))] + [("holding", (x,))]
+            only_goto = all(c.task == "GotoLocation" for c in calls if loc in c.args)
+            free = loc not in role_vars and not any(loc in a for _p, a in pre)
+            body = r.body
+            if only_goto and free:
+                body = [
+                    type(t)(t.name, tuple(x if a == loc else a for a in t.args))
+                    if isinstance(t, CommonRef)
+                    else Call(t.task, tuple(x if a == loc else a for a in t.args))
+                    for t in r.body
+                ]
+            out.append(Recipe(f"{r.name}-holding{k}", body, tuple(pre), r.types, r.has, r.support))
+    return out
+
+
 def _fact(pred: str, args: tuple[str, ...]) -> str:
     return f"({pred}{''.join(' ' + a for a in args)})"
 
@@ -187,10 +267,11 @@ def domain(
         ),
     ]
     for task, vs in variants.items():
-        for k, (v, _support) in enumerate(vs):
+        learned = [v for v, _support in vs]
+        for k, v in enumerate(with_done(learned)):
             methods.append(
                 _method(
-                    f"{hddl_name(task)}-v{k}",
+                    f"{hddl_name(task)}-v{k}" if k < len(learned) else f"{hddl_name(task)}-done{k - len(learned)}",
                     list(v.params),
                     hddl_name(task),
                     tuple(a.split()[0] for a in COMPOUND_TASKS[task]),
@@ -201,7 +282,7 @@ def domain(
     for cname, body in general.commons.items():
         params = [(v, "thing") for v in general.common_params(cname)]
         methods.append(_method(f"{cname}-m", params, cname, tuple(v for v, _t in params), (), [_call(t) for t in body]))
-    for r in general.recipes:
+    for r in general.recipes + holding_recipes(general, roles):
         types = dict(r.types)
         variables = list(
             dict.fromkeys(

@@ -29,7 +29,12 @@ from .hddl_writer import all_classes, domain, learn_variants
 from .parameterize import parameterize
 from .sentences import sentence
 
-LEARNER_VERSION = 1
+LEARNER_VERSION = 2  # raised whenever the domains it writes change (2: variants for steps already done)
+
+
+def outdated(version: DomainVersion) -> bool:
+    """Written by an older learner (its domains lack what this one learns)."""
+    return version.manifest.get("learner_version", 0) < LEARNER_VERSION
 
 
 @dataclass

@@ -17,7 +17,7 @@ from ..common.paths import PathRefused, checked_name, confine
 from ..common.pb import learner_pb2, learner_pb2_grpc
 from ..common.rpc import registration
 from ..common.service import ServiceContext, ServiceSpec
-from .pipeline import LearnOptions, learn
+from .pipeline import LearnOptions, learn, outdated
 
 VERSION_NAME = re.compile(r"v\d{4,8}")  # the store's versions: v0001, v0002, ...
 
@@ -52,21 +52,24 @@ class LearnerServicer(learner_pb2_grpc.LearnerServicer):
         return job_id
 
     def learn_if_empty(self) -> None:
-        """A store with no version yet gets the default domains, learned from the train split."""
+        """A store with no version yet, or only one an older learner wrote, gets the default
+        domains, learned from the train split (the old version stays in force meanwhile)."""
+        why = "empty"
         try:
-            resolve(self.default_out)
-            return
+            if not outdated(resolve(self.default_out)):
+                return
+            why = "from an older learner"
         except DomainStoreError:
             pass
         data = self.ctx.config.alfred_path / "json_2.1.0" / "train"
         if not data.is_dir():
             self.ctx.log.warning(
-                "the domain store is empty and there is no train split to learn from", extra={"data": str(data)}
+                f"the domain store is {why} and there is no train split to learn from", extra={"data": str(data)}
             )
             return
         job_id = self._start(data, self.default_out, 0)
         self.ctx.log.info(
-            "the domain store is empty: learning the default domains", extra={"job": job_id, "data": str(data)}
+            f"the domain store is {why}: learning the default domains", extra={"job": job_id, "data": str(data)}
         )
 
     def _run(self, job_id: str, data: Path, out: Path, seed: int) -> None:

@@ -88,7 +88,11 @@ def build_problem(
 
     def ranked(cls: str, near) -> list[common_pb2.SceneObject]:
         cands = [o for o in objs if o.object_class == cls]
-        return sorted(cands, key=lambda o: (_closed_in(o, by_id, ontology) and o is not holding, _dist(o, near), o.id))
+        # what is in hand first (a re-plan from the hand is about it), then what is not shut away, nearest first
+        return sorted(
+            cands,
+            key=lambda o: (o is not holding, _closed_in(o, by_id, ontology) and o is not holding, _dist(o, near), o.id),
+        )
 
     def need(cls: str, role: str) -> None:
         if not cls:

@@ -193,3 +193,56 @@ def domain_text(name: str, classes: list[str], tasks: str, methods: str) -> str:
         f"  (:requirements :typing :hierarchy :negative-preconditions :disjunctive-preconditions :method-preconditions)\n"
         f"  {types_block(classes)}\n  {PREDICATES}\n{tasks}\n{methods}\n  {ACTIONS}\n)\n"
     )
+
+
+@dataclass(frozen=True)
+class PrimitiveEffects:
+    """What a primitive action makes true and false, over its own parameter names."""
+
+    params: tuple[str, ...]
+    adds: tuple[tuple[str, tuple[str, ...]], ...]
+    deletes: tuple[tuple[str, tuple[str, ...]], ...]
+
+    def bound(self, args: tuple[str, ...]):
+        """(adds, deletes) with the parameters replaced by args."""
+        sub = dict(zip(self.params, args))
+
+        def ground(facts):
+            return tuple((p, tuple(sub.get(a, a) for a in xs)) for p, xs in facts)
+
+        return ground(self.adds), ground(self.deletes)
+
+
+def _atoms(text: str) -> list[list]:
+    """The s-expression's lists as token lists, innermost first: a tiny reader for ACTIONS."""
+    out: list[list] = []
+    stack: list[list] = [[]]
+    for tok in text.replace("(", " ( ").replace(")", " ) ").split():
+        if tok == "(":
+            stack.append([])
+        elif tok == ")":
+            done = stack.pop()
+            stack[-1].append(done)
+            out.append(done)
+        else:
+            stack[-1].append(tok)
+    return out
+
+
+def primitive_effects() -> dict[str, PrimitiveEffects]:
+    """Each primitive's effects read from ACTIONS, so the learner's reasoning about what a step
+    achieves has one source with the planner's."""
+    effects: dict[str, PrimitiveEffects] = {}
+    for form in _atoms(ACTIONS):
+        if not form or form[0] != ":action":
+            continue
+        fields = dict(zip(form[2::2], form[3::2]))
+        params = tuple(t for t in fields[":parameters"] if isinstance(t, str) and t.startswith("?"))
+        adds, deletes = [], []
+        for lit in fields[":effect"][1:]:  # (and lit...)
+            if lit[0] == "not":
+                deletes.append((lit[1][0], tuple(lit[1][1:])))
+            else:
+                adds.append((lit[0], tuple(lit[1:])))
+        effects[form[1]] = PrimitiveEffects(params, tuple(adds), tuple(deletes))
+    return effects
