@@ -157,7 +157,8 @@ def _cli(*args: str, timeout: int = 120) -> subprocess.CompletedProcess:
 def test_htnlift_plan_and_verify_on_the_command_line(tmp_path):
     d, p = _files("Childsnack", "p01.hddl")
     out = tmp_path / "plan.txt"
-    run = _cli("plan", str(d), str(p), "--backend", "inprocess", "--out", str(out))
+    # a deadline for a loaded machine: this checks the command, not the search's speed (docs/hddl.md)
+    run = _cli("plan", str(d), str(p), "--backend", "inprocess", "--timeout", "60", "--out", str(out))
     assert run.returncode == 0 and "PLAN (inprocess" in run.stderr, run.stderr
     assert out.read_text().startswith("==>")
     missing = _cli("plan", str(d), str(tmp_path / "none.hddl"))
