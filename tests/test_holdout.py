@@ -13,6 +13,7 @@ from htnlift.common.alfred import load_ontology, load_trajectory
 from htnlift.common.alfred.training import TrainingSplit, floor_plans_to_hold_out
 from htnlift.common.domain_store import resolve
 from htnlift.controller.policy.search import learn_search_prior
+from htnlift.evaluation.episode_tools import holdout_domain_store
 from htnlift.sim.knowledge import learn_train_knowledge
 
 from .alfred import ALFRED_ROOT, VALID_SEEN, needs_alfred
@@ -69,7 +70,7 @@ def test_holdout_eval_runs_only_held_out_floor_plans_with_what_was_learned_witho
     plans = Counter(load_trajectory(e["trajectory"]).floor_plan for e in summary["episodes_detail"])
     assert set(plans) <= set(held)
     key = TrainingSplit.of(ALFRED_ROOT, held).key()
-    version = resolve(PROJECT_CACHE / "holdout-domains" / key)
+    version = resolve(holdout_domain_store(PROJECT_CACHE, TrainingSplit.of(ALFRED_ROOT, held)))
     assert version.manifest["inputs"]["options"]["held_out_floor_plans"] == list(held)
     assert any(PROJECT_CACHE.glob(f"parser-{key}-s0-*")), "the parser was not trained for the holdout"
 

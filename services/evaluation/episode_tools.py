@@ -217,6 +217,14 @@ def holdout_of(args, config, episodes: bool = True) -> dict | None:
     return holdout
 
 
+def holdout_domain_store(cache_path: Path, split) -> Path:
+    """Where a holdout's domains are learned: keyed by the learner's version too, so domains an
+    older learner wrote are not reused."""
+    from ..learner.pipeline import LEARNER_VERSION
+
+    return Path(cache_path) / "holdout-domains" / f"{split.key()}-v{LEARNER_VERSION}"
+
+
 def prepare_holdout(config, n: int, seed: int, episodes: bool = True) -> dict:
     """The floor-plan holdout: N of the train split's floor plans, chosen by seed, left out of
     everything learned (config.held_out_floor_plans: the parser and the search prior; the
@@ -225,14 +233,13 @@ def prepare_holdout(config, n: int, seed: int, episodes: bool = True) -> dict:
     from ..common.alfred.training import floor_plans_to_hold_out
     from ..common.domain_store import DomainStoreError, resolve
     from ..controller.policy.search import load_search_prior
-    from ..learner.pipeline import LEARNER_VERSION, LearnOptions, learn
+    from ..learner.pipeline import LearnOptions, learn
     from ..llm.learned import load_learned_parser
 
     train = config.training_split.directory
     held = floor_plans_to_hold_out(train, n, seed)
     config.held_out_floor_plans = list(held)
-    # keyed by the learner's version too: domains an older learner wrote are not reused
-    domains = config.cache_path / "holdout-domains" / f"{config.training_split.key()}-v{LEARNER_VERSION}"
+    domains = holdout_domain_store(config.cache_path, config.training_split)
     try:
         resolve(domains)
     except DomainStoreError:  # none learned for this holdout yet
