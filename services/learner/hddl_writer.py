@@ -7,7 +7,7 @@ method preconditions; the recipes and common methods come from generalization.""
 from __future__ import annotations
 
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from ..common.alfred import class_of
 from ..common.alfred.hddl import (
@@ -132,7 +132,7 @@ def skip_achieved(v: Variant) -> Variant | None:
     already open, a lamp already on, the object already in hand): the same primitives without
     the first, with those effects as preconditions in place of what it consumed. None when the
     first primitive makes nothing true (a close, a toggle-off: their being done cannot be
-    stated as a positive fact) or the variant is that primitive alone and makes nothing to keep."""
+    stated as a positive fact), or when a later primitive names what only the first tied down."""
     first, args = v.primitives[0]
     adds, deletes = EFFECTS[first].bound(args)
     if not adds:
@@ -178,9 +178,9 @@ def expand(body, commons: GeneralMethod) -> list[Call]:
 def holding_recipes(general: GeneralMethod, roles: tuple[str, ...]) -> list[Recipe]:
     """For each recipe and each object whose first use in it (beyond going to it) is picking it
     up from where the recipe's `in` precondition has it, the same recipe for a start with that
-    object already in hand: `(holding ?x)` in place of `(in ?x ?loc)`. When ?loc served only as where to go for the
-    pickup, it becomes ?x itself (going to what is held is going nowhere) rather than a free
-    variable the planner would ground over every object."""
+    object already in hand: `(holding ?x)` in place of `(in ?x ?loc)`. When ?loc served only as
+    where to go for the pickup, it becomes ?x itself (going to what is held is going nowhere)
+    rather than a free variable the planner would ground over every object."""
     out: list[Recipe] = []
     role_vars = {f"?{r}" for r in roles}
     for r in general.recipes:
@@ -194,12 +194,7 @@ def holding_recipes(general: GeneralMethod, roles: tuple[str, ...]) -> list[Reci
             free = loc not in role_vars and not any(loc in a for _p, a in pre)
             body = r.body
             if only_goto and free:
-                body = [
-                    type(t)(t.name, tuple(x if a == loc else a for a in t.args))
-                    if isinstance(t, CommonRef)
-                    else Call(t.task, tuple(x if a == loc else a for a in t.args))
-                    for t in r.body
-                ]
+                body = [replace(t, args=tuple(x if a == loc else a for a in t.args)) for t in r.body]
             out.append(Recipe(f"{r.name}-holding{k}", body, tuple(pre), r.types, r.has, r.support))
     return out
 

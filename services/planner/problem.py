@@ -91,7 +91,7 @@ def build_problem(
         # what is in hand first (a re-plan from the hand is about it), then what is not shut away, nearest first
         return sorted(
             cands,
-            key=lambda o: (o is not holding, _closed_in(o, by_id, ontology) and o is not holding, _dist(o, near), o.id),
+            key=lambda o: (o is not holding, _closed_in(o, by_id, ontology), _dist(o, near), o.id),
         )
 
     def need(cls: str, role: str) -> None:
