@@ -39,6 +39,11 @@ def service(tmp_path_factory):
         _p,
         port,
     ):
+        # health answers while the engine still compiles (minutes on a loaded two-core machine), and
+        # the first constrained request builds the grammar's token tables: both before the tests,
+        # whose deadlines then time answers, not the start
+        warm = llm_pb2.GenerateRequest(prompt="Hello", max_tokens=1, choices=["Apple", "Mug"], temperature=0.0)
+        stub.Generate(warm, timeout=900)
         yield stub, cfg, port
 
 

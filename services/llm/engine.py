@@ -46,6 +46,9 @@ class LanguageEngine:
         self._backend = backend
         self._parsers: dict[str, Parser] = {}
         self._lock = threading.RLock()
+        # the backend loads under a lock of its own: vLLM's minutes of compiling must not hold up
+        # parsers that never generate (the learned one)
+        self._backend_lock = threading.Lock()
         self._embedder: Embedder | None = None
         self._classes: frozenset[str] | None = None
         self._learned: learned.LearnedParserModel | None = None
@@ -57,7 +60,7 @@ class LanguageEngine:
 
     @property
     def backend(self) -> GenerateBackend:
-        with self._lock:
+        with self._backend_lock:
             if self._backend is None:
                 self._backend = make_backend(
                     self.cfg.backend, self.cfg.model, self.cfg.base_url, self.cfg.api_key_env, self.cache_dir

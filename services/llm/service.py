@@ -71,6 +71,8 @@ def build(ctx: ServiceContext):
     def warm() -> None:  # load the default parser, so the first instruction is fast
         try:
             engine.parser()
+            if engine.cfg.backend == "vllm":  # its engine compiles for minutes: at start, not on a first request
+                _ = engine.backend
         except Exception as exc:  # noqa: BLE001  logged: the RPCs report it to callers
             ctx.log.error("language models could not be loaded", extra={"error": str(exc)})
 
