@@ -9,7 +9,7 @@ from htnlift.common.alfred import Trajectory, load_ontology
 from htnlift.learner.cluster import cluster_task_types, purity, scores
 from htnlift.learner.construct import hierarchical_methods, simple_methods
 from htnlift.learner.generalize import CommonRef, GeneralMethod, Recipe, generalize, longest_common_run, merge
-from htnlift.learner.hddl_writer import Variant, holding_recipes, skip_achieved, with_done
+from htnlift.learner.hddl_writer import Variant, holding_recipes, put_down_first, skip_achieved, with_done
 from htnlift.learner.parameterize import Call, ParamMethod, parameterize
 from htnlift.learner.sentences import sentence
 from htnlift.llm.nl2fl import MethodName, formalize, name_method, repair_json
@@ -260,6 +260,28 @@ def test_a_recipe_for_a_start_with_the_object_in_hand():
     g.recipes[:] = [Recipe("recipe0", body, (("in", ("?obj", "?parent")),), (), (), 5)]
     (held,) = holding_recipes(g, ("obj", "parent"))
     assert held.body == body and held.preconditions == (("holding", ("?obj",)),)
+
+
+def test_a_recipe_that_slices_the_object_where_it_lies_puts_it_down_first_when_it_is_in_hand():
+    g = GeneralMethod(0, "t")
+    g.commons["common0"] = [Call("GotoLocation", ("?loc1",)), Call("PickupObject", ("?knife",))]
+    body = [
+        CommonRef("common0", ("?loc1", "?knife")),
+        Call("GotoLocation", ("?obj",)),
+        Call("SliceObject", ("?obj",)),
+        Call("PutObject", ("?knife", "?loc2")),
+        Call("PickupObject", ("?slice",)),
+    ]
+    pre = (("in", ("?knife", "?loc1")), ("slice-of", ("?slice", "?obj")))
+    g.recipes.append(Recipe("recipe0", body, pre, (), (), 5))
+    # picked up first: holding_recipes has it, not this
+    g.recipes.append(Recipe("recipe1", [Call("PickupObject", ("?obj",))], (), (), (), 3))
+    # the object `in` somewhere at the start: it cannot be in hand
+    g.recipes.append(Recipe("recipe2", body, (("in", ("?obj", "?loc3")), *pre), (), (), 3))
+    (down,) = put_down_first(g, ("obj", "parent", "slice"))
+    assert down.name == "recipe0-putdown" and down.preconditions == (("holding", ("?obj",)), *pre)
+    assert down.body == [Call("GotoLocation", ("?put",)), Call("PutObject", ("?obj", "?put")), *body]
+    assert put_down_first(g, ("parent",)) == []  # no goal object, no recipe for it in hand
 
 
 def test_cluster_metrics_and_mapping():

@@ -76,13 +76,19 @@ def test_the_learned_domains_plan_from_start_states_and_the_plans_are_scored(tmp
         shut = evaluate_trajectory(traj, knowledge(), engine, "", 20.0, "inside_closed")
         assert shut is not None and shut.success, (shut.outcome, shut.reason, shut.failure)  # open, take, close
         assert evaluate_trajectory(traj, knowledge(), engine, "", 20.0, "light_on") is None
-        # learned for starts the demonstrations never had: a step's work already done is skipped
-        for task_type, state in (
-            ("pick_cool_then_place_in_recep", "in_hand"),
-            ("pick_heat_then_place_in_recep", "appliance_open"),
-            ("look_at_obj_in_light", "light_on"),
+
+        # learned for starts the demonstrations never had: a step's work already done is skipped,
+        # and an object to be sliced where it lies is put down first when it starts in hand
+        def sliced(t) -> bool:
+            return FormalGoal.from_trajectory(t).sliced
+
+        for task_type, state, pred in (
+            ("pick_cool_then_place_in_recep", "in_hand", lambda t: True),
+            ("pick_heat_then_place_in_recep", "in_hand", sliced),
+            ("pick_heat_then_place_in_recep", "appliance_open", lambda t: True),
+            ("look_at_obj_in_light", "light_on", lambda t: True),
         ):
-            r = evaluate_trajectory(first_of(task_type), knowledge(), engine, "", 20.0, state)
+            r = evaluate_trajectory(first_of(task_type, pred), knowledge(), engine, "", 20.0, state)
             assert r is not None and r.success, (task_type, state, r and (r.outcome, r.reason, r.failure))
     finally:
         engine.close()

@@ -199,6 +199,37 @@ def holding_recipes(general: GeneralMethod, roles: tuple[str, ...]) -> list[Reci
     return out
 
 
+PUT_VAR = "?put"
+
+
+def put_down_first(general: GeneralMethod, roles: tuple[str, ...]) -> list[Recipe]:
+    """For each recipe that begins by picking up something other than the goal's object, which it
+    then works on where it lies (a knife first, then the apple sliced on its counter), the same
+    recipe for a start with that object in hand: go anywhere that takes it and put it down first,
+    as the demonstrations free the hand (the knife put down after slicing). holding_recipes covers
+    the recipes whose first use of the object is picking it up; one with the object `in`
+    somewhere as a precondition cannot start with it in hand, so it has none."""
+    if "obj" not in roles:
+        return []
+    obj = "?obj"
+    out: list[Recipe] = []
+    for r in general.recipes:
+        calls = [c for c in expand(r.body, general) if c.task != "GotoLocation"]
+        if not calls or calls[0].task != "PickupObject" or obj in calls[0].args:
+            continue
+        first_use = next((c for c in calls if obj in c.args), None)
+        if first_use is None or first_use.task == "PickupObject":
+            continue
+        if any(p == "in" and a[:1] == (obj,) for p, a in r.preconditions):
+            continue
+        if any(PUT_VAR in t.args for t in r.body) or any(PUT_VAR in a for _p, a in r.preconditions):
+            continue  # (no learned variable is named so; kept from capture all the same)
+        body = [Call("GotoLocation", (PUT_VAR,)), Call("PutObject", (obj, PUT_VAR)), *r.body]
+        pre = (("holding", (obj,)), *r.preconditions)
+        out.append(Recipe(f"{r.name}-putdown", body, pre, r.types, r.has, r.support))
+    return out
+
+
 def _fact(pred: str, args: tuple[str, ...]) -> str:
     return f"({pred}{''.join(' ' + a for a in args)})"
 
@@ -277,7 +308,7 @@ def domain(
     for cname, body in general.commons.items():
         params = [(v, "thing") for v in general.common_params(cname)]
         methods.append(_method(f"{cname}-m", params, cname, tuple(v for v, _t in params), (), [_call(t) for t in body]))
-    for r in general.recipes + holding_recipes(general, roles):
+    for r in general.recipes + holding_recipes(general, roles) + put_down_first(general, roles):
         types = dict(r.types)
         variables = list(
             dict.fromkeys(

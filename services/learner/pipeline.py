@@ -29,7 +29,9 @@ from .hddl_writer import all_classes, domain, learn_variants
 from .parameterize import parameterize
 from .sentences import sentence
 
-LEARNER_VERSION = 2  # raised whenever the domains it writes change (2: variants for steps already done)
+# raised whenever the domains it writes change (2: variants for steps already done; 3: recipes
+# that put the object in hand down first)
+LEARNER_VERSION = 3
 
 
 def outdated(version: DomainVersion) -> bool:
