@@ -4,6 +4,8 @@ real valid_seen trajectories with the real learned domains and parser."""
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -178,6 +180,47 @@ def test_a_slice_put_in_a_receptacle_is_looked_for_there_not_where_the_loaf_was(
     assert belief.container_of("Bread_0|BreadSliced") is None  # taken out: no longer there
 
 
+def test_another_of_the_class_in_reach_is_not_taken_for_the_target_seen_beyond_it():
+    """The apple heated in the microwave is seen just beyond reach, another (beside the sink) in
+    reach: the one in reach is not taken, in this frame or after the heated one was seen in an
+    earlier one; once in reach, the heated one is. Two halves of one split mask are one thing."""
+    from htnlift.controller.policy.interaction import SeenInstance, choose, out_of_reach_offset
+
+    def seen(x, z, distance):
+        none = np.zeros((0, 2))
+        return SeenInstance(1, "Apple", (x, 0.9, z), (10, 10), 50, distance, none, none)
+
+    in_microwave = (-0.29, 0.9, 0.10)
+    heated, beside_sink = seen(-0.38, 0.25, 1.66), seen(-1.01, 0.37, 1.35)
+    assert choose([beside_sink], "Apple", in_microwave, max_distance=1.45) is beside_sink  # nothing nearer seen
+    assert choose([heated, beside_sink], "Apple", in_microwave, max_distance=1.45) is None
+    earlier = out_of_reach_offset([heated], in_microwave, 1.45)
+    assert earlier == pytest.approx(0.175, abs=0.001)
+    assert choose([beside_sink], "Apple", in_microwave, max_distance=1.45, out_of_reach_off=earlier) is None
+    heated_near = seen(-0.38, 0.25, 1.2)
+    assert choose([heated_near, beside_sink], "Apple", in_microwave, 1.45, out_of_reach_off=earlier) is heated_near
+    half, other_half = seen(-0.36, 0.22, 1.4), seen(-0.40, 0.28, 1.5)  # one apple's split mask
+    assert choose([half, other_half], "Apple", in_microwave, max_distance=1.45) is half
+
+
+def test_a_pot_something_was_put_in_is_the_one_there_and_is_taken_by_its_rim():
+    """A fork was put in the pan on one burner; the pot on the next, 0.3 m away and labelled a
+    pan in this frame, is not the one to take. The pan is taken by the interior pixel farthest
+    from the fork, not the one on the fork (a pixel there picks up the fork)."""
+    from htnlift.controller.approach import FILLED_M
+    from htnlift.controller.policy.interaction import SeenInstance, choose, pointing_away
+
+    fork_at = (-2.36, 0.95, 1.98)
+    pixels = np.array([[10, 10], [10, 20], [10, 30]])
+    on_the_fork_to_rim = np.array([[-2.36, 1.98], [-2.30, 2.05], [-2.22, 2.12]])
+    pan = SeenInstance(1, "Pan", (-2.33, 0.93, 2.04), (10, 10), 200, 0.9, pixels, on_the_fork_to_rim)
+    pot = SeenInstance(2, "Pan", (-2.40, 0.93, 1.74), (30, 10), 200, 1.0, pixels, on_the_fork_to_rim - [0, 0.3])
+    assert choose([pot], "Pan", fork_at, max_distance=1.45, within_m=FILLED_M) is None
+    taken = choose([pot, pan], "Pan", fork_at, max_distance=1.45, within_m=FILLED_M)
+    assert taken.instance == 1 and taken.pixel == (10, 10)  # pointed near the fork
+    assert pointing_away(taken, [(fork_at[0], fork_at[2])]).pixel == (10, 30)  # by the rim
+
+
 def test_the_first_of_two_put_down_is_not_taken_again_and_the_second_goes_where_it_went():
     """Pick two: the noisy map has a duplicate of the first candle where it was taken from, and
     the first, put down beside that, must not be taken again as the second; nor is one seen as a
@@ -221,6 +264,23 @@ def test_the_first_of_two_put_down_is_not_taken_again_and_the_second_goes_where_
     belief.acted("PickupObject", ("Candle_5",))
     assert belief.put_down_others("Candle_6", "Candle") == []  # taken back: it lies nowhere now
     assert belief.target_of("Cabinet_19")[1] == (-0.12, 0.28, 2.8)
+
+
+def test_a_thing_put_down_is_noted_where_it_went_not_at_another_of_its_class_brought_into_view():
+    """The first spray bottle goes into the garbage can; the put brings the second, on the
+    toilet beside it and mapped there, into view. The first is noted in the can (or at the aim,
+    unseen), never at the second, and the disc avoided reaches only halfway to the second."""
+    from htnlift.controller.approach import PUT_DOWN_SEEN_M, PUT_DOWN_UNSEEN_M, where_put_down
+
+    aimed, in_can, on_toilet = (-0.47, -3.8), (-0.5, -3.78), (-0.2, -3.87)
+    mapped_second = [(-0.19, -3.9)]
+    assert where_put_down(aimed, [], [in_can, on_toilet], []) == (*in_can, PUT_DOWN_SEEN_M)
+    x, z, r = where_put_down(aimed, [], [on_toilet], mapped_second)  # the first unseen in the can
+    assert (x, z) == aimed and r < 0.3 / 2 + 0.01 < PUT_DOWN_UNSEEN_M
+    assert where_put_down(aimed, [], [on_toilet], [])[:2] == on_toilet  # without the map: taken for it
+    x, z, r = where_put_down(aimed, [], [in_can, on_toilet], mapped_second)
+    assert (x, z) == in_can and math.hypot(on_toilet[0] - x, on_toilet[1] - z) > r
+    assert where_put_down(aimed, [in_can], [in_can], []) == (*in_can, PUT_DOWN_SEEN_M)  # seen before: the nearest
 
 
 def test_a_put_into_what_was_opened_aims_where_it_was_opened():
@@ -403,11 +463,11 @@ def test_a_thing_one_frame_labels_a_book_is_not_taken_where_the_map_saw_a_laptop
 
     on_laptop, on_book = seen(1, "Book", 1.0, 1.0), seen(2, "Book", 2.0, 1.0)
     choose = runner.approach._choose_confirmed
-    assert choose([on_laptop], "Book", (1.0, 0.8, 1.0), False, []) is None
-    assert choose([on_laptop, on_book], "Book", (1.0, 0.8, 1.0), False, []) is on_book
+    assert choose([on_laptop], "Book", (1.0, 0.8, 1.0), None, []) is None
+    assert choose([on_laptop, on_book], "Book", (1.0, 0.8, 1.0), None, []) is on_book
     desk = seen(3, "Desk", 1.0, 1.0)
     m.height_n[m.index["SideTable"], laptop_at[0] - 3 : laptop_at[0] + 4, laptop_at[1] - 3 : laptop_at[1] + 4] = 50
-    assert choose([desk], "Desk", (1.0, 0.8, 1.0), False, []) is desk
+    assert choose([desk], "Desk", (1.0, 0.8, 1.0), None, []) is desk
 
 
 def test_a_lamp_seen_beyond_reach_is_walked_up_to_by_where_it_was_seen(stack):

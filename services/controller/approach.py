@@ -15,11 +15,14 @@ from .belief import Belief
 from .policy.interaction import (
     SeenInstance,
     choose,
+    eligible,
     heading_to,
     horizon_to,
+    out_of_reach_offset,
     outside,
     pitch_actions,
     pointed_xz,
+    pointing_away,
     seen_instances,
     turn_actions,
 )
@@ -59,6 +62,10 @@ IN_CONTAINER_M = 1.0
 # seen; unseen (a detector misses small things), it lies near the point aimed at, not on it
 PUT_DOWN_SEEN_M = 0.3
 PUT_DOWN_UNSEEN_M = 0.6
+# a pot, mug or box this controller put something in is the one seen this near where that went:
+# taken when only it was seen, the pan beside the one a fork was put in (0.45 m away) went to
+# the sink instead (holdout, noisy perception)
+FILLED_M = 0.2
 # a receptacle something was put in is approached at the part of its mapped region this near
 # where that went (a map region of two cabinets side by side is one instance)
 PUT_AGAIN_M = 0.5
@@ -191,7 +198,7 @@ class Approach:
         for act in pitch_actions(p.horizon, want):
             a.act(act)
 
-    def interact(self, action: str, sid: str, closed_in: bool = False) -> bool:
+    def interact(self, action: str, sid: str, closed_in: bool = False, out_of_reach_off: float = math.inf) -> bool:
         """Find the target in view (trying other pitches, then the neighbouring headings) and
         act on a pixel of its mask; from beyond reach, step closer and look once more (straight
         toward it, else around to where it was seen)."""
@@ -203,6 +210,12 @@ class Approach:
         tries = [(0, 0), (0, 15), (0, -15), (0, 30), (0, -30), (90, 0), (-90, 0)]
         base_h = a.agent.last.pose.horizon
         far: tuple[float, float, float] | None = None  # where the target was seen beyond reach
+        # out_of_reach_off: of the instances seen beyond reach so far (before closing in too), the
+        # least off pos
+        within = IN_CONTAINER_M if container is not None else None
+        contents = self.belief.put_into(sid) if action == "PickupObject" else []
+        if contents:  # a pot or mug it put something in: that one, where the thing went
+            within = FILLED_M
         for turn, dh in tries:
             if turn:
                 a.act("RotateRight" if turn > 0 else "RotateLeft")
@@ -210,8 +223,13 @@ class Approach:
             for act in pitch_actions(a.agent.last.pose.horizon, want):
                 a.act(act)
             in_view = seen_instances(a.agent.last, intr)
-            seen = self._choose_confirmed(in_view, cls, pos, container is not None, avoid)
+            seen = self._choose_confirmed(in_view, cls, pos, within, avoid, out_of_reach_off)
+            out_of_reach_off = min(
+                out_of_reach_off, out_of_reach_offset(eligible(in_view, cls, pos, within, avoid), pos, INTERACT_M)
+            )
             if seen is not None:
+                if contents:
+                    seen = pointing_away(seen, contents)
                 obs = a.act(action, sid, pixel=seen.pixel)
                 if obs.success and action == "PutObject":
                     self._remember_put_down(pointed_xz(seen), in_view)
@@ -226,9 +244,9 @@ class Approach:
             if turn:
                 a.act("RotateLeft" if turn > 0 else "RotateRight")
         if not closed_in and self.close_in(pos, PUT_INSIDE_REACH_M if container is not None else REACH_M):
-            return self.interact(action, sid, closed_in=True)
+            return self.interact(action, sid, closed_in=True, out_of_reach_off=out_of_reach_off)
         if not closed_in and far is not None and container is None and self.walk_up_to(sid, far):
-            return self.interact(action, sid, closed_in=True)
+            return self.interact(action, sid, closed_in=True, out_of_reach_off=out_of_reach_off)
         p = a.agent.last.pose
         self.missed_from[sid] = (self.missed_from.get(sid, []) + [(p.x, p.z)])[-MISSES_KEPT:]
         return False
@@ -255,13 +273,28 @@ class Approach:
         self.face(common_pb2.SceneObject(x=seen[0], y=seen[1], z=seen[2]))
         return True
 
-    def _choose_confirmed(self, in_view: list[SeenInstance], cls: str, pos, in_container: bool, avoid):
+    def _choose_confirmed(
+        self,
+        in_view: list[SeenInstance],
+        cls: str,
+        pos,
+        within,
+        avoid,
+        out_of_reach_off: float = math.inf,
+    ):
         """The instance to act on (policy.interaction.choose), but for one pointed at where the
         map saw an alike class far more often than cls: then the next such instance, or None."""
-        within = IN_CONTAINER_M if in_container else None
         confirmed = None
         for _ in range(len(in_view) + 1):
-            seen = choose(in_view, cls, pos, max_distance=INTERACT_M, within_m=within, avoid=avoid)
+            seen = choose(
+                in_view,
+                cls,
+                pos,
+                INTERACT_M,
+                within_m=within,
+                avoid=avoid,
+                out_of_reach_off=out_of_reach_off,
+            )
             if seen is None or cls not in self.checked:
                 return seen
             if confirmed is None:
@@ -275,34 +308,19 @@ class Approach:
         return None
 
     def _remember_put_down(self, aimed: tuple[float, float], before: list[SeenInstance]) -> None:
-        """Note where the thing in hand lies now it is put down: the instance of its class that
-        the put brought into view (nearest the aimed point when several did); else the one seen
-        nearest the aimed point, or that point itself when none is in sight (inside a box). A
-        thing put on a surface need not come to rest at the pixel aimed at."""
+        """Note where the thing in hand lies now it is put down (where_put_down)."""
         held = self.belief.holding
         if not held:
             return
         cls = self.belief.class_of(held)
 
-        def xz(s: SeenInstance) -> tuple[float, float]:
-            return s.centroid[0], s.centroid[2]
+        def seen(instances: list[SeenInstance]) -> list[tuple[float, float]]:
+            return [(s.centroid[0], s.centroid[2]) for s in instances if s.object_class == cls]
 
-        def gap(p: tuple[float, float], q: tuple[float, float]) -> float:
-            return math.hypot(p[0] - q[0], p[1] - q[1])
-
-        was = [xz(s) for s in before if s.object_class == cls]
-        now = [
-            xz(s) for s in seen_instances(self.actor.agent.last, self.actor.agent.intrinsics) if s.object_class == cls
-        ]
-        new = [p for p in now if all(gap(p, q) > PUT_DOWN_SEEN_M for q in was)]
-        near = min(now, key=lambda p: gap(p, aimed), default=None)
-        if new:
-            x, z = min(new, key=lambda p: gap(p, aimed))
-            self.belief.put_down[held] = (x, z, PUT_DOWN_SEEN_M)
-        elif near is not None and gap(near, aimed) <= PUT_DOWN_UNSEEN_M:
-            self.belief.put_down[held] = (near[0], near[1], PUT_DOWN_SEEN_M)
-        else:
-            self.belief.put_down[held] = (aimed[0], aimed[1], PUT_DOWN_UNSEEN_M)
+        base = held.partition("|")[0]
+        others = [(o.x, o.z) for o in self.belief.objects.values() if o.object_class == cls and o.id != base]
+        after = seen_instances(self.actor.agent.last, self.actor.agent.intrinsics)
+        self.belief.put_down[held] = where_put_down(aimed, seen(before), seen(after), others)
 
     def close_in(self, pos: tuple[float, float, float], reach_m: float = REACH_M) -> bool:
         """Step toward a target beyond reach_m while the map shows the way ahead free; True
@@ -324,6 +342,36 @@ class Approach:
         if moved:
             self.face(common_pb2.SceneObject(x=pos[0], y=pos[1], z=pos[2]))
         return moved
+
+
+def where_put_down(
+    aimed: tuple[float, float],
+    before: list[tuple[float, float]],
+    after: list[tuple[float, float]],
+    others: list[tuple[float, float]],
+) -> tuple[float, float, float]:
+    """Where a thing just put down lies (x, z, radius), from the point aimed at and the sightings
+    of its class before and after the put: the one the put brought into view (nearest the aim
+    when several did); else the one seen nearest the aim; else the aim itself, less sure (inside
+    a box). A thing put on a surface need not come to rest at the pixel aimed at. A sighting at
+    another thing of its class the map has (`others`, not the one put down) is not it, since the
+    put can bring one into view (the second spray bottle beside the garbage can the first went
+    into was noted as the first, and avoided); nor does the radius reach halfway to such a thing."""
+
+    def gap(p: tuple[float, float], q: tuple[float, float]) -> float:
+        return math.hypot(p[0] - q[0], p[1] - q[1])
+
+    def noted(p: tuple[float, float], radius: float) -> tuple[float, float, float]:
+        return (p[0], p[1], min([radius] + [gap(p, q) / 2 for q in others]))
+
+    now = [p for p in after if all(gap(p, q) > PUT_DOWN_SEEN_M for q in others)]
+    new = [p for p in now if all(gap(p, q) > PUT_DOWN_SEEN_M for q in before)]
+    if new:
+        return noted(min(new, key=lambda p: gap(p, aimed)), PUT_DOWN_SEEN_M)
+    near = min(now, key=lambda p: gap(p, aimed), default=None)
+    if near is not None and gap(near, aimed) <= PUT_DOWN_UNSEEN_M:
+        return noted(near, PUT_DOWN_SEEN_M)
+    return noted(aimed, PUT_DOWN_UNSEEN_M)
 
 
 def _far_sighting(in_view: list[SeenInstance], cls: str, pos, avoid) -> tuple[float, float, float] | None:

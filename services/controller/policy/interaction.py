@@ -21,6 +21,12 @@ HORIZON_RANGE = (-30.0, 60.0)
 # over its neighbour's rim, and an estimated depth is worst at edges
 INTERIOR_PX = 2
 POINTING_CANDIDATES = 256  # interior pixels kept per instance, evenly spread
+# an instance out of reach (in this frame or one looked at before it) this much nearer the
+# mapped position than the nearest one in reach is the target, and the one in reach another
+# thing of its class: the agent steps closer instead. Taken, the one in reach was an apple beside
+# the sink for the one heated in the microwave, and the empty mug beside the mug a pen was just
+# put in (holdout, noisy perception)
+OUT_OF_REACH_NEARER_M = 0.12
 
 
 @dataclass(frozen=True)
@@ -102,21 +108,52 @@ def choose(
     max_distance: float = 1.5,
     within_m: float | None = None,
     avoid: Sequence[tuple[float, float, float]] = (),
+    out_of_reach_off: float = math.inf,
 ) -> SeenInstance | None:
     """The visible instance of the class within reach that is nearest `near` (the mapped
     position), or the largest when there is no such hint; with within_m, only one that near it;
-    never one whose centroid lies within an avoided disc (x, z, radius)."""
-    cands = [s for s in instances if s.object_class == object_class and s.distance <= max_distance]
-    if avoid:
-        cands = [s for s in cands if outside(s, avoid)]
-    if within_m is not None and near is not None:
-        cands = [s for s in cands if math.hypot(s.centroid[0] - near[0], s.centroid[2] - near[2]) <= within_m]
+    never one whose centroid lies within an avoided disc (x, z, radius); none when one out of
+    reach, here or `out_of_reach_off` from `near` in an earlier frame, is markedly nearer `near`
+    (OUT_OF_REACH_NEARER_M)."""
+    seen = eligible(instances, object_class, near, within_m, avoid)
+    cands = [s for s in seen if s.distance <= max_distance]
     if not cands:
         return None
     if near is None:
         return max(cands, key=lambda s: s.pixels)
-    best = min(cands, key=lambda s: math.hypot(s.centroid[0] - near[0], s.centroid[2] - near[2]))
+    best = min(cands, key=lambda s: _off(s, near))
+    if _off(best, near) - min(out_of_reach_off, out_of_reach_offset(seen, near, max_distance)) > OUT_OF_REACH_NEARER_M:
+        return None  # the target is the one out of reach
     return pointing_near(best, near)
+
+
+def eligible(
+    instances: list[SeenInstance],
+    object_class: str,
+    near: tuple[float, float, float] | None,
+    within_m: float | None = None,
+    avoid: Sequence[tuple[float, float, float]] = (),
+) -> list[SeenInstance]:
+    """The instances of the class `choose` weighs: outside every avoided disc, and with within_m,
+    that near `near`."""
+    seen = [s for s in instances if s.object_class == object_class]
+    if avoid:
+        seen = [s for s in seen if outside(s, avoid)]
+    if within_m is not None and near is not None:
+        seen = [s for s in seen if _off(s, near) <= within_m]
+    return seen
+
+
+def out_of_reach_offset(seen: list[SeenInstance], near, max_distance: float) -> float:
+    """How near `near` the nearest of these instances beyond max_distance lies (inf when none
+    is): what a later frame's choice is weighed against."""
+    if near is None:
+        return math.inf
+    return min((_off(s, near) for s in seen if s.distance > max_distance), default=math.inf)
+
+
+def _off(s: SeenInstance, near: tuple[float, float, float]) -> float:
+    return math.hypot(s.centroid[0] - near[0], s.centroid[2] - near[2])
 
 
 def outside(seen: SeenInstance, avoid: Sequence[tuple[float, float, float]]) -> bool:
@@ -130,6 +167,20 @@ def pointing_near(seen: SeenInstance, near: tuple[float, float, float]) -> SeenI
     if seen.candidates is None or not len(seen.candidates):
         return seen
     k = int(np.argmin(np.hypot(seen.candidates_xz[:, 0] - near[0], seen.candidates_xz[:, 1] - near[2])))
+    return dataclasses.replace(seen, pixel=(int(seen.candidates[k, 0]), int(seen.candidates[k, 1])))
+
+
+def pointing_away(seen: SeenInstance, points: Sequence[tuple[float, float]]) -> SeenInstance:
+    """The instance pointed at by its interior pixel farthest from the points (x, z): a pot a
+    spatula was put in is taken by its rim, not by the spatula (a pixel on what is inside picks
+    that up instead)."""
+    if seen.candidates is None or not len(seen.candidates) or not points:
+        return seen
+    at = np.asarray(points, dtype=float)
+    gaps = np.hypot(
+        seen.candidates_xz[:, 0, None] - at[None, :, 0], seen.candidates_xz[:, 1, None] - at[None, :, 1]
+    ).min(axis=1)
+    k = int(np.argmax(gaps))
     return dataclasses.replace(seen, pixel=(int(seen.candidates[k, 0]), int(seen.candidates[k, 1])))
 
 
