@@ -201,7 +201,8 @@ class Approach:
     def interact(self, action: str, sid: str, closed_in: bool = False, out_of_reach_off: float = math.inf) -> bool:
         """Find the target in view (trying other pitches, then the neighbouring headings) and
         act on a pixel of its mask; from beyond reach, step closer and look once more (straight
-        toward it, else around to where it was seen)."""
+        toward it, else around to where it was seen). out_of_reach_off carries, into the look
+        after stepping closer, how near pos the nearest instance seen beyond reach lay."""
         a = self.actor
         cls, pos = self.belief.target_of(sid)
         container = self.belief.container_of(sid)
@@ -210,8 +211,6 @@ class Approach:
         tries = [(0, 0), (0, 15), (0, -15), (0, 30), (0, -30), (90, 0), (-90, 0)]
         base_h = a.agent.last.pose.horizon
         far: tuple[float, float, float] | None = None  # where the target was seen beyond reach
-        # out_of_reach_off: of the instances seen beyond reach so far (before closing in too), the
-        # least off pos
         within = IN_CONTAINER_M if container is not None else None
         contents = self.belief.put_into(sid) if action == "PickupObject" else []
         if contents:  # a pot or mug it put something in: that one, where the thing went

@@ -167,7 +167,7 @@ def pointing_near(seen: SeenInstance, near: tuple[float, float, float]) -> SeenI
     if seen.candidates is None or not len(seen.candidates):
         return seen
     k = int(np.argmin(np.hypot(seen.candidates_xz[:, 0] - near[0], seen.candidates_xz[:, 1] - near[2])))
-    return dataclasses.replace(seen, pixel=(int(seen.candidates[k, 0]), int(seen.candidates[k, 1])))
+    return _pointing_at(seen, k)
 
 
 def pointing_away(seen: SeenInstance, points: Sequence[tuple[float, float]]) -> SeenInstance:
@@ -180,7 +180,11 @@ def pointing_away(seen: SeenInstance, points: Sequence[tuple[float, float]]) -> 
     gaps = np.hypot(
         seen.candidates_xz[:, 0, None] - at[None, :, 0], seen.candidates_xz[:, 1, None] - at[None, :, 1]
     ).min(axis=1)
-    k = int(np.argmax(gaps))
+    return _pointing_at(seen, int(np.argmax(gaps)))
+
+
+def _pointing_at(seen: SeenInstance, k: int) -> SeenInstance:
+    """The instance pointed at by its k-th interior pixel."""
     return dataclasses.replace(seen, pixel=(int(seen.candidates[k, 0]), int(seen.candidates[k, 1])))
 
 
