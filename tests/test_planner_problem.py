@@ -92,6 +92,48 @@ def test_tools_of_the_domain_are_included():
     assert not _facts(ir2, "heater") and len(ir2.objects) < len(ir.objects)
 
 
+def test_a_receptacle_takes_what_the_demonstrations_put_in_it_beyond_the_lists():
+    """The ontology's lists (made for sampling goals) have no butter knife in a fridge; the
+    demonstrations put one there after slicing, and a problem given that pair says so."""
+    traj = first_of("pick_clean_then_place_in_recep", lambda t: t.pddl_params.object_sliced)
+    w = world_of(traj)
+    scene = Oracle(w, FormalGoal.from_trajectory(traj)).scene_description()
+    goal = FormalGoal.from_trajectory(traj)
+    names = lambda ir: {n: ir.names[n] for n, _t in ir.objects}  # noqa: E731
+    cls_of = {o.id: o.object_class for o in scene.objects}
+
+    def knife_in_fridge(ir) -> bool:
+        c = {n: cls_of.get(sid, "") for n, sid in names(ir).items()}
+        return any(c[r] == "Fridge" and c[o] == "ButterKnife" for r, o in _facts(ir, "accepts"))
+
+    assert not ONT.accepts("Fridge", "ButterKnife")
+    assert not knife_in_fridge(build_problem(goal, scene, ALL_ROLES, ONT))
+    assert knife_in_fridge(build_problem(goal, scene, ALL_ROLES, ONT, accepts=frozenset({("ButterKnife", "Fridge")})))
+
+
+def test_a_manifest_whose_accepts_are_not_class_pairs_is_refused(tmp_path):
+    import json
+
+    from htnlift.common.domain_store import MANIFEST, DomainStoreError, resolve, write_version
+
+    files = {"a.hddl": "(define (domain a))"}
+    v = write_version(
+        tmp_path / "s", files, {"domains": {"t": {"files": ["a.hddl"]}}, "accepts": [["Knife", "Fridge"]]}
+    )
+    assert resolve(v.directory).accepts == frozenset({("Knife", "Fridge")})
+    manifest = json.loads((v.directory / MANIFEST).read_text())
+    for bad in (
+        {"Knife": "Fridge"},
+        [["Knife"]],
+        [["Knife", "../etc"]],
+        [["Knife", 3]],
+        [["Knife", "Fridge"]] * 10_001,
+    ):
+        (v.directory / MANIFEST).write_text(json.dumps(manifest | {"accepts": bad}))
+        with pytest.raises(DomainStoreError, match="accepts"):
+            resolve(v.directory)
+
+
 def test_missing_classes_are_unsolvable_not_crashes():
     traj = first_of("pick_and_place_simple")
     w = world_of(traj)

@@ -94,6 +94,32 @@ def test_the_learned_domains_plan_from_start_states_and_the_plans_are_scored(tmp
         engine.close()
 
 
+def test_a_knife_goes_where_the_demonstrations_put_it(tmp_path):
+    """The learned recipe for a sliced clean puts the knife in the goal's receptacle, as the
+    demonstrations did with a fridge (which the ontology's lists do not say takes a knife): the
+    learned version carries the puts its demonstrations made beyond the lists, and with them a
+    slice bound for the fridge plans and succeeds."""
+    from .test_stack_episode import learned_domains
+
+    cfg = load_config(None)
+    cfg.planner.domains = str(learned_domains(tmp_path))
+    engine = make_engine(cfg, strict=True)
+    try:
+        accepts = engine.registry.accepts
+        assert ("ButterKnife", "Fridge") in accepts
+        assert not any(engine.ontology.accepts(r, o) for o, r in accepts)  # only what the lists leave out
+
+        def sliced_to_fridge(t) -> bool:
+            g = FormalGoal.from_trajectory(t)
+            return g.sliced and g.parent == "Fridge"
+
+        traj = first_of("pick_clean_then_place_in_recep", sliced_to_fridge)
+        r = evaluate_trajectory(traj, knowledge(), engine, "", 20.0)
+        assert r is not None and r.success, r and (r.outcome, r.reason, r.failure)
+    finally:
+        engine.close()
+
+
 def test_plan_eval_on_the_holdout_reports_success_by_start_state(tmp_path):
     out = tmp_path / "plans.json"
     args = ["plan-eval", "--holdout-floorplans", "10", "--seed", "0", "--limit", "6", "--start-states"]

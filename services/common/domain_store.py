@@ -31,6 +31,8 @@ LATEST = "LATEST"
 LOCK = ".lock"
 VERSION_NAME = re.compile(r"v\d{4,8}")
 FILE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,127}")  # a plain name inside the version directory
+CLASS_NAME = re.compile(r"[A-Za-z]{1,64}")  # an ALFRED class, as the manifest's accepts name them
+MAX_ACCEPTS = 10_000  # (object, receptacle) class pairs: ALFRED has about 100 x 30
 log = logging.getLogger("htnlift.domain_store")
 
 
@@ -50,6 +52,12 @@ class DomainVersion:
             return []
         files = entry["files"] if isinstance(entry, dict) else entry
         return [self.directory / f for f in files]
+
+    @property
+    def accepts(self) -> frozenset[tuple[str, str]]:
+        """The (object class, receptacle class) pairs the demonstrations put beyond the
+        ontology's lists (checked by _read); none for a version written before they were kept."""
+        return frozenset((o, r) for o, r in self.manifest.get("accepts", []))
 
     @property
     def task_types(self) -> list[str]:
@@ -122,6 +130,18 @@ def _read(directory: Path) -> DomainVersion:
                 raise DomainStoreError(f"{directory / MANIFEST}: {task_type} names {str(f)[:60]!r}, not a file here")
             if not (directory / f).is_file():
                 raise DomainStoreError(f"{directory / MANIFEST}: domain file {f} of {task_type} is missing")
+    accepts = manifest.get("accepts", [])
+    if not isinstance(accepts, list) or len(accepts) > MAX_ACCEPTS:
+        raise DomainStoreError(f"{directory / MANIFEST}: accepts is not a list of at most {MAX_ACCEPTS} pairs")
+    for pair in accepts:
+        if not (
+            isinstance(pair, list)
+            and len(pair) == 2
+            and all(isinstance(c, str) and CLASS_NAME.fullmatch(c) for c in pair)
+        ):
+            raise DomainStoreError(
+                f"{directory / MANIFEST}: accepts holds {str(pair)[:60]!r}, not a pair of class names"
+            )
     for name, digest in hashes.items():  # a version written by write_version carries them all
         if not isinstance(name, str) or not FILE_NAME.fullmatch(name) or not (directory / name).is_file():
             raise DomainStoreError(f"{directory / MANIFEST}: hashed file {str(name)[:60]!r} is missing")

@@ -92,7 +92,12 @@ def scaling(
                     for traj, scene in problems:
                         dom = parsed[traj.task_type]
                         ir = build_problem(
-                            FormalGoal.from_trajectory(traj), scene, dom.info, ontology, extra_objects=extra
+                            FormalGoal.from_trajectory(traj),
+                            scene,
+                            dom.info,
+                            ontology,
+                            extra_objects=extra,
+                            accepts=version.accepts,
                         )
                         res = backend.solve(dom, ir, timeout_s)
                         secs.append(res.seconds)

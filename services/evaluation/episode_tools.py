@@ -155,6 +155,8 @@ def eval_command(args, config) -> int:
     if not args.through_stack:  # every in-process stack loads them: a missing store is said once, before any episode
         _check_domains(Path(args.domains).resolve() if args.domains else config.resolve(config.planner.domains))
     perceptions = list(dict.fromkeys(args.perception))  # each once, in the order given
+    if args.workers > 1 and holdout is None:  # the holdout's were, in prepare_holdout
+        train_shared_models(config)
     summaries, reports = {}, []
     for perception in perceptions:  # the same episodes under each perception: one report row each
         t0 = time.perf_counter()
@@ -232,9 +234,7 @@ def prepare_holdout(config, n: int, seed: int, episodes: bool = True) -> dict:
     Without episodes, the domains alone (plan-eval needs no parser or search prior)."""
     from ..common.alfred.training import floor_plans_to_hold_out
     from ..common.domain_store import DomainStoreError, resolve
-    from ..controller.policy.search import load_search_prior
     from ..learner.pipeline import LearnOptions, learn
-    from ..llm.learned import load_learned_parser
 
     train = config.training_split.directory
     held = floor_plans_to_hold_out(train, n, seed)
@@ -245,14 +245,22 @@ def prepare_holdout(config, n: int, seed: int, episodes: bool = True) -> dict:
     except DomainStoreError:  # none learned for this holdout yet
         print(f"learning the domains without the {n} held-out floor plans into {domains}", flush=True)
         learn(train, domains, config.alfred_path, config.cache_path, LearnOptions(held_out_floor_plans=frozenset(held)))
-    if not episodes:
-        return {"floor_plans": list(held), "domains": domains}
-    # trained here once, so the workers load them from the cache instead of each training them
+    if episodes:
+        train_shared_models(config)
+    return {"floor_plans": list(held), "domains": domains}
+
+
+def train_shared_models(config) -> None:
+    """The learned parser and the search prior, trained here once into the cache, so the
+    eval's worker processes load them instead of each training them side by side (with an
+    empty cache, two workers spent their first minutes training the same parser)."""
+    from ..controller.policy.search import load_search_prior
+    from ..llm.learned import load_learned_parser
+
     load_learned_parser(
         config.training_split, config.cache_path, progress=True, finetune_encoder=config.llm.finetune_goal_encoder
     )
     load_search_prior(config.training_split, config.cache_path)
-    return {"floor_plans": list(held), "domains": domains}
 
 
 def run_command(args, config) -> int:

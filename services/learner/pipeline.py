@@ -19,6 +19,7 @@ from tqdm import tqdm
 
 from ..common.alfred import data_hash, load_ontology
 from ..common.alfred.loader import find_trajectories, load_trajectory
+from ..common.alfred.ontology import puts_beyond_lists
 from ..common.domain_store import DomainVersion, write_version
 from ..common.json_cache import fill_cache, read_json_cache
 from ..llm.client import MethodName, name_method
@@ -30,8 +31,9 @@ from .parameterize import parameterize
 from .sentences import sentence
 
 # raised whenever the domains it writes change (2: variants for steps already done; 3: recipes
-# that put the object in hand down first)
-LEARNER_VERSION = 3
+# that put the object in hand down first; 4: the puts the demonstrations made beyond the
+# ontology's lists, in the manifest)
+LEARNER_VERSION = 4
 
 
 def outdated(version: DomainVersion) -> bool:
@@ -271,6 +273,9 @@ def learn(
         },
         "domains": {t: {"files": fs} for t, fs in sorted(domains.items())},
         "roles": roles,
+        # what the world took in the demonstrations: the recipes put a knife where it was put
+        # there (the fridge a slice goes to), and the problem must say the receptacle takes it
+        "accepts": sorted(set().union(*(puts_beyond_lists(t, ontology) for t in trajs))),
     }
     version = write_version(out_dir, files, manifest)
     summary["version"] = version.version

@@ -99,6 +99,8 @@ class DomainRegistry:
         self.version: DomainVersion | None = None
         self._by_type: dict[str, list[LoadedDomain]] = {}
         self.errors: dict[str, str] = {}  # task type -> why its domain could not be loaded
+        # the puts the version's demonstrations made beyond the ontology's lists: problems say so
+        self.accepts: frozenset[tuple[str, str]] = frozenset()
 
     def load(self, path: Path | str) -> DomainVersion:
         """Load a version; a domain that fails to parse is reported for its task type while
@@ -120,6 +122,7 @@ class DomainRegistry:
                 by_type.setdefault(task_type, []).append(dom)
         with self._lock:
             self.version, self._by_type, self.errors = version, by_type, errors
+            self.accepts = version.accepts
         log.info("domains loaded", extra={"version": version.version, "task_types": sorted(by_type), "errors": errors})
         return version
 

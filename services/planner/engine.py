@@ -119,6 +119,7 @@ class PlannerEngine:
                 version=version,
             )
         domains = self.registry.for_task(goal.task_type)
+        accepts = self.registry.accepts
         if not domains:
             why = (
                 self.registry.errors.get(goal.task_type)
@@ -143,7 +144,7 @@ class PlannerEngine:
                         time.perf_counter() - start,
                     )
                 try:
-                    ir = build_problem(goal, scene, dom.info, self.ontology, choice=choice)
+                    ir = build_problem(goal, scene, dom.info, self.ontology, choice=choice, accepts=accepts)
                 except ProblemError as exc:
                     if choice == 0:  # later choices running out says less than the search did
                         last = PlanOutcome(

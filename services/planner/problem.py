@@ -78,9 +78,12 @@ def build_problem(
     ontology: Ontology,
     choice: int = 0,
     extra_objects: int = 0,
+    accepts: frozenset[tuple[str, str]] = frozenset(),
 ) -> ProblemIR:
     """The `choice`-th most plausible binding of roles to instances (0 = nearest first).
-    extra_objects: that many more scene objects, unrelated to the goal (for benchmarks)."""
+    extra_objects: that many more scene objects, unrelated to the goal (for benchmarks).
+    accepts: (object class, receptacle class) pairs a receptacle takes beyond the ontology's
+    lists (the domain version's, from its demonstrations)."""
     objs = list(scene.objects)
     by_id = {o.id: o for o in objs}
     agent = scene.agent
@@ -122,10 +125,12 @@ def build_problem(
         chosen["obj2"] = obj_choices[pick[0]][1]
     for k, i in zip(keys, pick[1:]):
         chosen[k] = options[k][i]
-    return _facts(goal, scene, domain, ontology, chosen, by_id, objs, holding, extra_objects)
+    return _facts(goal, scene, domain, ontology, chosen, by_id, objs, holding, extra_objects, accepts)
 
 
-def _facts(goal, scene, domain, ontology, chosen, by_id, objs, holding, extra_objects=0) -> ProblemIR:
+def _facts(
+    goal, scene, domain, ontology, chosen, by_id, objs, holding, extra_objects=0, accepts=frozenset()
+) -> ProblemIR:
     ir = ProblemIR()
     include: dict[str, common_pb2.SceneObject] = {}
 
@@ -205,7 +210,7 @@ def _facts(goal, scene, domain, ontology, chosen, by_id, objs, holding, extra_ob
         if r.object_class not in ontology.receptacles:
             continue
         for n, c in items:
-            if n != name_of[oid] and ontology.accepts(r.object_class, c):
+            if n != name_of[oid] and (ontology.accepts(r.object_class, c) or (c, r.object_class) in accepts):
                 fact(("accepts", (name_of[oid], n)))
     basins = [o for o in include.values() if o.object_class in BASINS]
     for f in (o for o in include.values() if o.object_class in FAUCETS):

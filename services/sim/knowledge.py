@@ -23,6 +23,7 @@ import numpy as np
 from ..common.alfred import Ontology, Trajectory, class_of, load_layout, pivot_of
 from ..common.alfred.ids import format_id, same_object
 from ..common.alfred.loader import find_trajectories, load_trajectory
+from ..common.alfred.ontology import puts_beyond_lists
 from ..common.alfred.training import TrainingSplit
 from ..common.json_cache import read_json_cache, write_json_cache
 from .shapes import MIN_FOOTPRINT, MIN_HEIGHT, RECEPTACLE_KIND, size_of
@@ -91,6 +92,7 @@ def learn_train_knowledge(trajectories, ontology: Ontology) -> TrainKnowledge:
     offsets: dict[str, list[np.ndarray]] = defaultdict(list)
     extra: set[tuple[str, str]] = set()
     for traj in trajectories:
+        extra |= puts_beyond_lists(traj, ontology)
         for step in traj.high_pddl:
             pa = step.planner_action
             if pa.get("action") != "PickupObject" or "coordinateReceptacleObjectId" not in pa:
@@ -101,14 +103,6 @@ def learn_train_knowledge(trajectories, ontology: Ontology) -> TrainKnowledge:
                 continue
             pivot = np.array([coords[0], coords[4], coords[2]]) / 4
             offsets[rcls].append(np.array(pivot_of(oid)) - pivot)
-        held = None
-        for a in traj.low_actions:
-            if a.action == "PickupObject":
-                held = class_of(a.object_id)
-            elif a.action == "PutObject" and held:
-                pair = (held, class_of(a.receptacle_object_id))
-                if not ontology.accepts(pair[1], pair[0]):
-                    extra.add(pair)
     priors = {}
     for rcls, offs in offsets.items():
         a = np.array(offs)

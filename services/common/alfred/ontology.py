@@ -7,6 +7,8 @@ from dataclasses import dataclass
 from functools import cached_property, lru_cache
 from pathlib import Path
 
+from .ids import class_of
+
 # The ontology's Toggleable lists the goal toggle targets (lamps); THOR toggles these too.
 TOGGLEABLE_EXTRA = frozenset(
     {
@@ -99,3 +101,20 @@ def load_ontology(alfred_root: Path) -> Ontology:
         raise FileNotFoundError(
             f"ALFRED ontology not found at {path} (set --alfred-root or HTNLIFT_ALFRED_ROOT)"
         ) from None
+
+
+def puts_beyond_lists(traj, ontology: Ontology) -> set[tuple[str, str]]:
+    """The (object class, receptacle class) pairs the expert's low-level actions put that the
+    ontology's lists leave out: the lists are for sampling goals, and miss where a knife is put
+    down after slicing (14 train demonstrations put the butter knife in the fridge the slice
+    then went to)."""
+    pairs: set[tuple[str, str]] = set()
+    held = None
+    for a in traj.low_actions:
+        if a.action == "PickupObject":
+            held = class_of(a.object_id)
+        elif a.action == "PutObject" and held:
+            pair = (held, class_of(a.receptacle_object_id))
+            if not ontology.accepts(pair[1], pair[0]):
+                pairs.add(pair)
+    return pairs
