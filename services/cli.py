@@ -236,6 +236,7 @@ def _parser() -> argparse.ArgumentParser:
     ru.add_argument("--png", default="", help="the top-down PNG of the path (default: <run_dir>/run-<scene>.png)")
     ru.add_argument("--in-process", action="store_true", help="run standalone, without the stack")
     ru.add_argument("--domains", default="", help="--in-process: the learned domains (default planner.domains)")
+    ru.add_argument("--json", action="store_true", help="print the outcome as JSON instead of a summary to read")
     ev2 = sub.add_parser(
         "eval",
         help="every annotation under a directory as one episode, scored (ALFRED's protocol)",

@@ -247,3 +247,28 @@ def test_eval_in_worker_processes_gives_the_same_episodes_as_one_process(tmp_pat
     assert [{k: v for k, v in r.items() if k not in drop} for r in logs[2]] == [
         {k: v for k, v in r.items() if k not in drop} for r in logs[1]
     ]
+
+
+def test_run_prints_a_summary_to_read_and_json_on_request(tmp_path):
+    """`htnlift run` says what was asked, the goal it understood, the outcome, the plan and
+    the actions in phases (a walk to a target one line, not thirty), and draws the picture;
+    `--json` gives the same outcome for a program."""
+    from .helpers import run_cli
+
+    ensure_trained_parser()
+    scene = VALID_SEEN / "pick_and_place_simple-Book-None-SideTable-329" / "trial_T20190908_050633_745514"
+    common = ["--scene", str(scene), "--in-process", "--domains", str(learned_domains(tmp_path))]
+    png = tmp_path / "run.png"
+    p = run_cli(["run", "Place book on right bedside table", *common, "--png", str(png)], 600)
+    assert p.returncode == 0, (p.stdout[-2000:], p.stderr[-2000:])
+    lines = p.stdout.splitlines()
+    assert "goal          pick_and_place_simple: Book to SideTable" in lines
+    assert "outcome       SUCCESS" in lines and f"picture       {png}" in lines and png.stat().st_size > 0
+    phases = lines[lines.index(next(x for x in lines if x.startswith("actions ("))) + 1 :]
+    assert any(x.startswith("  go to Book_") for x in phases) and any(x.startswith("  PickupObject Book_") for x in phases)
+    assert len(phases) < 12  # tens of moves, a handful of phases
+
+    p = run_cli(["run", "put the book on the bed", *common, "--json"], 600)
+    out = json.loads(p.stdout[p.stdout.index("{") :])
+    assert out["scored_against"] == "instruction" and out["goal"]["parent"] == "Bed", out
+    assert p.returncode == (0 if out["success"] else 1)

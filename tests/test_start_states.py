@@ -140,3 +140,45 @@ def test_plan_eval_refuses_a_holdout_with_data_or_domains():
     assert p.returncode == 2 and "takes no --data, --domains or --through-stack" in p.stderr, p.stderr[-1000:]
     p = run_cli(["plan-eval", "--data", "x"], 120)
     assert p.returncode == 2 and "--holdout-floorplans N" in p.stderr, p.stderr[-1000:]
+
+
+def _slices_inside(t) -> bool:
+    """A demonstration whose slice step opens a receptacle first: the whole lies inside it."""
+    step = next((h.high_idx for h in t.high_pddl if h.action == "SliceObject"), None)
+    return step is not None and any(a.action == "OpenObject" for a in t.low_actions if a.high_idx == step)
+
+
+def test_a_whole_inside_the_fridge_or_microwave_is_sliced_where_it_lies(tmp_path):
+    """The demonstrations open the fridge or microwave to slice what lies inside (the plan's
+    SliceObject step does not say where the whole is; the opening does), and the learned domains
+    do the same: a recorded start with the whole shut in an appliance, and one made so
+    (`inside_appliance`), plan and succeed."""
+    from htnlift.learner.construct import simple_methods
+
+    from .test_stack_episode import learned_domains
+
+    traj = first_of("pick_heat_then_place_in_recep", _slices_inside)
+    step = next(m for m in simple_methods(traj, frozenset()) if m.m_name == "SliceObject")
+    opened = next(s.ids[0] for s in step.subtasks if s.primitive == "open")
+    (slice_,) = [s for s in step.subtasks if s.primitive == "slice"]
+    assert slice_.ids[1] == opened and opened.split("|")[0] in ("Fridge", "Microwave")
+
+    cfg = load_config(None)
+    cfg.planner.domains = str(learned_domains(tmp_path))
+    engine = make_engine(cfg, strict=True)
+    try:
+        r = evaluate_trajectory(traj, knowledge(), engine, "", 20.0)
+        assert r is not None and r.success, r and (r.outcome, r.reason, r.failure)
+        sliced_clean = first_of("pick_clean_then_place_in_recep", lambda t: FormalGoal.from_trajectory(t).sliced)
+        made = evaluate_trajectory(sliced_clean, knowledge(), engine, "", 20.0, "inside_appliance")
+        assert made is not None and made.success, made and (made.outcome, made.reason, made.failure)
+    finally:
+        engine.close()
+
+
+def test_inside_appliance_shuts_the_object_in_a_fridge_or_microwave():
+    traj, w, goal = made("pick_clean_then_place_in_recep", "inside_appliance")
+    o = next(o for o in objects_of(w, goal.object) if w.hidden(o))
+    host = w.state.objects[o.parent]
+    assert host.cls in ("Fridge", "Microwave") and not host.is_open and w.state.holding is None
+    assert made("pick_two_obj_and_place", "inside_appliance") is None

@@ -55,6 +55,8 @@ def bench_start_states(config, out: Path, timeout_s: float | None = None) -> dic
         "",
         "- `inside_closed`: the goal's object inside the nearest closed cabinet, drawer or other openable "
         "receptacle that takes it (not an appliance, not the goal's own receptacle);",
+        "- `inside_appliance`: the goal's object inside the nearest fridge or microwave that takes it, shut "
+        "(not the task's own appliance or receptacle; not for Pick Two);",
         "- `appliance_open`: the microwave of a heat or the fridge of a cool, or the goal's receptacle when it "
         "opens, already open;",
         "- `light_on`: the lamp of a look-at already on;",

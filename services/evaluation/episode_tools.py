@@ -292,31 +292,131 @@ def run_command(args, config) -> int:
         )
     png = Path(args.png) if args.png else config.run_path / f"run-{Path(traj.path).parent.name}.png"
     _draw(traj, report, config, png)
-    print(
-        json.dumps(
-            {
-                "goal": report.goal,
-                "plan": report.plan,
-                "actions": [
-                    f"{a['action']} {a['target']} {'ok' if a['success'] else 'FAILED ' + a['reason']}"
-                    for a in report.actions
-                ],
-                "success": report.success,
-                "scored_against": (
-                    "the goal parsed from the instruction given (no annotation of the scene says it)"
-                    if report.scored_against == "instruction"
-                    else "the trajectory's goal (the instruction is one of its annotations)"
-                ),
-                "goal_condition": report.goal_condition,
-                "failure_stage": report.failure_stage,
-                "reason": report.reason,
-                "steps": report.steps,
-                "png": str(png),
-            },
-            indent=2,
+    if args.json:
+        print(json.dumps(run_record(report, png), indent=2))
+    else:
+        print(run_summary(report, png))
+    return 0 if report.success else 1
+
+
+def run_record(report: EpisodeReport, png: Path) -> dict:
+    """What `htnlift run --json` prints: the episode's outcome, for a program to read."""
+    return {
+        "goal": report.goal,
+        "plan": report.plan,
+        "actions": [
+            f"{a['action']} {a['target']} {'ok' if a['success'] else 'FAILED ' + a['reason']}" for a in report.actions
+        ],
+        "success": report.success,
+        "scored_against": report.scored_against,
+        "goal_condition": report.goal_condition,
+        "failure_stage": report.failure_stage,
+        "reason": report.reason,
+        "steps": report.steps,
+        "png": str(png),
+    }
+
+
+def _goal_sentence(goal: dict) -> str:
+    """A parsed goal in words: "pick_heat_then_place_in_recep: Apple (sliced) in Fridge"."""
+    if not isinstance(goal, dict) or not goal:  # a report may have come over an RPC
+        return "none (the instruction was not understood)"
+    thing = str(goal.get("object", "")) + (" (sliced)" if goal.get("sliced") else "")
+    parts = [f"{goal.get('task_type', '')}: {thing}"]
+    if goal.get("mrecep"):
+        parts.append(f"in a {goal['mrecep']}")
+    if goal.get("parent"):
+        parts.append(f"to {goal['parent']}")
+    if goal.get("toggle"):
+        parts.append(f"under a {goal['toggle']} turned on")
+    return " ".join(parts)
+
+
+def _plan_step(step) -> str:
+    """A plan step, [name, [args]], as "name arg arg"."""
+    if isinstance(step, (list, tuple)) and len(step) == 2 and isinstance(step[1], (list, tuple)):
+        return " ".join([str(step[0]), *map(str, step[1])])
+    return str(step)
+
+
+MOVES = {"MoveAhead", "RotateLeft", "RotateRight", "LookUp", "LookDown"}
+MAX_SHOWN_PHASES = 60  # a summary, not the log: a long run's middle is elided
+
+
+def action_phases(actions: list[dict]) -> list[str]:
+    """The episode's actions as phases a person can follow: each run of moves toward one target
+    (or exploring) one line with its count, each interaction and each failure a line of its own."""
+    lines: list[str] = []
+    run_target, run_moves, run_failed = None, 0, 0
+
+    def flush() -> None:
+        if run_moves:
+            where = "explore" if run_target == "explore" else f"go to {run_target}" if run_target else "move"
+            failed = f", {run_failed} blocked" if run_failed else ""
+            lines.append(f"{where} ({run_moves} moves{failed})")
+
+    # moves with no target of their own (turning to face what is next) are toward the next interaction's
+    targets, toward = [], ""
+    actions = [a for a in actions if isinstance(a, dict)]  # a report may have come over an RPC
+    for a in reversed(actions):
+        name, target = str(a.get("action", "")), str(a.get("target", ""))
+        if name not in MOVES:
+            toward = target
+        targets.append(target if target or name not in MOVES else toward)
+    for a, target in zip(actions, reversed(targets)):
+        name, ok = str(a.get("action", "")), bool(a.get("success"))
+        if name in MOVES:
+            if target != run_target:
+                flush()
+                run_target, run_moves, run_failed = target, 0, 0
+            run_moves += 1
+            run_failed += not ok
+            continue
+        flush()
+        run_target, run_moves, run_failed = None, 0, 0
+        lines.append(f"{name} {target}: " + ("ok" if ok else f"FAILED, {a.get('reason', '')}"))
+    flush()
+    return lines
+
+
+def run_summary(report: EpisodeReport, png: Path) -> str:
+    """What `htnlift run` prints: the episode for a person to read, a line per fact, the plan
+    numbered, and the actions with each failed one's reason (the middle of a long run elided)."""
+    lines = [
+        f"instruction   {report.instruction}",
+        f"goal          {_goal_sentence(report.goal)}",
+    ]
+    if report.truth and report.scored_against == "trajectory" and report.goal != report.truth:
+        lines.append(f"expected      {_goal_sentence(report.truth)} (the trajectory's)")
+    if report.reparsed_from:
+        lines.append(f"first parse   {_goal_sentence(report.reparsed_from)} (no plan in the mapped scene)")
+    lines.append(
+        "scored on     "
+        + (
+            "the goal parsed from this instruction (no annotation of the scene says it)"
+            if report.scored_against == "instruction"
+            else "the trajectory's goal (the instruction is one of its annotations)"
         )
     )
-    return 0 if report.success else 1
+    outcome = "SUCCESS" if report.success else f"FAILED in {report.failure_stage}: {report.reason}"
+    lines += [
+        f"outcome       {outcome}",
+        f"conditions    {report.goal_condition:.0%} of the goal's met; {report.steps} steps, {report.failures} failed",
+        "",
+        f"plan ({len(report.plan)} steps)" if report.plan else "plan          none",
+    ]
+    lines += [f"  {i:>2}. {_plan_step(step)}" for i, step in enumerate(report.plan, 1)]
+    phases = action_phases(report.actions)
+    if phases:
+        lines += ["", f"actions ({len(report.actions)}, in {len(phases)} phases)"]
+        half = MAX_SHOWN_PHASES // 2
+        if len(phases) > MAX_SHOWN_PHASES:
+            phases = [*phases[:half], f"... {len(phases) - 2 * half} phases more", *phases[-half:]]
+        lines += [f"  {p}" for p in phases]
+    if report.retargeted:
+        lines += ["", "retargeted    " + "; ".join(f"{a} gave way to {b}" for a, b in report.retargeted)]
+    lines += ["", f"picture       {png}"]
+    return "\n".join(lines)
 
 
 MAX_LABELS = 32  # a plan names a handful of objects; more is not a plan's

@@ -77,6 +77,34 @@ def inside_closed(oracle: Oracle, goal: FormalGoal) -> bool:
     return _move_into(oracle, o.id, hosts, close=True)
 
 
+def inside_appliance(oracle: Oracle, goal: FormalGoal) -> bool:
+    """The goal's object inside the nearest fridge or microwave that takes it, shut: the start
+    of a slice or a heat whose object lies in the fridge. Apart from `inside_closed` because
+    shutting the fridge on it cools it (ALFRED's rule), which a cabinet does not. Not made
+    when the appliance is one of the goal's (a cool's fridge, a heat's microwave: the task's
+    own step), nor for Pick Two (its two go in one receptacle)."""
+    if goal.task_type == "pick_two_obj_and_place":
+        return False
+    own = {"pick_heat_then_place_in_recep": HEATERS, "pick_cool_then_place_in_recep": COOLERS}.get(
+        goal.task_type, frozenset()
+    )
+    w = oracle.world
+    objs = [o for o in _of_class(oracle, goal.object) if not w.hidden(o)]
+    if not objs:
+        return False
+    o = objs[0]
+    hosts = [
+        r
+        for r in w.state.objects.values()
+        if r.cls in (HEATERS | COOLERS) - own - {goal.parent, goal.mrecep}
+        and r.openable
+        and r.receptacle
+        and w.kb.accepts(r.cls, o.cls)
+    ]
+    hosts.sort(key=lambda r: (float(((r.pos - o.pos) ** 2).sum()), r.id))
+    return _move_into(oracle, o.id, hosts, close=True)
+
+
 def appliance_open(oracle: Oracle, goal: FormalGoal) -> bool:
     """The appliance of a heat or cool (microwave, fridge), or the goal's receptacle when it
     opens, already open: every instance of its class."""
@@ -125,6 +153,7 @@ def one_placed(oracle: Oracle, goal: FormalGoal) -> bool:
 # name -> how to make it; each returns False when the scene cannot have it (nothing to change)
 START_STATES: dict[str, Callable[[Oracle, FormalGoal], bool]] = {
     "inside_closed": inside_closed,
+    "inside_appliance": inside_appliance,
     "appliance_open": appliance_open,
     "light_on": light_on,
     "in_hand": in_hand,

@@ -72,6 +72,7 @@ class _State:
         self.sliced_at: dict[str, str] = {}  # whole id -> where it was sliced
         self.taken: set[str] = set()  # slices picked up already
         self.put_this_step: list[tuple[str, str]] = []
+        self.opened_this_step = ""  # the last receptacle this step opened
 
 
 def simple_methods(traj: Trajectory, classes: frozenset[str]) -> tuple[SimpleMethod, ...]:
@@ -82,7 +83,7 @@ def simple_methods(traj: Trajectory, classes: frozenset[str]) -> tuple[SimpleMet
     for h in steps:
         lows = [a for a in traj.low_actions if a.high_idx == h.high_idx]
         pa = h.planner_action
-        st.put_this_step = []
+        st.put_this_step, st.opened_this_step = [], ""
         held_before = st.holding
         if h.action in ("PickupObject", "SliceObject") and pa.get("objectId") and "coordinateReceptacleObjectId" in pa:
             oid = pa["objectId"]
@@ -144,10 +145,14 @@ def _label(action: str, oid: str, rid: str, high: str, st: _State) -> Subtask:
         st.put_this_step.append((held, rid))
         return Subtask(action, (class_of(held) if held else "", class_of(rid)), "put", (held, rid))
     if action == "SliceObject":
-        where = st.parent.get(oid, "")
+        # the plan does not say where the whole lies (a SliceObject step has no receptacle);
+        # when the step opened something first, the whole lies in it: the opening is what
+        # puts it in view (a demonstration never opens one thing and slices another)
+        where = st.parent.get(oid, "") or st.opened_this_step
         st.sliced_at[oid] = where
         return Subtask(action, (cls,), "slice", (oid, where, st.holding))
     if action == "OpenObject":
+        st.opened_this_step = oid
         return Subtask(action, (cls,), "open", (oid,))
     if action == "CloseObject":
         inside = [o for o, r in st.put_this_step if r == oid]

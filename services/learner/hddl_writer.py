@@ -77,6 +77,13 @@ def _variant(step: SimpleMethod) -> Variant | None:
                 if s.primitive == "pickup" and k == 1:  # where it lay is unknown: any container
                     args.append(bind(_container_of(step.ids[0]), "?r"))
                     continue
+                if s.primitive == "slice" and k == 1:  # where the whole lies is unknown: any container,
+                    # named as a known one would be, so the two make one variant
+                    args.append(bind(_container_of(s.ids[0]), f"?x{len(params)}"))
+                    continue
+                if s.primitive == "pickup-slice" and k == 2:  # where its whole was sliced is unknown
+                    args.append(bind(_container_of(s.ids[1]), f"?x{len(params)}"))
+                    continue
                 return None
             v = next((v for known, v in names if same_object(known, oid)), None)
             if v is None:

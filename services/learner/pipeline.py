@@ -32,8 +32,9 @@ from .sentences import sentence
 
 # raised whenever the domains it writes change (2: variants for steps already done; 3: recipes
 # that put the object in hand down first; 4: the puts the demonstrations made beyond the
-# ontology's lists, in the manifest)
-LEARNER_VERSION = 4
+# ontology's lists, in the manifest; 5: slices where the whole lies, inside an opened fridge or
+# microwave too)
+LEARNER_VERSION = 5
 
 
 def outdated(version: DomainVersion) -> bool:

@@ -8,7 +8,7 @@ effects, so ALFRED's side effects are explicit primitives: toggling a microwave 
 is `heat-on`, closing a fridge with food in it is `cool-close`, running the faucet over a sink
 basin with something in it is `clean-on`. Slicing cannot create objects in HDDL: slicing leaves
 `(pieces-in ?o ?r)`, and the problem gives slice placeholders `(slice-of ?s ?o)` that
-`pickup-slice` takes from there (two for pick-two tasks). Turning something off needs only that
+`pickup-slice` takes from there, opened if it opens (two for pick-two tasks). Turning something off needs only that
 it is on: it always follows turning it on from the same place (a faucet from its basin). Going
 to something in a receptacle (`navigate-into`) reaches the receptacle too: a pot in the fridge
 is taken out by opening the fridge where the pot is. Putting into a receptacle needs the
@@ -93,7 +93,8 @@ ACTIONS = """(:action navigate
     :effect (and (is-sliced ?o) (not (in ?o ?r)) (pieces-in ?o ?r)))
   (:action pickup-slice
     :parameters (?s - thing ?o - thing ?r - thing)
-    :precondition (and (or (at ?r) (at ?s) (at ?o)) (pieces-in ?o ?r) (slice-of ?s ?o) (hand-empty) (not (taken ?s)))
+    :precondition (and (or (at ?r) (at ?s) (at ?o)) (pieces-in ?o ?r) (or (not (openable ?r)) (is-open ?r))
+                       (slice-of ?s ?o) (hand-empty) (not (taken ?s)))
     :effect (and (holding ?s) (taken ?s) (not (hand-empty))))
   (:action heat-on
     :parameters (?m - thing ?o - thing)
