@@ -265,7 +265,8 @@ def test_run_prints_a_summary_to_read_and_json_on_request(tmp_path):
     assert "goal          pick_and_place_simple: Book to SideTable" in lines
     assert "outcome       SUCCESS" in lines and f"picture       {png}" in lines and png.stat().st_size > 0
     phases = lines[lines.index(next(x for x in lines if x.startswith("actions ("))) + 1 :]
-    assert any(x.startswith("  go to Book_") for x in phases) and any(x.startswith("  PickupObject Book_") for x in phases)
+    assert any(x.startswith("  go to Book_") for x in phases)
+    assert any(x.startswith("  PickupObject Book_") for x in phases)
     assert len(phases) < 12  # tens of moves, a handful of phases
 
     p = run_cli(["run", "put the book on the bed", *common, "--json"], 600)
