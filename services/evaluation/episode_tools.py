@@ -14,6 +14,7 @@ from ..controller.episode import EpisodeLimits
 from ..sim.knowledge import load_split
 from ..sim.perception import perception_of
 from ..sim.scenes import split_dir_of
+from ..sim.world import NAV_ACTIONS
 from .episodes import EpisodeReport, episodes_of, run_scored_episode, summarize, write_report
 
 
@@ -339,7 +340,6 @@ def _plan_step(step) -> str:
     return str(step)
 
 
-MOVES = {"MoveAhead", "RotateLeft", "RotateRight", "LookUp", "LookDown"}
 MAX_SHOWN_PHASES = 60  # a summary, not the log: a long run's middle is elided
 
 
@@ -360,12 +360,12 @@ def action_phases(actions: list[dict]) -> list[str]:
     actions = [a for a in actions if isinstance(a, dict)]  # a report may have come over an RPC
     for a in reversed(actions):
         name, target = str(a.get("action", "")), str(a.get("target", ""))
-        if name not in MOVES:
+        if name not in NAV_ACTIONS:
             toward = target
-        targets.append(target if target or name not in MOVES else toward)
+        targets.append(target if target or name not in NAV_ACTIONS else toward)
     for a, target in zip(actions, reversed(targets)):
         name, ok = str(a.get("action", "")), bool(a.get("success"))
-        if name in MOVES:
+        if name in NAV_ACTIONS:
             if target != run_target:
                 flush()
                 run_target, run_moves, run_failed = target, 0, 0

@@ -58,23 +58,34 @@ def _move_into(oracle: Oracle, oid: str, hosts: list, close: bool = False) -> bo
     return any(_place(oracle, r.id, close) for r in hosts)
 
 
+def _task_appliances(goal: FormalGoal) -> frozenset[str]:
+    """The appliance classes a heat or a cool works with; none for other tasks."""
+    return {"pick_heat_then_place_in_recep": HEATERS, "pick_cool_then_place_in_recep": COOLERS}.get(
+        goal.task_type, frozenset()
+    )
+
+
+def _shut_in_nearest(oracle: Oracle, goal: FormalGoal, host_ok: Callable) -> bool:
+    """The goal's first visible object put in the nearest openable receptacle host_ok allows
+    that takes it, and shut there; False when none is visible (the recorded start has it inside)."""
+    w = oracle.world
+    objs = [o for o in _of_class(oracle, goal.object) if not w.hidden(o)]
+    if not objs:
+        return False
+    o = objs[0]
+    hosts = [
+        r for r in w.state.objects.values() if r.openable and r.receptacle and host_ok(r) and w.kb.accepts(r.cls, o.cls)
+    ]
+    hosts.sort(key=lambda r: (float(((r.pos - o.pos) ** 2).sum()), r.id))
+    return _move_into(oracle, o.id, hosts, close=True)
+
+
 def inside_closed(oracle: Oracle, goal: FormalGoal) -> bool:
     """The goal's object (one of them for Pick Two) inside a closed receptacle that takes it,
     the nearest such: a cabinet or drawer, not an appliance (closing a fridge on it would cool
     it) and not one of the goal's own receptacles (that is `one_placed`)."""
-    w = oracle.world
-    objs = [o for o in _of_class(oracle, goal.object) if not oracle.world.hidden(o)]
-    if not objs:  # inside a closed one already: the recorded start has it
-        return False
-    o = objs[0]
     taken = {goal.parent, goal.mrecep} | HEATERS | COOLERS
-    hosts = [
-        r
-        for r in w.state.objects.values()
-        if r.openable and r.receptacle and r.cls not in taken and w.kb.accepts(r.cls, o.cls)
-    ]
-    hosts.sort(key=lambda r: (float(((r.pos - o.pos) ** 2).sum()), r.id))
-    return _move_into(oracle, o.id, hosts, close=True)
+    return _shut_in_nearest(oracle, goal, lambda r: r.cls not in taken)
 
 
 def inside_appliance(oracle: Oracle, goal: FormalGoal) -> bool:
@@ -85,32 +96,15 @@ def inside_appliance(oracle: Oracle, goal: FormalGoal) -> bool:
     own step), nor for Pick Two (its two go in one receptacle)."""
     if goal.task_type == "pick_two_obj_and_place":
         return False
-    own = {"pick_heat_then_place_in_recep": HEATERS, "pick_cool_then_place_in_recep": COOLERS}.get(
-        goal.task_type, frozenset()
-    )
-    w = oracle.world
-    objs = [o for o in _of_class(oracle, goal.object) if not w.hidden(o)]
-    if not objs:
-        return False
-    o = objs[0]
-    hosts = [
-        r
-        for r in w.state.objects.values()
-        if r.cls in (HEATERS | COOLERS) - own - {goal.parent, goal.mrecep}
-        and r.openable
-        and r.receptacle
-        and w.kb.accepts(r.cls, o.cls)
-    ]
-    hosts.sort(key=lambda r: (float(((r.pos - o.pos) ** 2).sum()), r.id))
-    return _move_into(oracle, o.id, hosts, close=True)
+    own = _task_appliances(goal)
+    hosts = (HEATERS | COOLERS) - own - {goal.parent, goal.mrecep}
+    return _shut_in_nearest(oracle, goal, lambda r: r.cls in hosts)
 
 
 def appliance_open(oracle: Oracle, goal: FormalGoal) -> bool:
     """The appliance of a heat or cool (microwave, fridge), or the goal's receptacle when it
     opens, already open: every instance of its class."""
-    classes = {"pick_heat_then_place_in_recep": HEATERS, "pick_cool_then_place_in_recep": COOLERS}.get(
-        goal.task_type, frozenset()
-    )
+    classes = _task_appliances(goal)
     parent = [r for r in _of_class(oracle, goal.parent) if r.openable]
     todo = [o for c in sorted(classes) for o in _of_class(oracle, c)] + parent
     opened = 0
