@@ -127,12 +127,48 @@ def wait_serving(target: str, proc: subprocess.Popen | None = None, timeout_s: f
     wait_until(ready, timeout_s, f"{target} SERVING")
 
 
+@contextmanager
+def cache_lock(name: str) -> Iterator[None]:
+    """One test process at a time trains a shared artifact (pytest-xdist runs two): the other
+    waits, then finds it in the cache instead of training it beside the first."""
+    import fcntl
+
+    PROJECT_CACHE.mkdir(parents=True, exist_ok=True)
+    with open(PROJECT_CACHE / f".{name}.lock", "w") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
 def ensure_trained_parser() -> None:
     """Train (once, into the shared cache) the learned parser the llm service loads, so a
     service's first request does not wait minutes for it."""
     from htnlift.llm.learned import load_learned_parser
 
-    load_learned_parser(load_config(None, env={}).training_split, PROJECT_CACHE)
+    with cache_lock("parser"):
+        load_learned_parser(load_config(None, env={}).training_split, PROJECT_CACHE)
+
+
+DEFAULT_DOMAINS = load_config(None, env={}).resolve(load_config(None, env={}).planner.domains)
+
+
+def learned_domains() -> Path:
+    """The default domain store (planner.domains, what `make up` plans with), learned from the
+    train split into it once when it has no version this learner wrote."""
+    from htnlift.common.domain_store import DomainStoreError, resolve
+    from htnlift.learner.pipeline import LearnOptions, learn, outdated
+
+    with cache_lock("domains"):
+        try:
+            if not outdated(resolve(DEFAULT_DOMAINS)):
+                return DEFAULT_DOMAINS
+        except DomainStoreError:
+            pass
+        cfg = load_config(None, env={})
+        learn(cfg.training_split.directory, DEFAULT_DOMAINS, cfg.alfred_path, PROJECT_CACHE, LearnOptions(progress=False))
+    return DEFAULT_DOMAINS
 
 
 def burst(target: str, call: Callable[[grpc.Channel], str], n: int = 16) -> tuple[list[str], list[float]]:

@@ -1,6 +1,6 @@
 """The low-level policy and the episode runner: fast marching to a goal, the search prior,
-exploration filling the map, the noise model, recovery and re-planning, and whole episodes on
-real valid_seen trajectories with the real learned domains and parser."""
+exploration filling the map, perception-noise overrides, recovery and re-planning, and whole
+episodes on real valid_seen trajectories with the real learned domains and parser."""
 
 from __future__ import annotations
 
@@ -18,10 +18,10 @@ from htnlift.controller.episode import EpisodeLimits, EpisodeRunner, StepFailed,
 from htnlift.controller.policy.exploration import explore
 from htnlift.controller.policy.navigation import Navigator, disk
 from htnlift.controller.policy.search import learn_search_prior
-from htnlift.evaluation.episodes import run_scored_episode
+from htnlift.controller.scoring import run_scored_episode
 from htnlift.sim.agent import AgentInterface
+from htnlift.sim.perception import NoisyPerception, perception_with
 from htnlift.vision.mapping import MapFeed, SemanticMap
-from htnlift.vision.segmentation import NoiseModel
 
 from .alfred import ALFRED_ROOT, by_class, first_of, knowledge, needs_alfred, valid_seen, world_of
 from .alfred import VALID_SEEN as VALID_SEEN_DIR
@@ -149,15 +149,15 @@ def test_a_slice_put_in_a_receptacle_is_looked_for_there_not_where_the_loaf_was(
     """A cooled bread slice is taken back out of the fridge it was put in: the belief knows it is
     there (a slice placeholder is the piece put there), and of the slices in view only one near
     the fridge is it, not another slice of the loaf on the counter within reach."""
-    from htnlift.common.pb import common_pb2
+    from htnlift.common.contracts import SceneObject
     from htnlift.controller.belief import Belief
     from htnlift.controller.policy.interaction import SeenInstance, choose
 
     belief = Belief(frozenset({"Fridge"}))
     inventory = [
-        common_pb2.SceneObject(id="Bread_0", object_class="Bread", x=-0.56, y=1.0, z=5.93),
-        common_pb2.SceneObject(id="Fridge_21", object_class="Fridge", x=-0.52, y=0.86, z=3.82),
-        common_pb2.SceneObject(id="CounterTop_12", object_class="CounterTop", x=-0.3, y=0.9, z=4.97),
+        SceneObject("Bread_0", "Bread", x=-0.56, y=1.0, z=5.93),
+        SceneObject("Fridge_21", "Fridge", x=-0.52, y=0.86, z=3.82),
+        SceneObject("CounterTop_12", "CounterTop", x=-0.3, y=0.9, z=4.97),
     ]
     belief.refresh(inventory)
     assert belief.container_of("Bread_0|BreadSliced") is None
@@ -227,16 +227,16 @@ def test_the_first_of_two_put_down_is_not_taken_again_and_the_second_goes_where_
     candle within the uncertain disc of one put down unseen. The second goes to the receptacle
     the first went into: to where the first lies, not to the mapped middle of a region that
     the map made of two cabinets."""
-    from htnlift.common.pb import common_pb2
+    from htnlift.common.contracts import SceneObject
     from htnlift.controller.belief import Belief
     from htnlift.controller.policy.interaction import SeenInstance, choose
 
     belief = Belief(frozenset({"Cabinet"}))
     inventory = [
-        common_pb2.SceneObject(id="Candle_5", object_class="Candle", x=0.6, y=1.0, z=4.32),
-        common_pb2.SceneObject(id="Candle_6", object_class="Candle", x=1.03, y=1.0, z=4.38),
-        common_pb2.SceneObject(id="SoapBar_7", object_class="SoapBar", x=3.0, y=1.0, z=1.0),
-        common_pb2.SceneObject(id="Cabinet_19", object_class="Cabinet", x=-0.12, y=0.28, z=2.8),
+        SceneObject("Candle_5", "Candle", x=0.6, y=1.0, z=4.32),
+        SceneObject("Candle_6", "Candle", x=1.03, y=1.0, z=4.38),
+        SceneObject("SoapBar_7", "SoapBar", x=3.0, y=1.0, z=1.0),
+        SceneObject("Cabinet_19", "Cabinet", x=-0.12, y=0.28, z=2.8),
     ]
     belief.refresh(inventory)
     assert belief.target_of("Cabinet_19") == ("Cabinet", (-0.12, 0.28, 2.8))
@@ -287,11 +287,11 @@ def test_a_put_into_what_was_opened_aims_where_it_was_opened():
     """The noisy map makes one instance of two cabinets side by side; the put into it aims at
     the point the cabinet was opened at, not the mapped middle (the closed one beside it), and
     once something went in, at where that went."""
-    from htnlift.common.pb import common_pb2
+    from htnlift.common.contracts import SceneObject
     from htnlift.controller.belief import Belief
 
     belief = Belief(frozenset({"Cabinet"}))
-    belief.refresh([common_pb2.SceneObject(id="Cabinet_4", object_class="Cabinet", x=1.0, y=0.4, z=2.0)])
+    belief.refresh([SceneObject("Cabinet_4", "Cabinet", x=1.0, y=0.4, z=2.0)])
     assert belief.target_of("Cabinet_4") == ("Cabinet", (1.0, 0.4, 2.0))
     belief.opened_at["Cabinet_4"] = (1.4, 2.1)
     assert belief.target_of("Cabinet_4") == ("Cabinet", (1.4, 0.4, 2.1))
@@ -325,30 +325,37 @@ def test_frontier_exploration_maps_the_goal_objects_and_random_covers_less():
     assert {"Microwave", traj.pddl_params.parent_target} <= run("frontier", 150)[1]
 
 
-def test_noise_model_misses_and_misclassifies_at_its_rates():
-    ids = np.zeros((50, 400), dtype=np.int32)
-    classes = {}
-    for k in range(1, 401):
-        ids[:, k - 1] = k
-        classes[k] = "Apple"
-    noise = NoiseModel(miss=0.1, misclassify=0.05, seed=3)
-    out_ids, out_classes = noise.apply(ids, classes, CLASSES)
-    missed = 400 - len(np.unique(out_ids[out_ids > 0]))
-    wrong = sum(1 for k, c in out_classes.items() if c != "Apple")
-    assert 20 <= missed <= 65 and 6 <= wrong <= 40
-    with pytest.raises(ValueError):
-        NoiseModel.parse("miss=2")
-    with pytest.raises(ValueError):
-        NoiseModel.parse("blur=0.1")
+def test_noise_overrides_replace_the_noisy_perceptions_parameters_and_bad_ones_are_refused():
+    from htnlift.evaluation.maps import map_eval
+
+    p = perception_with("noisy", "max_recall=0.9, confusion=0.05,boundary_px=1", seed=4)
+    assert p == NoisyPerception(max_recall=0.9, confusion=0.05, boundary_px=1, seed=4)
+    assert perception_with("noisy", "") == NoisyPerception() and perception_with("gt") is None
+    for bad, match in [
+        ("miss=0.1", "unknown perception parameter 'miss'; the parameters are max_recall, size_px, confusion"),
+        ("seed=3", "unknown perception parameter 'seed'"),  # --seed sets it
+        ("confusion=lots", "confusion needs a number, got 'lots'; the parameters are max_recall"),
+        ("boundary_px=1.5", "boundary_px needs a whole number"),
+        ("merge", "merge needs a value"),
+        ("merge=0.1,merge=0.2", "given twice"),
+        ("max_recall=2", "max_recall=2.0 is out of range"),
+        ("size_px=nan", "out of range"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            perception_with("noisy", bad)
+    with pytest.raises(ValueError, match="overrides are of the noisy perception"):
+        perception_with("gt", "confusion=0.2")
+    with pytest.raises(ValueError, match="unknown perception parameter 'misclassify'"):  # before any loading
+        map_eval(VALID_SEEN_DIR, ALFRED_ROOT, None, noise="misclassify=0.05", progress=False)
 
 
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory):
     from htnlift.controller.runtime import LocalStack
 
-    from .test_stack_episode import learned_domains
+    from .helpers import learned_domains
 
-    s = LocalStack(load_config(None), learned_domains(tmp_path_factory.mktemp("domains")))
+    s = LocalStack(load_config(None), learned_domains())
     yield s
     s.close()
 
@@ -388,7 +395,7 @@ def test_a_plan_that_fails_with_the_object_in_hand_is_re_planned_from_the_hand(s
     """Every put of the first plan fails, after the pick-up: the episode plans again from where
     it stands, holding the object (the learned recipes for a start with it in hand; going to
     what is in hand goes nowhere), and the second plan puts it where the goal wants it."""
-    from htnlift.evaluation.episodes import score_episode
+    from htnlift.controller.scoring import score_episode
 
     traj = first_of("pick_and_place_simple")
     world = world_of(traj)
@@ -413,7 +420,7 @@ def test_a_target_nothing_of_its_class_is_found_at_is_given_up_for_another_insta
     pick-up of it fails as not in view). After the retries, the plan takes the nearest other
     mapped candle instead, says so, and the trajectory's goal (a candle on the toilet, any
     candle) is met; the one given up stays out of the belief, whatever id the map gives it next."""
-    from htnlift.evaluation.episodes import score_episode
+    from htnlift.controller.scoring import score_episode
 
     traj = next(t for t in valid_seen() if "pick_and_place_simple-Candle-None-Toilet-407" in t.path)
     world = world_of(traj)
@@ -478,7 +485,7 @@ def test_a_lamp_seen_beyond_reach_is_walked_up_to_by_where_it_was_seen(stack):
     import dataclasses
     import math
 
-    from htnlift.common.pb import common_pb2
+    from htnlift.common.contracts import SceneObject
     from htnlift.controller.approach import INTERACT_M, _far_sighting
     from htnlift.controller.policy.interaction import seen_instances
     from htnlift.sim.knowledge import GRID_M
@@ -502,9 +509,7 @@ def test_a_lamp_seen_beyond_reach_is_walked_up_to_by_where_it_was_seen(stack):
             runner = EpisodeRunner(agent, stack.make_runtime(agent, "t"), EpisodeLimits())
             for _ in range(4):  # map the room around from here
                 runner.actor.act("RotateRight")
-            obj = common_pb2.SceneObject(
-                id="FloorLamp_1", object_class="FloorLamp", x=lamp.pos[0], y=lamp.pos[1], z=lamp.pos[2]
-            )
+            obj = SceneObject("FloorLamp_1", "FloorLamp", float(lamp.pos[0]), float(lamp.pos[1]), float(lamp.pos[2]))
             runner.belief.refresh([obj])
             runner.approach.face(obj)
             if lamp_seen(agent):
@@ -526,16 +531,16 @@ def test_a_lamp_seen_beyond_reach_is_walked_up_to_by_where_it_was_seen(stack):
 def test_a_target_a_step_already_acted_on_is_not_swapped(stack):
     """The fridge opened is the one to put into: a failed put into it is not retargeted to
     another fridge, and neither is a target whose class has no other mapped instance."""
-    from htnlift.common.pb import common_pb2
+    from htnlift.common.contracts import SceneObject
 
     traj = first_of("pick_and_place_simple")
     agent = AgentInterface(world_of(traj))
     runner = EpisodeRunner(agent, stack.make_runtime(agent, "t"), EpisodeLimits())
     runner.belief.refresh(
         [
-            common_pb2.SceneObject(id="Fridge_1", object_class="Fridge", x=1.0, z=1.0),
-            common_pb2.SceneObject(id="Fridge_2", object_class="Fridge", x=3.0, z=1.0),
-            common_pb2.SceneObject(id="Apple_3", object_class="Apple", x=0.0, z=0.0),
+            SceneObject("Fridge_1", "Fridge", x=1.0, y=0.0, z=1.0),
+            SceneObject("Fridge_2", "Fridge", x=3.0, y=0.0, z=1.0),
+            SceneObject("Apple_3", "Apple", x=0.0, y=0.0, z=0.0),
         ]
     )
     plan = [
@@ -575,12 +580,13 @@ def test_map_eval_reports_targets_errors_coverage_and_draws_maps(tmp_path):
         None,
         "frontier",
         120,
-        "miss=0.1,misclassify=0.05",
+        "max_recall=0.9,confusion=0.05",  # the noisy perception, those two replaced
         limit=2,
         png_dir=tmp_path,
         progress=False,
     )
     assert r["episodes"] == 2 and 0 <= r["targets_located_rate"] <= r["targets_found_rate"] <= 1
+    assert r["perception"] == "noisy" and r["noise"] == "max_recall=0.9,confusion=0.05"
     assert r["position_error_m"]["p50"] is not None and r["position_error_m"]["p50"] < 0.5
     assert 0.3 < r["coverage"] <= 1 and r["frame_ms"]["p50"] > 0
     assert sorted(p.name for p in tmp_path.glob("*.png")) == ["map-000.png", "map-001.png"]
@@ -605,7 +611,7 @@ def test_an_instruction_of_ones_own_is_scored_against_its_parsed_goal(stack):
     against the goal parsed from it, not the trajectory's; no parsed goal is a language failure."""
     import dataclasses
 
-    from htnlift.evaluation.episodes import score_episode
+    from htnlift.controller.scoring import score_episode
 
     traj = first_of("pick_and_place_simple")
     world = world_of(traj)
@@ -668,7 +674,7 @@ def test_a_parse_the_searched_map_cannot_serve_gives_way_to_one_it_can(stack):
     """Language that recovers: "cup" said of the only drinking vessel in a bedroom, a mug. The
     first parse needs a Cup; none is mapped or found by the search, so the parse grounded in
     what is mapped (a Mug) replaces it, the episode says so, and the trajectory's goal is met."""
-    from htnlift.evaluation.episodes import score_episode
+    from htnlift.controller.scoring import score_episode
 
     traj = next(t for t in valid_seen() if "pick_and_place_simple-Mug-None-Dresser-311" in t.path)
     world = world_of(traj)
@@ -687,7 +693,7 @@ def test_a_right_first_parse_replaced_for_want_of_its_classes_is_a_vision_failur
     """The map bent a right parse (the lamp it names was never mapped): the first stage that
     went wrong is vision, not the language the replacement parse was scored on."""
     from htnlift.controller.acting import EpisodeOutcome
-    from htnlift.evaluation.episodes import attribute
+    from htnlift.controller.scoring import attribute
 
     truth = FormalGoal("look_at_obj_in_light", "Statue", toggle="FloorLamp").fields()
     out = EpisodeOutcome(goal=FormalGoal("pick_and_place_simple", "Statue", "CoffeeTable"), reparsed_from=truth)
@@ -729,11 +735,11 @@ def test_a_cup_in_a_closed_wall_cabinet_is_found_by_the_search(stack):
 def test_cabinets_stay_possible_for_the_parse_while_none_is_mapped_above_a_mapped_counter():
     """Wall cabinets hang above the exploring views: with a counter mapped and no cabinet, a
     parse may still say "cabinet"; without a counter (a bedroom) it may not."""
-    from htnlift.common.pb import common_pb2
+    from htnlift.common.contracts import SceneObject
     from htnlift.controller.belief import grounding_classes
 
     def mapped(*classes):
-        return [common_pb2.SceneObject(id=f"{c}_{i}", object_class=c) for i, c in enumerate(classes)]
+        return [SceneObject(f"{c}_{i}", c, 0.0, 0.0, 0.0) for i, c in enumerate(classes)]
 
     assert "Cabinet" in grounding_classes(mapped("CounterTop", "Fridge"), ONT.pickupable)
     assert "Cabinet" not in grounding_classes(mapped("Bed", "Dresser"), ONT.pickupable)

@@ -221,11 +221,11 @@ def test_plans_of_learned_alfred_domains_pass_the_verifier(engine, tmp_path):
     from htnlift.sim.oracle import Oracle
 
     from .alfred import ALFRED_ROOT, first_of, world_of
-    from .test_stack_episode import learned_domains
+    from .helpers import learned_domains
 
     ontology = load_ontology(ALFRED_ROOT)
     registry = DomainRegistry(ontology)
-    registry.load(resolve(learned_domains(tmp_path)).directory)
+    registry.load(resolve(learned_domains()).directory)
     verifier = find_panda()["pandaPIparser"]
     for task_type in ("pick_and_place_simple", "pick_heat_then_place_in_recep", "pick_and_place_with_movable_recep"):
         traj = first_of(task_type)

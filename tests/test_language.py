@@ -12,7 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from htnlift.common.alfred.training import TrainingSplit
-from htnlift.llm import constrained, learned
+from htnlift.llm import constrained, learned, parser_model
 from htnlift.llm.constrained import SchemaError, accepts, choices_node, compile_schema, decode
 from htnlift.llm.nl2fl import formalize, parameterize, repair_json
 from htnlift.llm.parsers import Instruction, InstructionError, check_instruction, read_task_type
@@ -246,7 +246,7 @@ def test_joint_decoding_keeps_the_task_types_structure():
         parent={"": 0.45, "Desk": 0.55},
         toggle={"": 0.4, "DeskLamp": 0.6},
     )
-    goal, _ = learned.joint_decode(dist)
+    goal, _ = parser_model.joint_decode(dist)
     assert goal["task_type"] == "look_at_obj_in_light" and goal["toggle"] == "DeskLamp" and goal["parent"] == ""
     dist = P(
         task_type="pick_and_place_with_movable_recep",
@@ -254,7 +254,7 @@ def test_joint_decoding_keeps_the_task_types_structure():
         parent="SinkBasin",
         mrecep={"": 0.8, "Mug": 0.15, "Cup": 0.05},
     )
-    assert learned.joint_decode(dist)[0]["mrecep"] == "Mug"
+    assert parser_model.joint_decode(dist)[0]["mrecep"] == "Mug"
 
 
 def test_grounding_in_the_scene_corrects_an_object_that_is_not_there():
@@ -264,9 +264,9 @@ def test_grounding_in_the_scene_corrects_an_object_that_is_not_there():
         parent="Fridge",
         sliced={"True": 0.6, "False": 0.4},
     )
-    assert learned.joint_decode(dist)[0]["object"] == "Potato"
-    scene = learned.Scene(Counter({"Egg": 1, "Fridge": 1}))
-    goal, _ = learned.joint_decode(dist, scene)
+    assert parser_model.joint_decode(dist)[0]["object"] == "Potato"
+    scene = parser_model.SceneClasses(Counter({"Egg": 1, "Fridge": 1}))
+    goal, _ = parser_model.joint_decode(dist, scene)
     # no potato: the egg; one egg: not Pick Two; no knife: not sliced
     assert (goal["object"], goal["task_type"], goal["sliced"]) == ("Egg", "pick_and_place_simple", "False")
 
@@ -284,10 +284,10 @@ def test_four_of_a_kind_in_the_scene_is_evidence_for_the_goals_class():
     ratios = learned.count_likelihood_ratios(examples)
     assert ratios["object"][4] > 5 > 1 > ratios["object"][1]
     dist = P(object={"Cup": 0.6, "Mug": 0.4}, parent="Cabinet")
-    scene = learned.Scene(Counter({"Cup": 1, "Mug": 4, "Cabinet": 1}))
-    assert learned.joint_decode(dist, scene)[0]["object"] == "Cup"
-    assert learned.joint_decode(dist, scene, count_ratios=ratios)[0]["object"] == "Mug"
-    assert learned.joint_decode(dist, None, count_ratios=ratios)[0]["object"] == "Cup"  # no scene, no counts
+    scene = parser_model.SceneClasses(Counter({"Cup": 1, "Mug": 4, "Cabinet": 1}))
+    assert parser_model.joint_decode(dist, scene)[0]["object"] == "Cup"
+    assert parser_model.joint_decode(dist, scene, count_ratios=ratios)[0]["object"] == "Mug"
+    assert parser_model.joint_decode(dist, None, count_ratios=ratios)[0]["object"] == "Cup"  # no scene, no counts
 
 
 def test_the_steps_pick_ups_and_put_downs_are_read_on_their_own():
@@ -299,10 +299,10 @@ def test_the_steps_pick_ups_and_put_downs_are_read_on_their_own():
         "Walk to the sink.",
         "Put the bowl in the sink.",
     )
-    v = learned._views("Put a bowl with a spoon in the sink.", steps, use_steps=True)
+    v = parser_model._views("Put a bowl with a spoon in the sink.", steps, use_steps=True)
     assert (v["pick"], v["pick2"], v["put1"], v["put2"]) == (steps[1], steps[3], steps[2], steps[5])
     assert v["shape"] == "npick2 nput2 nsteps6"
-    assert set(learned._views("Put a bowl in the sink.", (), use_steps=False)) == {"goal", "goal_chars"}
+    assert set(parser_model._views("Put a bowl in the sink.", (), use_steps=False)) == {"goal", "goal_chars"}
 
 
 def _small_train(n: int = 400):

@@ -79,9 +79,9 @@ def test_the_wheel_runs_the_tools_and_the_stack_writing_nothing_inside_site_pack
     helped = subprocess.run([str(bindir / "htnlift"), "--help"], cwd=tmp_path, env=env, capture_output=True, text=True)
     assert helped.returncode == 0 and "plan-eval" in helped.stdout
 
-    from .test_stack_episode import learned_domains
+    from .helpers import learned_domains
 
-    domains = learned_domains(tmp_path)
+    domains = learned_domains()
     out = tmp_path / "plan-eval.json"
     run = subprocess.run(
         [

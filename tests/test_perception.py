@@ -122,12 +122,12 @@ def test_the_agent_sees_through_its_perception():
 @needs_alfred
 @pytest.mark.timeout(900)
 def test_eval_with_noisy_perception_reports_it(tmp_path):
-    from .test_stack_episode import learned_domains
+    from .helpers import learned_domains
 
     out = tmp_path / "summary.json"
     p = run_cli(
         ["eval", "--data", str(VALID_SEEN), "--limit", "2"]
-        + ["--perception", "noisy", "gt", "--domains", str(learned_domains(tmp_path)), "--json", str(out)],
+        + ["--perception", "noisy", "gt", "--domains", str(learned_domains()), "--json", str(out)],
         850,
     )
     assert p.returncode == 0, p.stderr[-2000:]

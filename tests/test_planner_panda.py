@@ -70,6 +70,7 @@ def test_command_line_writes_each_step_to_its_own_file(tmp_path):
 def test_real_panda_solves_a_learned_schema_problem_and_its_actions_are_alfred_actions(tmp_path):
     from htnlift.common.alfred import load_ontology
     from htnlift.common.alfred.hddl import EXECUTION
+    from htnlift.common.contracts import Scene
     from htnlift.common.goal import FormalGoal
     from htnlift.planner.domains import parse_domain
     from htnlift.planner.problem import build_problem
@@ -83,11 +84,13 @@ def test_real_panda_solves_a_learned_schema_problem_and_its_actions_are_alfred_a
     dom = parse_domain(d / "pick_and_place_simple.hddl", "pick_and_place_simple", ont)
     req = _request()
     backend = PandaBackend(find_panda())
-    res = backend.solve(dom, build_problem(FormalGoal.from_proto(req.goal), req.scene, dom.info, ont), 30)
+    res = backend.solve(
+        dom, build_problem(FormalGoal.from_proto(req.goal), Scene.from_proto(req.scene), dom.info, ont), 30
+    )
     assert res.outcome == PLAN and res.actions
     assert all(name in EXECUTION for name, _args in res.actions)  # no compiled pseudo-actions
     assert res.tree[0].children  # the decomposition came back too
-    cut = build_problem(FormalGoal.from_proto(req.goal), req.scene, dom.info, ont)
+    cut = build_problem(FormalGoal.from_proto(req.goal), Scene.from_proto(req.scene), dom.info, ont)
     cut.init = [f for f in cut.init if f[0] != "at"]  # the agent is nowhere: nothing can start
     t0 = time.perf_counter()
     hopeless = backend.solve(dom, cut, 2.0)  # PANDA's progression search seldom proves unsolvability

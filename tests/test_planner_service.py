@@ -49,7 +49,7 @@ def planner(tmp_path):
 def _request(task_type="pick_and_place_simple", timeout_s=5.0, edit=None):
     traj = first_of(task_type, lambda t: not t.pddl_params.object_sliced)
     w = world_of(traj)
-    scene = Oracle(w, FormalGoal.from_trajectory(traj)).scene_description()
+    scene = Oracle(w, FormalGoal.from_trajectory(traj)).scene_description().to_proto()  # the wire form, to edit
     goal = FormalGoal.from_trajectory(traj).to_proto()
     if edit:
         edit(goal, scene)

@@ -140,7 +140,9 @@ def _request(task_type: str, timeout_s: float) -> planner_pb2.PlanRequest:
     traj = first_of(task_type, lambda t: not t.pddl_params.object_sliced)
     goal = FormalGoal.from_trajectory(traj)
     scene = Oracle(world_of(traj), goal).scene_description()
-    return planner_pb2.PlanRequest(goal=goal.to_proto(), scene=scene, timeout_s=timeout_s, backend="inprocess")
+    return planner_pb2.PlanRequest(
+        goal=goal.to_proto(), scene=scene.to_proto(), timeout_s=timeout_s, backend="inprocess"
+    )
 
 
 @needs_alfred

@@ -183,7 +183,7 @@ def test_fixtures_inside_a_counters_bounding_box_are_drawn():
 
 
 def test_picture_labels_from_a_report_keep_only_short_names_at_finite_places():
-    from htnlift.evaluation.episode_tools import MAX_LABELS, picture_labels
+    from htnlift.controller.commands import MAX_LABELS, picture_labels
 
     hostile = {
         "Apple_0": [1.0, 2.5],

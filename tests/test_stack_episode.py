@@ -16,38 +16,20 @@ import pytest
 from htnlift.common.config import load_config
 from htnlift.common.pb import controller_pb2, controller_pb2_grpc
 from htnlift.controller.runtime import LocalStack
-from htnlift.evaluation.episodes import episodes_of, run_scored_episode
+from htnlift.controller.scoring import run_scored_episode
+from htnlift.evaluation.episodes import episodes_of
 from htnlift.sim.knowledge import load_split
 
 from .alfred import ALFRED_ROOT, VALID_SEEN, needs_alfred
-from .helpers import ensure_trained_parser, spawn, stop, wait_serving, write_stack_config
+from .helpers import ensure_trained_parser, learned_domains, spawn, stop, wait_serving, write_stack_config
 
 pytestmark = [needs_alfred, pytest.mark.timeout(1200)]  # the first run trains the parser (minutes)
 EPISODES = 20  # issue 18: an episode is the same function of its inputs both ways, for 20 of them
-DOMAINS = load_config(None).resolve(load_config(None).planner.domains)
-
-
-def learned_domains(tmp: Path) -> Path:
-    """The default store when it has a version this learner wrote; else domains learned here
-    from the train split."""
-    from htnlift.common.domain_store import resolve
-    from htnlift.learner.pipeline import LearnOptions, learn, outdated
-
-    if (DOMAINS / "LATEST").exists() and not outdated(resolve(DOMAINS)):
-        return DOMAINS
-
-    cfg = load_config(None)
-    learn(
-        ALFRED_ROOT / "json_2.1.0" / "train", tmp / "domains", ALFRED_ROOT, cfg.cache_path, LearnOptions(progress=False)
-    )
-    return tmp / "domains"
-
-
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory):
     ensure_trained_parser()
     tmp = tmp_path_factory.mktemp("stack")
-    domains = learned_domains(tmp)
+    domains = learned_domains()
     path, cfg = write_stack_config(tmp, planner={"domains": str(domains)}, alfred_root=str(ALFRED_ROOT))
     procs = {"router": spawn(["router"], path, log=tmp / "router.log")}
     for name in ("llm", "vision", "planner", "controller"):
@@ -193,7 +175,8 @@ def test_a_service_killed_mid_episode_ends_it_with_a_report(stack, expected, ser
 
 
 def test_failure_causes_name_what_went_wrong_in_words_shared_by_like_failures():
-    from htnlift.evaluation.episodes import EpisodeReport, cause_of
+    from htnlift.controller.scoring import EpisodeReport
+    from htnlift.evaluation.episodes import cause_of
 
     def report(stage: str, reason: str, **kw) -> EpisodeReport:
         return EpisodeReport(
@@ -222,7 +205,7 @@ def test_eval_in_worker_processes_gives_the_same_episodes_as_one_process(tmp_pat
     from .helpers import clean_env
 
     ensure_trained_parser()
-    domains = learned_domains(tmp_path)
+    domains = learned_domains()
     logs = {}
     for workers in (1, 2):
         out = tmp_path / f"w{workers}"
@@ -257,7 +240,7 @@ def test_run_prints_a_summary_to_read_and_json_on_request(tmp_path):
 
     ensure_trained_parser()
     scene = VALID_SEEN / "pick_and_place_simple-Book-None-SideTable-329" / "trial_T20190908_050633_745514"
-    common = ["--scene", str(scene), "--in-process", "--domains", str(learned_domains(tmp_path))]
+    common = ["--scene", str(scene), "--in-process", "--domains", str(learned_domains())]
     png = tmp_path / "run.png"
     p = run_cli(["run", "Place book on right bedside table", *common, "--png", str(png)], 600)
     assert p.returncode == 0, (p.stdout[-2000:], p.stderr[-2000:])

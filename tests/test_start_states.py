@@ -57,10 +57,10 @@ def test_the_learned_domains_plan_from_start_states_and_the_plans_are_scored(tmp
     object shut in a cabinet), the learned domains are asked for a plan, which is executed and
     scored like any other, and succeeds; a start the scene cannot have gives no result, not a
     failure."""
-    from .test_stack_episode import learned_domains
+    from .helpers import learned_domains
 
     cfg = load_config(None)
-    cfg.planner.domains = str(learned_domains(tmp_path))
+    cfg.planner.domains = str(learned_domains())
     engine = make_engine(cfg, strict=True)
     try:
         traj = first_of("pick_cool_then_place_in_recep")
@@ -99,10 +99,10 @@ def test_a_knife_goes_where_the_demonstrations_put_it(tmp_path):
     demonstrations did with a fridge (which the ontology's lists do not say takes a knife): the
     learned version carries the puts its demonstrations made beyond the lists, and with them a
     slice bound for the fridge plans and succeeds."""
-    from .test_stack_episode import learned_domains
+    from .helpers import learned_domains
 
     cfg = load_config(None)
-    cfg.planner.domains = str(learned_domains(tmp_path))
+    cfg.planner.domains = str(learned_domains())
     engine = make_engine(cfg, strict=True)
     try:
         accepts = engine.registry.accepts
@@ -155,7 +155,7 @@ def test_a_whole_inside_the_fridge_or_microwave_is_sliced_where_it_lies(tmp_path
     (`inside_appliance`), plan and succeed."""
     from htnlift.learner.construct import simple_methods
 
-    from .test_stack_episode import learned_domains
+    from .helpers import learned_domains
 
     traj = first_of("pick_heat_then_place_in_recep", _slices_inside)
     step = next(m for m in simple_methods(traj, frozenset()) if m.m_name == "SliceObject")
@@ -164,7 +164,7 @@ def test_a_whole_inside_the_fridge_or_microwave_is_sliced_where_it_lies(tmp_path
     assert slice_.ids[1] == opened and opened.split("|")[0] in ("Fridge", "Microwave")
 
     cfg = load_config(None)
-    cfg.planner.domains = str(learned_domains(tmp_path))
+    cfg.planner.domains = str(learned_domains())
     engine = make_engine(cfg, strict=True)
     try:
         r = evaluate_trajectory(traj, knowledge(), engine, "", 20.0)

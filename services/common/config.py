@@ -139,10 +139,6 @@ class SupervisorConfig:
     log_backups: int = 3
 
 
-def _service(grpc_port: int, metrics_port: int) -> Any:
-    return field(default_factory=lambda: ServiceConfig(grpc_port=grpc_port, metrics_port=metrics_port))
-
-
 @dataclass
 class LearnerConfig(ServiceConfig):
     # a learner whose store has no version yet learns the default domains (from the ALFRED
@@ -294,7 +290,3 @@ def load_config(path: str | os.PathLike[str] | None = None, env: Mapping[str, st
         return _build(Config, data, "")
     except ConfigError as exc:
         raise ConfigError(f"{exc} (from {path or 'environment'})") from None
-
-
-def dump_config(cfg: Config, path: Path) -> None:
-    path.write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))

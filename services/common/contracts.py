@@ -102,12 +102,12 @@ class Planner(Protocol):
     def plan(
         self,
         goal: FormalGoal,
-        scene: Any,
+        scene: Scene,
         backend: str = "",
         timeout_s: float = 0.0,
         cancelled: Callable[[], bool] | None = None,
     ) -> PlanOutcome:
-        """A plan for goal in scene (a common.proto SceneDescription) within timeout_s."""
+        """A plan for goal in scene within timeout_s."""
         ...
 
     def close(self) -> None: ...
@@ -159,12 +159,77 @@ class Agent(Protocol):
     def act(self, action: str, pixel: tuple[int, int] | None = None, instance: int | None = None) -> Observation: ...
 
 
+# the scene --------------------------------------------------------------------------------
+
+
+@dataclass
+class SceneObject:
+    """One object instance, as the simulator's oracle knows it or the map's inventory has it.
+    Mutable: the controller's belief moves what it put somewhere. On the wire, common.proto's
+    SceneObject."""
+
+    id: str  # instance id (THOR object id in oracle mode)
+    object_class: str
+    x: float
+    y: float
+    z: float
+    parent_id: str = ""  # the receptacle it is in or on, "" if none
+    is_open: bool = False
+    is_on: bool = False  # toggled on
+
+    @classmethod
+    def from_proto(cls, pb: Any) -> SceneObject:
+        return cls(pb.id, pb.object_class, pb.x, pb.y, pb.z, pb.parent_id, pb.is_open, pb.is_on)
+
+    def to_proto(self) -> Any:
+        from .pb import common_pb2
+
+        return common_pb2.SceneObject(
+            id=self.id,
+            object_class=self.object_class,
+            x=self.x,
+            y=self.y,
+            z=self.z,
+            parent_id=self.parent_id,
+            is_open=self.is_open,
+            is_on=self.is_on,
+        )
+
+
+@dataclass
+class Scene:
+    """What the planner needs to know of a scene: its objects, what is in hand, where the agent
+    is. On the wire, common.proto's SceneDescription (its AgentPose the agent)."""
+
+    objects: list[SceneObject]
+    holding_id: str = ""  # the object in the agent's hand, "" if none
+    agent: Pose | None = None  # None: not given (the wire's default pose, at the origin)
+
+    @classmethod
+    def from_proto(cls, pb: Any) -> Scene:
+        a = pb.agent if pb.HasField("agent") else None
+        return cls(
+            [SceneObject.from_proto(o) for o in pb.objects],
+            pb.holding_id,
+            None if a is None else Pose(a.x, a.y, a.z, a.rotation, a.horizon),
+        )
+
+    def to_proto(self) -> Any:
+        from .pb import common_pb2
+
+        a = self.agent
+        pose = None if a is None else common_pb2.AgentPose(x=a.x, y=a.y, z=a.z, rotation=a.rotation, horizon=a.horizon)
+        return common_pb2.SceneDescription(
+            objects=[o.to_proto() for o in self.objects], holding_id=self.holding_id, agent=pose
+        )
+
+
 # the map ----------------------------------------------------------------------------------
 
 
 class MapView(Protocol):
     """One episode's semantic map: fed with observations, read as boolean layers on its grid
-    and as an inventory of mapped objects (common.proto SceneObject-like records)."""
+    and as an inventory of the objects mapped."""
 
     frame: GridFrame
 
@@ -180,4 +245,4 @@ class MapView(Protocol):
         """Where a sighting of cls is not outvoted by an alike class (a detector's confusion)."""
         ...
 
-    def inventory(self, on_threshold_m: float = 0.25) -> Sequence[Any]: ...
+    def inventory(self, on_threshold_m: float = 0.25) -> Sequence[SceneObject]: ...

@@ -9,7 +9,7 @@ import math
 import numpy as np
 
 from ..common.camera import CAMERA_HEIGHT_ABOVE_AGENT_M
-from ..common.pb import common_pb2
+from ..common.contracts import SceneObject
 from .acting import Actor, StepFailed
 from .belief import Belief
 from .policy.interaction import (
@@ -120,7 +120,7 @@ class Approach:
             d = math.hypot(pos[0] - p.x, pos[2] - p.z)
             if d > radius_m + 0.5:
                 raise StepFailed(f"could not reach {sid} ({d:.2f} m away)")
-        self.face(common_pb2.SceneObject(x=pos[0], y=pos[1], z=pos[2]))
+        self.face(_point(pos))
 
     def _fields(self, goals: list[np.ndarray]):
         """(goal, traversible, distance field) to walk by, most preferred first: a wide berth over
@@ -188,7 +188,7 @@ class Approach:
         log.debug("re-approach %s away from %d standpoints", sid, len(misses))
         return away
 
-    def face(self, o) -> None:
+    def face(self, o: SceneObject) -> None:
         a = self.actor
         p = a.agent.last.pose
         for act in turn_actions(p.rotation, heading_to(p.x, p.z, o.x, o.z)):
@@ -269,7 +269,7 @@ class Approach:
         p = a.agent.last.pose
         if math.hypot(seen[0] - p.x, seen[2] - p.z) > SEEN_REACH_M + 0.25:
             return False
-        self.face(common_pb2.SceneObject(x=seen[0], y=seen[1], z=seen[2]))
+        self.face(_point(seen))
         return True
 
     def _choose_confirmed(
@@ -339,8 +339,13 @@ class Approach:
                 break
             moved = True
         if moved:
-            self.face(common_pb2.SceneObject(x=pos[0], y=pos[1], z=pos[2]))
+            self.face(_point(pos))
         return moved
+
+
+def _point(xyz: tuple[float, float, float]) -> SceneObject:
+    """A place to face, as face takes it: a scene object there (no id, no class)."""
+    return SceneObject("", "", float(xyz[0]), float(xyz[1]), float(xyz[2]))
 
 
 def where_put_down(

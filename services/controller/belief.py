@@ -1,14 +1,16 @@
 """What the controller believes about the scene: the objects mapped (with what it opened and
-where it put things, which the map cannot tell), what it holds, and the scene description
-the planner gets."""
+where it put things, which the map cannot tell), what it holds, and the scene the planner
+gets."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections import Counter
+from collections.abc import Sequence
 
 from ..common.alfred.hddl import LAMPS
-from ..common.pb import common_pb2
+from ..common.contracts import Pose, Scene, SceneObject
 from .acting import StepFailed
 
 GIVEN_UP_M = 0.5  # a mapped instance this near one given up on is the same thing
@@ -24,7 +26,7 @@ class Belief:
         # (x, z, radius in m). Of two alike things, the one put down already is not the next one to
         # take (the noisy map's duplicate of it lies where it was taken from)
         self.put_down: dict[str, tuple[float, float, float]] = {}
-        self.objects: dict[str, common_pb2.SceneObject] = {}
+        self.objects: dict[str, SceneObject] = {}
         # plan argument -> the point (x, z) it was opened at: the put into it aims there, since
         # the noisy map makes one instance of two cabinets side by side, and the put into its
         # mapped middle went into the closed one beside the one opened
@@ -33,23 +35,23 @@ class Belief:
         # the map's instance there (under any id a later inventory gives it) is left out
         self.given_up: list[tuple[str, float, float]] = []
 
-    def refresh(self, inventory) -> None:
+    def refresh(self, inventory: Sequence[SceneObject]) -> None:
         """Take in a fresh inventory of the map."""
         classes = {o.id: o.object_class for o in inventory}
 
-        def parent(o) -> str:
+        def parent(o: SceneObject) -> str:
             # a thing that was seen is not inside something closed: "in" a closed cabinet by
             # distance means beside it
             p = o.parent_id
             return "" if p and classes.get(p) in self.openable and p not in self.opened else p
 
         self.objects = {
-            o.id: common_pb2.SceneObject(
-                id=o.id,
-                object_class=o.object_class,
-                x=o.x,
-                y=o.y,
-                z=o.z,
+            o.id: SceneObject(
+                o.id,
+                o.object_class,
+                float(o.x),
+                float(o.y),
+                float(o.z),
                 parent_id=parent(o),
                 is_open=o.id in self.opened,
             )
@@ -59,7 +61,7 @@ class Belief:
         for oid, rid in self.placed.items():
             self.move(oid, rid)
 
-    def _given_up(self, o) -> bool:
+    def _given_up(self, o: SceneObject) -> bool:
         return any(c == o.object_class and math.hypot(o.x - x, o.z - z) <= GIVEN_UP_M for c, x, z in self.given_up)
 
     def give_up(self, oid: str) -> None:
@@ -69,7 +71,7 @@ class Belief:
         if o is not None:
             self.given_up.append((o.object_class, o.x, o.z))
 
-    def alternatives(self, oid: str) -> list[common_pb2.SceneObject]:
+    def alternatives(self, oid: str) -> list[SceneObject]:
         """The other mapped instances of oid's class, but those given up on."""
         o = self.objects.get(oid)
         if o is None:
@@ -83,7 +85,7 @@ class Belief:
         if o is not None and r is not None:
             o.x, o.y, o.z, o.parent_id = r.x, r.y, r.z, r.id
 
-    def container_of(self, sid: str) -> common_pb2.SceneObject | None:
+    def container_of(self, sid: str) -> SceneObject | None:
         """The receptacle this controller put the plan argument in, when it did (a slice
         placeholder is the piece it put there, not the others where the whole was)."""
         rid = self.placed.get(sid.partition("|")[0])
@@ -139,21 +141,19 @@ class Belief:
         elif action == "CloseObject":
             self.opened.discard(args[0])
 
-    def scene(self, p) -> common_pb2.SceneDescription:
-        """The planner's view of the scene, with the agent at pose p."""
-        scene = common_pb2.SceneDescription(
-            holding_id=self.holding,
-            agent=common_pb2.AgentPose(x=p.x, y=p.y, z=p.z, rotation=p.rotation, horizon=p.horizon),
-        )
-        for o in self.objects.values():
-            scene.objects.append(o)
+    def scene(self, p: Pose) -> Scene:
+        """The planner's view of the scene, with the agent at pose p: copies of the objects (a
+        later move changes this belief's, not the scene given), and what is in hand where the
+        agent is when the map has not got it."""
+        objects = [dataclasses.replace(o) for o in self.objects.values()]
         if self.holding and self.holding not in self.objects:
             cls = self.holding.split("_")[0]
-            scene.objects.add(id=self.holding, object_class=cls, x=p.x, y=p.y, z=p.z)
-        return scene
+            objects.append(SceneObject(self.holding, cls, float(p.x), float(p.y), float(p.z)))
+        agent = Pose(float(p.x), float(p.y), float(p.z), float(p.rotation), float(p.horizon))
+        return Scene(objects, holding_id=self.holding, agent=agent)
 
 
-def grounding_classes(inventory, pickupable: frozenset[str]) -> tuple[str, ...]:
+def grounding_classes(inventory: Sequence[SceneObject], pickupable: frozenset[str]) -> tuple[str, ...]:
     """Scene classes for parsing: the furniture and receptacles mapped (these are seen when
     they are there), and every pickupable class at least twice, since small things may be out of
     sight (inside a closed fridge) and must not be ruled out; as often as it was mapped when that

@@ -1,8 +1,8 @@
 """The controller service process (protos/controller.proto): the robot side. RunEpisode loads a
 scene into the simulator (the agent it drives, as it would drive a robot) and runs the episode
 with the running llm, vision and planner services (frames to vision over Zenoh; requests over
-gRPC). Scoring is not the controller's: given a scorer (the CLI gives the evaluation's), the
-response carries its judgement of the world afterwards; without one, the outcome alone."""
+gRPC). The response carries the outcome and its score: the oracle's judgement of the world
+afterwards (scoring.py), which the episode itself never sees."""
 
 from __future__ import annotations
 
@@ -13,9 +13,7 @@ import time
 import uuid
 from collections.abc import Callable
 from dataclasses import asdict
-from functools import partial
 from pathlib import Path
-from typing import Any
 
 import grpc
 
@@ -32,13 +30,9 @@ from ..sim.knowledge import KnowledgeBase, load_split
 from ..sim.perception import PERCEPTIONS, perception_of
 from ..sim.scenes import split_dir_of
 from ..sim.world import World
-from .episode import EpisodeLimits, EpisodeOutcome, EpisodeRunner
+from .episode import EpisodeLimits, EpisodeRunner
 from .runtime import RemoteStack
-
-# (trajectory, annotation, world, agent, outcome, seconds) -> a report with success,
-# goal_condition, failure_stage, reason, steps (and anything else, as JSON)
-# (trajectory, annotation, world, agent, outcome, seconds, judged against the parsed goal) -> report
-Scorer = Callable[[Any, int, World, AgentInterface, EpisodeOutcome, float, bool], Any]
+from .scoring import score_episode
 
 
 def trajectory_file(scene_path: str) -> Path:
@@ -47,9 +41,8 @@ def trajectory_file(scene_path: str) -> Path:
 
 
 class ControllerServicer(controller_pb2_grpc.ControllerServicer):
-    def __init__(self, ctx: ServiceContext, scorer: Scorer | None = None) -> None:
+    def __init__(self, ctx: ServiceContext) -> None:
         self.ctx = ctx
-        self.scorer = scorer
         self.stack = RemoteStack(ctx.config, ctx.bus)
         self._kbs: dict[str, KnowledgeBase] = {}
         self._lock = threading.Lock()  # one episode at a time: one simulated robot
@@ -130,17 +123,16 @@ class ControllerServicer(controller_pb2_grpc.ControllerServicer):
             finally:
                 self.stack.release()
             publish("end", {"plan_completed": out.plan_completed, "stage": out.stage, "reason": out.reason})
+        report = score_episode(traj, request.annotation, world, agent, out, seconds, own_goal)
         resp = controller_pb2.RunEpisodeResponse(
-            episode_id=episode_id,
+            episode_id=report.episode,
+            task_success=report.success,
+            goal_condition_success=report.goal_condition,
+            failure_stage=report.failure_stage,
             reason=out.reason,
             steps=agent.steps,
-            failure_stage=out.stage if not out.plan_completed else "none",
+            report_json=json.dumps(asdict(report)),
         )
-        if self.scorer is not None:
-            report = self.scorer(traj, request.annotation, world, agent, out, seconds, own_goal)
-            resp.episode_id, resp.task_success = report.episode, report.success
-            resp.goal_condition_success, resp.failure_stage = report.goal_condition, report.failure_stage
-            resp.report_json = json.dumps(asdict(report))
         if out.goal is not None:
             resp.goal.CopyFrom(out.goal.to_proto())
         for action, args in out.plan:
@@ -150,15 +142,10 @@ class ControllerServicer(controller_pb2_grpc.ControllerServicer):
         return resp
 
 
-def build(ctx: ServiceContext, scorer: Scorer | None = None):
-    servicer = ControllerServicer(ctx, scorer)
+def build(ctx: ServiceContext):
+    servicer = ControllerServicer(ctx)
     ctx.on_stop.append(servicer.stack.close)
     return [registration(controller_pb2, controller_pb2_grpc, "Controller", servicer)]
 
 
 SPEC = ServiceSpec("controller", build, dependencies=("llm", "vision", "planner"))
-
-
-def with_scorer(scorer: Scorer) -> ServiceSpec:
-    """The controller service whose responses carry scorer's judgement of each episode."""
-    return dataclasses.replace(SPEC, build=partial(build, scorer=scorer))

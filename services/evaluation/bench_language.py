@@ -52,35 +52,37 @@ def first_training_s(config) -> float:
     return took
 
 
-def bench_language(config, out: Path, llm_sample: int = LLM_SAMPLE) -> dict:
-    data = config.alfred_path / "json_2.1.0" / "valid_seen"
-    engine = LanguageEngine(config)
-    t0 = time.time()
-    trained_s = first_training_s(config)
-    results = {}
+RUNS = [  # (key, parser, inputs, with the scene, on the sample)
+    ("learned goal+steps", "learned", "goal+steps", True, False),
+    ("learned goal", "learned", "goal", True, False),
+    ("learned goal+steps, no scene", "learned", "goal+steps", False, False),
+    ("learned goal, no scene", "learned", "goal", False, False),
+    ("sample: learned goal+steps", "learned", "goal+steps", True, True),
+    ("sample: learned goal", "learned", "goal", True, True),
+    ("sample: dissertation goal", "dissertation", "goal", False, True),
+    ("sample: llm goal+steps", "llm", "goal+steps", True, True),
+    ("sample: llm goal", "llm", "goal", True, True),
+]
 
-    def run(key, parser, inputs, scene=True, limit=None):
+
+def _parse_evals(engine: LanguageEngine, config, data: Path, llm_sample: int) -> dict:
+    """parse-eval of every run of RUNS, in order, keyed as there."""
+    results = {}
+    for key, parser, inputs, scene, sampled in RUNS:
         results[key] = parse_eval(
-            lambda ins: engine.parse(ins, parser),
+            lambda ins, parser=parser: engine.parse(ins, parser),
             parser,
             data,
             config.alfred_path,
             inputs=inputs,
             with_scene=scene,
-            limit=limit,
+            limit=llm_sample if sampled else None,
         )
-        return results[key]
+    return results
 
-    run("learned goal+steps", "learned", "goal+steps")
-    run("learned goal", "learned", "goal")
-    run("learned goal+steps, no scene", "learned", "goal+steps", scene=False)
-    run("learned goal, no scene", "learned", "goal", scene=False)
-    run("sample: learned goal+steps", "learned", "goal+steps", limit=llm_sample)
-    run("sample: learned goal", "learned", "goal", limit=llm_sample)
-    run("sample: dissertation goal", "dissertation", "goal", scene=False, limit=llm_sample)
-    run("sample: llm goal+steps", "llm", "goal+steps", limit=llm_sample)
-    run("sample: llm goal", "llm", "goal", limit=llm_sample)
-    # generation speed of the configured backend
+
+def _generation_speed(engine: LanguageEngine) -> list[float]:
+    """Tokens per second of the configured backend, for two unconstrained requests."""
     speed = []
     for text in ("Describe a kitchen in one sentence.", "List three things found in a bathroom."):
         t = time.perf_counter()
@@ -88,9 +90,11 @@ def bench_language(config, out: Path, llm_sample: int = LLM_SAMPLE) -> dict:
             llm_pb2.GenerateRequest(messages=[llm_pb2.ChatMessage(role="user", content=text)], max_tokens=48)
         )
         speed.append(r.completion_tokens / (time.perf_counter() - t))
-    took = round(time.time() - t0)
-    main = results["learned goal+steps"]
-    lines = [
+    return speed
+
+
+def _intro(config, main: dict, took: int, trained_s: float) -> list[str]:
+    return [
         "# Language: instruction to formal goal (NL2FL)",
         "",
         f"Regenerate with `{COMMAND}` (took {took} s on this machine: 2 cores, no GPU). Every annotation of valid_seen "
@@ -110,6 +114,12 @@ def bench_language(config, out: Path, llm_sample: int = LLM_SAMPLE) -> dict:
             "on the pretrained encoder, the default; fine-tuning it takes about 13 minutes more)."
         ),
         "",
+    ]
+
+
+def _tables(results: dict, llm_sample: int) -> list[str]:
+    """The every-annotation table and the sample's table."""
+    lines = [
         "## Every annotation of valid_seen",
         "",
         *HEADER,
@@ -133,7 +143,13 @@ def bench_language(config, out: Path, llm_sample: int = LLM_SAMPLE) -> dict:
         *HEADER,
     ]
     lines += [_row(k.removeprefix("sample: "), results[k]) for k in results if k.startswith("sample: ")]
-    lines += [
+    return lines
+
+
+def _details(results: dict, speed: list[float], backend_name: str) -> list[str]:
+    """By task type, the most frequent errors and the generation speed."""
+    main = results["learned goal+steps"]
+    lines = [
         "",
         "For scale, the dissertation reports 42% template accuracy with Llama-2-7b, judged by hand, and 0% on "
         "Pick Two and movable receptacles.",
@@ -163,10 +179,24 @@ def bench_language(config, out: Path, llm_sample: int = LLM_SAMPLE) -> dict:
         "",
         "## Generation speed",
         "",
-        f"{engine.backend_name}: {sum(speed) / len(speed):.1f} tokens/s (mean of {len(speed)} requests of 48 tokens, "
+        f"{backend_name}: {sum(speed) / len(speed):.1f} tokens/s (mean of {len(speed)} requests of 48 tokens, "
         "unconstrained).",
         "",
     ]
+    return lines
+
+
+def bench_language(config, out: Path, llm_sample: int = LLM_SAMPLE) -> dict:
+    data = config.alfred_path / "json_2.1.0" / "valid_seen"
+    engine = LanguageEngine(config)
+    t0 = time.time()
+    trained_s = first_training_s(config)
+    results = _parse_evals(engine, config, data, llm_sample)
+    speed = _generation_speed(engine)
+    took = round(time.time() - t0)
+    lines = _intro(config, results["learned goal+steps"], took, trained_s)
+    lines += _tables(results, llm_sample)
+    lines += _details(results, speed, engine.backend_name)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text("\n".join(lines))
     (out.with_suffix(".json")).write_text(json.dumps(results, indent=2))

@@ -132,39 +132,32 @@ def keyphrase_table(config, methods, truth, X, km) -> list[str]:
     return lines
 
 
-def bench_learner(config, out: Path) -> None:
-    t0 = time.time()
-    cache = config.cache_path
-    train = config.alfred_path / "json_2.1.0" / "train"
-    stages = Stages(False)
-    _ont, trajs, methods = construct_all(train, config.alfred_path, cache, LearnOptions(progress=False), stages)
-    truth = [m.task_type for m in methods]
-    vecs: dict[tuple[str, str], np.ndarray] = {}
+class _Encoded:
+    """The methods' sentences of each variation, encoded once per (variation, encoder), and
+    k-means (k=7) on them scored against the true task types."""
 
-    def X(variation: str, encoder: str) -> np.ndarray:
-        if (variation, encoder) not in vecs:
-            S = [sentence(m, variation) for m in methods]
-            vecs[variation, encoder] = (
+    def __init__(self, methods, truth: list[str]) -> None:
+        self.methods, self.truth = methods, truth
+        self.vecs: dict[tuple[str, str], np.ndarray] = {}
+
+    def X(self, variation: str, encoder: str) -> np.ndarray:
+        if (variation, encoder) not in self.vecs:
+            S = [sentence(m, variation) for m in self.methods]
+            self.vecs[variation, encoder] = (
                 clu.tfidf_encoder(S)
                 if encoder == "tfidf"
                 else clu.embed([s.replace("_", " ") for s in S], clu.minilm_encoder)
             )
-        return vecs[variation, encoder]
+        return self.vecs[variation, encoder]
 
-    def km(variation: str, encoder: str) -> clu.ClusterScores:
-        x = X(variation, encoder)
-        return clu.scores(x, clu.kmeans(x, 7, 0), truth)
+    def km(self, variation: str, encoder: str) -> clu.ClusterScores:
+        x = self.X(variation, encoder)
+        return clu.scores(x, clu.kmeans(x, 7, 0), self.truth)
 
+
+def _algorithms_table(enc: _Encoded) -> list[str]:
+    """Table 5.1: k-means and DBSCAN."""
     lines = [
-        "# The learner: clustering and generalization on the full train split",
-        "",
-        f"Regenerate with `{COMMAND}` (took {{took}} s on this machine: 2 cores). {len(trajs)} demonstrations, "
-        f"{len(methods)} methods (one per annotation). External metrics compare clusters with the true task type, "
-        "which clustering never sees. Internal metrics on a fixed sample of 6,000 methods.",
-        "",
-    ]
-    # 5.1 algorithms
-    lines += [
         "## Table 5.1: clustering algorithms",
         "",
         "On the dissertation's best variation (`neither`) with MiniLM, and on ours (`relevant`) with TF-IDF.",
@@ -172,15 +165,19 @@ def bench_learner(config, out: Path) -> None:
         *HEADER,
     ]
     for variation, encoder in (("neither", "minilm"), ("relevant", "tfidf")):
-        lines.append(_row(f"k-means (k=7), {variation}, {encoder}", km(variation, encoder)))
-        x = X(variation, encoder)
-        best = max((clu.scores(x, clu.dbscan(x, eps), truth) for eps in (0.01, 0.1, 0.3, 0.5)), key=lambda s: s.ari)
+        lines.append(_row(f"k-means (k=7), {variation}, {encoder}", enc.km(variation, encoder)))
+        x = enc.X(variation, encoder)
+        best = max((clu.scores(x, clu.dbscan(x, eps), enc.truth) for eps in (0.01, 0.1, 0.3, 0.5)), key=lambda s: s.ari)
         lines.append(
             _row(f"DBSCAN (best eps by ARI of 0.01, 0.1, 0.3, 0.5), {variation}, {encoder}", best)
             + f" {best.noise} unclustered"
         )
-    # 5.2 encoders
-    lines += [
+    return lines
+
+
+def _encoders_table(enc: _Encoded) -> list[str]:
+    """Table 5.2: MiniLM and TF-IDF."""
+    lines = [
         "",
         "## Table 5.2: encoders available here",
         "",
@@ -192,9 +189,13 @@ def bench_learner(config, out: Path) -> None:
     ]
     for variation in ("neither", "relevant"):
         for encoder in ("minilm", "tfidf"):
-            lines.append(_row(f"{encoder}, {variation}", km(variation, encoder)))
-    # 5.3 distance
-    lines += [
+            lines.append(_row(f"{encoder}, {variation}", enc.km(variation, encoder)))
+    return lines
+
+
+def _distance_table(enc: _Encoded) -> list[str]:
+    """Table 5.3: the silhouette under Euclidean and cosine distance."""
+    lines = [
         "",
         "## Table 5.3: distance",
         "",
@@ -206,15 +207,19 @@ def bench_learner(config, out: Path) -> None:
         "| --- | ---: | ---: |",
     ]
     for variation, encoder in (("neither", "minilm"), ("relevant", "tfidf")):
-        x = X(variation, encoder)
+        x = enc.X(variation, encoder)
         lab = clu.kmeans(x, 7, 0)
         idx = np.random.default_rng(0).choice(len(lab), 6000, replace=False)
         lines.append(
             f"| {variation}, {encoder} | {silhouette_score(x[idx], lab[idx]):.3f} | "
             f"{silhouette_score(x[idx], lab[idx], metric='cosine'):.3f} |"
         )
-    # 5.4 variations
-    lines += [
+    return lines
+
+
+def _variations_table(enc: _Encoded) -> list[str]:
+    """Table 5.4: every method variation under both encoders."""
+    lines = [
         "",
         "## Table 5.4: method variations",
         "",
@@ -226,12 +231,13 @@ def bench_learner(config, out: Path) -> None:
     ]
     for variation in VARIATIONS:
         for encoder in ("minilm", "tfidf"):
-            lines.append(_row(f"{variation}, {encoder}", km(variation, encoder)))
-    lines += keyphrase_table(config, methods, truth, X, km)
-    # the default run
-    cfg_out = config.run_path / "bench-learner-domains"
-    summary, version = learn(train, cfg_out, config.alfred_path, cache, LearnOptions(progress=False))
-    lines += [
+            lines.append(_row(f"{variation}, {encoder}", enc.km(variation, encoder)))
+    return lines
+
+
+def _default_run_lines(summary: dict) -> list[str]:
+    """`htnlift learn`'s stages and its clusters against the task types."""
+    lines = [
         "## The default run (`htnlift learn`: relevant sentences, TF-IDF, k-means k=7, seed 0)",
         "",
         "| stage | seconds |",
@@ -249,11 +255,14 @@ def bench_learner(config, out: Path) -> None:
     for k, v in c["task_types"].items():
         others = ", ".join(f"{t} {n}" for t, n in v["counts"].items() if t != v["task_type"]) or "-"
         lines.append(f"| {k} | {v['size']} | {v['task_type']} | {v['share']:.1%} | {others} |")
-    png = out.parent / "learner-clusters.png"
-    projection_png(X("relevant", "tfidf"), truth, png)
-    lines += [
+    return lines
+
+
+def _train_problems_lines(version, config, png_name: str) -> list[str]:
+    """The projection's picture, then the train problems solved with the learned domains."""
+    lines = [
         "",
-        f"![clusters]({png.name})",
+        f"![clusters]({png_name})",
         "",
         "## Solving train problems with the learned domains",
         "",
@@ -266,5 +275,36 @@ def bench_learner(config, out: Path) -> None:
     for t, r in solve_train_problems(version, config).items():
         lines.append(f"| {t} | {r['problems']} | {r['solved']} | {r['reached']} ({r['reached'] / r['problems']:.0%}) |")
     lines.append("")
+    return lines
+
+
+def bench_learner(config, out: Path) -> None:
+    t0 = time.time()
+    cache = config.cache_path
+    train = config.alfred_path / "json_2.1.0" / "train"
+    stages = Stages(False)
+    _ont, trajs, methods = construct_all(train, config.alfred_path, cache, LearnOptions(progress=False), stages)
+    truth = [m.task_type for m in methods]
+    enc = _Encoded(methods, truth)
+    lines = [
+        "# The learner: clustering and generalization on the full train split",
+        "",
+        f"Regenerate with `{COMMAND}` (took {{took}} s on this machine: 2 cores). {len(trajs)} demonstrations, "
+        f"{len(methods)} methods (one per annotation). External metrics compare clusters with the true task type, "
+        "which clustering never sees. Internal metrics on a fixed sample of 6,000 methods.",
+        "",
+    ]
+    lines += _algorithms_table(enc)
+    lines += _encoders_table(enc)
+    lines += _distance_table(enc)
+    lines += _variations_table(enc)
+    lines += keyphrase_table(config, methods, truth, enc.X, enc.km)
+    summary, version = learn(
+        train, config.run_path / "bench-learner-domains", config.alfred_path, cache, LearnOptions(progress=False)
+    )
+    lines += _default_run_lines(summary)
+    png = out.parent / "learner-clusters.png"
+    projection_png(enc.X("relevant", "tfidf"), truth, png)
+    lines += _train_problems_lines(version, config, png.name)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text("\n".join(lines).replace("{took}", f"{time.time() - t0:.0f}"))

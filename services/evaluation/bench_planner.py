@@ -10,7 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..common.alfred import TASK_TYPES, load_ontology
+from ..common.alfred import TASK_TYPES, Trajectory, load_ontology
+from ..common.contracts import Scene
 from ..common.domain_store import resolve
 from ..common.goal import FormalGoal
 from ..planner.backends.aries import AriesBackend
@@ -49,10 +50,11 @@ def with_distractors(text: str, factor: int) -> str:
     return text[:first] + "".join(extra) + text[first:]
 
 
-def _problems(alfred_root: Path, cache: Path, per_type: int = 2):
+def _problems(alfred_root: Path, cache: Path, per_type: int = 2) -> list[tuple[Trajectory, Scene]]:
+    """Two trajectories of each task type (none sliced) from valid_seen, with their true scene."""
     data = alfred_root / "json_2.1.0" / "valid_seen"
     trajs, kb = load_split(data, alfred_root, cache)
-    out = []
+    out: list[tuple[Trajectory, Scene]] = []
     for t in TASK_TYPES:
         for traj in [x for x in trajs if x.task_type == t and not x.pddl_params.object_sliced][:per_type]:
             w = World(traj, kb)

@@ -13,8 +13,8 @@ from pathlib import Path
 from ..common.config import Config
 from ..common.pb import controller_pb2_grpc
 from ..common.rpc import channel
+from ..controller.scoring import remote_episode
 from ..sim.knowledge import load_split
-from .episode_tools import _remote_episode
 from .episodes import episodes_of
 
 COMMAND = "htnlift up && htnlift bench soak --data ../shared/alfred/json_2.1.0/valid_seen --episodes 500"
@@ -51,7 +51,7 @@ def bench_soak(config: Config, data: Path, episodes: int, out: Path, every: int 
     for k in tqdm(range(episodes), desc="soak", unit="episode"):
         traj, i = pool[(k * 7919) % len(pool)]  # a fixed stride through every annotation
         try:
-            report = _remote_episode(stub, traj, i, str(data))
+            report = remote_episode(stub, traj, i, str(data))
             ok += report.success
         except Exception as exc:  # counted and shown: a soak reports what failed, it does not stop
             errors.append(f"{type(exc).__name__}: {str(exc)[:160]}")

@@ -18,6 +18,7 @@ from ..vision.mapping import MapSpec, SemanticMap
 
 COMMAND = "htnlift bench vision --out docs/vision.md"
 RANDOM_SAMPLE = 60  # random exploration is a baseline; its runs take the full budget, so a sample
+HARSH = "max_recall=0.85,confusion=0.2,merge=0.06,split=0.06"  # the defaults, errors doubled, recall 0.85
 
 
 def _map_row(label: str, r: dict) -> str:
@@ -33,15 +34,14 @@ def map_accuracy(config, data: Path) -> list[str]:
 
     runs = {
         "frontier, ground truth": dict(explore_kind="frontier"),
-        "frontier, noise miss=0.1 misclassify=0.05": dict(explore_kind="frontier", noise="miss=0.1,misclassify=0.05"),
-        "frontier, noise miss=0.1 misclassify=0.05 merge=0.05": dict(
-            explore_kind="frontier", noise="miss=0.1,misclassify=0.05,merge=0.05"
-        ),
+        "frontier, noisy perception": dict(explore_kind="frontier", perception="noisy"),
+        f"frontier, noisy perception {HARSH.replace(',', ' ')}": dict(explore_kind="frontier", noise=HARSH),
         f"random, ground truth (sample of {RANDOM_SAMPLE})": dict(explore_kind="random", limit=RANDOM_SAMPLE),
     }
     results = {k: map_eval(data, config.alfred_path, config.cache_path, steps=300, **kw) for k, kw in runs.items()}
     lines = [
-        "## Map accuracy (`htnlift map-eval --data <valid_seen> --explore frontier|random --steps 300 [--noise ...]`)",
+        "## Map accuracy (`htnlift map-eval --data <valid_seen> --explore frontier|random --steps 300 "
+        "[--perception noisy] [--noise ...]`)",
         "",
         "Each valid_seen trajectory is an episode: the agent starts at the episode's start and explores for at most 300 "
         "actions through the agent interface (random: the dissertation's random moves; frontier: look around, then "
@@ -51,9 +51,11 @@ def map_accuracy(config, data: Path) -> list[str]:
         "*Targets found*: the goal object and the goal receptacle (and the movable receptacle or the lamp) are in the "
         "map's inventory, the dissertation's measure. *Located*: besides, each has a mapped instance within 0.5 m of a "
         "true object of its class, so a misclassified instance elsewhere does not count. Position error: each mapped instance to the nearest true object "
-        "of its class, on the floor plane. Coverage: the share of the reachable floor grid seen.",
+        "of its class, on the floor plane. Coverage: the share of the reachable floor grid seen. *Noisy perception*: "
+        "every frame goes through the model of a learned segmenter and depth estimator (docs/perception.md) with "
+        "its defaults, or with the parameters named in the row replaced (`--noise`).",
         "",
-        "| exploration, segmentation | episodes | targets found | located | position error p50 (m) | p90 (m) | "
+        "| exploration, perception | episodes | targets found | located | position error p50 (m) | p90 (m) | "
         "coverage | frame ms p50 / p95 |",
         "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]

@@ -1,5 +1,7 @@
-"""`htnlift run` and `htnlift eval`: episodes in-process (episodes.run_scored_episode) or through
-the running controller service, scored by the same episodes.score_episode either way."""
+"""`htnlift eval`: episodes in-process (controller.scoring.run_scored_episode), in worker
+processes or through the running controller service (controller.scoring.remote_episode), scored
+by the same controller.scoring.score_episode either way; and the floor-plan holdout `eval` and
+`plan-eval` train for."""
 
 from __future__ import annotations
 
@@ -8,44 +10,13 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
-from ..common.pb import controller_pb2, controller_pb2_grpc
-from ..common.rpc import call, channel
+from ..common.pb import controller_pb2_grpc
+from ..common.rpc import channel
 from ..controller.episode import EpisodeLimits
+from ..controller.scoring import EpisodeReport, remote_episode, run_scored_episode
 from ..sim.knowledge import load_split
 from ..sim.perception import perception_of
-from ..sim.scenes import split_dir_of
-from ..sim.world import NAV_ACTIONS
-from .episodes import EpisodeReport, episodes_of, run_scored_episode, summarize, write_report
-
-
-def _remote_episode(
-    stub,
-    traj,
-    annotation: int,
-    data_dir: str,
-    explore_steps: int = 0,
-    instruction: str = "",
-    steps: tuple[str, ...] = (),
-    perception: str = "gt",
-) -> EpisodeReport:
-    import grpc
-
-    req = controller_pb2.RunEpisodeRequest(
-        instruction=instruction,
-        steps=list(steps),
-        scene_path=str(Path(traj.path).parent),
-        annotation=annotation,
-        data_dir=data_dir,
-        explore_steps=explore_steps,
-        perception=perception,
-    )
-
-    def refused(exc: grpc.RpcError) -> Exception | None:  # the request itself: a clear bad-input error
-        return ValueError(f"controller: {exc.details()}") if exc.code() == grpc.StatusCode.INVALID_ARGUMENT else None
-
-    resp = call("controller", stub.RunEpisode, req, 1800.0, passthrough=refused)
-    return EpisodeReport(**json.loads(resp.report_json))
-
+from .episodes import episodes_of, summarize, write_report
 
 _WORKER: dict = {}  # one per worker process: its own in-process stack and the split
 
@@ -104,7 +75,7 @@ def _run_here(eps, args, config, kb, data: Path, limits, perception: str, on_rep
     """The episodes one by one, in this process or through the running controller."""
     if args.through_stack:
         stub = controller_pb2_grpc.ControllerStub(channel(config.controller.target))
-        run = lambda t, i: _remote_episode(stub, t, i, str(data), args.explore_steps, perception=perception)  # noqa: E731
+        run = lambda t, i: remote_episode(stub, t, i, str(data), args.explore_steps, perception=perception)  # noqa: E731
         stack = None
     else:
         from ..controller.runtime import LocalStack
@@ -262,194 +233,3 @@ def train_shared_models(config) -> None:
         config.training_split, config.cache_path, progress=True, finetune_encoder=config.llm.finetune_goal_encoder
     )
     load_search_prior(config.training_split, config.cache_path)
-
-
-def run_command(args, config) -> int:
-    from ..common.alfred.loader import load_trajectory
-    from ..controller.service import trajectory_file
-
-    traj = load_trajectory(trajectory_file(args.scene))
-    data = args.data or str(split_dir_of(Path(traj.path)))
-    own_goal = args.instruction not in [a.task_desc for a in traj.annotations]
-    if args.in_process:
-        import dataclasses
-
-        from ..common.alfred.records import Annotation
-        from ..controller.runtime import LocalStack
-
-        traj = dataclasses.replace(traj, annotations=(Annotation(args.instruction, tuple(args.step)),))
-        _, kb = load_split(Path(data), config.alfred_path, config.cache_path)
-        stack = LocalStack(config, Path(args.domains) if args.domains else None)
-        try:
-            report = run_scored_episode(
-                traj, 0, kb, stack.make_runtime, goal_of_instruction=own_goal, perception=perception_of(args.perception)
-            )
-        finally:
-            stack.close()
-    else:
-        stub = controller_pb2_grpc.ControllerStub(channel(config.controller.target))
-        report = _remote_episode(
-            stub, traj, 0, data, instruction=args.instruction, steps=tuple(args.step), perception=args.perception
-        )
-    png = Path(args.png) if args.png else config.run_path / f"run-{Path(traj.path).parent.name}.png"
-    _draw(traj, report, config, png)
-    if args.json:
-        print(json.dumps(run_record(report, png), indent=2))
-    else:
-        print(run_summary(report, png))
-    return 0 if report.success else 1
-
-
-def run_record(report: EpisodeReport, png: Path) -> dict:
-    """What `htnlift run --json` prints: the episode's outcome, for a program to read."""
-    return {
-        "goal": report.goal,
-        "plan": report.plan,
-        "actions": [
-            f"{a['action']} {a['target']} {'ok' if a['success'] else 'FAILED ' + a['reason']}" for a in report.actions
-        ],
-        "success": report.success,
-        "scored_against": report.scored_against,
-        "goal_condition": report.goal_condition,
-        "failure_stage": report.failure_stage,
-        "reason": report.reason,
-        "steps": report.steps,
-        "png": str(png),
-    }
-
-
-def _goal_sentence(goal: dict) -> str:
-    """A parsed goal in words: "pick_heat_then_place_in_recep: Apple (sliced) in Fridge"."""
-    if not isinstance(goal, dict) or not goal:  # a report may have come over an RPC
-        return "none (the instruction was not understood)"
-    thing = str(goal.get("object", "")) + (" (sliced)" if goal.get("sliced") else "")
-    parts = [f"{goal.get('task_type', '')}: {thing}"]
-    if goal.get("mrecep"):
-        parts.append(f"in a {goal['mrecep']}")
-    if goal.get("parent"):
-        parts.append(f"to {goal['parent']}")
-    if goal.get("toggle"):
-        parts.append(f"under a {goal['toggle']} turned on")
-    return " ".join(parts)
-
-
-def _plan_step(step) -> str:
-    """A plan step, [name, [args]], as "name arg arg"."""
-    if isinstance(step, (list, tuple)) and len(step) == 2 and isinstance(step[1], (list, tuple)):
-        return " ".join([str(step[0]), *map(str, step[1])])
-    return str(step)
-
-
-MAX_SHOWN_PHASES = 60  # a summary, not the log: a long run's middle is elided
-
-
-def action_phases(actions: list[dict]) -> list[str]:
-    """The episode's actions as phases a person can follow: each run of moves toward one target
-    (or exploring) one line with its count, each interaction and each failure a line of its own."""
-    lines: list[str] = []
-    run_target, run_moves, run_failed = None, 0, 0
-
-    def flush() -> None:
-        if run_moves:
-            where = "explore" if run_target == "explore" else f"go to {run_target}" if run_target else "move"
-            failed = f", {run_failed} blocked" if run_failed else ""
-            lines.append(f"{where} ({run_moves} moves{failed})")
-
-    # moves with no target of their own (turning to face what is next) are toward the next interaction's
-    targets, toward = [], ""
-    actions = [a for a in actions if isinstance(a, dict)]  # a report may have come over an RPC
-    for a in reversed(actions):
-        name, target = str(a.get("action", "")), str(a.get("target", ""))
-        if name not in NAV_ACTIONS:
-            toward = target
-        targets.append(target if target or name not in NAV_ACTIONS else toward)
-    for a, target in zip(actions, reversed(targets)):
-        name, ok = str(a.get("action", "")), bool(a.get("success"))
-        if name in NAV_ACTIONS:
-            if target != run_target:
-                flush()
-                run_target, run_moves, run_failed = target, 0, 0
-            run_moves += 1
-            run_failed += not ok
-            continue
-        flush()
-        run_target, run_moves, run_failed = None, 0, 0
-        lines.append(f"{name} {target}: " + ("ok" if ok else f"FAILED, {a.get('reason', '')}"))
-    flush()
-    return lines
-
-
-def run_summary(report: EpisodeReport, png: Path) -> str:
-    """What `htnlift run` prints: the episode for a person to read, a line per fact, the plan
-    numbered, and the actions with each failed one's reason (the middle of a long run elided)."""
-    lines = [
-        f"instruction   {report.instruction}",
-        f"goal          {_goal_sentence(report.goal)}",
-    ]
-    if report.truth and report.scored_against == "trajectory" and report.goal != report.truth:
-        lines.append(f"expected      {_goal_sentence(report.truth)} (the trajectory's)")
-    if report.reparsed_from:
-        lines.append(f"first parse   {_goal_sentence(report.reparsed_from)} (no plan in the mapped scene)")
-    lines.append(
-        "scored on     "
-        + (
-            "the goal parsed from this instruction (no annotation of the scene says it)"
-            if report.scored_against == "instruction"
-            else "the trajectory's goal (the instruction is one of its annotations)"
-        )
-    )
-    outcome = "SUCCESS" if report.success else f"FAILED in {report.failure_stage}: {report.reason}"
-    lines += [
-        f"outcome       {outcome}",
-        f"conditions    {report.goal_condition:.0%} of the goal's met; {report.steps} steps, {report.failures} failed",
-        "",
-        f"plan ({len(report.plan)} steps)" if report.plan else "plan          none",
-    ]
-    lines += [f"  {i:>2}. {_plan_step(step)}" for i, step in enumerate(report.plan, 1)]
-    phases = action_phases(report.actions)
-    if phases:
-        lines += ["", f"actions ({len(report.actions)}, in {len(phases)} phases)"]
-        half = MAX_SHOWN_PHASES // 2
-        if len(phases) > MAX_SHOWN_PHASES:
-            phases = [*phases[:half], f"... {len(phases) - 2 * half} phases more", *phases[-half:]]
-        lines += [f"  {p}" for p in phases]
-    if report.retargeted:
-        lines += ["", "retargeted    " + "; ".join(f"{a} gave way to {b}" for a, b in report.retargeted)]
-    lines += ["", f"picture       {png}"]
-    return "\n".join(lines)
-
-
-MAX_LABELS = 32  # a plan names a handful of objects; more is not a plan's
-
-
-def picture_labels(plan_objects) -> dict[str, tuple[float, float]]:
-    """The plan's objects to name in the picture, from a report that may have come over an RPC:
-    only short names at finite positions within 100 m, at most MAX_LABELS; anything else is left out."""
-    import math
-
-    labels: dict[str, tuple[float, float]] = {}
-    if not isinstance(plan_objects, dict):
-        return labels
-    for name, xz in plan_objects.items():
-        if len(labels) >= MAX_LABELS:
-            break
-        if not (isinstance(name, str) and 0 < len(name) <= 64 and isinstance(xz, (list, tuple)) and len(xz) == 2):
-            continue
-        if all(
-            isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and abs(v) <= 100 for v in xz
-        ):
-            labels[name] = (float(xz[0]), float(xz[1]))
-    return labels
-
-
-def _draw(traj, report: EpisodeReport, config, png: Path) -> None:
-    import cv2
-
-    from ..sim.render import topdown
-    from ..sim.scenes import world_for
-
-    world = world_for(Path(traj.path), config)
-    png.parent.mkdir(parents=True, exist_ok=True)
-    picture = topdown(world, path=[tuple(p) for p in report.path], labels=picture_labels(report.plan_objects))
-    if not cv2.imwrite(str(png), picture):
-        raise OSError(f"could not write the picture {png}")

@@ -1,149 +1,22 @@
 """`htnlift eval`: every annotation of every trajectory under a directory is one episode (ALFRED's
 protocol): the simulator loads the trajectory's scene, the controller gets the annotation's
 goal sentence and steps and acts through the agent interface, and the oracle scores the world
-afterwards: task success, goal-condition success, their path-length-weighted versions, and the
-first stage that went wrong (judged against the truth after the fact: a wrong goal parsed, a
-target never mapped, no plan or a plan that does not reach the goal, a step that failed).
-
-`score_episode` is the one scoring: `run_scored_episode` (in-process engines) uses it, and the
-CLI gives it to the controller service, which runs the episode with clients of the running
-services and calls it on the simulated world afterwards."""
+afterwards (controller/scoring.py: task success, goal-condition success, their
+path-length-weighted versions, and the first stage that went wrong). Here: the episodes of a
+split, the causes of their failures, the summary and report.md."""
 
 from __future__ import annotations
 
 import json
 import re
-import time
 from collections import Counter, defaultdict
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from pathlib import Path
 
-from ..common.goal import FormalGoal
-from ..controller.episode import EpisodeLimits, EpisodeOutcome, EpisodeRunner, Runtime
-from ..sim.agent import AgentInterface
-from ..sim.goals import path_weighted
-from ..sim.oracle import Oracle
-from ..sim.perception import NoisyPerception
-from ..sim.world import World
+from ..controller.scoring import EpisodeReport
 
 STAGES = ("language", "vision", "planning", "control", "none")
 CAUSES_SHOWN = 6  # per stage in report.md; summary.json has them all
-
-
-@dataclass
-class EpisodeReport:
-    episode: str
-    trajectory: str
-    annotation: int
-    task_type: str
-    instruction: str
-    success: bool
-    goal_condition: float
-    plw_success: float
-    plw_goal_condition: float
-    failure_stage: str
-    reason: str
-    steps: int
-    failures: int
-    expert_steps: int
-    goal: dict = field(default_factory=dict)
-    truth: dict = field(default_factory=dict)
-    plan: list = field(default_factory=list)
-    actions: list = field(default_factory=list)
-    seconds: float = 0.0
-    path: list = field(default_factory=list)
-    plan_objects: dict = field(default_factory=dict)  # each object the plan names: where the map put it, [x, z]
-    # "trajectory": judged against the trajectory's goal (pddl_params); "instruction": against
-    # the goal parsed from an instruction of the user's own, the only formal goal it has
-    scored_against: str = "trajectory"
-    perception: str = "gt"  # what the robot's perception made of its frames (sim/perception.py)
-    reparsed_from: dict = field(default_factory=dict)  # the first parse, when the map replaced it
-    retargeted: list = field(default_factory=list)  # [given up, taken instead]: targets that kept failing
-
-
-def attribute(out, truth: dict, wanted: list[str], success: bool) -> str:
-    if success:
-        return "none"
-    if out.fault:  # a service failed: the stage it failed in, whatever else was right so far
-        return out.stage
-    if out.reparsed_from and out.reparsed_from == truth:  # the first parse was right; the map lacked its classes
-        return "vision"
-    if out.goal is None or out.goal.fields() != truth:
-        return "language"
-    if any(c not in out.mapped_classes for c in wanted):
-        return "vision"
-    if out.plan_outcome != "PLAN" or out.plan_completed:  # no plan, or one that ran and missed the goal
-        return "planning"
-    return "control"
-
-
-def run_scored_episode(
-    traj,
-    annotation: int,
-    kb,
-    make_runtime,
-    limits: EpisodeLimits | None = None,
-    episode_id: str = "",
-    on_event=None,
-    goal_of_instruction: bool = False,
-    perception: NoisyPerception | None = None,
-) -> EpisodeReport:
-    world = World(traj, kb)
-    agent = AgentInterface(world, render=True, perception=perception)
-    runtime: Runtime = make_runtime(agent, episode_id)
-    ann = traj.annotations[annotation]
-    t0 = time.perf_counter()
-    out = EpisodeRunner(agent, runtime, limits, on_event).run(ann.task_desc, tuple(ann.high_descs))
-    return score_episode(traj, annotation, world, agent, out, time.perf_counter() - t0, goal_of_instruction)
-
-
-def score_episode(
-    traj, annotation: int, world: World, agent, out: EpisodeOutcome, seconds: float, goal_of_instruction: bool = False
-) -> EpisodeReport:
-    """The episode's report: the oracle's judgement of the world afterwards, and the first stage
-    that went wrong, judged against the truth (the runner never saw either). With
-    goal_of_instruction (an instruction of the user's own, which the trajectory's goal does not
-    describe) the truth is the goal parsed from it: no goal parsed is a language failure."""
-    ann = traj.annotations[annotation]
-    spec = out.goal if goal_of_instruction else FormalGoal.from_trajectory(traj)
-    if spec is not None:
-        score = Oracle(world, spec).score()  # after the fact: the runner never saw the oracle
-        success, fraction, truth = score.success, score.fraction, spec.fields()
-        wanted = [c for c in (spec.object, spec.parent, spec.mrecep, spec.toggle) if c]
-    else:
-        success, fraction, truth, wanted = False, 0.0, {}, []
-    expert = len(traj.low_actions)
-    stage = attribute(out, truth, wanted, success)
-    return EpisodeReport(
-        episode=episode_name(traj, annotation),
-        trajectory=traj.path,
-        annotation=annotation,
-        task_type=traj.task_type,
-        instruction=ann.task_desc,
-        success=success,
-        goal_condition=fraction,
-        plw_success=path_weighted(float(success), expert, agent.steps),
-        plw_goal_condition=path_weighted(fraction, expert, agent.steps),
-        failure_stage=stage,
-        reason=out.reason,
-        steps=agent.steps,
-        failures=agent.failures,
-        expert_steps=expert,
-        goal=out.goal.fields() if out.goal is not None else {},
-        truth=truth,
-        plan=[[a, list(args)] for a, args in out.plan],
-        actions=[asdict(a) for a in out.actions],
-        seconds=round(seconds, 2),
-        path=out.path,
-        plan_objects={k: list(v) for k, v in out.plan_objects.items()},
-        reparsed_from=dict(out.reparsed_from),
-        retargeted=[list(pair) for pair in out.retargeted],
-        scored_against="instruction" if goal_of_instruction else "trajectory",
-    )
-
-
-def episode_name(traj, annotation: int) -> str:
-    return f"{Path(traj.path).parent.parent.name}/{Path(traj.path).parent.name}#{annotation}"
 
 
 def episodes_of(trajs, limit: int | None = None) -> list[tuple[object, int]]:

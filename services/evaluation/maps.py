@@ -3,7 +3,9 @@ starts, explores (random or frontier) for N steps through the agent interface, a
 frame goes into a semantic map. Scored after the fact against the simulator's truth: whether
 the goal object and the goal receptacle (or lamp, or movable receptacle) are in the map's
 inventory (the dissertation's measure), how far each mapped instance is from the nearest true
-object of its class, the share of the reachable floor seen, and the time of a map update."""
+object of its class, the share of the reachable floor seen, and the time of a map update.
+Frames are perceived as in episodes (`--perception`); `--noise` replaces some of the noisy
+perception's parameters (sim/perception.py)."""
 
 from __future__ import annotations
 
@@ -16,10 +18,9 @@ from ..common.alfred import load_ontology
 from ..controller.policy.exploration import explore
 from ..sim.agent import AgentInterface
 from ..sim.knowledge import GRID_M, load_split
-from ..sim.perception import NoisyPerception, perception_of
+from ..sim.perception import NoisyPerception, perception_with
 from ..sim.world import World
 from ..vision.mapping import MapFeed, SemanticMap, render_png
-from ..vision.segmentation import GroundTruth, NoiseModel, Noisy
 
 CHECKPOINT_EVERY = 25
 LOCATED_M = 0.5  # a target is located when a mapped instance of its class is this near a true one
@@ -40,7 +41,6 @@ def map_episode(
     ontology,
     explore_kind: str,
     steps: int,
-    noise: NoiseModel | None,
     seed: int = 0,
     png: Path | None = None,
     perception: NoisyPerception | None = None,
@@ -50,8 +50,7 @@ def map_episode(
     classes = sorted(ontology.world_classes)
     start = agent.last.pose
     smap = SemanticMap(classes, (start.x, start.z))
-    segmenter = Noisy(noise, classes) if noise is not None and noise.active else GroundTruth()
-    feed = MapFeed(smap, segmenter)
+    feed = MapFeed(smap)  # the ground truth of the frame as perceived: noisy perception's errors are in it
     reachable = np.array(sorted(world.know.reachable), dtype=np.float64) * GRID_M  # (x, z) of the floor grid
     wanted = goal_classes(traj)
     receptacles, placeable = ontology.receptacles, ontology.pickupable | ontology.movable_receptacles
@@ -137,19 +136,19 @@ def map_eval(
 ) -> dict:
     from tqdm import tqdm
 
+    if (noise or "").strip():
+        perception = "noisy"  # --noise overrides the noisy perception's parameters
+    sensing = perception_with(perception, noise, seed)  # before loading anything: a bad override fails at once
     ontology = load_ontology(alfred_root)
     trajs, kb = load_split(data_dir, alfred_root, cache_dir)
     if limit is not None and limit < len(trajs):
         stride = len(trajs) / limit
         trajs = [trajs[int(i * stride)] for i in range(limit)]
-    model = NoiseModel.parse(noise, seed) if noise else None
     t0 = time.perf_counter()
     episodes = []
     for i, traj in enumerate(tqdm(trajs, desc=f"map-eval {explore_kind}", unit="ep", disable=not progress)):
         png = png_dir / f"map-{i:03d}.png" if png_dir is not None and i < pngs else None
-        episodes.append(
-            map_episode(traj, kb, ontology, explore_kind, steps, model, seed + i, png, perception_of(perception, seed))
-        )
+        episodes.append(map_episode(traj, kb, ontology, explore_kind, steps, seed + i, png, sensing))
     errors = [e for ep in episodes for e in ep["position_errors_m"]]
     frame_ms = [t for ep in episodes for t in ep["frame_ms"]]
     by_type: dict[str, list[bool]] = {}

@@ -18,7 +18,7 @@ from collections import defaultdict
 from pathlib import Path
 
 from ..common.alfred.loader import iter_trajectories
-from ..llm import learned
+from ..llm import learned, parser_model
 from ..llm.goal_encoder import train_goal_encoder
 
 COMMAND = "htnlift bench language-selection"
@@ -45,7 +45,7 @@ def score(held: list, P: list, ratios: dict | None) -> dict:
     """Exact match over all annotations, on movable receptacles and on the worst task type."""
     by_type = defaultdict(list)
     for e, p in zip(held, P):
-        got, _ = learned.joint_decode(p, learned.Scene.of(e.scene), count_ratios=ratios)
+        got, _ = parser_model.joint_decode(p, parser_model.SceneClasses.of(e.scene), count_ratios=ratios)
         by_type[e.labels["task_type"]].append(all(got.get(f) == e.labels[f] for f in learned.FIELDS))
     rate = {t: sum(v) / len(v) for t, v in by_type.items()}
     worst = min(rate, key=rate.get)
@@ -83,11 +83,11 @@ def bench_language_selection(config, out: Path, seed: int = 0) -> dict:
         rows.append(("goal", "regression, counts", score(held, P_goal, ratios)))
         rows.append(("goal", "encoder alone, counts", score(held, P_enc, ratios)))
         for w in MIXES:
-            mixed = [learned.mix_geometric(a, b, w) for a, b in zip(P_enc, P_goal)]
+            mixed = [parser_model.mix_geometric(a, b, w) for a, b in zip(P_enc, P_goal)]
             rows.append(("goal", f"regression and encoder ({w:.0%} encoder), counts", score(held, mixed, ratios)))
         rows.append(("goal", "encoder heads alone, counts", score(held, P_heads, ratios)))
         for w in MIXES:
-            mixed = [learned.mix_geometric(a, b, w) for a, b in zip(P_heads, P_goal)]
+            mixed = [parser_model.mix_geometric(a, b, w) for a, b in zip(P_heads, P_goal)]
             rows.append(("goal", f"regression and encoder heads ({w:.0%}), counts", score(held, mixed, ratios)))
         P_v3 = learned.fit_field_models(train, use_steps=True, seed=seed, step_structure=False).probabilities(
             goals, steps
@@ -97,12 +97,12 @@ def bench_language_selection(config, out: Path, seed: int = 0) -> dict:
         P_steps = learned.fit_field_models(train, use_steps=True, seed=seed).probabilities(goals, steps)
         rows.append(("goal+steps", "regression, pick-ups and put-downs, counts", score(held, P_steps, ratios)))
         w = MIXES[0]  # the steps carry most of it: only the smallest share is tried
-        mixed = [learned.mix_geometric(a, b, w) for a, b in zip(P_enc, P_steps)]
+        mixed = [parser_model.mix_geometric(a, b, w) for a, b in zip(P_enc, P_steps)]
         rows.append(
             ("goal+steps", f"pick-ups and put-downs and encoder ({w:.0%} encoder), counts", score(held, mixed, ratios))
         )
         for w in STEP_MIXES:
-            mixed = [learned.mix_geometric(a, b, w) for a, b in zip(P_heads, P_steps)]
+            mixed = [parser_model.mix_geometric(a, b, w) for a, b in zip(P_heads, P_steps)]
             rows.append(
                 (
                     "goal+steps",

@@ -1,5 +1,5 @@
 """The learner's subcommand: learn (in-process; --through-stack asks the llm service for
-embeddings and keyphrases)."""
+embeddings and keyphrases); add_commands gives the CLI its arguments."""
 
 from __future__ import annotations
 
@@ -7,6 +7,73 @@ import json
 from pathlib import Path
 
 from ..common.output import write_json
+
+
+def add_commands(sub, names=None) -> None:
+    """Adds the learner's subcommands to the CLI's subparsers `sub`: those named, in that order
+    (all when None), each naming its handler "module:function" for the CLI to import."""
+    for name in names or _PARSERS:
+        _PARSERS[name](sub)
+
+
+def _learn_parser(sub) -> None:
+    lp = sub.add_parser(
+        "learn",
+        help="learn generalized HTN methods from demonstrations and write HDDL domains",
+        description="Constructs a method per annotation of every trajectory under --data, clusters "
+        "them, merges each cluster into recipes and common methods, and writes one HDDL "
+        "domain per cluster as a new version under --out (the last good version stays in "
+        "force if anything fails).",
+    )
+    lp.add_argument(
+        "--data", required=True, help="directory searched for traj_data.json at any depth (the train split)"
+    )
+    lp.add_argument("--out", default="", help="the domain store (default: planner.domains, .htnlift/domains)")
+    lp.add_argument(
+        "--variation",
+        default="relevant",
+        help="method sentences: full, no_arguments, no_subtasks, neither, structure, relevant",
+    )
+    lp.add_argument("--encoder", default="tfidf", help="tfidf (default), minilm, or embed (the llm service's Embed)")
+    lp.add_argument("--algorithm", default="kmeans", choices=["kmeans", "dbscan"])
+    lp.add_argument("--k", type=int, default=7, help="k-means clusters (default 7)")
+    lp.add_argument("--seed", type=int, default=0)
+    lp.add_argument(
+        "--keyphrases",
+        action="store_true",
+        help="append LLM keyphrases to the method sentences (the dissertation's prompt; cached per sentence)",
+    )
+    lp.add_argument(
+        "--namer",
+        default="rules",
+        choices=["rules", "llm"],
+        help="how hierarchical methods are named from their goal sentences: rules (word rules, default) or llm "
+        "(NL2FL by the LLM's template prompt with its one-shot sentence, as the dissertation does; cached per "
+        "sentence, model and prompt)",
+    )
+    lp.add_argument(
+        "--concurrency",
+        type=int,
+        default=16,
+        help="LLM names and keyphrases asked at once (default 16; vLLM batches them, transformers serves one by one)",
+    )
+    lp.add_argument(
+        "--through-stack",
+        action="store_true",
+        help="ask the running llm service for names, keyphrases and embeddings",
+    )
+    lp.add_argument(
+        "--faithful",
+        action="store_true",
+        help="the dissertation's unpruned domains: keep every recipe and common method the merge finds, and name "
+        "roles from NL2FL of each annotation instead of ALFRED's pddl_params",
+    )
+    lp.add_argument("--announce", action="store_true", help="announce the new version on the bus (planners load it)")
+    lp.add_argument("--json", metavar="OUT", help="write the run's summary as JSON")
+    lp.set_defaults(handler="learner.commands:learn")
+
+
+_PARSERS = {"learn": _learn_parser}
 
 
 def learn(args, config) -> int:

@@ -20,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .parser_model import ConstantField, FieldModels, LearnedParserModel
+
 FORMAT = 1
 MODEL = "model.json"
 ARRAYS = "arrays.safetensors"
@@ -107,12 +109,10 @@ def save_parser(model, directory: Path) -> None:
         raise
 
 
-def load_parser(directory: Path):
+def load_parser(directory: Path) -> LearnedParserModel:
     """The model saved by save_parser; CorruptParser when anything is missing, altered or malformed."""
     from safetensors import SafetensorError
     from safetensors.numpy import load_file
-
-    from .learned import ConstantField, FieldModels, LearnedParserModel
 
     directory = Path(directory)
     try:

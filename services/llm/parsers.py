@@ -26,7 +26,7 @@ from ..common.alfred.training import TrainingSplit
 from ..common.contracts import Instruction, InstructionError, ParseResult
 from ..common.goal import FormalGoal
 from ..common.pb import llm_pb2
-from . import learned, nl2fl
+from . import learned, nl2fl, parser_model
 
 PARSERS = ("learned", "llm", "dissertation")
 LOW_CONFIDENCE = 0.3
@@ -78,14 +78,18 @@ class LearnedParser:
     name = "learned"
 
     def __init__(
-        self, model: learned.LearnedParserModel, classes: frozenset[str], use_steps: bool = True, use_scene: bool = True
+        self,
+        model: parser_model.LearnedParserModel,
+        classes: frozenset[str],
+        use_steps: bool = True,
+        use_scene: bool = True,
     ) -> None:
         self.model, self.classes, self.use_steps, self.use_scene = model, classes, use_steps, use_scene
 
     def parse(self, ins: Instruction) -> ParseResult:
         with_steps = self.use_steps and bool(ins.steps)
         P = self.model.probabilities([ins.goal], [ins.steps], with_steps)[0]
-        scene = learned.Scene.of(ins.scene_classes) if self.use_scene else None
+        scene = parser_model.SceneClasses.of(ins.scene_classes) if self.use_scene else None
         fields, p = self.model.decode(P, scene)
         english = learned.english_share(ins.goal + " " + " ".join(ins.steps), self.model.vocabulary)
         confidence = p * min(1.0, english / 0.6)  # mostly unknown words: not an instruction we learned
@@ -232,7 +236,7 @@ class LlmFewShotParser:
     def _text(self, goal: str, steps: Sequence[str]) -> str:
         return goal + (" " + " ".join(steps) if self.use_steps else "")
 
-    def schema(self, scene: learned.Scene | None) -> dict:
+    def schema(self, scene: parser_model.SceneClasses | None) -> dict:
         def enum(f: str) -> list[str]:
             vals = [v for v in self.values[f] if v == "" or scene is None or scene.has(v)]
             return vals or self.values[f]
@@ -266,7 +270,7 @@ class LlmFewShotParser:
     def parse(self, ins: Instruction) -> ParseResult:
         if not self.use_steps:
             ins = Instruction(ins.goal, (), ins.scene_classes)
-        scene = learned.Scene.of(ins.scene_classes) if self.use_scene else None
+        scene = parser_model.SceneClasses.of(ins.scene_classes) if self.use_scene else None
         resp = self.generate(
             llm_pb2.GenerateRequest(
                 prompt=self.prompt(ins), max_tokens=96, temperature=0.0, json_schema=json.dumps(self.schema(scene))

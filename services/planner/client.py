@@ -7,7 +7,7 @@ from functools import partial
 
 import grpc
 
-from ..common.contracts import PlannerBusy, PlanOutcome, ServiceError
+from ..common.contracts import PlannerBusy, PlanOutcome, Scene, ServiceError
 from ..common.goal import as_proto
 from ..common.pb import planner_pb2, planner_pb2_grpc
 from ..common.rpc import call, channel
@@ -30,8 +30,8 @@ class RemotePlanner:
         self.registry = _RemoteRegistry(self._stub)
         self.default_backend = ""  # the backend the service last reported using
 
-    def plan(self, goal, scene, backend: str = "", timeout_s: float = 0.0, cancelled=None) -> PlanOutcome:
-        req = planner_pb2.PlanRequest(goal=as_proto(goal), scene=scene, backend=backend, timeout_s=timeout_s)
+    def plan(self, goal, scene: Scene, backend: str = "", timeout_s: float = 0.0, cancelled=None) -> PlanOutcome:
+        req = planner_pb2.PlanRequest(goal=as_proto(goal), scene=scene.to_proto(), backend=backend, timeout_s=timeout_s)
         # wait_for_ready: a planner restarting (or a channel in reconnect backoff) gets the
         # request once it is up, within the same deadline; a planner that stays down is a
         # clear DEADLINE_EXCEEDED, not a hang

@@ -1,10 +1,62 @@
-"""The planner's subcommands: plan (any HDDL problem, in-process or through PlanHDDL) and verify
-(PANDA's verifier)."""
+"""The planner's subcommands: plan (any HDDL problem, in-process or through PlanHDDL), verify
+(PANDA's verifier) and domains (the version in force); add_commands gives the CLI their arguments."""
 
 from __future__ import annotations
 
 import sys
 from pathlib import Path
+
+
+def add_commands(sub, names=None) -> None:
+    """Adds the planner's subcommands to the CLI's subparsers `sub`: those named, in that order
+    (all when None), each naming its handler "module:function" for the CLI to import."""
+    for name in names or _PARSERS:
+        _PARSERS[name](sub)
+
+
+def _plan_parser(sub) -> None:
+    pl = sub.add_parser(
+        "plan",
+        help="plan any HDDL domain and problem (total order, IPC 2020 HDDL)",
+        description="Plans a user's own HDDL domain and problem with one backend under a hard deadline and "
+        "prints the plan in the IPC 2020 HTN plan format (primitive actions, root, and every decomposition). "
+        "Outcomes: PLAN, UNSOLVABLE, TIMEOUT, ERROR, or UNSUPPORTED with the construct the backend lacks. "
+        "Exit 0 on PLAN, 1 otherwise.",
+    )
+    pl.add_argument("domain", help="the domain file (.hddl)")
+    pl.add_argument("problem", help="the problem file (.hddl)")
+    pl.add_argument("--backend", default="", help="inprocess, aries or panda (default: planner.backend)")
+    pl.add_argument("--timeout", type=float, help="hard deadline, seconds (default: planner.timeout_s, 5)")
+    pl.add_argument("--out", help="write the plan here instead of printing it")
+    pl.add_argument("--through-stack", action="store_true", help="ask the running planner service (PlanHDDL)")
+    pl.set_defaults(handler="planner.commands:plan")
+
+
+def _verify_parser(sub) -> None:
+    vf = sub.add_parser(
+        "verify",
+        help="check a plan with PANDA's verifier (pandaPIparser -v)",
+        description="Runs PANDA's independent verifier on a plan in the IPC 2020 HTN format and says valid, or "
+        "why not. Needs PANDA's binaries (`make panda`). Exit 0 when valid.",
+    )
+    vf.add_argument("domain", help="the domain file (.hddl)")
+    vf.add_argument("problem", help="the problem file (.hddl)")
+    vf.add_argument("plan", help="the plan file (IPC 2020 HTN plan format)")
+    vf.set_defaults(handler="planner.commands:verify")
+
+
+def _domains_parser(sub) -> None:
+    dm = sub.add_parser(
+        "domains",
+        help="the domain version in force and its domains (exit 1 when none is loaded)",
+        description="In-process: the version the planner would load from planner.domains. With "
+        "--through-stack: the version the running planner service has loaded.",
+    )
+    dm.add_argument("--through-stack", action="store_true", help="ask the running planner service")
+    dm.set_defaults(handler="planner.commands:domains")
+
+
+_PARSERS = {"plan": _plan_parser, "verify": _verify_parser, "domains": _domains_parser}
 
 
 def _text(path: str, what: str) -> str:

@@ -14,10 +14,9 @@ from prometheus_client import Counter, Gauge, Histogram
 from ..common.alfred import Ontology, load_ontology
 from ..common.alfred.hddl import EXECUTION
 from ..common.config import Config
-from ..common.contracts import ERROR, PLAN, TIMEOUT, UNSOLVABLE, PlannerBusy, PlanOutcome, TreeNode
+from ..common.contracts import ERROR, PLAN, TIMEOUT, UNSOLVABLE, PlannerBusy, PlanOutcome, Scene, TreeNode
 from ..common.domain_store import DomainStoreError
 from ..common.goal import FormalGoal
-from ..common.pb import common_pb2
 from .backends import Backend, SearchResult
 from .backends.aries import AriesBackend
 from .backends.inprocess import InProcessBackend
@@ -94,7 +93,7 @@ class PlannerEngine:
     def plan(
         self,
         goal: FormalGoal,
-        scene: common_pb2.SceneDescription,
+        scene: Scene,
         backend: str = "",
         timeout_s: float = 0.0,
         cancelled: Callable[[], bool] | None = None,

@@ -1,4 +1,4 @@
-"""HDDL problems from a formal goal and a scene description.
+"""HDDL problems from a formal goal and a scene.
 
 Only the objects a goal can involve enter the problem: one instance per role (the target,
 the receptacle, ...), the receptacles those are in, instances of the tool classes the domain's
@@ -16,12 +16,13 @@ from dataclasses import dataclass, field
 
 from ..common.alfred import Ontology
 from ..common.alfred.hddl import BASINS, COOLERS, FAUCETS, HEATERS, KNIVES, NONE, TOP_TASK, hddl_name, type_of
+from ..common.contracts import Pose, Scene, SceneObject
 from ..common.goal import FormalGoal
-from ..common.pb import common_pb2
 
 START = "start"
 FLOOR = "floor"  # where an object in no receptacle lies: GotoLocation(floor) is the object itself
 SLICED_SUFFIX = "Sliced"
+ORIGIN = Pose(0.0, 0.0, 0.0, 0.0, 0.0)  # where a scene that gives no agent has it (the wire's default)
 
 
 class ProblemError(ValueError):
@@ -62,18 +63,18 @@ class ProblemIR:
         )
 
 
-def _dist(a: common_pb2.SceneObject, b) -> float:
+def _dist(a: SceneObject, b: SceneObject | Pose) -> float:
     return math.dist((a.x, a.z), (b.x, b.z))
 
 
-def _closed_in(obj: common_pb2.SceneObject, by_id: dict, ontology: Ontology) -> bool:
+def _closed_in(obj: SceneObject, by_id: dict[str, SceneObject], ontology: Ontology) -> bool:
     p = by_id.get(obj.parent_id)
     return p is not None and p.object_class in ontology.openable and not p.is_open
 
 
 def build_problem(
     goal: FormalGoal,
-    scene: common_pb2.SceneDescription,
+    scene: Scene,
     domain: DomainInfo,
     ontology: Ontology,
     choice: int = 0,
@@ -86,10 +87,10 @@ def build_problem(
     lists (the domain version's, from its demonstrations)."""
     objs = list(scene.objects)
     by_id = {o.id: o for o in objs}
-    agent = scene.agent
+    agent = scene.agent if scene.agent is not None else ORIGIN
     holding = by_id.get(scene.holding_id)
 
-    def ranked(cls: str, near) -> list[common_pb2.SceneObject]:
+    def ranked(cls: str, near: SceneObject | Pose) -> list[SceneObject]:
         cands = [o for o in objs if o.object_class == cls]
         # what is in hand first (a re-plan from the hand is about it), then what is not shut away, nearest first
         return sorted(
@@ -108,7 +109,7 @@ def build_problem(
     if len(targets) < wanted:
         raise ProblemError(f"the scene has {len(targets)} {goal.object}, the goal needs {wanted}")
     anchor = targets[0]
-    options: dict[str, list[common_pb2.SceneObject]] = {}
+    options: dict[str, list[SceneObject]] = {}
     for role, cls in (("parent", goal.parent), ("mrecep", goal.mrecep), ("toggle", goal.toggle)):
         if cls:
             options[role] = ranked(cls, anchor)[:2]
@@ -125,16 +126,54 @@ def build_problem(
         chosen["obj2"] = obj_choices[pick[0]][1]
     for k, i in zip(keys, pick[1:]):
         chosen[k] = options[k][i]
-    return _facts(goal, scene, domain, ontology, chosen, by_id, objs, holding, extra_objects, accepts)
+    return _facts(goal, domain, ontology, chosen, by_id, objs, holding, extra_objects, accepts)
 
 
 def _facts(
-    goal, scene, domain, ontology, chosen, by_id, objs, holding, extra_objects=0, accepts=frozenset()
+    goal: FormalGoal,
+    domain: DomainInfo,
+    ontology: Ontology,
+    chosen: dict[str, SceneObject],
+    by_id: dict[str, SceneObject],
+    objs: list[SceneObject],
+    holding: SceneObject | None,
+    extra_objects: int = 0,
+    accepts: frozenset[tuple[str, str]] = frozenset(),
 ) -> ProblemIR:
+    """The problem of the chosen binding: its objects, initial state, goal and top task."""
     ir = ProblemIR()
-    include: dict[str, common_pb2.SceneObject] = {}
+    include = _included(domain, chosen, by_id, objs, holding, extra_objects)
+    name_of = _name_objects(ir, include)
+    slices = _slice_placeholders(ir, goal, chosen["obj"], name_of)
+    fact = ir.init.append
+    fact(("at", (START,)))
+    fact(("holding", (name_of[holding.id],)) if holding is not None else ("hand-empty", ()))
+    items = _object_facts(ir, ontology, include, name_of, holding)
+    items += [(s, chosen["obj"].object_class + SLICED_SUFFIX) for s in slices.values()]
+    _accepts_facts(ir, ontology, include, name_of, items, accepts)
+    _faucet_facts(ir, include, name_of)
+    bind = {r: name_of[o.id] for r, o in chosen.items()}
+    bind.update(slices)
+    ir.bindings = bind
+    _goal_facts(ir, goal, bind, slices)
+    ir.task = (TOP_TASK, tuple(bind.get(r, NONE) for r in domain.roles))
+    return ir
 
-    def add(o: common_pb2.SceneObject) -> None:
+
+def _included(
+    domain: DomainInfo,
+    chosen: dict[str, SceneObject],
+    by_id: dict[str, SceneObject],
+    objs: list[SceneObject],
+    holding: SceneObject | None,
+    extra_objects: int,
+) -> dict[str, SceneObject]:
+    """The objects the problem has, by id, in the order they enter: the chosen ones, what is in
+    hand, the two nearest of each tool class, extra_objects more nearest the target, each with
+    the receptacles it is in."""
+    include: dict[str, SceneObject] = {}
+
+    def add(o: SceneObject | None) -> None:
         while o is not None and o.id not in include:
             include[o.id] = o
             o = by_id.get(o.parent_id)
@@ -149,6 +188,12 @@ def _facts(
             add(o)
     for o in sorted((x for x in objs if x.id not in include), key=lambda x: (_dist(x, anchor), x.id))[:extra_objects]:
         add(o)
+    return include
+
+
+def _name_objects(ir: ProblemIR, include: dict[str, SceneObject]) -> dict[str, str]:
+    """The HDDL objects: one name per included object (its class and a count), then the
+    constants start, none and floor. Returns scene id -> HDDL name."""
     counters: dict[str, int] = {}
     name_of: dict[str, str] = {}
     for oid, o in include.items():
@@ -158,27 +203,39 @@ def _facts(
         name_of[oid] = name
         ir.objects.append((name, type_of(o.object_class)))
         ir.names[name] = oid
-    ir.objects.append((START, "thing"))
-    ir.names[START] = ""
-    ir.objects.append((NONE, "thing"))
-    ir.names[NONE] = ""
-    ir.objects.append((FLOOR, "thing"))
-    ir.names[FLOOR] = ""
-    slices: dict[str, str] = {}
-    if goal.sliced:
-        whole = chosen["obj"]
-        scls = whole.object_class + SLICED_SUFFIX
-        for role in ("slice", "slice2") if goal.task_type == "pick_two_obj_and_place" else ("slice",):
-            sname = f"{name_of[whole.id]}_{role}"
-            ir.objects.append((sname, type_of(scls)))
-            ir.names[sname] = f"{whole.id}|{scls}"
-            slices[role] = sname
-            ir.init.append(("slice-of", (sname, name_of[whole.id])))
-            ir.init.append(("pickupable", (sname,)))
+    for constant in (START, NONE, FLOOR):
+        ir.objects.append((constant, "thing"))
+        ir.names[constant] = ""
+    return name_of
 
+
+def _slice_placeholders(ir: ProblemIR, goal: FormalGoal, whole: SceneObject, name_of: dict[str, str]) -> dict[str, str]:
+    """When the goal wants the target sliced, a placeholder object per slice role (two for a
+    pick-two goal), each a pickupable slice of the whole. Returns role -> HDDL name."""
+    slices: dict[str, str] = {}
+    if not goal.sliced:
+        return slices
+    scls = whole.object_class + SLICED_SUFFIX
+    for role in ("slice", "slice2") if goal.task_type == "pick_two_obj_and_place" else ("slice",):
+        sname = f"{name_of[whole.id]}_{role}"
+        ir.objects.append((sname, type_of(scls)))
+        ir.names[sname] = f"{whole.id}|{scls}"
+        slices[role] = sname
+        ir.init.append(("slice-of", (sname, name_of[whole.id])))
+        ir.init.append(("pickupable", (sname,)))
+    return slices
+
+
+def _object_facts(
+    ir: ProblemIR,
+    ontology: Ontology,
+    include: dict[str, SceneObject],
+    name_of: dict[str, str],
+    holding: SceneObject | None,
+) -> list[tuple[str, str]]:
+    """Each object's facts: where it is (but what is in hand), its affordances and state.
+    Returns the (HDDL name, class) of the pickupable ones."""
     fact = ir.init.append
-    fact(("at", (START,)))
-    fact(("holding", (name_of[holding.id],)) if holding is not None else ("hand-empty", ()))
     items = []
     for oid, o in include.items():
         n, c = name_of[oid], o.object_class
@@ -205,21 +262,36 @@ def _facts(
             fact(("cooler", (n,)))
         if c in BASINS:
             fact(("basin", (n,)))
-    items += [(s, chosen["obj"].object_class + SLICED_SUFFIX) for s in slices.values()]
+    return items
+
+
+def _accepts_facts(
+    ir: ProblemIR,
+    ontology: Ontology,
+    include: dict[str, SceneObject],
+    name_of: dict[str, str],
+    items: list[tuple[str, str]],
+    accepts: frozenset[tuple[str, str]],
+) -> None:
+    """Which receptacle takes which item: the ontology's lists and the domain version's pairs."""
     for oid, r in include.items():
         if r.object_class not in ontology.receptacles:
             continue
         for n, c in items:
             if n != name_of[oid] and (ontology.accepts(r.object_class, c) or (c, r.object_class) in accepts):
-                fact(("accepts", (name_of[oid], n)))
+                ir.init.append(("accepts", (name_of[oid], n)))
+
+
+def _faucet_facts(ir: ProblemIR, include: dict[str, SceneObject], name_of: dict[str, str]) -> None:
+    """Each faucet serves the nearest sink basin."""
     basins = [o for o in include.values() if o.object_class in BASINS]
     for f in (o for o in include.values() if o.object_class in FAUCETS):
         if basins:
-            fact(("faucet-of", (name_of[f.id], name_of[min(basins, key=lambda b: (_dist(f, b), b.id)).id])))
+            ir.init.append(("faucet-of", (name_of[f.id], name_of[min(basins, key=lambda b: (_dist(f, b), b.id)).id])))
 
-    bind = {r: name_of[o.id] for r, o in chosen.items()}
-    bind.update(slices)
-    ir.bindings = bind
+
+def _goal_facts(ir: ProblemIR, goal: FormalGoal, bind: dict[str, str], slices: dict[str, str]) -> None:
+    """The goal conditions of the task type, on the bound roles (a slice for a sliced target)."""
     placed = slices.get("slice", bind["obj"])
     t = goal.task_type
     goals = ir.goals.append
@@ -243,5 +315,3 @@ def _facts(
         }.get(t)
         if change:
             goals((change, (placed,)))
-    ir.task = (TOP_TASK, tuple(bind.get(r, NONE) for r in domain.roles))
-    return ir

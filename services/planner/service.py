@@ -9,7 +9,7 @@ import grpc
 from prometheus_client import Counter
 
 from ..common.bus import DOMAINS_KEY
-from ..common.contracts import PlannerBusy
+from ..common.contracts import PlannerBusy, Scene
 from ..common.domain_store import DomainStoreError
 from ..common.goal import FormalGoal
 from ..common.messages import DomainVersionAnnounced
@@ -50,7 +50,7 @@ class PlannerServicer(planner_pb2_grpc.PlannerServicer):
         try:
             out = self.engine.plan(
                 FormalGoal.from_proto(request.goal),
-                request.scene,
+                Scene.from_proto(request.scene),
                 backend=request.backend,
                 timeout_s=timeout,
                 cancelled=lambda: not context.is_active(),

@@ -285,9 +285,6 @@ class FloorPlanKnowledge:
     doorless: set[str] = field(default_factory=set)  # openable class, but used unopened: no door
     interaction_poses: dict[str, tuple[float, float, int, int]] = field(default_factory=dict)
 
-    def static_of_class(self, cls: str) -> list[StaticObject]:
-        return [s for s in self.statics.values() if s.cls == cls]
-
 
 class KnowledgeBase:
     """Floor-plan knowledge for every floor plan of a data directory, built once."""
@@ -455,10 +452,6 @@ def named_receptacle(step_planner_action: dict) -> tuple[str, np.ndarray] | None
         return None
     cls, coords = rc
     return cls, np.array([coords[0], coords[4], coords[2]]) / 4
-
-
-def pivot_id(cls: str, pivot: np.ndarray) -> str:
-    return format_id(cls, *pivot)
 
 
 def load_split(

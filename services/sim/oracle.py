@@ -6,8 +6,8 @@ from __future__ import annotations
 
 import math
 
+from ..common.contracts import Pose, Scene, SceneObject
 from ..common.goal import FormalGoal
-from ..common.pb import common_pb2
 from .goals import GoalScore, goal_conditions
 from .knowledge import GRID_M
 from .world import World
@@ -25,26 +25,27 @@ class Oracle:
     def score(self) -> GoalScore:
         return goal_conditions(self.goal, self._world)
 
-    def scene_description(self) -> common_pb2.SceneDescription:
+    def scene_description(self) -> Scene:
         """Every object with its true position and the receptacle it is in or on."""
         w = self._world
         a = w.state.agent
-        scene = common_pb2.SceneDescription(
+        return Scene(
+            [
+                SceneObject(
+                    o.id,
+                    o.cls,
+                    float(o.pos[0]),
+                    float(o.pos[1]),
+                    float(o.pos[2]),
+                    parent_id=o.parent or "",
+                    is_open=bool(o.is_open),
+                    is_on=bool(o.is_on),
+                )
+                for o in w.state.objects.values()
+            ],
             holding_id=w.state.holding or "",
-            agent=common_pb2.AgentPose(x=a.x, y=a.y, z=a.z, rotation=a.rotation, horizon=a.horizon),
+            agent=Pose(float(a.x), float(a.y), float(a.z), float(a.rotation), float(a.horizon)),
         )
-        for o in w.state.objects.values():
-            scene.objects.add(
-                id=o.id,
-                object_class=o.cls,
-                x=float(o.pos[0]),
-                y=float(o.pos[1]),
-                z=float(o.pos[2]),
-                parent_id=o.parent or "",
-                is_open=o.is_open,
-                is_on=o.is_on,
-            )
-        return scene
 
     def teleport_to_view(self, object_id: str, max_range: float | None = None) -> bool:
         """Put the agent on a reachable cell from which the object is visible (nearest first)."""

@@ -48,8 +48,35 @@ class NoisyPerception:
             elif not (math.isfinite(v) and 0.0 <= v <= (1e4 if f.name == "size_px" else 1.0)):
                 raise ValueError(f"perception {f.name}={v} is out of range")
 
-    def with_seed(self, seed: int) -> NoisyPerception:
-        return replace(self, seed=seed)
+    @classmethod
+    def overridable(cls) -> tuple[str, ...]:
+        """The fields an override may replace: all but the seed, which the command's --seed sets."""
+        return tuple(f.name for f in fields(cls) if f.name != "seed")
+
+    def with_overrides(self, text: str) -> NoisyPerception:
+        """ "max_recall=0.9,confusion=0.05" -> this perception with those fields replaced. An unknown
+        name, a name given twice or a value that is not a number is a ValueError naming the valid
+        fields; a value out of its range is refused by __post_init__."""
+        valid = self.overridable()
+        types = {f.name: f.type for f in fields(self)}
+        changes: dict[str, float | int] = {}
+        for part in filter(None, (p.strip() for p in (text or "").split(","))):
+            key, eq, value = (x.strip() for x in part.partition("="))
+            if key not in valid:
+                raise ValueError(f"unknown perception parameter {key!r}; the parameters are {', '.join(valid)}")
+            if not eq:
+                raise ValueError(f"perception parameter {key} needs a value: {key}=<number>")
+            if key in changes:
+                raise ValueError(f"perception parameter {key} is given twice")
+            whole = types[key] in (int, "int")
+            try:
+                changes[key] = int(value) if whole else float(value)
+            except ValueError:
+                kind = "a whole number" if whole else "a number"
+                raise ValueError(
+                    f"perception parameter {key} needs {kind}, got {value!r}; the parameters are {', '.join(valid)}"
+                ) from None
+        return replace(self, **changes)
 
     def recall(self, pixels: int) -> float:
         return self.max_recall * (1.0 - math.exp(-pixels / self.size_px)) if self.size_px > 0 else self.max_recall
@@ -123,3 +150,15 @@ def perception_of(name: str, seed: int = 0) -> NoisyPerception | None:
     if name == "noisy":
         return NoisyPerception(seed=seed)
     raise ValueError(f"unknown perception {name!r}; perceptions are {', '.join(PERCEPTIONS)}")
+
+
+def perception_with(name: str, overrides: str = "", seed: int = 0) -> NoisyPerception | None:
+    """The perception by name with some of its parameters replaced ("max_recall=0.9,confusion=0.05",
+    NoisyPerception.with_overrides). Only the noisy perception has parameters: overrides of gt are
+    a ValueError."""
+    base = perception_of(name, seed)
+    if not (overrides or "").strip():
+        return base
+    if base is None:
+        raise ValueError(f"perception {name} has no parameters to override; overrides are of the noisy perception")
+    return base.with_overrides(overrides)

@@ -1,11 +1,70 @@
 """The stack's subcommands: up, down, status, router, supervise, health, config. Each is a
-function (args, config) -> exit code that the CLI dispatches to."""
+function (args, config) -> exit code that the CLI dispatches to; add_commands gives the CLI
+their arguments."""
 
 from __future__ import annotations
 
 import json
 
-from ..common.config import to_dict
+from ..common.config import SERVICE_NAMES, to_dict
+
+
+def add_commands(sub, names=None) -> None:
+    """Adds the stack's subcommands to the CLI's subparsers `sub`: those named, in that order
+    (all when None), each naming its handler "module:function" for the CLI to import."""
+    for name in names or _PARSERS:
+        _PARSERS[name](sub)
+
+
+def _up_parser(sub) -> None:
+    up = sub.add_parser("up", help="start the router and the five services under a supervisor, in the background")
+    up.set_defaults(handler="stack.commands:up")
+
+
+def _down_parser(sub) -> None:
+    down = sub.add_parser("down", help="stop the running stack")
+    down.set_defaults(handler="stack.commands:down")
+
+
+def _status_parser(sub) -> None:
+    st = sub.add_parser("status", help="health, pid, uptime and restarts of each service")
+    st.add_argument("--json", action="store_true", help='print JSON: {"services": [...], ...}')
+    st.set_defaults(handler="stack.commands:status")
+
+
+def _router_parser(sub) -> None:
+    rt = sub.add_parser("router", help="run the Zenoh router in the foreground")
+    rt.set_defaults(handler="stack.commands:router")
+
+
+def _supervise_parser(sub) -> None:
+    sv = sub.add_parser("supervise", help="run the supervisor in the foreground (what `up` starts)")
+    sv.set_defaults(handler="stack.commands:supervise")
+
+
+def _config_parser(sub) -> None:
+    cf = sub.add_parser("config", help="print the effective configuration as JSON")
+    cf.set_defaults(handler="stack.commands:show_config")
+
+
+def _health_parser(sub) -> None:
+    hp = sub.add_parser(
+        "health", help="exit 0 when a service answers SERVING, or the router accepts (container health checks)"
+    )
+    hp.add_argument("service", choices=(*SERVICE_NAMES, "router"))
+    hp.add_argument("--timeout", type=float, default=2.0)
+    hp.set_defaults(handler="stack.commands:health")
+
+
+_PARSERS = {
+    "up": _up_parser,
+    "down": _down_parser,
+    "status": _status_parser,
+    "router": _router_parser,
+    "supervise": _supervise_parser,
+    "config": _config_parser,
+    "health": _health_parser,
+}
 
 
 def router(args, config) -> int:

@@ -10,7 +10,7 @@ import grpc
 import numpy as np
 
 from ..common.bus import camera_key
-from ..common.contracts import ServiceError
+from ..common.contracts import SceneObject, ServiceError
 from ..common.grid import GridFrame
 from ..common.messages import AgentPose, CameraFrame
 from ..common.pb import vision_pb2, vision_pb2_grpc
@@ -128,7 +128,7 @@ class RemoteMap:
                 return np.ones((self.frame.size, self.frame.size), dtype=bool)
             raise
 
-    def inventory(self, on_threshold_m: float = 0.25):
+    def inventory(self, on_threshold_m: float = 0.25) -> list[SceneObject]:
         self._get("explored")
         resp = call(
             "vision",
@@ -137,7 +137,7 @@ class RemoteMap:
             30.0,
             retry_s=self.retry_s,
         )
-        return list(resp.scene.objects)
+        return [SceneObject.from_proto(o) for o in resp.scene.objects]
 
     def reset(self) -> None:
         try:

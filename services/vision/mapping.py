@@ -14,6 +14,7 @@ import torch
 
 from ..common.alfred.confusable import alike
 from ..common.camera import CAMERA_HEIGHT_ABOVE_AGENT_M, MIN_DEPTH_M, Intrinsics, camera_axes
+from ..common.contracts import SceneObject
 from ..common.grid import GridFrame
 
 OBSTACLE, EXPLORED = "obstacle", "explored"
@@ -49,6 +50,9 @@ class MapSpec:
 
 @dataclass(frozen=True)
 class MappedObject:
+    """An instance as the map finds it: a connected region of its class's channel, `cells` of
+    it (what a scene object does not say), and the receptacle it lies in or on."""
+
     id: str
     object_class: str
     x: float
@@ -56,6 +60,9 @@ class MappedObject:
     z: float
     cells: int
     parent_id: str = ""
+
+    def scene_object(self) -> SceneObject:
+        return SceneObject(self.id, self.object_class, float(self.x), float(self.y), float(self.z), self.parent_id)
 
 
 class SemanticMap:
@@ -264,8 +271,8 @@ class MapFeed:
     def confirmed_layer(self, cls: str) -> np.ndarray:
         return self.map.confirmed(cls)
 
-    def inventory(self, on_threshold_m: float = 0.25) -> list[MappedObject]:
-        return self.map.objects(self.receptacles, self.placeable, on_threshold_m)
+    def inventory(self, on_threshold_m: float = 0.25) -> list[SceneObject]:
+        return [o.scene_object() for o in self.map.objects(self.receptacles, self.placeable, on_threshold_m)]
 
 
 CLASS_COLOURS_SEED = 7

@@ -13,9 +13,10 @@ import numpy as np
 
 from ..common.alfred import load_ontology
 from ..common.bus import ROOT, map_key
+from ..common.contracts import Scene
 from ..common.messages import CameraFrame, MapSnapshot
 from ..common.metrics import BUS_DROPPED
-from ..common.pb import common_pb2, vision_pb2, vision_pb2_grpc
+from ..common.pb import vision_pb2, vision_pb2_grpc
 from ..common.rpc import registration
 from ..common.service import ServiceContext, ServiceSpec
 from .frames import BoundedMaps, FrameRejected, check_frame, clean_depth
@@ -109,10 +110,8 @@ class VisionServicer(vision_pb2_grpc.VisionServicer):
         m = self._map(request.key, context)
         with self._lock:
             objs = m.objects(self.receptacles, self.placeable, request.on_threshold_m or 0.25)
-        scene = common_pb2.SceneDescription()
-        for o in objs:
-            scene.objects.add(id=o.id, object_class=o.object_class, x=o.x, y=o.y, z=o.z, parent_id=o.parent_id)
-        return vision_pb2.GetInventoryResponse(scene=scene, step=m.steps)
+        scene = Scene([o.scene_object() for o in objs])
+        return vision_pb2.GetInventoryResponse(scene=scene.to_proto(), step=m.steps)
 
     def Reset(self, request, context):
         with self._lock:

@@ -48,11 +48,11 @@ WORKERS = 4  # the admission limit is WORKERS - 2: two threads stay for health
 
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory):
-    from ..test_stack_episode import learned_domains
+    from ..helpers import learned_domains
 
     ensure_trained_parser()
     tmp = tmp_path_factory.mktemp("burst")
-    domains = learned_domains(tmp)
+    domains = learned_domains()
     path, cfg = write_stack_config(
         tmp,
         alfred_root=str(ALFRED_ROOT),

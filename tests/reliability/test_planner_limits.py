@@ -48,7 +48,7 @@ def _hard(timeout_s: float, backend: str) -> planner_pb2.PlanRequest:
     traj = first_of("pick_cool_then_place_in_recep", lambda t: not t.pddl_params.object_sliced)
     goal = FormalGoal.from_trajectory(traj)
     scene = Oracle(world_of(traj), goal).scene_description()
-    return planner_pb2.PlanRequest(goal=goal.to_proto(), scene=scene, timeout_s=timeout_s, backend=backend)
+    return planner_pb2.PlanRequest(goal=goal.to_proto(), scene=scene.to_proto(), timeout_s=timeout_s, backend=backend)
 
 
 @pytest.mark.parametrize("timeout_s", [math.nan, -1.0, -math.inf])

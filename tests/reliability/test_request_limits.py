@@ -95,7 +95,7 @@ def test_sixteen_maximum_size_requests_at_once_and_health_still_answers(tmp_path
         traj = first_of("pick_cool_then_place_in_recep", lambda t: not t.pddl_params.object_sliced)
         goal = FormalGoal.from_trajectory(traj)
         scene = Oracle(world_of(traj), goal).scene_description()
-        req = planner_pb2.PlanRequest(goal=goal.to_proto(), scene=scene, timeout_s=3.0, backend="inprocess")
+        req = planner_pb2.PlanRequest(goal=goal.to_proto(), scene=scene.to_proto(), timeout_s=3.0, backend="inprocess")
         for i in range(cfg.planner.max_objects - len(scene.objects)):  # the largest scene a request may send
             req.scene.objects.add(id=f"Apple|{i}", object_class="Apple", x=float(i % 40), y=0.0, z=float(i // 40))
 

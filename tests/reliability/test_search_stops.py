@@ -124,7 +124,7 @@ def test_through_the_service_a_cancelled_search_frees_its_slot(tmp_path, measure
     try:
         wait_serving(cfg.planner.target, proc, timeout_s=60)
         goal, scene = _problem("pick_cool_then_place_in_recep", lambda t: not t.pddl_params.object_sliced)
-        req = planner_pb2.PlanRequest(goal=goal.to_proto(), scene=scene, timeout_s=30, backend="inprocess")
+        req = planner_pb2.PlanRequest(goal=goal.to_proto(), scene=scene.to_proto(), timeout_s=30, backend="inprocess")
         with grpc.insecure_channel(cfg.planner.target) as ch:
             stub = planner_pb2_grpc.PlannerStub(ch)
             call = stub.Plan.future(req, timeout=60)
@@ -136,7 +136,9 @@ def test_through_the_service_a_cancelled_search_frees_its_slot(tmp_path, measure
             freed = time.monotonic() - gave_up
             assert freed < 1.0
             measured("a 30 s in-process search whose client cancelled it after 0.5 s", f"slot free {freed:.2f} s later")
-            short = planner_pb2.PlanRequest(goal=goal.to_proto(), scene=scene, timeout_s=1.0, backend="inprocess")
+            short = planner_pb2.PlanRequest(
+                goal=goal.to_proto(), scene=scene.to_proto(), timeout_s=1.0, backend="inprocess"
+            )
             start = time.perf_counter()
             out = stub.Plan(short, timeout=10)
             assert time.perf_counter() - start < 1.5 and out.outcome == planner_pb2.TIMEOUT
@@ -176,7 +178,7 @@ def test_a_planner_stopped_mid_search_leaves_no_solver_behind(tmp_path, measured
     try:
         wait_serving(cfg.planner.target, proc, timeout_s=60)
         goal, scene = _problem("pick_cool_then_place_in_recep", lambda t: not t.pddl_params.object_sliced)
-        req = planner_pb2.PlanRequest(goal=goal.to_proto(), scene=scene, timeout_s=60, backend=backend)
+        req = planner_pb2.PlanRequest(goal=goal.to_proto(), scene=scene.to_proto(), timeout_s=60, backend=backend)
 
         def search() -> None:
             with grpc.insecure_channel(cfg.planner.target) as ch:

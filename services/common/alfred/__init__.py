@@ -5,7 +5,7 @@ from .ids import class_of, format_id, pivot_of
 from .layouts import FloorPlanLayout, load_layout
 from .loader import AlfredFormatError, data_hash, find_trajectories, iter_trajectories, load_trajectory
 from .ontology import Ontology, load_ontology
-from .records import TASK_TYPES, Annotation, HighStep, LowAction, ObjectPose, PddlParams, Scene, Trajectory
+from .records import TASK_TYPES, Annotation, HighStep, LowAction, ObjectPose, PddlParams, Trajectory, TrajectoryScene
 
 __all__ = [
     "TASK_TYPES",
@@ -17,7 +17,7 @@ __all__ = [
     "ObjectPose",
     "Ontology",
     "PddlParams",
-    "Scene",
+    "TrajectoryScene",
     "Trajectory",
     "class_of",
     "data_hash",

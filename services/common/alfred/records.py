@@ -136,7 +136,9 @@ class AgentStart:
 
 
 @dataclass(frozen=True)
-class Scene:
+class TrajectoryScene:
+    """The scene a trajectory starts in, as ALFRED records it (the world's starting state)."""
+
     floor_plan: str
     scene_num: int
     agent_start: AgentStart
@@ -146,7 +148,7 @@ class Scene:
     random_seed: int
 
     @classmethod
-    def parse(cls, d: Any, where: str = "scene") -> Scene:
+    def parse(cls, d: Any, where: str = "scene") -> TrajectoryScene:
         ia = _get(d, "init_action", dict, where)
         w = f"{where}.init_action"
         start = AgentStart(*(_get(ia, k, float, w) for k in ("x", "y", "z", "rotation", "horizon")))
@@ -181,7 +183,7 @@ class Trajectory:
     annotations: tuple[Annotation, ...]
     high_pddl: tuple[HighStep, ...]
     low_actions: tuple[LowAction, ...]
-    scene: Scene
+    scene: TrajectoryScene
     raw: dict = field(repr=False, compare=False, default_factory=dict)
 
     @property
@@ -208,6 +210,6 @@ class Trajectory:
                 LowAction.parse(a, f"plan.low_actions[{i}]")
                 for i, a in enumerate(_get(plan, "low_actions", list, "plan"))
             ),
-            scene=Scene.parse(_get(d, "scene", dict, "")),
+            scene=TrajectoryScene.parse(_get(d, "scene", dict, "")),
             raw=d,
         )

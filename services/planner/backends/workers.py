@@ -18,6 +18,7 @@ import time
 from collections import OrderedDict
 
 from . import ERROR, TIMEOUT, SearchResult
+from .search import search_tasks
 
 GRACE_S = 0.2  # past its deadline, a worker gets this long to report before it is killed
 # a worker that cannot answer a ping in this long is hung (one that died answers at once: its
@@ -39,7 +40,7 @@ def context():
         if _CONTEXT is None:
             ctx = multiprocessing.get_context("forkserver")
             ctx.set_forkserver_preload(
-                ["htnlift.planner.hddl", "htnlift.planner.backends.inprocess", "unified_planning.io"]
+                ["htnlift.planner.hddl", "htnlift.planner.backends.search", "unified_planning.io"]
             )
             _CONTEXT = ctx
         return _CONTEXT
@@ -62,8 +63,6 @@ def _serve(conn, parent_pid: int) -> None:
     """The worker's loop: ("domain", key, compiled) and ("search", key, objects, init, goals,
     tasks, timeout_s) in, a SearchResult out for each search. The parent is trusted (it made
     this process); what it sends was validated before."""
-    from .inprocess import search_tasks
-
     os.setpgid(0, 0)  # a group of its own: killed as one
     threading.Thread(target=_watch_parent, args=(parent_pid,), daemon=True).start()
     domains: OrderedDict[str, object] = OrderedDict()
