@@ -14,7 +14,7 @@ help:
 	@echo "make down    stop them"
 	@echo "make status  health, pid, uptime and restarts of each service"
 	@echo "make lint    ruff (lint and format) and the type check of the shared core and its contracts"
-	@echo "make test    lint, then the test suite (pytest)"
+	@echo "make test    lint, then the test suite (pytest on $(TEST_WORKERS) cores)"
 	@echo "make vllm    $(VLLM_VENV): htnlift with vLLM's CPU build (the llm service's vllm backend)"
 	@echo "make test-vllm    the vLLM backend's tests, in $(VLLM_VENV)"
 	@echo "make monitoring   Debian's prometheus and promtool (the monitoring tests use them; as root)"
@@ -101,12 +101,15 @@ test-compose: setup
 	REPORT=docs/deploy.md PYTHON=$(BIN)/python bash deploy/test-compose.sh
 
 lint: setup
-	$(BIN)/ruff check services tests setup.py
-	$(BIN)/ruff format --check services tests setup.py
+	$(BIN)/ruff check services tests examples setup.py
+	$(BIN)/ruff format --check services tests examples setup.py
 	$(BIN)/mypy services/common
 
+# The suite on both cores (pytest-xdist); what its tests share is trained once first (tests/warm.py).
+TEST_WORKERS ?= 2
 test: setup lint
-	$(BIN)/python -m pytest -q --durations=20
+	$(BIN)/python -m tests.warm
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadgroup --durations=15
 
 clean:
 	-$(BIN)/htnlift down

@@ -229,6 +229,9 @@ engine $engine, compose $composer; base image \`$base\`.
 | --- | ---: |
 ${sizes}
 EOF
+  "$python" -m htnlift.evaluation.reports "$REPORT" --area "deploy: the containers" \
+    --result "router, five services and Prometheus healthy ${healthy_s} s after compose up; a crashed planner back in ${recovered_s} s" \
+    --split "$episodes valid_seen episodes through the containerized controller"
   say "wrote $REPORT"
 fi
 say "passed (healthy in ${healthy_s} s)"

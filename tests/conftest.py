@@ -41,6 +41,22 @@ def measured(request):
     return record
 
 
+def pytest_configure(config):
+    # pytest-xdist registers it; a venv without xdist (make test-vllm's) runs the same marks serially
+    config.addinivalue_line("markers", "xdist_group(name): run these tests on one pytest-xdist worker")
+
+
+def pytest_collection_modifyitems(config, items):
+    """On both cores (pytest-xdist, --dist loadgroup), the tests of a module that share a
+    module-scoped fixture (a stack of services, a trained model) run on one worker, so it is set
+    up once; every other test goes to whichever worker is free."""
+    for item in items:
+        info = getattr(item, "_fixtureinfo", None)
+        defs = info.name2fixturedefs.values() if info is not None else ()
+        if any(d[-1].scope == "module" for d in defs if d):
+            item.add_marker(pytest.mark.xdist_group(item.module.__name__))
+
+
 @pytest.hookimpl(hookwrapper=True)
 def pytest_runtest_makereport(item, call):
     outcome = yield

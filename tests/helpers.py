@@ -167,7 +167,9 @@ def learned_domains() -> Path:
         except DomainStoreError:
             pass
         cfg = load_config(None, env={})
-        learn(cfg.training_split.directory, DEFAULT_DOMAINS, cfg.alfred_path, PROJECT_CACHE, LearnOptions(progress=False))
+        learn(
+            cfg.training_split.directory, DEFAULT_DOMAINS, cfg.alfred_path, PROJECT_CACHE, LearnOptions(progress=False)
+        )
     return DEFAULT_DOMAINS
 
 

@@ -18,6 +18,7 @@ from htnlift.sim.knowledge import learn_train_knowledge
 
 from .alfred import ALFRED_ROOT, VALID_SEEN, needs_alfred
 from .helpers import PROJECT_CACHE, run_cli
+from .warm import HOLDOUT
 
 pytestmark = [needs_alfred, pytest.mark.timeout(1200)]
 TRAIN = TrainingSplit.of(ALFRED_ROOT).directory
@@ -58,14 +59,14 @@ def test_nothing_learned_without_a_floor_plan_saw_it():
 
 
 def test_holdout_eval_runs_only_held_out_floor_plans_with_what_was_learned_without_them(tmp_path):
-    """The same holdout as docs/eval-holdout (10 floor plans, seed 0), so its parser and domains
-    are learned once per cache."""
+    """The tests' holdout (tests/warm.py trains what it needs once per cache)."""
+    n, seed = HOLDOUT
     out = tmp_path / "summary.json"
-    p = run_cli(["eval", "--holdout-floorplans", "10", "--seed", "0", "--limit", "3"] + ["--json", str(out)], 1100)
+    p = run_cli(["eval", "--holdout-floorplans", str(n), "--seed", str(seed), "--limit", "3", "--json", str(out)], 1100)
     assert p.returncode == 0, p.stderr[-3000:]
     summary = json.loads(out.read_text())
-    held = floor_plans_to_hold_out(TRAIN, 10, 0)
-    assert summary["holdout"] == {"floor_plans": list(held), "seed": 0}
+    held = floor_plans_to_hold_out(TRAIN, n, seed)
+    assert summary["holdout"] == {"floor_plans": list(held), "seed": seed}
     assert summary["episodes"] == 3
     plans = Counter(load_trajectory(e["trajectory"]).floor_plan for e in summary["episodes_detail"])
     assert set(plans) <= set(held)

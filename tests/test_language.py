@@ -195,6 +195,18 @@ def test_another_engines_cut_off_answer_is_finished_as_ours_would_be():
 # The dissertation's post-processing (section 4.5) ------------------------------------------------
 
 
+def test_the_schema_another_engine_enforces_is_the_automatons_language():
+    """vLLM enforces the strict schema itself: every integer it may write, the automaton accepts
+    (a 13-digit count once passed vLLM's grammar and failed the automaton's check)."""
+    schema = {"type": "object", "properties": {"count": {"type": "integer"}, "name": {"type": "string"}}}
+    strict = constrained.strict_schema(schema)
+    bound = strict["properties"]["count"]["maximum"]
+    assert strict["properties"]["count"]["minimum"] == -bound and strict["required"] == ["count", "name"]
+    node = compile_schema(schema)
+    assert accepts(node, f'{{"count":{bound},"name":"a"}}') and accepts(node, f'{{"count":{-bound},"name":"a"}}')
+    assert not accepts(node, f'{{"count":{bound * 10 + 9},"name":"a"}}')
+
+
 def test_formalize_and_parameterize_the_dissertation_examples():
     classes = frozenset({"Spatula", "SinkBasin", "Knife", "Book", "Cabinet", "Dresser", "ToiletPaper", "Floor"})
     template = {"Action": "place", "Object": "spatula", "Into": "the sink"}
@@ -320,10 +332,11 @@ def _small_train(n: int = 400):
     return ex
 
 
-@pytest.mark.timeout(900)  # two trainings: about a minute alone, five times that beside other work
+@pytest.mark.timeout(900)
 @pytest.mark.parametrize("finetune", [False, True], ids=["encoder heads", "fine-tuned encoder"])
 def test_learned_parser_training_is_reproducible_from_a_seed(finetune):
-    ex = _small_train(150)
+    # three trainings; a fine-tuning's cost grows with its sentences, its reproducibility does not
+    ex = _small_train(40 if finetune else 150)
     a = learned.train_learned_parser(None, seed=3, examples=ex, finetune_encoder=finetune)
     b = learned.train_learned_parser(None, seed=3, examples=ex, finetune_encoder=finetune)
     assert a.goal_encoder is not None and a.goal_encoder.finetuned == finetune  # the encoder is reproduced too

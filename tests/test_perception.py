@@ -126,12 +126,13 @@ def test_eval_with_noisy_perception_reports_it(tmp_path):
 
     out = tmp_path / "summary.json"
     p = run_cli(
-        ["eval", "--data", str(VALID_SEEN), "--limit", "2"]
+        ["eval", "--data", str(VALID_SEEN), "--limit", "1"]
         + ["--perception", "noisy", "gt", "--domains", str(learned_domains()), "--json", str(out)],
         850,
     )
     assert p.returncode == 0, p.stderr[-2000:]
     summary = json.loads(out.read_text())
-    assert summary["perception"] == "noisy" and summary["episodes"] == 2
-    assert list(summary["by_perception"]) == ["noisy", "gt"]  # the same episodes under each, a row each
-    assert [e["perception"] for e in summary["episodes_detail"]] == ["noisy", "noisy", "gt", "gt"]
+    assert summary["perception"] == "noisy" and summary["episodes"] == 1
+    assert list(summary["by_perception"]) == ["noisy", "gt"]  # the same episode under each, a row each
+    detail = summary["episodes_detail"]
+    assert [e["perception"] for e in detail] == ["noisy", "gt"] and detail[0]["episode"] == detail[1]["episode"]

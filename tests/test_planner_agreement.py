@@ -9,25 +9,23 @@ import pytest
 from htnlift.common.alfred import TASK_TYPES, load_ontology
 from htnlift.common.goal import FormalGoal
 from htnlift.evaluation.plans import execute_by_teleport
-from htnlift.learner.pipeline import LearnOptions, learn
 from htnlift.planner.backends.aries import AriesBackend
 from htnlift.planner.backends.inprocess import InProcessBackend
 from htnlift.planner.domains import DomainRegistry
 from htnlift.planner.engine import PlannerEngine
 from htnlift.sim.oracle import Oracle
 
-from .alfred import ALFRED_ROOT, CACHE, needs_alfred, valid_seen, world_of
+from .alfred import ALFRED_ROOT, needs_alfred, valid_seen, world_of
+from .helpers import learned_domains
 
 pytestmark = needs_alfred
 
 
 @pytest.fixture(scope="module")
-def engine(tmp_path_factory):
-    out = tmp_path_factory.mktemp("learned")
-    learn(ALFRED_ROOT / "json_2.1.0" / "train", out, ALFRED_ROOT, CACHE, LearnOptions(progress=False))
+def engine():
     ont = load_ontology(ALFRED_ROOT)
     reg = DomainRegistry(ont)
-    reg.load(out)
+    reg.load(learned_domains())  # the full train split's (tests/warm.py learns them once)
     eng = PlannerEngine(
         ont,
         reg,

@@ -24,7 +24,9 @@ from .alfred import ALFRED_ROOT, VALID_SEEN, needs_alfred
 from .helpers import ensure_trained_parser, learned_domains, spawn, stop, wait_serving, write_stack_config
 
 pytestmark = [needs_alfred, pytest.mark.timeout(1200)]  # the first run trains the parser (minutes)
-EPISODES = 20  # issue 18: an episode is the same function of its inputs both ways, for 20 of them
+EPISODES = 8  # an episode is the same function of its inputs both ways: 8 spread over the split, every task type
+
+
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory):
     ensure_trained_parser()

@@ -18,6 +18,7 @@ from htnlift.sim.oracle import Oracle
 
 from .alfred import ALFRED_ROOT, first_of, knowledge, needs_alfred, world_of
 from .helpers import run_cli
+from .warm import HOLDOUT
 
 pytestmark = [needs_alfred, pytest.mark.timeout(1200)]
 
@@ -122,12 +123,13 @@ def test_a_knife_goes_where_the_demonstrations_put_it(tmp_path):
 
 def test_plan_eval_on_the_holdout_reports_success_by_start_state(tmp_path):
     out = tmp_path / "plans.json"
-    args = ["plan-eval", "--holdout-floorplans", "10", "--seed", "0", "--limit", "6", "--start-states"]
+    n, seed = HOLDOUT  # the tests' holdout: its domains are learned once per cache (tests/warm.py)
+    args = ["plan-eval", "--holdout-floorplans", str(n), "--seed", str(seed), "--limit", "6", "--start-states"]
     p = run_cli(args + ["--json", str(out)], 1100)
     assert p.returncode == 0, p.stderr[-3000:]
     report = json.loads(out.read_text())
-    held = floor_plans_to_hold_out(TrainingSplit.of(ALFRED_ROOT).directory, 10, 0)
-    assert report["holdout"] == {"floor_plans": sorted(held), "seed": 0}
+    held = floor_plans_to_hold_out(TrainingSplit.of(ALFRED_ROOT).directory, n, seed)
+    assert report["holdout"] == {"floor_plans": sorted(held), "seed": seed}
     states = report["start_states"]
     assert states["recorded"]["episodes"] == report["episodes"] == 6
     assert set(states) <= {"recorded", *START_STATES} and len(states) >= 3

@@ -120,6 +120,9 @@ class LlmConfig(ServiceConfig):
     max_tokens_cap: int = 512  # the most a Generate call may ask for
     request_timeout_s: float = 120.0
     openai_port: int = 0  # serve an OpenAI-compatible HTTP API on this port (0 = off)
+    # vllm backend: compile the model (torch.compile, and CUDA graphs on a GPU). auto: on a GPU only;
+    # on the CPU build it made generation no faster and the engine's start 2.5 to 3 minutes slower
+    vllm_compile: str = "auto"  # auto | on | off
 
 
 @dataclass

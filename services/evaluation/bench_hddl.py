@@ -19,6 +19,7 @@ from ..planner import hddl
 from ..planner.backends.aries import AriesBackend
 from ..planner.backends.inprocess import InProcessBackend
 from ..planner.backends.panda import ENGINE_ARGS, PandaBackend, find_panda
+from .reports import Headline, publish
 
 COMMAND = "htnlift bench hddl"
 OVERRUN_S = 0.5
@@ -176,8 +177,15 @@ def write_report(report: dict, out: Path) -> None:
         for (dom, b), n in sorted(Counter((r["domain"], r["backend"]) for r in unsupported).items()):
             why = next(r["reason"] for r in unsupported if r["domain"] == dom and r["backend"] == b)
             lines.append(f"- {dom}, {b} ({n}): {why[:200]}")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text("\n".join(lines) + "\n")
+    verified = {b: sum(bool(r["verified"]) for r in runs if r["backend"] == b) for b in backends}
+    rejected = sum(r["verified"] is False for r in runs)
+    headline = Headline(
+        "planner: any HDDL problem",
+        ", ".join(f"{b} {n}/{report['problems']}" for b, n in verified.items())
+        + f" verified plans within {report['timeout_s']:g} s; {rejected} returned plans rejected by PANDA's verifier",
+        f"IPC 2020 total-order domains ({len(report['domains'])} domains, {report['per_domain']} problems each)",
+    )
+    publish(out, lines, [headline], verified=verified, problems=report["problems"], timeout_s=report["timeout_s"])
 
 
 def bench_hddl(ipc_dir: Path, out: Path, per_domain: int = 5, timeout_s: float = 10.0) -> dict:

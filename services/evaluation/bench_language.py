@@ -11,6 +11,7 @@ from pathlib import Path
 from ..common.pb import llm_pb2
 from ..llm.engine import LanguageEngine
 from .parses import parse_eval
+from .reports import Headline, publish
 
 COMMAND = "htnlift bench language"
 LLM_SAMPLE = 60
@@ -197,7 +198,13 @@ def bench_language(config, out: Path, llm_sample: int = LLM_SAMPLE) -> dict:
     lines = _intro(config, results["learned goal+steps"], took, trained_s)
     lines += _tables(results, llm_sample)
     lines += _details(results, speed, engine.backend_name)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text("\n".join(lines))
+    main, diss = results["learned goal+steps"], results["sample: dissertation goal"]
+    headline = Headline(
+        "language: instruction to formal goal",
+        f"{main['exact_match']:.1%} exact match (all six fields) with the learned parser; the dissertation's "
+        f"pipeline {diss['exact_match']:.1%} on a sample of {diss['annotations']}",
+        f"valid_seen ({main['annotations']} annotations)",
+    )
+    publish(out, lines, [headline], exact_match={k: r["exact_match"] for k, r in results.items()})
     (out.with_suffix(".json")).write_text(json.dumps(results, indent=2))
     return results

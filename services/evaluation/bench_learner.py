@@ -7,7 +7,6 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-import cv2
 import numpy as np
 from sklearn.decomposition import TruncatedSVD
 from sklearn.metrics import silhouette_score
@@ -17,9 +16,9 @@ from ..learner import cluster as clu
 from ..learner.pipeline import LearnOptions, Stages, construct_all, learn
 from ..learner.sentences import VARIATIONS, sentence
 from ..sim.knowledge import load_split
+from .reports import Headline, publish
 
 COMMAND = "htnlift bench learner --out docs/learner.md"
-COLORS = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75), (227, 119, 194)]
 
 
 def _row(name: str, s: clu.ClusterScores) -> str:
@@ -35,31 +34,36 @@ HEADER = [
 ]
 
 
-def projection_png(X: np.ndarray, truth: list[str], path: Path, n: int = 4000, seed: int = 0) -> None:
+def projection_png(
+    X: np.ndarray,
+    truth: list[str],
+    path: Path,
+    title: str = "methods (relevant sentences, TF-IDF), 2-D SVD, by true task type",
+    n: int = 4000,
+    seed: int = 0,
+) -> None:
+    """A sample of the methods projected to two dimensions (truncated SVD), coloured by their true task type."""
+    import matplotlib
+
+    matplotlib.use("Agg")  # files only: no display
+    import matplotlib.pyplot as plt
+
     rng = np.random.default_rng(seed)
     idx = rng.choice(len(truth), size=min(n, len(truth)), replace=False)
     P = TruncatedSVD(2, random_state=seed).fit_transform(X[idx])
     P = P + rng.normal(scale=0.01, size=P.shape)  # many methods share a point: jitter to show them
-    W, H, m = 1000, 700, 40
-    lo, hi = P.min(0), P.max(0)
-    img = np.full((H, W, 3), 255, np.uint8)
-    xy = ((P - lo) / np.maximum(hi - lo, 1e-9) * [W - 2 * m - 300, H - 2 * m] + m).astype(int)
-    for (x, y), i in zip(xy, idx):
-        cv2.circle(img, (int(x), int(H - y)), 3, COLORS[TASK_TYPES.index(truth[i])][::-1], -1)
+    fig, ax = plt.subplots(figsize=(9, 6))
+    cmap = plt.get_cmap("tab10")
     for k, t in enumerate(TASK_TYPES):
-        cv2.circle(img, (W - 285, 40 + 22 * k), 6, COLORS[k][::-1], -1)
-        cv2.putText(img, t, (W - 273, 45 + 22 * k), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
-    cv2.putText(
-        img,
-        "methods (relevant sentences, TF-IDF), 2-D SVD, by true task type",
-        (m, 25),
-        cv2.FONT_HERSHEY_SIMPLEX,
-        0.5,
-        (0, 0, 0),
-        1,
-        cv2.LINE_AA,
-    )
-    cv2.imwrite(str(path), img)
+        sel = [j for j, i in enumerate(idx) if truth[i] == t]
+        ax.scatter(P[sel, 0], P[sel, 1], s=6, color=cmap(k), label=t.replace("_", " "), alpha=0.7, linewidths=0)
+    ax.set_title(title, fontsize=10)
+    ax.set_xticks([])
+    ax.set_yticks([])
+    ax.legend(loc="center left", bbox_to_anchor=(1.0, 0.5), fontsize=8, markerscale=2, frameon=False)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
 
 
 def solve_train_problems(version, config, per_type: int = 50) -> dict:
@@ -306,5 +310,13 @@ def bench_learner(config, out: Path) -> None:
     png = out.parent / "learner-clusters.png"
     projection_png(enc.X("relevant", "tfidf"), truth, png)
     lines += _train_problems_lines(version, config, png.name)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text("\n".join(lines).replace("{took}", f"{time.time() - t0:.0f}"))
+    c = summary["clustering"]
+    headline = Headline(
+        "learner: clustering and generalization",
+        f"clusters recover the task types at purity {c['purity']:.3f}, ARI {c['ari']:.3f}; "
+        f"{summary['recipes']} recipes and {summary['common_methods']} common methods in "
+        f"{len(summary['domains'])} domains",
+        f"train ({len(trajs)} demonstrations, {len(methods)} methods)",
+    )
+    took = f"{time.time() - t0:.0f}"
+    publish(out, [line.replace("{took}", took) for line in lines], [headline], clustering=c)

@@ -19,6 +19,7 @@ from ..llm.engine import LanguageEngine
 from ..llm.parsers import template_messages
 from .bench_language import HEADER, _row
 from .parses import parse_eval
+from .reports import Headline, publish
 
 COMMAND = "htnlift bench llm"  # run it from the venv that has vLLM: .venv-vllm/bin/htnlift (make vllm)
 CONCURRENCY = (1, 4, 16)
@@ -140,7 +141,13 @@ def bench_llm(config, out: Path) -> dict:
         "",
         *learner_lines,
     ]
-    out.write_text("\n".join(lines))
+    headline = Headline(
+        "llm serving: vLLM against transformers",
+        f"vLLM {ratio:.1f}x the transformers backend's tokens/s at 16 requests in flight; the dissertation's "
+        f"template pipeline {pipeline['exact_match']:.1%} exact match with SmolLM2-135M",
+        f"valid_seen's goal sentences ({pipeline['annotations']} annotations)",
+    )
+    publish(out, lines, [headline], vllm_over_transformers=ratio, pipeline_exact_match=pipeline["exact_match"])
     return {"throughput": rows, "pipeline": pipeline, "learned": learned, "loaded_s": loaded, "learner": learner}
 
 

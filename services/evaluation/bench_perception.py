@@ -17,6 +17,7 @@ from ..sim.agent import AgentInterface
 from ..sim.knowledge import KnowledgeBase
 from ..sim.perception import SPLIT_ID_OFFSET, NoisyPerception
 from ..sim.world import World
+from .reports import publish
 
 COMMAND = "htnlift bench perception"
 TRAJECTORIES = 40  # evenly spread over the train split
@@ -125,8 +126,8 @@ def bench_perception(config, out: Path) -> dict:
                 f"| {DEPTH_BINS[k]:.0f} to {DEPTH_BINS[k + 1]:.0f} | {pix[k]} | {np.median(e):.3f} | "
                 f"{np.percentile(e, 90):.3f} | {miss[k] / pix[k]:.1%} |"
             )
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text("\n".join(lines) + "\n")
+    # a model's parameters, not a result: no line of the README's results table
+    publish(out, lines, [], frames=frames, parameters={f.name: getattr(p, f.name) for f in fields(NoisyPerception)})
     return {"frames": frames, "seconds": took}
 
 

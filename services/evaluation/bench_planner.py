@@ -24,6 +24,7 @@ from ..sim.knowledge import load_split
 from ..sim.oracle import Oracle
 from ..sim.world import World
 from .plans import plan_eval
+from .reports import Headline, publish
 
 COMMAND = "htnlift bench planner --domains DIR --out docs/planner.md"
 _RECIPE = re.compile(r"  \(:method (recipe\d+)\n(?:    .*\n)*?    :ordered-subtasks \(and .*\)\)\n")
@@ -246,5 +247,19 @@ def bench_planner(config, domains: Path, out: Path) -> None:
             f"{r['p50'] * 1000:.1f} ms | {r['p99'] * 1000:.1f} ms | {r['max'] * 1000:.0f} ms | {r['plans']}/{r['problems']} |"
         )
     lines.append("")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text("\n".join(lines))
+    ip = reports["inprocess"]
+    others = "; ".join(f"{b} {r['success_rate']:.1%}" for b, r in reports.items() if b != "inprocess")
+    headline = Headline(
+        "planner: learned domains from the true scene",
+        f"{ip['success_rate']:.1%} of plans executed to success in-process, search p99 "
+        f"{ip['search_seconds']['p99'] * 1000:.0f} ms; {others}",
+        f"valid_seen ({ip['episodes']} trajectories)",
+    )
+    publish(
+        out,
+        lines,
+        [headline],
+        success_rate={b: r["success_rate"] for b, r in reports.items()},
+        search_p99_s={b: r["search_seconds"]["p99"] for b, r in reports.items()},
+        domains_version=ip["domains_version"],
+    )

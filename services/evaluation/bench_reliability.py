@@ -13,6 +13,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from .reports import Headline, publish
+
 COMMAND = "htnlift bench reliability --out docs/reliability.md"
 # the reliability suite, and the reliability cases that live beside the tests of their service
 TESTS = [
@@ -56,8 +58,14 @@ def bench_reliability(out: Path) -> dict:
             raise RuntimeError("the reliability suite ran no tests; no report written")
     data["seconds"] = time.perf_counter() - start
     data["exit"] = proc.returncode
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(render(data))
+    outcomes = data["outcomes"]
+    passed = sum(o == "passed" for o in outcomes.values())
+    headline = Headline(
+        "reliability: hostile input, faults and load",
+        f"{len(data['figures'])} cases measured against real processes; {passed} of {len(outcomes)} tests pass",
+        "the services on 127.0.0.1 with real planners and ALFRED data",
+    )
+    publish(out, render(data).splitlines(), [headline], cases=len(data["figures"]), tests=len(outcomes), passed=passed)
     return data
 
 

@@ -16,6 +16,7 @@ from ..common.rpc import channel
 from ..controller.scoring import remote_episode
 from ..sim.knowledge import load_split
 from .episodes import episodes_of
+from .reports import Headline, publish
 
 COMMAND = "htnlift up && htnlift bench soak --data ../shared/alfred/json_2.1.0/valid_seen --episodes 500"
 
@@ -67,9 +68,21 @@ def bench_soak(config: Config, data: Path, episodes: int, out: Path, every: int 
                 "pids_unchanged": _service_pids(config) == pids,
                 "samples": samples,
             }
-            out.parent.mkdir(parents=True, exist_ok=True)
-            out.write_text(render(result, list(pids)))  # after every sample: a stopped soak keeps its figures
+            # after every sample: a stopped soak keeps its figures
+            publish(out, render(result, list(pids)).splitlines(), [_headline(result, list(pids))], **result)
     return result
+
+
+def _headline(r: dict, names: list[str]) -> Headline:
+    first, last = r["samples"][0], r["samples"][-1]
+    growth = max(last[n][0] - first[n][0] for n in names) if names else 0.0
+    return Headline(
+        "soak: episodes through the running stack",
+        f"{r['episodes']} episodes, {len(r['errors'])} call errors, services "
+        + ("never restarted" if r["pids_unchanged"] else "RESTARTED")
+        + f"; the largest RSS growth {growth:.0f} MB",
+        "valid_seen's annotations in turn, through `htnlift up`",
+    )
 
 
 def render(r: dict, names: list[str]) -> str:

@@ -12,6 +12,7 @@ from pathlib import Path
 from .bench_world import _machine
 from .episode_tools import prepare_holdout
 from .plans import plan_eval
+from .reports import Headline, publish
 from .start_states import RECORDED, START_STATES
 
 COMMAND = "htnlift bench start-states"
@@ -78,6 +79,14 @@ def bench_start_states(config, out: Path, timeout_s: float | None = None) -> dic
     for name in [RECORDED, *START_STATES]:
         for cause, n in list(states.get(name, {}).get("causes", {}).items())[:6]:
             lines.append(f"| `{name}` | {cause.replace('|', '/')} | {n} |")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text("\n".join(lines) + "\n")
+    others = [n for n in START_STATES if n in states]
+    worst = min(others, key=lambda n: states[n]["success_rate"]) if others else RECORDED
+    headline = Headline(
+        "planner: every start state",
+        f"recorded starts {states[RECORDED]['success_rate']:.1%} planned and executed to success; "
+        f"{len(others)} start states no demonstration recorded at least {states[worst]['success_rate']:.1%} "
+        f"(the lowest: {worst})",
+        f"train's {HOLDOUT} held-out floor plans (seed {SEED}), {states[RECORDED]['episodes']} trajectories",
+    )
+    publish(out, lines, [headline], success_rate={n: s["success_rate"] for n, s in states.items()})
     return report

@@ -15,6 +15,7 @@ from ..sim.knowledge import load_split
 from ..sim.render import Renderer
 from ..sim.world import World
 from ..vision.mapping import MapSpec, SemanticMap
+from .reports import Headline, publish
 
 COMMAND = "htnlift bench vision --out docs/vision.md"
 RANDOM_SAMPLE = 60  # random exploration is a baseline; its runs take the full budget, so a sample
@@ -29,7 +30,7 @@ def _map_row(label: str, r: dict) -> str:
     )
 
 
-def map_accuracy(config, data: Path) -> list[str]:
+def map_accuracy(config, data: Path) -> tuple[list[str], dict]:
     from .maps import map_eval
 
     runs = {
@@ -87,7 +88,7 @@ def map_accuracy(config, data: Path) -> list[str]:
     ]
     lines += [f"| {c} | {n} |" for c, n in results["frontier, ground truth"]["most_missed"].items()]
     lines.append("")
-    return lines
+    return lines, results
 
 
 def bench_vision(config, out: Path, episodes: int = 20) -> dict:
@@ -134,7 +135,20 @@ def bench_vision(config, out: Path, episodes: int = 20) -> dict:
         "Target: at most 30 ms at the median.",
         "",
     ]
-    lines += map_accuracy(config, data)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text("\n".join(lines))
+    accuracy, maps = map_accuracy(config, data)
+    gt, noisy = maps["frontier, ground truth"], maps["frontier, noisy perception"]
+    headline = Headline(
+        "vision: semantic map after exploring",
+        f"goal object and receptacle located {gt['targets_located_rate']:.1%} (noisy perception "
+        f"{noisy['targets_located_rate']:.1%}); a frame update {result['p50_ms']:.1f} ms at the median",
+        f"valid_seen ({gt['episodes']} episodes, 300 steps of frontier exploration)",
+    )
+    publish(
+        out,
+        lines + accuracy,
+        [headline],
+        frame_ms_p50=result["p50_ms"],
+        located={k: r["targets_located_rate"] for k, r in maps.items()},
+        found={k: r["targets_found_rate"] for k, r in maps.items()},
+    )
     return result

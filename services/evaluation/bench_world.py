@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 
 from .replay import replay
+from .reports import Headline, publish
 
 COMMAND = "htnlift bench world --out docs/world.md"
 
@@ -99,6 +100,21 @@ def bench_world(
         "Targets: 2,000 steps/s without rendering, 50 frames/s with it.",
         "",
     ]
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text("\n".join(lines))
+    headlines = [
+        Headline(
+            "world: expert demonstrations replayed",
+            f"{vs['success_rate']:.1%} reach their goal (train sample {tr['success_rate']:.1%}); "
+            f"{tr['steps_per_second']:,.0f} steps/s, {rend['steps_per_second']:,.0f} rendered frames/s",
+            f"valid_seen (all {vs['episodes']}), train (a sample of {tr['episodes']})",
+        )
+    ]
+    publish(
+        out,
+        lines,
+        headlines,
+        valid_seen_success=vs["success_rate"],
+        train_success=tr["success_rate"],
+        steps_per_second=tr["steps_per_second"],
+        frames_per_second=rend["steps_per_second"],
+    )
     return {"valid_seen": vs, "train_sample": tr, "render": rend}

@@ -199,7 +199,7 @@ def _bench_parser(sub) -> None:
         "target",
         choices=[
             *("world", "planner", "learner", "vision", "language", "language-selection", "hddl"),
-            *("reliability", "soak", "llm", "perception", "start-states"),
+            *("reliability", "soak", "llm", "perception", "start-states", "results"),
         ],
         help="world: expert replay and simulator speed; planner: plan-eval and scaling; "
         "soak: --episodes N through the running stack (htnlift up first), memory and file descriptors sampled; "
@@ -211,7 +211,9 @@ def _bench_parser(sub) -> None:
         "with vLLM: make vllm); "
         "language-selection: the learned parser's parts, measured on held-out parts of the train split; "
         "perception: the noisy perception's parameters and what it does to frames; "
-        "start-states: plan-eval on the floor-plan holdout from start states no demonstration recorded",
+        "start-states: plan-eval on the floor-plan holdout from start states no demonstration recorded; "
+        "results: the README's results table from every report's summary (--check: exit 1 when the README "
+        "differs from it, and list the reports whose measured code changed since they were generated)",
     )
     bp.add_argument("--domains", default="", help="planner: the learned domains (default: planner.domains)")
     bp.add_argument("--out", help="the Markdown report (default docs/<target>.md)")
@@ -220,6 +222,10 @@ def _bench_parser(sub) -> None:
     bp.add_argument("--timeout", type=float, default=10.0, help="hddl: the hard timeout of every search (default 10)")
     bp.add_argument("--episodes", type=int, default=500, help="soak: how many episodes (default 500)")
     bp.add_argument("--data", default="", help="soak: the trajectories to cycle through (required for soak)")
+    bp.add_argument("--check", action="store_true", help="results: check the README's table, write nothing")
+    bp.add_argument(
+        "--readme", default="README.md", help="results: the README whose table to write (default README.md)"
+    )
     bp.set_defaults(handler="evaluation.commands:bench")
 
 
@@ -349,7 +355,27 @@ def topdown(args, config) -> int:
     return 0
 
 
+def results(args) -> int:
+    from .reports import stale_reports, update_readme
+
+    readme = Path(args.readme)
+    if not readme.is_file():
+        raise FileNotFoundError(f"no README at {readme} (run from the checkout, or give --readme)")
+    docs = readme.parent / "docs"
+    for line in stale_reports(docs, readme.parent):
+        print(f"stale: {line}")
+    if args.check:
+        current = update_readme(readme, docs, check=True)
+        print(f"{readme}: results table {'matches the reports' if current else 'differs from the reports'}")
+        return 0 if current else 1
+    update_readme(readme, docs)
+    print(f"wrote the results table of {readme}")
+    return 0
+
+
 def bench(args, config) -> int:
+    if args.target == "results":
+        return results(args)
     out = Path(args.out) if args.out else Path("docs") / f"{args.target}.md"
     if args.target == "world":
         from .bench_world import bench_world

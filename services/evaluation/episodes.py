@@ -14,6 +14,7 @@ from dataclasses import asdict
 from pathlib import Path
 
 from ..controller.scoring import EpisodeReport
+from .reports import Headline, publish
 
 STAGES = ("language", "vision", "planning", "control", "none")
 CAUSES_SHOWN = 6  # per stage in report.md; summary.json has them all
@@ -104,7 +105,6 @@ def write_report(report_dir: Path, summary: dict, reports: list[EpisodeReport], 
     with (report_dir / "episodes.jsonl").open("w") as fh:
         for r in reports:
             fh.write(json.dumps(asdict(r)) + "\n")
-    (report_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     rows = summary.get("by_perception") or {summary.get("perception", "gt"): summary}
     names = list(rows)
     first = rows[names[0]]
@@ -177,33 +177,50 @@ def write_report(report_dir: Path, summary: dict, reports: list[EpisodeReport], 
                 lines += [f"| {st} | {c.replace('|', '/')} | {n} |" for c, n in list(counted.items())[:CAUSES_SHOWN]]
     lines += [
         "",
-        f"![by task type, {names[0]} perception](by_task_type.png)",
+        "![task success and goal conditions by task type, every perception](by_task_type.png)",
         "",
         "Per-episode logs: `episodes.jsonl`.",
         "",
     ]
-    (report_dir / "report.md").write_text("\n".join(lines))
-    _bars(first, report_dir / "by_task_type.png")
+    rates = " / ".join(f"{rows[p]['success_rate']:.1%} {p}" for p in names)
+    plw = " / ".join(f"{rows[p]['plw_success_rate']:.1%}" for p in names)
+    headline = Headline(
+        "episodes: instruction to scored outcome",
+        f"task success {rates} perception (path-length weighted {plw})",
+        f"{label} ({first['episodes']} episodes)",
+    )
+    publish(report_dir / "report.md", lines, [headline], **summary)
+    _bars(rows, report_dir / "by_task_type.png")
 
 
-def _bars(summary: dict, path: Path) -> None:
-    import cv2
+def _bars(rows: dict[str, dict], path: Path) -> None:
+    """Task success (solid) and goal conditions (light) by task type, a bar of each per perception."""
+    import matplotlib
+
+    matplotlib.use("Agg")  # files only: no display
+    import matplotlib.pyplot as plt
     import numpy as np
 
-    types = list(summary["by_task_type"])
-    W, H, pad = 900, 60 + 50 * len(types), 280
-    img = np.full((H, W, 3), 255, np.uint8)
-    for i, t in enumerate(types):
-        v = summary["by_task_type"][t]
-        y = 40 + i * 50
-        cv2.putText(img, t, (10, y + 15), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
-        for j, (key, colour) in enumerate((("success_rate", (60, 140, 40)), ("goal_condition_rate", (200, 150, 60)))):
-            w = int((W - pad - 80) * v[key])
-            cv2.rectangle(img, (pad, y + j * 18), (pad + w, y + j * 18 + 14), colour, -1)
-            cv2.putText(
-                img, f"{v[key]:.0%}", (pad + w + 5, y + j * 18 + 12), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1
-            )
-    cv2.putText(
-        img, "green: task success, blue: goal conditions", (10, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1
-    )
-    cv2.imwrite(str(path), img)
+    names = list(rows)
+    types = list(rows[names[0]]["by_task_type"])
+    y = np.arange(len(types))
+    height = 0.8 / len(names)
+    fig, ax = plt.subplots(figsize=(8, 1.2 + 0.55 * len(types) * len(names)))
+    for k, p in enumerate(names):
+        by = rows[p]["by_task_type"]
+        at = y + (k - (len(names) - 1) / 2) * height
+        colour = plt.get_cmap("tab10")(k)
+        gc = [by[t]["goal_condition_rate"] for t in types]
+        sr = [by[t]["success_rate"] for t in types]
+        ax.barh(at, gc, height * 0.9, color=colour, alpha=0.3)
+        bars = ax.barh(at, sr, height * 0.9, color=colour, label=f"{p}: task success (light: goal conditions)")
+        ax.bar_label(bars, labels=[f"{v:.0%}" for v in sr], padding=3, fontsize=8)
+    ax.set_yticks(y, [t.replace("_", " ") for t in types], fontsize=8)
+    ax.invert_yaxis()
+    ax.set_xlim(0, 1.08)
+    ax.xaxis.set_major_formatter(matplotlib.ticker.PercentFormatter(1.0))
+    ax.legend(loc="lower right", fontsize=8)
+    ax.set_title("Episodes by task type", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)

@@ -20,6 +20,7 @@ from pathlib import Path
 from ..common.alfred.loader import iter_trajectories
 from ..llm import learned, parser_model
 from ..llm.goal_encoder import train_goal_encoder
+from .reports import publish
 
 COMMAND = "htnlift bench language-selection"
 HELD_SHARE = 0.15
@@ -141,6 +142,6 @@ def bench_language_selection(config, out: Path, seed: int = 0) -> dict:
             for inputs, name, r in results[split]
         ]
         lines.append("")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text("\n".join(lines))
+    # how the parser's parts were chosen, on held-out parts of train: no line of the README's table
+    publish(out, lines, [], sizes=sizes)
     return results

@@ -142,6 +142,10 @@ def strict_schema(schema: dict) -> dict:
     elif typ == "string":
         out["maxLength"] = max(1, min(schema.get("maxLength", MAX_STRING), 4096))
         out["pattern"] = '^[^"\\\\]*$'  # no escapes, as the automaton writes strings
+    elif typ == "integer":  # the automaton writes at most MAX_NUMBER_DIGITS digits
+        bound = 10**MAX_NUMBER_DIGITS - 1
+        out["minimum"] = max(schema.get("minimum", -bound), -bound)
+        out["maximum"] = min(schema.get("maximum", bound), bound)
     return out
 
 

@@ -63,7 +63,12 @@ class LanguageEngine:
         with self._backend_lock:
             if self._backend is None:
                 self._backend = make_backend(
-                    self.cfg.backend, self.cfg.model, self.cfg.base_url, self.cfg.api_key_env, self.cache_dir
+                    self.cfg.backend,
+                    self.cfg.model,
+                    self.cfg.base_url,
+                    self.cfg.api_key_env,
+                    self.cache_dir,
+                    vllm_compile=self.cfg.vllm_compile,
                 )
             return self._backend
 

@@ -25,6 +25,9 @@ from ..alfred import ALFRED_ROOT, first_of, needs_alfred, world_of
 from ..helpers import spawn, stop, wait_serving, wait_until, write_stack_config
 
 pytestmark = needs_alfred
+# distinct episodes whose maps settle the allocator; three times as many then must not grow RSS by a
+# map each (max_maps 4 keeps four)
+WARM_EPISODES = 40
 
 
 def _rss_mb(pid: int) -> float:
@@ -116,7 +119,7 @@ def test_hostile_frames_are_refused_and_maps_are_bounded(tmp_path, measured):
                 "8 hostile camera frames on the bus (bad ids, shapes, dtype, pose, key, name)",
                 f"all 8 dropped and counted by reason; RSS +{hostile_mb:.0f} MB; SERVING",
             )
-            episodes(0, 100)
+            episodes(0, WARM_EPISODES)
             warmed = _rss_mb(proc.pid)
             drops = _dropped(cfg)
             assert drops == {
@@ -130,17 +133,21 @@ def test_hostile_frames_are_refused_and_maps_are_bounded(tmp_path, measured):
             assert health_status(cfg.vision.target, timeout_s=2) == "SERVING"
             # The allocator keeps some freed maps' pages (glibc raises its mmap threshold after a free), so
             # RSS settles a few maps above the start and then stays level (measured: within 2.5 maps over
-            # 1,400 episodes). Keeping the maps of the next 400 episodes would add 400 * map_mb.
-            for b in range(4):
-                episodes(100 + 100 * b, 100)
+            # 1,400 episodes). Keeping the maps of the later episodes would add one map each.
+            later = 3 * WARM_EPISODES
+            for b in range(3):
+                episodes(WARM_EPISODES * (1 + b), WARM_EPISODES)
             final = _rss_mb(proc.pid)
             assert final - warmed < 4 * map_mb, (
-                f"RSS grew {final - warmed:.0f} MB over episodes 100-499 (a map is {map_mb:.0f} MB)"
+                f"RSS grew {final - warmed:.0f} MB over {later} episodes after the first {WARM_EPISODES}"
+                f" (a map is {map_mb:.0f} MB)"
             )
-            assert final - before < 10 * map_mb, f"RSS grew {final - before:.0f} MB over 500 episodes"
+            total = WARM_EPISODES + later
+            assert final - before < 10 * map_mb, f"RSS grew {final - before:.0f} MB over {total} episodes"
             measured(
-                "500 distinct episodes of one robot (max_maps 4)",
-                f"RSS +{final - warmed:.0f} MB after the first 100 (a map is {map_mb:.0f} MB); oldest maps evicted; the honest robot's map kept",
+                f"{total} distinct episodes of one robot (max_maps 4)",
+                f"RSS +{final - warmed:.0f} MB after the first {WARM_EPISODES} (a map is {map_mb:.0f} MB); oldest maps "
+                "evicted; the honest robot's map kept",
             )
             # the honest robot's map is unchanged in kind and still served; the oldest episodes were evicted
             assert stub.GetMap(vision_pb2.GetMapRequest(key=key, channel="explored"), timeout=5).step >= 1

@@ -78,7 +78,12 @@ def checked_output(node, text: str, source: str, cut_off: bool = False) -> str:
 
 
 def make_backend(
-    name: str, model: str = "", base_url: str = "", api_key_env: str = "OPENAI_API_KEY", cache_dir: Path | None = None
+    name: str,
+    model: str = "",
+    base_url: str = "",
+    api_key_env: str = "OPENAI_API_KEY",
+    cache_dir: Path | None = None,
+    vllm_compile: str = "auto",
 ) -> GenerateBackend:
     if name == "transformers":
         from .local import TransformersBackend
@@ -87,7 +92,7 @@ def make_backend(
     if name == "vllm":
         from .vllm import VllmBackend
 
-        return VllmBackend(model, cache_dir)
+        return VllmBackend(model, cache_dir, compile=vllm_compile)
     if name == "openai":
         from .openai import OpenAIBackend
 

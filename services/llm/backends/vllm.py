@@ -36,6 +36,19 @@ BATCH_REQUESTS = Histogram(
 )
 
 
+def _compiled(setting: str) -> bool:
+    """Whether the engine compiles the model: `auto` does on a GPU, not on vLLM's CPU build (there
+    it made generation no faster and the start 2.5 to 3 minutes slower: 61 s eager against 209 s
+    compiled with its cache warm, 256 s cold, for SmolLM2-135M on two cores)."""
+    if setting not in ("auto", "on", "off"):
+        raise BackendError(f"llm.vllm_compile is auto, on or off, not {setting!r}")
+    if setting != "auto":
+        return setting == "on"
+    from vllm.platforms import current_platform
+
+    return not current_platform.is_cpu()
+
+
 def vllm_model_dir(cache_dir: Path) -> Path:
     """SmolLM2 in the layout vLLM loads: the dequantized weights the transformers backend caches
     (made here first if missing), with the architecture named in config.json and the tied
@@ -83,7 +96,7 @@ class _Job:
 class VllmBackend:
     name = "vllm"
 
-    def __init__(self, model: str = "", cache_dir: Path | None = None) -> None:
+    def __init__(self, model: str = "", cache_dir: Path | None = None, compile: str = "auto") -> None:
         # the engine runs in this process, not a child: it stops with the service, SIGKILL included
         os.environ.setdefault("VLLM_ENABLE_V1_MULTIPROCESSING", "0")
         os.environ.setdefault("VLLM_CPU_KVCACHE_SPACE", "2")  # GiB of KV cache on a CPU host
@@ -110,7 +123,7 @@ class VllmBackend:
         t0 = time.monotonic()
         self._sampling, self._structured = SamplingParams, StructuredOutputsParams
         self.tokenizer = AutoTokenizer.from_pretrained(path)
-        self.llm = LLM(model=str(path), max_model_len=MAX_MODEL_LEN, seed=0)
+        self.llm = LLM(model=str(path), max_model_len=MAX_MODEL_LEN, seed=0, enforce_eager=not _compiled(compile))
         self.model_name = model or "SmolLM2-135M-Instruct"
         self._jobs: queue.Queue[_Job] = queue.Queue(maxsize=MAX_WAITING)
         self._broken = ""
