@@ -7,7 +7,6 @@ from __future__ import annotations
 import shutil
 import subprocess
 import sys
-import time
 import urllib.request
 from pathlib import Path
 
@@ -141,14 +140,10 @@ def test_an_episode_on_the_remote_stack_followed_on_the_bus_and_its_searches_in_
     if not prom_port:
         pytest.skip("prometheus missing: apt-get install prometheus (make monitoring)")
     prom = f"http://127.0.0.1:{prom_port}"
-    deadline = time.time() + 30
-    while True:  # the next scrape after the episode's searches
+
+    def episode_search_seen() -> bool:  # the scrape after the episode's searches
         times = example("planner_search_times.py", "--prometheus", prom, timeout_s=60)
-        if times.returncode == 0 or time.time() > deadline:
-            break
-        time.sleep(1)
-    assert times.returncode == 0, times.stdout + times.stderr
-    rows = [line.split() for line in times.stdout.splitlines()[1:]]
-    assert any(r[0] == "inprocess" and r[1].endswith("pick_and_place_simple") and float(r[2]) >= 1 for r in rows), (
-        times.stdout
-    )
+        rows = [line.split() for line in times.stdout.splitlines()[1:]] if times.returncode == 0 else []
+        return any(r[0] == "inprocess" and r[1].endswith("pick_and_place_simple") and float(r[2]) >= 1 for r in rows)
+
+    wait_until(episode_search_seen, 60, "the episode's searches in Prometheus", period_s=1.0)

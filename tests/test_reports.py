@@ -1,7 +1,8 @@
 """The measured reports in docs/ and the README's results table: every report names the commit
 and LEARNER_VERSION it was generated at and has a summary beside it; the README's table is the
-one `htnlift bench results` makes from those summaries, not a copy by hand; a summary that is
-not one is refused with a clear error."""
+one `htnlift bench results` makes from those summaries, not a copy by hand, and names each
+report's commit (`bench results --check` also lists the reports whose measured code or
+LEARNER_VERSION changed since); a summary that is not one is refused with a clear error."""
 
 from __future__ import annotations
 
@@ -28,10 +29,11 @@ def test_every_report_names_its_commit_and_learner_version_and_has_a_summary():
     missing = [str(p.relative_to(PROJECT_ROOT)) for p in report_files() if not reports.summary_path(p).is_file()]
     assert missing == [], f"reports without a summary (regenerate them with their command): {missing}"
     for path in report_files():
-        summary = reports.read_summary(reports.summary_path(path))
-        prov = summary["provenance"]
-        assert prov["learner_version"] == LEARNER_VERSION, f"{path.name}: generated at LEARNER_VERSION {prov}"
-        assert f"Generated at commit `{prov['commit']}`" in path.read_text(), f"{path.name} has no provenance line"
+        prov = reports.read_summary(reports.summary_path(path))["provenance"]
+        line = f"Generated at commit `{prov['commit']}`"
+        assert line in path.read_text() and f"LEARNER_VERSION {prov['learner_version']}," in path.read_text(), (
+            f"{path.name} does not name the commit and LEARNER_VERSION it was generated at"
+        )
 
 
 def test_the_readme_results_table_is_made_from_the_reports():
