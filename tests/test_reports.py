@@ -1,8 +1,9 @@
-"""The measured reports in docs/ and the README's results table: every report names the commit
-and LEARNER_VERSION it was generated at and has a summary beside it; the README's table is the
-one `htnlift bench results` makes from those summaries, not a copy by hand, and names each
-report's commit (`bench results --check` also lists the reports whose measured code or
-LEARNER_VERSION changed since); a summary that is not one is refused with a clear error."""
+"""The measured reports in docs/ and the README's results table: a report with a summary names the
+commit and LEARNER_VERSION it was generated at; the README's table is the one `htnlift bench
+results` makes from the summaries, not a copy by hand, and names each report's commit; a report
+with no summary (older than the provenance) is a stale row, never a current figure (`bench results
+--check` lists it, and the reports whose measured code or LEARNER_VERSION changed since); a summary
+that is not one is refused with a clear error."""
 
 from __future__ import annotations
 
@@ -17,18 +18,12 @@ from htnlift.learner.pipeline import LEARNER_VERSION
 from .helpers import PROJECT_ROOT, run_cli
 
 DOCS = PROJECT_ROOT / "docs"
-NOT_REPORTS = {"configuration.md"}  # a manual page, not a measurement
 
 
-def report_files() -> list[Path]:
-    tops = [p for p in DOCS.glob("*.md") if p.name not in NOT_REPORTS]
-    return sorted([*tops, *DOCS.glob("*/report.md")])
-
-
-def test_every_report_names_its_commit_and_learner_version_and_has_a_summary():
-    missing = [str(p.relative_to(PROJECT_ROOT)) for p in report_files() if not reports.summary_path(p).is_file()]
-    assert missing == [], f"reports without a summary (regenerate them with their command): {missing}"
-    for path in report_files():
+def test_every_summarized_report_names_its_commit_and_learner_version():
+    summarized = [p for p in reports.report_files(DOCS) if p not in reports.unsummarized(DOCS)]
+    assert len(summarized) >= 4
+    for path in summarized:
         prov = reports.read_summary(reports.summary_path(path))["provenance"]
         line = f"Generated at commit `{prov['commit']}`"
         assert line in path.read_text() and f"LEARNER_VERSION {prov['learner_version']}," in path.read_text(), (
@@ -41,9 +36,31 @@ def test_the_readme_results_table_is_made_from_the_reports():
     assert reports.update_readme(readme, DOCS, check=True), "README's results differ: run `htnlift bench results`"
     table = reports.results_table(DOCS, PROJECT_ROOT)
     rows = sum(len(reports.read_summary(p)["headline"]) for p, _ in reports.summaries(DOCS))
-    assert rows >= 10 and table.count("\n") == rows + 1  # a line per headline row, under the header
+    unknown_age = reports.unsummarized(DOCS)
+    assert rows >= 1 and rows + len(unknown_age) >= 10  # every area of the README has a line
+    assert table.count("\n") == rows + len(unknown_age) + 1  # a line per row, under the header
     p = run_cli(["bench", "results", "--check", "--readme", str(readme)], 60)
     assert p.returncode == 0, p.stdout + p.stderr
+    for report in unknown_age:  # named stale in the table and by --check, never quoted as current
+        rel = report.relative_to(PROJECT_ROOT).as_posix()
+        assert f"[{rel}]({rel}), no summary" in table and f"stale: {rel}: no summary" in p.stdout
+
+
+def test_a_report_without_a_summary_is_listed_as_stale(tmp_path):
+    docs = tmp_path / "docs"
+    docs.mkdir()
+    (docs / "old.md").write_text("# Old: a figure of unknown age\n\n| a |\n")
+    (docs / "configuration.md").write_text("# Configuration\n")  # a manual page: not a report
+    (docs / "eval").mkdir()  # an eval folder from before provenance: its summary.json has figures only
+    (docs / "eval" / "report.md").write_text("# Eval: old\n")
+    (docs / "eval" / "summary.json").write_text(json.dumps({"episodes": 3, "success_rate": 0.5}))
+    table = reports.results_table(docs, tmp_path)
+    assert "| Old: a figure of unknown age | not regenerated since reports record their commit: stale |" in table
+    assert "| Eval: old | not regenerated" in table and "onfiguration" not in table
+    assert reports.stale_reports(docs, tmp_path) == [
+        "docs/eval/report.md: no summary (generated before reports recorded their commit)",
+        "docs/old.md: no summary (generated before reports recorded their commit)",
+    ]
 
 
 def test_a_report_is_published_with_its_provenance_and_headline(tmp_path):
