@@ -82,6 +82,14 @@ def test_schema_version_travels_and_is_checked():
         codec.decode(msgpack.packb(raw))
 
 
+@pytest.mark.parametrize("schema", [True, 1.0, "1", [1]])
+def test_a_schema_version_that_only_equals_1_is_refused(schema):
+    raw = msgpack.unpackb(codec.encode(POSE))
+    raw["schema"] = schema  # True == 1 and 1.0 == 1 in Python: once they passed as version 1
+    with pytest.raises(codec.CodecError, match="schema version"):
+        codec.decode(msgpack.packb(raw))
+
+
 @pytest.mark.parametrize(
     "payload",
     [
@@ -106,7 +114,7 @@ def test_unregistered_type_cannot_be_encoded():
 @given(
     hnp.arrays(
         dtype=st.sampled_from([np.uint8, np.int32, np.int64, np.float32, np.float64, np.bool_]),
-        shape=hnp.array_shapes(min_dims=1, max_dims=3, max_side=16),
+        shape=hnp.array_shapes(min_dims=1, max_dims=codec.MAX_ARRAY_DIMS, max_side=8),
     )
 )
 def test_arrays_round_trip(arr):
@@ -202,3 +210,80 @@ def test_fuzzed_bytes_are_refused(payload):
         codec.decode(payload)
     except codec.CodecError:
         pass
+
+
+# Bounded decoding (issue 37, finding 2): a payload's headers are walked within a budget of
+# objects that the message type allows before anything is built, so a hostile body costs about
+# what an honest one does. msgpack.unpackb on main built every object first: a 2 MB body of
+# empty maps peaked at +138 MB.
+
+
+def _peak_mib(fn) -> float:
+    import tracemalloc
+
+    tracemalloc.start()
+    try:
+        fn()
+    finally:
+        peak = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+    return peak / 2**20
+
+
+def _event_with_detail(detail) -> bytes:
+    body = codec._to_wire(SAMPLES["EpisodeEvent"])
+    body["detail"] = detail
+    return msgpack.packb({"schema": 1, "type": "EpisodeEvent", "body": body}, use_bin_type=True)
+
+
+@pytest.mark.parametrize(
+    "hostile",
+    [
+        [{}] * 2_000_000,  # one list of two million empty maps (2 MB of payload)
+        [[{}] * 4096] * 480,  # lists no longer than the cap, but more objects than any message holds
+        {i: {} for i in range(1_000_000)},  # a map of a million entries
+    ],
+    ids=["long-list", "many-short-lists", "big-map"],
+)
+def test_a_body_of_empty_containers_is_refused_before_it_is_built(hostile):
+    payload = _event_with_detail(hostile)
+    assert len(payload) > 1_500_000
+
+    def refuse():
+        with pytest.raises(codec.CodecError, match="more than|more objects"):
+            codec.decode(payload)
+
+    assert _peak_mib(refuse) < 8  # the payload is a few MB; building it took over 100 MB
+
+
+def test_a_huge_schema_or_type_value_is_clipped_in_the_refusal():
+    raw = msgpack.unpackb(codec.encode(POSE))
+    for field in ("schema", "type"):
+        hostile = dict(raw, **{field: "x" * 500_000})
+        with pytest.raises(codec.CodecError) as err:
+            codec.decode(msgpack.packb(hostile))
+        assert len(str(err.value)) < 400  # once the whole value: an 8 MiB message made an 8 MiB log line
+
+
+def test_bytes_after_the_message_and_extra_envelope_keys_are_refused():
+    good = codec.encode(POSE)
+    with pytest.raises(codec.CodecError, match="follow the message"):
+        codec.decode(good + b"\x00")
+    raw = msgpack.unpackb(good)
+    with pytest.raises(codec.CodecError, match="envelope"):
+        codec.decode(msgpack.packb(dict(raw, extra="x" * 1000)))
+
+
+def test_the_largest_honest_messages_still_decode():
+    classes = {i: "Apple" for i in range(codec.MAX_CONTAINER_LEN)}
+    frame = SAMPLES["CameraFrame"]
+    big = CameraFrame(**{**frame.__dict__, "classes": classes})
+    assert codec.decode(codec.encode(big), CameraFrame).classes == classes
+    channels = [f"C{i}" for i in range(160)]  # room beyond ALFRED's 117 classes + 2
+    snap = MapSnapshot("r", "e", 1, 0.05, 0.0, 0.0, channels, np.zeros((160, 320, 320), dtype=np.uint8))
+    payload = codec.encode(snap)
+    assert len(payload) <= codec.MAX_PAYLOAD_BYTES
+    assert codec.decode(payload, MapSnapshot).data.shape == (160, 320, 320)
+    too_many = CameraFrame(**{**frame.__dict__, "classes": {i: "A" for i in range(codec.MAX_CONTAINER_LEN + 1)}})
+    with pytest.raises(codec.CodecError, match="more than"):
+        codec.decode(codec.encode(too_many))

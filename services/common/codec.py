@@ -8,6 +8,7 @@ so a receiver can refuse what it cannot read. numpy arrays travel as a msgpack e
 from __future__ import annotations
 
 import dataclasses
+import functools
 import types
 import typing
 from typing import Any, TypeVar
@@ -15,10 +16,24 @@ from typing import Any, TypeVar
 import msgpack
 import numpy as np
 
+from .logs import clip
+
 SCHEMA_VERSION = 1
 _NDARRAY_EXT = 1
-MAX_PAYLOAD_BYTES = 64 * 1024 * 1024  # a camera frame is ~1.5 MB, a full map snapshot ~12 MB
+# The largest array a message carries: a full map snapshot, (C+2) channels of 320 x 320 cells
+# (12.2 MB for ALFRED's 117 classes; room for 160 channels); a camera frame's are 0.36 MB each.
+MAX_ARRAY_BYTES = 16 * 1024 * 1024
+MAX_ARRAYS_PER_MESSAGE = 2  # a camera frame: depth and instance ids
+MAX_ENVELOPE_BYTES = 1024 * 1024  # everything but the arrays: names, poses, classes, a detail
+# the largest legitimate payload; Zenoh's receive limit (bus.zenoh_config) is set from it
+MAX_PAYLOAD_BYTES = MAX_ARRAYS_PER_MESSAGE * MAX_ARRAY_BYTES + MAX_ENVELOPE_BYTES
 MAX_ARRAY_DIMS = 4
+# The longest list or map a field may hold (CameraFrame.classes: vision refuses more than 4096).
+# The decoder walks a payload's headers first (_scan), within a budget of objects computed from
+# the message type's fields, and only then unpacks it under these limits: an 8 MiB body of empty
+# maps is refused after reading the budget's headers, where it once became 138 MB of objects.
+MAX_CONTAINER_LEN = 4096
+MAX_OBJECTS = 1 << 16  # a budget's ceiling, whatever a type's fields say
 _ARRAY_KINDS = "biuf"  # bool, signed, unsigned, float: never objects, strings or structured records
 _REGISTRY: dict[str, type] = {}
 T = TypeVar("T")
@@ -42,6 +57,35 @@ def registered_messages() -> dict[str, type]:
     return dict(_REGISTRY)
 
 
+def _objects(typ: Any, depth: int = 0) -> int:
+    """The most msgpack objects a legitimate value of typ can hold (a list or map of at most
+    MAX_CONTAINER_LEN entries; an array is one extension object)."""
+    if depth > 8:
+        return MAX_OBJECTS
+    origin = typing.get_origin(typ)
+    if origin in (typing.Union, types.UnionType):
+        return max(_objects(a, depth + 1) for a in typing.get_args(typ))
+    if isinstance(typ, type) and dataclasses.is_dataclass(typ):
+        hints = typing.get_type_hints(typ)
+        return 1 + sum(1 + _objects(hints[f.name], depth + 1) for f in dataclasses.fields(typ))
+    if origin in (list, tuple):
+        args = [a for a in typing.get_args(typ) if a is not Ellipsis] or [Any]
+        return 1 + MAX_CONTAINER_LEN * max(_objects(a, depth + 1) for a in args)
+    if origin is dict:
+        kt, vt = typing.get_args(typ)
+        return 1 + MAX_CONTAINER_LEN * (_objects(kt, depth + 1) + _objects(vt, depth + 1))
+    return 1
+
+
+@functools.cache
+def _budget(cls: type | None, _registered: int) -> int:
+    """The objects a payload of cls (None: of any registered type) may unpack into, the envelope
+    included, capped at MAX_OBJECTS (_registered: the registry's size, so a type added later
+    counts)."""
+    types_ = [cls] if cls is not None else list(_REGISTRY.values())
+    return min(MAX_OBJECTS, 8 + max((_objects(t) for t in types_), default=0))
+
+
 def _default(obj: Any) -> Any:
     if isinstance(obj, np.ndarray):
         arr = np.ascontiguousarray(obj)
@@ -56,7 +100,25 @@ def _default(obj: Any) -> Any:
 def _ext_hook(code: int, data: bytes) -> Any:
     if code != _NDARRAY_EXT:
         raise CodecError(f"unknown extension type {code}")
-    parts = msgpack.unpackb(data, raw=False)
+    if len(data) > MAX_ARRAY_BYTES + 256:
+        raise CodecError(f"an array of more than {MAX_ARRAY_BYTES} bytes")
+    # [dtype, shape, bytes]: the list, dtype, shape, its dims and the bytes (4 + MAX_ARRAY_DIMS
+    # objects), no maps, no nested extensions
+    _scan(data, 4 + MAX_ARRAY_DIMS)
+    try:
+        parts = msgpack.unpackb(
+            data,
+            raw=False,
+            max_str_len=16,
+            max_bin_len=len(data),
+            max_array_len=max(3, MAX_ARRAY_DIMS),
+            max_map_len=0,
+            max_ext_len=0,
+        )
+    except CodecError:
+        raise
+    except Exception as exc:  # msgpack raises several unrelated types
+        raise CodecError(f"an array is malformed: {str(exc)[:100]}") from None
     if not (isinstance(parts, list) and len(parts) == 3):
         raise CodecError("an array is [dtype, shape, bytes]")
     dtype, shape, raw = parts
@@ -74,6 +136,57 @@ def _ext_hook(code: int, data: bytes) -> Any:
     if int(np.prod(shape, dtype=np.int64)) * dt.itemsize != len(raw):  # checked before anything is sized by it
         raise CodecError(f"array of shape {shape} and dtype {dtype} does not match its {len(raw)} bytes")
     return np.frombuffer(raw, dtype=dt).reshape(shape)
+
+
+# msgpack's formats by first byte, for _scan: (length bytes of a str/bin/ext's size, fixed size
+# after the header) and (bytes of an array's or map's count)
+_SIZED = {0xC4: 1, 0xC5: 2, 0xC6: 4, 0xD9: 1, 0xDA: 2, 0xDB: 4, 0xC7: 1, 0xC8: 2, 0xC9: 4}
+_FIXED = {0xC0: 0, 0xC2: 0, 0xC3: 0, 0xCA: 4, 0xCB: 8, 0xCC: 1, 0xCD: 2, 0xCE: 4, 0xCF: 8}
+_FIXED.update({0xD0: 1, 0xD1: 2, 0xD2: 4, 0xD3: 8, 0xD4: 2, 0xD5: 3, 0xD6: 5, 0xD7: 9, 0xD8: 17})
+_COUNTED = {0xDC: (2, 1), 0xDD: (4, 1), 0xDE: (2, 2), 0xDF: (4, 2)}
+
+
+def _scan(data: bytes | bytearray | memoryview, budget: int) -> None:
+    """Walk the payload's headers without building anything: CodecError unless it is one msgpack
+    value of at most `budget` objects, no list or map longer than MAX_CONTAINER_LEN. It reads at
+    most `budget` headers, so a hostile payload costs no more than an honest one of its type."""
+    pending, pos, size = 1, 0, len(data)
+    while pending:
+        if pos >= size:
+            raise CodecError("the payload is truncated")
+        budget -= 1
+        if budget < 0:
+            raise CodecError("the payload holds more objects than any message of its type")
+        pending -= 1
+        b = data[pos]
+        pos += 1
+        count = 0
+        if b <= 0x7F or b >= 0xE0:
+            continue
+        if b <= 0x8F:
+            count = 2 * (b & 0x0F)  # a map: a key and a value per entry
+        elif b <= 0x9F:
+            count = b & 0x0F
+        elif b <= 0xBF:
+            pos += b & 0x1F
+        elif b in _FIXED:
+            pos += _FIXED[b]
+        elif b in _SIZED:
+            width = _SIZED[b]
+            pos += width + int.from_bytes(data[pos : pos + width], "big") + (1 if b >= 0xC7 and b <= 0xC9 else 0)
+        elif b in _COUNTED:
+            width, per = _COUNTED[b]
+            count = per * int.from_bytes(data[pos : pos + width], "big")
+            pos += width
+        else:
+            raise CodecError(f"byte 0x{b:02x} at {pos - 1} is no msgpack value")
+        if count > (2 * MAX_CONTAINER_LEN if b in (0xDE, 0xDF) or 0x80 <= b <= 0x8F else MAX_CONTAINER_LEN):
+            raise CodecError(f"a list or map of more than {MAX_CONTAINER_LEN} entries")
+        pending += count
+    if pos > size:
+        raise CodecError("the payload is truncated")
+    if pos != size:
+        raise CodecError(f"{size - pos} bytes follow the message")
 
 
 def _to_wire(value: Any) -> Any:
@@ -166,25 +279,49 @@ def encode(msg: Any) -> bytes:
     return msgpack.packb(envelope, default=_default, use_bin_type=True)
 
 
+def _unpack(payload: bytes | bytearray | memoryview, cls: type | None) -> Any:
+    """The payload unpacked under limits set, before anything is built, from its size and the
+    schema of cls (None: the largest of every registered type)."""
+    size = len(payload)
+    _scan(payload, _budget(cls, len(_REGISTRY)))  # nothing is built unless this passes
+    unpacker = msgpack.Unpacker(
+        raw=False,
+        strict_map_key=False,
+        ext_hook=_ext_hook,
+        max_buffer_size=max(size, 1),
+        max_str_len=min(size, MAX_ENVELOPE_BYTES),
+        max_bin_len=min(size, MAX_ENVELOPE_BYTES),
+        max_array_len=MAX_CONTAINER_LEN,
+        max_map_len=MAX_CONTAINER_LEN,
+        max_ext_len=min(size, MAX_ARRAY_BYTES + 256),
+    )
+    unpacker.feed(payload)
+    value = unpacker.unpack()  # OutOfData for a truncated payload
+    if unpacker.tell() != size:
+        raise CodecError(f"{size - unpacker.tell()} bytes follow the message")
+    return value
+
+
 def decode(payload: bytes, expect: type[T] | None = None) -> T:
     """The message in payload, every field of the declared type; CodecError for anything else."""
     if not isinstance(payload, (bytes, bytearray, memoryview)) or len(payload) > MAX_PAYLOAD_BYTES:
         raise CodecError(f"a payload is bytes of at most {MAX_PAYLOAD_BYTES}")
     try:
-        envelope = msgpack.unpackb(payload, ext_hook=_ext_hook, raw=False, strict_map_key=False)
+        envelope = _unpack(payload, expect if expect in _REGISTRY.values() else None)
     except CodecError:
         raise
     except Exception as exc:  # msgpack raises several unrelated types
-        raise CodecError(f"not a msgpack payload: {str(exc)[:200]}") from None
-    if not isinstance(envelope, dict) or not {"schema", "type", "body"} <= envelope.keys():
+        raise CodecError(f"not a msgpack payload: {clip(exc, 200)}") from None
+    if not isinstance(envelope, dict) or not {"schema", "type", "body"} <= envelope.keys() or len(envelope) != 3:
         raise CodecError("payload is not an htnlift envelope")
     if not isinstance(envelope["type"], str):
         raise CodecError("payload is not an htnlift envelope")
-    if envelope["schema"] != SCHEMA_VERSION:
-        raise CodecError(f"schema version {envelope['schema']} not supported (this build reads {SCHEMA_VERSION})")
+    schema = envelope["schema"]
+    if type(schema) is not int or schema != SCHEMA_VERSION:  # exactly 1: not true, not 1.0
+        raise CodecError(f"schema version {clip(repr(schema), 40)} not supported (this build reads {SCHEMA_VERSION})")
     cls = _REGISTRY.get(envelope["type"])
     if cls is None:
-        raise CodecError(f"unknown message type {envelope['type']!r}")
+        raise CodecError(f"unknown message type {clip(repr(envelope['type']), 60)}")
     if expect is not None and cls is not expect:
         raise CodecError(f"expected {expect.__name__}, got {cls.__name__}")
     try:
@@ -192,4 +329,4 @@ def decode(payload: bytes, expect: type[T] | None = None) -> T:
     except CodecError:
         raise
     except (TypeError, ValueError, RecursionError) as exc:  # a dataclass that refuses its fields
-        raise CodecError(f"{cls.__name__}: {str(exc)[:200]}") from None
+        raise CodecError(f"{cls.__name__}: {clip(exc, 200)}") from None

@@ -8,6 +8,29 @@ import sys
 import time
 
 _RESERVED = set(vars(logging.makeLogRecord({})))
+MAX_LOGGED_CHARS = 300  # of one value that came from a request or a bus message
+MAX_LINE_FIELD_CHARS = 16384  # of any field of a log line: a backstop for a value nobody clipped
+
+
+def clip(value: object, limit: int = MAX_LOGGED_CHARS) -> str:
+    """A value from untrusted input (a request, a bus message, a file a peer wrote) as it may be
+    logged or put in an error: its text, cut to limit characters with the length it had. One
+    helper, so no peer can make a log line (or a refusal) as long as its message."""
+    if isinstance(value, (bytes, bytearray, memoryview)):
+        raw = bytes(value[: limit + 1])
+        return repr(raw[:limit]) + (f"... ({len(value)} bytes)" if len(value) > limit else "")
+    text = value if isinstance(value, str) else str(value)
+    if len(text) <= limit:
+        return text
+    return f"{text[:limit]}... ({len(text)} characters)"
+
+
+def _bounded(value: object) -> object:
+    if isinstance(value, str) and len(value) > MAX_LINE_FIELD_CHARS:
+        return clip(value, MAX_LINE_FIELD_CHARS)
+    if isinstance(value, (list, tuple, dict)) and len(str(value)) > MAX_LINE_FIELD_CHARS:
+        return clip(str(value), MAX_LINE_FIELD_CHARS)
+    return value
 
 
 class JsonFormatter(logging.Formatter):
@@ -21,12 +44,17 @@ class JsonFormatter(logging.Formatter):
             "level": record.levelname.lower(),
             "service": self.service,
             "logger": record.name,
-            "msg": record.getMessage(),
+            "msg": _bounded(record.getMessage()),
         }
-        out.update({k: v for k, v in vars(record).items() if k not in _RESERVED and not k.startswith("_")})
+        out.update({k: _bounded(v) for k, v in vars(record).items() if k not in _RESERVED and not k.startswith("_")})
         if record.exc_info:
-            out["exc"] = self.formatException(record.exc_info)
+            out["exc"] = _bounded(self.formatException(record.exc_info))
         return json.dumps(out, default=str)
+
+
+class TextFormatter(logging.Formatter):
+    def format(self, record: logging.LogRecord) -> str:
+        return str(_bounded(super().format(record)))
 
 
 def setup_logging(service: str, level: str = "INFO", fmt: str = "json") -> logging.Logger:
@@ -34,7 +62,7 @@ def setup_logging(service: str, level: str = "INFO", fmt: str = "json") -> loggi
     if fmt == "json":
         handler.setFormatter(JsonFormatter(service))
     else:
-        handler.setFormatter(logging.Formatter(f"%(asctime)s {service} %(levelname)s %(name)s: %(message)s"))
+        handler.setFormatter(TextFormatter(f"%(asctime)s {service} %(levelname)s %(name)s: %(message)s"))
     root = logging.getLogger()
     root.handlers[:] = [handler]
     root.setLevel(level.upper())
