@@ -44,7 +44,7 @@ def _parser() -> argparse.ArgumentParser:
     controller.add_commands(sub, ["run"])
     evaluation.add_commands(sub, ["eval", "topdown", "bench"])
     planner.add_commands(sub, ["plan", "verify", "domains"])
-    stack.add_commands(sub, ["health"])
+    stack.add_commands(sub, ["health", "certs"])
     return p
 
 

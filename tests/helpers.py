@@ -71,7 +71,7 @@ def write_stack_config(tmp: Path, **extra) -> tuple[Path, Config]:
         "supervisor": {"stop_grace_s": 4},
     }
     for name in SERVICE_NAMES:
-        data[name] = {"grpc_port": free_port(), "metrics_port": free_port()}
+        data[name] = {"grpc_port": free_port(), "metrics_port": free_port(), "health_port": free_port()}
     data["learner"]["learn_on_empty_store"] = False  # a test that wants it says so
     for key, value in extra.items():
         data.setdefault(key, {}).update(value) if isinstance(value, dict) else data.__setitem__(key, value)

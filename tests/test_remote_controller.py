@@ -23,6 +23,7 @@ def test_controller_reaches_stack_by_endpoints_alone(stack_config, router, tmp_p
         HTNLIFT_PLANNER__ADDRESS=cfg.planner.target,
         HTNLIFT_CONTROLLER__GRPC_PORT=str(grpc_port),
         HTNLIFT_CONTROLLER__METRICS_PORT=str(metrics_port),
+        HTNLIFT_CONTROLLER__HEALTH_PORT=str(free_port()),  # not the default's: a stack may be up here
         HTNLIFT_ROBOT="kitchen-robot",
     )
     controller = spawn(["serve", "controller"], None, env=env, log=tmp_path / "controller.log")

@@ -6,7 +6,8 @@ Key expressions:
   htnlift/<robot>/episode/event        EpisodeEvent, controller -> anyone
   htnlift/fleet/learner/domains        DomainVersionAnnounced, learner -> planners
   htnlift/svc/<service>/<instance>     liveliness token of each running service process
-"fleet" and "svc" are reserved and cannot be robot names.
+"fleet" and "svc" are reserved and cannot be robot names. A router whose bus is mutual TLS
+enforces who may publish which keys (generated_acl): a robot only its own.
 """
 
 from __future__ import annotations
@@ -24,7 +25,8 @@ from typing import Any, TypeVar
 import zenoh
 
 from . import codec
-from .config import BusConfig, ConfigError
+from .config import BusConfig, Config, ConfigError
+from .logs import clip
 
 log = logging.getLogger(__name__)
 ROOT = "htnlift"
@@ -32,6 +34,10 @@ RESERVED_ROBOT_NAMES = {"fleet", "svc"}
 MAX_CONNECT_TIMEOUT_S = 3600.0
 # Retry the connect endpoints soon and then every 2 s, until bus.connect_timeout_s is spent.
 CONNECT_RETRY = {"period_init_ms": 250, "period_max_ms": 2000, "period_increase_factor": 2}
+# Zenoh reassembles a fragmented message up to this size (its default: 1 GiB): the largest
+# legitimate payload (a map snapshot or a camera frame, codec.MAX_PAYLOAD_BYTES) and room for
+# the key expression and Zenoh's own headers. Larger is dropped by Zenoh before it is buffered.
+MAX_MESSAGE_BYTES = codec.MAX_PAYLOAD_BYTES + 64 * 1024
 T = TypeVar("T")
 
 
@@ -61,9 +67,14 @@ def instance_id() -> str:
     return f"{socket.gethostname()}-{os.getpid()}"
 
 
-def zenoh_config(cfg: BusConfig, mode: str | None = None, listen: list[str] | None = None) -> zenoh.Config:
+def zenoh_config(
+    cfg: BusConfig, mode: str | None = None, listen: list[str] | None = None, acl: dict | None = None
+) -> zenoh.Config:
+    """A session's config from the bus section; acl: an access_control section (the router's,
+    generated_acl) used when bus.acl_file names none."""
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode or cfg.mode))
+    conf.insert_json5("transport/link/rx/max_message_size", json.dumps(MAX_MESSAGE_BYTES))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(cfg.multicast_scouting))
     endpoints = listen if listen is not None else cfg.listen
     if endpoints:
@@ -91,8 +102,81 @@ def zenoh_config(cfg: BusConfig, mode: str | None = None, listen: list[str] | No
             acl = json.loads(Path(cfg.acl_file).read_text())
         except (OSError, ValueError) as exc:
             raise ConfigError(f"bus.acl_file {cfg.acl_file}: {exc}") from None
+    if acl:
         conf.insert_json5("access_control", json.dumps(acl))
     return conf
+
+
+_READ = ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query", "query", "reply"]
+_EVERY = [*_READ, "put", "delete", "declare_queryable", "liveliness_token"]
+
+
+def generated_acl(config: Config) -> dict | None:
+    """The router's access control, from the fleet and auth sections: with mutual TLS each peer
+    is known by its certificate's common name, and may publish only what its role publishes.
+    A robot: its camera frames and episode events under its own keys, and its controller's
+    service token; the stack's hosts (fleet.hosts): every service's keys; domain announcements: only
+    auth.announce (default fleet.hosts). Everyone may subscribe and ask who is alive. None (no
+    access control) unless the bus is mutual TLS, fleet.hosts is set and bus.acl_file is not."""
+    bus, fleet = config.bus, config.fleet
+    if bus.acl_file or not bus.tls_mutual or not fleet.hosts:
+        return None
+    rules = [
+        {"id": "read", "permission": "allow", "flows": ["ingress"], "messages": _READ, "key_exprs": [f"{ROOT}/**"]},
+        {"id": "deliver", "permission": "allow", "flows": ["egress"], "messages": _EVERY, "key_exprs": [f"{ROOT}/**"]},
+        {
+            "id": "stack-put",
+            "permission": "allow",
+            "flows": ["ingress"],
+            "messages": ["put"],
+            "key_exprs": [f"{ROOT}/*/camera/frame", f"{ROOT}/*/episode/event", f"{ROOT}/*/map/snapshot"],
+        },
+        {
+            "id": "stack-alive",
+            "permission": "allow",
+            "flows": ["ingress"],
+            "messages": ["liveliness_token"],
+            "key_exprs": [f"{SERVICE_TOKEN_PREFIX}/**"],
+        },
+        {
+            "id": "announce",
+            "permission": "allow",
+            "flows": ["ingress"],
+            "messages": ["put"],
+            "key_exprs": [DOMAINS_KEY],
+        },
+    ]
+    subjects = [
+        {"id": "anyone"},
+        {"id": "hosts", "cert_common_names": sorted(set(fleet.hosts))},
+        {"id": "announcers", "cert_common_names": sorted(set(config.auth.announce or fleet.hosts))},
+    ]
+    policies = [
+        {"id": "everyone-reads", "rules": ["read", "deliver"], "subjects": ["anyone"]},
+        {"id": "stack", "rules": ["stack-put", "stack-alive"], "subjects": ["hosts"]},
+        {"id": "announcers", "rules": ["announce"], "subjects": ["announcers"]},
+    ]
+    for i, robot in enumerate(sorted(set(fleet.robots))):
+        robot_key(robot)  # a ValueError for a name no key can carry
+        rules += [
+            {
+                "id": f"robot{i}-put",
+                "permission": "allow",
+                "flows": ["ingress"],
+                "messages": ["put"],
+                "key_exprs": [camera_key(robot), episode_key(robot)],
+            },
+            {
+                "id": f"robot{i}-alive",
+                "permission": "allow",
+                "flows": ["ingress"],
+                "messages": ["liveliness_token"],
+                "key_exprs": [f"{SERVICE_TOKEN_PREFIX}/controller/**"],
+            },
+        ]
+        subjects.append({"id": f"robot{i}", "cert_common_names": [robot]})
+        policies.append({"id": f"robot{i}", "rules": [f"robot{i}-put", f"robot{i}-alive"], "subjects": [f"robot{i}"]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 
 def _pem(path: str) -> str:
@@ -144,15 +228,19 @@ class Bus:
 
     def subscribe(self, key: str, callback: Callable[[Any, str], None], expect: type | None = None) -> Any:
         def on_sample(sample: zenoh.Sample) -> None:
+            key_expr = str(sample.key_expr)
+            size = len(sample.payload)  # checked before the payload is copied out of Zenoh's buffer
             try:
+                if size > codec.MAX_PAYLOAD_BYTES:
+                    raise codec.CodecError(f"a payload of {size} bytes; at most {codec.MAX_PAYLOAD_BYTES}")
                 msg: Any = codec.decode(sample.payload.to_bytes(), expect)
             except codec.CodecError as exc:
-                log.warning("dropped undecodable message", extra={"key": str(sample.key_expr), "error": str(exc)})
+                log.warning("dropped undecodable message", extra={"key": clip(key_expr), "error": clip(exc)})
                 return
             try:
-                callback(msg, str(sample.key_expr))
+                callback(msg, key_expr)
             except Exception:  # a subscriber's bug must not kill Zenoh's thread
-                log.exception("subscriber callback failed", extra={"key": str(sample.key_expr)})
+                log.exception("subscriber callback failed", extra={"key": clip(key_expr)})
 
         sub = self.session.declare_subscriber(key, on_sample)
         self._handles.append(sub)

@@ -44,20 +44,48 @@ class BusConfig:
     tls_cert_file: str = ""
     tls_key_file: str = ""
     tls_mutual: bool = False
-    acl_file: str = ""  # a JSON file of Zenoh's access_control section (who may publish and subscribe what)
+    # a JSON file of Zenoh's access_control section (who may publish and subscribe what). Unset, a
+    # router whose bus is mutual TLS (tls_mutual) with fleet.hosts named generates one from the
+    # fleet and auth sections (bus.generated_acl): each robot publishes only under its own keys
+    acl_file: str = ""
+
+
+@dataclass
+class FleetConfig:
+    """Who the stack serves, by name. A robot's name is its certificate's common name, and a
+    stack host's certificate is named by its entry in hosts (`htnlift certs` makes them so)."""
+
+    # the robots whose certificates may publish under htnlift/<robot>/ (the router's generated
+    # access control, bus.generated_acl); each robot only under its own name
+    robots: list[str] = field(default_factory=list)
+    hosts: list[str] = field(default_factory=list)  # certificate common names of the stack's own hosts
+
+
+@dataclass
+class AuthConfig:
+    """Who may call the mutating RPCs and announce domains on the bus: certificate common names
+    (with TLS, which is always mutual; without TLS there are no identities and nothing is refused,
+    so plaintext is for loopback). "*" is any certificate the CA signed."""
+
+    learn: list[str] = field(default_factory=lambda: ["operator"])
+    # and fleet.hosts (the stack's controller frees the maps it made), and a robot its own maps
+    reset: list[str] = field(default_factory=lambda: ["operator"])
+    run_episode: list[str] = field(default_factory=lambda: ["operator"])
+    announce: list[str] = field(default_factory=list)  # DomainVersionAnnounced on the bus; [] = fleet.hosts
 
 
 @dataclass
 class TlsConfig:
     """gRPC over TLS for every service and client (off: plaintext, fit for loopback only).
-    PEM files; with client_auth (mutual TLS) servers accept only clients whose certificate
-    ca_file signed, and clients present cert_file and key_file."""
+    PEM files; servers accept only clients whose certificate ca_file signed (mutual TLS: TLS
+    without client certificates would authenticate no one, so client_auth cannot be turned off
+    while TLS is on), and clients present cert_file and key_file."""
 
     enabled: bool = False
     ca_file: str = ""
     cert_file: str = ""
     key_file: str = ""
-    client_auth: bool = False
+    client_auth: bool = True
 
 
 @dataclass
@@ -71,8 +99,22 @@ class ServiceConfig:
     grpc_port: int = 0
     metrics_port: int = 0
     address: str = ""  # how clients reach it; "" = host:grpc_port
-    workers: int = 8  # gRPC worker threads; 2 are kept for health checks, so workers - 2 requests run at once
+    workers: int = 8  # workers - 2 requests run at once; more get RESOURCE_EXHAUSTED at once
     retry_s: float = 15.0  # clients retry its UNAVAILABLE / RESOURCE_EXHAUSTED this long (a restart takes ~10 s)
+    # health on a server of its own, never behind client work: what the supervisor and `htnlift
+    # health` ask (0: health on the gRPC port only). Loopback by default: it is this host's check
+    health_port: int = 0
+    health_host: str = "127.0.0.1"
+    read_timeout_s: float = 10.0  # a request's message must arrive this soon after its headers
+    max_streams: int = 256  # calls held at once (each waits on a thread of its own); more are refused
+
+    @property
+    def health_target(self) -> str:
+        """Where this host's own process answers health: its health port, else its gRPC port."""
+        if not self.health_port:
+            return self.target
+        host = "127.0.0.1" if self.health_host in ("", "0.0.0.0") else self.health_host
+        return f"{host}:{self.health_port}"
 
     @property
     def target(self) -> str:
@@ -102,6 +144,7 @@ class ControllerConfig(ServiceConfig):
     max_steps: int = 5000  # the most steps a RunEpisode may ask for (ALFRED's own cap is 1000)
     max_failures: int = 100
     max_scene_bytes: int = 32 * 1024 * 1024  # a scene's traj_data.json (the largest in ALFRED is < 2 MB)
+    max_knowledge_bases: int = 2  # data_dirs whose knowledge stays loaded (~450 MB for train); least recent goes
 
 
 @dataclass
@@ -118,8 +161,20 @@ class LlmConfig(ServiceConfig):
     finetune_goal_encoder: bool = False
     max_input_chars: int = 2000  # longer instructions are refused with INVALID_ARGUMENT
     max_tokens_cap: int = 512  # the most a Generate call may ask for
+    # every list a request carries, capped (more: INVALID_ARGUMENT too_long)
+    max_choices: int = 256  # Generate.choices
+    max_choice_chars: int = 256  # each choice
+    max_stop: int = 16  # Generate.stop
+    max_stop_chars: int = 64  # each stop string
+    max_messages: int = 64  # Generate.messages
+    max_embed_texts: int = 4096  # Embed.texts (each at most max_input_chars)
+    max_steps: int = 64  # ParseInstruction.steps, ClassifyTask.steps
+    max_scene_classes: int = 4096  # ParseInstruction.scene_classes (one per instance; ALFRED's have < 200)
     request_timeout_s: float = 120.0
     openai_port: int = 0  # serve an OpenAI-compatible HTTP API on this port (0 = off)
+    # the environment variable holding the API's bearer key; without one the API binds loopback only
+    openai_key_env: str = ""
+    openai_max_connections: int = 16  # connections served at once; more are answered 503 and closed
     # vllm backend: compile the model (torch.compile, and CUDA graphs on a GPU). auto: on a GPU only;
     # on the CPU build it made generation no faster and the engine's start 2.5 to 3 minutes slower
     vllm_compile: str = "auto"  # auto | on | off
@@ -138,7 +193,7 @@ class SupervisorConfig:
     health_period_s: float = 5.0  # how often each service's gRPC health is checked
     health_grace_s: float = 120.0  # until a child first answers SERVING, how long not serving is no fault
     unhealthy_after_s: float = 30.0  # alive but not SERVING this long (after the grace): restarted
-    log_max_bytes: int = 10 * 1024 * 1024  # a child's log is rotated past this size
+    log_max_bytes: int = 10 * 1024 * 1024  # a child's log (and the supervisor's own) is rotated past this size
     log_backups: int = 3
 
 
@@ -147,6 +202,7 @@ class LearnerConfig(ServiceConfig):
     # a learner whose store has no version yet learns the default domains (from the ALFRED
     # train split) when it starts, so a fresh `make up` can plan without `htnlift learn`
     learn_on_empty_store: bool = True
+    max_jobs: int = 64  # jobs Status remembers; the oldest finished ones go first
 
 
 @dataclass
@@ -165,13 +221,23 @@ class Config:
     held_out_floor_plans: list[str] = field(default_factory=list)
     bus: BusConfig = field(default_factory=BusConfig)
     tls: TlsConfig = field(default_factory=TlsConfig)
+    fleet: FleetConfig = field(default_factory=FleetConfig)
+    auth: AuthConfig = field(default_factory=AuthConfig)
     router: RouterConfig = field(default_factory=RouterConfig)
     supervisor: SupervisorConfig = field(default_factory=SupervisorConfig)
-    llm: LlmConfig = field(default_factory=lambda: LlmConfig(grpc_port=50051, metrics_port=9101))
-    vision: VisionConfig = field(default_factory=lambda: VisionConfig(grpc_port=50052, metrics_port=9102))
-    planner: PlannerConfig = field(default_factory=lambda: PlannerConfig(grpc_port=50053, metrics_port=9103))
-    controller: ControllerConfig = field(default_factory=lambda: ControllerConfig(grpc_port=50054, metrics_port=9104))
-    learner: LearnerConfig = field(default_factory=lambda: LearnerConfig(grpc_port=50055, metrics_port=9105))
+    llm: LlmConfig = field(default_factory=lambda: LlmConfig(grpc_port=50051, metrics_port=9101, health_port=50061))
+    vision: VisionConfig = field(
+        default_factory=lambda: VisionConfig(grpc_port=50052, metrics_port=9102, health_port=50062)
+    )
+    planner: PlannerConfig = field(
+        default_factory=lambda: PlannerConfig(grpc_port=50053, metrics_port=9103, health_port=50063)
+    )
+    controller: ControllerConfig = field(
+        default_factory=lambda: ControllerConfig(grpc_port=50054, metrics_port=9104, health_port=50064)
+    )
+    learner: LearnerConfig = field(
+        default_factory=lambda: LearnerConfig(grpc_port=50055, metrics_port=9105, health_port=50065)
+    )
 
     def service(self, name: str) -> ServiceConfig:
         if name not in SERVICE_NAMES:

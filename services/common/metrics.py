@@ -11,6 +11,11 @@ RPC_SECONDS = Histogram(
     ["service", "method"],
     buckets=(0.001, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30, 60),
 )
+RPC_READ_TIMEOUTS = Counter(
+    "htnlift_rpc_read_timeouts_total",
+    "calls cancelled because their request message did not arrive within read_timeout_s",
+    ["service"],
+)
 SERVICE_INFO = Gauge("htnlift_service_up", "1 while the service is serving", ["service", "instance"])
 DEPENDENCY_HEALTHY = Gauge(
     "htnlift_dependency_healthy",
@@ -25,7 +30,18 @@ BUS_DROPPED = Counter(
 )
 
 
-def start_metrics(host: str, port: int) -> tuple[object, int]:
-    """Serve /metrics on host:port (port 0 picks a free one); returns (server, port)."""
-    server, _thread = start_http_server(port, addr=host)
+def start_metrics(host: str, port: int, tls=None) -> tuple[object, int]:
+    """Serve /metrics on host:port (port 0 picks a free one); returns (server, port). With tls (a
+    TlsConfig that is enabled) over HTTPS, and only to clients whose certificate the CA signed."""
+    if tls is not None and tls.enabled:
+        server, _thread = start_http_server(
+            port,
+            addr=host,
+            certfile=tls.cert_file,
+            keyfile=tls.key_file,
+            client_cafile=tls.ca_file,
+            client_auth_required=True,
+        )
+    else:
+        server, _thread = start_http_server(port, addr=host)
     return server, server.server_port

@@ -8,6 +8,21 @@ import re
 import stat
 from pathlib import Path
 
+# an absolute path in a message: a slash that starts a word (not one inside a key, a URL or "1/2")
+_ABSOLUTE_PATH = re.compile(r"(?<![\w:/.~-])/[^\s'\"()<>,;|\[\]{}]*")
+
+
+def public_text(text: str) -> str:
+    """text as a refusal or a reason may carry it to a caller: every absolute path cut to its last
+    part (`.../domain.hddl`), so no answer names a server's directories or temp files. The one
+    helper every service's error details pass through (rpc.py applies it to every abort)."""
+
+    def short(m: re.Match[str]) -> str:
+        tail = m.group(0).rstrip("/").rsplit("/", 1)[-1]
+        return f".../{tail}" if tail else "/"
+
+    return _ABSOLUTE_PATH.sub(short, text)
+
 
 class PathRefused(ValueError):
     """`code`: outside_roots | not_found | not_a_file | not_a_directory | too_large | bad_name."""
@@ -27,7 +42,7 @@ def confine(
     resolved = Path(text).expanduser().resolve()
     real_roots = [r.resolve() for r in roots]
     if not any(resolved == r or resolved.is_relative_to(r) for r in real_roots):
-        raise PathRefused("outside_roots", f"{text} is outside {', '.join(map(str, real_roots))}")
+        raise PathRefused("outside_roots", f"{text} is outside the directories requests may name (request_roots)")
     try:
         st = resolved.stat()
     except FileNotFoundError:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import heapq
+import logging
 import random
 import threading
 import time
@@ -16,7 +18,11 @@ from grpc_reflection.v1alpha import reflection
 
 from .config import ConfigError, TlsConfig
 from .contracts import ServiceError
-from .metrics import RPC_REQUESTS, RPC_SECONDS
+from .logs import clip
+from .metrics import RPC_READ_TIMEOUTS, RPC_REQUESTS, RPC_SECONDS
+from .paths import public_text
+
+log = logging.getLogger("htnlift.rpc")
 
 HEALTH_SERVICE = health.SERVICE_NAME
 MAX_MESSAGE_BYTES = 64 * 1024 * 1024  # a full semantic map (C+2 channels of 320 x 320) is about 12 MB
@@ -43,64 +49,306 @@ SERVER_KEEPALIVE = [
 Registration = tuple[Callable[[object, grpc.Server], None], object, str]
 
 
-HEALTH_RESERVED_THREADS = 2  # worker threads no request but health and reflection may hold
+# of `workers`, no request runs on them (workers - 2 run at once); also the health server's threads
+HEALTH_RESERVED_THREADS = 2
+HEALTH_MAX_STREAMS = 16  # health checks the health server holds at once
+HEALTH_READ_TIMEOUT_S = 1.0  # a health check's request must arrive this soon
+MAX_STREAMS_PER_CONNECTION = 100  # HTTP/2 streams one connection may hold at a server (RFC 9113: not below 100)
+MAX_CONNECTION_IDLE_MS = 2 * 60 * 1000  # a connection with no call for this long is closed
+STREAM_MAX_S = 60.0  # the longest a streaming call (reflection) lives
+SERVER_KEEPALIVE_PING = [  # the server pings its clients: a vanished one's connection (and calls) are closed
+    ("grpc.keepalive_time_ms", 2 * KEEPALIVE_MS),
+    ("grpc.keepalive_timeout_ms", KEEPALIVE_MS // 2),
+    ("grpc.http2.max_pings_without_data", 0),
+]
+
+
+class _Watchdog:
+    """One thread that cancels calls past their deadline: a request whose message has not
+    arrived by its read deadline, a stream past STREAM_MAX_S. Cancelling a call wakes the thread
+    waiting for its message, so a stalled upload holds a thread for read_timeout_s at most."""
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self._heap: list[tuple[float, int, Callable[[], None]]] = []
+        self._armed: set[int] = set()
+        self._seq = 0
+        self._thread: threading.Thread | None = None
+
+    def arm(self, after_s: float, cancel: Callable[[], None]) -> int:
+        with self._cond:
+            self._seq += 1
+            heapq.heappush(self._heap, (time.monotonic() + after_s, self._seq, cancel))
+            self._armed.add(self._seq)
+            if self._thread is None:
+                self._thread = threading.Thread(target=self._run, name="rpc-watchdog", daemon=True)
+                self._thread.start()
+            self._cond.notify()
+            return self._seq
+
+    def disarm(self, token: int) -> None:
+        with self._cond:
+            self._armed.discard(token)
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                while self._heap and self._heap[0][1] not in self._armed:
+                    heapq.heappop(self._heap)  # disarmed: its call ended in time
+                if not self._heap:
+                    self._cond.wait()
+                    continue
+                due, token, cancel = self._heap[0]
+                if due > time.monotonic():
+                    self._cond.wait(due - time.monotonic())
+                    continue
+                heapq.heappop(self._heap)
+                self._armed.discard(token)
+            try:
+                cancel()
+            except Exception:  # a call that ended meanwhile
+                pass
+
+
+_WATCHDOG = _Watchdog()
+
+
+@dataclass(frozen=True)
+class Rule:
+    """Who may call one RPC: certificate common names ("*": any the CA signed), and optionally
+    owner(request), a name whose certificate may call it for that request (a robot, its map)."""
+
+    names: frozenset[str]
+    owner: Callable[[object], str] | None = None
+    key: str = ""  # the auth.<key> config naming them, for the refusal
+
+
+def peer_names(context) -> frozenset[str]:
+    """The common names of the caller's certificate (mutual TLS); empty without TLS."""
+    try:
+        names = context.auth_context().get("x509_common_name", [])
+    except Exception:
+        return frozenset()
+    return frozenset(n.decode(errors="replace") for n in names)
+
+
+def _authorised(rule: Rule, request, context) -> bool:
+    names = peer_names(context)
+    if names & rule.names or (names and "*" in rule.names):
+        return True
+    if rule.owner is not None:
+        try:
+            return rule.owner(request) in names
+        except Exception:
+            return False
+    return False
 
 
 class AdmissionInterceptor(grpc.ServerInterceptor):
-    """Admits at most max_inflight unary requests at once (more get RESOURCE_EXHAUSTED at once,
-    not a queue), so threads stay free for health checks however busy the service is; counts
-    and times every request by method and status code."""
+    """Every call's request read under a deadline (read_timeout_s after its headers; the call is
+    cancelled if its message has not come), so a stalled upload holds its thread no longer; then,
+    for the service's own unary RPCs: the authorisation policy (with TLS: who may call the
+    mutating RPCs), and admission of at most max_inflight at once (more get RESOURCE_EXHAUSTED
+    at once, not a queue). Every request is counted and timed by method and status code, and the
+    details of every refusal pass through paths.public_text (no server path reaches a caller).
 
-    def __init__(self, service: str, max_inflight: int) -> None:
+    How a stalled upload holds nothing: gRPC reads a unary request's message on the call's
+    thread before any handler runs, and cannot time the read out. The interceptor runs before
+    that, on gRPC's polling thread, and hands gRPC a request-streaming handler instead, so the
+    call reaches this code at once; the message is then read here, with the watchdog armed to
+    cancel the call at the read deadline."""
+
+    def __init__(
+        self,
+        service: str,
+        max_inflight: int,
+        read_timeout_s: float = 10.0,
+        policy: dict[str, Rule] | None = None,
+        health_only: bool = False,
+    ) -> None:
         self.service = service
         self.max_inflight = max_inflight
-        self._slots = threading.BoundedSemaphore(max_inflight)
+        self.read_timeout_s = max(read_timeout_s, 0.05)
+        self.policy = policy or {}
+        self.health_only = health_only
+        self._slots = threading.BoundedSemaphore(max(max_inflight, 1))
 
     def intercept_service(self, continuation, handler_call_details):
         handler = continuation(handler_call_details)
-        method = handler_call_details.method.rsplit("/", 1)[-1]
-        if handler is None or handler.unary_unary is None or handler_call_details.method.startswith("/grpc."):
-            return handler  # health and reflection: never refused, never counted
-        inner = handler.unary_unary
-        service, slots, limit = self.service, self._slots, self.max_inflight
-
-        def wrapped(request, context):
-            start = time.perf_counter()
-            code = grpc.StatusCode.OK
-            admitted = slots.acquire(blocking=False)
-            try:
-                if not admitted:
-                    code = grpc.StatusCode.RESOURCE_EXHAUSTED
-                    context.abort(code, f"busy: {limit} requests in flight")
-                return inner(request, context)
-            except Exception:
-                code = context.code() or grpc.StatusCode.UNKNOWN
-                raise
-            finally:
-                if admitted:
-                    slots.release()
-                if code is grpc.StatusCode.OK and context.code() is not None:
-                    code = context.code()
-                RPC_SECONDS.labels(service, method).observe(time.perf_counter() - start)
-                RPC_REQUESTS.labels(service, method, code.name).inc()
-
-        return grpc.unary_unary_rpc_method_handler(
+        full = handler_call_details.method
+        if handler is None or (self.health_only and not full.startswith(f"/{HEALTH_SERVICE}/")):
+            return None  # UNIMPLEMENTED
+        if full == f"/{HEALTH_SERVICE}/Watch":  # a watch holds a thread for its whole life: not served
+            return grpc.stream_unary_rpc_method_handler(_refuse_watch)
+        if handler.request_streaming or handler.response_streaming:
+            return self._streaming(handler)
+        method = full.rsplit("/", 1)[-1]
+        own = not full.startswith("/grpc.")  # health and reflection: never refused, never counted
+        rule = self.policy.get(full) if _TLS is not None else None
+        wrapped = self._unary(handler.unary_unary, method, own, rule)
+        return grpc.stream_unary_rpc_method_handler(
             wrapped,
             request_deserializer=handler.request_deserializer,
             response_serializer=handler.response_serializer,
         )
 
+    def _read(self, requests, context, timed_out: list | None = None):
+        """The one request message, read under the read deadline; None when the call ends first
+        (timed_out gets an entry when the deadline ended it)."""
+
+        def cancel() -> None:
+            if timed_out is not None:
+                timed_out.append(True)
+            context.cancel()
+
+        token = _WATCHDOG.arm(self.read_timeout_s, cancel)
+        try:
+            return next(requests)
+        except StopIteration:  # no message: a client that half-closed, or a call just cancelled
+            if timed_out or not context.is_active():
+                return None
+            context.abort(grpc.StatusCode.INVALID_ARGUMENT, "the call carried no request message")
+        except grpc.RpcError:  # cancelled: by the client, or by the watchdog at the read deadline
+            return None
+        finally:
+            _WATCHDOG.disarm(token)
+
+    def _unary(self, inner, method: str, own: bool, rule: Rule | None):
+        service, slots, limit = self.service, self._slots, self.max_inflight
+
+        def wrapped(requests, context):
+            start = time.perf_counter()
+            timed_out: list[bool] = []
+            request = self._read(requests, context, timed_out)
+            if request is None:  # the client went away, or its message never came
+                RPC_READ_TIMEOUTS.labels(service).inc(len(timed_out))
+                if own:
+                    RPC_REQUESTS.labels(service, method, "CANCELLED").inc()
+                # ends the call (already cancelled: nothing is sent); returning None instead
+                # made gRPC log a serialization traceback for every stalled call
+                context.abort(grpc.StatusCode.CANCELLED, "the request message did not arrive in time")
+            code = grpc.StatusCode.OK
+            admitted = False
+            try:
+                if rule is not None and not _authorised(rule, request, context):
+                    code = grpc.StatusCode.PERMISSION_DENIED
+                    who = ", ".join(sorted(peer_names(context))) or "no certificate"
+                    context.abort(code, f"{method}: {who} may not call it (auth.{rule.key})")
+                admitted = not own or slots.acquire(blocking=False)
+                if not admitted:
+                    code = grpc.StatusCode.RESOURCE_EXHAUSTED
+                    context.abort(code, f"busy: {limit} requests in flight")
+                return inner(request, context)
+            except Exception as exc:
+                _scrub(context, exc, service, method)
+                code = context.code() or grpc.StatusCode.UNKNOWN
+                raise
+            finally:
+                if admitted and own:
+                    slots.release()
+                if code is grpc.StatusCode.OK and context.code() is not None:
+                    code = context.code()
+                if own:
+                    RPC_SECONDS.labels(service, method).observe(time.perf_counter() - start)
+                    RPC_REQUESTS.labels(service, method, code.name).inc()
+
+        return wrapped
+
+    def _streaming(self, handler):
+        """Reflection and any other streaming RPC: each message read under the read deadline, and
+        the whole call cancelled after STREAM_MAX_S."""
+        read_timeout = self.read_timeout_s
+
+        def messages(requests, context):
+            while True:
+                token = _WATCHDOG.arm(read_timeout, context.cancel)
+                try:
+                    yield next(requests)
+                except (StopIteration, grpc.RpcError):
+                    return
+                finally:
+                    _WATCHDOG.disarm(token)
+
+        def run(behavior, request_streaming: bool, response_streaming: bool):
+            def wrapped(requests, context):
+                token = _WATCHDOG.arm(STREAM_MAX_S, context.cancel)
+                try:
+                    if request_streaming:
+                        arg = messages(requests, context)
+                    else:
+                        arg = self._read(requests, context)
+                        if arg is None:
+                            return iter(()) if response_streaming else None
+                    out = behavior(arg, context)
+                    if response_streaming:
+                        yield from out
+                    else:
+                        yield out
+                finally:
+                    _WATCHDOG.disarm(token)
+
+            if response_streaming:
+                return wrapped
+            return lambda requests, context: next(wrapped(requests, context), None)
+
+        kw = {"request_deserializer": handler.request_deserializer, "response_serializer": handler.response_serializer}
+        if handler.stream_stream is not None:
+            return grpc.stream_stream_rpc_method_handler(run(handler.stream_stream, True, True), **kw)
+        if handler.stream_unary is not None:
+            return grpc.stream_unary_rpc_method_handler(run(handler.stream_unary, True, False), **kw)
+        return grpc.stream_stream_rpc_method_handler(run(handler.unary_stream, False, True), **kw)
+
+
+def _refuse_watch(requests, context):
+    context.abort(grpc.StatusCode.UNIMPLEMENTED, "Health.Watch is not served here; call Health.Check")
+
+
+def _scrub(context, exc: Exception, service: str, method: str) -> None:
+    """A refusal's details without server paths; an exception no handler meant, logged here and
+    answered as an internal error by its type alone (its text may name paths or secrets)."""
+    details = context.details()
+    if context.code() is None and not details:
+        log.error("request failed", exc_info=exc, extra={"service": service, "method": method})
+        # an abort: gRPC answers it without logging the exception (and its text) a second time
+        context.abort(
+            grpc.StatusCode.UNKNOWN, f"internal error ({type(exc).__name__}); the {service} service's log has it"
+        )
+    if details:
+        text = details.decode(errors="replace") if isinstance(details, bytes) else str(details)
+        context.set_details(clip(public_text(text), 2000))
+
 
 class RpcServer:
-    def __init__(self, service: str, host: str, port: int, registrations: Iterable[Registration], workers: int = 8):
-        workers = max(workers, HEALTH_RESERVED_THREADS + 1)
+    """A service's gRPC server, and beside it a health server of its own (health_port, with its
+    own threads), so health answers however many calls the service's port holds. Every call on
+    the service's port has a thread at once (a pool of max_streams; beyond it gRPC refuses the
+    call before reading it), and its request is read under read_timeout_s; workers - 2 requests
+    run at once."""
+
+    def __init__(
+        self,
+        service: str,
+        host: str,
+        port: int,
+        registrations: Iterable[Registration],
+        workers: int = 8,
+        *,
+        health_host: str = "127.0.0.1",
+        health_port: int = 0,
+        read_timeout_s: float = 10.0,
+        max_streams: int = 256,
+        policy: dict[str, Rule] | None = None,
+    ):
+        max_streams = max(max_streams, workers, 8)
         self.server = grpc.server(
-            futures.ThreadPoolExecutor(max_workers=workers, thread_name_prefix=f"{service}-rpc"),
-            interceptors=[AdmissionInterceptor(service, workers - HEALTH_RESERVED_THREADS)],
-            maximum_concurrent_rpcs=workers * 8,  # beyond this even health is refused: a bound on the queue
+            futures.ThreadPoolExecutor(max_workers=max_streams, thread_name_prefix=f"{service}-rpc"),
+            interceptors=[
+                AdmissionInterceptor(service, max(workers - HEALTH_RESERVED_THREADS, 1), read_timeout_s, policy)
+            ],
+            maximum_concurrent_rpcs=max_streams,  # refused beyond this before a thread is taken: a bound
             # grpc defaults to SO_REUSEPORT: a second server on a taken port would silently
             # share it. A taken port must fail the start instead.
-            options=[("grpc.so_reuseport", 0), *MESSAGE_OPTIONS, *SERVER_KEEPALIVE],
+            options=_server_options(MAX_STREAMS_PER_CONNECTION),
         )
         self.health = health.HealthServicer()
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self.server)
@@ -110,14 +358,32 @@ class RpcServer:
             add(servicer, self.server)
             self.service_names.append(name)
         reflection.enable_server_reflection(names + self.service_names, self.server)
+        self.port = self._bind(self.server, host, port)
+        self.health_server = None
+        self.health_port = 0
+        if health_port:
+            self.health_server = grpc.server(
+                futures.ThreadPoolExecutor(max_workers=HEALTH_RESERVED_THREADS, thread_name_prefix=f"{service}-health"),
+                interceptors=[AdmissionInterceptor(service, 1, HEALTH_READ_TIMEOUT_S, health_only=True)],
+                maximum_concurrent_rpcs=HEALTH_MAX_STREAMS,
+                options=_server_options(4),
+            )
+            health_pb2_grpc.add_HealthServicer_to_server(self.health, self.health_server)
+            self.health_port = self._bind(self.health_server, health_host, health_port)
+
+    @staticmethod
+    def _bind(server: grpc.Server, host: str, port: int) -> int:
         creds = _TLS.server if _TLS else None
         address = f"{host}:{port}"
-        self.port = self.server.add_secure_port(address, creds) if creds else self.server.add_insecure_port(address)
-        if self.port == 0:
+        bound = server.add_secure_port(address, creds) if creds else server.add_insecure_port(address)
+        if bound == 0:
             raise OSError(f"cannot bind gRPC to {host}:{port}")
+        return bound
 
     def start(self) -> None:
         self.server.start()
+        if self.health_server is not None:
+            self.health_server.start()
         self.set_serving(True)
 
     def set_serving(self, serving: bool) -> None:
@@ -128,6 +394,19 @@ class RpcServer:
     def stop(self, grace_s: float) -> None:
         self.set_serving(False)
         self.server.stop(grace_s).wait(grace_s + 1)
+        if self.health_server is not None:
+            self.health_server.stop(0).wait(1)
+
+
+def _server_options(streams_per_connection: int) -> list[tuple[str, int]]:
+    return [
+        ("grpc.so_reuseport", 0),
+        ("grpc.max_connection_idle_ms", MAX_CONNECTION_IDLE_MS),
+        ("grpc.max_concurrent_streams", streams_per_connection),
+        *MESSAGE_OPTIONS,
+        *SERVER_KEEPALIVE,
+        *SERVER_KEEPALIVE_PING,
+    ]
 
 
 def channel(target: str) -> grpc.Channel:
@@ -152,13 +431,19 @@ _TLS: _Credentials | None = None
 
 
 def configure_tls(tls: TlsConfig) -> None:
-    """Every server and channel of this process uses TLS (mutual with client_auth) from now
-    on, with the PEM files the config names; off: plaintext. Called once, when a process has
-    read its config."""
+    """Every server and channel of this process uses mutual TLS from now on, with the PEM files
+    the config names; off: plaintext. Called once, when a process has read its config. TLS is
+    always mutual: a server that took clients without certificates would know none of them,
+    and the authorisation policy (auth.*) reads the caller's certificate."""
     global _TLS
     if not tls.enabled:
         _TLS = None
         return
+    if not tls.client_auth:
+        raise ConfigError(
+            "tls.client_auth cannot be false while tls.enabled: TLS without client certificates "
+            "authenticates no one (make them with `htnlift certs`)"
+        )
 
     def pem(path: str, what: str) -> bytes:
         if not path:
@@ -173,11 +458,8 @@ def configure_tls(tls: TlsConfig) -> None:
 
     ca = pem(tls.ca_file, "ca_file")
     cert, key = pem(tls.cert_file, "cert_file"), pem(tls.key_file, "key_file")
-    server = grpc.ssl_server_credentials(
-        [(key, cert)], root_certificates=ca if tls.client_auth else None, require_client_auth=tls.client_auth
-    )
-    mine = (key, cert) if tls.client_auth else (None, None)  # a client's own, for mutual TLS
-    client = grpc.ssl_channel_credentials(root_certificates=ca, private_key=mine[0], certificate_chain=mine[1])
+    server = grpc.ssl_server_credentials([(key, cert)], root_certificates=ca, require_client_auth=True)
+    client = grpc.ssl_channel_credentials(root_certificates=ca, private_key=key, certificate_chain=cert)
     _TLS = _Credentials(server, client)
 
 

@@ -13,7 +13,7 @@ from .bus import Bus, BusUnavailable, instance_id
 from .config import Config, ConfigError
 from .logs import setup_logging
 from .metrics import DEPENDENCY_HEALTHY, SERVICE_INFO, start_metrics
-from .rpc import Registration, RpcServer, health_status
+from .rpc import Registration, RpcServer, Rule, health_status
 
 
 @dataclass
@@ -36,6 +36,21 @@ class ServiceSpec:
     dependencies: tuple[str, ...] = ()  # services whose health this one watches
 
 
+def auth_policy(config: Config) -> dict[str, Rule]:
+    """The mutating RPCs and who may call them (config auth.*), enforced on every call when TLS
+    is on (rpc.AdmissionInterceptor): learning into a store, resetting a map (the stack's own
+    hosts may, since its controller frees the maps it made, and a robot may reset its own: the
+    certificate named as the request's robot), running an episode."""
+    a = config.auth
+    return {
+        "/htnlift.v1.Learner/Learn": Rule(frozenset(a.learn), key="learn"),
+        "/htnlift.v1.Vision/Reset": Rule(
+            frozenset([*a.reset, *config.fleet.hosts]), owner=lambda req: req.key.robot, key="reset"
+        ),
+        "/htnlift.v1.Controller/RunEpisode": Rule(frozenset(a.run_episode), key="run_episode"),
+    }
+
+
 def _watch_dependencies(ctx: ServiceContext, deps: tuple[str, ...], period_s: float = 2.0) -> None:
     while not ctx.stopping.is_set():
         for dep in deps:
@@ -51,7 +66,7 @@ def run_service(spec: ServiceSpec, config: Config) -> int:
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda signum, _frame: stopping.set())
 
-    _metrics_server, metrics_port = start_metrics(svc_cfg.host, svc_cfg.metrics_port)
+    _metrics_server, metrics_port = start_metrics(svc_cfg.host, svc_cfg.metrics_port, config.tls)
     try:
         bus = Bus(config.bus)
     except (BusUnavailable, ConfigError) as exc:  # exit with why; the supervisor restarts us
@@ -59,7 +74,18 @@ def run_service(spec: ServiceSpec, config: Config) -> int:
         return 1
     ctx = ServiceContext(spec.name, config, bus, log, stopping)
     try:
-        server = RpcServer(spec.name, svc_cfg.host, svc_cfg.grpc_port, spec.build(ctx), workers=svc_cfg.workers)
+        server = RpcServer(
+            spec.name,
+            svc_cfg.host,
+            svc_cfg.grpc_port,
+            spec.build(ctx),
+            workers=svc_cfg.workers,
+            health_host=svc_cfg.health_host,
+            health_port=svc_cfg.health_port,
+            read_timeout_s=svc_cfg.read_timeout_s,
+            max_streams=svc_cfg.max_streams,
+            policy=auth_policy(config),
+        )
         server.start()
     except Exception as exc:  # a taken port, unreadable models: exit with why, never linger half-started
         log.error("could not start", extra={"error": f"{type(exc).__name__}: {exc}"})
@@ -75,6 +101,7 @@ def run_service(spec: ServiceSpec, config: Config) -> int:
         "serving",
         extra={
             "grpc": f"{svc_cfg.host}:{server.port}",
+            "health": f"{svc_cfg.health_host}:{server.health_port}" if server.health_port else "on the gRPC port",
             "metrics": f"{svc_cfg.host}:{metrics_port}",
             "bus_mode": config.bus.mode,
             "bus_connect": config.bus.connect,

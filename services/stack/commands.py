@@ -39,6 +39,7 @@ def _router_parser(sub) -> None:
 
 def _supervise_parser(sub) -> None:
     sv = sub.add_parser("supervise", help="run the supervisor in the foreground (what `up` starts)")
+    sv.add_argument("--log", default="", help="write its own output to this file, rotated by size (what `up` does)")
     sv.set_defaults(handler="stack.commands:supervise")
 
 
@@ -56,6 +57,20 @@ def _health_parser(sub) -> None:
     hp.set_defaults(handler="stack.commands:health")
 
 
+def _certs_parser(sub) -> None:
+    ce = sub.add_parser(
+        "certs",
+        help="make a CA and the certificates of a secured stack (hosts, robots, the operator) with openssl",
+    )
+    ce.add_argument("dir", help="where to write them (an existing CA there is reused)")
+    ce.add_argument(
+        "--hosts", nargs="*", default=[], metavar="NAME[=ADDR,...]", help="stack hosts and the names/IPs they serve at"
+    )
+    ce.add_argument("--robots", nargs="*", default=[], metavar="NAME", help="robots (fleet.robots)")
+    ce.add_argument("--days", type=int, default=365)
+    ce.set_defaults(handler="stack.commands:certs")
+
+
 _PARSERS = {
     "up": _up_parser,
     "down": _down_parser,
@@ -64,6 +79,7 @@ _PARSERS = {
     "supervise": _supervise_parser,
     "config": _config_parser,
     "health": _health_parser,
+    "certs": _certs_parser,
 }
 
 
@@ -76,7 +92,7 @@ def router(args, config) -> int:
 def supervise(args, config) -> int:
     from .supervisor import run_supervisor
 
-    return run_supervisor(config, args.config)
+    return run_supervisor(config, args.config, args.log)
 
 
 def show_config(args, config) -> int:
@@ -93,9 +109,28 @@ def health(args, config) -> int:
         return 0 if ok else 1
     from ..common.rpc import health_status
 
-    status = health_status(config.service(args.service).target, timeout_s=args.timeout)
+    svc = config.service(args.service)
+    # this host's process, on its health port (answered however busy it is); a service reached
+    # by address only (no health port here) on its gRPC port
+    target = svc.health_target if svc.health_port else svc.target
+    status = health_status(target, timeout_s=args.timeout)
     print(f"{args.service}: {status}")
     return 0 if status == "SERVING" else 1
+
+
+def certs(args, config) -> int:
+    from pathlib import Path
+
+    from .certs import CertError, make_certificates
+
+    try:
+        made = make_certificates(Path(args.dir), args.hosts, args.robots, args.days)
+    except CertError as exc:
+        print(f"htnlift certs: {exc}")
+        return 2
+    for name, path in made.items():
+        print(f"{name}: {path} (key {path.with_suffix('.key')})")
+    return 0
 
 
 def up(args, config) -> int:

@@ -38,6 +38,7 @@ class ServiceStatus:
     health: str
     on_bus: bool
     state: str = ""  # the supervisor's view: running | backoff | crash-loop | stopped
+    flooded: bool = False  # healthy, but its gRPC port is full of clients' calls (the supervisor's view)
 
 
 def supervisor_pid(config: Config) -> int | None:
@@ -72,7 +73,7 @@ def stack_status(config: Config, check_bus: bool = True) -> dict:
     for name in supervised_names(config):
         child = state["children"].get(name, {})
         pid = _live_pid(child)
-        health = health_status(config.service(name).target, timeout_s=1.0)
+        health = health_status(config.service(name).health_target, timeout_s=1.0)  # this host's own process
         services.append(
             ServiceStatus(
                 name=name,
@@ -83,6 +84,7 @@ def stack_status(config: Config, check_bus: bool = True) -> dict:
                 health=health,
                 on_bus=name in on_bus,
                 state=child.get("state", "") if pid or child.get("state") == "crash-loop" else "stopped",
+                flooded=bool(child.get("flooded")) and pid is not None,
             )
         )
     router = state["children"].get("router", {})
@@ -101,8 +103,9 @@ def stack_status(config: Config, check_bus: bool = True) -> dict:
 def format_status(status: dict) -> str:
     rows = [f"{'service':<11} {'health':<12} {'state':<10} {'pid':>7} {'uptime_s':>9} {'restarts':>8}  bus"]
     for s in status["services"]:
+        state = ("flooded" if s.get("flooded") else s["state"]) or "-"
         rows.append(
-            f"{s['name']:<11} {s['health']:<12} {s['state'] or '-':<10} {s['pid'] or '-':>7} "
+            f"{s['name']:<11} {s['health']:<12} {state:<10} {s['pid'] or '-':>7} "
             f"{s['uptime_s'] if s['uptime_s'] is not None else '-':>9} {s['restarts']:>8}  "
             f"{'yes' if s['on_bus'] else 'no'}"
         )
@@ -122,8 +125,8 @@ def up(config: Config, config_path: str | None, out=sys.stderr) -> int:
     else:
         run = config.run_path
         (run / "logs").mkdir(parents=True, exist_ok=True)
-        argv = child_argv("router", config_path)[:-1] + ["supervise"]
-        with (run / "logs" / "supervisor.log").open("ab") as log:
+        argv = child_argv("router", config_path)[:-1] + ["supervise", "--log", str(run / "logs" / "supervisor.log")]
+        with (run / "logs" / "supervisor.log").open("ab") as log:  # until it takes its own output over
             proc = subprocess.Popen(
                 argv, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT, start_new_session=True
             )

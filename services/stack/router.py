@@ -8,7 +8,7 @@ import threading
 
 import zenoh
 
-from ..common.bus import zenoh_config
+from ..common.bus import generated_acl, zenoh_config
 from ..common.config import Config
 from ..common.logs import setup_logging
 
@@ -19,8 +19,12 @@ def run_router(config: Config) -> int:
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stopping.set())
     zenoh.init_log_from_env_or("error")
-    session = zenoh.open(zenoh_config(config.bus, mode="router", listen=config.router.listen))
-    log.info("routing", extra={"listen": config.router.listen, "zid": str(session.info.zid())})
+    acl = generated_acl(config)  # with mutual TLS and fleet.hosts: who may publish what
+    session = zenoh.open(zenoh_config(config.bus, mode="router", listen=config.router.listen, acl=acl))
+    log.info(
+        "routing",
+        extra={"listen": config.router.listen, "zid": str(session.info.zid()), "access_control": bool(acl)},
+    )
     stopping.wait()
     session.close()
     log.info("stopped")

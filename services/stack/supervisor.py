@@ -4,9 +4,13 @@ A child that exits is started again after a backoff that doubles from
 `supervisor.backoff_initial_s` up to `backoff_max_s` and resets once the child has stayed up
 `stable_after_s`; one that restarts more than `max_restarts` times in `restart_window_s` is
 left stopped, in the crash-loop state `htnlift status` shows. A service alive but not SERVING
-for `unhealthy_after_s` is killed and restarted like one that died. Children die with the
-supervisor (PR_SET_PDEATHSIG), their output goes to logs rotated by size, and the supervisor
-holds a lock on the run dir, so two never supervise one stack. Pid files record each process's
+for `unhealthy_after_s` is killed and restarted like one that died. Health is asked on each
+service's health port (a server with threads of its own), so a service whose gRPC port is full
+of clients' calls still answers: that one is "flooded" (its health port SERVING, its gRPC port
+not answering), shown and logged but never killed; only one whose health port does not answer
+(hung) is. Children die with the supervisor (PR_SET_PDEATHSIG), their output and the
+supervisor's own go to logs rotated by size, and the supervisor holds a lock on the run dir, so
+two never supervise one stack. Pid files record each process's
 start time and command line: a pid reused by another process is never mistaken for ours. The
 state (pids, start times, restarts) is written atomically to `<run_dir>/state.json` after
 every change, for `htnlift status`.
@@ -120,7 +124,11 @@ class RotatingLog:
 
 def _pump(stream, sink: RotatingLog) -> None:
     """A child's output into its log until the child closes it."""
-    fd = stream.fileno()
+    _pump_fd(stream.fileno(), sink)
+    stream.close()
+
+
+def _pump_fd(fd: int, sink: RotatingLog) -> None:
     while True:
         try:
             chunk = os.read(fd, 65536)
@@ -129,7 +137,20 @@ def _pump(stream, sink: RotatingLog) -> None:
         if not chunk:
             break
         sink.write(chunk)
-    stream.close()
+
+
+def log_own_output_to(path: Path, max_bytes: int, backups: int) -> RotatingLog:
+    """This process's stdout and stderr (its log lines, and anything a library prints) into a
+    log rotated by size like its children's: the supervisor's own, which `htnlift up` points at
+    supervisor.log."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    sink = RotatingLog(path, max_bytes, backups)
+    read_end, write_end = os.pipe()
+    for fd in (1, 2):
+        os.dup2(write_end, fd)
+    os.close(write_end)
+    threading.Thread(target=_pump_fd, args=(read_end, sink), daemon=True, name="log-supervisor").start()
+    return sink
 
 
 @dataclass
@@ -149,6 +170,7 @@ class Child:
     unhealthy_since: float = 0.0
     served: bool = False  # has answered SERVING since its start
     kill_reason: str = ""
+    flooded: bool = False  # its health port SERVING while its gRPC port does not answer
 
 
 def exit_cause(returncode: int) -> str:
@@ -196,6 +218,7 @@ class Supervisor:
             Child(n, child_argv(n, config_path), log_path=self.logs / f"{n}.log") for n in ("router", *names)
         ]
         self.stopping = threading.Event()
+        self._changed = threading.Event()
         self.started_at = time.time()
         self._sinks: dict[str, RotatingLog] = {}
 
@@ -213,6 +236,7 @@ class Supervisor:
                     "restarts": c.restarts,
                     "last_exit": c.last_exit,
                     "state": c.state,
+                    "flooded": c.flooded,
                 }
                 for c in self.children
             },
@@ -238,6 +262,7 @@ class Supervisor:
         child.started_at = time.time()
         child.start_ticks = process_start(child.proc.pid)
         child.state, child.unhealthy_since, child.kill_reason, child.served = "running", 0.0, "", False
+        child.flooded = False
         log.info("started", extra={"child": child.name, "pid": child.proc.pid, "restarts": child.restarts})
 
     def _reap(self, child: Child, now: float) -> None:
@@ -270,15 +295,20 @@ class Supervisor:
         )
 
     def check_health(self, now: float) -> None:
-        """Kill a service that is alive but has not been SERVING for unhealthy_after_s: hung."""
+        """Kill a service that is alive but has not been SERVING for unhealthy_after_s: hung. Its
+        health port tells: it answers on threads of its own, so a service whose gRPC port is
+        saturated by clients (flooded) still answers SERVING there, and is left running."""
         sup = self.config.supervisor
         for child in self.children[1:]:
             proc = child.proc
             if proc is None or proc.poll() is not None:
                 continue
-            status = health_status(self.config.service(child.name).target, timeout_s=1.0)
+            svc = self.config.service(child.name)
+            status = health_status(svc.health_target, timeout_s=1.0)
             if status == "SERVING":
                 child.unhealthy_since, child.served = 0.0, True
+                if svc.health_target != svc.target:
+                    self._note_flood(child, health_status(svc.target, timeout_s=1.0) != "SERVING")
                 continue
             if not child.served and now - child.started_at < sup.health_grace_s:
                 continue  # still starting: not a fault yet
@@ -287,6 +317,19 @@ class Supervisor:
                 child.kill_reason = f"restarted: {status} for {now - child.unhealthy_since:.0f} s"
                 log.warning("child unhealthy; killing it", extra={"child": child.name, "health": status})
                 proc.kill()
+
+    def _note_flood(self, child: Child, flooded: bool) -> None:
+        if flooded != child.flooded:
+            child.flooded = flooded
+            if flooded:
+                log.warning(
+                    "child flooded: its health port answers SERVING but its gRPC port does not (clients "
+                    "hold every call it takes); not restarted",
+                    extra={"child": child.name},
+                )
+            else:
+                log.info("child no longer flooded", extra={"child": child.name})
+            self._changed.set()  # the main loop writes the state (one writer of state.json)
 
     def _health_loop(self) -> None:
         period = self.config.supervisor.health_period_s
@@ -346,7 +389,8 @@ class Supervisor:
         threading.Thread(target=self._health_loop, daemon=True, name="health").start()
         try:
             while not self.stopping.is_set():
-                if self.step():
+                if self.step() or self._changed.is_set():
+                    self._changed.clear()
                     self._save()
                 self.stopping.wait(0.1)
         finally:
@@ -358,6 +402,9 @@ class Supervisor:
         return 0
 
 
-def run_supervisor(config: Config, config_path: str | None) -> int:
+def run_supervisor(config: Config, config_path: str | None, log_file: str = "") -> int:
+    if log_file:  # `htnlift up`: its own output rotated like its children's
+        sup = config.supervisor
+        log_own_output_to(Path(log_file), sup.log_max_bytes, sup.log_backups)
     setup_logging("supervisor", config.log_level, config.log_format)
     return Supervisor(config, config_path).run()

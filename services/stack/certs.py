@@ -1,0 +1,87 @@
+"""`htnlift certs DIR --hosts stack=10.0.0.1 --robots robot1`: a CA and the certificates of a
+secured stack, made with openssl. Each certificate's common name is its holder's name, which is
+what the authorisation policy reads (auth.* on gRPC, the router's access control on the bus):
+
+    ca.pem, ca.key            the CA (keep ca.key off the hosts)
+    <host>.pem, <host>.key    a stack host: its services and router (server and client use),
+                              valid for the names and addresses given after `=`
+    <robot>.pem, <robot>.key  a robot: its controller; named as the robot (fleet.robots)
+    operator.pem, .key        the operator's tools (auth.learn, auth.reset, auth.run_episode)
+
+Every certificate is valid for 127.0.0.1 and localhost too, so a host's own health checks and
+tools reach its services."""
+
+from __future__ import annotations
+
+import ipaddress
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
+LOCAL = ("IP:127.0.0.1", "DNS:localhost")
+
+
+class CertError(ValueError):
+    pass
+
+
+def _alt_names(addresses: list[str]) -> list[str]:
+    out = []
+    for a in addresses:
+        try:
+            out.append(f"IP:{ipaddress.ip_address(a)}")
+        except ValueError:
+            if not re.fullmatch(r"[A-Za-z0-9*][A-Za-z0-9.-]{0,252}", a):
+                raise CertError(f"{a!r} is neither an IP address nor a DNS name") from None
+            out.append(f"DNS:{a}")
+    return out
+
+
+def parse_holder(spec: str) -> tuple[str, list[str]]:
+    """`name` or `name=addr,addr`: the common name and the names and addresses it serves at."""
+    name, _, rest = spec.partition("=")
+    if not NAME.fullmatch(name):
+        raise CertError(f"{name!r} is not a certificate name (letters, digits, _ . -; at most 64)")
+    addresses = [a.strip() for a in rest.split(",") if a.strip()]
+    return name, [f"DNS:{name}", *_alt_names(addresses)]
+
+
+def make_certificates(out: Path, hosts: list[str], robots: list[str], days: int = 365) -> dict[str, Path]:
+    """The CA and a certificate for each host, robot and the operator in out; returns each
+    holder's certificate path. An existing CA in out is reused, so holders can be added later."""
+    if shutil.which("openssl") is None:
+        raise CertError("openssl is needed to make certificates")
+    out.mkdir(parents=True, exist_ok=True)
+
+    def run(*args: str) -> None:
+        try:
+            subprocess.run(["openssl", *args], cwd=out, check=True, capture_output=True, timeout=60)
+        except subprocess.CalledProcessError as exc:
+            raise CertError(f"openssl {args[0]} failed: {exc.stderr.decode(errors='replace')[-300:]}") from None
+
+    if not (out / "ca.pem").is_file():
+        run("req", "-x509", "-newkey", "rsa:3072", "-nodes", "-days", str(days), "-subj", "/CN=htnlift-CA",
+            "-keyout", "ca.key", "-out", "ca.pem")  # fmt: skip
+        (out / "ca.key").chmod(0o600)
+    holders = [parse_holder(h) for h in hosts] + [parse_holder(r) for r in robots] + [parse_holder("operator")]
+    names = [n for n, _ in holders]
+    if len(set(names)) != len(names):
+        raise CertError(f"a name is given twice: {sorted(n for n in names if names.count(n) > 1)}")
+    made = {}
+    for name, alt in holders:
+        (out / f"{name}.cnf").write_text(
+            f"subjectAltName={','.join(dict.fromkeys([*alt, *LOCAL]))}\n"
+            "extendedKeyUsage=serverAuth,clientAuth\nbasicConstraints=CA:FALSE\n"
+            "keyUsage=digitalSignature,keyEncipherment\n"
+        )
+        run("req", "-newkey", "rsa:2048", "-nodes", "-subj", f"/CN={name}", "-keyout", f"{name}.key",
+            "-out", f"{name}.csr")  # fmt: skip
+        run("x509", "-req", "-in", f"{name}.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial",
+            "-days", str(days), "-extfile", f"{name}.cnf", "-out", f"{name}.pem")  # fmt: skip
+        (out / f"{name}.key").chmod(0o600)
+        for leftover in (f"{name}.csr", f"{name}.cnf"):
+            (out / leftover).unlink(missing_ok=True)
+        made[name] = out / f"{name}.pem"
+    return made
