@@ -36,7 +36,6 @@ LLM_TOKENS_PER_S = Histogram(
     ["backend", "rpc"],
     buckets=(1, 2, 5, 10, 20, 40, 80, 160, 320, 640),
 )
-MAX_EMBED_TEXTS = 4096
 
 
 class LanguageEngine:
@@ -116,9 +115,28 @@ class LanguageEngine:
     def _generate_for_parser(self, req: llm_pb2.GenerateRequest) -> llm_pb2.GenerateResponse:
         return self.generate(req, rpc="parse")
 
-    def generate(self, req: llm_pb2.GenerateRequest, rpc: str = "Generate") -> llm_pb2.GenerateResponse:
+    def _check_lists(self, what: str, items: Sequence[str], max_items: int, max_chars: int) -> None:
+        """A request's list within its caps (llm.max_*), checked before any of it is used."""
+        if len(items) > max_items:
+            raise InstructionError("too_long", f"{len(items)} {what}; the limit is {max_items} (llm config)")
+        if max_chars and any(len(s) > max_chars for s in items):
+            raise InstructionError("too_long", f"one of the {what} is longer than {max_chars} characters")
+
+    def check_generate(self, req: llm_pb2.GenerateRequest) -> None:
+        """Every list and size a Generate carries within llm's caps: a choice list is checked
+        against every vocabulary token at each decoding step, under the generation lock, so its
+        length is lock time (a million choices once held it about 90 minutes)."""
         if not req.prompt and not req.messages:
             raise InstructionError("empty", "give a prompt or chat messages")
+        cfg = self.cfg
+        self._check_lists("choices", req.choices, cfg.max_choices, cfg.max_choice_chars)
+        self._check_lists("stop strings", req.stop, cfg.max_stop, cfg.max_stop_chars)
+        self._check_lists("messages", [m.content for m in req.messages], cfg.max_messages, 0)
+        if len(req.json_schema) > 16 * cfg.max_input_chars:
+            raise InstructionError("too_long", f"the JSON schema is longer than {16 * cfg.max_input_chars} characters")
+
+    def generate(self, req: llm_pb2.GenerateRequest, rpc: str = "Generate") -> llm_pb2.GenerateResponse:
+        self.check_generate(req)
         if req.max_tokens > self.cfg.max_tokens_cap:
             raise InstructionError(
                 "too_long", f"max_tokens {req.max_tokens} is above the cap {self.cfg.max_tokens_cap}"
@@ -158,18 +176,20 @@ class LanguageEngine:
             return self._embedder
 
     def embed(self, texts: Sequence[str], instruction: str = "") -> np.ndarray:
-        if len(texts) > MAX_EMBED_TEXTS:
-            raise InstructionError("too_long", f"{len(texts)} texts in one call; the limit is {MAX_EMBED_TEXTS}")
-        if any(len(t) > self.cfg.max_input_chars for t in texts):
-            raise InstructionError("too_long", f"a text is longer than {self.cfg.max_input_chars} characters")
+        self._check_lists("texts", texts, self.cfg.max_embed_texts, self.cfg.max_input_chars)
         emb = self.embedder()
         with LLM_SECONDS.labels(emb.name, "Embed").time():
             out = emb(list(texts), instruction)
         LLM_REQUESTS.labels(emb.name, "Embed", "ok").inc()
         return out
 
+    def _check_instruction(self, ins: Instruction) -> Instruction:
+        self._check_lists("steps", ins.steps, self.cfg.max_steps, 0)
+        self._check_lists("scene classes", ins.scene_classes, self.cfg.max_scene_classes, 64)
+        return check_instruction(ins, self.cfg.max_input_chars)
+
     def parse(self, ins: Instruction, parser: str = "") -> ParseResult:
-        ins = check_instruction(ins, self.cfg.max_input_chars)
+        ins = self._check_instruction(ins)
         p = self.parser(parser)
         with LLM_SECONDS.labels(p.name, "ParseInstruction").time():
             try:
@@ -182,7 +202,7 @@ class LanguageEngine:
 
     def classify(self, goal: str, steps: Sequence[str] = ()) -> tuple[str, float]:
         """The task type by the learned model's task-type classifier, and its probability."""
-        ins = check_instruction(Instruction(goal, tuple(steps)), self.cfg.max_input_chars)
+        ins = self._check_instruction(Instruction(goal, tuple(steps)))
         model = self.learned_model()
         P = model.probabilities([ins.goal], [ins.steps], bool(ins.steps))[0]["task_type"]
         task_type, p = max(P.items(), key=lambda kv: kv[1])

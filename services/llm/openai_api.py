@@ -1,49 +1,145 @@
 """An OpenAI-compatible HTTP face of the llm service (`llm.openai_port`, off when 0), so
 clients written for OpenAI's API (and another htnlift stack's `openai` backend) can use the
 stack's model: /v1/chat/completions, /v1/completions (with `response_format` JSON schemas and
-vLLM's `guided_choice`), /v1/embeddings, /v1/models."""
+vLLM's `guided_choice`), /v1/embeddings, /v1/models.
+
+Hardened (issue 37, finding 12): with a key (llm.openai_key_env names the variable holding it)
+every request must carry `Authorization: Bearer <key>`, and without one the face binds only a
+loopback address; at most llm.openai_max_connections connections are served at once (more are
+answered 503 and closed, before a thread is started for them); a body that is not what the API
+takes is answered 400, never a dropped connection with a traceback."""
 
 from __future__ import annotations
 
+import hmac
+import ipaddress
 import json
+import math
+import os
 import threading
 import time
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
+from ..common.config import ConfigError
 from ..common.contracts import InstructionError
+from ..common.logs import clip
 from ..common.pb import llm_pb2
 from .backends import BackendError
 from .constrained import SchemaError
 
 
+def _number(body: dict, key: str, default: float, lo: float, hi: float, integer: bool = False) -> float:
+    """body[key] as a finite number in [lo, hi] (ValueError otherwise: 1e400 is inf in JSON)."""
+    value = body.get(key)
+    if value is None:
+        return default
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ValueError(f"{key} must be a finite number")
+    if not lo <= value <= hi or (integer and value != int(value)):
+        raise ValueError(f"{key} must be {'an integer' if integer else 'a number'} from {lo:g} to {hi:g}")
+    return int(value) if integer else float(value)
+
+
+def _strings(value, key: str, one_ok: bool = True) -> list[str]:
+    items = [value] if isinstance(value, str) and one_ok else value
+    if not isinstance(items, list) or not all(isinstance(s, str) for s in items):
+        raise ValueError(f"{key} must be {'a string or ' if one_ok else ''}a list of strings")
+    return items
+
+
 def request_of(body: dict) -> llm_pb2.GenerateRequest:
+    """The GenerateRequest of an OpenAI request body; ValueError naming the field it cannot take."""
     req = llm_pb2.GenerateRequest(
-        max_tokens=int(body.get("max_tokens") or 128),
-        temperature=float(body.get("temperature") or 0.0),
-        top_p=float(body.get("top_p") or 1.0),
-        seed=int(body.get("seed") or 0),
+        max_tokens=_number(body, "max_tokens", 128, 1, 2**31 - 1, integer=True),
+        temperature=_number(body, "temperature", 0.0, 0.0, 2.0),
+        top_p=_number(body, "top_p", 1.0, 0.0, 1.0),
+        seed=_number(body, "seed", 0, 0, 2**63 - 1, integer=True),
     )
-    stop = body.get("stop") or []
-    req.stop.extend([stop] if isinstance(stop, str) else list(stop))
+    req.stop.extend(_strings(body.get("stop") or [], "stop"))
     if "messages" in body:
-        req.messages.extend(
-            llm_pb2.ChatMessage(role=str(m.get("role", "user")), content=str(m.get("content", "")))
-            for m in body["messages"]
-        )
+        messages = body["messages"]
+        if not isinstance(messages, list) or not all(isinstance(m, dict) for m in messages):
+            raise ValueError("messages must be a list of objects with a role and a content")
+        for m in messages:
+            role, content = m.get("role", "user"), m.get("content", "")
+            if not isinstance(role, str) or not isinstance(content, str):
+                raise ValueError("a message's role and content must be strings")
+            req.messages.append(llm_pb2.ChatMessage(role=role, content=content))
     else:
-        req.prompt = str(body.get("prompt", ""))
+        prompt = body.get("prompt", "")
+        if not isinstance(prompt, str):
+            raise ValueError("prompt must be a string")
+        req.prompt = prompt
     fmt = body.get("response_format") or {}
+    if not isinstance(fmt, dict) or not isinstance(fmt.get("json_schema") or {}, dict):
+        raise ValueError("response_format must be an object")
     if fmt.get("type") == "json_schema":
         req.json_schema = json.dumps((fmt.get("json_schema") or {}).get("schema", {}))
     if body.get("guided_choice"):
-        req.choices.extend(map(str, body["guided_choice"]))
+        req.choices.extend(_strings(body["guided_choice"], "guided_choice", one_ok=False))
     return req
 
 
 MAX_BODY_BYTES = 1024 * 1024  # a request body; an instruction is at most llm.max_input_chars
 
 
-def serve_openai(engine, host: str, port: int) -> ThreadingHTTPServer:
+_BUSY_BODY = b'{"error": {"message": "too many connections", "type": "busy"}}'
+_BUSY = (
+    b"HTTP/1.1 503 Service Unavailable\r\nContent-Type: application/json\r\nConnection: close\r\n"
+    + f"Content-Length: {len(_BUSY_BODY)}\r\n\r\n".encode()
+    + _BUSY_BODY
+)
+
+
+def _loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+class _BoundedServer(ThreadingHTTPServer):
+    """A thread per connection, at most max_connections at once: one more is answered 503 and
+    closed on the accepting thread, so a flood of connections starts no threads."""
+
+    daemon_threads = True
+    max_connections = 16
+
+    def server_activate(self) -> None:
+        super().server_activate()
+        self._slots = threading.BoundedSemaphore(self.max_connections)
+
+    def process_request(self, request, client_address) -> None:
+        if not self._slots.acquire(blocking=False):
+            try:
+                request.sendall(_BUSY)
+            except OSError:
+                pass
+            self.shutdown_request(request)
+            return
+        super().process_request(request, client_address)
+
+    def process_request_thread(self, request, client_address) -> None:
+        try:
+            super().process_request_thread(request, client_address)
+        finally:
+            self._slots.release()
+
+
+def serve_openai(engine, host: str, port: int, key_env: str = "", max_connections: int = 16) -> ThreadingHTTPServer:
+    """Serve the API on host:port in a thread. key_env: the environment variable holding the
+    bearer key every request must carry; without a key, only a loopback host may be bound."""
+    key = os.environ.get(key_env, "") if key_env else ""
+    if key_env and not key:
+        raise ConfigError(f"llm.openai_key_env names {key_env}, which is not set: the OpenAI API has no key")
+    if not key and not _loopback(host):
+        raise ConfigError(
+            f"the OpenAI API would bind {host} with no key: set llm.openai_key_env (a bearer key) or bind loopback"
+        )
+    expected = f"Bearer {key}".encode()
+
     class Handler(BaseHTTPRequestHandler):
         timeout = 30  # a client that sends nothing for this long loses its connection (and thread)
 
@@ -61,13 +157,24 @@ def serve_openai(engine, host: str, port: int) -> ThreadingHTTPServer:
         def _error(self, code: int, message: str, kind: str) -> None:
             self._send(code, {"error": {"message": message, "type": kind}})
 
+        def _authorised(self) -> bool:
+            if not key or hmac.compare_digest(self.headers.get("Authorization", "").encode(), expected):
+                return True
+            self.close_connection = True
+            self._error(401, "a bearer key is needed (Authorization: Bearer ...)", "invalid_api_key")
+            return False
+
         def do_GET(self) -> None:
+            if not self._authorised():
+                return
             if self.path.rstrip("/") == "/v1/models":
                 self._send(200, {"object": "list", "data": [{"id": engine.backend_name, "object": "model"}]})
             else:
-                self._send(404, {"error": {"message": f"no route {self.path}"}})
+                self._send(404, {"error": {"message": f"no route {clip(self.path, 100)}"}})
 
         def do_POST(self) -> None:
+            if not self._authorised():
+                return
             try:
                 length = int(self.headers.get("Content-Length", "0"))
             except ValueError:
@@ -83,8 +190,7 @@ def serve_openai(engine, host: str, port: int) -> ThreadingHTTPServer:
                     raise ValueError("the body must be a JSON object")
                 route = self.path.rstrip("/")
                 if route == "/v1/embeddings":
-                    texts = body.get("input", [])
-                    texts = [texts] if isinstance(texts, str) else list(texts)
+                    texts = _strings(body.get("input", []), "input")
                     vecs = engine.embed(texts)
                     self._send(
                         200,
@@ -98,7 +204,7 @@ def serve_openai(engine, host: str, port: int) -> ThreadingHTTPServer:
                     )
                     return
                 if route not in ("/v1/chat/completions", "/v1/completions"):
-                    self._send(404, {"error": {"message": f"no route {self.path}"}})
+                    self._send(404, {"error": {"message": f"no route {clip(self.path, 100)}"}})
                     return
                 resp = engine.generate(request_of(body), rpc="openai")
                 chat = route.endswith("chat/completions")
@@ -123,11 +229,11 @@ def serve_openai(engine, host: str, port: int) -> ThreadingHTTPServer:
                     },
                 )
             except (json.JSONDecodeError, InstructionError, SchemaError, ValueError, TypeError, RecursionError) as exc:
-                self._send(400, {"error": {"message": str(exc), "type": "invalid_request_error"}})
+                self._send(400, {"error": {"message": clip(exc), "type": "invalid_request_error"}})
             except BackendError as exc:
-                self._send(503, {"error": {"message": str(exc), "type": "backend_error"}})
+                self._send(503, {"error": {"message": clip(exc), "type": "backend_error"}})
 
-    server = ThreadingHTTPServer((host, port), Handler)
-    server.daemon_threads = True
+    server_class = type("OpenAIServer", (_BoundedServer,), {"max_connections": max(max_connections, 1)})
+    server = server_class((host, port), Handler)
     threading.Thread(target=server.serve_forever, name="openai-api", daemon=True).start()
     return server

@@ -80,7 +80,8 @@ def build(ctx: ServiceContext):
     if ctx.config.llm.openai_port:
         from .openai_api import serve_openai
 
-        server = serve_openai(engine, ctx.config.llm.host, ctx.config.llm.openai_port)
+        cfg = ctx.config.llm
+        server = serve_openai(engine, cfg.host, cfg.openai_port, cfg.openai_key_env, cfg.openai_max_connections)
         ctx.on_stop.append(server.shutdown)
         ctx.log.info("OpenAI-compatible API", extra={"port": ctx.config.llm.openai_port})
     return [registration(llm_pb2, llm_pb2_grpc, "Llm", LlmServicer(engine))]
