@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 
@@ -89,8 +90,9 @@ def write_domains(root: Path, ontology, hard: bool = False, broken: bool = False
         files["pick_clean_then_place_in_recep"] = "(define (domain broken) (:requirements :hierarchy) (:task solve"
     for name, text in files.items():
         (root / f"{name}.hddl").write_text(text)
+    hashes = {f"{k}.hddl": hashlib.sha256(text.encode()).hexdigest() for k, text in files.items()}
     (root / "manifest.json").write_text(
-        json.dumps({"version": root.name, "domains": {k: {"files": [f"{k}.hddl"]} for k in files}})
+        json.dumps({"version": root.name, "domains": {k: {"files": [f"{k}.hddl"]} for k in files}, "files": hashes})
     )
     return root
 

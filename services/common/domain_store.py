@@ -9,7 +9,9 @@ LATEST replaced atomically after that (each directory fsynced too): a crash at a
 loss included, leaves the last good version in force. Writers hold the store's lock, so two
 never pick the same version; leftovers of a killed writer are removed by the next. Reading
 verifies every file against the manifest's sha256; a LATEST that fails falls back to the newest
-version that verifies."""
+version that verifies. Only what the manifest hashes is read: a domain file it does not list is
+refused, and so is a symlink anywhere in a version (a link would let a version name any file
+its reader can read)."""
 
 from __future__ import annotations
 
@@ -111,7 +113,15 @@ def _versions(store: Path) -> list[str]:
     return [e.name for e in d.iterdir() if e.is_dir() and VERSION_NAME.fullmatch(e.name)] if d.is_dir() else []
 
 
+def _plain_file(directory: Path, name: str) -> bool:
+    """name is a regular file directly in directory, not a symlink (nor through one)."""
+    path = directory / name
+    return not path.is_symlink() and path.is_file() and path.resolve().parent == directory.resolve()
+
+
 def _read(directory: Path) -> DomainVersion:
+    if (directory / MANIFEST).is_symlink():
+        raise DomainStoreError(f"{directory / MANIFEST} is a symlink; a version holds its own files")
     try:
         manifest = json.loads((directory / MANIFEST).read_text())
     except (OSError, ValueError) as exc:
@@ -130,6 +140,8 @@ def _read(directory: Path) -> DomainVersion:
                 raise DomainStoreError(f"{directory / MANIFEST}: {task_type} names {str(f)[:60]!r}, not a file here")
             if not (directory / f).is_file():
                 raise DomainStoreError(f"{directory / MANIFEST}: domain file {f} of {task_type} is missing")
+            if f not in hashes:  # it would be read unverified
+                raise DomainStoreError(f"{directory / MANIFEST}: domain file {f} of {task_type} has no sha256 in files")
     accepts = manifest.get("accepts", [])
     if not isinstance(accepts, list) or len(accepts) > MAX_ACCEPTS:
         raise DomainStoreError(f"{directory / MANIFEST}: accepts is not a list of at most {MAX_ACCEPTS} pairs")
@@ -145,6 +157,8 @@ def _read(directory: Path) -> DomainVersion:
     for name, digest in hashes.items():  # a version written by write_version carries them all
         if not isinstance(name, str) or not FILE_NAME.fullmatch(name) or not (directory / name).is_file():
             raise DomainStoreError(f"{directory / MANIFEST}: hashed file {str(name)[:60]!r} is missing")
+        if not _plain_file(directory, name):
+            raise DomainStoreError(f"{directory / name} is a symlink; a version holds its own files")
         if sha256_file(directory / name) != digest:
             raise DomainStoreError(f"{directory / name} does not match its sha256 in the manifest")
     return DomainVersion(manifest.get("version", directory.name), directory, manifest)

@@ -7,6 +7,7 @@ reads back identical, and a truncated or altered one is reported corrupt (so it 
 
 from __future__ import annotations
 
+import hashlib
 import json
 import multiprocessing
 import os
@@ -104,6 +105,56 @@ def test_a_tampered_or_misnamed_version_falls_back_or_is_refused(tmp_path, measu
     measured(
         "a domain file altered after writing; LATEST naming ../../../etc; a manifest naming ../../etc/passwd",
         "hash mismatch refused, fell back to the last good version; traversal refused",
+    )
+
+
+def test_an_unhashed_domain_file_or_a_symlink_in_a_version_is_refused(tmp_path, measured):
+    """Issue 37, finding 10: a domain file the manifest does not hash was loaded unverified, and
+    a symlink in a version was followed, so GetDomains returned any file the learner could read."""
+    store = tmp_path / "store"
+    _write(str(store), "one", 0)
+    good = store / "versions" / "v0001"
+    secret = tmp_path / "secret.txt"
+    secret.write_text("(define (domain secret))")
+
+    def variant(name: str, change) -> Path:
+        d = tmp_path / name / "versions" / "v0001"
+        shutil.copytree(good, d)
+        m = json.loads((d / "manifest.json").read_text())
+        change(d, m)
+        (d / "manifest.json").write_text(json.dumps(m))
+        return d
+
+    def unlisted(d, m):  # a domain file with no hash
+        (d / "extra.hddl").write_text("(define (domain extra))")
+        m["domains"]["t"]["files"].append("extra.hddl")
+
+    def linked_domain(d, m):  # a listed domain file replaced by a link, its hash the target's
+        (d / "a.hddl").unlink()
+        (d / "a.hddl").symlink_to(secret)
+        m["files"]["a.hddl"] = hashlib.sha256(secret.read_bytes()).hexdigest()
+
+    def linked_extra(d, m):  # a hashed file that is a link
+        (d / "c.json").symlink_to(secret)
+        m["files"]["c.json"] = hashlib.sha256(secret.read_bytes()).hexdigest()
+
+    def no_hashes(d, m):
+        del m["files"]
+
+    for change, match in [(unlisted, "no sha256"), (linked_domain, "symlink"), (linked_extra, "symlink"),
+                          (no_hashes, "no sha256")]:  # fmt: skip
+        with pytest.raises(DomainStoreError, match=match):
+            resolve(variant(change.__name__, change))
+    manifest_link = tmp_path / "mlink" / "versions" / "v0001"
+    shutil.copytree(good, manifest_link)
+    (manifest_link / "manifest.json").unlink()
+    (manifest_link / "manifest.json").symlink_to(good / "manifest.json")
+    with pytest.raises(DomainStoreError, match="symlink"):
+        resolve(manifest_link)
+    assert resolve(store).version == "v0001"  # the honest version still reads
+    measured(
+        "a version with a domain file the manifest does not hash; a symlinked domain, hashed file or manifest",
+        "each refused (DomainStoreError); the honest version reads",
     )
 
 
