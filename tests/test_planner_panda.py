@@ -55,6 +55,50 @@ def test_interprets_runs():
     assert interpret_run(0, {}, "==>\n0 navigate\nroot x\n<==", 0.1).outcome == ERROR  # malformed plan
 
 
+def _chain_plan(depth: int) -> str:
+    """A plan whose one action sits `depth` compound tasks deep."""
+    lines = ["==>", "0 noop", f"root {1}"]
+    lines += [f"{i} t{i} -> m{i} {i + 1}" for i in range(1, depth)]
+    lines += [f"{depth} t{depth} -> m{depth} 0", "<=="]
+    return "\n".join(lines) + "\n"
+
+
+def test_a_plan_deeper_than_python_recursion_reads_and_converts_back():
+    """Issue 37, finding 8: the conversions recursed, so a plan 5,000 levels deep raised a
+    RecursionError nothing caught (the client got UNKNOWN)."""
+    from htnlift.planner.hddl import ipc_plan
+
+    actions, tree = parse_ipc_plan(_chain_plan(5000))
+    assert actions == [("noop", ())] and len(tree) == 5002
+    assert parse_ipc_plan(ipc_plan(actions, tree)) == (actions, tree)  # and back, through the verifier's format
+    same_order = parse_ipc_plan(IPC_PLAN)
+    assert parse_ipc_plan(ipc_plan(*same_order)) == same_order
+
+
+@pytest.mark.parametrize(
+    "plan",
+    [
+        "==>\n0 noop\nroot 1\n1 t -> m 2\n2 u -> n 1\n<==\n",  # a cycle
+        "==>\n0 noop\nroot 1\n1 t -> m 1 0\n<==\n",  # a node its own child
+        "==>\n0 noop\nroot 1\n" + "".join(f"{i} t -> m {i + 1} {i + 1}\n" for i in range(1, 20)) + "20 t -> m 0\n<==\n",
+    ],
+    ids=["cycle", "self", "doubling"],  # the doubling one made 2**19 nodes (each level doubles them)
+)
+def test_a_cyclic_or_shared_decomposition_is_an_error_not_a_crash(plan):
+    with pytest.raises(ValueError, match="twice"):
+        parse_ipc_plan(plan)
+    assert interpret_run(0, {}, plan, 0.1).outcome == ERROR
+
+
+def test_a_cyclic_tree_is_refused_by_the_verifier_format():
+    from htnlift.common.contracts import TreeNode
+    from htnlift.planner.hddl import ipc_plan
+
+    tree = [TreeNode("root", (), "", [1]), TreeNode("t", (), "m", [2]), TreeNode("u", (), "n", [1])]
+    with pytest.raises(ValueError, match="twice"):
+        ipc_plan([], tree)
+
+
 def test_command_line_writes_each_step_to_its_own_file(tmp_path):
     bins = {n: f"/opt/panda/{n}" for n in ("pandaPIparser", "pandaPIgrounder", "pandaPIengine")}
     cmd = PandaBackend(bins).command()

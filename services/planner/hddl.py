@@ -201,15 +201,18 @@ def ipc_plan(actions: list[tuple[str, tuple[str, ...]]], tree: list[TreeNode], s
     compound tasks; `root` names the top tasks. tree[0] is the root; leaves are primitives, and
     a depth-first walk meets them in plan order (total order). spell: each name as written."""
     leaves: list[int] = []
-
-    def walk(i: int) -> None:
-        for c in tree[i].children:
-            if tree[c].method or tree[c].children:
-                walk(c)
-            else:
-                leaves.append(c)
-
-    walk(0)
+    # depth first, in order, with a stack of its own (a deep plan overflowed Python's recursion);
+    # each node at most once (a cycle or a shared node is no tree)
+    stack, seen = list(reversed(tree[0].children)), {0}
+    while stack:
+        c = stack.pop()
+        if c in seen:
+            raise ValueError(f"node {c} appears twice in the decomposition tree (a cycle or a shared node)")
+        seen.add(c)
+        if tree[c].method or tree[c].children:
+            stack.extend(reversed(tree[c].children))
+        else:
+            leaves.append(c)
     if [(tree[i].task, tuple(tree[i].args)) for i in leaves] != [(a, tuple(x)) for a, x in actions]:
         raise ValueError("the decomposition tree's primitives are not the plan's actions")
     ids = {node: k for k, node in enumerate(leaves)}

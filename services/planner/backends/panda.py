@@ -74,21 +74,25 @@ def parse_ipc_plan(text: str) -> tuple[list[tuple[str, tuple[str, ...]]], list[T
             actions[int(parts[0])] = (parts[1], tuple(parts[2:]))
             order.append(int(parts[0]))
     nodes = [TreeNode("root", ())]
-
-    def add(i: int, parent: int) -> None:
+    # depth first with a stack of its own (a plan thousands of levels deep overflowed Python's
+    # recursion), each id at most once: a cycle, or a node two parents share (a tree that
+    # doubles at every level), is no decomposition tree
+    placed: set[int] = set()
+    stack = [(r, 0) for r in reversed(roots)]
+    while stack:
+        i, parent = stack.pop()
+        if i in placed:
+            raise ValueError(f"node {i} appears twice in the decomposition (a cycle or a shared node)")
+        placed.add(i)
         idx = len(nodes)
         if i in methods:
             task, args, method, children = methods[i]
             nodes.append(TreeNode(task, args, method))
             nodes[parent].children.append(idx)
-            for c in children:
-                add(c, idx)
+            stack.extend((c, idx) for c in reversed(children))
         elif i in actions:
             nodes.append(TreeNode(actions[i][0], actions[i][1]))
             nodes[parent].children.append(idx)
-
-    for r in roots:
-        add(r, 0)
     return [actions[i] for i in order], nodes
 
 
