@@ -48,11 +48,18 @@ class ControllerServicer(controller_pb2_grpc.ControllerServicer):
         self._lock = threading.Lock()  # one episode at a time: one simulated robot
 
     def _knowledge(self, data_dir: str, traj) -> KnowledgeBase:
+        """The knowledge of data_dir's split, kept for the controller.max_knowledge_bases most
+        recently used data_dirs (each is about 450 MB for the train split): the least recently
+        used goes, so callers naming many data_dirs do not grow the process without bound."""
         cfg = self.ctx.config
         data_dir = data_dir or str(split_dir_of(Path(traj.path)))
-        if data_dir not in self._kbs:
-            self._kbs[data_dir] = load_split(Path(data_dir), cfg.alfred_path, cfg.cache_path)[1]
-        return self._kbs[data_dir]
+        kb = self._kbs.pop(data_dir, None)
+        if kb is None:
+            while self._kbs and len(self._kbs) >= max(cfg.controller.max_knowledge_bases, 1):
+                self._kbs.pop(next(iter(self._kbs)))  # freed before the new one is loaded
+            kb = load_split(Path(data_dir), cfg.alfred_path, cfg.cache_path)[1]
+        self._kbs[data_dir] = kb  # the most recently used last
+        return kb
 
     def _publisher(self, episode_id: str, agent: AgentInterface) -> Callable[[str, dict], None]:
         """Episode events on the bus (htnlift/<robot>/episode/event), for dashboards to follow."""
@@ -110,7 +117,11 @@ class ControllerServicer(controller_pb2_grpc.ControllerServicer):
         with self._lock:
             if not context.is_active():  # gone while it waited for the episode before it
                 context.abort(grpc.StatusCode.CANCELLED, "the caller went away before the episode started")
-            world = World(traj, self._knowledge(data_dir, traj))
+            try:
+                knowledge = self._knowledge(data_dir, traj)
+            except (FileNotFoundError, ValueError, AlfredFormatError) as exc:  # no trajectories there
+                context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"bad_data_dir: {exc}")
+            world = World(traj, knowledge)
             agent = AgentInterface(world, render=True, perception=perception_of(request.perception or "gt"))
             publish = self._publisher(episode_id, agent)
             publish("start", {"instruction": ann.task_desc})

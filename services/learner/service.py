@@ -12,14 +12,24 @@ import grpc
 
 from ..common.bus import DOMAINS_KEY
 from ..common.domain_store import DomainStoreError, resolve, sha256_file
+from ..common.logs import clip
 from ..common.messages import DomainVersionAnnounced
-from ..common.paths import PathRefused, checked_name, confine
+from ..common.paths import PathRefused, checked_name, confine, public_text
 from ..common.pb import learner_pb2, learner_pb2_grpc
 from ..common.rpc import registration
 from ..common.service import ServiceContext, ServiceSpec
 from .pipeline import LearnOptions, learn, outdated
 
 VERSION_NAME = re.compile(r"v\d{4,8}")  # the store's versions: v0001, v0002, ...
+
+
+def forget_old_jobs(jobs: dict[str, dict], max_jobs: int) -> None:
+    """The oldest finished jobs forgotten until at most max_jobs are left (a running or queued
+    one is kept): Status remembers a bounded number, however many jobs callers start."""
+    for job_id in [j for j, job in jobs.items() if job["state"] in ("done", "failed")]:
+        if len(jobs) <= max(max_jobs, 1):
+            break
+        del jobs[job_id]
 
 
 class LearnerServicer(learner_pb2_grpc.LearnerServicer):
@@ -48,6 +58,7 @@ class LearnerServicer(learner_pb2_grpc.LearnerServicer):
                 return None
             job_id = uuid.uuid4().hex[:12]
             self.jobs[job_id] = {"state": "queued", "stage": "", "progress": 0.0, "version": "", "error": ""}
+            forget_old_jobs(self.jobs, self.ctx.config.learner.max_jobs)
         threading.Thread(target=self._run, args=(job_id, data, out, seed), daemon=True).start()
         return job_id
 
@@ -102,12 +113,12 @@ class LearnerServicer(learner_pb2_grpc.LearnerServicer):
             job["state"] = "done"
         except Exception as exc:  # the job fails; the last good version stays in force
             self.ctx.log.exception("learning failed", extra={"job": job_id})
-            job["state"], job["error"] = "failed", f"{type(exc).__name__}: {exc}"
+            job["state"], job["error"] = "failed", clip(public_text(f"{type(exc).__name__}: {exc}"), 2000)
 
     def Status(self, request, context):
         job = self.jobs.get(request.job_id)
         if job is None:
-            context.abort(grpc.StatusCode.NOT_FOUND, f"no job {request.job_id!r}")
+            context.abort(grpc.StatusCode.NOT_FOUND, f"no job {clip(repr(request.job_id), 40)}")
         return learner_pb2.StatusResponse(job_id=request.job_id, **job)
 
     def GetDomains(self, request, context):

@@ -139,3 +139,44 @@ def test_the_openai_face_takes_a_bearer_key_and_binds_beyond_loopback_only_with_
     finally:
         server.shutdown()
         server.server_close()
+
+
+def test_the_learner_remembers_a_bounded_number_of_jobs():
+    from htnlift.learner.service import forget_old_jobs
+
+    jobs = {f"j{i}": {"state": "done" if i % 3 else "failed"} for i in range(100)}
+    jobs["running"] = {"state": "running"}
+    forget_old_jobs(jobs, 64)
+    assert len(jobs) == 64 and "running" in jobs and "j99" in jobs and "j0" not in jobs  # the oldest went
+    busy = {f"q{i}": {"state": "queued"} for i in range(5)}
+    forget_old_jobs(busy, 2)
+    assert len(busy) == 5  # unfinished jobs are never forgotten
+
+
+@pytest.mark.parametrize(
+    "text, public",
+    [
+        (
+            "/srv/htnlift/.htnlift/domains is neither a version nor a store",
+            ".../domains is neither a version nor a store",
+        ),
+        ("cannot read /tmp/htnlift-panda-x1/plan.txt: gone", "cannot read .../plan.txt: gone"),
+        ("scene '/data/alfred/x/traj_data.json': bad", "scene '.../traj_data.json': bad"),
+        ("put apple/knife in 1/2 of http://host/x and a ~/y", "put apple/knife in 1/2 of http://host/x and a ~/y"),
+        ("busy: 6 requests in flight", "busy: 6 requests in flight"),
+    ],
+)
+def test_refusals_carry_no_absolute_server_path(text, public):
+    from htnlift.common.paths import public_text
+
+    assert public_text(text) == public
+
+
+def test_a_path_outside_the_roots_is_refused_without_naming_them(tmp_path):
+    from htnlift.common.paths import PathRefused, confine
+
+    root = tmp_path / "secret-root-dir"
+    root.mkdir()
+    with pytest.raises(PathRefused) as err:
+        confine("/etc/passwd", [root])
+    assert err.value.code == "outside_roots" and "secret-root-dir" not in str(err.value)

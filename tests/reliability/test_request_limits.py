@@ -34,6 +34,7 @@ def test_run_episode_paths_and_budgets_are_confined(tmp_path, measured):
     (own / "big" / "traj_data.json").write_text(Path(traj.path).read_text() + " " * 10_000)
     os.mkfifo(own / "fifo")
     (own / "out").symlink_to("/etc")
+    (own / "empty").mkdir()  # a data_dir with no trajectories: once UNKNOWN, naming the server's path
     path, cfg = write_stack_config(
         tmp_path,
         request_roots=[str(ALFRED_ROOT), str(own)],
@@ -57,6 +58,7 @@ def test_run_episode_paths_and_budgets_are_confined(tmp_path, measured):
             (req(scene_path=str(scene), explore_steps=10**9), "too_large"),
             (req(scene_path=str(scene), data_dir="/"), "outside_roots"),
             (req(scene_path=str(scene), data_dir=str(scene / "traj_data.json")), "not_a_directory"),
+            (req(scene_path=str(scene), data_dir=str(own / "empty")), "bad_data_dir"),
             (req(scene_path=str(scene), perception="maskrcnn"), "bad_perception"),
             (req(scene_path=str(scene), perception="x" * 10_000), "bad_perception"),
         ]
@@ -70,6 +72,7 @@ def test_run_episode_paths_and_budgets_are_confined(tmp_path, measured):
                 except grpc.RpcError as exc:
                     assert exc.code() == grpc.StatusCode.INVALID_ARGUMENT, (request, exc.details())
                     assert code in exc.details(), (request, exc.details())
+                    assert str(tmp_path) not in exc.details(), exc.details()  # no server path (issue 37)
                 assert time.perf_counter() - start < 2.0
                 field = "scene_path" if request.scene_path != str(scene) else "budget, data_dir or perception"
                 measured(
