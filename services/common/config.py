@@ -137,6 +137,9 @@ class VisionConfig(ServiceConfig):
     max_maps: int = 16  # maps kept at once (one per robot and episode); the least recently used goes
     max_episodes_per_robot: int = 2  # a robot's own older episodes go first: others' maps are not evicted by it
     map_idle_s: float = 900.0  # a map unused this long is dropped
+    # a map used this recently is never evicted to make room: a new robot's or episode's map is
+    # refused instead (frames from invented robot names evict no running episode's map)
+    map_active_s: float = 60.0
 
 
 @dataclass

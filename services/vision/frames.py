@@ -81,12 +81,16 @@ V = TypeVar("V")
 
 class BoundedMaps(Generic[K, V]):
     """At most `capacity` values, each dropped after `idle_s` without use; the least recently
-    used goes first. Not thread-safe: the caller holds its lock."""
+    used goes first, but never one used within `protect_s`: then the new value is refused
+    instead (put returns False), so values nobody uses (a peer inventing keys) cannot evict one
+    in use. Not thread-safe: the caller holds its lock."""
 
-    def __init__(self, capacity: int, idle_s: float, clock: Callable[[], float] = time.monotonic):
+    def __init__(
+        self, capacity: int, idle_s: float, clock: Callable[[], float] = time.monotonic, protect_s: float = 0.0
+    ):
         if capacity < 1:
             raise ValueError("capacity must be at least 1")
-        self.capacity, self.idle_s, self.clock = capacity, idle_s, clock
+        self.capacity, self.idle_s, self.clock, self.protect_s = capacity, idle_s, clock, protect_s
         self._items: OrderedDict[K, tuple[V, float]] = OrderedDict()
         self.evicted = 0
 
@@ -102,13 +106,28 @@ class BoundedMaps(Generic[K, V]):
         item = self._items.get(key)
         return None if item is None else item[0]
 
-    def put(self, key: K, value: V) -> None:
+    def put(self, key: K, value: V) -> bool:
+        """Keep value under key; False (nothing changed) when making room would evict a value
+        used within protect_s."""
         self.expire()
+        now = self.clock()
         while len(self._items) >= self.capacity and key not in self._items:
+            _, used = next(iter(self._items.values()))
+            if now - used < self.protect_s:
+                return False
             self._items.popitem(last=False)
             self.evicted += 1
-        self._items[key] = (value, self.clock())
+        self._items[key] = (value, now)
         self._items.move_to_end(key)
+        return True
+
+    def evictable(self) -> bool:
+        """Whether a new key would find room (asked before a value is made for it)."""
+        self.expire()
+        if len(self._items) < self.capacity:
+            return True
+        _, used = next(iter(self._items.values()))
+        return self.clock() - used >= self.protect_s
 
     def keys(self) -> list[K]:
         """Least recently used first."""

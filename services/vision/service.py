@@ -14,6 +14,7 @@ import numpy as np
 from ..common.alfred import load_ontology
 from ..common.bus import ROOT, map_key
 from ..common.contracts import Scene
+from ..common.logs import clip
 from ..common.messages import CameraFrame, MapSnapshot
 from ..common.metrics import BUS_DROPPED
 from ..common.pb import vision_pb2, vision_pb2_grpc
@@ -40,7 +41,10 @@ class VisionServicer(vision_pb2_grpc.VisionServicer):
         self.placeable = ont.pickupable | ont.movable_receptacles
         self.frame_size = (ont.frame_w, ont.frame_h)
         vc = ctx.config.vision
-        self.maps: BoundedMaps[tuple[str, str], _Episode] = BoundedMaps(vc.max_maps, vc.map_idle_s)
+        self.maps: BoundedMaps[tuple[str, str], _Episode] = BoundedMaps(
+            vc.max_maps, vc.map_idle_s, protect_s=vc.map_active_s
+        )
+        self.robots = frozenset(ctx.config.fleet.robots)  # [] = any robot
         self.per_robot = max(1, vc.max_episodes_per_robot)
         self._lock = threading.Lock()
 
@@ -49,7 +53,10 @@ class VisionServicer(vision_pb2_grpc.VisionServicer):
             check_frame(f, key, *self.frame_size)
         except FrameRejected as exc:  # validated before a map or a table is sized by it
             BUS_DROPPED.labels("vision", "camera_frame", exc.reason).inc()
-            self.ctx.log.warning("camera frame refused", extra={"key": key, "error": str(exc)})
+            self.ctx.log.warning("camera frame refused", extra={"key": clip(key), "error": clip(exc)})
+            return
+        if self.robots and f.robot not in self.robots:  # fleet.robots: the robots this stack serves
+            BUS_DROPPED.labels("vision", "camera_frame", "unknown_robot").inc()
             return
         k = (f.robot, f.episode_id)
         with self._lock:
@@ -58,6 +65,9 @@ class VisionServicer(vision_pb2_grpc.VisionServicer):
                 own = [key for key in self.maps.keys() if key[0] == f.robot]
                 for old in own[: max(0, len(own) - self.per_robot + 1)]:
                     self.maps.pop(old)  # this robot's least recent episodes, before anyone else's map
+                if len(self.maps) >= self.maps.capacity and not self.maps.evictable():
+                    BUS_DROPPED.labels("vision", "camera_frame", "no_room").inc()
+                    return  # every map is in use: a new one is refused, none is evicted for it
                 ep = _Episode(SemanticMap(self.classes, (f.pose.x, f.pose.z)))
                 self.maps.put(k, ep)
             m = ep.map
