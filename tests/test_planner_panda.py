@@ -139,3 +139,24 @@ def test_real_panda_solves_a_learned_schema_problem_and_its_actions_are_alfred_a
     t0 = time.perf_counter()
     hopeless = backend.solve(dom, cut, 2.0)  # PANDA's progression search seldom proves unsolvability
     assert hopeless.outcome in (UNSOLVABLE, TIMEOUT) and time.perf_counter() - t0 < 2.5, hopeless.reason
+
+
+def test_a_plan_is_spelled_as_written_at_the_cost_of_its_own_names():
+    """Issue 37, finding 9: the table of every word of the text cost about 23 times the text
+    (4.2 MB of HDDL: +97 MB); only the plan's own names are kept now."""
+    import tracemalloc
+
+    from htnlift.planner.hddl import ipc_plan, original_case, plan_names
+
+    actions, tree = parse_ipc_plan(IPC_PLAN)
+    domain = "(define (domain D) (:action Navigate ...) (:task SOLVE ...)) " + " ".join(
+        f"Object_{i}" for i in range(300_000)
+    )  # 3.6 MB of distinct names the plan never uses
+    problem = "(:objects Apple_1 CounterTop_1 Fridge_1 Start Floor)"
+    tracemalloc.start()
+    spell = original_case(domain, problem, names=plan_names(actions, tree))
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert peak < 1024 * 1024, f"{peak / 2**20:.1f} MB"
+    text = ipc_plan(actions, tree, spell)
+    assert "0 Navigate Start CounterTop_1" in text and "4 SOLVE Apple_1 Fridge_1 -> recipe0" in text

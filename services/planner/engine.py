@@ -200,7 +200,9 @@ class PlannerEngine:
                 out = HddlOutcome(res.outcome, res.reason, name, actions=res.actions)
                 if res.outcome == PLAN:
                     try:
-                        out.plan = hddl.ipc_plan(res.actions, res.tree, hddl.original_case(domain_text, problem_text))
+                        names = hddl.plan_names(res.actions, res.tree)
+                        spell = hddl.original_case(domain_text, problem_text, names=names)
+                        out.plan = hddl.ipc_plan(res.actions, res.tree, spell)
                     except ValueError as exc:
                         out = HddlOutcome(ERROR, f"{name}: {exc}", name)
         finally:

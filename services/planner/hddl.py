@@ -187,12 +187,24 @@ def solve(backend, domain_text: str, problem_text: str, timeout_s: float, cancel
 # the IPC 2020 HTN plan format --------------------------------------------------------------
 
 
-def original_case(*texts: str):
-    """unified-planning lowercases names, PANDA's verifier does not: each name back as written."""
+def plan_names(actions: list[tuple[str, tuple[str, ...]]], tree: list[TreeNode]) -> set[str]:
+    """Every name a plan and its decomposition tree write (lowercased)."""
+    names = {w.lower() for a, args in actions for w in (a, *args)}
+    names.update(w.lower() for n in tree for w in (n.task, n.method, *n.args) if w)
+    return names
+
+
+def original_case(*texts: str, names: set[str] | None = None):
+    """unified-planning lowercases names, PANDA's verifier does not: each name back as written.
+    names (lowercased): only these are looked for, so the table is the plan's size, not the
+    text's (every word of a 4.2 MB text once cost 97 MB); words are read one at a time."""
     spelled: dict[str, str] = {}
     for text in texts:
-        for word in re.findall(r"[A-Za-z][\w\-]*", text):
-            spelled.setdefault(word.lower(), word)
+        for m in re.finditer(r"[A-Za-z][\w\-]*", text):
+            word = m.group(0)
+            low = word.lower()
+            if names is None or low in names:
+                spelled.setdefault(low, word)
     return lambda name: spelled.get(name.lower(), name)
 
 
