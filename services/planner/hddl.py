@@ -22,7 +22,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..common.contracts import ERROR, TIMEOUT, TreeNode
+from ..common.contracts import ERROR, PLAN, TIMEOUT, TreeNode
 from .backends import SearchResult, workers
 from .backends.inprocess import total_order
 
@@ -164,6 +164,57 @@ def solve_inprocess(domain_text: str, problem_text: str, timeout_s: float, cance
         parent.close()
 
 
+def _read_child(domain_text: str, problem_text: str, conn) -> None:
+    os.setpgid(0, 0)
+    try:
+        read_up(domain_text, problem_text)
+        conn.send((PLAN, ""))
+    except Unsupported as exc:
+        conn.send((UNSUPPORTED, str(exc)))
+    except Exception as exc:  # a malformed input: an answer, not a dead child
+        conn.send((ERROR, f"reading the HDDL: {type(exc).__name__}: {exc}"))
+    conn.close()
+
+
+def read_within(domain_text: str, problem_text: str, timeout_s: float, cancelled=None) -> SearchResult | None:
+    """None when unified-planning reads the texts within timeout_s in a child of its own (killed
+    at the deadline, or as soon as the caller cancels); else the outcome that ends the request.
+    A backend that needs the problem in this process (aries) reads it here only after that:
+    its reading then takes no longer than the child's, where it once ran unkillable in the
+    gRPC thread (3,000 objects, timeout_s 0.5, a caller gone: 4.8 s, holding a search slot)."""
+    start = time.perf_counter()
+    ctx = workers.context()
+    parent, child = ctx.Pipe(duplex=False)
+    proc = ctx.Process(target=_read_child, args=(domain_text, problem_text, child), daemon=True)
+    proc.start()
+    child.close()
+    try:
+        while True:
+            if parent.poll(0.005):
+                try:
+                    outcome, reason = parent.recv()
+                except EOFError:
+                    return SearchResult(ERROR, "the HDDL reader died", seconds=time.perf_counter() - start)
+                return None if outcome == PLAN else SearchResult(outcome, reason, seconds=time.perf_counter() - start)
+            if cancelled is not None and cancelled():
+                return SearchResult(ERROR, "cancelled by the caller", seconds=time.perf_counter() - start)
+            if time.perf_counter() > start + timeout_s:
+                return SearchResult(
+                    TIMEOUT, f"reading the problem took the whole {timeout_s:.3g} s; reader killed",
+                    seconds=time.perf_counter() - start,
+                )  # fmt: skip
+            if not proc.is_alive() and not parent.poll(0):
+                return SearchResult(ERROR, "the HDDL reader died", seconds=time.perf_counter() - start)
+    finally:
+        if proc.is_alive():
+            try:
+                os.killpg(proc.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+        proc.join(timeout=1)
+        parent.close()
+
+
 def solve(backend, domain_text: str, problem_text: str, timeout_s: float, cancelled=None) -> SearchResult:
     """One search of any HDDL problem by backend (an object with `name`), within timeout_s."""
     start = time.perf_counter()
@@ -173,6 +224,9 @@ def solve(backend, domain_text: str, problem_text: str, timeout_s: float, cancel
             return backend.solve_text(domain_text, problem_text, timeout_s, cancelled)
         if backend.name == "inprocess":
             return solve_inprocess(domain_text, problem_text, timeout_s, cancelled)
+        refused = read_within(domain_text, problem_text, timeout_s, cancelled)
+        if refused is not None:
+            return refused
         up = read_up(domain_text, problem_text)
         left = timeout_s - (time.perf_counter() - start)
         if left <= 0:

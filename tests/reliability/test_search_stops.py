@@ -201,3 +201,46 @@ def test_a_planner_stopped_mid_search_leaves_no_solver_behind(tmp_path, measured
     finally:
         stop(proc)
         stop(router)
+
+
+HDDL_DOMAIN = """(define (domain d) (:requirements :hierarchy :typing) (:types thing) (:predicates (p ?x - thing))
+  (:task t :parameters (?x - thing))
+  (:method m :parameters (?x - thing) :task (t ?x) :ordered-subtasks (a ?x))
+  (:action a :parameters (?x - thing) :precondition () :effect (p ?x)))"""
+
+
+def _hddl_problem(n: int) -> str:
+    objects = " ".join(f"o{i}" for i in range(n))
+    init = " ".join(f"(p o{i})" for i in range(1, n))
+    return (
+        f"(define (problem q) (:domain d) (:objects {objects} - thing) (:htn :ordered-subtasks (t o0)) (:init {init}))"
+    )
+
+
+def test_a_user_hddl_text_is_read_in_a_child_killed_at_its_deadline(measured):
+    """Issue 37, finding 4: with aries, unified-planning read the text in the planner's gRPC
+    thread, outside any killable process (3,000 objects, timeout_s 0.5, a caller that had gone:
+    4.8 s). hddl.read_within reads it in a child first, killed at the deadline or on cancel."""
+    import multiprocessing
+
+    from htnlift.planner.hddl import read_within
+
+    assert read_within(HDDL_DOMAIN, _hddl_problem(3), 30.0) is None  # an honest text reads (and warms the fork server)
+    big = _hddl_problem(20_000)
+    before = {c.pid for c in multiprocessing.active_children()}
+    t = time.perf_counter()
+    out = read_within(HDDL_DOMAIN, big, 0.5)
+    took = time.perf_counter() - t
+    assert out is not None and out.outcome == "TIMEOUT" and "reader killed" in out.reason, out
+    assert took < 1.5, took
+    t = time.perf_counter()
+    gone = read_within(HDDL_DOMAIN, big, 30.0, cancelled=lambda: time.perf_counter() - t > 0.2)
+    assert gone is not None and gone.outcome == "ERROR" and "cancelled" in gone.reason
+    assert time.perf_counter() - t < 1.5
+    assert not {c.pid for c in multiprocessing.active_children() if c.is_alive()} - before
+    broken = read_within("(define (domain", _hddl_problem(3), 30.0)
+    assert broken is not None and broken.outcome == "UNSUPPORTED" and "reader" in broken.reason
+    measured(
+        "an HDDL problem of 20,000 objects read for aries, timeout_s 0.5; the same with a caller gone",
+        f"TIMEOUT after {took:.2f} s, the reader killed; cancelled within 1.5 s",
+    )
