@@ -4,6 +4,7 @@ no package registry; the tests skip with the reason when it has not been built).
 
 from __future__ import annotations
 
+import subprocess
 import time
 
 import pytest
@@ -160,3 +161,33 @@ def test_a_plan_is_spelled_as_written_at_the_cost_of_its_own_names():
     assert peak < 1024 * 1024, f"{peak / 2**20:.1f} MB"
     text = ipc_plan(actions, tree, spell)
     assert "0 Navigate Start CounterTop_1" in text and "4 SOLVE Apple_1 Fridge_1 -> recipe0" in text
+
+
+@pytest.mark.parametrize(
+    "step, limits, named",
+    [
+        ("head -c 3000000 /dev/zero > big.out", (256, 30, 1), "file-size limit"),  # 3 MB under a 1 MiB cap
+        ("bash -c 'while :; do :; done'", (256, 1, 16), "CPU-time limit"),  # a second of CPU
+    ],
+    ids=["file-size", "cpu"],
+)
+def test_a_step_a_limit_ends_is_an_error_naming_the_limit(tmp_path, step, limits, named):
+    """Issue 37, finding 5: PANDA ran with no memory, CPU-time or file-size limit. Each step of
+    the script runs under limits_prefix; here real programs exceed them in the same script form."""
+    from htnlift.planner.backends.panda import limits_prefix
+
+    script = limits_prefix(*limits) + f"{step} || exit $(( $? > 128 ? $? : 101 ))\n"
+    t = time.perf_counter()
+    proc = subprocess.run(["bash", "-c", script], cwd=tmp_path, timeout=20)
+    assert time.perf_counter() - t < 10
+    out = interpret_run(proc.returncode, {}, "", 0.1)
+    assert out.outcome == ERROR and named in out.reason, (proc.returncode, out.reason)
+    assert (tmp_path / "big.out").stat().st_size <= 1 << 20 if "big" in step else True
+
+
+def test_the_panda_script_sets_its_limits_and_temp_dir_first():
+    bins = {n: f"/opt/panda/{n}" for n in ("pandaPIparser", "pandaPIgrounder", "pandaPIengine")}
+    script = PandaBackend(bins, memory_mib=2048, file_mib=512).command(cpu_s=65)[2]
+    first, second = script.splitlines()[:2]
+    assert first.startswith(f"ulimit -v {2048 * 1024} -f {512 * 1024} -t 70 && ulimit -S -t 65")
+    assert second == 'export TMPDIR="$PWD"'

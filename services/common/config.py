@@ -130,6 +130,10 @@ class PlannerConfig(ServiceConfig):
     max_objects: int = 2000  # objects in a Plan request's scene; more are refused (an ALFRED scene has < 200)
     max_concurrent: int = 2  # searches at once; more get RESOURCE_EXHAUSTED
     panda_bin_dir: str = ""  # PANDA's binaries; "" = look on the PATH
+    # each PANDA step's limits (ulimit: address space, largest file written, in the search's own
+    # temp dir; CPU seconds: its deadline + 5); a step a limit ends is answered ERROR naming it
+    child_memory_mib: int = 4096
+    child_file_mib: int = 1024
 
 
 @dataclass

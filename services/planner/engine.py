@@ -251,7 +251,7 @@ def make_engine(config: Config, log=None, strict: bool = False) -> PlannerEngine
     backends = {"aries": AriesBackend(), "inprocess": InProcessBackend()}
     panda = find_panda(pc.panda_bin_dir)
     if panda:
-        backends["panda"] = PandaBackend(panda)
+        backends["panda"] = PandaBackend(panda, memory_mib=pc.child_memory_mib, file_mib=pc.child_file_mib)
     return PlannerEngine(
         ontology,
         registry,

@@ -4,6 +4,9 @@ a cache outside the clone; `planner.panda_bin_dir`, the PATH, or that cache supp
 
 One search runs parse, ground, search and plan conversion as one process group, killed at the
 deadline. Output goes to files, not pipes, so a verbose engine can never block on a full pipe.
+Each step runs under resource limits (limits_prefix: address space, CPU seconds, file size;
+TMPDIR the search's own directory), so a method with many free parameters over many objects
+ends in an ERROR naming the limit, not in the host's OOM killer or a full /tmp.
 The engine's raw plan names compiled artefacts (method-precondition pseudo-actions), so it is
 converted by `pandaPIparser -c` into the IPC 2020 HTN plan format, which is read here:
 
@@ -18,6 +21,7 @@ converted by `pandaPIparser -c` into the IPC 2020 HTN plan format, which is read
 
 from __future__ import annotations
 
+import math
 import os
 import shutil
 import signal
@@ -35,6 +39,26 @@ PANDA_CACHE = Path(os.environ.get("HTNLIFT_PANDA_CACHE", "~/.cache/htnlift/panda
 # relaxed composition heuristic rc2 with add, PANDA's IPC 2023 agile configuration.
 ENGINE_ARGS = ("--gValue=none", "--heuristic=rc2(add)")
 MAX_OUTPUT_BYTES = 4 << 20  # of a log or plan read back; more is cut (a plan is far smaller)
+# what ended a step, by the signal in its exit status (128 + signal), for the reason
+LIMIT_SIGNALS = {
+    signal.SIGXCPU: "its CPU-time limit",
+    signal.SIGXFSZ: "its file-size limit (planner.child_file_mib)",
+    signal.SIGABRT: "an abort: out of memory under planner.child_memory_mib, or a crash",
+    signal.SIGSEGV: "a segmentation fault: out of memory under planner.child_memory_mib, or a crash",
+    signal.SIGKILL: "SIGKILL: its hard CPU-time limit, or the kernel's OOM killer",
+}
+
+
+def limits_prefix(memory_mib: int, cpu_s: int, file_mib: int) -> str:
+    """The shell lines that put every later command under the limits (hard ones too: a step
+    cannot raise them; CPU time soft at cpu_s, so SIGXCPU names it, and hard 5 s later) and keep
+    its temporary files in the working directory."""
+    cpu_s = max(cpu_s, 1)
+    return (
+        f"ulimit -v {max(memory_mib, 64) * 1024} -f {max(file_mib, 1) * 1024} -t {cpu_s + 5} "
+        f"&& ulimit -S -t {cpu_s} || exit 105\n"
+        'export TMPDIR="$PWD"\n'
+    )
 
 
 def find_panda(bin_dir: str = "") -> dict[str, str] | None:
@@ -99,22 +123,34 @@ def parse_ipc_plan(text: str) -> tuple[list[tuple[str, tuple[str, ...]]], list[T
 class PandaBackend:
     name = "panda"
 
-    def __init__(self, binaries: dict[str, str], engine_args: tuple[str, ...] = ENGINE_ARGS):
+    def __init__(
+        self,
+        binaries: dict[str, str],
+        engine_args: tuple[str, ...] = ENGINE_ARGS,
+        memory_mib: int = 4096,
+        file_mib: int = 1024,
+    ):
         self.bin = binaries
         self.engine_args = tuple(engine_args)
+        self.memory_mib, self.file_mib = memory_mib, file_mib
 
-    def command(self) -> list[str]:
-        """Parse, ground, search, convert: each step's output in its own file of the work dir."""
+    def command(self, cpu_s: int = 600) -> list[str]:
+        """Parse, ground, search, convert: each step's output in its own file of the work dir,
+        under the limits; a step ended by a signal exits the script with its status (128 + it)."""
         p, g, e = (self.bin[n] for n in BINARIES)
         engine = " ".join(f"'{a}'" for a in self.engine_args)
         # each step dies with the shell, as the shell dies with the planner (dies_with_parent)
         w = " ".join(f"'{a}'" for a in dies_with_parent([]))
-        script = (
-            f'{w} "{p}" domain.hddl problem.hddl problem.parsed > parser.log 2>&1 || exit 101\n'
-            f'{w} "{g}" -q problem.parsed problem.psas > grounder.log 2>&1 || exit 102\n'
-            f'{w} "{e}" {engine} problem.psas > engine.log 2>&1 || exit 103\n'
+
+        def failed(code: int) -> str:
+            return f"|| exit $(( $? > 128 ? $? : {code} ))"
+
+        script = limits_prefix(self.memory_mib, cpu_s, self.file_mib) + (
+            f'{w} "{p}" domain.hddl problem.hddl problem.parsed > parser.log 2>&1 {failed(101)}\n'
+            f'{w} "{g}" -q problem.parsed problem.psas > grounder.log 2>&1 {failed(102)}\n'
+            f'{w} "{e}" {engine} problem.psas > engine.log 2>&1 {failed(103)}\n'
             f'grep -q "^==>" engine.log || exit 0\n'
-            f'{w} "{p}" -c engine.log plan.txt > convert.log 2>&1 || exit 104\n'
+            f'{w} "{p}" -c engine.log plan.txt > convert.log 2>&1 {failed(104)}\n'
         )
         return ["bash", "-c", script]
 
@@ -130,7 +166,7 @@ class PandaBackend:
             (work / "domain.hddl").write_text(domain_text)
             (work / "problem.hddl").write_text(problem_text)
             proc = subprocess.Popen(
-                dies_with_parent(self.command()),
+                dies_with_parent(self.command(cpu_s=math.ceil(timeout_s) + 5)),  # its deadline ends it first
                 cwd=work,
                 stdin=subprocess.DEVNULL,
                 stdout=subprocess.DEVNULL,
@@ -176,6 +212,15 @@ def _tail(text: str, lines: int = 3) -> str:
 
 def interpret_run(returncode: int, logs: dict[str, str], plan: str, seconds: float) -> SearchResult:
     """The outcome of one run from its exit code, its logs and the converted plan."""
+    if returncode > 128:
+        try:
+            sig = signal.Signals(returncode - 128)
+        except ValueError:
+            sig = None
+        what = LIMIT_SIGNALS.get(sig, sig.name if sig else f"status {returncode}")
+        return SearchResult(ERROR, f"a PANDA step was ended by {what}", seconds=seconds)
+    if returncode == 105:
+        return SearchResult(ERROR, "PANDA's resource limits could not be set", seconds=seconds)
     step = {101: "parser", 102: "grounder", 103: "engine", 104: "convert"}.get(returncode)
     if step is not None:
         return SearchResult(ERROR, f"PANDA's {step} exited with an error: {_tail(logs[step])}", seconds=seconds)
