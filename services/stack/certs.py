@@ -60,6 +60,8 @@ def make_certificates(out: Path, hosts: list[str], robots: list[str], days: int 
             subprocess.run(["openssl", *args], cwd=out, check=True, capture_output=True, timeout=60)
         except subprocess.CalledProcessError as exc:
             raise CertError(f"openssl {args[0]} failed: {exc.stderr.decode(errors='replace')[-300:]}") from None
+        except subprocess.TimeoutExpired:
+            raise CertError(f"openssl {args[0]} took over 60 s") from None
 
     if not (out / "ca.pem").is_file():
         run("req", "-x509", "-newkey", "rsa:3072", "-nodes", "-days", str(days), "-subj", "/CN=htnlift-CA",
