@@ -227,3 +227,16 @@ def test_mutating_calls_are_refused_to_certificates_the_policy_does_not_list(tmp
         metrics.shutdown()
     finally:
         configure_tls(TlsConfig())
+
+
+def test_reflection_streams_still_answer_through_the_read_deadlines():
+    from grpc_reflection.v1alpha.proto_reflection_descriptor_database import ProtoReflectionDescriptorDatabase
+
+    srv = _server(read_timeout_s=1.0)
+    try:
+        with grpc.insecure_channel(f"127.0.0.1:{srv.port}") as ch:
+            db = ProtoReflectionDescriptorDatabase(ch)
+            assert "grpc.health.v1.Health" in db.get_services()
+            assert db.FindFileContainingSymbol("grpc.health.v1.Health").name.endswith("health.proto")
+    finally:
+        srv.stop(0)
