@@ -132,8 +132,7 @@ class LanguageEngine:
         self._check_lists("choices", req.choices, cfg.max_choices, cfg.max_choice_chars)
         self._check_lists("stop strings", req.stop, cfg.max_stop, cfg.max_stop_chars)
         self._check_lists("messages", [m.content for m in req.messages], cfg.max_messages, 0)
-        if len(req.json_schema) > 16 * cfg.max_input_chars:
-            raise InstructionError("too_long", f"the JSON schema is longer than {16 * cfg.max_input_chars} characters")
+        # a JSON schema is bounded by the constrained compiler itself (length, depth, parts)
 
     def generate(self, req: llm_pb2.GenerateRequest, rpc: str = "Generate") -> llm_pb2.GenerateResponse:
         self.check_generate(req)

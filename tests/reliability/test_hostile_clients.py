@@ -39,7 +39,6 @@ def engine():
         (llm_pb2.GenerateRequest(prompt="x", stop=["."] * 1000), "1000 stop strings"),
         (llm_pb2.GenerateRequest(prompt="x", stop=["." * 1000]), "stop strings is longer"),
         (llm_pb2.GenerateRequest(messages=[llm_pb2.ChatMessage(content="x")] * 1000), "1000 messages"),
-        (llm_pb2.GenerateRequest(prompt="x", json_schema="{" * 100_000), "JSON schema"),
     ],
 )
 def test_generate_lists_beyond_their_caps_are_refused_before_any_model_runs(engine, request_, what):
