@@ -131,3 +131,58 @@ def test_the_bus_over_zenoh_tls(tmp_path, certs, measured):
         )
     finally:
         stop(router)
+
+
+def test_the_routers_generated_acl_lets_a_robot_publish_only_under_its_own_name(tmp_path, measured):
+    """Issue 37, findings 6 and 13: any bus peer could publish frames for any robot and announce
+    domains. With mutual bus TLS and fleet.hosts, the router's access control (generated_acl,
+    from the fleet) lets a robot's certificate publish only under htnlift/<robot>/, and only the
+    stack's hosts announce. The router runs in this process, the sessions are real Zenoh TLS."""
+    import zenoh
+
+    from htnlift.common.bus import DOMAINS_KEY, episode_key, generated_acl, zenoh_config
+    from htnlift.common.config import Config
+    from htnlift.common.messages import DomainVersionAnnounced
+    from htnlift.stack.certs import make_certificates
+
+    made = make_certificates(tmp_path / "certs", ["stack"], ["robot1", "robot2"], days=2)
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+
+    def bus(name: str) -> BusConfig:
+        pem = made[name]
+        return BusConfig(
+            mode="client",
+            connect=[endpoint],
+            tls_ca_file=str(tmp_path / "certs" / "ca.pem"),
+            tls_cert_file=str(pem),
+            tls_key_file=str(pem.with_suffix(".key")),
+            tls_mutual=True,
+        )
+
+    config = Config(bus=bus("stack"))
+    config.fleet.hosts, config.fleet.robots = ["stack"], ["robot1", "robot2"]
+    router = zenoh.open(zenoh_config(config.bus, mode="router", listen=[endpoint], acl=generated_acl(config)))
+    heard: set[tuple[str, str]] = set()
+    try:
+        with Bus(bus("stack")) as stack, Bus(bus("robot1")) as robot1:
+            stack.subscribe("htnlift/**", lambda m, k: heard.add((k, getattr(m, "version", "") or m.stage)))
+            time.sleep(0.5)
+            for _ in range(10):
+                robot1.publish(episode_key("robot1"), EpisodeEvent("robot1", "e", "own"))
+                robot1.publish(episode_key("robot2"), EpisodeEvent("robot2", "e", "spoofed"))  # another's key
+                robot1.publish(DOMAINS_KEY, DomainVersionAnnounced("v0009", "/x", "0" * 64))  # not a host
+                stack.publish(DOMAINS_KEY, DomainVersionAnnounced("v0002", "/y", "0" * 64))
+                stack.publish(episode_key("robot2"), EpisodeEvent("robot2", "e", "stack"))  # the stack's controller
+                time.sleep(0.1)
+            time.sleep(0.5)
+    finally:
+        router.close()
+    assert heard == {
+        (episode_key("robot1"), "own"),
+        (DOMAINS_KEY, "v0002"),
+        (episode_key("robot2"), "stack"),
+    }, heard
+    measured(
+        "robot1's certificate publishing on robot2's key and announcing domains, through the generated ACL",
+        "both dropped by the router; its own key and the stack's announcements delivered",
+    )
