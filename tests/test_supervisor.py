@@ -190,3 +190,26 @@ def test_stale_pid_files_are_not_trusted_and_a_crash_loop_is_capped(tmp_path, me
         _cli(path, "down")
         foreign.kill()
         taken.close()
+
+
+def test_the_supervisors_own_output_is_rotated_like_its_childrens(tmp_path):
+    """Issue 37, finding 13: supervisor.log was never rotated. `supervise --log` (what `up`
+    passes) sends the process's own stdout and stderr through a RotatingLog."""
+    log = tmp_path / "logs" / "supervisor.log"
+    code = (
+        "import sys, time\n"
+        "from pathlib import Path\n"
+        "from htnlift.stack.supervisor import log_own_output_to\n"
+        f"log_own_output_to(Path({str(log)!r}), 2048, 2)\n"
+        "for i in range(200):\n"
+        "    print('line', i, 'x' * 60, flush=True)\n"
+        "    print('err', i, file=sys.stderr, flush=True)\n"
+        "    time.sleep(0.005)\n"  # written over a second, as a supervisor logs
+        "time.sleep(0.5)\n"  # the pump thread drains the pipe
+    )
+    proc = subprocess.run([sys.executable, "-c", code], cwd=PROJECT_ROOT, env=clean_env(), timeout=30)
+    assert proc.returncode == 0
+    files = sorted(p.name for p in log.parent.iterdir())
+    assert files == ["supervisor.log", "supervisor.log.1", "supervisor.log.2"], files
+    assert all((log.parent / f).stat().st_size < 2048 + 65536 for f in files)
+    assert "line 199" in log.read_text() and "err 199" in log.read_text()
