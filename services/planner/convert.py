@@ -3,13 +3,21 @@
 from __future__ import annotations
 
 from ..common.contracts import PlanOutcome, TreeNode
+from ..common.logs import clip
+from ..common.paths import public_text
 from ..common.pb import common_pb2, planner_pb2
+
+
+def public_reason(reason: str) -> str:
+    """A search's reason as a caller may read it: no server or temp path (a reader's error names
+    the temporary file it read), and no longer than 2,000 characters."""
+    return clip(public_text(reason), 2000)
 
 
 def to_response(out: PlanOutcome) -> planner_pb2.PlanResponse:
     resp = planner_pb2.PlanResponse(
         outcome=planner_pb2.PlanOutcome.Value(out.outcome),
-        reason=out.reason,
+        reason=public_reason(out.reason),
         search_seconds=out.search_seconds,
         backend=out.backend,
         domain=out.domain,

@@ -17,7 +17,7 @@ from ..common.pb import planner_pb2, planner_pb2_grpc
 from ..common.rpc import registration
 from ..common.service import ServiceContext, ServiceSpec
 from . import hddl
-from .convert import to_response
+from .convert import public_reason, to_response
 from .domains import DomainError, announced_directory
 from .engine import PlannerEngine, make_engine
 
@@ -80,7 +80,7 @@ class PlannerServicer(planner_pb2_grpc.PlannerServicer):
             context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED, str(exc))
         return planner_pb2.PlanHDDLResponse(
             outcome=planner_pb2.PlanOutcome.Value(out.outcome),
-            reason=out.reason,
+            reason=public_reason(out.reason),
             plan=out.plan,
             search_seconds=out.search_seconds,
             backend=out.backend,

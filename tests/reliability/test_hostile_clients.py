@@ -179,3 +179,15 @@ def test_a_path_outside_the_roots_is_refused_without_naming_them(tmp_path):
     with pytest.raises(PathRefused) as err:
         confine("/etc/passwd", [root])
     assert err.value.code == "outside_roots" and "secret-root-dir" not in str(err.value)
+
+
+def test_a_plans_reason_names_no_temp_or_server_path():
+    """A reader's error names the temporary file it read (/tmp/htnlift-hddl-*/domain.hddl):
+    PlanResponse and PlanHDDLResponse reasons pass through public_reason."""
+    from htnlift.common.contracts import PlanOutcome
+    from htnlift.planner.convert import public_reason, to_response
+
+    said = "unified-planning's HDDL reader refuses it: SyntaxError: /tmp/htnlift-hddl-k2j/domain.hddl, line 3"
+    resp = to_response(PlanOutcome(outcome="ERROR", reason=said))
+    assert resp.reason == "unified-planning's HDDL reader refuses it: SyntaxError: .../domain.hddl, line 3"
+    assert len(public_reason("x" * 100_000)) < 2100
