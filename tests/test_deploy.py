@@ -53,6 +53,10 @@ def test_compose_images_health_volumes_and_limits(file):
     for name in SERVICE_NAMES:
         svc = compose[name]
         assert svc["healthcheck"]["test"] == ["CMD", "htnlift", "health", name]
+        # which the container's own environment points at its health server, not the gRPC port
+        env = {k: v for k, v in _env(svc).items() if "${" not in v}  # compose's own variables aside
+        own = load_config(None, env=env).service(name)
+        assert own.check_target == own.health_target and own.health_port, (file, name)
         # one state volume for all: the learner's new version is the planner's, caches survive
         assert "htnlift-state:" + STATE in svc["volumes"]
         assert any(v.endswith(":/data/alfred:ro") for v in svc["volumes"])
@@ -150,11 +154,17 @@ def test_k8s_deployments_services_volumes_and_security():
         ports = {p["name"]: p["containerPort"] for p in container["ports"]}
         assert ports == {"grpc": cfg.grpc_port, "metrics": cfg.metrics_port}
         assert container["args"] == ["htnlift", "serve", name]
-        assert container["readinessProbe"]["grpc"]["port"] == cfg.grpc_port  # the health service
         ann = pod["metadata"]["annotations"]
         assert ann["prometheus.io/port"] == str(cfg.metrics_port) and ann["prometheus.io/path"] == "/metrics"
         env = {e["name"]: e["value"] for e in container["env"]}
         assert env["HTNLIFT_BUS__CONNECT"] == f"tcp/zenoh:{ROUTER_PORT}"
+        # liveness and readiness ask the health server on the pod's loopback (`htnlift health`,
+        # as the images' HEALTHCHECK does), never the gRPC port a flood of stalled calls can fill
+        for probe in ("readinessProbe", "livenessProbe"):
+            assert container[probe]["exec"]["command"] == ["htnlift", "health", name], (name, probe)
+            assert "grpc" not in container[probe] and container[probe]["timeoutSeconds"] >= 3
+        assert f"HTNLIFT_{name.upper()}__ADDRESS" not in env  # its own address set: the probe would go remote
+        assert f"HTNLIFT_{name.upper()}__HEALTH_HOST" not in env  # the health server stays on loopback
         mounts = {m["mountPath"]: m["name"] for m in container["volumeMounts"]}
         volumes = {v["name"]: v for v in pod["spec"]["volumes"]}
         assert volumes[mounts[STATE]]["persistentVolumeClaim"]["claimName"] == "htnlift-state"

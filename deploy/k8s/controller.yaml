@@ -29,8 +29,8 @@ spec:
           ports:
             - {name: grpc, containerPort: 50054}
             - {name: metrics, containerPort: 9104}
-          readinessProbe: {grpc: {port: 50054}, periodSeconds: 5}
-          livenessProbe: {grpc: {port: 50054}, periodSeconds: 10, failureThreshold: 3, initialDelaySeconds: 30}
+          readinessProbe: {exec: {command: ["htnlift", "health", "controller"]}, periodSeconds: 5, timeoutSeconds: 5}
+          livenessProbe: {exec: {command: ["htnlift", "health", "controller"]}, periodSeconds: 10, failureThreshold: 3, initialDelaySeconds: 30, timeoutSeconds: 5}
           securityContext: {allowPrivilegeEscalation: false, readOnlyRootFilesystem: true, capabilities: {drop: [ALL]}}
           resources:
             requests: {cpu: "500m", memory: 1Gi}

@@ -27,8 +27,8 @@ spec:
           ports:
             - {name: grpc, containerPort: 50055}
             - {name: metrics, containerPort: 9105}
-          readinessProbe: {grpc: {port: 50055}, periodSeconds: 5}
-          livenessProbe: {grpc: {port: 50055}, periodSeconds: 10, failureThreshold: 3, initialDelaySeconds: 30}
+          readinessProbe: {exec: {command: ["htnlift", "health", "learner"]}, periodSeconds: 5, timeoutSeconds: 5}
+          livenessProbe: {exec: {command: ["htnlift", "health", "learner"]}, periodSeconds: 10, failureThreshold: 3, initialDelaySeconds: 30, timeoutSeconds: 5}
           securityContext: {allowPrivilegeEscalation: false, readOnlyRootFilesystem: true, capabilities: {drop: [ALL]}}
           resources:
             requests: {cpu: "2", memory: 8Gi}

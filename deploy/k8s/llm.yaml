@@ -26,8 +26,8 @@ spec:
           ports:
             - {name: grpc, containerPort: 50051}
             - {name: metrics, containerPort: 9101}
-          readinessProbe: {grpc: {port: 50051}, periodSeconds: 5}
-          livenessProbe: {grpc: {port: 50051}, periodSeconds: 10, failureThreshold: 3, initialDelaySeconds: 60}
+          readinessProbe: {exec: {command: ["htnlift", "health", "llm"]}, periodSeconds: 5, timeoutSeconds: 5}
+          livenessProbe: {exec: {command: ["htnlift", "health", "llm"]}, periodSeconds: 10, failureThreshold: 3, initialDelaySeconds: 60, timeoutSeconds: 5}
           securityContext: {allowPrivilegeEscalation: false, readOnlyRootFilesystem: true, capabilities: {drop: [ALL]}}
           resources:
             requests: {cpu: "1", memory: 3Gi}

@@ -26,8 +26,8 @@ spec:
           ports:
             - {name: grpc, containerPort: 50053}
             - {name: metrics, containerPort: 9103}
-          readinessProbe: {grpc: {port: 50053}, periodSeconds: 5}
-          livenessProbe: {grpc: {port: 50053}, periodSeconds: 10, failureThreshold: 3, initialDelaySeconds: 30}
+          readinessProbe: {exec: {command: ["htnlift", "health", "planner"]}, periodSeconds: 5, timeoutSeconds: 5}
+          livenessProbe: {exec: {command: ["htnlift", "health", "planner"]}, periodSeconds: 10, failureThreshold: 3, initialDelaySeconds: 30, timeoutSeconds: 5}
           securityContext: {allowPrivilegeEscalation: false, readOnlyRootFilesystem: true, capabilities: {drop: [ALL]}}
           resources:
             requests: {cpu: "1", memory: 2Gi}

@@ -26,8 +26,8 @@ spec:
           ports:
             - {name: grpc, containerPort: 50052}
             - {name: metrics, containerPort: 9102}
-          readinessProbe: {grpc: {port: 50052}, periodSeconds: 5}
-          livenessProbe: {grpc: {port: 50052}, periodSeconds: 10, failureThreshold: 3, initialDelaySeconds: 30}
+          readinessProbe: {exec: {command: ["htnlift", "health", "vision"]}, periodSeconds: 5, timeoutSeconds: 5}
+          livenessProbe: {exec: {command: ["htnlift", "health", "vision"]}, periodSeconds: 10, failureThreshold: 3, initialDelaySeconds: 30, timeoutSeconds: 5}
           securityContext: {allowPrivilegeEscalation: false, readOnlyRootFilesystem: true, capabilities: {drop: [ALL]}}
           resources:
             requests: {cpu: "1", memory: 2Gi}
