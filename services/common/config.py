@@ -25,6 +25,13 @@ SERVICE_NAMES = ("llm", "vision", "planner", "controller", "learner")
 ENV_PREFIX = "HTNLIFT_"
 
 
+def is_loopback(address: str) -> bool:
+    """Whether host:port (or [v6]:port) names this host's loopback."""
+    host = address.rsplit(":", 1)[0] if address.count(":") == 1 or address.startswith("[") else address
+    host = host.strip("[]").lower()
+    return host == "localhost" or host == "::1" or host.startswith("127.")
+
+
 class ConfigError(ValueError):
     """A configuration file or variable that cannot be used; the message names it."""
 
@@ -114,7 +121,17 @@ class ServiceConfig:
         if not self.health_port:
             return self.target
         host = "127.0.0.1" if self.health_host in ("", "0.0.0.0") else self.health_host
-        return f"{host}:{self.health_port}"
+        host = "::1" if host == "::" else host
+        return f"[{host}]:{self.health_port}" if ":" in host else f"{host}:{self.health_port}"
+
+    @property
+    def check_target(self) -> str:
+        """What `htnlift health SERVICE` asks: a service whose address names another host is
+        checked there, on its gRPC port (its health port is that host's loopback); one on this
+        host (no address, or a loopback one) on its health port."""
+        if self.address and not is_loopback(self.address):
+            return self.address
+        return self.health_target
 
     @property
     def target(self) -> str:

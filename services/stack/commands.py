@@ -110,9 +110,9 @@ def health(args, config) -> int:
     from ..common.rpc import health_status
 
     svc = config.service(args.service)
-    # this host's process, on its health port (answered however busy it is); a service reached
-    # by address only (no health port here) on its gRPC port
-    target = svc.health_target if svc.health_port else svc.target
+    # this host's process on its health port (answered however busy its gRPC port is); a
+    # service whose address names another host there, on its gRPC port
+    target = svc.check_target
     status = health_status(target, timeout_s=args.timeout)
     print(f"{args.service}: {status}")
     return 0 if status == "SERVING" else 1
