@@ -158,9 +158,13 @@ class VisionConfig(ServiceConfig):
     max_maps: int = 16  # maps kept at once (one per robot and episode); the least recently used goes
     max_episodes_per_robot: int = 2  # a robot's own older episodes go first: others' maps are not evicted by it
     map_idle_s: float = 900.0  # a map unused this long is dropped
-    # a map used this recently is never evicted to make room: a new robot's or episode's map is
-    # refused instead (frames from invented robot names evict no running episode's map)
+    # a listed robot's map (fleet.robots, and `robot`) used this recently is never evicted to make
+    # room, not even for its own robot's new episode: the new map is refused instead (a peer that
+    # spoofs or invents robot names ends no running episode)
     map_active_s: float = 60.0
+    # without fleet.robots, other robots' maps: at most this many, never protected, the first to
+    # go (invented names cannot fill the table); with fleet.robots set, unlisted robots are refused
+    max_unlisted_maps: int = 4
 
 
 @dataclass

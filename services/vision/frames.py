@@ -75,26 +75,42 @@ def clean_depth(depth: np.ndarray) -> np.ndarray:
     return d
 
 
-K = TypeVar("K")
 V = TypeVar("V")
 
 
-class BoundedMaps(Generic[K, V]):
-    """At most `capacity` values, each dropped after `idle_s` without use; the least recently
-    used goes first, but never one used within `protect_s`: then the new value is refused
-    instead (put returns False), so values nobody uses (a peer inventing keys) cannot evict one
-    in use. Not thread-safe: the caller holds its lock."""
+class MapTable(Generic[V]):
+    """The vision service's maps, one per (robot, episode): at most `capacity`, each dropped
+    after `idle_s` without use. Which map goes to make room, and which new one is refused:
+
+    - a listed robot's map used within `protect_s` is never evicted, by anyone's new map, its
+      own robot's new episode included (a robot's name is on every bus key, so a peer that
+      spoofs it must not end its running episode); a new map that would need one is refused;
+    - a robot keeps at most `per_robot` maps: its own least recent go first, unless protected;
+    - the maps of robots not listed (not in fleet.robots, nor the stack's own robot) are never
+      protected, are at most `max_unlisted` (0: refused), and are the first to go for a listed
+      robot's new map, so invented names cannot fill the table against the listed ones.
+
+    Not thread-safe: the caller holds its lock."""
 
     def __init__(
-        self, capacity: int, idle_s: float, clock: Callable[[], float] = time.monotonic, protect_s: float = 0.0
+        self,
+        capacity: int,
+        idle_s: float,
+        *,
+        protect_s: float,
+        per_robot: int,
+        listed: Callable[[str], bool],
+        max_unlisted: int,
+        clock: Callable[[], float] = time.monotonic,
     ):
         if capacity < 1:
             raise ValueError("capacity must be at least 1")
-        self.capacity, self.idle_s, self.clock, self.protect_s = capacity, idle_s, clock, protect_s
-        self._items: OrderedDict[K, tuple[V, float]] = OrderedDict()
+        self.capacity, self.idle_s, self.protect_s = capacity, idle_s, protect_s
+        self.per_robot, self.listed, self.max_unlisted, self.clock = max(per_robot, 1), listed, max_unlisted, clock
+        self._items: OrderedDict[tuple[str, str], tuple[V, float]] = OrderedDict()
         self.evicted = 0
 
-    def get(self, key: K) -> V | None:
+    def get(self, key: tuple[str, str]) -> V | None:
         item = self._items.get(key)
         if item is None:
             return None
@@ -102,40 +118,27 @@ class BoundedMaps(Generic[K, V]):
         self._items.move_to_end(key)
         return item[0]
 
-    def peek(self, key: K) -> V | None:
+    def peek(self, key: tuple[str, str]) -> V | None:
         item = self._items.get(key)
         return None if item is None else item[0]
 
-    def put(self, key: K, value: V) -> bool:
-        """Keep value under key; False (nothing changed) when making room would evict a value
-        used within protect_s."""
-        self.expire()
-        now = self.clock()
-        while len(self._items) >= self.capacity and key not in self._items:
-            _, used = next(iter(self._items.values()))
-            if now - used < self.protect_s:
-                return False
-            self._items.popitem(last=False)
-            self.evicted += 1
-        self._items[key] = (value, now)
-        self._items.move_to_end(key)
-        return True
+    def pop(self, key: tuple[str, str]) -> V | None:
+        item = self._items.pop(key, None)
+        return None if item is None else item[0]
 
-    def evictable(self) -> bool:
-        """Whether a new key would find room (asked before a value is made for it)."""
-        self.expire()
-        if len(self._items) < self.capacity:
-            return True
-        _, used = next(iter(self._items.values()))
-        return self.clock() - used >= self.protect_s
-
-    def keys(self) -> list[K]:
+    def keys(self) -> list[tuple[str, str]]:
         """Least recently used first."""
         return list(self._items)
 
-    def pop(self, key: K) -> V | None:
-        item = self._items.pop(key, None)
-        return None if item is None else item[0]
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def _protected(self, key: tuple[str, str], used: float, now: float) -> bool:
+        return self.listed(key[0]) and now - used < self.protect_s
+
+    def _drop(self, key: tuple[str, str]) -> None:
+        del self._items[key]
+        self.evicted += 1
 
     def expire(self) -> None:
         now = self.clock()
@@ -143,8 +146,43 @@ class BoundedMaps(Generic[K, V]):
             key, (_, used) = next(iter(self._items.items()))
             if now - used < self.idle_s:
                 break
-            del self._items[key]
-            self.evicted += 1
+            self._drop(key)
 
-    def __len__(self) -> int:
-        return len(self._items)
+    def admit(self, key: tuple[str, str]) -> str:
+        """Make room for a new map under key: "" when there is room now (put it), else why it is
+        refused ("unknown_robot", "robot_busy": the robot's own maps are all in use, "no_room":
+        every map is); nothing protected was evicted for it."""
+        self.expire()
+        if key in self._items:
+            return ""
+        robot, now = key[0], self.clock()
+        listed = self.listed(robot)
+        if not listed and self.max_unlisted < 1:
+            return "unknown_robot"
+        own = [(k, used) for k, (_, used) in self._items.items() if k[0] == robot]
+        excess = len(own) - (self.per_robot - 1)
+        for k, used in own:  # least recent first: once one is protected, so are the rest
+            if excess <= 0 or self._protected(k, used, now):
+                break
+            self._drop(k)
+            excess -= 1
+        if excess > 0:
+            return "robot_busy"
+        if not listed:
+            unlisted = [k for k in self._items if not self.listed(k[0])]
+            for k in unlisted[: max(0, len(unlisted) - self.max_unlisted + 1)]:
+                self._drop(k)
+        while len(self._items) >= self.capacity:
+            victim = next((k for k in self._items if not self.listed(k[0])), None)
+            if victim is None:
+                k, (_, used) = next(iter(self._items.items()))
+                victim = None if self._protected(k, used, now) else k
+            if victim is None:
+                return "no_room"
+            self._drop(victim)
+        return ""
+
+    def put(self, key: tuple[str, str], value: V) -> None:
+        """Keep value under key (after admit said there is room)."""
+        self._items[key] = (value, self.clock())
+        self._items.move_to_end(key)

@@ -20,7 +20,7 @@ from ..common.metrics import BUS_DROPPED
 from ..common.pb import vision_pb2, vision_pb2_grpc
 from ..common.rpc import registration
 from ..common.service import ServiceContext, ServiceSpec
-from .frames import BoundedMaps, FrameRejected, check_frame, clean_depth
+from .frames import FrameRejected, MapTable, check_frame, clean_depth
 from .mapping import CONFIRMED, SemanticMap
 
 SNAPSHOT_PERIOD_S = 1.0
@@ -41,12 +41,30 @@ class VisionServicer(vision_pb2_grpc.VisionServicer):
         self.placeable = ont.pickupable | ont.movable_receptacles
         self.frame_size = (ont.frame_w, ont.frame_h)
         vc = ctx.config.vision
-        self.maps: BoundedMaps[tuple[str, str], _Episode] = BoundedMaps(
-            vc.max_maps, vc.map_idle_s, protect_s=vc.map_active_s
+        # fleet.robots: the robots this stack serves (others' frames are refused); and the stack's
+        # own robot, whose frames its controller publishes. Without fleet.robots, other robots
+        # are mapped in a small quota of maps nothing protects (vision.max_unlisted_maps)
+        fleet = ctx.config.fleet.robots
+        self.listed = frozenset([*fleet, ctx.config.robot])
+        self.maps: MapTable[_Episode] = MapTable(
+            vc.max_maps,
+            vc.map_idle_s,
+            protect_s=vc.map_active_s,
+            per_robot=vc.max_episodes_per_robot,
+            listed=self.listed.__contains__,
+            max_unlisted=0 if fleet else vc.max_unlisted_maps,
         )
-        self.robots = frozenset(ctx.config.fleet.robots)  # [] = any robot
-        self.per_robot = max(1, vc.max_episodes_per_robot)
+        self._told: set[str] = set()  # robots whose refusal was logged (once each, a bounded few)
         self._lock = threading.Lock()
+
+    def _refuse(self, reason: str, robot: str) -> None:
+        BUS_DROPPED.labels("vision", "camera_frame", reason).inc()
+        if robot not in self._told and len(self._told) < 64:
+            self._told.add(robot)
+            self.ctx.log.warning(
+                "camera frames refused (logged once per robot)",
+                extra={"robot": clip(robot), "reason": reason, "listed": sorted(self.listed)[:16]},
+            )
 
     def on_frame(self, f: CameraFrame, key: str) -> None:
         try:
@@ -55,19 +73,14 @@ class VisionServicer(vision_pb2_grpc.VisionServicer):
             BUS_DROPPED.labels("vision", "camera_frame", exc.reason).inc()
             self.ctx.log.warning("camera frame refused", extra={"key": clip(key), "error": clip(exc)})
             return
-        if self.robots and f.robot not in self.robots:  # fleet.robots: the robots this stack serves
-            BUS_DROPPED.labels("vision", "camera_frame", "unknown_robot").inc()
-            return
         k = (f.robot, f.episode_id)
         with self._lock:
             ep = self.maps.get(k)
             if ep is None:
-                own = [key for key in self.maps.keys() if key[0] == f.robot]
-                for old in own[: max(0, len(own) - self.per_robot + 1)]:
-                    self.maps.pop(old)  # this robot's least recent episodes, before anyone else's map
-                if len(self.maps) >= self.maps.capacity and not self.maps.evictable():
-                    BUS_DROPPED.labels("vision", "camera_frame", "no_room").inc()
-                    return  # every map is in use: a new one is refused, none is evicted for it
+                refused = self.maps.admit(k)
+                if refused:  # nothing in use was evicted for it
+                    self._refuse(refused, f.robot)
+                    return
                 ep = _Episode(SemanticMap(self.classes, (f.pose.x, f.pose.z)))
                 self.maps.put(k, ep)
             m = ep.map

@@ -18,7 +18,6 @@ from htnlift.common.messages import AgentPose, CameraFrame
 from htnlift.common.pb import vision_pb2, vision_pb2_grpc
 from htnlift.common.rpc import channel, health_status
 from htnlift.sim.render import Renderer
-from htnlift.vision.frames import BoundedMaps
 from htnlift.vision.mapping import SemanticMap
 
 from ..alfred import ALFRED_ROOT, first_of, needs_alfred, world_of
@@ -162,40 +161,3 @@ def test_hostile_frames_are_refused_and_maps_are_bounded(tmp_path, measured):
     finally:
         stop(proc)
         stop(router)
-
-
-def test_bounded_maps_evict_least_recently_used_and_idle():
-    now = [0.0]
-    maps: BoundedMaps[str, int] = BoundedMaps(2, idle_s=10, clock=lambda: now[0])
-    maps.put("a", 1)
-    maps.put("b", 2)
-    assert maps.get("a") == 1  # a is now the most recent
-    maps.put("c", 3)
-    assert maps.peek("b") is None and maps.peek("a") == 1 and len(maps) == 2
-    now[0] = 11.0
-    maps.put("d", 4)
-    assert len(maps) == 1 and maps.peek("d") == 4 and maps.evicted == 3
-
-
-def test_keys_nobody_uses_cannot_evict_one_in_use():
-    """Issue 37, finding 6: one frame from each of 16 invented robot names evicted the running
-    episode's map. A map used within protect_s (vision.map_active_s) is never evicted: the new
-    key is refused instead, until the others have gone unused that long."""
-    now = [0.0]
-    maps: BoundedMaps[str, int] = BoundedMaps(16, idle_s=900, clock=lambda: now[0], protect_s=60)
-    maps.put("honest", 0)
-    refused = 0
-    for i in range(1000):  # invented robots, one frame each, while the honest robot maps every second
-        now[0] += 0.5
-        if i % 2 == 0:
-            assert maps.get("honest") == 0
-        if maps.evictable():
-            assert maps.put(f"invented{i}", i)
-        else:
-            refused += 1
-            assert not maps.put(f"invented{i}", i)
-    # the honest map stays; invented ones only replace invented ones gone unused for 60 s
-    assert maps.peek("honest") == 0 and len(maps) == 16 and 800 < refused < 1000
-    now[0] += 61  # the invented maps went unused: they make room for a new honest episode
-    assert maps.get("honest") == 0 and maps.evictable() and maps.put("honest2", 1)
-    assert maps.peek("honest") == 0 and maps.peek("honest2") == 1

@@ -1,0 +1,182 @@
+"""Which maps the vision service keeps when frames it never asked for arrive (review of issue
+37, finding 2). The robot name is on every bus key, so without a bus ACL anyone can publish
+frames for `robot0`, or for robots nobody runs:
+
+- a spoofed frame for a listed robot's new episode evicts none of its maps in use (it is
+  refused, `robot_busy`), and its running episode keeps its map;
+- robots not listed (fleet.robots, and the stack's own `robot`) get a small quota of maps that
+  nothing protects, so a flood of invented names neither evicts a listed robot's map nor
+  refuses its next episode;
+- with fleet.robots set, frames of robots not in it are refused.
+
+Against a running router and vision service on 127.0.0.1, then MapTable alone for the
+arithmetic."""
+
+from __future__ import annotations
+
+import re
+import time
+import urllib.request
+
+import grpc
+import numpy as np
+
+from htnlift.common.alfred import load_ontology
+from htnlift.common.bus import Bus, camera_key
+from htnlift.common.messages import AgentPose, CameraFrame
+from htnlift.common.pb import vision_pb2, vision_pb2_grpc
+from htnlift.common.rpc import channel
+from htnlift.vision.frames import MapTable
+
+from ..alfred import ALFRED_ROOT, needs_alfred
+from ..helpers import spawn, stop, wait_serving, wait_until, write_stack_config
+
+
+def _dropped(cfg) -> dict[str, float]:
+    text = urllib.request.urlopen(f"http://127.0.0.1:{cfg.vision.metrics_port}/metrics", timeout=5).read().decode()
+    pattern = r'htnlift_bus_dropped_total\{kind="camera_frame",reason="(\w+)",service="vision"\} (\S+)'
+    return {m.group(1): float(m.group(2)) for m in re.finditer(pattern, text)}
+
+
+@needs_alfred
+def test_spoofed_and_invented_robots_neither_evict_a_running_map_nor_refuse_the_next_episode(tmp_path, measured):
+    vision = {"max_maps": 4, "max_episodes_per_robot": 2, "max_unlisted_maps": 2, "map_active_s": 60}
+    path, cfg = write_stack_config(tmp_path, vision=vision)  # fleet.robots unset, robot: robot0 (the defaults)
+    router = spawn(["router"], path, log=tmp_path / "router.log")
+    proc = spawn(["serve", "vision"], path, log=tmp_path / "vision.log")
+    try:
+        wait_serving(cfg.vision.target, proc)
+        ont = load_ontology(ALFRED_ROOT)
+        depth = np.ones((ont.frame_h, ont.frame_w), np.float32)
+        ids = np.zeros((ont.frame_h, ont.frame_w), np.int32)
+        pose = AgentPose(0.0, 0.9, 0.0, 0.0, 30.0)
+
+        def frame(robot: str, episode: str, step: int = 1) -> CameraFrame:
+            return CameraFrame(robot, episode, step, pose, depth, ids, {}, time.time())
+
+        with Bus(cfg.bus) as bus, channel(cfg.vision.target) as ch:
+            stub = vision_pb2_grpc.VisionStub(ch)
+
+            def steps(robot: str, episode: str) -> int:
+                key = vision_pb2.MapKey(robot=robot, episode_id=episode)
+                try:
+                    return stub.GetMap(vision_pb2.GetMapRequest(key=key, channel="explored"), timeout=5).step
+                except grpc.RpcError as exc:
+                    assert exc.code() == grpc.StatusCode.NOT_FOUND, exc
+                    return 0
+
+            def publish_until_mapped(robot: str, episode: str) -> None:
+                def mapped() -> bool:
+                    bus.publish(camera_key(robot), frame(robot, episode))
+                    return steps(robot, episode) >= 1
+
+                wait_until(mapped, 15, f"{robot}/{episode} mapped", period_s=0.3)
+
+            publish_until_mapped(cfg.robot, "honest")
+            # the review's three frames: a spoofed episode twice (now more recent than the honest
+            # one), then a second spoofed episode, which on h37 evicted the robot's least recent map
+            for episode in ("fake1", "fake1", "fake2", "fake3"):
+                bus.publish(camera_key(cfg.robot), frame(cfg.robot, episode))
+            wait_until(lambda: _dropped(cfg).get("robot_busy", 0) >= 2, 10, "the spoofed episodes refused")
+            assert steps(cfg.robot, "honest") >= 1 and steps(cfg.robot, "fake2") == 0
+            # 10 invented robots, one frame each: they take turns in their two unprotected maps
+            for i in range(10):
+                bus.publish(camera_key(f"invented{i}"), frame(f"invented{i}", "e"))
+            wait_until(lambda: steps("invented9", "e") >= 1, 15, "the last invented robot mapped")
+            assert steps("invented0", "e") == 0 and steps("invented7", "e") == 0
+            assert steps(cfg.robot, "honest") >= 1  # the running episode kept its map throughout
+            # the honest episode ends (the controller resets its map); the next one maps at once,
+            # beside the spoofed episode still held and the invented robots' two maps
+            stub.Reset(vision_pb2.ResetRequest(key=vision_pb2.MapKey(robot=cfg.robot, episode_id="honest")), timeout=5)
+            publish_until_mapped(cfg.robot, "next")
+            drops = _dropped(cfg)
+            assert drops.get("no_room", 0) == 0, drops
+            measured(
+                "a spoofed robot0 starting new episodes, then 10 invented robot names, against a running vision",
+                f"the honest map kept, the next honest episode mapped; refused: {drops}",
+            )
+    finally:
+        stop(proc)
+        stop(router)
+
+
+@needs_alfred
+def test_with_fleet_robots_set_an_unlisted_robots_frames_are_refused(tmp_path):
+    path, cfg = write_stack_config(tmp_path, fleet={"robots": ["r1"]})
+    router = spawn(["router"], path, log=tmp_path / "router.log")
+    proc = spawn(["serve", "vision"], path, log=tmp_path / "vision.log")
+    try:
+        wait_serving(cfg.vision.target, proc)
+        ont = load_ontology(ALFRED_ROOT)
+        depth = np.ones((ont.frame_h, ont.frame_w), np.float32)
+        ids = np.zeros((ont.frame_h, ont.frame_w), np.int32)
+        pose = AgentPose(0.0, 0.9, 0.0, 0.0, 30.0)
+        with Bus(cfg.bus) as bus, channel(cfg.vision.target) as ch:
+            stub = vision_pb2_grpc.VisionStub(ch)
+
+            def mapped(robot: str) -> bool:
+                bus.publish(camera_key(robot), CameraFrame(robot, "e", 1, pose, depth, ids, {}, time.time()))
+                key = vision_pb2.MapKey(robot=robot, episode_id="e")
+                try:
+                    return stub.GetMap(vision_pb2.GetMapRequest(key=key, channel="explored"), timeout=5).step >= 1
+                except grpc.RpcError:
+                    return False
+
+            for robot in ("r1", cfg.robot):  # the listed robot and the stack's own
+                wait_until(lambda robot=robot: mapped(robot), 15, f"{robot} mapped", period_s=0.3)
+            assert not mapped("r9")
+            wait_until(lambda: _dropped(cfg).get("unknown_robot", 0) >= 1, 10, "r9 refused")
+    finally:
+        stop(proc)
+        stop(router)
+
+
+def _table(**kw) -> tuple[MapTable[int], list[float]]:
+    now = [0.0]
+    args = {"protect_s": 60, "per_robot": 2, "listed": {"robot0", "r1"}.__contains__, "max_unlisted": 2}
+    args.update(kw)
+    return MapTable(4, 900, clock=lambda: now[0], **args), now
+
+
+def _add(table: MapTable[int], key: tuple[str, str]) -> str:
+    refused = table.admit(key)
+    if not refused:
+        table.put(key, 0)
+    return refused
+
+
+def test_map_table_protects_listed_robots_and_quotas_unlisted_ones():
+    table, now = _table()
+    assert _add(table, ("robot0", "honest")) == ""
+    assert _add(table, ("robot0", "fake1")) == ""
+    assert _add(table, ("robot0", "fake2")) == "robot_busy"  # both its maps in use: neither evicted
+    for i in range(100):
+        now[0] += 0.1
+        assert _add(table, (f"x{i}", "e")) == ""  # unlisted: they evict each other, never a listed map
+    assert table.peek(("robot0", "honest")) == 0 and table.peek(("x98", "e")) == 0 and table.peek(("x97", "e")) is None
+    assert _add(table, ("r1", "e")) == ""  # a listed robot's new map: the table is full, an unlisted map goes
+    assert len(table) == 4 and table.peek(("x98", "e")) is None
+    assert _add(table, ("r1", "e2")) == ""  # the last unlisted map goes
+    assert _add(table, ("x200", "e")) == "no_room"  # every map is a listed one in use
+    now[0] += 61  # robot0's maps went unused: its next episode replaces its least recent one
+    table.get(("r1", "e"))
+    table.get(("r1", "e2"))
+    assert _add(table, ("robot0", "next")) == ""
+    assert table.peek(("robot0", "honest")) is None and table.peek(("robot0", "fake1")) == 0
+
+
+def test_map_table_refuses_unlisted_robots_when_they_have_no_quota():
+    table, _ = _table(max_unlisted=0)
+    assert _add(table, ("r9", "e")) == "unknown_robot" and len(table) == 0
+    assert _add(table, ("r1", "e")) == ""
+
+
+def test_map_table_evicts_least_recently_used_and_idle():
+    table, now = _table(protect_s=0, listed=lambda robot: True)
+    for robot in ("a", "b", "c", "d"):
+        assert _add(table, (robot, "e")) == ""
+    assert table.get(("a", "e")) == 0  # a is now the most recent
+    assert _add(table, ("x", "e")) == ""
+    assert table.peek(("b", "e")) is None and table.peek(("a", "e")) == 0 and len(table) == 4
+    now[0] = 901.0
+    assert _add(table, ("y", "e")) == "" and len(table) == 1 and table.evicted == 5
