@@ -18,6 +18,7 @@ from htnlift.common.messages import AgentPose, CameraFrame
 from htnlift.common.pb import vision_pb2, vision_pb2_grpc
 from htnlift.common.rpc import channel, health_status
 from htnlift.sim.render import Renderer
+from htnlift.vision.frames import MapTable
 from htnlift.vision.mapping import SemanticMap
 
 from ..alfred import ALFRED_ROOT, first_of, needs_alfred, world_of
@@ -161,3 +162,51 @@ def test_hostile_frames_are_refused_and_maps_are_bounded(tmp_path, measured):
     finally:
         stop(proc)
         stop(router)
+
+
+def test_bounded_maps_evict_least_recently_used_and_idle():
+    now = [0.0]
+    maps: MapTable[int] = MapTable(
+        2, idle_s=10, clock=lambda: now[0], protect_s=0, per_robot=2, listed=lambda r: True, max_unlisted=0
+    )
+    for key in (("a", "e"), ("b", "e")):
+        assert maps.admit(key) == ""
+        maps.put(key, 0)
+    assert maps.get(("a", "e")) == 0  # a is now the most recent
+    assert maps.admit(("c", "e")) == ""
+    maps.put(("c", "e"), 3)
+    assert maps.peek(("b", "e")) is None and maps.peek(("a", "e")) == 0 and len(maps) == 2
+    now[0] = 11.0
+    assert maps.admit(("d", "e")) == ""
+    maps.put(("d", "e"), 4)
+    assert len(maps) == 1 and maps.peek(("d", "e")) == 4 and maps.evicted == 3
+
+
+def test_keys_nobody_uses_cannot_evict_one_in_use(measured):
+    """Issue 37, finding 6: one frame from each of 16 invented robot names evicted the running
+    episode's map. A listed robot's map used within protect_s (vision.map_active_s) is never
+    evicted; invented (unlisted) robots take turns in a quota of their own, so the listed
+    robot's next episode finds room at once (tests/reliability/test_vision_maps.py runs this
+    against a running vision)."""
+    now = [0.0]
+    maps: MapTable[int] = MapTable(
+        16, idle_s=900, clock=lambda: now[0], protect_s=60, per_robot=2, listed={"honest"}.__contains__, max_unlisted=4
+    )
+    assert maps.admit(("honest", "e1")) == ""
+    maps.put(("honest", "e1"), 0)
+    for i in range(1000):  # invented robots, one frame each, while the honest robot maps every second
+        now[0] += 0.5
+        if i % 2 == 0:
+            assert maps.get(("honest", "e1")) == 0
+        assert maps.admit((f"invented{i}", "e")) == ""
+        maps.put((f"invented{i}", "e"), i)
+    # the honest map stays; invented ones only replace each other, four at most
+    assert maps.peek(("honest", "e1")) == 0 and len(maps) == 5
+    assert maps.admit(("honest", "e2")) == ""  # the honest robot's next episode, at once
+    maps.put(("honest", "e2"), 1)
+    assert maps.peek(("honest", "e1")) == 0 and maps.peek(("honest", "e2")) == 1
+    measured(
+        "1,000 invented robot names, one frame each every 0.5 s, beside a listed robot mapping (16 maps, map_active_s 60)",
+        "the listed robot's map kept throughout and its next episode mapped at once; the invented names took turns "
+        "in their 4 unprotected maps (MapTable on a fake clock; test_vision_maps.py against a running vision)",
+    )

@@ -169,14 +169,3 @@ def test_map_table_refuses_unlisted_robots_when_they_have_no_quota():
     table, _ = _table(max_unlisted=0)
     assert _add(table, ("r9", "e")) == "unknown_robot" and len(table) == 0
     assert _add(table, ("r1", "e")) == ""
-
-
-def test_map_table_evicts_least_recently_used_and_idle():
-    table, now = _table(protect_s=0, listed=lambda robot: True)
-    for robot in ("a", "b", "c", "d"):
-        assert _add(table, (robot, "e")) == ""
-    assert table.get(("a", "e")) == 0  # a is now the most recent
-    assert _add(table, ("x", "e")) == ""
-    assert table.peek(("b", "e")) is None and table.peek(("a", "e")) == 0 and len(table) == 4
-    now[0] = 901.0
-    assert _add(table, ("y", "e")) == "" and len(table) == 1 and table.evicted == 5
