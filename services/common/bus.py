@@ -37,7 +37,7 @@ CONNECT_RETRY = {"period_init_ms": 250, "period_max_ms": 2000, "period_increase_
 # Zenoh reassembles a fragmented message up to this size (its default: 1 GiB): the largest
 # legitimate payload (a map snapshot or a camera frame, codec.MAX_PAYLOAD_BYTES) and room for
 # the key expression and Zenoh's own headers. Larger is dropped by Zenoh before it is buffered.
-MAX_MESSAGE_BYTES = codec.MAX_PAYLOAD_BYTES + 64 * 1024
+ZENOH_MAX_MESSAGE_BYTES = codec.MAX_PAYLOAD_BYTES + 64 * 1024
 T = TypeVar("T")
 
 
@@ -74,7 +74,7 @@ def zenoh_config(
     generated_acl) used when bus.acl_file names none."""
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode or cfg.mode))
-    conf.insert_json5("transport/link/rx/max_message_size", json.dumps(MAX_MESSAGE_BYTES))
+    conf.insert_json5("transport/link/rx/max_message_size", json.dumps(ZENOH_MAX_MESSAGE_BYTES))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(cfg.multicast_scouting))
     endpoints = listen if listen is not None else cfg.listen
     if endpoints:

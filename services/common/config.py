@@ -23,6 +23,8 @@ from .alfred.training import TrainingSplit
 
 SERVICE_NAMES = ("llm", "vision", "planner", "controller", "learner")
 ENV_PREFIX = "HTNLIFT_"
+MIB = 1 << 20
+HDDL_MAX_TEXT_BYTES = 16 * MIB  # a PlanHDDL domain or problem; IPC 2020's largest problems are under 4 MiB
 
 
 def is_loopback(address: str) -> bool:
@@ -114,6 +116,11 @@ class ServiceConfig:
     health_host: str = "127.0.0.1"
     read_timeout_s: float = 10.0  # a request's message must arrive this soon after its headers
     max_streams: int = 256  # calls held at once (each waits on a thread of its own); more are refused
+    # the largest request message (gRPC refuses a larger one from its length, before buffering
+    # it), and how many calls' messages are read at once (more are refused RESOURCE_EXHAUSTED
+    # before any of theirs is read): at most max_reading x max_request_bytes held by uploads
+    max_request_bytes: int = 1 * MIB
+    max_reading: int = 32
 
     @property
     def health_target(self) -> str:
@@ -253,12 +260,24 @@ class Config:
     auth: AuthConfig = field(default_factory=AuthConfig)
     router: RouterConfig = field(default_factory=RouterConfig)
     supervisor: SupervisorConfig = field(default_factory=SupervisorConfig)
-    llm: LlmConfig = field(default_factory=lambda: LlmConfig(grpc_port=50051, metrics_port=9101, health_port=50061))
+    # an Embed of max_embed_texts texts of max_input_chars (8 MB of ASCII) fits, twice over
+    llm: LlmConfig = field(
+        default_factory=lambda: LlmConfig(
+            grpc_port=50051, metrics_port=9101, health_port=50061, max_request_bytes=16 * MIB
+        )
+    )
     vision: VisionConfig = field(
         default_factory=lambda: VisionConfig(grpc_port=50052, metrics_port=9102, health_port=50062)
     )
+    # a PlanHDDL domain and problem at their largest; fewer read at once (its container has 2 GiB)
     planner: PlannerConfig = field(
-        default_factory=lambda: PlannerConfig(grpc_port=50053, metrics_port=9103, health_port=50063)
+        default_factory=lambda: PlannerConfig(
+            grpc_port=50053,
+            metrics_port=9103,
+            health_port=50063,
+            max_request_bytes=2 * HDDL_MAX_TEXT_BYTES + MIB,
+            max_reading=8,
+        )
     )
     controller: ControllerConfig = field(
         default_factory=lambda: ControllerConfig(grpc_port=50054, metrics_port=9104, health_port=50064)

@@ -16,6 +16,11 @@ RPC_READ_TIMEOUTS = Counter(
     "calls cancelled because their request message did not arrive within read_timeout_s",
     ["service"],
 )
+RPC_READS_REFUSED = Counter(
+    "htnlift_rpc_reads_refused_total",
+    "calls refused RESOURCE_EXHAUSTED before their request was read: max_reading calls were being read",
+    ["service"],
+)
 SERVICE_INFO = Gauge("htnlift_service_up", "1 while the service is serving", ["service", "instance"])
 DEPENDENCY_HEALTHY = Gauge(
     "htnlift_dependency_healthy",

@@ -19,16 +19,18 @@ from grpc_reflection.v1alpha import reflection
 from .config import ConfigError, TlsConfig
 from .contracts import ServiceError
 from .logs import clip
-from .metrics import RPC_READ_TIMEOUTS, RPC_REQUESTS, RPC_SECONDS
+from .metrics import RPC_READ_TIMEOUTS, RPC_READS_REFUSED, RPC_REQUESTS, RPC_SECONDS
 from .paths import public_text
 
 log = logging.getLogger("htnlift.rpc")
 
 HEALTH_SERVICE = health.SERVICE_NAME
-MAX_MESSAGE_BYTES = 64 * 1024 * 1024  # a full semantic map (C+2 channels of 320 x 320) is about 12 MB
+# the largest gRPC message sent, and received by a client: a full semantic map (C+2 channels of
+# 320 x 320) is about 12 MB. A server receives at most its <service>.max_request_bytes
+GRPC_MAX_MESSAGE_BYTES = 64 * 1024 * 1024
 MESSAGE_OPTIONS = [
-    ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
-    ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
+    ("grpc.max_send_message_length", GRPC_MAX_MESSAGE_BYTES),
+    ("grpc.max_receive_message_length", GRPC_MAX_MESSAGE_BYTES),
 ]
 KEEPALIVE_MS = 30000  # channels ping an idle or long-waiting connection this often
 # a channel whose server went away tries again at most this long apart: gRPC's default grows to
@@ -49,10 +51,11 @@ SERVER_KEEPALIVE = [
 Registration = tuple[Callable[[object, grpc.Server], None], object, str]
 
 
-# of `workers`, no request runs on them (workers - 2 run at once); also the health server's threads
-HEALTH_RESERVED_THREADS = 2
+RESERVED_WORKERS = 2  # of `workers`, no request runs on them (workers - 2 run at once)
+HEALTH_THREADS = 2  # the health server's threads
 HEALTH_MAX_STREAMS = 16  # health checks the health server holds at once
 HEALTH_READ_TIMEOUT_S = 1.0  # a health check's request must arrive this soon
+HEALTH_MAX_REQUEST_BYTES = 4096  # a HealthCheckRequest names one service
 MAX_STREAMS_PER_CONNECTION = 100  # HTTP/2 streams one connection may hold at a server (RFC 9113: not below 100)
 MAX_CONNECTION_IDLE_MS = 2 * 60 * 1000  # a connection with no call for this long is closed
 STREAM_MAX_S = 60.0  # the longest a streaming call (reflection) lives
@@ -165,6 +168,7 @@ class AdmissionInterceptor(grpc.ServerInterceptor):
         read_timeout_s: float = 10.0,
         policy: dict[str, Rule] | None = None,
         health_only: bool = False,
+        max_reading: int = 32,
     ) -> None:
         self.service = service
         self.max_inflight = max_inflight
@@ -172,6 +176,10 @@ class AdmissionInterceptor(grpc.ServerInterceptor):
         self.policy = policy or {}
         self.health_only = health_only
         self._slots = threading.BoundedSemaphore(max(max_inflight, 1))
+        # calls whose message is being read: gRPC buffers a message until it is whole, so this
+        # (times max_request_bytes) bounds the memory uploads hold
+        self.max_reading = max(max_reading, 1)
+        self._reading = threading.BoundedSemaphore(self.max_reading)
 
     def intercept_service(self, continuation, handler_call_details):
         handler = continuation(handler_call_details)
@@ -201,6 +209,11 @@ class AdmissionInterceptor(grpc.ServerInterceptor):
                 timed_out.append(True)
             context.cancel()
 
+        if not self._reading.acquire(blocking=False):  # before any byte of it is asked for
+            RPC_READS_REFUSED.labels(self.service).inc()
+            context.abort(
+                grpc.StatusCode.RESOURCE_EXHAUSTED, f"busy: {self.max_reading} requests being received; try again"
+            )
         token = _WATCHDOG.arm(self.read_timeout_s, cancel)
         try:
             return next(requests)
@@ -212,6 +225,7 @@ class AdmissionInterceptor(grpc.ServerInterceptor):
             return None
         finally:
             _WATCHDOG.disarm(token)
+            self._reading.release()
 
     def _unary(self, inner, method: str, own: bool, rule: Rule | None):
         service, slots, limit = self.service, self._slots, self.max_inflight
@@ -338,17 +352,20 @@ class RpcServer:
         read_timeout_s: float = 10.0,
         max_streams: int = 256,
         policy: dict[str, Rule] | None = None,
+        max_request_bytes: int = GRPC_MAX_MESSAGE_BYTES,
+        max_reading: int = 32,
     ):
         max_streams = max(max_streams, workers, 8)
+        admission = AdmissionInterceptor(
+            service, max(workers - RESERVED_WORKERS, 1), read_timeout_s, policy, max_reading=max_reading
+        )
         self.server = grpc.server(
             futures.ThreadPoolExecutor(max_workers=max_streams, thread_name_prefix=f"{service}-rpc"),
-            interceptors=[
-                AdmissionInterceptor(service, max(workers - HEALTH_RESERVED_THREADS, 1), read_timeout_s, policy)
-            ],
+            interceptors=[admission],
             maximum_concurrent_rpcs=max_streams,  # refused beyond this before a thread is taken: a bound
             # grpc defaults to SO_REUSEPORT: a second server on a taken port would silently
             # share it. A taken port must fail the start instead.
-            options=_server_options(MAX_STREAMS_PER_CONNECTION),
+            options=_server_options(MAX_STREAMS_PER_CONNECTION, max_request_bytes),
         )
         self.health = health.HealthServicer()
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self.server)
@@ -363,10 +380,14 @@ class RpcServer:
         self.health_port = 0
         if health_port:
             self.health_server = grpc.server(
-                futures.ThreadPoolExecutor(max_workers=HEALTH_RESERVED_THREADS, thread_name_prefix=f"{service}-health"),
-                interceptors=[AdmissionInterceptor(service, 1, HEALTH_READ_TIMEOUT_S, health_only=True)],
+                futures.ThreadPoolExecutor(max_workers=HEALTH_THREADS, thread_name_prefix=f"{service}-health"),
+                interceptors=[
+                    AdmissionInterceptor(
+                        service, 1, HEALTH_READ_TIMEOUT_S, health_only=True, max_reading=HEALTH_MAX_STREAMS
+                    )
+                ],
                 maximum_concurrent_rpcs=HEALTH_MAX_STREAMS,
-                options=_server_options(4),
+                options=_server_options(4, HEALTH_MAX_REQUEST_BYTES),
             )
             health_pb2_grpc.add_HealthServicer_to_server(self.health, self.health_server)
             self.health_port = self._bind(self.health_server, health_host, health_port)
@@ -398,12 +419,13 @@ class RpcServer:
             self.health_server.stop(0).wait(1)
 
 
-def _server_options(streams_per_connection: int) -> list[tuple[str, int]]:
+def _server_options(streams_per_connection: int, max_request_bytes: int) -> list[tuple[str, int]]:
     return [
         ("grpc.so_reuseport", 0),
         ("grpc.max_connection_idle_ms", MAX_CONNECTION_IDLE_MS),
         ("grpc.max_concurrent_streams", streams_per_connection),
-        *MESSAGE_OPTIONS,
+        ("grpc.max_send_message_length", GRPC_MAX_MESSAGE_BYTES),
+        ("grpc.max_receive_message_length", max_request_bytes),
         *SERVER_KEEPALIVE,
         *SERVER_KEEPALIVE_PING,
     ]

@@ -84,6 +84,8 @@ def run_service(spec: ServiceSpec, config: Config) -> int:
             health_port=svc_cfg.health_port,
             read_timeout_s=svc_cfg.read_timeout_s,
             max_streams=svc_cfg.max_streams,
+            max_request_bytes=svc_cfg.max_request_bytes,
+            max_reading=svc_cfg.max_reading,
             policy=auth_policy(config),
         )
         server.start()

@@ -22,13 +22,14 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from ..common.config import HDDL_MAX_TEXT_BYTES
 from ..common.contracts import ERROR, PLAN, TIMEOUT, TreeNode
 from .backends import SearchResult, workers
 from .backends.inprocess import total_order
 
 UNSUPPORTED = "UNSUPPORTED"
 BACKENDS = ("inprocess", "aries", "panda")
-MAX_TEXT_BYTES = 16 << 20  # a domain or a problem; IPC 2020's largest problems are under 4 MiB
+MAX_TEXT_BYTES = HDDL_MAX_TEXT_BYTES  # a domain or a problem (config.py)
 
 
 class Unsupported(ValueError):

@@ -55,7 +55,7 @@ def _server(**kw) -> RpcServer:
 
 
 def test_stalled_uploads_are_cancelled_at_the_read_deadline_and_health_answers_throughout(measured):
-    srv = _server(workers=3, read_timeout_s=1.0, max_streams=64, health_port=free_port())
+    srv = _server(workers=3, read_timeout_s=1.0, max_streams=64, max_reading=64, health_port=free_port())
     target, health = f"127.0.0.1:{srv.port}", f"127.0.0.1:{srv.health_port}"
     before = RPC_READ_TIMEOUTS.labels("stalltest")._value.get()  # counted for every call, health included
     futures, release, ch = _stall(target, 48)
