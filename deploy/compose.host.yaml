@@ -51,7 +51,7 @@ services:
     <<: *service
     image: htnlift/planner:${HTNLIFT_VERSION:-0.1.0}
     healthcheck: {test: ["CMD", "htnlift", "health", "planner"], interval: 10s, timeout: 5s, retries: 3, start_period: 30s}
-    mem_limit: 2g
+    mem_limit: 5g  # PANDA (planner.backend panda): 2 steps of planner.child_memory_mib
 
   controller:
     <<: *service

@@ -42,7 +42,7 @@ services:
     environment: {HTNLIFT_PLANNER__HOST: 0.0.0.0}
     ports: ["127.0.0.1:50053:50053", "127.0.0.1:9103:9103"]
     healthcheck: {test: ["CMD", "htnlift", "health", "planner"], interval: 10s, timeout: 5s, retries: 3, start_period: 30s}
-    mem_limit: 2g
+    mem_limit: 5g  # PANDA (planner.backend panda): 2 steps of planner.child_memory_mib
 
   controller:
     <<: *service

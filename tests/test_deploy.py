@@ -247,3 +247,31 @@ def test_compose_stack(tmp_path):
         pytest.skip("the images are not built: make base-image images")
     out = subprocess.run(["bash", str(DEPLOY / "test-compose.sh")], capture_output=True, text=True, timeout=3500)
     assert out.returncode == 0, out.stderr[-4000:]
+
+
+def _mib(quantity: str) -> int:
+    units = {"Ki": 1 / 1024, "Mi": 1, "Gi": 1024, "k": 1 / 1024, "m": 1, "g": 1024}
+    number, unit = re.fullmatch(r"(\d+)([A-Za-z]*)", str(quantity)).groups()
+    return int(int(number) * units.get(unit, 1 / 2**20))
+
+
+PLANNER_OWN_MIB = 512  # the planner process itself, beside its PANDA steps
+
+
+def test_panda_limits_fit_the_planners_containers():
+    """Review of issue 37, finding 4: child_memory_mib 4096 x 2 searches in a 2 GiB container
+    left the OOM killer, not ulimit, to end a step, and 1 GiB files in a 1 GiB /tmp an eviction."""
+    from htnlift.common.config import PANDA_FILES_PER_SEARCH
+
+    pc = CFG.planner
+    steps_mib = pc.max_concurrent * pc.child_memory_mib + PLANNER_OWN_MIB
+    files_mib = pc.max_concurrent * PANDA_FILES_PER_SEARCH * pc.child_file_mib
+    (planner,) = [d for d in _k8s_docs() if d["kind"] == "Deployment" and d["metadata"]["name"] == "planner"]
+    pod = planner["spec"]["template"]["spec"]
+    (container,) = pod["containers"]
+    assert steps_mib <= _mib(container["resources"]["limits"]["memory"])
+    tmp = {m["mountPath"]: m["name"] for m in container["volumeMounts"]}["/tmp"]
+    (volume,) = [v for v in pod["volumes"] if v["name"] == tmp]
+    assert files_mib <= _mib(volume["emptyDir"]["sizeLimit"])
+    for file in ("compose.yaml", "compose.host.yaml"):
+        assert steps_mib <= _mib(_compose(file)["planner"]["mem_limit"]), file

@@ -139,7 +139,9 @@ def test_real_panda_solves_a_learned_schema_problem_and_its_actions_are_alfred_a
     cut.init = [f for f in cut.init if f[0] != "at"]  # the agent is nowhere: nothing can start
     t0 = time.perf_counter()
     hopeless = backend.solve(dom, cut, 2.0)  # PANDA's progression search seldom proves unsolvability
-    assert hopeless.outcome in (UNSOLVABLE, TIMEOUT) and time.perf_counter() - t0 < 2.5, hopeless.reason
+    # or its memory share runs out first (it grows by about 1 GiB a second): an error naming the limit
+    ended = hopeless.outcome in (UNSOLVABLE, TIMEOUT) or "planner.child_memory_mib" in hopeless.reason
+    assert ended and time.perf_counter() - t0 < 2.5, hopeless.reason
 
 
 def test_a_plan_is_spelled_as_written_at_the_cost_of_its_own_names():

@@ -31,7 +31,7 @@ spec:
           securityContext: {allowPrivilegeEscalation: false, readOnlyRootFilesystem: true, capabilities: {drop: [ALL]}}
           resources:
             requests: {cpu: "1", memory: 2Gi}
-            limits: {cpu: "2", memory: 2Gi}
+            limits: {cpu: "2", memory: 5Gi}  # PANDA (planner.backend panda): 2 steps of child_memory_mib
           volumeMounts:
             - {name: alfred, mountPath: /data/alfred, readOnly: true}
             - {name: state, mountPath: /var/lib/htnlift}
@@ -39,7 +39,7 @@ spec:
       volumes:
         - {name: alfred, persistentVolumeClaim: {claimName: alfred-data, readOnly: true}}
         - {name: state, persistentVolumeClaim: {claimName: htnlift-state}}
-        - {name: tmp, emptyDir: {sizeLimit: 1Gi}}
+        - {name: tmp, emptyDir: {sizeLimit: 2Gi}}  # PANDA: 2 searches of 5 files of child_file_mib
 ---
 apiVersion: v1
 kind: Service

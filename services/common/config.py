@@ -155,9 +155,16 @@ class PlannerConfig(ServiceConfig):
     max_concurrent: int = 2  # searches at once; more get RESOURCE_EXHAUSTED
     panda_bin_dir: str = ""  # PANDA's binaries; "" = look on the PATH
     # each PANDA step's limits (ulimit: address space, largest file written, in the search's own
-    # temp dir; CPU seconds: its deadline + 5); a step a limit ends is answered ERROR naming it
-    child_memory_mib: int = 4096
-    child_file_mib: int = 1024
+    # temp dir; CPU seconds: its deadline + 5); a step a limit ends is answered ERROR naming it.
+    # Sized to the shipped containers (tests/test_deploy.py): max_concurrent steps of
+    # child_memory_mib beside the planner's own 512 MiB in its 5 GiB limit (a hopeless ALFRED
+    # search reaches 1.5 GiB in 2 s), and PANDA_FILES_PER_SEARCH files of child_file_mib per
+    # search in its /tmp (2 GiB); a hard limit the process already has lower is kept
+    child_memory_mib: int = 2048
+    child_file_mib: int = 192
+
+
+PANDA_FILES_PER_SEARCH = 5  # a search's files that can grow: problem.parsed, problem.psas, engine.log, plan.txt, a log
 
 
 @dataclass

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 import os
+import resource
 import shutil
 import signal
 import subprocess
@@ -30,6 +31,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from ...common.config import PANDA_FILES_PER_SEARCH, PlannerConfig
 from . import ERROR, PLAN, TIMEOUT, UNSOLVABLE, SearchResult, TreeNode, dies_with_parent
 
 BINARIES = ("pandaPIparser", "pandaPIgrounder", "pandaPIengine")
@@ -49,14 +51,28 @@ LIMIT_SIGNALS = {
 }
 
 
+STEPS = {101: "parser", 102: "grounder", 103: "engine", 104: "convert"}  # by the script's exit code
+
+
+def _within_hard(limit: int, value: int, unit: int) -> int:
+    """value (in units of `unit` bytes or seconds), or this process's hard limit when that is
+    lower: ulimit cannot raise a hard limit, and every search would fail to start."""
+    hard = resource.getrlimit(limit)[1]
+    return value if hard == resource.RLIM_INFINITY else max(min(value, hard // unit), 1)
+
+
 def limits_prefix(memory_mib: int, cpu_s: int, file_mib: int) -> str:
     """The shell lines that put every later command under the limits (hard ones too: a step
     cannot raise them; CPU time soft at cpu_s, so SIGXCPU names it, and hard 5 s later) and keep
-    its temporary files in the working directory."""
+    its temporary files in the working directory. A limit this process has lower already is
+    kept (the bash child inherits it)."""
     cpu_s = max(cpu_s, 1)
+    memory_kib = _within_hard(resource.RLIMIT_AS, max(memory_mib, 64) * 1024, 1024)
+    file_blocks = _within_hard(resource.RLIMIT_FSIZE, max(file_mib, 1) * 1024, 1024)
+    cpu_hard = _within_hard(resource.RLIMIT_CPU, cpu_s + 5, 1)
     return (
-        f"ulimit -v {max(memory_mib, 64) * 1024} -f {max(file_mib, 1) * 1024} -t {cpu_s + 5} "
-        f"&& ulimit -S -t {cpu_s} || exit 105\n"
+        f"ulimit -v {memory_kib} -f {file_blocks} -t {cpu_hard} "
+        f"&& ulimit -S -t {min(cpu_s, cpu_hard)} || exit 105\n"
         'export TMPDIR="$PWD"\n'
     )
 
@@ -127,8 +143,8 @@ class PandaBackend:
         self,
         binaries: dict[str, str],
         engine_args: tuple[str, ...] = ENGINE_ARGS,
-        memory_mib: int = 4096,
-        file_mib: int = 1024,
+        memory_mib: int = PlannerConfig.child_memory_mib,
+        file_mib: int = PlannerConfig.child_file_mib,
     ):
         self.bin = binaries
         self.engine_args = tuple(engine_args)
@@ -136,14 +152,16 @@ class PandaBackend:
 
     def command(self, cpu_s: int = 600) -> list[str]:
         """Parse, ground, search, convert: each step's output in its own file of the work dir,
-        under the limits; a step ended by a signal exits the script with its status (128 + it)."""
+        under the limits. A step that fails writes its name and raw exit status to `status`
+        (interpret_run reads it: 128 + N is a signal only when N is one), and a step ended by a
+        signal exits the script with its status (128 + it)."""
         p, g, e = (self.bin[n] for n in BINARIES)
         engine = " ".join(f"'{a}'" for a in self.engine_args)
         # each step dies with the shell, as the shell dies with the planner (dies_with_parent)
         w = " ".join(f"'{a}'" for a in dies_with_parent([]))
 
         def failed(code: int) -> str:
-            return f"|| exit $(( $? > 128 ? $? : {code} ))"
+            return f'|| {{ s=$?; echo "{STEPS[code]} $s" > status; exit $(( s > 128 ? s : {code} )); }}'
 
         script = limits_prefix(self.memory_mib, cpu_s, self.file_mib) + (
             f'{w} "{p}" domain.hddl problem.hddl problem.parsed > parser.log 2>&1 {failed(101)}\n'
@@ -163,6 +181,15 @@ class PandaBackend:
         start = time.perf_counter()
         with tempfile.TemporaryDirectory(prefix="htnlift-panda-") as tmp:
             work = Path(tmp)
+            need = PANDA_FILES_PER_SEARCH * self.file_mib << 20
+            free = shutil.disk_usage(work).free
+            if free < need:  # files of child_file_mib each would fill it (an evicted pod, a full /tmp)
+                return SearchResult(
+                    ERROR,
+                    f"not enough free space for a PANDA search: {free >> 20} MiB free in its temporary "
+                    f"directory, {need >> 20} MiB needed ({PANDA_FILES_PER_SEARCH} files of planner.child_file_mib)",
+                    seconds=time.perf_counter() - start,
+                )
             (work / "domain.hddl").write_text(domain_text)
             (work / "problem.hddl").write_text(problem_text)
             proc = subprocess.Popen(
@@ -190,9 +217,10 @@ class PandaBackend:
                     os.killpg(proc.pid, signal.SIGKILL)
                     proc.wait()
             seconds = time.perf_counter() - start
-            logs = {name: _read(work / f"{name}.log") for name in ("parser", "grounder", "engine", "convert")}
+            logs = {name: _read(work / f"{name}.log") for name in STEPS.values()}
             plan = _read(work / "plan.txt")
-        return interpret_run(proc.returncode, logs, plan, seconds)
+            status = _read(work / "status")
+        return interpret_run(proc.returncode, logs, plan, seconds, status)
 
     def close(self) -> None:
         """Nothing outlives a search: each runs in its own process group, killed at its end."""
@@ -210,20 +238,41 @@ def _tail(text: str, lines: int = 3) -> str:
     return " ".join(text.strip().splitlines()[-lines:])[:300]
 
 
-def interpret_run(returncode: int, logs: dict[str, str], plan: str, seconds: float) -> SearchResult:
-    """The outcome of one run from its exit code, its logs and the converted plan."""
-    if returncode > 128:
-        try:
-            sig = signal.Signals(returncode - 128)
-        except ValueError:
-            sig = None
-        what = LIMIT_SIGNALS.get(sig, sig.name if sig else f"status {returncode}")
-        return SearchResult(ERROR, f"a PANDA step was ended by {what}", seconds=seconds)
+def _signal(status: int) -> signal.Signals | None:
+    """The signal a shell's status 128 + N names, or None when N is no signal (a program's own
+    exit(-1) is status 255, not signal 127)."""
+    if status <= 128:
+        return None
+    try:
+        return signal.Signals(status - 128)
+    except ValueError:
+        return None
+
+
+def interpret_run(returncode: int, logs: dict[str, str], plan: str, seconds: float, status: str = "") -> SearchResult:
+    """The outcome of one run from its exit code, the failed step's `status` line ("<step>
+    <raw status>", when one failed), its logs and the converted plan."""
+    step, raw = None, returncode
+    parts = status.split()
+    if len(parts) == 2 and parts[0] in STEPS.values() and parts[1].isdigit():
+        step, raw = parts[0], int(parts[1])
+    elif returncode in STEPS:
+        step = STEPS[returncode]
+    tail = _tail(logs.get(step, "")) if step else ""
+    who = f"PANDA's {step}" if step else "a PANDA step"
+    sig = _signal(raw)
+    if sig is not None:
+        what = LIMIT_SIGNALS.get(sig, sig.name)
+        return SearchResult(ERROR, f"{who} was ended by {what}" + (f": {tail}" if tail else ""), seconds=seconds)
     if returncode == 105:
         return SearchResult(ERROR, "PANDA's resource limits could not be set", seconds=seconds)
-    step = {101: "parser", 102: "grounder", 103: "engine", 104: "convert"}.get(returncode)
     if step is not None:
-        return SearchResult(ERROR, f"PANDA's {step} exited with an error: {_tail(logs[step])}", seconds=seconds)
+        return SearchResult(ERROR, f"{who} exited with an error (status {raw}): {tail}", seconds=seconds)
+    if returncode > 128:
+        return SearchResult(ERROR, f"a PANDA step exited with status {returncode}", seconds=seconds)
+    if returncode < 0:  # the script itself, by a signal (the kernel's OOM killer, most likely)
+        name = _signal(128 - returncode)
+        return SearchResult(ERROR, f"the PANDA script was ended by {name.name if name else returncode}", seconds=seconds)
     if "==>" in plan:
         try:
             actions, tree = parse_ipc_plan(plan)
