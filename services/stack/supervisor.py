@@ -18,6 +18,7 @@ every change, for `htnlift status`.
 
 from __future__ import annotations
 
+import atexit
 import fcntl
 import json
 import logging
@@ -91,22 +92,54 @@ def read_pid_file(path: Path, marker: str) -> int | None:
 
 
 class RotatingLog:
-    """Bytes appended to path; past max_bytes the file becomes path.1 (path.1 -> path.2, ...)."""
+    """Bytes appended to path; past max_bytes the file becomes path.1 (path.1 -> path.2, ...).
+    A write never raises: a full disk, a failed rename or a closed file drops what could not be
+    written (counted in `dropped`, noted in the log once it can be written again), and the next
+    write opens the file again. Its readers (the pumps) must never stop: a process whose log
+    pipe nobody drains blocks on its next line."""
 
     def __init__(self, path: Path, max_bytes: int, backups: int) -> None:
         self.path, self.max_bytes, self.backups = path, max_bytes, backups
         self._lock = threading.Lock()
         self._fh = path.open("ab")
+        self.dropped = 0
+        self._unreported = 0
+        self._error = ""
 
     def write(self, data: bytes) -> None:
         with self._lock:
-            self._fh.write(data)
-            self._fh.flush()
+            try:
+                if self._fh is None:
+                    self._fh = self.path.open("ab")
+                if self._unreported:
+                    note = f"[htnlift: {self._unreported} bytes of log dropped: {self._error}]\n"
+                    self._fh.write(note.encode())
+                    self._unreported = 0
+                self._fh.write(data)
+                self._fh.flush()
+            except (OSError, ValueError) as exc:
+                self.dropped += len(data)
+                self._unreported += len(data)
+                self._error = f"{type(exc).__name__}: {exc}"[:200]
+                self._close_quietly()
+                return
             if self.max_bytes and self._fh.tell() >= self.max_bytes:
-                self._rotate()
+                try:
+                    self._rotate()
+                except (OSError, ValueError):  # kept as it is (it grows past max_bytes); tried again next write
+                    self._close_quietly()
+
+    def _close_quietly(self) -> None:
+        try:
+            if self._fh is not None:
+                self._fh.close()
+        except (OSError, ValueError):
+            pass
+        self._fh = None
 
     def _rotate(self) -> None:
         self._fh.close()
+        self._fh = None
         for i in range(self.backups - 1, 0, -1):
             older = self.path.with_name(f"{self.path.name}.{i}")
             if older.exists():
@@ -119,7 +152,7 @@ class RotatingLog:
 
     def close(self) -> None:
         with self._lock:
-            self._fh.close()
+            self._close_quietly()
 
 
 def _pump(stream, sink: RotatingLog) -> None:
@@ -129,28 +162,68 @@ def _pump(stream, sink: RotatingLog) -> None:
 
 
 def _pump_fd(fd: int, sink: RotatingLog) -> None:
+    """Read fd to its end, whatever the sink does with it (it never stops reading)."""
     while True:
         try:
             chunk = os.read(fd, 65536)
+        except InterruptedError:
+            continue
         except OSError:
             break
         if not chunk:
             break
-        sink.write(chunk)
+        try:
+            sink.write(chunk)
+        except Exception:  # RotatingLog.write does not raise; a reader that stopped would block the writer
+            pass
+    try:
+        os.close(fd)
+    except OSError:
+        pass
 
 
-def log_own_output_to(path: Path, max_bytes: int, backups: int) -> RotatingLog:
+class OwnOutput:
+    """The process's stdout and stderr going through a pipe to a RotatingLog; close() (at exit)
+    sends every line still in the pipe to the log: the last ones, a final traceback included."""
+
+    def __init__(self, sink: RotatingLog, pump: threading.Thread, saved: tuple[int, int]) -> None:
+        self.sink, self.pump, self._saved = sink, pump, saved
+        self._closed = False
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except (OSError, ValueError):
+                pass
+        # fds 1 and 2 were the pipe's only write ends: pointing them elsewhere ends the pipe,
+        # so the pump reads what is left and stops
+        for fd, saved in zip((1, 2), self._saved):
+            os.dup2(saved, fd)
+            os.close(saved)
+        self.pump.join(timeout_s)
+        self.sink.close()
+
+
+def log_own_output_to(path: Path, max_bytes: int, backups: int) -> OwnOutput:
     """This process's stdout and stderr (its log lines, and anything a library prints) into a
     log rotated by size like its children's: the supervisor's own, which `htnlift up` points at
-    supervisor.log."""
+    supervisor.log. Closed at exit (atexit), so nothing written before it is lost."""
     path.parent.mkdir(parents=True, exist_ok=True)
     sink = RotatingLog(path, max_bytes, backups)
     read_end, write_end = os.pipe()
+    saved = (os.dup(1), os.dup(2))  # where output goes once the log is closed (at exit)
     for fd in (1, 2):
         os.dup2(write_end, fd)
     os.close(write_end)
-    threading.Thread(target=_pump_fd, args=(read_end, sink), daemon=True, name="log-supervisor").start()
-    return sink
+    pump = threading.Thread(target=_pump_fd, args=(read_end, sink), daemon=True, name="log-supervisor")
+    pump.start()
+    own = OwnOutput(sink, pump, saved)
+    atexit.register(own.close)
+    return own
 
 
 @dataclass
@@ -403,8 +476,16 @@ class Supervisor:
 
 
 def run_supervisor(config: Config, config_path: str | None, log_file: str = "") -> int:
+    own = None
     if log_file:  # `htnlift up`: its own output rotated like its children's
         sup = config.supervisor
-        log_own_output_to(Path(log_file), sup.log_max_bytes, sup.log_backups)
+        own = log_own_output_to(Path(log_file), sup.log_max_bytes, sup.log_backups)
     setup_logging("supervisor", config.log_level, config.log_format)
-    return Supervisor(config, config_path).run()
+    try:
+        return Supervisor(config, config_path).run()
+    except Exception:
+        log.exception("supervisor failed")  # into the log, before it is closed
+        raise
+    finally:
+        if own is not None:
+            own.close()
