@@ -46,7 +46,7 @@ def _promtool(*args: str) -> str:
 
 @needs_promtool
 def test_promtool_checks_the_configurations_and_the_rules():
-    for config in ("prometheus.yml", "host.yml"):
+    for config in ("prometheus.yml", "host.yml", "prometheus-tls.yml", "host-tls.yml"):
         _promtool("check", "config", "--syntax-only", config)
     said = _promtool("check", "rules", "alerts.yml")
     assert "4 rules found" in said
@@ -66,13 +66,18 @@ def test_alert_budget_is_the_planner_default_deadline():
     assert all(n in used for n in names)
 
 
-@pytest.mark.parametrize("config,host", [("prometheus.yml", None), ("host.yml", "127.0.0.1")])
+@pytest.mark.parametrize(
+    "config,host",
+    [("prometheus.yml", None), ("host.yml", "127.0.0.1"), ("prometheus-tls.yml", None), ("host-tls.yml", "127.0.0.1")],
+)
 def test_scrape_configurations_name_every_service(config, host):
     prom = yaml.safe_load((PROM_DIR / config).read_text())
     assert prom["rule_files"] == ["alerts.yml"]
     targets = {}
     for job in prom["scrape_configs"]:
         assert job["job_name"].startswith("htnlift-") and job.get("metrics_path", "/metrics") == "/metrics"
+        if "tls" in config:  # tls.enabled: /metrics is HTTPS and asks for a client certificate
+            assert job["scheme"] == "https" and set(job["tls_config"]) == {"ca_file", "cert_file", "key_file"}
         for sc in job["static_configs"]:
             for t in sc["targets"]:
                 name, port = t.split(":")
@@ -127,6 +132,51 @@ def planner_and_prometheus(tmp_path):
         server.wait(10)
         stop(planner)
         stop(router)
+
+
+@needs_prometheus
+def test_prometheus_scrapes_metrics_over_mutual_tls_with_the_tls_configuration(tmp_path):
+    """Review of issue 37, finding 7: with tls.enabled, /metrics is mutual TLS and the plain
+    scrape configurations could not read it (every service looked down)."""
+    from htnlift.common.config import TlsConfig
+    from htnlift.common.metrics import start_metrics
+    from htnlift.stack.certs import make_certificates
+
+    certs = tmp_path / "certs"
+    made = make_certificates(certs, ["stack", "prometheus"], [], days=2)
+    stack = made["stack"]
+    tls = TlsConfig(
+        enabled=True, ca_file=str(certs / "ca.pem"), cert_file=str(stack), key_file=str(stack.with_suffix(".key"))
+    )
+    metrics, metrics_port = start_metrics("127.0.0.1", 0, tls)
+    prom = yaml.safe_load((PROM_DIR / "host-tls.yml").read_text())
+    prom["global"] = {"scrape_interval": "1s", "evaluation_interval": "1s"}
+    prom["rule_files"] = []
+    job = prom["scrape_configs"][0]
+    job["static_configs"][0]["targets"] = [f"127.0.0.1:{metrics_port}"]
+    job["tls_config"] = {k: v.replace("/etc/htnlift-prometheus/tls", str(certs)) for k, v in job["tls_config"].items()}
+    prom["scrape_configs"] = [job]
+    (tmp_path / "prometheus.yml").write_text(yaml.safe_dump(prom))
+    port = free_port()
+    log = (tmp_path / "prometheus.log").open("wb")
+    server = subprocess.Popen(
+        [
+            PROMETHEUS,
+            f"--config.file={tmp_path / 'prometheus.yml'}",
+            f"--storage.tsdb.path={tmp_path / 'tsdb'}",
+            f"--web.listen-address=127.0.0.1:{port}",
+        ],
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
+    try:
+        wait_until(lambda: _ready(port), 20, "prometheus ready")
+        up = lambda: [r["value"][1] for r in _query(port, f'up{{job="{job["job_name"]}"}}')]  # noqa: E731
+        wait_until(lambda: up() == ["1"], 15, "the scrape over mutual TLS up")
+    finally:
+        server.terminate()
+        server.wait(10)
+        metrics.shutdown()
 
 
 def _ready(port: int) -> bool:

@@ -447,6 +447,24 @@ def channel(target: str) -> grpc.Channel:
 class _Credentials:
     server: grpc.ServerCredentials
     client: grpc.ChannelCredentials
+    names: frozenset[str] = frozenset()  # the common names of this process's own certificate
+
+
+def certificate_names(path: str) -> frozenset[str]:
+    """The subject common names of a PEM certificate (empty when it cannot be read)."""
+    import ssl
+
+    try:
+        decoded = ssl._ssl._test_decode_cert(str(Path(path).expanduser()))  # type: ignore[attr-defined]
+    except Exception:
+        return frozenset()
+    return frozenset(v for rdn in decoded.get("subject", ()) for k, v in rdn if k == "commonName")
+
+
+def own_names() -> frozenset[str]:
+    """The common names of the certificate this process presents (with TLS): the stack's own
+    identity, which the authorisation policy admits like fleet.hosts."""
+    return _TLS.names if _TLS is not None else frozenset()
 
 
 _TLS: _Credentials | None = None
@@ -482,7 +500,7 @@ def configure_tls(tls: TlsConfig) -> None:
     cert, key = pem(tls.cert_file, "cert_file"), pem(tls.key_file, "key_file")
     server = grpc.ssl_server_credentials([(key, cert)], root_certificates=ca, require_client_auth=True)
     client = grpc.ssl_channel_credentials(root_certificates=ca, private_key=key, certificate_chain=cert)
-    _TLS = _Credentials(server, client)
+    _TLS = _Credentials(server, client, certificate_names(tls.cert_file))
 
 
 def health_status(target: str, timeout_s: float = 1.0, service: str = "") -> str:

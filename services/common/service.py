@@ -13,7 +13,7 @@ from .bus import Bus, BusUnavailable, instance_id
 from .config import Config, ConfigError
 from .logs import setup_logging
 from .metrics import DEPENDENCY_HEALTHY, SERVICE_INFO, start_metrics
-from .rpc import Registration, RpcServer, Rule, health_status
+from .rpc import Registration, RpcServer, Rule, health_status, own_names
 
 
 @dataclass
@@ -38,16 +38,17 @@ class ServiceSpec:
 
 def auth_policy(config: Config) -> dict[str, Rule]:
     """The mutating RPCs and who may call them (config auth.*), enforced on every call when TLS
-    is on (rpc.AdmissionInterceptor): learning into a store, resetting a map (the stack's own
-    hosts may, since its controller frees the maps it made, and a robot may reset its own: the
-    certificate named as the request's robot), running an episode."""
+    is on (rpc.AdmissionInterceptor): learning into a store, resetting a map (a robot may reset
+    its own: the certificate named as the request's robot), running an episode. The stack itself
+    may call each: fleet.hosts, and this process's own certificate (a host's services and tools
+    share it), so `htnlift run`, `learn --through-stack` and the controller's map resets work on
+    a stack host with TLS on and nothing else configured."""
     a = config.auth
+    stack = [*config.fleet.hosts, *own_names()]
     return {
-        "/htnlift.v1.Learner/Learn": Rule(frozenset(a.learn), key="learn"),
-        "/htnlift.v1.Vision/Reset": Rule(
-            frozenset([*a.reset, *config.fleet.hosts]), owner=lambda req: req.key.robot, key="reset"
-        ),
-        "/htnlift.v1.Controller/RunEpisode": Rule(frozenset(a.run_episode), key="run_episode"),
+        "/htnlift.v1.Learner/Learn": Rule(frozenset([*a.learn, *stack]), key="learn"),
+        "/htnlift.v1.Vision/Reset": Rule(frozenset([*a.reset, *stack]), owner=lambda req: req.key.robot, key="reset"),
+        "/htnlift.v1.Controller/RunEpisode": Rule(frozenset([*a.run_episode, *stack]), key="run_episode"),
     }
 
 

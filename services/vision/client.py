@@ -4,6 +4,7 @@ camera frames over the bus); both satisfy `common.contracts.MapView`."""
 
 from __future__ import annotations
 
+import logging
 import time
 
 import grpc
@@ -12,10 +13,13 @@ import numpy as np
 from ..common.bus import camera_key
 from ..common.contracts import SceneObject, ServiceError
 from ..common.grid import GridFrame
+from ..common.logs import clip
 from ..common.messages import AgentPose, CameraFrame
 from ..common.pb import vision_pb2, vision_pb2_grpc
 from ..common.rpc import call, channel
 from .mapping import CONFIRMED, MapFeed, MapSpec, SemanticMap
+
+log = logging.getLogger("htnlift.vision.client")
 
 
 def local_map(
@@ -140,10 +144,21 @@ class RemoteMap:
         return [SceneObject.from_proto(o) for o in resp.scene.objects]
 
     def reset(self) -> None:
+        """Free this episode's map. A failure ends no episode (the map goes when idle), but it is
+        logged: a refused reset (PERMISSION_DENIED: this certificate is in neither auth.reset
+        nor fleet.hosts) leaves every map until map_idle_s, and new episodes then find no room."""
         try:
             self.stub.Reset(vision_pb2.ResetRequest(key=self.key), timeout=10)
-        except grpc.RpcError:
-            pass
+        except grpc.RpcError as exc:
+            log.warning(
+                "vision map reset failed; the map stays until idle",
+                extra={
+                    "robot": clip(self.key.robot),
+                    "episode": clip(self.key.episode_id),
+                    "code": exc.code().name if exc.code() else "UNKNOWN",
+                    "error": clip(exc.details() or ""),
+                },
+            )
 
 
 class _NoMapYet(Exception):

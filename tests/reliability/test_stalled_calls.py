@@ -206,7 +206,7 @@ def test_mutating_calls_are_refused_to_certificates_the_policy_does_not_list(tmp
         # allowed: answered by the (unimplemented) servicer; refused: by the policy, before it
         passed = grpc.StatusCode.UNIMPLEMENTED
         assert code("robot1", learn) == grpc.StatusCode.PERMISSION_DENIED
-        assert code("stack", learn) == grpc.StatusCode.PERMISSION_DENIED
+        assert code("stack", learn) == passed  # the stack itself: fleet.hosts (and its own certificate)
         assert code("operator", learn) == passed
         assert code("robot1", reset("robot2")) == grpc.StatusCode.PERMISSION_DENIED
         assert code("robot1", reset("robot1")) == passed  # a robot resets its own maps
