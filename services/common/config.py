@@ -270,7 +270,7 @@ class Config:
     # an Embed of max_embed_texts texts of max_input_chars (8 MB of ASCII) fits, twice over
     llm: LlmConfig = field(
         default_factory=lambda: LlmConfig(
-            grpc_port=50051, metrics_port=9101, health_port=50061, max_request_bytes=16 * MIB
+            grpc_port=50051, metrics_port=9101, health_port=50061, max_request_bytes=16 * MIB, read_timeout_s=30.0
         )
     )
     vision: VisionConfig = field(
@@ -284,6 +284,7 @@ class Config:
             health_port=50063,
             max_request_bytes=2 * HDDL_MAX_TEXT_BYTES + MIB,
             max_reading=8,
+            read_timeout_s=60.0,  # 33 MiB over a 10 Mbit/s robot link takes 28 s
         )
     )
     controller: ControllerConfig = field(

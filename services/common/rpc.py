@@ -55,6 +55,7 @@ RESERVED_WORKERS = 2  # of `workers`, no request runs on them (workers - 2 run a
 HEALTH_THREADS = 2  # the health server's threads
 HEALTH_MAX_STREAMS = 16  # health checks the health server holds at once
 HEALTH_READ_TIMEOUT_S = 1.0  # a health check's request must arrive this soon
+READ_SLOT_WAIT_S = 1.0  # a call waits this long at most for one of max_reading, then is refused
 HEALTH_MAX_REQUEST_BYTES = 4096  # a HealthCheckRequest names one service
 MAX_STREAMS_PER_CONNECTION = 100  # HTTP/2 streams one connection may hold at a server (RFC 9113: not below 100)
 MAX_CONNECTION_IDLE_MS = 2 * 60 * 1000  # a connection with no call for this long is closed
@@ -209,7 +210,9 @@ class AdmissionInterceptor(grpc.ServerInterceptor):
                 timed_out.append(True)
             context.cancel()
 
-        if not self._reading.acquire(blocking=False):  # before any byte of it is asked for
+        # before any byte of it is asked for (a call not yet read holds no more than gRPC's first
+        # flow-control window); a burst waits a moment for a slot, a flood is refused
+        if not self._reading.acquire(timeout=min(READ_SLOT_WAIT_S, self.read_timeout_s)):
             RPC_READS_REFUSED.labels(self.service).inc()
             context.abort(
                 grpc.StatusCode.RESOURCE_EXHAUSTED, f"busy: {self.max_reading} requests being received; try again"

@@ -53,7 +53,7 @@ def test_a_request_over_max_request_bytes_is_refused_and_a_smaller_one_is_read()
 
 
 def test_calls_beyond_max_reading_are_refused_before_their_message_is_read(measured):
-    srv = _server(read_timeout_s=1.5, max_reading=4, health_port=free_port())
+    srv = _server(read_timeout_s=3.0, max_reading=4, health_port=free_port())
     target, health = f"127.0.0.1:{srv.port}", f"127.0.0.1:{srv.health_port}"
     release = threading.Event()
 
@@ -71,9 +71,10 @@ def test_calls_beyond_max_reading_are_refused_before_their_message_is_read(measu
     try:
         time.sleep(0.3)  # the four are being read (their message never comes)
         t0 = time.perf_counter()
-        assert _get_map(target, "honest") == grpc.StatusCode.RESOURCE_EXHAUSTED  # at once, not at a deadline
+        assert _get_map(target, "honest") == grpc.StatusCode.RESOURCE_EXHAUSTED  # not at their read deadline
         refused_in = time.perf_counter() - t0
-        assert refused_in < 1.0 and RPC_READS_REFUSED.labels("memtest")._value.get() - before == 1
+        # after waiting READ_SLOT_WAIT_S for a slot, not at the others' read deadline
+        assert refused_in < 2.5 and RPC_READS_REFUSED.labels("memtest")._value.get() - before == 1
         assert health_status(health, timeout_s=1.0) == "SERVING"
         for f in stalled:  # each ended by its read deadline, freeing its reading slot
             try:
@@ -87,7 +88,8 @@ def test_calls_beyond_max_reading_are_refused_before_their_message_is_read(measu
         srv.stop(0)
     measured(
         "a fifth call while 4 stalled uploads fill max_reading 4",
-        f"refused RESOURCE_EXHAUSTED in {refused_in:.2f} s before its message was read; health SERVING",
+        f"refused RESOURCE_EXHAUSTED in {refused_in:.2f} s (after a 1 s wait for a slot) before its message was read; "
+        "health SERVING",
     )
 
 
