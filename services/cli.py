@@ -48,6 +48,9 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+NO_CHANNEL_COMMANDS = frozenset({"certs", "config"})
+
+
 def serve(args, config) -> int:
     from .common.service import run_service
 
@@ -68,7 +71,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.alfred_root:
         config.alfred_root = args.alfred_root
     try:
-        if config.tls.enabled:
+        # commands that open no channel need no certificates: `certs` makes them, `config` shows them
+        if config.tls.enabled and args.command not in NO_CHANNEL_COMMANDS:
             from .common.rpc import configure_tls
 
             configure_tls(config.tls)  # every server and channel of this process

@@ -14,6 +14,7 @@ tools reach its services."""
 from __future__ import annotations
 
 import ipaddress
+import os
 import re
 import shutil
 import subprocess
@@ -48,12 +49,31 @@ def parse_holder(spec: str) -> tuple[str, list[str]]:
     return name, [f"DNS:{name}", *_alt_names(addresses)]
 
 
-def make_certificates(out: Path, hosts: list[str], robots: list[str], days: int = 365) -> dict[str, Path]:
+class Made(dict):
+    """Each holder's certificate path; `kept`: those that existed and were left as they were."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.kept: set[str] = set()
+
+
+def make_certificates(out: Path, hosts: list[str], robots: list[str], days: int = 365, *, force: bool = False) -> Made:
     """The CA and a certificate for each host, robot and the operator in out; returns each
-    holder's certificate path. An existing CA in out is reused, so holders can be added later."""
+    holder's certificate path. An existing CA in out is reused, and so is an existing holder's
+    certificate and key unless force, so holders can be added later without replacing the keys
+    already deployed. Keys are created readable by their owner only (umask 077 while openssl
+    writes them)."""
     if shutil.which("openssl") is None:
         raise CertError("openssl is needed to make certificates")
     out.mkdir(parents=True, exist_ok=True)
+    old_umask = os.umask(0o077)
+    try:
+        return _make(out, hosts, robots, days, force)
+    finally:
+        os.umask(old_umask)
+
+
+def _make(out: Path, hosts: list[str], robots: list[str], days: int, force: bool) -> Made:
 
     def run(*args: str) -> None:
         try:
@@ -71,8 +91,12 @@ def make_certificates(out: Path, hosts: list[str], robots: list[str], days: int 
     names = [n for n, _ in holders]
     if len(set(names)) != len(names):
         raise CertError(f"a name is given twice: {sorted(n for n in names if names.count(n) > 1)}")
-    made = {}
+    made = Made()
     for name, alt in holders:
+        if not force and (out / f"{name}.pem").is_file() and (out / f"{name}.key").is_file():
+            made[name] = out / f"{name}.pem"
+            made.kept.add(name)
+            continue
         (out / f"{name}.cnf").write_text(
             f"subjectAltName={','.join(dict.fromkeys([*alt, *LOCAL]))}\n"
             "extendedKeyUsage=serverAuth,clientAuth\nbasicConstraints=CA:FALSE\n"

@@ -68,6 +68,7 @@ def _certs_parser(sub) -> None:
     )
     ce.add_argument("--robots", nargs="*", default=[], metavar="NAME", help="robots (fleet.robots)")
     ce.add_argument("--days", type=int, default=365)
+    ce.add_argument("--force", action="store_true", help="make again the certificates that exist (new keys)")
     ce.set_defaults(handler="stack.commands:certs")
 
 
@@ -124,12 +125,13 @@ def certs(args, config) -> int:
     from .certs import CertError, make_certificates
 
     try:
-        made = make_certificates(Path(args.dir), args.hosts, args.robots, args.days)
+        made = make_certificates(Path(args.dir), args.hosts, args.robots, args.days, force=args.force)
     except CertError as exc:
         print(f"htnlift certs: {exc}")
         return 2
     for name, path in made.items():
-        print(f"{name}: {path} (key {path.with_suffix('.key')})")
+        kept = " (kept: it exists; --force makes it again)" if name in made.kept else ""
+        print(f"{name}: {path} (key {path.with_suffix('.key')}){kept}")
     return 0
 
 
