@@ -34,6 +34,11 @@ def is_loopback(address: str) -> bool:
     return host == "localhost" or host == "::1" or host.startswith("127.")
 
 
+# a process's exit status when its configuration cannot be used: `htnlift` exits so, and the
+# supervisor does not restart a service that did (the same configuration would fail the same way)
+EXIT_CONFIG = 2
+
+
 class ConfigError(ValueError):
     """A configuration file or variable that cannot be used; the message names it."""
 

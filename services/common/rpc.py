@@ -378,7 +378,7 @@ class RpcServer:
             add(servicer, self.server)
             self.service_names.append(name)
         reflection.enable_server_reflection(names + self.service_names, self.server)
-        self.port = self._bind(self.server, host, port)
+        self.port = self._bind(self.server, host, port, f"{service}'s gRPC port (grpc_port)")
         self.health_server = None
         self.health_port = 0
         if health_port:
@@ -393,15 +393,17 @@ class RpcServer:
                 options=_server_options(4, HEALTH_MAX_REQUEST_BYTES),
             )
             health_pb2_grpc.add_HealthServicer_to_server(self.health, self.health_server)
-            self.health_port = self._bind(self.health_server, health_host, health_port)
+            self.health_port = self._bind(
+                self.health_server, health_host, health_port, f"{service}'s health port (health_port)"
+            )
 
     @staticmethod
-    def _bind(server: grpc.Server, host: str, port: int) -> int:
+    def _bind(server: grpc.Server, host: str, port: int, what: str = "gRPC") -> int:
         creds = _TLS.server if _TLS else None
-        address = f"{host}:{port}"
+        address = f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
         bound = server.add_secure_port(address, creds) if creds else server.add_insecure_port(address)
         if bound == 0:
-            raise OSError(f"cannot bind gRPC to {host}:{port}")
+            raise OSError(f"cannot bind {what} to {address} (taken by another process, or not this host's address)")
         return bound
 
     def start(self) -> None:

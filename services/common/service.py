@@ -10,7 +10,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from .bus import Bus, BusUnavailable, instance_id
-from .config import Config, ConfigError
+from .config import EXIT_CONFIG, Config, ConfigError
 from .logs import setup_logging
 from .metrics import DEPENDENCY_HEALTHY, SERVICE_INFO, start_metrics
 from .rpc import Registration, RpcServer, Rule, health_status, own_names
@@ -70,7 +70,10 @@ def run_service(spec: ServiceSpec, config: Config) -> int:
     _metrics_server, metrics_port = start_metrics(svc_cfg.host, svc_cfg.metrics_port, config.tls)
     try:
         bus = Bus(config.bus)
-    except (BusUnavailable, ConfigError) as exc:  # exit with why; the supervisor restarts us
+    except ConfigError as exc:  # exit with why; a configuration error is not restarted
+        log.error("could not start: configuration error", extra={"error": str(exc)})
+        return EXIT_CONFIG
+    except BusUnavailable as exc:  # exit with why; the supervisor restarts us
         log.error("could not start", extra={"error": str(exc)})
         return 1
     ctx = ServiceContext(spec.name, config, bus, log, stopping)
@@ -91,10 +94,14 @@ def run_service(spec: ServiceSpec, config: Config) -> int:
         )
         server.start()
     except Exception as exc:  # a taken port, unreadable models: exit with why, never linger half-started
-        log.error("could not start", extra={"error": f"{type(exc).__name__}: {exc}"})
+        config_error = isinstance(exc, ConfigError)
+        log.error(
+            "could not start: configuration error" if config_error else "could not start",
+            extra={"error": f"{type(exc).__name__}: {exc}"},
+        )
         _run_stop_hooks(ctx, log)
         bus.close()
-        return 1
+        return EXIT_CONFIG if config_error else 1
     instance = instance_id()
     bus.declare_alive(spec.name, instance)
     SERVICE_INFO.labels(spec.name, instance).set(1)

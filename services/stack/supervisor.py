@@ -3,7 +3,8 @@
 A child that exits is started again after a backoff that doubles from
 `supervisor.backoff_initial_s` up to `backoff_max_s` and resets once the child has stayed up
 `stable_after_s`; one that restarts more than `max_restarts` times in `restart_window_s` is
-left stopped, in the crash-loop state `htnlift status` shows. A service alive but not SERVING
+left stopped, in the crash-loop state `htnlift status` shows; one that exits 2 (EXIT_CONFIG: its
+configuration cannot be used) is left stopped at once, saying so. A service alive but not SERVING
 for `unhealthy_after_s` is killed and restarted like one that died. Health is asked on each
 service's health port (a server with threads of its own), so a service whose gRPC port is full
 of clients' calls still answers: that one is "flooded" (its health port SERVING, its gRPC port
@@ -32,7 +33,7 @@ from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..common.config import SERVICE_NAMES, Config
+from ..common.config import EXIT_CONFIG, SERVICE_NAMES, Config
 from ..common.logs import setup_logging
 from ..common.output import write_json
 from ..common.rpc import health_status
@@ -161,8 +162,9 @@ def _pump(stream, sink: RotatingLog) -> None:
     stream.close()
 
 
-def _pump_fd(fd: int, sink: RotatingLog) -> None:
-    """Read fd to its end, whatever the sink does with it (it never stops reading)."""
+def _pump_fd(fd: int, sink: RotatingLog, close: bool = False) -> None:
+    """Read fd to its end, whatever the sink does with it (it never stops reading); then close
+    it when asked (a child's stream is closed by _pump)."""
     while True:
         try:
             chunk = os.read(fd, 65536)
@@ -176,10 +178,11 @@ def _pump_fd(fd: int, sink: RotatingLog) -> None:
             sink.write(chunk)
         except Exception:  # RotatingLog.write does not raise; a reader that stopped would block the writer
             pass
-    try:
-        os.close(fd)
-    except OSError:
-        pass
+    if close:
+        try:
+            os.close(fd)
+        except OSError:
+            pass
 
 
 class OwnOutput:
@@ -219,7 +222,7 @@ def log_own_output_to(path: Path, max_bytes: int, backups: int) -> OwnOutput:
     for fd in (1, 2):
         os.dup2(write_end, fd)
     os.close(write_end)
-    pump = threading.Thread(target=_pump_fd, args=(read_end, sink), daemon=True, name="log-supervisor")
+    pump = threading.Thread(target=_pump_fd, args=(read_end, sink, True), daemon=True, name="log-supervisor")
     pump.start()
     own = OwnOutput(sink, pump, saved)
     atexit.register(own.close)
@@ -351,6 +354,14 @@ class Supervisor:
         child.recent_exits.append(now)
         while child.recent_exits and now - child.recent_exits[0] > sup.restart_window_s:
             child.recent_exits.popleft()
+        if rc == EXIT_CONFIG and child.name != "router":  # restarting would fail the same way
+            child.state, child.next_start = "stopped", float("inf")
+            child.last_exit = f"{cause}: a configuration error, not restarted (fix it, then htnlift down && htnlift up)"
+            log.error(
+                "child's configuration cannot be used; left stopped",
+                extra={"child": child.name, "cause": cause, "log_tail": tail(child.log_path)},
+            )
+            return
         if len(child.recent_exits) > sup.max_restarts:
             child.state, child.next_start = "crash-loop", float("inf")
             log.error(
