@@ -60,9 +60,12 @@ HEALTH_MAX_REQUEST_BYTES = 4096  # a HealthCheckRequest names one service
 MAX_STREAMS_PER_CONNECTION = 100  # HTTP/2 streams one connection may hold at a server (RFC 9113: not below 100)
 MAX_CONNECTION_IDLE_MS = 2 * 60 * 1000  # a connection with no call for this long is closed
 STREAM_MAX_S = 60.0  # the longest a streaming call (reflection) lives
-SERVER_KEEPALIVE_PING = [  # the server pings its clients: a vanished one's connection (and calls) are closed
-    ("grpc.keepalive_time_ms", 2 * KEEPALIVE_MS),
-    ("grpc.keepalive_timeout_ms", KEEPALIVE_MS // 2),
+# the server pings its clients: a vanished one's connection (and calls) are closed. Rarely, and
+# with a minute for the ack: a CPU-starved host reads acks late (see SERVER_KEEPALIVE), and a
+# ping timeout closes every call on the connection (a long Generate, a PlanHDDL)
+SERVER_KEEPALIVE_PING = [
+    ("grpc.keepalive_time_ms", 10 * KEEPALIVE_MS),
+    ("grpc.keepalive_timeout_ms", 2 * KEEPALIVE_MS),
     ("grpc.http2.max_pings_without_data", 0),
 ]
 

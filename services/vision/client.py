@@ -20,6 +20,7 @@ from ..common.rpc import call, channel
 from .mapping import CONFIRMED, MapFeed, MapSpec, SemanticMap
 
 log = logging.getLogger("htnlift.vision.client")
+RESET_RETRY_S = 5.0  # a map reset at an episode's end is tried again this long at most
 
 
 def local_map(
@@ -146,17 +147,24 @@ class RemoteMap:
     def reset(self) -> None:
         """Free this episode's map. A failure ends no episode (the map goes when idle), but it is
         logged: a refused reset (PERMISSION_DENIED: this certificate is in neither auth.reset
-        nor fleet.hosts) leaves every map until map_idle_s, and new episodes then find no room."""
+        nor fleet.hosts) leaves every map until map_idle_s, and new episodes then find no room.
+        A transient failure (a restart, a connection closed while idle) is tried again a while."""
         try:
-            self.stub.Reset(vision_pb2.ResetRequest(key=self.key), timeout=10)
-        except grpc.RpcError as exc:
+            call(
+                "vision",
+                self.stub.Reset,
+                vision_pb2.ResetRequest(key=self.key),
+                10.0,
+                retry_s=min(getattr(self, "retry_s", 0.0), RESET_RETRY_S),
+            )
+        except ServiceError as exc:
             log.warning(
                 "vision map reset failed; the map stays until idle",
                 extra={
                     "robot": clip(self.key.robot),
                     "episode": clip(self.key.episode_id),
-                    "code": exc.code().name if exc.code() else "UNKNOWN",
-                    "error": clip(exc.details() or ""),
+                    "code": exc.code,
+                    "error": clip(exc.details),
                 },
             )
 
