@@ -192,6 +192,9 @@ class ControllerConfig(ServiceConfig):
     max_failures: int = 100
     max_scene_bytes: int = 32 * 1024 * 1024  # a scene's traj_data.json (the largest in ALFRED is < 2 MB)
     max_knowledge_bases: int = 2  # data_dirs whose knowledge stays loaded (~450 MB for train); least recent goes
+    # trajectories under a RunEpisode's data_dir (ALFRED's train split has 21,023): more is refused
+    # before anything is loaded or evicted, so no data_dir (the ALFRED root) loads past the memory limit
+    max_trajectories: int = 22000
 
 
 @dataclass

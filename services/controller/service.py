@@ -17,7 +17,7 @@ from pathlib import Path
 
 import grpc
 
-from ..common.alfred.loader import AlfredFormatError, load_trajectory
+from ..common.alfred.loader import AlfredFormatError, find_trajectories, load_trajectory
 from ..common.alfred.records import Annotation
 from ..common.bus import episode_key
 from ..common.messages import EpisodeEvent
@@ -53,11 +53,22 @@ class ControllerServicer(controller_pb2_grpc.ControllerServicer):
         used goes, so callers naming many data_dirs do not grow the process without bound."""
         cfg = self.ctx.config
         data_dir = data_dir or str(split_dir_of(Path(traj.path)))
-        kb = self._kbs.pop(data_dir, None)
+        kb = self._kbs.get(data_dir)
         if kb is None:
+            # checked before anything is evicted for it: a bad data_dir costs no good knowledge
+            paths = find_trajectories(Path(data_dir))
+            if not paths:
+                raise FileNotFoundError(f"no traj_data.json under {data_dir}")
+            cap = cfg.controller.max_trajectories
+            if len(paths) > cap:
+                raise ValueError(
+                    f"too_large: {len(paths)} trajectories under it, at most {cap} (controller.max_trajectories): "
+                    "name one split, not the ALFRED root"
+                )
             while self._kbs and len(self._kbs) >= max(cfg.controller.max_knowledge_bases, 1):
                 self._kbs.pop(next(iter(self._kbs)))  # freed before the new one is loaded
             kb = load_split(Path(data_dir), cfg.alfred_path, cfg.cache_path)[1]
+        self._kbs.pop(data_dir, None)
         self._kbs[data_dir] = kb  # the most recently used last
         return kb
 
@@ -119,7 +130,7 @@ class ControllerServicer(controller_pb2_grpc.ControllerServicer):
                 context.abort(grpc.StatusCode.CANCELLED, "the caller went away before the episode started")
             try:
                 knowledge = self._knowledge(data_dir, traj)
-            except (FileNotFoundError, ValueError, AlfredFormatError) as exc:  # no trajectories there
+            except (OSError, ValueError, AlfredFormatError) as exc:  # no trajectories there, unreadable, too many
                 context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"bad_data_dir: {exc}")
             world = World(traj, knowledge)
             agent = AgentInterface(world, render=True, perception=perception_of(request.perception or "gt"))
