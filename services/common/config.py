@@ -225,6 +225,7 @@ class LlmConfig(ServiceConfig):
     # the environment variable holding the API's bearer key; without one the API binds loopback only
     openai_key_env: str = ""
     openai_max_connections: int = 16  # connections served at once; more are answered 503 and closed
+    openai_read_timeout_s: float = 10.0  # a request's line, headers and body must arrive this soon, or it is closed
     # vllm backend: compile the model (torch.compile, and CUDA graphs on a GPU). auto: on a GPU only;
     # on the CPU build it made generation no faster and the engine's start 2.5 to 3 minutes slower
     vllm_compile: str = "auto"  # auto | on | off

@@ -120,6 +120,13 @@ class _Watchdog:
 _WATCHDOG = _Watchdog()
 
 
+def after(seconds: float, action: Callable[[], None]) -> Callable[[], None]:
+    """action run on the watchdog's thread once seconds have passed, unless the function this
+    returns is called first (a deadline for any reader: the OpenAI face's request line and headers)."""
+    token = _WATCHDOG.arm(seconds, action)
+    return lambda: _WATCHDOG.disarm(token)
+
+
 @dataclass(frozen=True)
 class Rule:
     """Who may call one RPC: certificate common names ("*": any the CA signed), and optionally

@@ -16,6 +16,7 @@ import ipaddress
 import json
 import math
 import os
+import socket
 import threading
 import time
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
@@ -24,6 +25,7 @@ from ..common.config import ConfigError
 from ..common.contracts import InstructionError
 from ..common.logs import clip
 from ..common.pb import llm_pb2
+from ..common.rpc import after
 from .backends import BackendError
 from .constrained import SchemaError
 
@@ -128,9 +130,14 @@ class _BoundedServer(ThreadingHTTPServer):
             self._slots.release()
 
 
-def serve_openai(engine, host: str, port: int, key_env: str = "", max_connections: int = 16) -> ThreadingHTTPServer:
+def serve_openai(
+    engine, host: str, port: int, key_env: str = "", max_connections: int = 16, read_timeout_s: float = 10.0
+) -> ThreadingHTTPServer:
     """Serve the API on host:port in a thread. key_env: the environment variable holding the
-    bearer key every request must carry; without a key, only a loopback host may be bound."""
+    bearer key every request must carry; without a key, only a loopback host may be bound.
+    A request's line, headers and body must all have arrived within read_timeout_s of its
+    start (and an idle connection's next request within it), or the connection is closed: a
+    client dripping a byte at a time holds no slot longer."""
     key = os.environ.get(key_env, "") if key_env else ""
     if key_env and not key:
         raise ConfigError(f"llm.openai_key_env names {key_env}, which is not set: the OpenAI API has no key")
@@ -145,6 +152,20 @@ def serve_openai(engine, host: str, port: int, key_env: str = "", max_connection
 
         def log_message(self, *args) -> None:  # requests are counted by the engine's metrics instead
             pass
+
+        def handle_one_request(self) -> None:
+            self._read_done = after(read_timeout_s, self._cut)  # the whole request read, not each recv
+            try:
+                super().handle_one_request()
+            finally:
+                self._read_done()
+
+        def _cut(self) -> None:
+            self.close_connection = True
+            try:
+                self.connection.shutdown(socket.SHUT_RDWR)  # wakes the read; the connection ends
+            except OSError:
+                pass
 
         def _send(self, code: int, data: dict) -> None:
             raw = json.dumps(data).encode()
@@ -165,6 +186,7 @@ def serve_openai(engine, host: str, port: int, key_env: str = "", max_connection
             return False
 
         def do_GET(self) -> None:
+            self._read_done()  # the request is read: what it asks may take its time
             if not self._authorised():
                 return
             if self.path.rstrip("/") == "/v1/models":
@@ -185,7 +207,11 @@ def serve_openai(engine, host: str, port: int, key_env: str = "", max_connection
                 self._error(413, f"a body of at most {MAX_BODY_BYTES} bytes", "too_large")
                 return
             try:
-                body = json.loads(self.rfile.read(length) or b"{}")
+                raw = self.rfile.read(length)
+                self._read_done()  # read in time: generating may take longer
+                if len(raw) < length:
+                    return  # cut at the read deadline: nothing to answer on a closed connection
+                body = json.loads(raw or b"{}")
                 if not isinstance(body, dict):
                     raise ValueError("the body must be a JSON object")
                 route = self.path.rstrip("/")

@@ -81,7 +81,10 @@ def build(ctx: ServiceContext):
         from .openai_api import serve_openai
 
         cfg = ctx.config.llm
-        server = serve_openai(engine, cfg.host, cfg.openai_port, cfg.openai_key_env, cfg.openai_max_connections)
+        server = serve_openai(
+            engine, cfg.host, cfg.openai_port, cfg.openai_key_env, cfg.openai_max_connections, cfg.openai_read_timeout_s
+        )
+        ctx.on_stop.append(server.server_close)  # run after shutdown (hooks run in reverse): the socket freed
         ctx.on_stop.append(server.shutdown)
         ctx.log.info("OpenAI-compatible API", extra={"port": ctx.config.llm.openai_port})
     return [registration(llm_pb2, llm_pb2_grpc, "Llm", LlmServicer(engine))]
