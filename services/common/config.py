@@ -244,6 +244,9 @@ class SupervisorConfig:
     health_period_s: float = 5.0  # how often each service's gRPC health is checked
     health_grace_s: float = 120.0  # until a child first answers SERVING, how long not serving is no fault
     unhealthy_after_s: float = 30.0  # alive but not SERVING this long (after the grace): restarted
+    # health port SERVING but gRPC port not answering ("flooded") this long: restarted too (a wedged
+    # server, or a flood that outlasts it; a restart also drops the flood's connections)
+    flooded_max_s: float = 600.0
     log_max_bytes: int = 10 * 1024 * 1024  # a child's log (and the supervisor's own) is rotated past this size
     log_backups: int = 3
 

@@ -8,11 +8,12 @@ configuration cannot be used) is left stopped at once, saying so. A service aliv
 for `unhealthy_after_s` is killed and restarted like one that died. Health is asked on each
 service's health port (a server with threads of its own), so a service whose gRPC port is full
 of clients' calls still answers: that one is "flooded" (its health port SERVING, its gRPC port
-not answering), shown and logged but never killed; only one whose health port does not answer
-(hung) is. Children die with the supervisor (PR_SET_PDEATHSIG), their output and the
-supervisor's own go to logs rotated by size, and the supervisor holds a lock on the run dir, so
-two never supervise one stack. Pid files record each process's
-start time and command line: a pid reused by another process is never mistaken for ours. The
+not answering), shown and logged, and killed only when flooded longer than `flooded_max_s` (a
+gRPC port that answers nothing that long is wedged or as good as down); one whose health port
+does not answer (hung) is killed after `unhealthy_after_s`. Children die with the supervisor
+(PR_SET_PDEATHSIG), their output and the supervisor's own go to logs rotated by size, and the
+supervisor holds a lock on the run dir, so two never supervise one stack. Pid files record each
+process's start time and command line: a pid reused by another process is never mistaken for ours. The
 state (pids, start times, restarts) is written atomically to `<run_dir>/state.json` after
 every change, for `htnlift status`.
 """
@@ -30,6 +31,7 @@ import sys
 import threading
 import time
 from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -247,6 +249,7 @@ class Child:
     served: bool = False  # has answered SERVING since its start
     kill_reason: str = ""
     flooded: bool = False  # its health port SERVING while its gRPC port does not answer
+    flooded_since: float = 0.0
 
 
 def exit_cause(returncode: int) -> str:
@@ -383,16 +386,33 @@ class Supervisor:
         health port tells: it answers on threads of its own, so a service whose gRPC port is
         saturated by clients (flooded) still answers SERVING there, and is left running."""
         sup = self.config.supervisor
-        for child in self.children[1:]:
-            proc = child.proc
-            if proc is None or proc.poll() is not None:
-                continue
+        live = [(c, c.proc) for c in self.children[1:] if c.proc is not None and c.proc.poll() is None]
+        if not live:
+            return
+
+        def probe(child: Child) -> tuple[str, str]:
+            """Its health port's answer, and its gRPC port's when the health port says SERVING."""
             svc = self.config.service(child.name)
             status = health_status(svc.health_target, timeout_s=1.0)
+            if status != "SERVING" or svc.health_target == svc.target:
+                return status, ""
+            return status, health_status(svc.target, timeout_s=1.0)
+
+        with ThreadPoolExecutor(max_workers=len(live), thread_name_prefix="health") as pool:  # at once, not 2 s each
+            answers = list(pool.map(probe, [c for c, _ in live]))
+        for (child, proc), (status, grpc_port) in zip(live, answers):
             if status == "SERVING":
                 child.unhealthy_since, child.served = 0.0, True
-                if svc.health_target != svc.target:
-                    self._note_flood(child, health_status(svc.target, timeout_s=1.0) != "SERVING")
+                if grpc_port:
+                    self._note_flood(child, grpc_port != "SERVING", now)
+                if child.flooded and now - child.flooded_since >= sup.flooded_max_s and child.proc is proc:
+                    # a port that answers nothing this long is wedged, or as good as down: restart it
+                    child.kill_reason = f"restarted: flooded for {now - child.flooded_since:.0f} s"
+                    log.warning(
+                        "child flooded too long; killing it",
+                        extra={"child": child.name, "flooded_max_s": sup.flooded_max_s},
+                    )
+                    proc.kill()
                 continue
             if not child.served and now - child.started_at < sup.health_grace_s:
                 continue  # still starting: not a fault yet
@@ -402,9 +422,10 @@ class Supervisor:
                 log.warning("child unhealthy; killing it", extra={"child": child.name, "health": status})
                 proc.kill()
 
-    def _note_flood(self, child: Child, flooded: bool) -> None:
+    def _note_flood(self, child: Child, flooded: bool, now: float) -> None:
         if flooded != child.flooded:
             child.flooded = flooded
+            child.flooded_since = now if flooded else 0.0
             if flooded:
                 log.warning(
                     "child flooded: its health port answers SERVING but its gRPC port does not (clients "
