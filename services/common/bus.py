@@ -25,12 +25,11 @@ from typing import Any, TypeVar
 import zenoh
 
 from . import codec
-from .config import BusConfig, Config, ConfigError
+from .config import RESERVED_ROBOT_NAMES, BusConfig, Config, ConfigError
 from .logs import clip
 
 log = logging.getLogger(__name__)
 ROOT = "htnlift"
-RESERVED_ROBOT_NAMES = {"fleet", "svc"}
 MAX_CONNECT_TIMEOUT_S = 3600.0
 # Retry the connect endpoints soon and then every 2 s, until bus.connect_timeout_s is spent.
 CONNECT_RETRY = {"period_init_ms": 250, "period_max_ms": 2000, "period_increase_factor": 2}

@@ -27,6 +27,13 @@ MIB = 1 << 20
 HDDL_MAX_TEXT_BYTES = 16 * MIB  # a PlanHDDL domain or problem; IPC 2020's largest problems are under 4 MiB
 
 
+# a robot's or episode's name (vision refuses others' frames), and the names no robot may take:
+# they are the bus's own key segments
+NAME_PATTERN = r"^[A-Za-z0-9_.:-]{1,64}$"
+RESERVED_ROBOT_NAMES = frozenset({"fleet", "svc"})
+CERT_NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$"  # a certificate's common name (`htnlift certs`)
+
+
 def is_loopback(address: str) -> bool:
     """Whether host:port (or [v6]:port) names this host's loopback."""
     host = address.rsplit(":", 1)[0] if address.count(":") == 1 or address.startswith("[") else address
@@ -423,6 +430,24 @@ def load_config(path: str | os.PathLike[str] | None = None, env: Mapping[str, st
         _merge(data, loaded)
     _merge(data, _env_overrides(env))
     try:
-        return _build(Config, data, "")
+        cfg = _build(Config, data, "")
+        _check_names(cfg)
+        return cfg
     except ConfigError as exc:
         raise ConfigError(f"{exc} (from {path or 'environment'})") from None
+
+
+def _check_names(cfg: Config) -> None:
+    """Robot and host names the bus and the certificates can carry, found here rather than by a
+    router or service that crash-loops on them."""
+    import re
+
+    for where, name in [("robot", cfg.robot), *(("fleet.robots", r) for r in cfg.fleet.robots)]:
+        if not re.match(NAME_PATTERN, name) or name in RESERVED_ROBOT_NAMES:
+            raise ConfigError(
+                f"{where}: {name!r} is not a robot name (letters, digits, _ . : -; at most 64; "
+                f"not {', '.join(sorted(RESERVED_ROBOT_NAMES))})"
+            )
+    for name in [*cfg.fleet.hosts, *cfg.auth.learn, *cfg.auth.reset, *cfg.auth.run_episode, *cfg.auth.announce]:
+        if name != "*" and not re.match(CERT_NAME_PATTERN, name):
+            raise ConfigError(f"fleet.hosts / auth.*: {name!r} is not a certificate name (letters, digits, _ . -)")

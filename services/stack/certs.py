@@ -20,7 +20,9 @@ import shutil
 import subprocess
 from pathlib import Path
 
-NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
+from ..common.config import CERT_NAME_PATTERN, RESERVED_ROBOT_NAMES
+
+NAME = re.compile(CERT_NAME_PATTERN)
 LOCAL = ("IP:127.0.0.1", "DNS:localhost")
 
 
@@ -63,6 +65,9 @@ def make_certificates(out: Path, hosts: list[str], robots: list[str], days: int 
     certificate and key unless force, so holders can be added later without replacing the keys
     already deployed. Keys are created readable by their owner only (umask 077 while openssl
     writes them)."""
+    reserved = sorted(set(robots) & RESERVED_ROBOT_NAMES)
+    if reserved:
+        raise CertError(f"{', '.join(reserved)}: reserved on the bus, no robot's name")
     if shutil.which("openssl") is None:
         raise CertError("openssl is needed to make certificates")
     out.mkdir(parents=True, exist_ok=True)

@@ -17,9 +17,10 @@ from typing import Generic, TypeVar
 
 import numpy as np
 
+from ..common.config import NAME_PATTERN
 from ..common.messages import CameraFrame
 
-NAME = re.compile(r"^[A-Za-z0-9_.:-]{1,64}$")  # robot and episode names
+NAME = re.compile(NAME_PATTERN)  # robot and episode names
 MAX_INSTANCE_ID = 1 << 20  # far above any ALFRED scene's object count
 MAX_CLASSES_PER_FRAME = 4096
 MAX_CLASS_NAME = 64
