@@ -31,6 +31,7 @@ HDDL_MAX_TEXT_BYTES = 16 * MIB  # a PlanHDDL domain or problem; IPC 2020's large
 # they are the bus's own key segments
 NAME_PATTERN = r"^[A-Za-z0-9_.:-]{1,64}$"
 RESERVED_ROBOT_NAMES = frozenset({"fleet", "svc"})
+MAX_CLASS_NAME_CHARS = 64  # an object class's name, in a camera frame or a ParseInstruction's scene (ALFRED's < 30)
 CERT_NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$"  # a certificate's common name (`htnlift certs`)
 
 
@@ -225,7 +226,7 @@ class LlmConfig(ServiceConfig):
     max_stop_chars: int = 64  # each stop string
     max_messages: int = 64  # Generate.messages
     max_embed_texts: int = 4096  # Embed.texts (each at most max_input_chars)
-    max_steps: int = 64  # ParseInstruction.steps, ClassifyTask.steps
+    max_steps: int = 64  # ParseInstruction.steps, ClassifyTask.steps (not controller.max_steps: episode steps)
     max_scene_classes: int = 4096  # ParseInstruction.scene_classes (one per instance; ALFRED's have < 200)
     request_timeout_s: float = 120.0
     openai_port: int = 0  # serve an OpenAI-compatible HTTP API on this port (0 = off)

@@ -26,11 +26,15 @@ def clip(value: object, limit: int = MAX_LOGGED_CHARS) -> str:
 
 
 def _bounded(value: object) -> object:
-    if isinstance(value, str) and len(value) > MAX_LINE_FIELD_CHARS:
-        return clip(value, MAX_LINE_FIELD_CHARS)
-    if isinstance(value, (list, tuple, dict)) and len(str(value)) > MAX_LINE_FIELD_CHARS:
-        return clip(str(value), MAX_LINE_FIELD_CHARS)
-    return value
+    """A log field as written: scalars as they are, strings and containers clipped, anything else
+    (an exception, bytes, an object) as its clipped str (json.dumps would write it whole)."""
+    if value is None or isinstance(value, (bool, int, float)):
+        return value
+    if isinstance(value, str):
+        return clip(value, MAX_LINE_FIELD_CHARS) if len(value) > MAX_LINE_FIELD_CHARS else value
+    if isinstance(value, (list, tuple, dict)):
+        return clip(str(value), MAX_LINE_FIELD_CHARS) if len(str(value)) > MAX_LINE_FIELD_CHARS else value
+    return clip(str(value), MAX_LINE_FIELD_CHARS)
 
 
 class JsonFormatter(logging.Formatter):

@@ -8,6 +8,8 @@ import re
 import stat
 from pathlib import Path
 
+from .logs import clip
+
 # an absolute path in a message: a slash that starts a word (not one inside a key, a URL or "1/2")
 _ABSOLUTE_PATH = re.compile(r"(?<![\w:/.~-])/[^\s'\"()<>,;|\[\]{}]*")
 
@@ -22,6 +24,15 @@ def public_text(text: str) -> str:
         return f".../{tail}" if tail else "/"
 
     return _ABSOLUTE_PATH.sub(short, text)
+
+
+MAX_PUBLIC_DETAIL_CHARS = 2000  # of an error's text as a caller reads it
+
+
+def public_error(text: str) -> str:
+    """An error's text for a caller: public_text, clipped to MAX_PUBLIC_DETAIL_CHARS (the form
+    every refusal, search reason and job error takes)."""
+    return clip(public_text(text), MAX_PUBLIC_DETAIL_CHARS)
 
 
 class PathRefused(ValueError):

@@ -18,9 +18,8 @@ from grpc_reflection.v1alpha import reflection
 
 from .config import ConfigError, TlsConfig
 from .contracts import ServiceError
-from .logs import clip
 from .metrics import RPC_READ_TIMEOUTS, RPC_READS_REFUSED, RPC_REQUESTS, RPC_SECONDS
-from .paths import public_text
+from .paths import public_error
 
 log = logging.getLogger("htnlift.rpc")
 
@@ -164,7 +163,7 @@ class AdmissionInterceptor(grpc.ServerInterceptor):
     for the service's own unary RPCs: the authorisation policy (with TLS: who may call the
     mutating RPCs), and admission of at most max_inflight at once (more get RESOURCE_EXHAUSTED
     at once, not a queue). Every request is counted and timed by method and status code, and the
-    details of every refusal pass through paths.public_text (no server path reaches a caller).
+    details of every refusal pass through paths.public_error (no server path reaches a caller).
 
     How a stalled upload holds nothing: gRPC reads a unary request's message on the call's
     thread before any handler runs, and cannot time the read out. The interceptor runs before
@@ -342,7 +341,7 @@ def _scrub(context, exc: Exception, service: str, method: str) -> None:
         )
     if details:
         text = details.decode(errors="replace") if isinstance(details, bytes) else str(details)
-        context.set_details(clip(public_text(text), 2000))
+        context.set_details(public_error(text))
 
 
 class RpcServer:

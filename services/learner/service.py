@@ -14,7 +14,7 @@ from ..common.bus import DOMAINS_KEY
 from ..common.domain_store import DomainStoreError, resolve, sha256_file
 from ..common.logs import clip
 from ..common.messages import DomainVersionAnnounced
-from ..common.paths import PathRefused, checked_name, confine, public_text
+from ..common.paths import PathRefused, checked_name, confine, public_error
 from ..common.pb import learner_pb2, learner_pb2_grpc
 from ..common.rpc import registration
 from ..common.service import ServiceContext, ServiceSpec
@@ -113,7 +113,7 @@ class LearnerServicer(learner_pb2_grpc.LearnerServicer):
             job["state"] = "done"
         except Exception as exc:  # the job fails; the last good version stays in force
             self.ctx.log.exception("learning failed", extra={"job": job_id})
-            job["state"], job["error"] = "failed", clip(public_text(f"{type(exc).__name__}: {exc}"), 2000)
+            job["state"], job["error"] = "failed", public_error(f"{type(exc).__name__}: {exc}")
 
     def Status(self, request, context):
         job = self.jobs.get(request.job_id)

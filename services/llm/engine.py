@@ -13,7 +13,7 @@ import numpy as np
 from prometheus_client import Counter, Histogram
 
 from ..common.alfred import load_ontology
-from ..common.config import Config
+from ..common.config import MAX_CLASS_NAME_CHARS, Config
 from ..common.contracts import Instruction, InstructionError, ParseResult
 from ..common.pb import llm_pb2
 from . import learned
@@ -184,7 +184,7 @@ class LanguageEngine:
 
     def _check_instruction(self, ins: Instruction) -> Instruction:
         self._check_lists("steps", ins.steps, self.cfg.max_steps, 0)
-        self._check_lists("scene classes", ins.scene_classes, self.cfg.max_scene_classes, 64)
+        self._check_lists("scene classes", ins.scene_classes, self.cfg.max_scene_classes, MAX_CLASS_NAME_CHARS)
         return check_instruction(ins, self.cfg.max_input_chars)
 
     def parse(self, ins: Instruction, parser: str = "") -> ParseResult:

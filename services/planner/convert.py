@@ -3,15 +3,14 @@
 from __future__ import annotations
 
 from ..common.contracts import PlanOutcome, TreeNode
-from ..common.logs import clip
-from ..common.paths import public_text
+from ..common.paths import public_error
 from ..common.pb import common_pb2, planner_pb2
 
 
 def public_reason(reason: str) -> str:
     """A search's reason as a caller may read it: no server or temp path (a reader's error names
     the temporary file it read), and no longer than 2,000 characters."""
-    return clip(public_text(reason), 2000)
+    return public_error(reason)
 
 
 def to_response(out: PlanOutcome) -> planner_pb2.PlanResponse:

@@ -17,13 +17,14 @@ from typing import Generic, TypeVar
 
 import numpy as np
 
-from ..common.config import NAME_PATTERN
+from ..common.codec import MAX_CONTAINER_LEN
+from ..common.config import MAX_CLASS_NAME_CHARS, NAME_PATTERN
 from ..common.messages import CameraFrame
 
 NAME = re.compile(NAME_PATTERN)  # robot and episode names
 MAX_INSTANCE_ID = 1 << 20  # far above any ALFRED scene's object count
-MAX_CLASSES_PER_FRAME = 4096
-MAX_CLASS_NAME = 64
+MAX_CLASSES_PER_FRAME = MAX_CONTAINER_LEN  # the bus's longest map: its decoder refuses more anyway
+MAX_CLASS_NAME = MAX_CLASS_NAME_CHARS
 MAX_DEPTH_M = 100.0
 DEPTH_DTYPES = (np.float16, np.float32, np.float64)
 ID_DTYPES = (np.uint8, np.uint16, np.uint32, np.int16, np.int32, np.int64)

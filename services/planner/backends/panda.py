@@ -272,7 +272,9 @@ def interpret_run(returncode: int, logs: dict[str, str], plan: str, seconds: flo
         return SearchResult(ERROR, f"a PANDA step exited with status {returncode}", seconds=seconds)
     if returncode < 0:  # the script itself, by a signal (the kernel's OOM killer, most likely)
         name = _signal(128 - returncode)
-        return SearchResult(ERROR, f"the PANDA script was ended by {name.name if name else returncode}", seconds=seconds)
+        return SearchResult(
+            ERROR, f"the PANDA script was ended by {name.name if name else returncode}", seconds=seconds
+        )
     if "==>" in plan:
         try:
             actions, tree = parse_ipc_plan(plan)
