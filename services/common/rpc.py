@@ -58,7 +58,9 @@ READ_SLOT_WAIT_S = 1.0  # a call waits this long at most for one of max_reading,
 HEALTH_MAX_REQUEST_BYTES = 4096  # a HealthCheckRequest names one service
 MAX_STREAMS_PER_CONNECTION = 100  # HTTP/2 streams one connection may hold at a server (RFC 9113: not below 100)
 MAX_CONNECTION_IDLE_MS = 2 * 60 * 1000  # a connection with no call for this long is closed
-STREAM_MAX_S = 60.0  # the longest a streaming call (reflection) lives
+# the longest a streaming call lives: reflection's today. A streaming RPC of htnlift's own added
+# later (episode progress, say) would be cancelled after this too: make the cap per method then
+STREAM_MAX_S = 60.0
 # the server pings its clients: a vanished one's connection (and calls) are closed. Rarely, and
 # with a minute for the ack: a CPU-starved host reads acks late (see SERVER_KEEPALIVE), and a
 # ping timeout closes every call on the connection (a long Generate, a PlanHDDL)
@@ -93,8 +95,16 @@ class _Watchdog:
             return self._seq
 
     def disarm(self, token: int) -> None:
+        """The deadline's action will not run (unless it is already running: a message that
+        arrives just at its deadline may have its call cancelled all the same, which is benign)."""
         with self._cond:
             self._armed.discard(token)
+            # a disarmed entry leaves the heap when it reaches the top; while one long deadline is
+            # there, every honest call's entry (and the context its action holds) would stay:
+            # rebuilt once the dead entries outnumber the live ones
+            if len(self._heap) > 2 * len(self._armed) + 64:
+                self._heap = [e for e in self._heap if e[1] in self._armed]
+                heapq.heapify(self._heap)
 
     def _run(self) -> None:
         while True:
