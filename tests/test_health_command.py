@@ -54,3 +54,15 @@ def test_which_target_a_health_check_asks():
     assert ServiceConfig(address="10.0.0.2:50052", health_port=50062).check_target == "10.0.0.2:50052"
     assert ServiceConfig(grpc_port=50052, health_host="::1", health_port=50062).health_target == "[::1]:50062"
     assert ServiceConfig(grpc_port=50052, health_port=0).check_target == "127.0.0.1:50052"
+
+
+def test_a_moved_grpc_port_moves_its_health_port():
+    """Review of issue 37, finding 10: a second stack on other gRPC ports collided with the first
+    one's health ports 50061-50065."""
+    from htnlift.common.config import load_config
+
+    cfg = load_config(None, env={"HTNLIFT_PLANNER__GRPC_PORT": "6003"})
+    assert cfg.planner.health_port == 6013 and cfg.llm.health_port == 50061  # the others as they were
+    both = load_config(None, env={"HTNLIFT_PLANNER__GRPC_PORT": "6003", "HTNLIFT_PLANNER__HEALTH_PORT": "7003"})
+    assert both.planner.health_port == 7003
+    assert load_config(None, env={"HTNLIFT_VISION__GRPC_PORT": "0"}).vision.health_port == 0

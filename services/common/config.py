@@ -432,10 +432,25 @@ def load_config(path: str | os.PathLike[str] | None = None, env: Mapping[str, st
     _merge(data, _env_overrides(env))
     try:
         cfg = _build(Config, data, "")
+        _derive_health_ports(cfg, data)
         _check_names(cfg)
         return cfg
     except ConfigError as exc:
         raise ConfigError(f"{exc} (from {path or 'environment'})") from None
+
+
+HEALTH_PORT_OFFSET = 10  # a service's health port, when only its grpc_port is configured
+
+
+def _derive_health_ports(cfg: Config, data: Mapping[str, Any]) -> None:
+    """A service whose grpc_port is set and health_port not gets grpc_port + 10 (the defaults'
+    own layout): a second stack moved to other gRPC ports then moves its health ports with them,
+    rather than colliding with the first stack's 50061-50065."""
+    for name in SERVICE_NAMES:
+        section = data.get(name)
+        if isinstance(section, Mapping) and "grpc_port" in section and "health_port" not in section:
+            svc = cfg.service(name)
+            svc.health_port = svc.grpc_port + HEALTH_PORT_OFFSET if svc.grpc_port else 0
 
 
 def _check_names(cfg: Config) -> None:
