@@ -134,6 +134,9 @@ class ServiceConfig:
     # before any of theirs is read): at most max_reading x max_request_bytes held by uploads
     max_request_bytes: int = 1 * MIB
     max_reading: int = 32
+    connection_idle_s: float = 120.0  # a client connection with no call this long is closed (it reconnects)
+    stream_max_s: float = 60.0  # the longest a streaming call (server reflection) lives
+    health_read_timeout_s: float = 1.0  # a health check's request must arrive this soon at the health port
 
     @property
     def health_target(self) -> str:

@@ -53,14 +53,9 @@ Registration = tuple[Callable[[object, grpc.Server], None], object, str]
 RESERVED_WORKERS = 2  # of `workers`, no request runs on them (workers - 2 run at once)
 HEALTH_THREADS = 2  # the health server's threads
 HEALTH_MAX_STREAMS = 16  # health checks the health server holds at once
-HEALTH_READ_TIMEOUT_S = 1.0  # a health check's request must arrive this soon
 READ_SLOT_WAIT_S = 1.0  # a call waits this long at most for one of max_reading, then is refused
 HEALTH_MAX_REQUEST_BYTES = 4096  # a HealthCheckRequest names one service
 MAX_STREAMS_PER_CONNECTION = 100  # HTTP/2 streams one connection may hold at a server (RFC 9113: not below 100)
-MAX_CONNECTION_IDLE_MS = 2 * 60 * 1000  # a connection with no call for this long is closed
-# the longest a streaming call lives: reflection's today. A streaming RPC of htnlift's own added
-# later (episode progress, say) would be cancelled after this too: make the cap per method then
-STREAM_MAX_S = 60.0
 # the server pings its clients: a vanished one's connection (and calls) are closed. Rarely, and
 # with a minute for the ack: a CPU-starved host reads acks late (see SERVER_KEEPALIVE), and a
 # ping timeout closes every call on the connection (a long Generate, a PlanHDDL)
@@ -73,7 +68,7 @@ SERVER_KEEPALIVE_PING = [
 
 class _Watchdog:
     """One thread that cancels calls past their deadline: a request whose message has not
-    arrived by its read deadline, a stream past STREAM_MAX_S. Cancelling a call wakes the thread
+    arrived by its read deadline, a stream past its stream_max_s. Cancelling a call wakes the thread
     waiting for its message, so a stalled upload holds a thread for read_timeout_s at most."""
 
     def __init__(self) -> None:
@@ -189,7 +184,9 @@ class AdmissionInterceptor(grpc.ServerInterceptor):
         policy: dict[str, Rule] | None = None,
         health_only: bool = False,
         max_reading: int = 32,
+        stream_max_s: float = 60.0,
     ) -> None:
+        self.stream_max_s = stream_max_s
         self.service = service
         self.max_inflight = max_inflight
         self.read_timeout_s = max(read_timeout_s, 0.05)
@@ -292,7 +289,8 @@ class AdmissionInterceptor(grpc.ServerInterceptor):
 
     def _streaming(self, handler):
         """Reflection and any other streaming RPC: each message read under the read deadline, and
-        the whole call cancelled after STREAM_MAX_S."""
+        the whole call cancelled after stream_max_s (<service>.stream_max_s: reflection's today; a
+        streaming RPC of htnlift's own added later would be cancelled after it too)."""
         read_timeout = self.read_timeout_s
 
         def messages(requests, context):
@@ -307,7 +305,7 @@ class AdmissionInterceptor(grpc.ServerInterceptor):
 
         def run(behavior, request_streaming: bool, response_streaming: bool):
             def wrapped(requests, context):
-                token = _WATCHDOG.arm(STREAM_MAX_S, context.cancel)
+                token = _WATCHDOG.arm(self.stream_max_s, context.cancel)
                 try:
                     if request_streaming:
                         arg = messages(requests, context)
@@ -376,10 +374,18 @@ class RpcServer:
         policy: dict[str, Rule] | None = None,
         max_request_bytes: int = GRPC_MAX_MESSAGE_BYTES,
         max_reading: int = 32,
+        connection_idle_s: float = 120.0,
+        stream_max_s: float = 60.0,
+        health_read_timeout_s: float = 1.0,
     ):
         max_streams = max(max_streams, workers, 8)
         admission = AdmissionInterceptor(
-            service, max(workers - RESERVED_WORKERS, 1), read_timeout_s, policy, max_reading=max_reading
+            service,
+            max(workers - RESERVED_WORKERS, 1),
+            read_timeout_s,
+            policy,
+            max_reading=max_reading,
+            stream_max_s=stream_max_s,
         )
         self.server = grpc.server(
             futures.ThreadPoolExecutor(max_workers=max_streams, thread_name_prefix=f"{service}-rpc"),
@@ -387,7 +393,7 @@ class RpcServer:
             maximum_concurrent_rpcs=max_streams,  # refused beyond this before a thread is taken: a bound
             # grpc defaults to SO_REUSEPORT: a second server on a taken port would silently
             # share it. A taken port must fail the start instead.
-            options=_server_options(MAX_STREAMS_PER_CONNECTION, max_request_bytes),
+            options=_server_options(MAX_STREAMS_PER_CONNECTION, max_request_bytes, connection_idle_s),
         )
         self.health = health.HealthServicer()
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self.server)
@@ -405,11 +411,11 @@ class RpcServer:
                 futures.ThreadPoolExecutor(max_workers=HEALTH_THREADS, thread_name_prefix=f"{service}-health"),
                 interceptors=[
                     AdmissionInterceptor(
-                        service, 1, HEALTH_READ_TIMEOUT_S, health_only=True, max_reading=HEALTH_MAX_STREAMS
+                        service, 1, health_read_timeout_s, health_only=True, max_reading=HEALTH_MAX_STREAMS
                     )
                 ],
                 maximum_concurrent_rpcs=HEALTH_MAX_STREAMS,
-                options=_server_options(4, HEALTH_MAX_REQUEST_BYTES),
+                options=_server_options(4, HEALTH_MAX_REQUEST_BYTES, connection_idle_s),
             )
             health_pb2_grpc.add_HealthServicer_to_server(self.health, self.health_server)
             self.health_port = self._bind(
@@ -443,10 +449,10 @@ class RpcServer:
             self.health_server.stop(0).wait(1)
 
 
-def _server_options(streams_per_connection: int, max_request_bytes: int) -> list[tuple[str, int]]:
+def _server_options(streams_per_connection: int, max_request_bytes: int, idle_s: float) -> list[tuple[str, int]]:
     return [
         ("grpc.so_reuseport", 0),
-        ("grpc.max_connection_idle_ms", MAX_CONNECTION_IDLE_MS),
+        ("grpc.max_connection_idle_ms", max(int(idle_s * 1000), 1000)),  # no call this long: closed
         ("grpc.max_concurrent_streams", streams_per_connection),
         ("grpc.max_send_message_length", GRPC_MAX_MESSAGE_BYTES),
         ("grpc.max_receive_message_length", max_request_bytes),

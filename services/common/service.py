@@ -90,6 +90,9 @@ def run_service(spec: ServiceSpec, config: Config) -> int:
             max_streams=svc_cfg.max_streams,
             max_request_bytes=svc_cfg.max_request_bytes,
             max_reading=svc_cfg.max_reading,
+            connection_idle_s=svc_cfg.connection_idle_s,
+            stream_max_s=svc_cfg.stream_max_s,
+            health_read_timeout_s=svc_cfg.health_read_timeout_s,
             policy=auth_policy(config),
         )
         server.start()
