@@ -301,7 +301,7 @@ def encode(msg: Any) -> bytes:
         )
     if len(payload) > MAX_PAYLOAD_BYTES:
         raise CodecError(f"a {name} of {len(payload)} bytes cannot be sent: receivers take {MAX_PAYLOAD_BYTES}")
-    _scan(payload, _budget(type(msg), len(_REGISTRY)))
+    _scan(payload, _budget(_REGISTRY[name], len(_REGISTRY)))
     return payload
 
 

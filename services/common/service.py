@@ -8,6 +8,7 @@ import signal
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 from .bus import Bus, BusUnavailable, instance_id
 from .config import EXIT_CONFIG, Config, ConfigError
@@ -36,6 +37,11 @@ class ServiceSpec:
     dependencies: tuple[str, ...] = ()  # services whose health this one watches
 
 
+def _map_robot(request: Any) -> str:
+    """The robot a map request names (a robot may reset its own maps)."""
+    return request.key.robot
+
+
 def auth_policy(config: Config) -> dict[str, Rule]:
     """The mutating RPCs and who may call them (config auth.*), enforced on every call when TLS
     is on (rpc.AdmissionInterceptor): learning into a store, resetting a map (a robot may reset
@@ -47,7 +53,7 @@ def auth_policy(config: Config) -> dict[str, Rule]:
     stack = [*config.fleet.hosts, *own_names()]
     return {
         "/htnlift.v1.Learner/Learn": Rule(frozenset([*a.learn, *stack]), key="learn"),
-        "/htnlift.v1.Vision/Reset": Rule(frozenset([*a.reset, *stack]), owner=lambda req: req.key.robot, key="reset"),
+        "/htnlift.v1.Vision/Reset": Rule(frozenset([*a.reset, *stack]), owner=_map_robot, key="reset"),
         "/htnlift.v1.Controller/RunEpisode": Rule(frozenset([*a.run_episode, *stack]), key="run_episode"),
     }
 
