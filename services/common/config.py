@@ -195,6 +195,11 @@ class VisionConfig(ServiceConfig):
     # without fleet.robots, other robots' maps: at most this many, never protected, the first to
     # go (invented names cannot fill the table); with fleet.robots set, unlisted robots are refused
     max_unlisted_maps: int = 4
+    # a map is made only by Vision.Begin (the controller's, at an episode's start; with tls only a
+    # caller auth.reset, fleet.hosts or the robot's own certificate names), never by a bus frame:
+    # frames of an episode nobody began are refused (not_begun). The close of spoofed and invented
+    # frames without a bus ACL; needs every controller to call Begin (this version's do)
+    maps_need_begin: bool = False
 
 
 @dataclass

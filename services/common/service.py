@@ -38,7 +38,7 @@ class ServiceSpec:
 
 
 def _map_robot(request: Any) -> str:
-    """The robot a map request names (a robot may reset its own maps)."""
+    """The robot a map request names (a robot may begin and reset its own maps)."""
     return request.key.robot
 
 
@@ -54,6 +54,7 @@ def auth_policy(config: Config) -> dict[str, Rule]:
     return {
         "/htnlift.v1.Learner/Learn": Rule(frozenset([*a.learn, *stack]), key="learn"),
         "/htnlift.v1.Vision/Reset": Rule(frozenset([*a.reset, *stack]), owner=_map_robot, key="reset"),
+        "/htnlift.v1.Vision/Begin": Rule(frozenset([*a.reset, *stack]), owner=_map_robot, key="reset"),
         "/htnlift.v1.Controller/RunEpisode": Rule(frozenset([*a.run_episode, *stack]), key="run_episode"),
     }
 

@@ -70,6 +70,7 @@ class RemoteStack:
             (start.x, start.z),
             retry_s=self.config.vision.retry_s,
         )
+        view.begin((start.x, start.z))  # the map made by this authorised call, not by a bus frame
         self.maps.append(view)
         return Runtime(
             self.language,

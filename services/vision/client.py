@@ -144,6 +144,30 @@ class RemoteMap:
         )
         return [SceneObject.from_proto(o) for o in resp.scene.objects]
 
+    def begin(self, start_xz: tuple[float, float]) -> None:
+        """Make this episode's map before its first frame (Vision.Begin): a vision that makes maps
+        only so (vision.maps_need_begin) refuses frames of an episode nobody began. A vision
+        without Begin (an older one) makes it from the first frame; any other failure is logged."""
+        try:
+            call(
+                "vision",
+                self.stub.Begin,
+                vision_pb2.BeginRequest(key=self.key, origin_x=start_xz[0], origin_z=start_xz[1]),
+                10.0,
+                retry_s=self.retry_s,
+            )
+        except ServiceError as exc:
+            if exc.code != "UNIMPLEMENTED":
+                log.warning(
+                    "vision map not begun; its first frame may make it",
+                    extra={
+                        "robot": clip(self.robot),
+                        "episode": clip(self.episode_id),
+                        "code": exc.code,
+                        "error": clip(exc.details),
+                    },  # fmt: skip
+                )
+
     def reset(self) -> None:
         """Free this episode's map. A failure ends no episode (the map goes when idle), but it is
         logged: a refused reset (PERMISSION_DENIED: this certificate is in neither auth.reset

@@ -4,6 +4,7 @@ over the bus (htnlift/<robot>/camera/frame); gRPC GetMap, GetInventory, Reset
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from dataclasses import dataclass
@@ -20,7 +21,7 @@ from ..common.metrics import BUS_DROPPED
 from ..common.pb import vision_pb2, vision_pb2_grpc
 from ..common.rpc import registration
 from ..common.service import ServiceContext, ServiceSpec
-from .frames import FrameRejected, MapTable, check_frame, clean_depth
+from .frames import NAME, FrameRejected, MapTable, check_frame, clean_depth
 from .mapping import CONFIRMED, SemanticMap
 
 SNAPSHOT_PERIOD_S = 1.0
@@ -54,6 +55,7 @@ class VisionServicer(vision_pb2_grpc.VisionServicer):
             listed=self.listed.__contains__,
             max_unlisted=0 if fleet else vc.max_unlisted_maps,
         )
+        self.need_begin = vc.maps_need_begin
         self._told: set[str] = set()  # robots whose refusal was logged (once each, a bounded few)
         self._lock = threading.Lock()
 
@@ -77,7 +79,7 @@ class VisionServicer(vision_pb2_grpc.VisionServicer):
         with self._lock:
             ep = self.maps.get(k)
             if ep is None:
-                refused = self.maps.admit(k)
+                refused = "not_begun" if self.need_begin else self.maps.admit(k)
                 if refused:  # nothing in use was evicted for it
                     self._refuse(refused, f.robot)
                     return
@@ -135,6 +137,24 @@ class VisionServicer(vision_pb2_grpc.VisionServicer):
             objs = m.objects(self.receptacles, self.placeable, request.on_threshold_m or 0.25)
         scene = Scene([o.scene_object() for o in objs])
         return vision_pb2.GetInventoryResponse(scene=scene.to_proto(), step=m.steps)
+
+    def Begin(self, request, context):
+        """The episode's map, made now (its origin the robot's start); kept if it exists. Refused
+        RESOURCE_EXHAUSTED when making room would evict a map in use, as a first frame's would be."""
+        key = request.key
+        if not NAME.match(key.robot) or not NAME.match(key.episode_id):
+            context.abort(grpc.StatusCode.INVALID_ARGUMENT, "bad_name: robot and episode names are short and plain")
+        if not all(math.isfinite(v) and abs(v) < 1e4 for v in (request.origin_x, request.origin_z)):
+            context.abort(grpc.StatusCode.INVALID_ARGUMENT, "bad_pose: the origin must be finite")
+        k = (key.robot, key.episode_id)
+        with self._lock:
+            if self.maps.get(k) is None:
+                refused = self.maps.admit(k)
+                if refused:
+                    BUS_DROPPED.labels("vision", "camera_frame", refused).inc()
+                    context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED, f"{refused}: no map can be made for it now")
+                self.maps.put(k, _Episode(SemanticMap(self.classes, (request.origin_x, request.origin_z))))
+        return vision_pb2.BeginResponse()
 
     def Reset(self, request, context):
         with self._lock:

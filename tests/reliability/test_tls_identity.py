@@ -66,7 +66,17 @@ def test_the_stacks_own_certificate_may_call_the_mutating_rpcs_without_fleet_hos
             key = vision_pb2.MapKey(robot="robot2", episode_id="e")
             vision_pb2_grpc.VisionStub(ch).Reset(vision_pb2.ResetRequest(key=key), timeout=5)
 
+        def begin(robot: str):
+            def rpc(ch):
+                key = vision_pb2.MapKey(robot=robot, episode_id="e")
+                vision_pb2_grpc.VisionStub(ch).Begin(vision_pb2.BeginRequest(key=key), timeout=5)
+
+            return rpc
+
         passed = grpc.StatusCode.UNIMPLEMENTED  # past the policy, answered by the (unimplemented) servicer
+        # Vision.Begin (maps made only by an authorised call): the stack, or a robot for its own map
+        assert code("stack", begin("robot2")) == passed and code("robot1", begin("robot1")) == passed
+        assert code("robot1", begin("robot2")) == grpc.StatusCode.PERMISSION_DENIED
         assert code("stack", run_episode) == passed and code("stack", reset) == passed
         assert code("operator", run_episode) == passed
         assert code("robot1", run_episode) == grpc.StatusCode.PERMISSION_DENIED

@@ -20,12 +20,14 @@ import urllib.request
 
 import grpc
 import numpy as np
+import pytest
 
 from htnlift.common.alfred import load_ontology
 from htnlift.common.bus import Bus, camera_key
 from htnlift.common.messages import AgentPose, CameraFrame
 from htnlift.common.pb import vision_pb2, vision_pb2_grpc
 from htnlift.common.rpc import channel
+from htnlift.vision.client import RemoteMap
 from htnlift.vision.frames import MapTable
 
 from ..alfred import ALFRED_ROOT, needs_alfred
@@ -169,3 +171,70 @@ def test_map_table_refuses_unlisted_robots_when_they_have_no_quota():
     table, _ = _table(max_unlisted=0)
     assert _add(table, ("r9", "e")) == "unknown_robot" and len(table) == 0
     assert _add(table, ("r1", "e")) == ""
+
+
+@needs_alfred
+def test_with_maps_need_begin_only_a_begun_episode_is_mapped(tmp_path):
+    """The close of finding 6 without a bus ACL: a map is made only by Vision.Begin (an
+    authorised gRPC call with TLS), so frames of spoofed or invented episodes make nothing."""
+    vision = {"maps_need_begin": True, "max_maps": 2, "max_episodes_per_robot": 1, "map_active_s": 60}
+    path, cfg = write_stack_config(tmp_path, vision=vision)
+    router = spawn(["router"], path, log=tmp_path / "router.log")
+    proc = spawn(["serve", "vision"], path, log=tmp_path / "vision.log")
+    try:
+        wait_serving(cfg.vision.target, proc)
+        ont = load_ontology(ALFRED_ROOT)
+        depth = np.ones((ont.frame_h, ont.frame_w), np.float32)
+        ids = np.zeros((ont.frame_h, ont.frame_w), np.int32)
+        pose = AgentPose(0.0, 0.9, 0.0, 0.0, 30.0)
+        with Bus(cfg.bus) as bus, channel(cfg.vision.target) as ch:
+            stub = vision_pb2_grpc.VisionStub(ch)
+
+            def key(robot: str, episode: str):
+                return vision_pb2.MapKey(robot=robot, episode_id=episode)
+
+            def steps(robot: str, episode: str) -> int:
+                try:
+                    req = vision_pb2.GetMapRequest(key=key(robot, episode), channel="explored")
+                    return stub.GetMap(req, timeout=5).step
+                except grpc.RpcError:
+                    return -1
+
+            RemoteMap(bus, cfg.vision.target, cfg.robot, "honest", (0.0, 0.0)).begin(
+                (0.0, 0.0)
+            )  # the controller's call
+            assert steps(cfg.robot, "honest") == 0  # made, before any frame
+
+            def mapped() -> bool:
+                for robot, episode in ((cfg.robot, "honest"), (cfg.robot, "spoofed"), ("invented", "e")):
+                    bus.publish(camera_key(robot), CameraFrame(robot, episode, 1, pose, depth, ids, {}, time.time()))
+                return steps(cfg.robot, "honest") >= 1
+
+            wait_until(mapped, 15, "the begun episode mapped", period_s=0.3)
+            wait_until(lambda: _dropped(cfg).get("not_begun", 0) >= 2, 10, "the others' frames refused")
+            assert steps(cfg.robot, "spoofed") == -1 and steps("invented", "e") == -1
+            # a second episode of the same robot while the first is in use: refused, nothing evicted
+            with pytest.raises(grpc.RpcError) as err:
+                stub.Begin(vision_pb2.BeginRequest(key=key(cfg.robot, "second")), timeout=5)
+            assert err.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED and "robot_busy" in err.value.details()
+            assert steps(cfg.robot, "honest") >= 1
+    finally:
+        stop(proc)
+        stop(router)
+
+
+def test_begin_against_a_vision_without_it_is_no_failure(caplog):
+    """A controller of this version against an older vision (no Begin): its first frame makes the map."""
+    import logging
+
+    from htnlift.common.rpc import RpcServer, registration
+
+    srv = RpcServer("beginold", "127.0.0.1", 0, [registration(vision_pb2, vision_pb2_grpc, "Vision")])
+    srv.start()
+    try:
+        view = RemoteMap(None, f"127.0.0.1:{srv.port}", "robot0", "e", (0.0, 0.0), retry_s=0.0)
+        with caplog.at_level(logging.WARNING, logger="htnlift.vision.client"):
+            view.begin((0.0, 0.0))
+        assert not [r for r in caplog.records if "not begun" in r.getMessage()]
+    finally:
+        srv.stop(0)
