@@ -27,7 +27,7 @@ def _frame(**kw) -> CameraFrame:
         (_frame(depth=np.zeros((1, 1, 1, 1, 1), np.float32)), "dimensions"),
         (_frame(depth=np.zeros((4, 4), np.complex64)), "dtype"),
         (MapSnapshot("r", "e", 1, 0.05, 0, 0, ["c"], np.zeros((170, 320, 320), np.uint8)), "bytes"),
-        (EpisodeEvent("r", "e", "stage", "x" * (codec.MAX_ENVELOPE_BYTES + 10)), "other bytes"),
+        (EpisodeEvent("r", "e", "stage", "x" * (codec.MAX_ENVELOPE_BYTES + 10)), "string or bytes"),
     ],
 )
 def test_encode_refuses_what_receivers_would_drop(msg, said):
@@ -48,3 +48,12 @@ def test_the_largest_map_of_the_real_ontology_encodes_within_the_payload_limit()
     payload = codec.encode(snap)
     assert len(payload) <= codec.MAX_PAYLOAD_BYTES
     assert codec.decode(payload, MapSnapshot).data.shape == (channels, size, size)
+
+
+def test_a_zero_dimensional_array_keeps_its_shape():
+    """Found by the property tests: np.ascontiguousarray made a 0-d array 1-d on the wire."""
+    snap = MapSnapshot("r", "e", 1, 0.05, 0, 0, [], np.array(7, np.uint8))
+    assert codec.decode(codec.encode(snap), MapSnapshot).data.shape == ()
+    strided = np.arange(16, dtype=np.int32).reshape(4, 4)[:, ::2]  # not contiguous: sent in C order
+    frame = _frame(depth=np.zeros((4, 4), np.float32), instance_ids=strided)
+    assert (codec.decode(codec.encode(frame), CameraFrame).instance_ids == strided).all()

@@ -86,11 +86,10 @@ def _budget(cls: type | None, _registered: int) -> int:
     return min(MAX_OBJECTS, 8 + max((_objects(t) for t in types_), default=0))
 
 
-def _default(obj: Any, arrays: list[int] | None = None) -> Any:
-    """A numpy value on the wire; an array only one decode accepts (its size, dims and dtype),
-    its byte count appended to arrays."""
+def _default(obj: Any) -> Any:
+    """A numpy value on the wire; an array only as decode accepts one (its size, dims and dtype)."""
     if isinstance(obj, np.ndarray):
-        arr = np.ascontiguousarray(obj)
+        arr = obj  # tobytes() writes C order whatever the layout (ascontiguousarray made a 0-d array 1-d)
         dt = arr.dtype
         if dt.hasobject or dt.kind not in _ARRAY_KINDS or dt.itemsize > 8 or dt.fields is not None:
             raise CodecError(f"an array of dtype {dt} cannot be sent (receivers refuse it)")
@@ -99,8 +98,6 @@ def _default(obj: Any, arrays: list[int] | None = None) -> Any:
                 f"an array of shape {arr.shape} ({arr.nbytes} bytes) cannot be sent: receivers take at most "
                 f"{MAX_ARRAY_DIMS} dimensions and {MAX_ARRAY_BYTES} bytes"
             )
-        if arrays is not None:
-            arrays.append(arr.nbytes)
         return msgpack.ExtType(_NDARRAY_EXT, msgpack.packb([dt.str, list(arr.shape), arr.tobytes()]))
     if isinstance(obj, np.generic):
         return obj.item()
@@ -206,6 +203,8 @@ def _to_wire(value: Any) -> Any:
         raise CodecError(
             f"a list or map of more than {MAX_CONTAINER_LEN} entries ({len(value)}) cannot be sent: receivers refuse it"
         )
+    if isinstance(value, (str, bytes)) and len(value) > MAX_ENVELOPE_BYTES:  # decode's string and bytes limit
+        raise CodecError(f"a string or bytes of more than {MAX_ENVELOPE_BYTES} ({len(value)}) cannot be sent")
     if isinstance(value, (list, tuple)):
         return [_to_wire(v) for v in value]
     if isinstance(value, dict):
@@ -290,15 +289,9 @@ def encode(msg: Any) -> bytes:
     if _REGISTRY.get(name) is not type(msg):
         raise CodecError(f"{name} is not a registered bus message")
     envelope = {"schema": SCHEMA_VERSION, "type": name, "body": _to_wire(msg)}
-    arrays: list[int] = []
-    payload = msgpack.packb(envelope, default=functools.partial(_default, arrays=arrays), use_bin_type=True)
+    payload = msgpack.packb(envelope, default=_default, use_bin_type=True)
     # what every receiver's decode would refuse is refused here, where the sender learns of it
     # (a lossless publisher would otherwise send it, and every receiver drop it silently)
-    if len(arrays) > MAX_ARRAYS_PER_MESSAGE or len(payload) - sum(arrays) > MAX_ENVELOPE_BYTES + 256 * len(arrays):
-        raise CodecError(
-            f"a {name} of {len(arrays)} arrays and {len(payload) - sum(arrays)} other bytes cannot be sent: receivers "
-            f"take {MAX_ARRAYS_PER_MESSAGE} arrays and {MAX_ENVELOPE_BYTES} bytes besides"
-        )
     if len(payload) > MAX_PAYLOAD_BYTES:
         raise CodecError(f"a {name} of {len(payload)} bytes cannot be sent: receivers take {MAX_PAYLOAD_BYTES}")
     _scan(payload, _budget(_REGISTRY[name], len(_REGISTRY)))
