@@ -1,5 +1,5 @@
 """The vision service process: one semantic map per robot and episode, fed by camera frames
-over the bus (htnlift/<robot>/camera/frame); gRPC GetMap, GetInventory, Reset
+over the bus (htnlift/<robot>/camera/frame); gRPC GetMap, GetInventory, Reset, Begin
 (protos/vision.proto); map snapshots published on htnlift/<robot>/map/snapshot."""
 
 from __future__ import annotations
