@@ -357,7 +357,7 @@ class Supervisor:
         child.recent_exits.append(now)
         while child.recent_exits and now - child.recent_exits[0] > sup.restart_window_s:
             child.recent_exits.popleft()
-        if rc == EXIT_CONFIG and child.name != "router":  # restarting would fail the same way
+        if rc == EXIT_CONFIG:  # restarting would fail the same way (the router too: htnlift exits 2 on bad config)
             child.state, child.next_start = "stopped", float("inf")
             child.last_exit = f"{cause}: a configuration error, not restarted (fix it, then htnlift down && htnlift up)"
             log.error(
