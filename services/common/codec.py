@@ -88,7 +88,7 @@ def _budget(cls: type | None, _registered: int) -> int:
 
 def _default(obj: Any) -> Any:
     if isinstance(obj, np.ndarray):
-        arr = np.ascontiguousarray(obj)
+        arr = np.ascontiguousarray(obj).reshape(obj.shape)  # ascontiguousarray makes a 0-d array 1-d
         if arr.dtype.hasobject:
             raise CodecError("object arrays cannot be encoded")
         return msgpack.ExtType(_NDARRAY_EXT, msgpack.packb([arr.dtype.str, list(arr.shape), arr.tobytes()]))
