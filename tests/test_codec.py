@@ -83,11 +83,12 @@ def test_schema_version_travels_and_is_checked():
 
 
 @pytest.mark.parametrize("schema", [True, 1.0, "1", [1]])
-def test_a_schema_version_that_only_equals_1_is_refused(schema):
+def test_a_schema_version_that_only_equals_1_is_refused(schema, measured):
     raw = msgpack.unpackb(codec.encode(POSE))
     raw["schema"] = schema  # True == 1 and 1.0 == 1 in Python: once they passed as version 1
-    with pytest.raises(codec.CodecError, match="schema version"):
+    with pytest.raises(codec.CodecError, match="schema version") as err:
         codec.decode(msgpack.packb(raw))
+    measured(f"a bus message of schema version {schema!r}", f"CodecError: {err.value}")
 
 
 @pytest.mark.parametrize(
@@ -245,36 +246,51 @@ def _event_with_detail(detail) -> bytes:
     ],
     ids=["long-list", "many-short-lists", "big-map"],
 )
-def test_a_body_of_empty_containers_is_refused_before_it_is_built(hostile):
+def test_a_body_of_empty_containers_is_refused_before_it_is_built(hostile, measured):
     payload = _event_with_detail(hostile)
     assert len(payload) > 1_500_000
+    said = []
 
     def refuse():
-        with pytest.raises(codec.CodecError, match="more than|more objects"):
+        with pytest.raises(codec.CodecError, match="more than|more objects") as err:
             codec.decode(payload)
+        said.append(str(err.value))
 
-    assert _peak_mib(refuse) < 8  # the payload is a few MB; building it took over 100 MB
+    peak = _peak_mib(refuse)
+    measured(
+        f"an EpisodeEvent whose detail is {len(payload) / 1e6:.1f} MB of empty containers "
+        f"({'a list of 2,000,000' if isinstance(hostile, list) and len(hostile) > 4096 else 'lists of 4,096' if isinstance(hostile, list) else 'a map of 1,000,000'})",
+        f"CodecError ({said[0]}), decoder's peak {peak * 1024:.0f} KiB (tracemalloc; main built it whole: over 100 MB)",
+    )
+    assert peak < 8  # the payload is a few MB; building it took over 100 MB
 
 
-def test_a_huge_schema_or_type_value_is_clipped_in_the_refusal():
+def test_a_huge_schema_or_type_value_is_clipped_in_the_refusal(measured):
     raw = msgpack.unpackb(codec.encode(POSE))
+    longest = 0
     for field in ("schema", "type"):
         hostile = dict(raw, **{field: "x" * 500_000})
         with pytest.raises(codec.CodecError) as err:
             codec.decode(msgpack.packb(hostile))
         assert len(str(err.value)) < 400  # once the whole value: an 8 MiB message made an 8 MiB log line
+        longest = max(longest, len(str(err.value)))
+    measured(
+        "a bus message whose schema or type is 500,000 characters",
+        f"CodecError of at most {longest} characters (once the whole value, into the log)",
+    )
 
 
-def test_bytes_after_the_message_and_extra_envelope_keys_are_refused():
+def test_bytes_after_the_message_and_extra_envelope_keys_are_refused(measured):
     good = codec.encode(POSE)
     with pytest.raises(codec.CodecError, match="follow the message"):
         codec.decode(good + b"\x00")
     raw = msgpack.unpackb(good)
     with pytest.raises(codec.CodecError, match="envelope"):
         codec.decode(msgpack.packb(dict(raw, extra="x" * 1000)))
+    measured("a message with a byte after it; an envelope with a fourth key", "CodecError, both")
 
 
-def test_the_largest_honest_messages_still_decode():
+def test_the_largest_honest_messages_still_decode(measured):
     classes = {i: "Apple" for i in range(codec.MAX_CONTAINER_LEN)}
     frame = SAMPLES["CameraFrame"]
     big = CameraFrame(**{**frame.__dict__, "classes": classes})
@@ -287,3 +303,8 @@ def test_the_largest_honest_messages_still_decode():
     too_many = CameraFrame(**{**frame.__dict__, "classes": {i: "A" for i in range(codec.MAX_CONTAINER_LEN + 1)}})
     with pytest.raises(codec.CodecError, match="more than"):
         codec.decode(codec.encode(too_many))
+    measured(
+        f"the largest honest messages: a frame of {codec.MAX_CONTAINER_LEN} classes, a {len(payload) / 2**20:.1f} MiB "
+        "map of 160 x 320 x 320 cells; one class more",
+        "both decoded; one class more refused",
+    )

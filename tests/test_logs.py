@@ -12,11 +12,12 @@ from htnlift.common.logs import MAX_LINE_FIELD_CHARS, JsonFormatter, TextFormatt
 from htnlift.common.messages import AgentPose
 
 
-def test_clip_keeps_short_values_and_says_how_long_a_long_one_was():
+def test_clip_keeps_short_values_and_says_how_long_a_long_one_was(measured):
     assert clip("robot1") == "robot1"
     out = clip("x" * 10_000, 50)
     assert out.startswith("x" * 50) and "10000 characters" in out and len(out) < 100
     assert "4000000 bytes" in clip(b"\0" * 4_000_000, 20)
+    measured("an untrusted value of 10,000 characters, or 4 MB of bytes, logged", f"clipped: {len(out)} characters")
 
 
 def _record(**extra) -> logging.LogRecord:
@@ -25,9 +26,10 @@ def _record(**extra) -> logging.LogRecord:
     return rec
 
 
-def test_a_formatter_line_stays_bounded_whatever_a_field_holds():
+def test_a_formatter_line_stays_bounded_whatever_a_field_holds(measured):
     rec = _record(key="k" * 8_000_000, error=["e" * 100] * 10_000)
     line = JsonFormatter("vision").format(rec)
+    measured("a log record with an 8 MB field and a 1 MB list nobody clipped", f"a JSON line of {len(line)} characters")
     assert len(line) < 4 * MAX_LINE_FIELD_CHARS
     fields = json.loads(line)
     assert fields["key"].endswith("(8000000 characters)")
@@ -35,7 +37,7 @@ def test_a_formatter_line_stays_bounded_whatever_a_field_holds():
     assert len(text) < MAX_LINE_FIELD_CHARS + 100
 
 
-def test_a_refused_bus_message_with_a_huge_schema_makes_a_short_log_line():
+def test_a_refused_bus_message_with_a_huge_schema_makes_a_short_log_line(measured):
     import msgpack
 
     raw = msgpack.unpackb(codec.encode(AgentPose(1, 2, 3, 4, 5)))
@@ -45,3 +47,7 @@ def test_a_refused_bus_message_with_a_huge_schema_makes_a_short_log_line():
     except codec.CodecError as exc:
         line = JsonFormatter("vision").format(_record(msg="dropped undecodable message", error=clip(exc)))
     assert len(line) < 2000
+    measured(
+        "a 4 MiB bus message refused for its schema, logged as the bus logs a dropped message",
+        f"a log line of {len(line)} characters (main: 4 MiB)",
+    )

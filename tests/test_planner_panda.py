@@ -64,7 +64,7 @@ def _chain_plan(depth: int) -> str:
     return "\n".join(lines) + "\n"
 
 
-def test_a_plan_deeper_than_python_recursion_reads_and_converts_back():
+def test_a_plan_deeper_than_python_recursion_reads_and_converts_back(measured):
     """Issue 37, finding 8: the conversions recursed, so a plan 5,000 levels deep raised a
     RecursionError nothing caught (the client got UNKNOWN)."""
     from htnlift.planner.hddl import ipc_plan
@@ -74,6 +74,10 @@ def test_a_plan_deeper_than_python_recursion_reads_and_converts_back():
     assert parse_ipc_plan(ipc_plan(actions, tree)) == (actions, tree)  # and back, through the verifier's format
     same_order = parse_ipc_plan(IPC_PLAN)
     assert parse_ipc_plan(ipc_plan(*same_order)) == same_order
+    measured(
+        "a PANDA plan 5,000 compound tasks deep",
+        "read, and written back in the verifier's format (main: RecursionError, UNKNOWN)",
+    )
 
 
 @pytest.mark.parametrize(
@@ -85,19 +89,26 @@ def test_a_plan_deeper_than_python_recursion_reads_and_converts_back():
     ],
     ids=["cycle", "self", "doubling"],  # the doubling one made 2**19 nodes (each level doubles them)
 )
-def test_a_cyclic_or_shared_decomposition_is_an_error_not_a_crash(plan):
-    with pytest.raises(ValueError, match="twice"):
+def test_a_cyclic_or_shared_decomposition_is_an_error_not_a_crash(plan, request, measured):
+    with pytest.raises(ValueError, match="twice") as err:
         parse_ipc_plan(plan)
     assert interpret_run(0, {}, plan, 0.1).outcome == ERROR
+    shape = {
+        "cycle": "a cycle of two tasks",
+        "self": "a task its own child",
+        "doubling": "20 levels, each node shared twice (2**19 nodes)",
+    }
+    measured(f"a PANDA plan with {shape[request.node.callspec.id]}", f"ERROR: {err.value}")
 
 
-def test_a_cyclic_tree_is_refused_by_the_verifier_format():
+def test_a_cyclic_tree_is_refused_by_the_verifier_format(measured):
     from htnlift.common.contracts import TreeNode
     from htnlift.planner.hddl import ipc_plan
 
     tree = [TreeNode("root", (), "", [1]), TreeNode("t", (), "m", [2]), TreeNode("u", (), "n", [1])]
-    with pytest.raises(ValueError, match="twice"):
+    with pytest.raises(ValueError, match="twice") as err:
         ipc_plan([], tree)
+    measured("a search tree with a cycle, written in the verifier's format", f"ValueError: {err.value}")
 
 
 def test_command_line_writes_each_step_to_its_own_file(tmp_path):
@@ -142,7 +153,7 @@ def test_real_panda_solves_a_learned_schema_problem_and_its_actions_are_alfred_a
     assert hopeless.outcome in (UNSOLVABLE, TIMEOUT) and time.perf_counter() - t0 < 2.5, hopeless.reason
 
 
-def test_a_plan_is_spelled_as_written_at_the_cost_of_its_own_names():
+def test_a_plan_is_spelled_as_written_at_the_cost_of_its_own_names(measured):
     """Issue 37, finding 9: the table of every word of the text cost about 23 times the text
     (4.2 MB of HDDL: +97 MB); only the plan's own names are kept now."""
     import tracemalloc
@@ -161,6 +172,10 @@ def test_a_plan_is_spelled_as_written_at_the_cost_of_its_own_names():
     assert peak < 1024 * 1024, f"{peak / 2**20:.1f} MB"
     text = ipc_plan(actions, tree, spell)
     assert "0 Navigate Start CounterTop_1" in text and "4 SOLVE Apple_1 Fridge_1 -> recipe0" in text
+    measured(
+        f"a plan spelled as written, from {len(domain) / 1e6:.1f} MB of HDDL with 300,000 names it never uses",
+        f"peak {peak / 1024:.0f} KiB (tracemalloc; a table of every word: about 23 x the text)",
+    )
 
 
 @pytest.mark.parametrize(
@@ -171,7 +186,7 @@ def test_a_plan_is_spelled_as_written_at_the_cost_of_its_own_names():
     ],
     ids=["file-size", "cpu"],
 )
-def test_a_step_a_limit_ends_is_an_error_naming_the_limit(tmp_path, step, limits, named):
+def test_a_step_a_limit_ends_is_an_error_naming_the_limit(tmp_path, step, limits, named, measured):
     """Issue 37, finding 5: PANDA ran with no memory, CPU-time or file-size limit. Each step of
     the script runs under limits_prefix; here real programs exceed them in the same script form."""
     from htnlift.planner.backends.panda import limits_prefix
@@ -179,15 +194,22 @@ def test_a_step_a_limit_ends_is_an_error_naming_the_limit(tmp_path, step, limits
     script = limits_prefix(*limits) + f"{step} || exit $(( $? > 128 ? $? : 101 ))\n"
     t = time.perf_counter()
     proc = subprocess.run(["bash", "-c", script], cwd=tmp_path, timeout=20)
-    assert time.perf_counter() - t < 10
+    took = time.perf_counter() - t
+    assert took < 10
     out = interpret_run(proc.returncode, {}, "", 0.1)
     assert out.outcome == ERROR and named in out.reason, (proc.returncode, out.reason)
     assert (tmp_path / "big.out").stat().st_size <= 1 << 20 if "big" in step else True
+    memory_mib, cpu_s, file_mib = limits
+    measured(
+        f"a PANDA step `{step}` under ulimit -v {memory_mib} MiB, -t {cpu_s} s, -f {file_mib} MiB",
+        f"ended after {took:.1f} s: {out.outcome}, {out.reason[:100]}",
+    )
 
 
-def test_the_panda_script_sets_its_limits_and_temp_dir_first():
+def test_the_panda_script_sets_its_limits_and_temp_dir_first(measured):
     bins = {n: f"/opt/panda/{n}" for n in ("pandaPIparser", "pandaPIgrounder", "pandaPIengine")}
     script = PandaBackend(bins, memory_mib=2048, file_mib=512).command(cpu_s=65)[2]
     first, second = script.splitlines()[:2]
     assert first.startswith(f"ulimit -v {2048 * 1024} -f {512 * 1024} -t 70 && ulimit -S -t 65")
     assert second == 'export TMPDIR="$PWD"'
+    measured("PANDA's script (memory 2048 MiB, file 512 MiB, deadline 65 s)", f"starts `{first}`, then `{second}`")

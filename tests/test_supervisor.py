@@ -192,7 +192,7 @@ def test_stale_pid_files_are_not_trusted_and_a_crash_loop_is_capped(tmp_path, me
         taken.close()
 
 
-def test_the_supervisors_own_output_is_rotated_like_its_childrens(tmp_path):
+def test_the_supervisors_own_output_is_rotated_like_its_childrens(tmp_path, measured):
     """Issue 37, finding 13: supervisor.log was never rotated. `supervise --log` (what `up`
     passes) sends the process's own stdout and stderr through a RotatingLog."""
     log = tmp_path / "logs" / "supervisor.log"
@@ -213,3 +213,7 @@ def test_the_supervisors_own_output_is_rotated_like_its_childrens(tmp_path):
     assert files == ["supervisor.log", "supervisor.log.1", "supervisor.log.2"], files
     assert all((log.parent / f).stat().st_size < 2048 + 65536 for f in files)
     assert "line 199" in log.read_text() and "err 199" in log.read_text()
+    measured(
+        "the supervisor's own stdout and stderr, 400 lines through supervise --log with 2,048-byte logs",
+        f"rotated: {', '.join(files)}, each under {2048 + 65536} bytes, the last line kept",
+    )

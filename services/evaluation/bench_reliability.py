@@ -20,6 +20,15 @@ COMMAND = "htnlift bench reliability --out docs/reliability.md"
 TESTS = [
     "tests/reliability",
     "tests/test_codec.py",
+    "tests/test_logs.py",
+    "tests/test_properties.py",
+    # issue 37: PANDA's resource limits, plans deeper than Python's recursion or cyclic, the plan's spelling
+    "tests/test_planner_panda.py::test_a_plan_deeper_than_python_recursion_reads_and_converts_back",
+    "tests/test_planner_panda.py::test_a_cyclic_or_shared_decomposition_is_an_error_not_a_crash",
+    "tests/test_planner_panda.py::test_a_cyclic_tree_is_refused_by_the_verifier_format",
+    "tests/test_planner_panda.py::test_a_plan_is_spelled_as_written_at_the_cost_of_its_own_names",
+    "tests/test_planner_panda.py::test_a_step_a_limit_ends_is_an_error_naming_the_limit",
+    "tests/test_planner_panda.py::test_the_panda_script_sets_its_limits_and_temp_dir_first",
     "tests/test_llm_service.py::test_hostile_generate_and_http_requests_are_refused_and_the_service_keeps_serving",
     "tests/test_planner_service.py::test_new_domains_announced_on_the_bus_are_loaded_and_spoofed_ones_are_not",
     "tests/test_learner_pipeline.py::test_learner_service_learns_and_announces",
@@ -32,6 +41,11 @@ NOT_COVERED = [
     "hundreds of episodes take most of an hour here.",
     "Sixteen concurrent maximum-size requests are measured against the planner only; the other services "
     "share the same admission control (common/rpc.py) but are not measured under it.",
+    "Issue 37, not measured against a running stack yet: 64 stalled uploads to every service at once (the "
+    "stalled-call rows are real gRPC servers inside the test's process), the RSS of vision and the planner "
+    "under an 8 MiB hostile bus payload (the codec rows measure the decoder's own peak with tracemalloc), "
+    "1,000 invented robot names against a running vision (the eviction row is BoundedMaps on a fake clock), "
+    "the OpenAI face and the authorisation policy behind `htnlift up`, and the soak with TLS and the policy on.",
 ]
 
 
@@ -76,8 +90,9 @@ def render(data: dict) -> str:
         "# Reliability: hostile input, faults and load",
         "",
         f"Regenerate with `{COMMAND}` (took {data['seconds']:.0f} s on this machine, 2 cores; run it alone). "
-        "Every row is measured by a test of the suite against real processes on 127.0.0.1: a Zenoh router, "
-        "the services as their own processes, real planners and real ALFRED data. "
+        "Every row is measured by a test of the suite on 127.0.0.1: most against real processes (a Zenoh "
+        "router, the services as their own processes, real planners and real ALFRED data), the rest against "
+        "real gRPC and HTTP servers, TLS certificates and programs inside the test's own process. "
         f"{passed} of {len(outcomes)} tests passed.",
         "",
         "| case | measured | test |",

@@ -177,7 +177,7 @@ def test_bounded_maps_evict_least_recently_used_and_idle():
     assert len(maps) == 1 and maps.peek("d") == 4 and maps.evicted == 3
 
 
-def test_keys_nobody_uses_cannot_evict_one_in_use():
+def test_keys_nobody_uses_cannot_evict_one_in_use(measured):
     """Issue 37, finding 6: one frame from each of 16 invented robot names evicted the running
     episode's map. A map used within protect_s (vision.map_active_s) is never evicted: the new
     key is refused instead, until the others have gone unused that long."""
@@ -199,3 +199,8 @@ def test_keys_nobody_uses_cannot_evict_one_in_use():
     now[0] += 61  # the invented maps went unused: they make room for a new honest episode
     assert maps.get("honest") == 0 and maps.evictable() and maps.put("honest2", 1)
     assert maps.peek("honest") == 0 and maps.peek("honest2") == 1
+    measured(
+        "1,000 invented robot names, one frame each every 0.5 s, beside an honest robot mapping (16 maps, map_active_s 60)",
+        f"the honest map kept throughout; {refused} invented keys refused a map (vision answers no_room), "
+        "the rest took only maps idle 60 s (BoundedMaps on a fake clock)",
+    )

@@ -93,7 +93,7 @@ def test_stalled_uploads_are_cancelled_at_the_read_deadline_and_health_answers_t
     assert worst < 1.0
 
 
-def test_the_supervisor_leaves_a_flooded_service_running_and_kills_a_hung_one(tmp_path):
+def test_the_supervisor_leaves_a_flooded_service_running_and_kills_a_hung_one(tmp_path, measured):
     srv = _server(workers=3, read_timeout_s=20.0, max_streams=8, health_port=free_port())
     config = Config(run_dir=str(tmp_path / "run"))
     config.supervisor.services = ["planner"]
@@ -110,6 +110,9 @@ def test_the_supervisor_leaves_a_flooded_service_running_and_kills_a_hung_one(tm
         for dt in (0.0, 60.0, 120.0):  # well past unhealthy_after_s (30 s)
             sup.check_health(now + dt)
         assert child.flooded and child.proc.poll() is None  # flooded: shown, never killed
+        t0 = time.perf_counter()
+        assert health_status(f"127.0.0.1:{srv.health_port}", timeout_s=1.0) == "SERVING"
+        health_s = time.perf_counter() - t0
         release.set()
         srv.health_server.stop(0).wait(2)  # now its health port is silent: hung
         sup.check_health(now + 200)
@@ -122,9 +125,14 @@ def test_the_supervisor_leaves_a_flooded_service_running_and_kills_a_hung_one(tm
         if child.proc.poll() is None:
             child.proc.kill()
         srv.stop(0)
+    measured(
+        "every call the gRPC port takes stalled (8 streams) for 120 s of the supervisor's clock, then the health port silenced",
+        f"flooded: shown, never killed (health port answered in {health_s:.2f} s); "
+        f"hung: killed after unhealthy_after_s ({child.kill_reason})",
+    )
 
 
-def test_refusals_name_no_server_path_and_unexpected_errors_only_their_type():
+def test_refusals_name_no_server_path_and_unexpected_errors_only_their_type(measured):
     class Learner(learner_pb2_grpc.LearnerServicer):
         def GetDomains(self, request, context):
             context.abort(
@@ -147,17 +155,25 @@ def test_refusals_name_no_server_path_and_unexpected_errors_only_their_type():
                 stub.Status(learner_pb2.StatusRequest(job_id="x"), timeout=5)
             assert err.value.code() == grpc.StatusCode.UNKNOWN
             assert "KeyError" in err.value.details() and "/home" not in err.value.details()
+            unexpected = err.value.details()
     finally:
         srv.stop(0)
+    measured(
+        "a handler aborting with a server path; a handler raising KeyError('/home/operator/secret/key.pem')",
+        f"NOT_FOUND '.../v0001 has no manifest.json'; UNKNOWN {unexpected!r}",
+    )
 
 
-def test_tls_cannot_be_configured_without_client_certificates():
+def test_tls_cannot_be_configured_without_client_certificates(measured):
     with pytest.raises(ConfigError, match="client_auth"):
         configure_tls(TlsConfig(enabled=True, client_auth=False))
+    measured(
+        "tls.enabled with tls.client_auth false", "ConfigError: TLS without client certificates is refused at start"
+    )
 
 
 @pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl makes the certificates")
-def test_mutating_calls_are_refused_to_certificates_the_policy_does_not_list(tmp_path):
+def test_mutating_calls_are_refused_to_certificates_the_policy_does_not_list(tmp_path, measured):
     from htnlift.stack.certs import make_certificates
 
     made = make_certificates(tmp_path / "certs", ["stack"], ["robot1"], days=2)
@@ -227,9 +243,14 @@ def test_mutating_calls_are_refused_to_certificates_the_policy_does_not_list(tmp
         metrics.shutdown()
     finally:
         configure_tls(TlsConfig())
+    measured(
+        "Learn by a robot's and the stack's certificate; Reset of robot2's map by robot1; /metrics without a client certificate",
+        "PERMISSION_DENIED before the servicer (the operator's certificate passes; robot1 may reset its own "
+        "maps, the stack any); /metrics refused at the TLS handshake",
+    )
 
 
-def test_reflection_streams_still_answer_through_the_read_deadlines():
+def test_reflection_streams_still_answer_through_the_read_deadlines(measured):
     from grpc_reflection.v1alpha.proto_reflection_descriptor_database import ProtoReflectionDescriptorDatabase
 
     srv = _server(read_timeout_s=1.0)
@@ -240,3 +261,4 @@ def test_reflection_streams_still_answer_through_the_read_deadlines():
             assert db.FindFileContainingSymbol("grpc.health.v1.Health").name.endswith("health.proto")
     finally:
         srv.stop(0)
+    measured("server reflection (a request-and-response stream) under 1 s read deadlines", "answered")
