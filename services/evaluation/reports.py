@@ -22,7 +22,7 @@ END = "<!-- results:end -->"
 # what a report measures: a change here since its commit leaves it stale (checked by `bench results --check`);
 # this module only formats the summaries and the README's table, it measures nothing
 MEASURED_CODE = ("services", "protos", "deploy", ":(exclude)services/evaluation/reports.py")
-NOT_REPORTS = {"configuration.md"}  # manual pages in docs/, not measurements
+NOT_REPORTS = {"configuration.md", "security.md"}  # manual pages in docs/, not measurements
 MAX_SUMMARY_BYTES = 4 * 1024 * 1024
 
 
