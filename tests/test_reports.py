@@ -8,7 +8,6 @@ that is not one is refused with a clear error."""
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import pytest
 
@@ -55,8 +54,8 @@ def test_a_report_without_a_summary_is_listed_as_stale(tmp_path):
     (docs / "eval" / "report.md").write_text("# Eval: old\n")
     (docs / "eval" / "summary.json").write_text(json.dumps({"episodes": 3, "success_rate": 0.5}))
     table = reports.results_table(docs, tmp_path)
-    assert "| Old: a figure of unknown age | not regenerated since reports record their commit: stale |" in table
-    assert "| Eval: old | not regenerated" in table and "onfiguration" not in table
+    assert "| Old: a figure of unknown age | stale: no summary, of unknown age |" in table
+    assert "| Eval: old | stale: no summary" in table and "onfiguration" not in table
     assert reports.stale_reports(docs, tmp_path) == [
         "docs/eval/report.md: no summary (generated before reports recorded their commit)",
         "docs/old.md: no summary (generated before reports recorded their commit)",

@@ -154,8 +154,14 @@ def results_table(docs: Path, root: Path) -> str:
     # a report of unknown age is named as such, never left out nor quoted as current
     for report in unsummarized(docs):
         rel = report.relative_to(root).as_posix()
-        rows.append((_title(report), "not regenerated since reports record their commit: stale", "see the report",
-                     f"[{rel}]({rel}), no summary"))
+        rows.append(
+            (
+                _title(report),
+                "stale: no summary, of unknown age",
+                "see the report",
+                f"[{rel}]({rel}), no summary",
+            )
+        )
     lines += [f"| {a} | {r} | {s} | {link} |" for a, r, s, link in rows]
     return "\n".join(lines)
 
@@ -170,8 +176,10 @@ def with_results(readme_text: str, table: str) -> str:
 
 def stale_reports(docs: Path, root: Path) -> list[str]:
     """Reports generated before the code they measure changed, or at another LEARNER_VERSION."""
-    stale = [f"{p.relative_to(root).as_posix()}: no summary (generated before reports recorded their commit)"
-             for p in unsummarized(docs)]
+    stale = [
+        f"{p.relative_to(root).as_posix()}: no summary (generated before reports recorded their commit)"
+        for p in unsummarized(docs)
+    ]
     for path, body in summaries(docs):
         prov = body["provenance"]
         report = _report_of(path, body).relative_to(root).as_posix()
