@@ -53,6 +53,10 @@ def test_compose_images_health_volumes_and_limits(file):
     for name in SERVICE_NAMES:
         svc = compose[name]
         assert svc["healthcheck"]["test"] == ["CMD", "htnlift", "health", name]
+        # which the container's own environment points at its health server, not the gRPC port
+        env = {k: v for k, v in _env(svc).items() if "${" not in v}  # compose's own variables aside
+        own = load_config(None, env=env).service(name)
+        assert own.check_target == own.health_target and own.health_port, (file, name)
         # one state volume for all: the learner's new version is the planner's, caches survive
         assert "htnlift-state:" + STATE in svc["volumes"]
         assert any(v.endswith(":/data/alfred:ro") for v in svc["volumes"])
@@ -150,11 +154,17 @@ def test_k8s_deployments_services_volumes_and_security():
         ports = {p["name"]: p["containerPort"] for p in container["ports"]}
         assert ports == {"grpc": cfg.grpc_port, "metrics": cfg.metrics_port}
         assert container["args"] == ["htnlift", "serve", name]
-        assert container["readinessProbe"]["grpc"]["port"] == cfg.grpc_port  # the health service
         ann = pod["metadata"]["annotations"]
         assert ann["prometheus.io/port"] == str(cfg.metrics_port) and ann["prometheus.io/path"] == "/metrics"
         env = {e["name"]: e["value"] for e in container["env"]}
         assert env["HTNLIFT_BUS__CONNECT"] == f"tcp/zenoh:{ROUTER_PORT}"
+        # liveness and readiness ask the health server on the pod's loopback (`htnlift health`,
+        # as the images' HEALTHCHECK does), never the gRPC port a flood of stalled calls can fill
+        for probe in ("readinessProbe", "livenessProbe"):
+            assert container[probe]["exec"]["command"] == ["htnlift", "health", name], (name, probe)
+            assert "grpc" not in container[probe] and container[probe]["timeoutSeconds"] >= 3
+        assert f"HTNLIFT_{name.upper()}__ADDRESS" not in env  # its own address set: the probe would go remote
+        assert f"HTNLIFT_{name.upper()}__HEALTH_HOST" not in env  # the health server stays on loopback
         mounts = {m["mountPath"]: m["name"] for m in container["volumeMounts"]}
         volumes = {v["name"]: v for v in pod["spec"]["volumes"]}
         assert volumes[mounts[STATE]]["persistentVolumeClaim"]["claimName"] == "htnlift-state"
@@ -237,3 +247,31 @@ def test_compose_stack(tmp_path):
         pytest.skip("the images are not built: make base-image images")
     out = subprocess.run(["bash", str(DEPLOY / "test-compose.sh")], capture_output=True, text=True, timeout=3500)
     assert out.returncode == 0, out.stderr[-4000:]
+
+
+def _mib(quantity: str) -> int:
+    units = {"Ki": 1 / 1024, "Mi": 1, "Gi": 1024, "k": 1 / 1024, "m": 1, "g": 1024}
+    number, unit = re.fullmatch(r"(\d+)([A-Za-z]*)", str(quantity)).groups()
+    return int(int(number) * units.get(unit, 1 / 2**20))
+
+
+PLANNER_OWN_MIB = 512  # the planner process itself, beside its PANDA steps
+
+
+def test_panda_limits_fit_the_planners_containers():
+    """Review of issue 37, finding 4: child_memory_mib 4096 x 2 searches in a 2 GiB container
+    left the OOM killer, not ulimit, to end a step, and 1 GiB files in a 1 GiB /tmp an eviction."""
+    from htnlift.common.config import PANDA_FILES_PER_SEARCH
+
+    pc = CFG.planner
+    steps_mib = pc.max_concurrent * pc.child_memory_mib + PLANNER_OWN_MIB
+    files_mib = pc.max_concurrent * PANDA_FILES_PER_SEARCH * pc.child_file_mib
+    (planner,) = [d for d in _k8s_docs() if d["kind"] == "Deployment" and d["metadata"]["name"] == "planner"]
+    pod = planner["spec"]["template"]["spec"]
+    (container,) = pod["containers"]
+    assert steps_mib <= _mib(container["resources"]["limits"]["memory"])
+    tmp = {m["mountPath"]: m["name"] for m in container["volumeMounts"]}["/tmp"]
+    (volume,) = [v for v in pod["volumes"] if v["name"] == tmp]
+    assert files_mib <= _mib(volume["emptyDir"]["sizeLimit"])
+    for file in ("compose.yaml", "compose.host.yaml"):
+        assert steps_mib <= _mib(_compose(file)["planner"]["mem_limit"]), file

@@ -8,12 +8,13 @@ import signal
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 from .bus import Bus, BusUnavailable, instance_id
-from .config import Config, ConfigError
+from .config import EXIT_CONFIG, Config, ConfigError
 from .logs import setup_logging
 from .metrics import DEPENDENCY_HEALTHY, SERVICE_INFO, start_metrics
-from .rpc import Registration, RpcServer, health_status
+from .rpc import Registration, RpcServer, Rule, health_status, own_names
 
 
 @dataclass
@@ -36,6 +37,28 @@ class ServiceSpec:
     dependencies: tuple[str, ...] = ()  # services whose health this one watches
 
 
+def _map_robot(request: Any) -> str:
+    """The robot a map request names (a robot may begin and reset its own maps)."""
+    return request.key.robot
+
+
+def auth_policy(config: Config) -> dict[str, Rule]:
+    """The mutating RPCs and who may call them (config auth.*), enforced on every call when TLS
+    is on (rpc.AdmissionInterceptor): learning into a store, resetting a map (a robot may reset
+    its own: the certificate named as the request's robot), running an episode. The stack itself
+    may call each: fleet.hosts, and this process's own certificate (a host's services and tools
+    share it), so `htnlift run`, `learn --through-stack` and the controller's map resets work on
+    a stack host with TLS on and nothing else configured."""
+    a = config.auth
+    stack = [*config.fleet.hosts, *own_names()]
+    return {
+        "/htnlift.v1.Learner/Learn": Rule(frozenset([*a.learn, *stack]), key="learn"),
+        "/htnlift.v1.Vision/Reset": Rule(frozenset([*a.reset, *stack]), owner=_map_robot, key="reset"),
+        "/htnlift.v1.Vision/Begin": Rule(frozenset([*a.reset, *stack]), owner=_map_robot, key="reset"),
+        "/htnlift.v1.Controller/RunEpisode": Rule(frozenset([*a.run_episode, *stack]), key="run_episode"),
+    }
+
+
 def _watch_dependencies(ctx: ServiceContext, deps: tuple[str, ...], period_s: float = 2.0) -> None:
     while not ctx.stopping.is_set():
         for dep in deps:
@@ -51,21 +74,44 @@ def run_service(spec: ServiceSpec, config: Config) -> int:
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda signum, _frame: stopping.set())
 
-    _metrics_server, metrics_port = start_metrics(svc_cfg.host, svc_cfg.metrics_port)
+    _metrics_server, metrics_port = start_metrics(svc_cfg.host, svc_cfg.metrics_port, config.tls)
     try:
         bus = Bus(config.bus)
-    except (BusUnavailable, ConfigError) as exc:  # exit with why; the supervisor restarts us
+    except ConfigError as exc:  # exit with why; a configuration error is not restarted
+        log.error("could not start: configuration error", extra={"error": str(exc)})
+        return EXIT_CONFIG
+    except BusUnavailable as exc:  # exit with why; the supervisor restarts us
         log.error("could not start", extra={"error": str(exc)})
         return 1
     ctx = ServiceContext(spec.name, config, bus, log, stopping)
     try:
-        server = RpcServer(spec.name, svc_cfg.host, svc_cfg.grpc_port, spec.build(ctx), workers=svc_cfg.workers)
+        server = RpcServer(
+            spec.name,
+            svc_cfg.host,
+            svc_cfg.grpc_port,
+            spec.build(ctx),
+            workers=svc_cfg.workers,
+            health_host=svc_cfg.health_host,
+            health_port=svc_cfg.health_port,
+            read_timeout_s=svc_cfg.read_timeout_s,
+            max_streams=svc_cfg.max_streams,
+            max_request_bytes=svc_cfg.max_request_bytes,
+            max_reading=svc_cfg.max_reading,
+            connection_idle_s=svc_cfg.connection_idle_s,
+            stream_max_s=svc_cfg.stream_max_s,
+            health_read_timeout_s=svc_cfg.health_read_timeout_s,
+            policy=auth_policy(config),
+        )
         server.start()
     except Exception as exc:  # a taken port, unreadable models: exit with why, never linger half-started
-        log.error("could not start", extra={"error": f"{type(exc).__name__}: {exc}"})
+        config_error = isinstance(exc, ConfigError)
+        log.error(
+            "could not start: configuration error" if config_error else "could not start",
+            extra={"error": f"{type(exc).__name__}: {exc}"},
+        )
         _run_stop_hooks(ctx, log)
         bus.close()
-        return 1
+        return EXIT_CONFIG if config_error else 1
     instance = instance_id()
     bus.declare_alive(spec.name, instance)
     SERVICE_INFO.labels(spec.name, instance).set(1)
@@ -75,6 +121,7 @@ def run_service(spec: ServiceSpec, config: Config) -> int:
         "serving",
         extra={
             "grpc": f"{svc_cfg.host}:{server.port}",
+            "health": f"{svc_cfg.health_host}:{server.health_port}" if server.health_port else "on the gRPC port",
             "metrics": f"{svc_cfg.host}:{metrics_port}",
             "bus_mode": config.bus.mode,
             "bus_connect": config.bus.connect,

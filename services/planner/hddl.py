@@ -22,13 +22,14 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..common.contracts import ERROR, TIMEOUT, TreeNode
+from ..common.config import HDDL_MAX_TEXT_BYTES
+from ..common.contracts import ERROR, PLAN, TIMEOUT, TreeNode
 from .backends import SearchResult, workers
 from .backends.inprocess import total_order
 
 UNSUPPORTED = "UNSUPPORTED"
 BACKENDS = ("inprocess", "aries", "panda")
-MAX_TEXT_BYTES = 16 << 20  # a domain or a problem; IPC 2020's largest problems are under 4 MiB
+MAX_TEXT_BYTES = HDDL_MAX_TEXT_BYTES  # a domain or a problem (config.py)
 
 
 class Unsupported(ValueError):
@@ -164,6 +165,57 @@ def solve_inprocess(domain_text: str, problem_text: str, timeout_s: float, cance
         parent.close()
 
 
+def _read_child(domain_text: str, problem_text: str, conn) -> None:
+    os.setpgid(0, 0)
+    try:
+        read_up(domain_text, problem_text)
+        conn.send((PLAN, ""))
+    except Unsupported as exc:
+        conn.send((UNSUPPORTED, str(exc)))
+    except Exception as exc:  # a malformed input: an answer, not a dead child
+        conn.send((ERROR, f"reading the HDDL: {type(exc).__name__}: {exc}"))
+    conn.close()
+
+
+def read_within(domain_text: str, problem_text: str, timeout_s: float, cancelled=None) -> SearchResult | None:
+    """None when unified-planning reads the texts within timeout_s in a child of its own (killed
+    at the deadline, or as soon as the caller cancels); else the outcome that ends the request.
+    A backend that needs the problem in this process (aries) reads it here only after that:
+    its reading then takes no longer than the child's, where it once ran unkillable in the
+    gRPC thread (3,000 objects, timeout_s 0.5, a caller gone: 4.8 s, holding a search slot)."""
+    start = time.perf_counter()
+    ctx = workers.context()
+    parent, child = ctx.Pipe(duplex=False)
+    proc = ctx.Process(target=_read_child, args=(domain_text, problem_text, child), daemon=True)
+    proc.start()
+    child.close()
+    try:
+        while True:
+            if parent.poll(0.005):
+                try:
+                    outcome, reason = parent.recv()
+                except EOFError:
+                    return SearchResult(ERROR, "the HDDL reader died", seconds=time.perf_counter() - start)
+                return None if outcome == PLAN else SearchResult(outcome, reason, seconds=time.perf_counter() - start)
+            if cancelled is not None and cancelled():
+                return SearchResult(ERROR, "cancelled by the caller", seconds=time.perf_counter() - start)
+            if time.perf_counter() > start + timeout_s:
+                return SearchResult(
+                    TIMEOUT, f"reading the problem took the whole {timeout_s:.3g} s; reader killed",
+                    seconds=time.perf_counter() - start,
+                )  # fmt: skip
+            if not proc.is_alive() and not parent.poll(0):
+                return SearchResult(ERROR, "the HDDL reader died", seconds=time.perf_counter() - start)
+    finally:
+        if proc.is_alive():
+            try:
+                os.killpg(proc.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+        proc.join(timeout=1)
+        parent.close()
+
+
 def solve(backend, domain_text: str, problem_text: str, timeout_s: float, cancelled=None) -> SearchResult:
     """One search of any HDDL problem by backend (an object with `name`), within timeout_s."""
     start = time.perf_counter()
@@ -173,6 +225,9 @@ def solve(backend, domain_text: str, problem_text: str, timeout_s: float, cancel
             return backend.solve_text(domain_text, problem_text, timeout_s, cancelled)
         if backend.name == "inprocess":
             return solve_inprocess(domain_text, problem_text, timeout_s, cancelled)
+        refused = read_within(domain_text, problem_text, timeout_s, cancelled)
+        if refused is not None:
+            return refused
         up = read_up(domain_text, problem_text)
         left = timeout_s - (time.perf_counter() - start)
         if left <= 0:
@@ -187,12 +242,24 @@ def solve(backend, domain_text: str, problem_text: str, timeout_s: float, cancel
 # the IPC 2020 HTN plan format --------------------------------------------------------------
 
 
-def original_case(*texts: str):
-    """unified-planning lowercases names, PANDA's verifier does not: each name back as written."""
+def plan_names(actions: list[tuple[str, tuple[str, ...]]], tree: list[TreeNode]) -> set[str]:
+    """Every name a plan and its decomposition tree write (lowercased)."""
+    names = {w.lower() for a, args in actions for w in (a, *args)}
+    names.update(w.lower() for n in tree for w in (n.task, n.method, *n.args) if w)
+    return names
+
+
+def original_case(*texts: str, names: set[str] | None = None):
+    """unified-planning lowercases names, PANDA's verifier does not: each name back as written.
+    names (lowercased): only these are looked for, so the table is the plan's size, not the
+    text's (every word of a 4.2 MB text once cost 97 MB); words are read one at a time."""
     spelled: dict[str, str] = {}
     for text in texts:
-        for word in re.findall(r"[A-Za-z][\w\-]*", text):
-            spelled.setdefault(word.lower(), word)
+        for m in re.finditer(r"[A-Za-z][\w\-]*", text):
+            word = m.group(0)
+            low = word.lower()
+            if names is None or low in names:
+                spelled.setdefault(low, word)
     return lambda name: spelled.get(name.lower(), name)
 
 
@@ -201,15 +268,18 @@ def ipc_plan(actions: list[tuple[str, tuple[str, ...]]], tree: list[TreeNode], s
     compound tasks; `root` names the top tasks. tree[0] is the root; leaves are primitives, and
     a depth-first walk meets them in plan order (total order). spell: each name as written."""
     leaves: list[int] = []
-
-    def walk(i: int) -> None:
-        for c in tree[i].children:
-            if tree[c].method or tree[c].children:
-                walk(c)
-            else:
-                leaves.append(c)
-
-    walk(0)
+    # depth first, in order, with a stack of its own (a deep plan overflowed Python's recursion);
+    # each node at most once (a cycle or a shared node is no tree)
+    stack, seen = list(reversed(tree[0].children)), {0}
+    while stack:
+        c = stack.pop()
+        if c in seen:
+            raise ValueError(f"node {c} appears twice in the decomposition tree (a cycle or a shared node)")
+        seen.add(c)
+        if tree[c].method or tree[c].children:
+            stack.extend(reversed(tree[c].children))
+        else:
+            leaves.append(c)
     if [(tree[i].task, tuple(tree[i].args)) for i in leaves] != [(a, tuple(x)) for a, x in actions]:
         raise ValueError("the decomposition tree's primitives are not the plan's actions")
     ids = {node: k for k, node in enumerate(leaves)}

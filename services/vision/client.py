@@ -4,6 +4,7 @@ camera frames over the bus); both satisfy `common.contracts.MapView`."""
 
 from __future__ import annotations
 
+import logging
 import time
 
 import grpc
@@ -12,10 +13,14 @@ import numpy as np
 from ..common.bus import camera_key
 from ..common.contracts import SceneObject, ServiceError
 from ..common.grid import GridFrame
+from ..common.logs import clip
 from ..common.messages import AgentPose, CameraFrame
 from ..common.pb import vision_pb2, vision_pb2_grpc
 from ..common.rpc import call, channel
 from .mapping import CONFIRMED, MapFeed, MapSpec, SemanticMap
+
+log = logging.getLogger("htnlift.vision.client")
+RESET_RETRY_S = 5.0  # a map reset at an episode's end is tried again this long at most
 
 
 def local_map(
@@ -139,11 +144,53 @@ class RemoteMap:
         )
         return [SceneObject.from_proto(o) for o in resp.scene.objects]
 
-    def reset(self) -> None:
+    def begin(self, start_xz: tuple[float, float]) -> None:
+        """Make this episode's map before its first frame (Vision.Begin): a vision that makes maps
+        only so (vision.maps_need_begin) refuses frames of an episode nobody began. A vision
+        without Begin (an older one) makes it from the first frame; any other failure is logged."""
         try:
-            self.stub.Reset(vision_pb2.ResetRequest(key=self.key), timeout=10)
-        except grpc.RpcError:
-            pass
+            call(
+                "vision",
+                self.stub.Begin,
+                vision_pb2.BeginRequest(key=self.key, origin_x=start_xz[0], origin_z=start_xz[1]),
+                10.0,
+                retry_s=self.retry_s,
+            )
+        except ServiceError as exc:
+            if exc.code != "UNIMPLEMENTED":
+                log.warning(
+                    "vision map not begun; its first frame may make it",
+                    extra={
+                        "robot": clip(self.robot),
+                        "episode": clip(self.episode_id),
+                        "code": exc.code,
+                        "error": clip(exc.details),
+                    },  # fmt: skip
+                )
+
+    def reset(self) -> None:
+        """Free this episode's map. A failure ends no episode (the map goes when idle), but it is
+        logged: a refused reset (PERMISSION_DENIED: this certificate is in neither auth.reset
+        nor fleet.hosts) leaves every map until map_idle_s, and new episodes then find no room.
+        A transient failure (a restart, a connection closed while idle) is tried again a while."""
+        try:
+            call(
+                "vision",
+                self.stub.Reset,
+                vision_pb2.ResetRequest(key=self.key),
+                10.0,
+                retry_s=min(getattr(self, "retry_s", 0.0), RESET_RETRY_S),
+            )
+        except ServiceError as exc:
+            log.warning(
+                "vision map reset failed; the map stays until idle",
+                extra={
+                    "robot": clip(self.key.robot),
+                    "episode": clip(self.key.episode_id),
+                    "code": exc.code,
+                    "error": clip(exc.details),
+                },
+            )
 
 
 class _NoMapYet(Exception):

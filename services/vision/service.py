@@ -1,9 +1,10 @@
 """The vision service process: one semantic map per robot and episode, fed by camera frames
-over the bus (htnlift/<robot>/camera/frame); gRPC GetMap, GetInventory, Reset
+over the bus (htnlift/<robot>/camera/frame); gRPC GetMap, GetInventory, Reset, Begin
 (protos/vision.proto); map snapshots published on htnlift/<robot>/map/snapshot."""
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from dataclasses import dataclass
@@ -14,12 +15,13 @@ import numpy as np
 from ..common.alfred import load_ontology
 from ..common.bus import ROOT, map_key
 from ..common.contracts import Scene
+from ..common.logs import clip
 from ..common.messages import CameraFrame, MapSnapshot
 from ..common.metrics import BUS_DROPPED
 from ..common.pb import vision_pb2, vision_pb2_grpc
 from ..common.rpc import registration
 from ..common.service import ServiceContext, ServiceSpec
-from .frames import BoundedMaps, FrameRejected, check_frame, clean_depth
+from .frames import NAME, FrameRejected, MapTable, check_frame, clean_depth
 from .mapping import CONFIRMED, SemanticMap
 
 SNAPSHOT_PERIOD_S = 1.0
@@ -40,24 +42,47 @@ class VisionServicer(vision_pb2_grpc.VisionServicer):
         self.placeable = ont.pickupable | ont.movable_receptacles
         self.frame_size = (ont.frame_w, ont.frame_h)
         vc = ctx.config.vision
-        self.maps: BoundedMaps[tuple[str, str], _Episode] = BoundedMaps(vc.max_maps, vc.map_idle_s)
-        self.per_robot = max(1, vc.max_episodes_per_robot)
+        # fleet.robots: the robots this stack serves (others' frames are refused); and the stack's
+        # own robot, whose frames its controller publishes. Without fleet.robots, other robots
+        # are mapped in a small quota of maps nothing protects (vision.max_unlisted_maps)
+        fleet = ctx.config.fleet.robots
+        self.listed = frozenset([*fleet, ctx.config.robot])
+        self.maps: MapTable[_Episode] = MapTable(
+            vc.max_maps,
+            vc.map_idle_s,
+            protect_s=vc.map_active_s,
+            per_robot=vc.max_episodes_per_robot,
+            listed=self.listed.__contains__,
+            max_unlisted=0 if fleet else vc.max_unlisted_maps,
+        )
+        self.need_begin = vc.maps_need_begin
+        self._told: set[str] = set()  # robots whose refusal was logged (once each, a bounded few)
         self._lock = threading.Lock()
+
+    def _refuse(self, reason: str, robot: str) -> None:
+        BUS_DROPPED.labels("vision", "camera_frame", reason).inc()
+        if robot not in self._told and len(self._told) < 64:
+            self._told.add(robot)
+            self.ctx.log.warning(
+                "camera frames refused (logged once per robot)",
+                extra={"robot": clip(robot), "reason": reason, "listed": sorted(self.listed)[:16]},
+            )
 
     def on_frame(self, f: CameraFrame, key: str) -> None:
         try:
             check_frame(f, key, *self.frame_size)
         except FrameRejected as exc:  # validated before a map or a table is sized by it
             BUS_DROPPED.labels("vision", "camera_frame", exc.reason).inc()
-            self.ctx.log.warning("camera frame refused", extra={"key": key, "error": str(exc)})
+            self.ctx.log.warning("camera frame refused", extra={"key": clip(key), "error": clip(exc)})
             return
         k = (f.robot, f.episode_id)
         with self._lock:
             ep = self.maps.get(k)
             if ep is None:
-                own = [key for key in self.maps.keys() if key[0] == f.robot]
-                for old in own[: max(0, len(own) - self.per_robot + 1)]:
-                    self.maps.pop(old)  # this robot's least recent episodes, before anyone else's map
+                refused = "not_begun" if self.need_begin else self.maps.admit(k)
+                if refused:  # nothing in use was evicted for it
+                    self._refuse(refused, f.robot)
+                    return
                 ep = _Episode(SemanticMap(self.classes, (f.pose.x, f.pose.z)))
                 self.maps.put(k, ep)
             m = ep.map
@@ -112,6 +137,24 @@ class VisionServicer(vision_pb2_grpc.VisionServicer):
             objs = m.objects(self.receptacles, self.placeable, request.on_threshold_m or 0.25)
         scene = Scene([o.scene_object() for o in objs])
         return vision_pb2.GetInventoryResponse(scene=scene.to_proto(), step=m.steps)
+
+    def Begin(self, request, context):
+        """The episode's map, made now (its origin the robot's start); kept if it exists. Refused
+        RESOURCE_EXHAUSTED when making room would evict a map in use, as a first frame's would be."""
+        key = request.key
+        if not NAME.match(key.robot) or not NAME.match(key.episode_id):
+            context.abort(grpc.StatusCode.INVALID_ARGUMENT, "bad_name: robot and episode names are short and plain")
+        if not all(math.isfinite(v) and abs(v) < 1e4 for v in (request.origin_x, request.origin_z)):
+            context.abort(grpc.StatusCode.INVALID_ARGUMENT, "bad_pose: the origin must be finite")
+        k = (key.robot, key.episode_id)
+        with self._lock:
+            if self.maps.get(k) is None:
+                refused = self.maps.admit(k)
+                if refused:
+                    BUS_DROPPED.labels("vision", "camera_frame", refused).inc()
+                    context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED, f"{refused}: no map can be made for it now")
+                self.maps.put(k, _Episode(SemanticMap(self.classes, (request.origin_x, request.origin_z))))
+        return vision_pb2.BeginResponse()
 
     def Reset(self, request, context):
         with self._lock:

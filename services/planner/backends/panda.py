@@ -4,6 +4,9 @@ a cache outside the clone; `planner.panda_bin_dir`, the PATH, or that cache supp
 
 One search runs parse, ground, search and plan conversion as one process group, killed at the
 deadline. Output goes to files, not pipes, so a verbose engine can never block on a full pipe.
+Each step runs under resource limits (limits_prefix: address space, CPU seconds, file size;
+TMPDIR the search's own directory), so a method with many free parameters over many objects
+ends in an ERROR naming the limit, not in the host's OOM killer or a full /tmp.
 The engine's raw plan names compiled artefacts (method-precondition pseudo-actions), so it is
 converted by `pandaPIparser -c` into the IPC 2020 HTN plan format, which is read here:
 
@@ -18,7 +21,9 @@ converted by `pandaPIparser -c` into the IPC 2020 HTN plan format, which is read
 
 from __future__ import annotations
 
+import math
 import os
+import resource
 import shutil
 import signal
 import subprocess
@@ -26,6 +31,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from ...common.config import PANDA_FILES_PER_SEARCH, PlannerConfig
 from . import ERROR, PLAN, TIMEOUT, UNSOLVABLE, SearchResult, TreeNode, dies_with_parent
 
 BINARIES = ("pandaPIparser", "pandaPIgrounder", "pandaPIengine")
@@ -35,6 +41,40 @@ PANDA_CACHE = Path(os.environ.get("HTNLIFT_PANDA_CACHE", "~/.cache/htnlift/panda
 # relaxed composition heuristic rc2 with add, PANDA's IPC 2023 agile configuration.
 ENGINE_ARGS = ("--gValue=none", "--heuristic=rc2(add)")
 MAX_OUTPUT_BYTES = 4 << 20  # of a log or plan read back; more is cut (a plan is far smaller)
+# what ended a step, by the signal in its exit status (128 + signal), for the reason
+LIMIT_SIGNALS = {
+    signal.SIGXCPU: "its CPU-time limit",
+    signal.SIGXFSZ: "its file-size limit (planner.child_file_mib)",
+    signal.SIGABRT: "an abort: out of memory under planner.child_memory_mib, or a crash",
+    signal.SIGSEGV: "a segmentation fault: out of memory under planner.child_memory_mib, or a crash",
+    signal.SIGKILL: "SIGKILL: its hard CPU-time limit, or the kernel's OOM killer",
+}
+
+
+STEPS = {101: "parser", 102: "grounder", 103: "engine", 104: "convert"}  # by the script's exit code
+
+
+def _within_hard(limit: int, value: int, unit: int) -> int:
+    """value (in units of `unit` bytes or seconds), or this process's hard limit when that is
+    lower: ulimit cannot raise a hard limit, and every search would fail to start."""
+    hard = resource.getrlimit(limit)[1]
+    return value if hard == resource.RLIM_INFINITY else max(min(value, hard // unit), 1)
+
+
+def limits_prefix(memory_mib: int, cpu_s: int, file_mib: int) -> str:
+    """The shell lines that put every later command under the limits (hard ones too: a step
+    cannot raise them; CPU time soft at cpu_s, so SIGXCPU names it, and hard 5 s later) and keep
+    its temporary files in the working directory. A limit this process has lower already is
+    kept (the bash child inherits it)."""
+    cpu_s = max(cpu_s, 1)
+    memory_kib = _within_hard(resource.RLIMIT_AS, max(memory_mib, 64) * 1024, 1024)
+    file_blocks = _within_hard(resource.RLIMIT_FSIZE, max(file_mib, 1) * 1024, 1024)
+    cpu_hard = _within_hard(resource.RLIMIT_CPU, cpu_s + 5, 1)
+    return (
+        f"ulimit -v {memory_kib} -f {file_blocks} -t {cpu_hard} "
+        f"&& ulimit -S -t {min(cpu_s, cpu_hard)} || exit 105\n"
+        'export TMPDIR="$PWD"\n'
+    )
 
 
 def find_panda(bin_dir: str = "") -> dict[str, str] | None:
@@ -74,43 +114,61 @@ def parse_ipc_plan(text: str) -> tuple[list[tuple[str, tuple[str, ...]]], list[T
             actions[int(parts[0])] = (parts[1], tuple(parts[2:]))
             order.append(int(parts[0]))
     nodes = [TreeNode("root", ())]
-
-    def add(i: int, parent: int) -> None:
+    # depth first with a stack of its own (a plan thousands of levels deep overflowed Python's
+    # recursion), each id at most once: a cycle, or a node two parents share (a tree that
+    # doubles at every level), is no decomposition tree
+    placed: set[int] = set()
+    stack = [(r, 0) for r in reversed(roots)]
+    while stack:
+        i, parent = stack.pop()
+        if i in placed:
+            raise ValueError(f"node {i} appears twice in the decomposition (a cycle or a shared node)")
+        placed.add(i)
         idx = len(nodes)
         if i in methods:
             task, args, method, children = methods[i]
             nodes.append(TreeNode(task, args, method))
             nodes[parent].children.append(idx)
-            for c in children:
-                add(c, idx)
+            stack.extend((c, idx) for c in reversed(children))
         elif i in actions:
             nodes.append(TreeNode(actions[i][0], actions[i][1]))
             nodes[parent].children.append(idx)
-
-    for r in roots:
-        add(r, 0)
     return [actions[i] for i in order], nodes
 
 
 class PandaBackend:
     name = "panda"
 
-    def __init__(self, binaries: dict[str, str], engine_args: tuple[str, ...] = ENGINE_ARGS):
+    def __init__(
+        self,
+        binaries: dict[str, str],
+        engine_args: tuple[str, ...] = ENGINE_ARGS,
+        memory_mib: int = PlannerConfig.child_memory_mib,
+        file_mib: int = PlannerConfig.child_file_mib,
+    ):
         self.bin = binaries
         self.engine_args = tuple(engine_args)
+        self.memory_mib, self.file_mib = memory_mib, file_mib
 
-    def command(self) -> list[str]:
-        """Parse, ground, search, convert: each step's output in its own file of the work dir."""
+    def command(self, cpu_s: int = 600) -> list[str]:
+        """Parse, ground, search, convert: each step's output in its own file of the work dir,
+        under the limits. A step that fails writes its name and raw exit status to `status`
+        (interpret_run reads it: 128 + N is a signal only when N is one), and a step ended by a
+        signal exits the script with its status (128 + it)."""
         p, g, e = (self.bin[n] for n in BINARIES)
         engine = " ".join(f"'{a}'" for a in self.engine_args)
         # each step dies with the shell, as the shell dies with the planner (dies_with_parent)
         w = " ".join(f"'{a}'" for a in dies_with_parent([]))
-        script = (
-            f'{w} "{p}" domain.hddl problem.hddl problem.parsed > parser.log 2>&1 || exit 101\n'
-            f'{w} "{g}" -q problem.parsed problem.psas > grounder.log 2>&1 || exit 102\n'
-            f'{w} "{e}" {engine} problem.psas > engine.log 2>&1 || exit 103\n'
+
+        def failed(code: int) -> str:
+            return f'|| {{ s=$?; echo "{STEPS[code]} $s" > status; exit $(( s > 128 ? s : {code} )); }}'
+
+        script = limits_prefix(self.memory_mib, cpu_s, self.file_mib) + (
+            f'{w} "{p}" domain.hddl problem.hddl problem.parsed > parser.log 2>&1 {failed(101)}\n'
+            f'{w} "{g}" -q problem.parsed problem.psas > grounder.log 2>&1 {failed(102)}\n'
+            f'{w} "{e}" {engine} problem.psas > engine.log 2>&1 {failed(103)}\n'
             f'grep -q "^==>" engine.log || exit 0\n'
-            f'{w} "{p}" -c engine.log plan.txt > convert.log 2>&1 || exit 104\n'
+            f'{w} "{p}" -c engine.log plan.txt > convert.log 2>&1 {failed(104)}\n'
         )
         return ["bash", "-c", script]
 
@@ -123,10 +181,19 @@ class PandaBackend:
         start = time.perf_counter()
         with tempfile.TemporaryDirectory(prefix="htnlift-panda-") as tmp:
             work = Path(tmp)
+            need = PANDA_FILES_PER_SEARCH * self.file_mib << 20
+            free = shutil.disk_usage(work).free
+            if free < need:  # files of child_file_mib each would fill it (an evicted pod, a full /tmp)
+                return SearchResult(
+                    ERROR,
+                    f"not enough free space for a PANDA search: {free >> 20} MiB free in its temporary "
+                    f"directory, {need >> 20} MiB needed ({PANDA_FILES_PER_SEARCH} files of planner.child_file_mib)",
+                    seconds=time.perf_counter() - start,
+                )
             (work / "domain.hddl").write_text(domain_text)
             (work / "problem.hddl").write_text(problem_text)
             proc = subprocess.Popen(
-                dies_with_parent(self.command()),
+                dies_with_parent(self.command(cpu_s=math.ceil(timeout_s) + 5)),  # its deadline ends it first
                 cwd=work,
                 stdin=subprocess.DEVNULL,
                 stdout=subprocess.DEVNULL,
@@ -150,9 +217,10 @@ class PandaBackend:
                     os.killpg(proc.pid, signal.SIGKILL)
                     proc.wait()
             seconds = time.perf_counter() - start
-            logs = {name: _read(work / f"{name}.log") for name in ("parser", "grounder", "engine", "convert")}
+            logs = {name: _read(work / f"{name}.log") for name in STEPS.values()}
             plan = _read(work / "plan.txt")
-        return interpret_run(proc.returncode, logs, plan, seconds)
+            status = _read(work / "status")
+        return interpret_run(proc.returncode, logs, plan, seconds, status)
 
     def close(self) -> None:
         """Nothing outlives a search: each runs in its own process group, killed at its end."""
@@ -170,11 +238,43 @@ def _tail(text: str, lines: int = 3) -> str:
     return " ".join(text.strip().splitlines()[-lines:])[:300]
 
 
-def interpret_run(returncode: int, logs: dict[str, str], plan: str, seconds: float) -> SearchResult:
-    """The outcome of one run from its exit code, its logs and the converted plan."""
-    step = {101: "parser", 102: "grounder", 103: "engine", 104: "convert"}.get(returncode)
+def _signal(status: int) -> signal.Signals | None:
+    """The signal a shell's status 128 + N names, or None when N is no signal (a program's own
+    exit(-1) is status 255, not signal 127)."""
+    if status <= 128:
+        return None
+    try:
+        return signal.Signals(status - 128)
+    except ValueError:
+        return None
+
+
+def interpret_run(returncode: int, logs: dict[str, str], plan: str, seconds: float, status: str = "") -> SearchResult:
+    """The outcome of one run from its exit code, the failed step's `status` line ("<step>
+    <raw status>", when one failed), its logs and the converted plan."""
+    step, raw = None, returncode
+    parts = status.split()
+    if len(parts) == 2 and parts[0] in STEPS.values() and parts[1].isdigit():
+        step, raw = parts[0], int(parts[1])
+    elif returncode in STEPS:
+        step = STEPS[returncode]
+    tail = _tail(logs.get(step, "")) if step else ""
+    who = f"PANDA's {step}" if step else "a PANDA step"
+    sig = _signal(raw)
+    if sig is not None:
+        what = LIMIT_SIGNALS.get(sig, sig.name)
+        return SearchResult(ERROR, f"{who} was ended by {what}" + (f": {tail}" if tail else ""), seconds=seconds)
+    if returncode == 105:
+        return SearchResult(ERROR, "PANDA's resource limits could not be set", seconds=seconds)
     if step is not None:
-        return SearchResult(ERROR, f"PANDA's {step} exited with an error: {_tail(logs[step])}", seconds=seconds)
+        return SearchResult(ERROR, f"{who} exited with an error (status {raw}): {tail}", seconds=seconds)
+    if returncode > 128:
+        return SearchResult(ERROR, f"a PANDA step exited with status {returncode}", seconds=seconds)
+    if returncode < 0:  # the script itself, by a signal (the kernel's OOM killer, most likely)
+        name = _signal(128 - returncode)
+        return SearchResult(
+            ERROR, f"the PANDA script was ended by {name.name if name else returncode}", seconds=seconds
+        )
     if "==>" in plan:
         try:
             actions, tree = parse_ipc_plan(plan)
