@@ -51,7 +51,7 @@ def test_which_target_a_health_check_asks():
     assert local.check_target == "127.0.0.1:50062"
     assert ServiceConfig(address="localhost:50052", health_port=50062).check_target == "127.0.0.1:50062"
     assert ServiceConfig(address="stack:50052", health_port=50062).check_target == "stack:50052"
-    assert ServiceConfig(address="10.0.0.2:50052", health_port=50062).check_target == "10.0.0.2:50052"
+    assert ServiceConfig(address="198.18.0.2:50052", health_port=50062).check_target == "198.18.0.2:50052"
     assert ServiceConfig(grpc_port=50052, health_host="::1", health_port=50062).health_target == "[::1]:50062"
     assert ServiceConfig(grpc_port=50052, health_port=0).check_target == "127.0.0.1:50052"
 

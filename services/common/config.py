@@ -2,7 +2,7 @@
 
 File: `--config PATH` or `HTNLIFT_CONFIG`. Environment: `HTNLIFT_<KEY>` with `__` between
 nesting levels, e.g. `HTNLIFT_BUS__MODE=client`, `HTNLIFT_PLANNER__GRPC_PORT=6000`,
-`HTNLIFT_BUS__CONNECT=tcp/10.0.0.2:7447,tcp/10.0.0.3:7447` (lists are comma-separated).
+`HTNLIFT_BUS__CONNECT=tcp/198.18.0.2:7447,tcp/198.18.0.3:7447` (lists are comma-separated).
 `HTNLIFT_ALFRED_ROOT` sets `alfred_root`. Relative paths are taken from the working directory
 (never from where the code is installed), so `make up` in a checkout finds `../shared/alfred`.
 """
@@ -130,8 +130,8 @@ class ServiceConfig:
     read_timeout_s: float = 10.0  # a request's message must arrive this soon after its headers
     max_streams: int = 256  # calls held at once (each waits on a thread of its own); more are refused
     # the largest request message (gRPC refuses a larger one from its length, before buffering
-    # it), and how many calls' messages are read at once (more are refused RESOURCE_EXHAUSTED
-    # before any of theirs is read): at most max_reading x max_request_bytes held by uploads
+    # it), and how many calls' messages are read at once (more wait in line, the first taking
+    # a stalled upload's slot; see rpc._ReadingSlots): at most max_reading x max_request_bytes held
     max_request_bytes: int = 1 * MIB
     max_reading: int = 32
     connection_idle_s: float = 120.0  # a client connection with no call this long is closed (it reconnects)

@@ -21,6 +21,12 @@ RPC_READS_REFUSED = Counter(
     "calls refused RESOURCE_EXHAUSTED before their request was read: max_reading calls were being read",
     ["service"],
 )
+RPC_READS_EVICTED = Counter(
+    "htnlift_rpc_reads_evicted_total",
+    "calls cancelled while their request was being read, to give their read slot to a new call "
+    "(every slot taken, this one the longest reading; a flood of stalled uploads)",
+    ["service"],
+)
 SERVICE_INFO = Gauge("htnlift_service_up", "1 while the service is serving", ["service", "instance"])
 DEPENDENCY_HEALTHY = Gauge(
     "htnlift_dependency_healthy",

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import collections
 import heapq
 import logging
 import random
@@ -18,7 +19,7 @@ from grpc_reflection.v1alpha import reflection
 
 from .config import ConfigError, TlsConfig
 from .contracts import ServiceError
-from .metrics import RPC_READ_TIMEOUTS, RPC_READS_REFUSED, RPC_REQUESTS, RPC_SECONDS
+from .metrics import RPC_READ_TIMEOUTS, RPC_READS_EVICTED, RPC_READS_REFUSED, RPC_REQUESTS, RPC_SECONDS
 from .paths import public_error
 
 log = logging.getLogger("htnlift.rpc")
@@ -53,7 +54,12 @@ Registration = tuple[Callable[[object, grpc.Server], None], object, str]
 RESERVED_WORKERS = 2  # of `workers`, no request runs on them (workers - 2 run at once)
 HEALTH_THREADS = 2  # the health server's threads
 HEALTH_MAX_STREAMS = 16  # health checks the health server holds at once
-READ_SLOT_WAIT_S = 1.0  # a call waits this long at most for one of max_reading, then is refused
+READ_SLOT_WAIT_S = 2.0  # a call waits this long at most for one of max_reading, then is refused
+# with every read slot taken, a new call cancels the longest-reading call once it has read this
+# long: a slowloris flood then holds a slot for about this long, not read_timeout_s, and an
+# honest request (read in milliseconds) always gets in. Only under pressure does a slow honest
+# upload lose its slot; with slots free it keeps its whole read_timeout_s
+READ_EVICT_AFTER_S = 0.5
 HEALTH_MAX_REQUEST_BYTES = 4096  # a HealthCheckRequest names one service
 MAX_STREAMS_PER_CONNECTION = 100  # HTTP/2 streams one connection may hold at a server (RFC 9113: not below 100)
 # the server pings its clients: a vanished one's connection (and calls) are closed. Rarely, and
@@ -64,6 +70,68 @@ SERVER_KEEPALIVE_PING = [
     ("grpc.keepalive_timeout_ms", 2 * KEEPALIVE_MS),
     ("grpc.http2.max_pings_without_data", 0),
 ]
+
+
+class _ReadingSlots:
+    """The calls whose message is being read, at most `limit` of them, and the calls waiting for
+    a slot, served in order of arrival. The first in line takes a free slot, or, when every slot
+    is taken, cancels the call that has been reading longest once it has read READ_EVICT_AFTER_S
+    (a stalled upload, most likely) and takes its slot. A call that has waited wait_s leaves the
+    line and is refused. In order, so a flood of stalled calls delays an honest one by about
+    (calls ahead of it / limit) x READ_EVICT_AFTER_S; a victim's memory is freed as gRPC ends it."""
+
+    def __init__(self, service: str, limit: int, evict_after_s: float = READ_EVICT_AFTER_S) -> None:
+        self.service = service
+        self.limit = max(limit, 1)
+        self.evict_after_s = evict_after_s
+        self._cond = threading.Condition()
+        self._readers: dict[int, tuple[float, Callable[[], None]]] = {}  # insertion order = age
+        self._line: collections.deque[int] = collections.deque()  # waiting tickets, first come first
+        self._seq = 0
+
+    def take(self, cancel: Callable[[], None], wait_s: float) -> int | None:
+        """A token for a slot, or None when none came free within wait_s."""
+        give_up = time.monotonic() + max(wait_s, 0.0)
+        victim = None
+        with self._cond:
+            self._seq += 1
+            ticket = self._seq
+            self._line.append(ticket)
+            try:
+                while True:
+                    now = time.monotonic()
+                    if self._line[0] == ticket:
+                        if len(self._readers) < self.limit:
+                            break
+                        oldest = next(iter(self._readers))
+                        started, victim_cancel = self._readers[oldest]
+                        if now - started >= self.evict_after_s:
+                            del self._readers[oldest]
+                            victim = victim_cancel
+                            break
+                        wake = min(give_up, started + self.evict_after_s)
+                    else:
+                        wake = give_up
+                    if now >= give_up:
+                        return None
+                    self._cond.wait(max(wake - now, 0.005))
+            finally:
+                self._line.remove(ticket)
+                self._cond.notify_all()  # the next in line may go
+            self._readers[ticket] = (time.monotonic(), cancel)
+        if victim is not None:
+            RPC_READS_EVICTED.labels(self.service).inc()
+            victim()  # outside the lock: cancelling wakes the victim's thread, which calls give_back
+        return ticket
+
+    def give_back(self, token: int) -> None:
+        with self._cond:
+            if self._readers.pop(token, None) is not None:
+                self._cond.notify_all()
+
+    def __len__(self) -> int:
+        with self._cond:
+            return len(self._readers)
 
 
 class _Watchdog:
@@ -196,7 +264,7 @@ class AdmissionInterceptor(grpc.ServerInterceptor):
         # calls whose message is being read: gRPC buffers a message until it is whole, so this
         # (times max_request_bytes) bounds the memory uploads hold
         self.max_reading = max(max_reading, 1)
-        self._reading = threading.BoundedSemaphore(self.max_reading)
+        self._reading = _ReadingSlots(service, self.max_reading)
 
     def intercept_service(self, continuation, handler_call_details):
         handler = continuation(handler_call_details)
@@ -227,12 +295,14 @@ class AdmissionInterceptor(grpc.ServerInterceptor):
             context.cancel()
 
         # before any byte of it is asked for (a call not yet read holds no more than gRPC's first
-        # flow-control window); a burst waits a moment for a slot, a flood is refused
-        if not self._reading.acquire(timeout=min(READ_SLOT_WAIT_S, self.read_timeout_s)):
+        # flow-control window); a burst waits a moment for a slot (or takes a stalled one's)
+        slot = self._reading.take(context.cancel, min(READ_SLOT_WAIT_S, self.read_timeout_s))
+        if slot is None:
             RPC_READS_REFUSED.labels(self.service).inc()
             context.abort(
                 grpc.StatusCode.RESOURCE_EXHAUSTED, f"busy: {self.max_reading} requests being received; try again"
             )
+            return None  # abort raises; this is for the type checker
         token = _WATCHDOG.arm(self.read_timeout_s, cancel)
         try:
             return next(requests)
@@ -244,7 +314,7 @@ class AdmissionInterceptor(grpc.ServerInterceptor):
             return None
         finally:
             _WATCHDOG.disarm(token)
-            self._reading.release()
+            self._reading.give_back(slot)
 
     def _unary(self, inner, method: str, own: bool, rule: Rule | None):
         service, slots, limit = self.service, self._slots, self.max_inflight

@@ -41,11 +41,8 @@ NOT_COVERED = [
     "hundreds of episodes take most of an hour here.",
     "Sixteen concurrent maximum-size requests are measured against the planner only; the other services "
     "share the same admission control (common/rpc.py) but are not measured under it.",
-    "Issue 37, not measured against a running stack yet: 64 stalled uploads to every service at once (the "
-    "stalled-call rows are real gRPC servers inside the test's process), the RSS of vision and the planner "
-    "under an 8 MiB hostile bus payload (the codec rows measure the decoder's own peak with tracemalloc), "
-    "1,000 invented robot names against a running vision (the eviction row is BoundedMaps on a fake clock), "
-    "the OpenAI face and the authorisation policy behind `htnlift up`, and the soak with TLS and the policy on.",
+    "The OpenAI face and the authorisation policy are measured against single running services, not "
+    "behind `htnlift up`; the soak with TLS and the policy on is `deploy/soak-tls.sh` (docs/soak.md).",
 ]
 
 

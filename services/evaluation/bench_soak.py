@@ -19,6 +19,7 @@ from .episodes import episodes_of
 from .reports import Headline, publish
 
 COMMAND = "htnlift up && htnlift bench soak --data ../shared/alfred/json_2.1.0/valid_seen --episodes 500"
+SECURED_COMMAND = "deploy/soak-tls.sh 500"  # the same, the stack secured as docs/security.md says
 
 
 def _sample(pid: int) -> tuple[float, int]:
@@ -36,6 +37,26 @@ def _service_pids(config: Config) -> dict[str, int]:
     if not pids:
         raise RuntimeError("no running stack found: start it with `htnlift up` (same config) first")
     return pids
+
+
+def _security(config: Config) -> str:
+    """How the soak's calls and the bus were secured, from the configuration it ran with."""
+    if not config.tls.enabled:
+        grpc_part = "gRPC in plaintext (no identities, so no authorisation policy)"
+    else:
+        from ..stack.certs import certificate_name
+
+        grpc_part = (
+            f"gRPC over mutual TLS, the soak calling as `{certificate_name(config.tls.cert_file)}`, with the "
+            f"authorisation policy on (auth.run_episode {config.auth.run_episode}, auth.reset {config.auth.reset}, "
+            f"auth.learn {config.auth.learn})"
+        )
+    if not config.bus.tls_ca_file:
+        bus_part = "the bus in plaintext"
+    else:
+        acl = "its access control generated from fleet" if config.bus.tls_mutual and config.fleet.hosts else "no ACL"
+        bus_part = f"the bus over {'mutual ' if config.bus.tls_mutual else ''}TLS with {acl}"
+    return f"{grpc_part}; {bus_part}"
 
 
 def bench_soak(config: Config, data: Path, episodes: int, out: Path, every: int = 25) -> dict:
@@ -66,6 +87,7 @@ def bench_soak(config: Config, data: Path, episodes: int, out: Path, every: int 
                 "errors": errors,
                 "seconds": time.perf_counter() - start,
                 "pids_unchanged": _service_pids(config) == pids,
+                "security": _security(config),
                 "samples": samples,
             }
             # after every sample: a stopped soak keeps its figures
@@ -81,7 +103,8 @@ def _headline(r: dict, names: list[str]) -> Headline:
         f"{r['episodes']} episodes, {len(r['errors'])} call errors, services "
         + ("never restarted" if r["pids_unchanged"] else "RESTARTED")
         + f"; the largest RSS growth {growth:.0f} MB",
-        "valid_seen's annotations in turn, through `htnlift up`",
+        "valid_seen's annotations in turn, through `htnlift up`"
+        + (" with mutual TLS and the policy on" if "mutual TLS" in r.get("security", "") else ""),
     )
 
 
@@ -91,11 +114,13 @@ def render(r: dict, names: list[str]) -> str:
     lines = [
         "# Soak: episodes through the running stack",
         "",
-        f"Regenerate with `{COMMAND}` (took {r['seconds'] / 60:.0f} min on this machine, 2 cores, alone). "
+        f"Regenerate with `{SECURED_COMMAND if 'mutual TLS' in r.get('security', '') else COMMAND}` (took {r['seconds'] / 60:.0f} min on this machine, 2 cores, alone). "
         f"{r['episodes']} of {r['planned']} planned episodes through the controller service; "
         f"{r['successes']} succeeded; "
         f"{len(r['errors'])} ended in an error of the call itself. "
         f"The services were never restarted during the run: {'yes' if r['pids_unchanged'] else 'NO'}.",
+        "",
+        f"Transport: {r.get('security', 'not recorded')}.",
         "",
         "| service | RSS MB at 0 / after 50 / at the end | file descriptors at 0 / at the end |",
         "| --- | --- | --- |",

@@ -1,4 +1,4 @@
-"""`htnlift certs DIR --hosts stack=10.0.0.1 --robots robot1`: a CA and the certificates of a
+"""`htnlift certs DIR --hosts stack=198.18.0.1 --robots robot1`: a CA and the certificates of a
 secured stack, made with openssl. Each certificate's common name is its holder's name, which is
 what the authorisation policy reads (auth.* on gRPC, the router's access control on the bus):
 
@@ -116,3 +116,22 @@ def _make(out: Path, hosts: list[str], robots: list[str], days: int, force: bool
             (out / leftover).unlink(missing_ok=True)
         made[name] = out / f"{name}.pem"
     return made
+
+
+def certificate_name(path: str | Path) -> str:
+    """The common name of a PEM certificate (its holder's name, what the policy reads)."""
+    try:
+        out = subprocess.run(
+            ["openssl", "x509", "-noout", "-subject", "-nameopt", "RFC2253", "-in", str(path)],
+            check=True,
+            capture_output=True,
+            text=True,
+            timeout=30,
+        ).stdout
+    except (OSError, subprocess.SubprocessError) as exc:
+        raise CertError(f"cannot read the certificate {Path(path).name}: {type(exc).__name__}") from None
+    for part in out.strip().removeprefix("subject=").split(","):
+        key, _, value = part.strip().partition("=")
+        if key == "CN":
+            return value
+    raise CertError(f"the certificate {Path(path).name} names no common name")

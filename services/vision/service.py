@@ -7,6 +7,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import grpc
@@ -25,6 +26,7 @@ from .frames import NAME, FrameRejected, MapTable, check_frame, clean_depth
 from .mapping import CONFIRMED, SemanticMap
 
 SNAPSHOT_PERIOD_S = 1.0
+ENDED_KEPT = 1024  # reset episodes remembered (a few dozen bytes each)
 
 
 @dataclass
@@ -56,6 +58,10 @@ class VisionServicer(vision_pb2_grpc.VisionServicer):
             max_unlisted=0 if fleet else vc.max_unlisted_maps,
         )
         self.need_begin = vc.maps_need_begin
+        # episodes whose map was reset: their frames still on the bus (published lossless, read
+        # after the Reset's call) must not make the map again, where it would count as in use
+        # and refuse the robot's next episode (robot_busy). The last ENDED_KEPT, oldest first out
+        self._ended: OrderedDict[tuple[str, str], None] = OrderedDict()
         self._told: set[str] = set()  # robots whose refusal was logged (once each, a bounded few)
         self._lock = threading.Lock()
 
@@ -79,6 +85,9 @@ class VisionServicer(vision_pb2_grpc.VisionServicer):
         with self._lock:
             ep = self.maps.get(k)
             if ep is None:
+                if k in self._ended:  # a late frame of a finished episode: expected, not logged
+                    BUS_DROPPED.labels("vision", "camera_frame", "episode_ended").inc()
+                    return
                 refused = "not_begun" if self.need_begin else self.maps.admit(k)
                 if refused:  # nothing in use was evicted for it
                     self._refuse(refused, f.robot)
@@ -148,6 +157,7 @@ class VisionServicer(vision_pb2_grpc.VisionServicer):
             context.abort(grpc.StatusCode.INVALID_ARGUMENT, "bad_pose: the origin must be finite")
         k = (key.robot, key.episode_id)
         with self._lock:
+            self._ended.pop(k, None)  # begun again: its frames are wanted
             if self.maps.get(k) is None:
                 refused = self.maps.admit(k)
                 if refused:
@@ -157,8 +167,13 @@ class VisionServicer(vision_pb2_grpc.VisionServicer):
         return vision_pb2.BeginResponse()
 
     def Reset(self, request, context):
+        k = (request.key.robot, request.key.episode_id)
         with self._lock:
-            self.maps.pop((request.key.robot, request.key.episode_id))
+            self.maps.pop(k)
+            self._ended[k] = None
+            self._ended.move_to_end(k)
+            while len(self._ended) > ENDED_KEPT:
+                self._ended.popitem(last=False)
         return vision_pb2.ResetResponse()
 
 

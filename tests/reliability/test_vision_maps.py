@@ -223,6 +223,54 @@ def test_with_maps_need_begin_only_a_begun_episode_is_mapped(tmp_path):
         stop(router)
 
 
+def test_frames_still_on_the_bus_after_a_reset_do_not_make_the_map_again(tmp_path):
+    """Found by the stack's own episodes: the controller publishes its frames lossless and resets
+    the map when the episode ends, so a few frames arrive after the Reset. They made the map
+    again, in use for map_active_s, and with max_episodes_per_robot 2 the robot's third episode
+    was refused (robot_busy). A reset episode's frames are now dropped (episode_ended)."""
+    vision = {"max_episodes_per_robot": 2, "map_active_s": 60}
+    path, cfg = write_stack_config(tmp_path, vision=vision)
+    router = spawn(["router"], path, log=tmp_path / "router.log")
+    proc = spawn(["serve", "vision"], path, log=tmp_path / "vision.log")
+    try:
+        wait_serving(cfg.vision.target, proc)
+        ont = load_ontology(ALFRED_ROOT)
+        depth = np.ones((ont.frame_h, ont.frame_w), np.float32)
+        ids = np.zeros((ont.frame_h, ont.frame_w), np.int32)
+        pose = AgentPose(0.0, 0.9, 0.0, 0.0, 30.0)
+        with Bus(cfg.bus) as bus, channel(cfg.vision.target) as ch:
+            stub = vision_pb2_grpc.VisionStub(ch)
+
+            def steps(episode: str) -> int:
+                key = vision_pb2.MapKey(robot=cfg.robot, episode_id=episode)
+                try:
+                    return stub.GetMap(vision_pb2.GetMapRequest(key=key, channel="explored"), timeout=5).step
+                except grpc.RpcError as exc:
+                    assert exc.code() == grpc.StatusCode.NOT_FOUND, exc
+                    return -1
+
+            for n in range(4):  # four episodes one after another, each with late frames
+                episode = f"episode{n}"
+                RemoteMap(bus, cfg.vision.target, cfg.robot, episode, (0.0, 0.0)).begin((0.0, 0.0))
+
+                def mapped(episode=episode) -> bool:
+                    bus.publish(camera_key(cfg.robot), CameraFrame(cfg.robot, episode, 1, pose, depth, ids, {}, 0.0))
+                    return steps(episode) >= 1
+
+                wait_until(mapped, 15, f"{episode} mapped", period_s=0.3)
+                stub.Reset(
+                    vision_pb2.ResetRequest(key=vision_pb2.MapKey(robot=cfg.robot, episode_id=episode)), timeout=5
+                )
+                for _ in range(3):  # the frames still on their way
+                    bus.publish(camera_key(cfg.robot), CameraFrame(cfg.robot, episode, 2, pose, depth, ids, {}, 0.0))
+            wait_until(lambda: _dropped(cfg).get("episode_ended", 0) >= 12, 15, "every late frame dropped")
+            assert all(steps(f"episode{n}") == -1 for n in range(4))
+            assert _dropped(cfg).get("robot_busy", 0) == 0
+    finally:
+        stop(proc)
+        stop(router)
+
+
 def test_begin_against_a_vision_without_it_is_no_failure(caplog):
     """A controller of this version against an older vision (no Begin): its first frame makes the map."""
     import logging
