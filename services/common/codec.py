@@ -303,21 +303,21 @@ def _unpack(payload: bytes | bytearray | memoryview, cls: type | None) -> Any:
     schema of cls (None: the largest of every registered type)."""
     size = len(payload)
     _scan(payload, _budget(cls, len(_REGISTRY)))  # nothing is built unless this passes
-    unpacker = msgpack.Unpacker(
-        raw=False,
-        strict_map_key=False,
-        ext_hook=_ext_hook,
-        max_buffer_size=max(size, 1),
-        max_str_len=min(size, MAX_ENVELOPE_BYTES),
-        max_bin_len=min(size, MAX_ENVELOPE_BYTES),
-        max_array_len=MAX_CONTAINER_LEN,
-        max_map_len=MAX_CONTAINER_LEN,
-        max_ext_len=min(size, MAX_ARRAY_BYTES + 256),
-    )
-    unpacker.feed(payload)
-    value = unpacker.unpack()  # OutOfData for a truncated payload
-    if unpacker.tell() != size:
-        raise CodecError(f"{size - unpacker.tell()} bytes follow the message")
+    # unpackb reads the payload in place (an Unpacker would copy it whole into its buffer first)
+    try:
+        value = msgpack.unpackb(
+            payload,
+            raw=False,
+            strict_map_key=False,
+            ext_hook=_ext_hook,
+            max_str_len=min(size, MAX_ENVELOPE_BYTES),
+            max_bin_len=min(size, MAX_ENVELOPE_BYTES),
+            max_array_len=MAX_CONTAINER_LEN,
+            max_map_len=MAX_CONTAINER_LEN,
+            max_ext_len=min(size, MAX_ARRAY_BYTES + 256),
+        )
+    except msgpack.ExtraData as exc:
+        raise CodecError(f"{len(exc.extra)} bytes follow the message") from None
     return value
 
 

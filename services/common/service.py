@@ -67,7 +67,26 @@ def _watch_dependencies(ctx: ServiceContext, deps: tuple[str, ...], period_s: fl
         ctx.stopping.wait(period_s)
 
 
+# Every allocation of at least this many bytes is its own mapping, returned to the system when
+# freed. glibc's default threshold rises after each large free (up to 32 MiB), after which a
+# hostile 8 MiB bus payload's copies (Zenoh's reassembly, the payload's bytes) stayed in the heap:
+# the planner grew 50 MB over a dozen of them, now a few. Frames (720 kB) are mapped per frame;
+# measured, no slower
+MMAP_THRESHOLD_BYTES = 1 << 20
+_M_MMAP_THRESHOLD = -3  # mallopt's parameter number (malloc.h)
+
+
+def _return_large_frees_to_the_system() -> None:
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6").mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES)
+    except (OSError, AttributeError):  # not glibc: its allocator, its own policy
+        pass
+
+
 def run_service(spec: ServiceSpec, config: Config) -> int:
+    _return_large_frees_to_the_system()
     log = setup_logging(spec.name, config.log_level, config.log_format)
     svc_cfg = config.service(spec.name)
     stopping = threading.Event()
