@@ -96,13 +96,14 @@ def bench_soak(config: Config, data: Path, episodes: int, out: Path, every: int 
 
 
 def _headline(r: dict, names: list[str]) -> Headline:
-    first, last = r["samples"][0], r["samples"][-1]
-    growth = max(last[n][0] - first[n][0] for n in names) if names else 0.0
+    # growth after the first 50 episodes (models and caches load on first use): a leak's slope
+    warm, last = r["samples"][min(2, len(r["samples"]) - 1)], r["samples"][-1]
+    growth = max(last[n][0] - warm[n][0] for n in names) if names else 0.0
     return Headline(
         "soak: episodes through the running stack",
-        f"{r['episodes']} episodes, {len(r['errors'])} call errors, services "
+        f"{r['episodes']} episodes ({r['successes']} succeeded), {len(r['errors'])} call errors, services "
         + ("never restarted" if r["pids_unchanged"] else "RESTARTED")
-        + f"; the largest RSS growth {growth:.0f} MB",
+        + f"; RSS after the first {warm['episode']} episodes grew {growth:.0f} MB at most",
         "valid_seen's annotations in turn, through `htnlift up`"
         + (" with mutual TLS and the policy on" if "mutual TLS" in r.get("security", "") else ""),
     )
