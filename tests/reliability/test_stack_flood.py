@@ -40,7 +40,7 @@ from htnlift.sim.knowledge import load_split
 from ..alfred import ALFRED_ROOT, VALID_SEEN, needs_alfred
 from ..helpers import PROJECT_ROOT, clean_env, ensure_trained_parser, learned_domains, wait_until, write_stack_config
 
-pytestmark = [needs_alfred, pytest.mark.timeout(900)]
+pytestmark = [needs_alfred, pytest.mark.timeout(1800)]
 STALLED = 64  # per service, held at once
 # a real RPC of each service: the flood's calls send their headers, never their message
 FLOODED_METHOD = {
@@ -232,15 +232,16 @@ def test_hostile_8_mib_payloads_and_1000_invented_robots_against_the_running_sta
         stub = vision_pb2_grpc.VisionStub(ch)
         step = 0
 
-        def honest_frame_mapped() -> bool:
+        def honest_frame(timeout_s: float, what: str) -> None:
+            """One more honest frame, published once, and waited for: vision reads its frames in
+            order, so once it is mapped, everything published before it has been read."""
             nonlocal step
             step += 1
             bus.publish(camera_key(cfg.robot), _frame(ont, cfg.robot, "honest", step))
-            return _mapped_steps(stub, cfg.robot, "honest") >= step
+            wait_until(lambda: _mapped_steps(stub, cfg.robot, "honest") >= step, timeout_s, what, period_s=0.1)
 
-        wait_until(honest_frame_mapped, 30, "the honest robot's frame mapped", period_s=0.3)
-        for _ in range(10):  # the map's first updates settle the allocator: not the attack's doing
-            wait_until(honest_frame_mapped, 30, "the honest robot's frame mapped", period_s=0.1)
+        for _ in range(11):  # the map's first updates settle the allocator: not the attack's doing
+            honest_frame(30, "the honest robot's frame mapped")
         rss0 = {name: _rss_mb(pid) for name, pid in pids.items()}
         shm0 = {name: _shm_mb(pid) for name, pid in pids.items()}
         log0 = {name: p.stat().st_size for name, p in logs.items()}
@@ -252,7 +253,7 @@ def test_hostile_8_mib_payloads_and_1000_invented_robots_against_the_running_sta
                 bus.session.put(DOMAINS_KEY, payload)
                 # vision has read it once the honest frame after it is mapped (in order on the
                 # bus); the planner reads its key on a thread of its own
-                wait_until(honest_frame_mapped, 60, "an honest frame mapped after a hostile payload", period_s=0.1)
+                honest_frame(60, "an honest frame mapped after a hostile payload")
                 time.sleep(0.3)
                 for name, pid in pids.items():
                     rss_rise[name] = max(rss_rise[name], _rss_mb(pid) - rss0[name])
@@ -265,7 +266,8 @@ def test_hostile_8_mib_payloads_and_1000_invented_robots_against_the_running_sta
             bus.publish(camera_key(f"invented{i}"), _frame(ont, f"invented{i}", "e", 1))
             if i % 100 == 99:
                 assert _mapped_steps(stub, cfg.robot, "honest") >= step, f"the honest map evicted after {i + 1}"
-        wait_until(honest_frame_mapped, 300, "an honest frame mapped after the invented robots", period_s=0.5)
+        # 1,000 new maps of 103 MB each zero-filled: minutes when the machine is busy
+        honest_frame(600, "an honest frame mapped after the invented robots")
         kept_steps = _mapped_steps(stub, cfg.robot, "honest")
     after = _services(path)
     for name in SERVICE_NAMES:
