@@ -10,9 +10,9 @@ import time
 import numpy as np
 import pytest
 
-from htnlift.common.bus import Bus, BusUnavailable, camera_key
+from htnlift.common.bus import MAX_PUBLISHERS, Bus, BusUnavailable, camera_key
 from htnlift.common.config import ConfigError
-from htnlift.common.messages import CameraFrame
+from htnlift.common.messages import CameraFrame, EpisodeEvent
 
 from .helpers import PROJECT_ROOT, clean_env, spawn, stop, wait_serving, wait_until
 
@@ -109,3 +109,19 @@ def test_no_router_is_a_clear_error_within_the_connect_timeout(stack_config):
     cfg.bus.connect_timeout_s = float("nan")
     with pytest.raises(ConfigError, match="bus.connect_timeout_s must be between 0 and 3600"):
         Bus(cfg.bus)
+
+
+def test_a_session_keeps_a_bounded_number_of_publishers_and_the_recent_ones_still_deliver(stack_config, router):
+    """Vision publishes a snapshot on a key named by each robot it maps: 1,000 invented names
+    declared 1,000 publishers, kept for the process's life. Now the least recently used go."""
+    _, cfg = stack_config
+    got: list[str] = []
+    with Bus(cfg.bus) as bus, Bus(cfg.bus) as listener:
+        listener.subscribe("htnlift/*/map/snapshot", lambda msg, key: got.append(key))
+        time.sleep(0.5)  # the subscription reaches the router
+        for i in range(MAX_PUBLISHERS + 50):
+            bus.publish(f"htnlift/r{i}/map/snapshot", EpisodeEvent(f"r{i}", "e", "mapped"))
+        assert len(bus._publishers) == MAX_PUBLISHERS
+        bus.publish("htnlift/r0/map/snapshot", EpisodeEvent("r0", "e", "mapped"))  # its publisher was undeclared: declared again
+        wait_until(lambda: len(got) == MAX_PUBLISHERS + 51, 10, "every message delivered")
+    assert got[-1] == "htnlift/r0/map/snapshot" and len(set(got)) == MAX_PUBLISHERS + 50

@@ -17,6 +17,7 @@ import logging
 import math
 import os
 import socket
+from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -59,6 +60,7 @@ def episode_key(robot: str) -> str:
 
 
 DOMAINS_KEY = f"{ROOT}/fleet/learner/domains"
+MAX_PUBLISHERS = 256  # declared publishers a session keeps; the least recently used is undeclared
 SERVICE_TOKEN_PREFIX = f"{ROOT}/svc"
 
 
@@ -211,7 +213,7 @@ class Bus:
                 f"could not open the bus ({cfg.mode} mode, {where}) within {cfg.connect_timeout_s:g} s"
                 f" (bus.connect_timeout_s): {str(exc).split(' at ')[0]}"
             ) from None
-        self._publishers: dict[str, Any] = {}
+        self._publishers: OrderedDict[str, Any] = OrderedDict()  # least recently used first
         self._handles: list[Any] = []
 
     def publish(self, key: str, msg: Any, lossless: bool = True) -> None:
@@ -223,6 +225,11 @@ class Bus:
         if pub is None:
             congestion = zenoh.CongestionControl.BLOCK if lossless else zenoh.CongestionControl.DROP
             pub = self._publishers[key] = self.session.declare_publisher(key, congestion_control=congestion)
+            while len(self._publishers) > MAX_PUBLISHERS:  # keys named by peers (robots): bounded
+                _, old = self._publishers.popitem(last=False)
+                old.undeclare()
+        else:
+            self._publishers.move_to_end(key)
         pub.put(codec.encode(msg))
 
     def subscribe(self, key: str, callback: Callable[[Any, str], None], expect: type | None = None) -> Any:

@@ -195,6 +195,11 @@ class VisionConfig(ServiceConfig):
     # without fleet.robots, other robots' maps: at most this many, never protected, the first to
     # go (invented names cannot fill the table); with fleet.robots set, unlisted robots are refused
     max_unlisted_maps: int = 4
+    # the share of vision's time unlisted robots' frames may take, measured frame by frame (a new
+    # map costs 0.06-0.3 s), in bursts of at most 1 s: past it their frames are refused
+    # (unlisted_busy) at the cost of a decode, so a flood of invented names cannot slow vision until
+    # Zenoh's router gives up on its link, and the listed robots' frames with it
+    unlisted_time_share: float = 0.25
     # a map is made only by Vision.Begin (the controller's, at an episode's start; with tls only a
     # caller auth.reset, fleet.hosts or the robot's own certificate names), never by a bus frame:
     # frames of an episode nobody began are refused (not_begun). The close of spoofed and invented

@@ -144,6 +144,7 @@ def run_service(spec: ServiceSpec, config: Config) -> int:
             "metrics": f"{svc_cfg.host}:{metrics_port}",
             "bus_mode": config.bus.mode,
             "bus_connect": config.bus.connect,
+            "zid": str(bus.session.info.zid()),  # the name Zenoh's router logs give this session
         },
     )
     stopping.wait()

@@ -80,6 +80,25 @@ def clean_depth(depth: np.ndarray) -> np.ndarray:
 V = TypeVar("V")
 
 
+class TimeBudget:
+    """Seconds of work to spend: refilled at `share` of the clock's time, at most `burst_s` kept.
+    Work is spent after it is done (measured), so a budget can run a frame's cost into debt, and
+    what follows waits the longer. Not thread-safe: the caller holds its lock."""
+
+    def __init__(self, share: float, burst_s: float = 1.0, clock: Callable[[], float] = time.monotonic):
+        self.share, self.burst_s, self.clock = max(share, 0.0), burst_s, clock
+        self._left, self._at = burst_s, clock()
+
+    def available(self) -> bool:
+        now = self.clock()
+        self._left = min(self.burst_s, self._left + (now - self._at) * self.share)
+        self._at = now
+        return self._left > 0 and self.share > 0
+
+    def spend(self, seconds: float) -> None:
+        self._left -= seconds
+
+
 class MapTable(Generic[V]):
     """The vision service's maps, one per (robot, episode): at most `capacity`, each dropped
     after `idle_s` without use. Which map goes to make room, and which new one is refused:

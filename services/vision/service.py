@@ -22,7 +22,7 @@ from ..common.metrics import BUS_DROPPED
 from ..common.pb import vision_pb2, vision_pb2_grpc
 from ..common.rpc import registration
 from ..common.service import ServiceContext, ServiceSpec
-from .frames import NAME, FrameRejected, MapTable, check_frame, clean_depth
+from .frames import NAME, FrameRejected, MapTable, TimeBudget, check_frame, clean_depth
 from .mapping import CONFIRMED, SemanticMap
 
 SNAPSHOT_PERIOD_S = 1.0
@@ -57,6 +57,8 @@ class VisionServicer(vision_pb2_grpc.VisionServicer):
             listed=self.listed.__contains__,
             max_unlisted=0 if fleet else vc.max_unlisted_maps,
         )
+        # what unlisted robots' frames may cost (a flood of invented names otherwise takes all of it)
+        self.unlisted_time = TimeBudget(vc.unlisted_time_share)
         self.need_begin = vc.maps_need_begin
         # episodes whose map was reset: their frames still on the bus (published lossless, read
         # after the Reset's call) must not make the map again, where it would count as in use
@@ -82,37 +84,47 @@ class VisionServicer(vision_pb2_grpc.VisionServicer):
             self.ctx.log.warning("camera frame refused", extra={"key": clip(key), "error": clip(exc)})
             return
         k = (f.robot, f.episode_id)
+        unlisted = f.robot not in self.listed and self.maps.max_unlisted > 0
         with self._lock:
-            ep = self.maps.get(k)
-            if ep is None:
-                if k in self._ended:  # a late frame of a finished episode: expected, not logged
-                    BUS_DROPPED.labels("vision", "camera_frame", "episode_ended").inc()
-                    return
-                refused = "not_begun" if self.need_begin else self.maps.admit(k)
-                if refused:  # nothing in use was evicted for it
-                    self._refuse(refused, f.robot)
-                    return
-                ep = _Episode(SemanticMap(self.classes, (f.pose.x, f.pose.z)))
-                self.maps.put(k, ep)
-            m = ep.map
-            m.update(
-                clean_depth(f.depth),
-                f.instance_ids,
-                f.classes,
-                (f.pose.x, f.pose.y, f.pose.z, f.pose.rotation, f.pose.horizon),
-            )
-            now = time.monotonic()
-            due = now - ep.published_at >= SNAPSHOT_PERIOD_S
-            if due:
-                ep.published_at = now
-        if due:
-            self.ctx.bus.publish(
-                map_key(f.robot),
-                MapSnapshot(
-                    f.robot, f.episode_id, m.steps, m.spec.cell_m, m.origin[0], m.origin[1], m.channels, m.array()
-                ),
-                lossless=False,
-            )
+            if unlisted and not self.unlisted_time.available():
+                BUS_DROPPED.labels("vision", "camera_frame", "unlisted_busy").inc()
+                return
+            began = time.perf_counter()
+            try:
+                due = self._map_frame(f, k)
+            finally:
+                if unlisted:
+                    self.unlisted_time.spend(time.perf_counter() - began)
+        if due is not None:
+            self.ctx.bus.publish(map_key(f.robot), due, lossless=False)
+
+    def _map_frame(self, f: CameraFrame, k: tuple[str, str]) -> MapSnapshot | None:
+        """Map the frame (the caller holds the lock); its snapshot when one is due, else None."""
+        ep = self.maps.get(k)
+        if ep is None:
+            if k in self._ended:  # a late frame of a finished episode: expected, not logged
+                BUS_DROPPED.labels("vision", "camera_frame", "episode_ended").inc()
+                return None
+            refused = "not_begun" if self.need_begin else self.maps.admit(k)
+            if refused:  # nothing in use was evicted for it
+                self._refuse(refused, f.robot)
+                return None
+            ep = _Episode(SemanticMap(self.classes, (f.pose.x, f.pose.z)))
+            self.maps.put(k, ep)
+        m = ep.map
+        m.update(
+            clean_depth(f.depth),
+            f.instance_ids,
+            f.classes,
+            (f.pose.x, f.pose.y, f.pose.z, f.pose.rotation, f.pose.horizon),
+        )
+        now = time.monotonic()
+        if now - ep.published_at < SNAPSHOT_PERIOD_S:
+            return None
+        ep.published_at = now
+        return MapSnapshot(
+            f.robot, f.episode_id, m.steps, m.spec.cell_m, m.origin[0], m.origin[1], m.channels, m.array()
+        )
 
     def _map(self, key, context) -> SemanticMap:
         with self._lock:

@@ -57,7 +57,9 @@ def _one_pixel(ids: np.ndarray, value: int) -> np.ndarray:
 
 
 def test_hostile_frames_are_refused_and_maps_are_bounded(tmp_path, measured):
-    path, cfg = write_stack_config(tmp_path, vision={"max_maps": 4, "max_episodes_per_robot": 2, "map_idle_s": 600})
+    # unlisted_time_share 1: every map of these unlisted robots is made (the time budget has its own tests)
+    vision = {"max_maps": 4, "max_episodes_per_robot": 2, "map_idle_s": 600, "unlisted_time_share": 1.0}
+    path, cfg = write_stack_config(tmp_path, vision=vision)
     router = spawn(["router"], path, log=tmp_path / "router.log")
     proc = spawn(["serve", "vision"], path, log=tmp_path / "vision.log")
     try:

@@ -4,8 +4,9 @@ done-when says, each attack beside an honest robot's work:
 - hostile bus payloads of 8 MiB, one at a time, on every key a service subscribes to (a body of
   empty maps that would inflate 69 times, a schema string of 8 MiB, random bytes, a frame of the
   wrong shape): no service's RSS rises by more than 50 MB, no log by more than 64 kB;
-- frames from 1,000 invented robot names: the honest robot's map is never evicted and keeps
-  mapping;
+- frames from 1,000 invented robot names in a burst: the honest robot's map is never evicted and
+  every one of its frames is mapped (frames of unlisted robots take at most their share of
+  vision's time, the rest refused, so it keeps up and Zenoh never gives up on its link);
 - 64 stalled uploads held at every service at once (each one cancelled is replaced at once):
   every service's health answers SERVING within 1 s throughout; an honest episode through the
   controller (which calls the llm, vision and the planner, each flooded) ends as it does without
@@ -20,6 +21,7 @@ import subprocess
 import sys
 import threading
 import time
+import urllib.request
 from pathlib import Path
 
 import grpc
@@ -214,6 +216,12 @@ def _frame(ont, robot: str, episode: str, step: int) -> CameraFrame:
     return CameraFrame(robot, episode, step, AgentPose(0.0, 0.9, 0.0, 0.0, 30.0), depth, ids, {}, time.time())
 
 
+def _dropped(cfg) -> dict[str, float]:
+    text = urllib.request.urlopen(f"http://127.0.0.1:{cfg.vision.metrics_port}/metrics", timeout=5).read().decode()
+    pattern = r'htnlift_bus_dropped_total\{kind="camera_frame",reason="(\w+)",service="vision"\} (\S+)'
+    return {m.group(1): float(m.group(2)) for m in re.finditer(pattern, text)}
+
+
 def _mapped_steps(stub, robot: str, episode: str) -> int:
     key = vision_pb2.MapKey(robot=robot, episode_id=episode)
     try:
@@ -266,15 +274,16 @@ def test_hostile_8_mib_payloads_and_1000_invented_robots_against_the_running_sta
             bus.publish(camera_key(f"invented{i}"), _frame(ont, f"invented{i}", "e", 1))
             if i % 100 == 99:
                 assert _mapped_steps(stub, cfg.robot, "honest") >= step, f"the honest map evicted after {i + 1}"
-        # 1,000 new maps of 103 MB each zero-filled: minutes when the machine is busy
-        honest_frame(600, "an honest frame mapped after the invented robots")
+        honest_frame(120, "an honest frame mapped after the invented robots")
         kept_steps = _mapped_steps(stub, cfg.robot, "honest")
+        refused = _dropped(cfg).get("unlisted_busy", 0)
     after = _services(path)
     for name in SERVICE_NAMES:
         assert after[name]["pid"] == pids[name] and after[name]["restarts"] == 0, (name, after[name])
         assert rss_rise[name] < 50, f"{name}: RSS +{rss_rise[name]:.0f} MB after the hostile payloads"
         assert log_rise[name] < 64 * 1024, f"{name}: its log grew {log_rise[name]} bytes"
     assert kept_steps == step  # every honest frame mapped, none lost to an eviction
+    assert refused > invented / 2  # the burst took no more than its share of vision
     worst = max(rss_rise, key=rss_rise.get)
     measured(
         f"{len(payloads)} kinds of 8 MiB hostile payload, one at a time, 3 of each on the camera and domain keys, "
@@ -285,7 +294,8 @@ def test_hostile_8_mib_payloads_and_1000_invented_robots_against_the_running_sta
     )
     measured(
         f"{invented} invented robot names, one full frame each, beside an honest robot's episode",
-        f"the honest map never evicted; all {kept_steps} of its frames mapped",
+        f"the honest map never evicted; all {kept_steps} of its frames mapped; {refused:.0f} invented frames "
+        "refused past the unlisted robots' share of vision's time",
     )
 
 

@@ -28,7 +28,7 @@ from htnlift.common.messages import AgentPose, CameraFrame
 from htnlift.common.pb import vision_pb2, vision_pb2_grpc
 from htnlift.common.rpc import channel
 from htnlift.vision.client import RemoteMap
-from htnlift.vision.frames import MapTable
+from htnlift.vision.frames import MapTable, TimeBudget
 
 from ..alfred import ALFRED_ROOT, needs_alfred
 from ..helpers import spawn, stop, wait_serving, wait_until, write_stack_config
@@ -286,3 +286,22 @@ def test_begin_against_a_vision_without_it_is_no_failure(caplog):
         assert not [r for r in caplog.records if "not begun" in r.getMessage()]
     finally:
         srv.stop(0)
+
+
+def test_unlisted_robots_frames_take_at_most_their_share_of_visions_time():
+    """A new map costs vision 0.06-0.3 s; 1,000 invented names in a burst kept vision busy for
+    minutes, Zenoh's router gave up on its link (a lossless link blocked past wait_before_close),
+    and the listed robot's next frame was lost with it. Unlisted frames now spend a budget refilled
+    at vision.unlisted_time_share of the clock (bursts of 1 s): past it they are refused."""
+    now = [0.0]
+    budget = TimeBudget(0.25, burst_s=1.0, clock=lambda: now[0])
+    spent = mapped = 0
+    for _ in range(1000):  # 100 frames a second for 10 s, each costing 0.3 s when mapped
+        now[0] += 0.01
+        if budget.available():
+            budget.spend(0.3)
+            spent += 0.3
+            mapped += 1
+    assert spent <= 1.0 + 0.25 * 10 + 0.3  # the burst, the share of 10 s, one frame's debt
+    assert mapped >= 10  # and it is spent, not refused outright
+    assert not TimeBudget(0.0, clock=lambda: now[0]).available()  # a share of 0: unlisted robots refused
