@@ -122,6 +122,7 @@ def test_a_session_keeps_a_bounded_number_of_publishers_and_the_recent_ones_stil
         for i in range(MAX_PUBLISHERS + 50):
             bus.publish(f"htnlift/r{i}/map/snapshot", EpisodeEvent(f"r{i}", "e", "mapped"))
         assert len(bus._publishers) == MAX_PUBLISHERS
-        bus.publish("htnlift/r0/map/snapshot", EpisodeEvent("r0", "e", "mapped"))  # its publisher was undeclared: declared again
+        # r0's publisher was undeclared: it is declared again
+        bus.publish("htnlift/r0/map/snapshot", EpisodeEvent("r0", "e", "mapped"))
         wait_until(lambda: len(got) == MAX_PUBLISHERS + 51, 10, "every message delivered")
     assert got[-1] == "htnlift/r0/map/snapshot" and len(set(got)) == MAX_PUBLISHERS + 50
