@@ -20,6 +20,7 @@ import grpc
 from ..common.alfred.loader import AlfredFormatError, find_trajectories, load_trajectory
 from ..common.alfred.records import Annotation
 from ..common.bus import episode_key
+from ..common.logs import clip
 from ..common.messages import EpisodeEvent
 from ..common.paths import PathRefused, confine
 from ..common.pb import controller_pb2, controller_pb2_grpc
@@ -67,7 +68,17 @@ class ControllerServicer(controller_pb2_grpc.ControllerServicer):
                 )
             while self._kbs and len(self._kbs) >= max(cfg.controller.max_knowledge_bases, 1):
                 self._kbs.pop(next(iter(self._kbs)))  # freed before the new one is loaded
+            began = time.perf_counter()
             kb = load_split(Path(data_dir), cfg.alfred_path, cfg.cache_path)[1]
+            self.ctx.log.info(  # minutes for the train split: worth saying, and what a cache miss costs
+                "knowledge loaded",
+                extra={
+                    "data_dir": clip(data_dir),
+                    "trajectories": len(paths),
+                    "seconds": round(time.perf_counter() - began, 1),
+                    "kept": [clip(d) for d in self._kbs],
+                },
+            )
         self._kbs.pop(data_dir, None)
         self._kbs[data_dir] = kb  # the most recently used last
         return kb
