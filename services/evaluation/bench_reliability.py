@@ -41,10 +41,10 @@ NOT_COVERED = [
     "hundreds of episodes take most of an hour here.",
     "Sixteen concurrent maximum-size requests are measured against the planner only; the other services "
     "share the same admission control (common/rpc.py) but are not measured under it.",
-    "Findings 8 and 9 of issue 37 (plans deeper than Python's recursion, the plan's spelling) are measured "
-    "on the planner's conversion functions, not through PlanHDDL: no planner here returns so deep a plan "
-    "(PANDA's grounder runs out of memory on a walk of 600 nodes and takes over 60 s at 300; the in-process "
-    "planner bounds its depth).",
+    "Finding 9 of issue 37 (the plan spelled from every word of the text) is measured on the planner's "
+    "functions, not through PlanHDDL; finding 8 (plans deeper than Python's recursion) through the service with "
+    "a hostile engine, since no planner here returns so deep a plan (PANDA's grounder runs out of memory on a "
+    "walk of 600 nodes; the in-process planner bounds its depth).",
     "The OpenAI face and the authorisation policy are measured against single running services, not "
     "behind `htnlift up`; the soak with TLS and the policy on is `deploy/soak-tls.sh` (docs/soak.md).",
 ]
