@@ -42,7 +42,10 @@ def _dropped(cfg) -> dict[str, float]:
 
 @needs_alfred
 def test_spoofed_and_invented_robots_neither_evict_a_running_map_nor_refuse_the_next_episode(tmp_path, measured):
+    # unlisted_time_share 1: all ten invented robots are mapped however loaded the machine (the
+    # time budget has its own test; on a busy CI it refused the last of them here)
     vision = {"max_maps": 4, "max_episodes_per_robot": 2, "max_unlisted_maps": 2, "map_active_s": 60}
+    vision["unlisted_time_share"] = 1.0
     path, cfg = write_stack_config(tmp_path, vision=vision)  # fleet.robots unset, robot: robot0 (the defaults)
     router = spawn(["router"], path, log=tmp_path / "router.log")
     proc = spawn(["serve", "vision"], path, log=tmp_path / "vision.log")
