@@ -30,7 +30,32 @@ PROJECT_CACHE = load_config(None, env={}).cache_path
 _PORTS_HANDED_OUT: set[int] = set()
 # below Linux's ephemeral range (32768-60999): a port the kernel picks with bind(0) may be given
 # to an outgoing connection (a Zenoh client, a gRPC channel) before the server binds it
-_TEST_PORTS = range(20000, 32000)
+_ALL_TEST_PORTS = range(20000, 32000)
+
+
+def _worker_ports(ports: range) -> range:
+    """This pytest-xdist worker's share of the test ports (gw0, gw1, ...; all of them without
+    xdist): two workers each checking a port free and handing it out, before either service
+    binds it, once gave both the same port (planner: "Address already in use")."""
+    worker = os.environ.get("PYTEST_XDIST_WORKER", "")
+    count = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1") or 1)
+    if not worker.startswith("gw") or not worker[2:].isdigit() or count <= 1:
+        return ports
+    share = len(ports) // count
+    start = ports.start + int(worker[2:]) % count * share
+    return range(start, start + share)
+
+
+_TEST_PORTS = _worker_ports(_ALL_TEST_PORTS)
+
+
+def chain_plan(depth: int, action: str = "noop", task: str = "t{i}", method: str = "m{i}") -> str:
+    """A plan in the IPC 2020 format whose one action sits `depth` compound tasks deep: task and
+    method are formats of the level i (1 at the root)."""
+    lines = ["==>", f"0 {action}", "root 1"]
+    lines += [f"{i} {task.format(i=i)} -> {method.format(i=i)} {i + 1}" for i in range(1, depth)]
+    lines += [f"{depth} {task.format(i=depth)} -> {method.format(i=depth)} 0", "<=="]
+    return "\n".join(lines) + "\n"
 
 
 def free_port() -> int:

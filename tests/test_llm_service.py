@@ -181,3 +181,42 @@ def test_hostile_generate_and_http_requests_are_refused_and_the_service_keeps_se
     measured(
         "OpenAI API: Content-Length 10^12, -5, letters; a JSON array body", "413, 413, 400, 400 within 2 s; SERVING"
     )
+
+
+def test_a_generation_stops_at_its_callers_deadline_and_the_next_call_gets_the_model(llm, measured):
+    """Issue 37, finding 3 at its cause: decoding ran deaf to the caller's deadline, under the one
+    generation lock, so a call sent behind one its caller had given up on waited out the whole
+    generation. Now the deadline is checked before each step and during a long vocabulary scan,
+    and a call waits for the model no longer than its own deadline."""
+    import threading
+    import time
+
+    stub, cfg, *_ = llm
+    counting = llm_pb2.GenerateRequest(prompt="1, 2, 3, 4, 5, 6, 7, 8, 9, 10,", max_tokens=512)
+    first: list[grpc.StatusCode] = []
+
+    def long_call() -> None:
+        try:
+            stub.Generate(counting, timeout=1.0)
+            first.append(grpc.StatusCode.OK)
+        except grpc.RpcError as exc:
+            first.append(exc.code())
+
+    runner = threading.Thread(target=long_call)
+    runner.start()
+    time.sleep(0.3)  # the long call holds the model now
+    start = time.perf_counter()
+    short = stub.Generate(llm_pb2.GenerateRequest(prompt="The kitchen has a", max_tokens=1), timeout=30)
+    waited = time.perf_counter() - start
+    runner.join(30)
+    assert first == [grpc.StatusCode.DEADLINE_EXCEEDED] and short.completion_tokens == 1
+    # the long call's deadline was 0.7 s away: then one decoding step, and the short call's own step
+    assert waited < 3.0, f"the 1-token call waited {waited:.1f} s behind a call whose caller gave up"
+    with urllib.request.urlopen(f"http://127.0.0.1:{cfg.llm.metrics_port}/metrics", timeout=5) as resp:
+        metrics = resp.read().decode()
+    assert 'outcome="deadline"' in metrics
+    measured(
+        "a 512-token Generate with a 1 s deadline, a 1-token Generate sent 0.3 s after it",
+        f"the first stopped at its deadline (DEADLINE_EXCEEDED); the second answered in {waited:.1f} s "
+        "(78a2562: it waited out the whole generation)",
+    )

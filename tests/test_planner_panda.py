@@ -12,6 +12,8 @@ import pytest
 from htnlift.planner.backends import ERROR, PLAN, TIMEOUT, UNSOLVABLE
 from htnlift.planner.backends.panda import PandaBackend, find_panda, interpret_run, parse_ipc_plan
 
+from .helpers import chain_plan
+
 # the IPC 2020 HTN plan format, as pandaPIengine prints it (ids, actions, root, decompositions)
 IPC_PLAN = """Searching with ...
 Found a solution with cost 4
@@ -56,20 +58,12 @@ def test_interprets_runs():
     assert interpret_run(0, {}, "==>\n0 navigate\nroot x\n<==", 0.1).outcome == ERROR  # malformed plan
 
 
-def _chain_plan(depth: int) -> str:
-    """A plan whose one action sits `depth` compound tasks deep."""
-    lines = ["==>", "0 noop", f"root {1}"]
-    lines += [f"{i} t{i} -> m{i} {i + 1}" for i in range(1, depth)]
-    lines += [f"{depth} t{depth} -> m{depth} 0", "<=="]
-    return "\n".join(lines) + "\n"
-
-
 def test_a_plan_deeper_than_python_recursion_reads_and_converts_back(measured):
     """Issue 37, finding 8: the conversions recursed, so a plan 5,000 levels deep raised a
     RecursionError nothing caught (the client got UNKNOWN)."""
     from htnlift.planner.hddl import ipc_plan
 
-    actions, tree = parse_ipc_plan(_chain_plan(5000))
+    actions, tree = parse_ipc_plan(chain_plan(5000))
     assert actions == [("noop", ())] and len(tree) == 5002
     assert parse_ipc_plan(ipc_plan(actions, tree)) == (actions, tree)  # and back, through the verifier's format
     same_order = parse_ipc_plan(IPC_PLAN)

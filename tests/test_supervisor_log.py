@@ -40,14 +40,17 @@ def test_the_log_keeps_draining_when_rotation_fails_and_keeps_the_last_lines(tmp
         "for i in range(3000):\n"  # 300 KB, far past the 64 KiB a pipe holds, every rotation failing
         "    print('during', i, 'x' * 80, flush=True)\n"
         "os.replace = real\n"
-        "for i in range(100):\n"
+        # 1.8 KB after it, under the 4 KiB a file holds: whatever the pump's chunks, the file with
+        # the last failed-rotation line is rotated at most once more, so it is kept (with 100
+        # lines, 9 KB, it was rotated out of the 3 files kept whenever the chunks fell one way)
+        "for i in range(20):\n"
         "    print('after', i, 'y' * 80, flush=True)\n"
         "print('last words', file=sys.stderr, flush=True)\n"  # exits at once: no sleep for the pump
     )
     out = _run(code, log)
     assert out.returncode == 0, out.stderr[-2000:]
     texts = "".join(p.read_text() for p in log.parent.iterdir())
-    assert "during 2999" in texts and "after 99" in texts and "last words" in texts
+    assert "during 2999" in texts and "after 19" in texts and "last words" in texts
 
 
 def test_a_failed_write_drops_and_is_noted_and_a_final_traceback_reaches_the_log(tmp_path):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import collections
+import contextvars
 import heapq
 import logging
 import random
@@ -230,6 +231,31 @@ def _authorised(rule: Rule, request, context) -> bool:
     return False
 
 
+# The deadline (time.monotonic) of the call this thread serves, set by the admission interceptor
+# from the caller's: work deep inside a handler (a wait for the model, a decoding step) checks it,
+# so a call its caller gave up on stops instead of holding what the next call waits for. Unset
+# (None) in-process and for a caller that gave no deadline.
+_CALL_DEADLINE: contextvars.ContextVar[float | None] = contextvars.ContextVar("call_deadline", default=None)
+NO_DEADLINE_S = 1e8  # gRPC reports "no deadline" as about 3e9 seconds left on some versions
+
+
+class DeadlinePassed(Exception):
+    """The caller's deadline passed while its call was served: answered DEADLINE_EXCEEDED."""
+
+
+def time_left() -> float | None:
+    """Seconds until the served call's deadline, None when it has none."""
+    deadline = _CALL_DEADLINE.get()
+    return None if deadline is None else deadline - time.monotonic()
+
+
+def check_deadline(what: str) -> None:
+    """Raise DeadlinePassed when the served call's deadline has passed (what: where it was)."""
+    left = time_left()
+    if left is not None and left <= 0:
+        raise DeadlinePassed(f"the caller's deadline passed {what}")
+
+
 class AdmissionInterceptor(grpc.ServerInterceptor):
     """Every call's request read under a deadline (read_timeout_s after its headers; the call is
     cancelled if its message has not come), so a stalled upload holds its thread no longer; then,
@@ -341,7 +367,16 @@ class AdmissionInterceptor(grpc.ServerInterceptor):
                 if not admitted:
                     code = grpc.StatusCode.RESOURCE_EXHAUSTED
                     context.abort(code, f"busy: {limit} requests in flight")
-                return inner(request, context)
+                remaining = context.time_remaining()
+                deadline = None if remaining is None or remaining > NO_DEADLINE_S else time.monotonic() + remaining
+                served = _CALL_DEADLINE.set(deadline)
+                try:
+                    return inner(request, context)
+                except DeadlinePassed as exc:
+                    code = grpc.StatusCode.DEADLINE_EXCEEDED
+                    context.abort(code, str(exc))
+                finally:
+                    _CALL_DEADLINE.reset(served)
             except Exception as exc:
                 _scrub(context, exc, service, method)
                 code = context.code() or grpc.StatusCode.UNKNOWN

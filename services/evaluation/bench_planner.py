@@ -160,6 +160,28 @@ def _faithful(config, tmp: Path) -> tuple[Path, dict]:
     return store, summary
 
 
+def _scaling_section(rows: list[dict]) -> list[str]:
+    """The report's scaling table: search time as the domains and the problems grow."""
+    lines = [
+        "",
+        "## Scaling",
+        "",
+        "Search time over 14 valid_seen problems (2 per task type) as the domains grow by plausible distractor "
+        "recipes (copies whose last put goes to the wrong place, tried before the real ones) and the problems by "
+        "unrelated scene objects. Timeout 5 s; Aries only up to 10x recipes and no extra objects (beyond that its "
+        "searches run to the timeout).",
+        "",
+        "| backend | recipes | methods per domain | extra objects | objects | p50 | p99 | max | plans |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['backend']} | {r['recipes_x']}x | {r['methods']} | {r['extra_objects']} | {r['objects']} | "
+            f"{r['p50'] * 1000:.1f} ms | {r['p99'] * 1000:.1f} ms | {r['max'] * 1000:.0f} ms | {r['plans']}/{r['problems']} |"
+        )
+    return lines
+
+
 def bench_planner(config, domains: Path, out: Path) -> None:
     t0 = time.time()
     backends = ("inprocess", "aries", "panda") if find_panda(config.planner.panda_bin_dir) else ("inprocess", "aries")
@@ -229,23 +251,7 @@ def bench_planner(config, domains: Path, out: Path) -> None:
                 f"| {label} | {b} | {r['episodes']} | {r['success_rate']:.1%} | {s['p50'] * 1000:.1f} ms "
                 f"| {s['p99'] * 1000:.1f} ms | {s['max'] * 1000:.0f} ms | {r['timeouts']} | {r['overruns']} |"
             )
-    lines += [
-        "",
-        "## Scaling",
-        "",
-        "Search time over 14 valid_seen problems (2 per task type) as the domains grow by plausible distractor "
-        "recipes (copies whose last put goes to the wrong place, tried before the real ones) and the problems by "
-        "unrelated scene objects. Timeout 5 s; Aries only up to 10x recipes and no extra objects (beyond that its "
-        "searches run to the timeout).",
-        "",
-        "| backend | recipes | methods per domain | extra objects | objects | p50 | p99 | max | plans |",
-        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
-    ]
-    for r in rows:
-        lines.append(
-            f"| {r['backend']} | {r['recipes_x']}x | {r['methods']} | {r['extra_objects']} | {r['objects']} | "
-            f"{r['p50'] * 1000:.1f} ms | {r['p99'] * 1000:.1f} ms | {r['max'] * 1000:.0f} ms | {r['plans']}/{r['problems']} |"
-        )
+    lines += _scaling_section(rows)
     lines.append("")
     ip = reports["inprocess"]
     others = "; ".join(f"{b} {r['success_rate']:.1%}" for b, r in reports.items() if b != "inprocess")

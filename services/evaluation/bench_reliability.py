@@ -30,6 +30,7 @@ TESTS = [
     "tests/test_planner_panda.py::test_a_step_a_limit_ends_is_an_error_naming_the_limit",
     "tests/test_planner_panda.py::test_the_panda_script_sets_its_limits_and_temp_dir_first",
     "tests/test_llm_service.py::test_hostile_generate_and_http_requests_are_refused_and_the_service_keeps_serving",
+    "tests/test_llm_service.py::test_a_generation_stops_at_its_callers_deadline_and_the_next_call_gets_the_model",
     "tests/test_planner_service.py::test_new_domains_announced_on_the_bus_are_loaded_and_spoofed_ones_are_not",
     "tests/test_learner_pipeline.py::test_learner_service_learns_and_announces",
     "tests/test_supervisor.py",

@@ -92,13 +92,13 @@ def map_accuracy(config, data: Path) -> tuple[list[str], dict]:
 
 
 def bench_vision(config, out: Path, episodes: int = 20) -> dict:
+    t0 = time.time()  # the whole command: loading, frame updates and the map-accuracy runs
     root = config.alfred_path
     data = root / "json_2.1.0" / "valid_seen"
     ont = load_ontology(root)
     trajs, kb = load_split(data, root, config.cache_path)
     classes = sorted(ont.world_classes)
     times = []
-    t0 = time.time()
     for traj in trajs[:: max(1, len(trajs) // episodes)][:episodes]:
         w = World(traj, kb)
         r = Renderer(w)
@@ -118,6 +118,7 @@ def bench_vision(config, out: Path, episodes: int = 20) -> dict:
         "max_ms": float(ms.max()),
         "device": str(m.device),
     }
+    accuracy, maps = map_accuracy(config, data)
     lines = [
         "# Vision: semantic-map frame updates",
         "",
@@ -135,7 +136,6 @@ def bench_vision(config, out: Path, episodes: int = 20) -> dict:
         "Target: at most 30 ms at the median.",
         "",
     ]
-    accuracy, maps = map_accuracy(config, data)
     gt, noisy = maps["frontier, ground truth"], maps["frontier, noisy perception"]
     headline = Headline(
         "vision: semantic map after exploring",

@@ -423,6 +423,9 @@ class Decoded:
     finish_reason: str  # "stop" (constraint complete), "length" (budget hit, completion appended)
 
 
+INTERRUPT_EVERY = 2048  # tokens of a full-vocabulary scan between calls of decode's `interrupt`
+
+
 def decode(
     next_logits: Callable[[list[int]], np.ndarray],
     vocab: Sequence[str],
@@ -433,11 +436,14 @@ def decode(
     top_p: float = 1.0,
     rng: np.random.Generator | None = None,
     shortlist: int = 64,
+    interrupt: Callable[[], None] = lambda: None,
 ) -> Decoded:
     """Generate under `node`: at each step the model's logits over the vocabulary are ranked
     and the first tokens that keep the text in the language are kept (all of them are scanned
     when none of the shortlist fits). Greedy at temperature 0, otherwise nucleus sampling over
-    the allowed shortlist. `vocab[i]` is the text of token i ("" for special tokens)."""
+    the allowed shortlist. `vocab[i]` is the text of token i ("" for special tokens).
+    interrupt: called every INTERRUPT_EVERY tokens of a full scan (each checked against every
+    choice, the slow part); it raises to stop the decoding (the caller's deadline)."""
     rng = rng or np.random.default_rng(0)
     state = start(node)
     ids: list[int] = []
@@ -448,7 +454,9 @@ def decode(
         allowed: list[tuple[int, tuple | None]] = []
         order = np.argsort(-logits)
         for scan in (order[:shortlist], order[shortlist:]):
-            for tid in scan:
+            for k, tid in enumerate(scan):
+                if k and k % INTERRUPT_EVERY == 0:
+                    interrupt()
                 tid = int(tid)
                 if tid == eos_id:
                     if finished:

@@ -16,6 +16,7 @@ from ..common.alfred import load_ontology
 from ..common.config import MAX_CLASS_NAME_CHARS, Config
 from ..common.contracts import Instruction, InstructionError, ParseResult
 from ..common.pb import llm_pb2
+from ..common.rpc import DeadlinePassed
 from . import learned
 from .backends import BackendError, GenerateBackend, make_backend
 from .constrained import SchemaError
@@ -153,6 +154,9 @@ class LanguageEngine:
             outcome = "ok"
         except SchemaError:
             outcome = "bad_schema"
+            raise
+        except DeadlinePassed:
+            outcome = "deadline"
             raise
         finally:
             dt = time.perf_counter() - t0

@@ -5,7 +5,8 @@ that PANDA's verifier reads.
 
 - `inprocess` reads the files with unified-planning and searches in a child process of a
   fork server, killed at the deadline (pure Python cannot be interrupted from outside);
-- `aries` reads them with unified-planning and searches in its own killable server;
+- `aries`: unified-planning reads them in a killable child, and Aries searches in its own
+  killable server;
 - `panda` reads the text itself (so it takes HDDL that unified-planning refuses).
 
 What a backend cannot take (a partial-order network, a `forall` goal, a name that is both a
@@ -23,7 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ..common.config import HDDL_MAX_TEXT_BYTES
-from ..common.contracts import ERROR, PLAN, TIMEOUT, TreeNode
+from ..common.contracts import ERROR, TIMEOUT, TreeNode
 from .backends import SearchResult, workers
 from .backends.inprocess import total_order
 
@@ -165,47 +166,95 @@ def solve_inprocess(domain_text: str, problem_text: str, timeout_s: float, cance
         parent.close()
 
 
-def _read_child(domain_text: str, problem_text: str, conn) -> None:
+def _up_child(domain_text: str, problem_text: str, conn) -> None:
+    """The child's part for a backend that speaks unified-planning's protocol (aries): read the
+    texts, send the problem as a Problem message, then turn the backend's answer (a
+    PlanGenerationResult message) into the plan. Every message is a tuple, its kind first."""
     os.setpgid(0, 0)
     try:
-        read_up(domain_text, problem_text)
-        conn.send((PLAN, ""))
-    except Unsupported as exc:
-        conn.send((UNSUPPORTED, str(exc)))
+        try:
+            up = read_up(domain_text, problem_text)
+        except Unsupported as exc:
+            conn.send(("ended", UNSUPPORTED, str(exc)))
+            return
+        from unified_planning.grpc.proto_writer import ProtobufWriter
+
+        try:
+            problem = ProtobufWriter().convert(up).SerializeToString()
+        except Exception as exc:  # a construct the protocol cannot carry
+            conn.send(("ended", ERROR, f"cannot send the problem to the planner: {exc}"))
+            return
+        conn.send(("problem", problem))
+        from unified_planning.grpc.generated import unified_planning_pb2 as proto
+
+        from .backends.aries import plan_of
+
+        res = plan_of(proto.PlanGenerationResult.FromString(conn.recv_bytes()), up, 0.0)
+        conn.send(
+            ("plan", res.outcome, res.reason, res.actions, [(n.task, n.args, n.method, n.children) for n in res.tree])
+        )
+    except (EOFError, BrokenPipeError):  # the parent gave up (a deadline, a cancel)
+        pass
     except Exception as exc:  # a malformed input: an answer, not a dead child
-        conn.send((ERROR, f"reading the HDDL: {type(exc).__name__}: {exc}"))
-    conn.close()
+        conn.send(("ended", ERROR, f"reading the HDDL: {type(exc).__name__}: {exc}"))
+    finally:
+        conn.close()
 
 
-def read_within(domain_text: str, problem_text: str, timeout_s: float, cancelled=None) -> SearchResult | None:
-    """None when unified-planning reads the texts within timeout_s in a child of its own (killed
-    at the deadline, or as soon as the caller cancels); else the outcome that ends the request.
-    A backend that needs the problem in this process (aries) reads it here only after that:
-    its reading then takes no longer than the child's, where it once ran unkillable in the
-    gRPC thread (3,000 objects, timeout_s 0.5, a caller gone: 4.8 s, holding a search slot)."""
+def _reply(conn, proc, until: float, cancelled, start: float, late: str):
+    """The child's next message, or the SearchResult that ends the request: past `until` (late:
+    the reason), on the caller's cancel, or when the child died."""
+    while True:
+        if conn.poll(0.005):
+            try:
+                return conn.recv()
+            except EOFError:
+                return SearchResult(ERROR, "the HDDL reader died", seconds=time.perf_counter() - start)
+        if cancelled is not None and cancelled():
+            return SearchResult(ERROR, "cancelled by the caller", seconds=time.perf_counter() - start)
+        if time.perf_counter() > until:
+            return SearchResult(TIMEOUT, late, seconds=time.perf_counter() - start)
+        if not proc.is_alive() and not conn.poll(0):
+            return SearchResult(ERROR, "the HDDL reader died", seconds=time.perf_counter() - start)
+
+
+def solve_up_text(backend, domain_text: str, problem_text: str, timeout_s: float, cancelled=None) -> SearchResult:
+    """A backend that takes unified-planning's protocol (aries: `search(problem message, ...)`)
+    on a user's HDDL. The text is read, and the backend's answer turned into a plan, in a child
+    of the fork server killed at the deadline or as soon as the caller cancels; this process
+    only relays protocol messages. unified-planning once read the text in the gRPC thread,
+    unkillable (3,000 objects, timeout_s 0.5, a caller gone: 4.8 s, holding a search slot)."""
+    from unified_planning.grpc.generated import unified_planning_pb2 as proto
+
     start = time.perf_counter()
+    deadline = start + timeout_s
     ctx = workers.context()
-    parent, child = ctx.Pipe(duplex=False)
-    proc = ctx.Process(target=_read_child, args=(domain_text, problem_text, child), daemon=True)
+    parent, child = ctx.Pipe(duplex=True)
+    proc = ctx.Process(target=_up_child, args=(domain_text, problem_text, child), daemon=True)
     proc.start()
     child.close()
+    whole = f"reading the problem took the whole {timeout_s:.3g} s; reader killed"
     try:
-        while True:
-            if parent.poll(0.005):
-                try:
-                    outcome, reason = parent.recv()
-                except EOFError:
-                    return SearchResult(ERROR, "the HDDL reader died", seconds=time.perf_counter() - start)
-                return None if outcome == PLAN else SearchResult(outcome, reason, seconds=time.perf_counter() - start)
-            if cancelled is not None and cancelled():
-                return SearchResult(ERROR, "cancelled by the caller", seconds=time.perf_counter() - start)
-            if time.perf_counter() > start + timeout_s:
-                return SearchResult(
-                    TIMEOUT, f"reading the problem took the whole {timeout_s:.3g} s; reader killed",
-                    seconds=time.perf_counter() - start,
-                )  # fmt: skip
-            if not proc.is_alive() and not parent.poll(0):
-                return SearchResult(ERROR, "the HDDL reader died", seconds=time.perf_counter() - start)
+        msg = _reply(parent, proc, deadline, cancelled, start, whole)
+        if isinstance(msg, SearchResult):
+            return msg
+        if msg[0] == "ended":
+            return SearchResult(msg[1], msg[2], seconds=time.perf_counter() - start)
+        if time.perf_counter() >= deadline:
+            return SearchResult(TIMEOUT, whole, seconds=time.perf_counter() - start)
+        answer = backend.search(proto.Problem.FromString(msg[1]), timeout_s, cancelled, start)
+        if isinstance(answer, SearchResult):
+            return answer
+        parent.send_bytes(answer.SerializeToString())
+        late = f"reading the planner's answer ran past the {timeout_s:.3g} s deadline; reader killed"
+        msg = _reply(parent, proc, deadline + workers.GRACE_S, cancelled, start, late)
+        if isinstance(msg, SearchResult):
+            return msg
+        if msg[0] == "ended":
+            return SearchResult(msg[1], msg[2], seconds=time.perf_counter() - start)
+        _, outcome, reason, actions, tree = msg
+        nodes = [TreeNode(t, tuple(a), m, list(c)) for t, a, m, c in tree]
+        return SearchResult(outcome, reason, [(n, tuple(a)) for n, a in actions], nodes, time.perf_counter() - start)
     finally:
         if proc.is_alive():
             try:
@@ -225,16 +274,7 @@ def solve(backend, domain_text: str, problem_text: str, timeout_s: float, cancel
             return backend.solve_text(domain_text, problem_text, timeout_s, cancelled)
         if backend.name == "inprocess":
             return solve_inprocess(domain_text, problem_text, timeout_s, cancelled)
-        refused = read_within(domain_text, problem_text, timeout_s, cancelled)
-        if refused is not None:
-            return refused
-        up = read_up(domain_text, problem_text)
-        left = timeout_s - (time.perf_counter() - start)
-        if left <= 0:
-            return SearchResult(
-                TIMEOUT, f"reading the problem took the whole {timeout_s:.3g} s", seconds=time.perf_counter() - start
-            )
-        return backend.solve_up(up, left, cancelled)
+        return solve_up_text(backend, domain_text, problem_text, timeout_s, cancelled)
     except Unsupported as exc:
         return SearchResult(UNSUPPORTED, str(exc), seconds=time.perf_counter() - start)
 

@@ -85,18 +85,20 @@ class VisionServicer(vision_pb2_grpc.VisionServicer):
             return
         k = (f.robot, f.episode_id)
         unlisted = f.robot not in self.listed and self.maps.max_unlisted > 0
-        with self._lock:
-            if unlisted and not self.unlisted_time.available():
-                BUS_DROPPED.labels("vision", "camera_frame", "unlisted_busy").inc()
-                return
-            began = time.perf_counter()
-            try:
+        began: float | None = None
+        try:
+            with self._lock:
+                if unlisted and not self.unlisted_time.available():
+                    BUS_DROPPED.labels("vision", "camera_frame", "unlisted_busy").inc()
+                    return
+                began = time.perf_counter()
                 due = self._map_frame(f, k)
-            finally:
-                if unlisted:
+            if due is not None:  # outside the lock: encoding a snapshot takes tens of ms
+                self.ctx.bus.publish(map_key(f.robot), due, lossless=False)
+        finally:
+            if unlisted and began is not None:  # the frame's mapping and its snapshot's publish
+                with self._lock:
                     self.unlisted_time.spend(time.perf_counter() - began)
-        if due is not None:
-            self.ctx.bus.publish(map_key(f.robot), due, lossless=False)
 
     def _map_frame(self, f: CameraFrame, k: tuple[str, str]) -> MapSnapshot | None:
         """Map the frame (the caller holds the lock); its snapshot when one is due, else None."""

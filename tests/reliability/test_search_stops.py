@@ -220,26 +220,35 @@ def _hddl_problem(n: int) -> str:
 def test_a_user_hddl_text_is_read_in_a_child_killed_at_its_deadline(measured):
     """Issue 37, finding 4: with aries, unified-planning read the text in the planner's gRPC
     thread, outside any killable process (3,000 objects, timeout_s 0.5, a caller that had gone:
-    4.8 s). hddl.read_within reads it in a child first, killed at the deadline or on cancel."""
+    4.8 s). hddl.solve_up_text reads it, and turns Aries's answer into the plan, in a child
+    killed at the deadline or on cancel; the planner's process never reads the text."""
     import multiprocessing
 
-    from htnlift.planner.hddl import read_within
+    from htnlift.planner.backends import PLAN
+    from htnlift.planner.backends.aries import AriesBackend
+    from htnlift.planner.hddl import solve_up_text
 
-    assert read_within(HDDL_DOMAIN, _hddl_problem(3), 30.0) is None  # an honest text reads (and warms the fork server)
-    big = _hddl_problem(20_000)
-    before = {c.pid for c in multiprocessing.active_children()}
-    t = time.perf_counter()
-    out = read_within(HDDL_DOMAIN, big, 0.5)
-    took = time.perf_counter() - t
-    assert out is not None and out.outcome == "TIMEOUT" and "reader killed" in out.reason, out
-    assert took < 1.5, took
-    t = time.perf_counter()
-    gone = read_within(HDDL_DOMAIN, big, 30.0, cancelled=lambda: time.perf_counter() - t > 0.2)
-    assert gone is not None and gone.outcome == "ERROR" and "cancelled" in gone.reason
-    assert time.perf_counter() - t < 1.5
-    assert not {c.pid for c in multiprocessing.active_children() if c.is_alive()} - before
-    broken = read_within("(define (domain", _hddl_problem(3), 30.0)
-    assert broken is not None and broken.outcome == "UNSUPPORTED" and "reader" in broken.reason
+    aries = AriesBackend(slots=1)
+    try:
+        honest = solve_up_text(aries, HDDL_DOMAIN, _hddl_problem(3), 30.0)  # (and warms the fork server)
+        assert honest.outcome == PLAN and honest.actions == [("a", ("o0",))], honest
+        assert [(n.task, n.method) for n in honest.tree[1:]] == [("t", "m"), ("a", "")], honest.tree
+        big = _hddl_problem(20_000)
+        before = {c.pid for c in multiprocessing.active_children()}
+        t = time.perf_counter()
+        out = solve_up_text(aries, HDDL_DOMAIN, big, 0.5)
+        took = time.perf_counter() - t
+        assert out.outcome == "TIMEOUT" and "reader killed" in out.reason, out
+        assert took < 1.5, took
+        t = time.perf_counter()
+        gone = solve_up_text(aries, HDDL_DOMAIN, big, 30.0, cancelled=lambda: time.perf_counter() - t > 0.2)
+        assert gone.outcome == "ERROR" and "cancelled" in gone.reason
+        assert time.perf_counter() - t < 1.5
+        assert not {c.pid for c in multiprocessing.active_children() if c.is_alive()} - before
+        broken = solve_up_text(aries, "(define (domain", _hddl_problem(3), 30.0)
+        assert broken.outcome == "UNSUPPORTED" and "reader" in broken.reason, broken
+    finally:
+        aries.close()
     measured(
         "an HDDL problem of 20,000 objects read for aries, timeout_s 0.5; the same with a caller gone",
         f"TIMEOUT after {took:.2f} s, the reader killed; cancelled within 1.5 s",

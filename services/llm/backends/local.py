@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from ...common.pb import llm_pb2
+from ...common.rpc import DeadlinePassed, check_deadline, time_left
 from .. import constrained
 from . import BackendError, constraint_of, prompt_token_ids
 
@@ -110,11 +111,23 @@ class TransformersBackend:
         prompt = prompt_token_ids(self.tokenizer, req)
         max_tokens = int(req.max_tokens or 128)
         rng = np.random.default_rng(req.seed or 0)
+        # one generation at a time, so a call waits for the model no longer than its caller does,
+        # and stops at its caller's deadline (checked at every step and during a long scan)
+        left = time_left()
+        if not self._lock.acquire(timeout=-1 if left is None else max(left, 0.0)):
+            raise DeadlinePassed("waiting for the model (another generation holds it)")
+        try:
+            return self._generate(req, node, prompt, max_tokens, rng)
+        finally:
+            self._lock.release()
+
+    def _generate(self, req, node, prompt: list[int], max_tokens: int, rng) -> llm_pb2.GenerateResponse:
         torch = self._torch
-        with self._lock, torch.inference_mode():
+        with torch.inference_mode():
             cache = {"past": None, "fed": 0}
 
             def next_logits(generated: list[int]) -> np.ndarray:
+                check_deadline(f"after {len(generated)} tokens")
                 seq = prompt + generated
                 new = seq[cache["fed"] :]
                 out = self.model(torch.tensor([new]), use_cache=True, **{self._cache_arg: cache["past"]})
@@ -131,6 +144,7 @@ class TransformersBackend:
                     temperature=req.temperature,
                     top_p=req.top_p or 1.0,
                     rng=rng,
+                    interrupt=lambda: check_deadline("while scanning the vocabulary"),
                 )
                 text, n, reason = d.text, len(d.token_ids), d.finish_reason
             else:

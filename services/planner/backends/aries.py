@@ -149,14 +149,26 @@ class AriesBackend:
     def solve_up(self, up_problem, timeout_s: float, cancelled=None, start: float | None = None) -> SearchResult:
         """Any unified-planning hierarchical problem; the deadline is start + timeout_s (start:
         when the caller's clock started, default now)."""
+        start = time.perf_counter() if start is None else start
+        try:
+            problem = self._writer.convert(up_problem)
+        except Exception as exc:  # a construct the protocol cannot carry
+            return SearchResult(ERROR, f"cannot send the problem to Aries: {exc}", seconds=time.perf_counter() - start)
+        answer = self.search(problem, timeout_s, cancelled, start)
+        if isinstance(answer, SearchResult):
+            return answer
+        return plan_of(answer, up_problem, time.perf_counter() - start, self._reader)
+
+    def search(self, problem, timeout_s: float, cancelled=None, start: float | None = None):
+        """Aries's answer (a PlanGenerationResult message) to a problem in unified-planning's
+        protocol (a Problem message), or the SearchResult that ends the search (a timeout, a
+        cancel, a failed server). Needs no unified-planning problem object: the HDDL of a user
+        is read, and Aries's answer turned into a plan, in a killable child (hddl.solve)."""
         from unified_planning.grpc.generated import unified_planning_pb2 as proto
 
         start = time.perf_counter() if start is None else start
         timeout_s = max(timeout_s, 0.001)
-        try:
-            request = proto.PlanRequest(problem=self._writer.convert(up_problem), engine_options={"optimal": "false"})
-        except Exception as exc:  # a construct the protocol cannot carry
-            return SearchResult(ERROR, f"cannot send the problem to Aries: {exc}", seconds=time.perf_counter() - start)
+        request = proto.PlanRequest(problem=problem, engine_options={"optimal": "false"})
         server = self._take()
         call = server.stub.planOneShot.future(request, timeout=max(timeout_s - (time.perf_counter() - start), 0.001))
         deadline = start + timeout_s
@@ -186,19 +198,7 @@ class AriesBackend:
                 ERROR, f"Aries failed: {exc.code().name} {exc.details()}", seconds=time.perf_counter() - start
             )
         self._idle.put(server)
-        seconds = time.perf_counter() - start
-        try:
-            result = self._reader.convert(response, up_problem)
-        except Exception as exc:
-            return SearchResult(ERROR, f"cannot read Aries's answer: {exc}", seconds=seconds)
-        outcome = _STATUS.get(result.status.name, ERROR)
-        if outcome != PLAN:
-            logs = " ".join(m.message for m in getattr(result, "log_messages", None) or [])[:300]
-            return SearchResult(
-                outcome, f"Aries: {result.status.name.lower()}{'; ' + logs if logs else ''}", seconds=seconds
-            )
-        actions = [(a.action.name, tuple(str(x) for x in a.actual_parameters)) for a in result.plan.action_plan.actions]
-        return SearchResult(PLAN, "", actions, decomposition_tree(up_problem, result.plan), seconds)
+        return response
 
     def close(self) -> None:
         with self._lock:
@@ -207,6 +207,27 @@ class AriesBackend:
             self._all.clear()
         for s in servers:
             s.kill()
+
+
+def plan_of(response, up_problem, seconds: float, reader=None) -> SearchResult:
+    """Aries's answer to up_problem as a SearchResult: its actions and decomposition tree."""
+    if reader is None:
+        import unified_planning.engines  # noqa: F401  (proto_reader needs it imported first)
+        from unified_planning.grpc.proto_reader import ProtobufReader
+
+        reader = ProtobufReader()
+    try:
+        result = reader.convert(response, up_problem)
+    except Exception as exc:
+        return SearchResult(ERROR, f"cannot read Aries's answer: {exc}", seconds=seconds)
+    outcome = _STATUS.get(result.status.name, ERROR)
+    if outcome != PLAN:
+        logs = " ".join(m.message for m in getattr(result, "log_messages", None) or [])[:300]
+        return SearchResult(
+            outcome, f"Aries: {result.status.name.lower()}{'; ' + logs if logs else ''}", seconds=seconds
+        )
+    actions = [(a.action.name, tuple(str(x) for x in a.actual_parameters)) for a in result.plan.action_plan.actions]
+    return SearchResult(PLAN, "", actions, decomposition_tree(up_problem, result.plan), seconds)
 
 
 def decomposition_tree(problem, plan) -> list[TreeNode]:

@@ -39,8 +39,18 @@ def context():
     with _CONTEXT_LOCK:
         if _CONTEXT is None:
             ctx = multiprocessing.get_context("forkserver")
+            # unified-planning's protocol writer takes about 3 s to import: a user's HDDL for
+            # Aries is read and converted in a child (hddl.solve_up_text), which must not pay it
             ctx.set_forkserver_preload(
-                ["htnlift.planner.hddl", "htnlift.planner.backends.search", "unified_planning.io"]
+                [
+                    "htnlift.planner.hddl",
+                    "htnlift.planner.backends.search",
+                    "htnlift.planner.backends.aries",
+                    "unified_planning.io",
+                    "unified_planning.engines",
+                    "unified_planning.grpc.proto_writer",
+                    "unified_planning.grpc.proto_reader",
+                ]
             )
             _CONTEXT = ctx
         return _CONTEXT
