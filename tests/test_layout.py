@@ -149,3 +149,32 @@ def test_the_rule_catches_an_upward_import(tmp_path):
 def test_each_package_says_what_it_is_and_may_import(package):
     doc = ast.get_docstring(ast.parse((SOURCE / package / "__init__.py").read_text())) or ""
     assert doc and "import" in doc, f"services/{package}/__init__.py needs a docstring naming what it may import"
+
+
+MAX_FUNCTION_LINES = 100  # issue 39: a function a reader can hold at once
+MAX_CLI_LINES = 150  # cli.py dispatches; each package's commands.py adds its own subcommands
+
+
+def long_functions(root: Path, limit: int) -> list[str]:
+    """Every function (methods and nested ones too) under root longer than limit lines."""
+    found = []
+    for path in sorted(root.rglob("*.py")):
+        if "pb" in path.relative_to(root).parts:  # generated protobuf stubs
+            continue
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                length = node.end_lineno - node.lineno + 1
+                if length > limit:
+                    found.append(f"{path.relative_to(root)}:{node.lineno} {node.name} ({length} lines)")
+    return found
+
+
+def test_no_function_is_longer_than_a_screenful_and_the_cli_only_dispatches():
+    assert long_functions(SOURCE, MAX_FUNCTION_LINES) == []
+    assert len((SOURCE / "cli.py").read_text().splitlines()) <= MAX_CLI_LINES
+
+
+def test_the_length_rule_catches_a_long_function(tmp_path):
+    (tmp_path / "long.py").write_text("def f():\n" + "    x = 1\n" * MAX_FUNCTION_LINES)
+    (tmp_path / "short.py").write_text("def g():\n    return 1\n")
+    assert long_functions(tmp_path, MAX_FUNCTION_LINES) == [f"long.py:1 f ({MAX_FUNCTION_LINES + 1} lines)"]
