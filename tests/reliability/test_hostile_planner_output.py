@@ -23,13 +23,15 @@ from htnlift.common.rpc import health_status
 
 from ..helpers import chain_plan, spawn, stop, wait_serving, write_stack_config
 
-DOMAIN = """(define (domain tiny) (:requirements :hierarchy :typing)
- (:types thing) (:predicates (done ?t - thing))
- (:task solve :parameters (?t - thing))
- (:method m :parameters (?t - thing) :task (solve ?t) :ordered-subtasks (and (t1 (noop ?t))))
- (:action noop :parameters (?t - thing) :effect (done ?t)))"""
-PROBLEM = """(define (problem p) (:domain tiny) (:objects a - thing)
- (:htn :parameters () :ordered-subtasks (and (t0 (solve a)))) (:init))"""
+# a tiny domain as a user might write it, in mixed case: the engines here print their plans
+# lowercased (as unified-planning reads names), and the planner gives them back as written
+DOMAIN = """(define (domain Tiny) (:requirements :hierarchy :typing)
+ (:types Thing) (:predicates (Done ?t - Thing))
+ (:task Solve :parameters (?t - Thing))
+ (:method M :parameters (?t - Thing) :task (Solve ?t) :ordered-subtasks (and (t1 (Noop ?t))))
+ (:action Noop :parameters (?t - Thing) :effect (Done ?t)))"""
+PROBLEM = """(define (problem P) (:domain Tiny) (:objects A - Thing)
+ (:htn :parameters () :ordered-subtasks (and (t0 (Solve A)))) (:init))"""
 
 
 CYCLE = "==>\n0 noop a\nroot 1\n1 solve a -> m 2\n2 solve a -> m 1\n<==\n"
@@ -77,7 +79,7 @@ def test_a_hostile_planner_childs_plan_is_an_answer_not_unknown(plan, what, tmp_
         resp = stub.PlanHDDL(req, timeout=60)  # an RpcError (UNKNOWN on 78a2562) fails the test here
         if what == "deep":
             assert resp.outcome == planner_pb2.PLAN, resp.reason
-            assert resp.actions == 1 and resp.plan.count(" -> m ") == 5000
+            assert resp.actions == 1 and resp.plan.count(" -> M ") == 5000
             result = f"PLAN: 1 action under 5,000 compound tasks, written back in the IPC format ({len(resp.plan)} B)"
         else:
             assert resp.outcome == planner_pb2.ERROR and "twice" in resp.reason, resp
@@ -93,15 +95,6 @@ def _peak_rss_mb(pid: int) -> float:
     return int(re.search(r"VmHWM:\s+(\d+) kB", Path(f"/proc/{pid}/status").read_text()).group(1)) / 1024
 
 
-# the tiny domain as a user might write it, in mixed case: the engine prints the plan lowercased
-# (as unified-planning reads it), the planner gives it back as written
-CASED_DOMAIN = """(define (domain Tiny) (:requirements :hierarchy :typing)
- (:types Thing) (:predicates (Done ?t - Thing))
- (:task Solve :parameters (?t - Thing))
- (:method M :parameters (?t - Thing) :task (Solve ?t) :ordered-subtasks (and (t1 (Noop ?t))))
- (:action Noop :parameters (?t - Thing) :effect (Done ?t)))"""
-CASED_PROBLEM = """(define (problem P) (:domain Tiny) (:objects A - Thing)
- (:htn :parameters () :ordered-subtasks (and (t0 (Solve A)))) (:init))"""
 SHORT_PLAN = "==>\n0 noop a\nroot 1\n1 solve a -> m 0\n<==\n"
 # distinct names the plan never uses, in a comment: about 12 MB, under the 16 MiB a text may have
 UNUSED_NAMES = 800_000
@@ -112,14 +105,14 @@ def test_a_short_plan_costs_the_planner_its_own_size_not_the_users_text(tmp_path
     planner's peak RSS is reset before the call (clear_refs 5) and read after it; what a request
     of this size must cost (its bytes as received, as a string, as written for PANDA's parser:
     a few copies of the text) is allowed, a table of its every word (23 x) is not."""
-    domain = CASED_DOMAIN + "\n; " + " ".join(f"Object_{i}" for i in range(UNUSED_NAMES))
+    domain = DOMAIN + "\n; " + " ".join(f"Object_{i}" for i in range(UNUSED_NAMES))
     mb = len(domain) / 2**20
     with _planner_with_engine(tmp_path, SHORT_PLAN) as (proc, cfg, stub):
         warm = planner_pb2.PlanHDDLRequest(domain=DOMAIN, problem=PROBLEM, backend="panda", timeout_s=30)
         assert stub.PlanHDDL(warm, timeout=60).outcome == planner_pb2.PLAN  # what any call first loads
         Path(f"/proc/{proc.pid}/clear_refs").write_text("5")  # the peak from here on
         before = _peak_rss_mb(proc.pid)
-        req = planner_pb2.PlanHDDLRequest(domain=domain, problem=CASED_PROBLEM, backend="panda", timeout_s=30)
+        req = planner_pb2.PlanHDDLRequest(domain=domain, problem=PROBLEM, backend="panda", timeout_s=30)
         resp = stub.PlanHDDL(req, timeout=60)
         grown = _peak_rss_mb(proc.pid) - before
         assert resp.outcome == planner_pb2.PLAN, resp.reason
