@@ -38,7 +38,7 @@ def test_encode_refuses_what_receivers_would_drop(msg, said):
 @needs_alfred
 def test_the_largest_map_of_the_real_ontology_encodes_within_the_payload_limit():
     from htnlift.common.alfred import load_ontology
-    from htnlift.vision.mapping import MapSpec
+    from htnlift.vision.spec import MapSpec
 
     channels = len(load_ontology(ALFRED_ROOT).world_classes) + 2  # every class, obstacle, explored
     size = MapSpec().size

@@ -16,7 +16,8 @@ from htnlift.common.messages import AgentPose, CameraFrame
 from htnlift.common.pb import vision_pb2, vision_pb2_grpc
 from htnlift.common.rpc import channel
 from htnlift.sim.render import Renderer
-from htnlift.vision.mapping import MapSpec, SemanticMap
+from htnlift.vision.mapping import SemanticMap
+from htnlift.vision.spec import MapSpec
 
 from .alfred import ALFRED_ROOT, first_of, needs_alfred, valid_seen, world_of
 from .helpers import publish_until_mapped, spawn, stop, wait_serving, write_stack_config

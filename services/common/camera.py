@@ -60,3 +60,25 @@ def project(points_cam: np.ndarray, intr: Intrinsics) -> np.ndarray:
 def depth_to_points(depth: np.ndarray, eye: np.ndarray, axes: np.ndarray, intr: Intrinsics) -> np.ndarray:
     """Back-project a z-depth image to (H, W, 3) world points."""
     return eye + (intr.rays * depth[..., None]) @ axes
+
+
+# A frame on the bus (CameraFrame, schema 2): depth as uint16 in DEPTH_WIRE_UNIT_M, instance ids
+# as uint16 when they fit. Mapping reads depth only between MIN_DEPTH_M and vision's 5 m range, so
+# what the unit rounds away is below the map's 5 cm cells (docs/robot.md: the maps, bit for bit).
+DEPTH_WIRE_UNIT_M = 0.001  # a depth camera's own unit (millimetres)
+DEPTH_WIRE_MAX = np.iinfo(np.uint16).max  # 65.535 m: farther saturates, far beyond mapping's range
+
+
+def depth_to_wire(depth_m: np.ndarray) -> np.ndarray:
+    """z-depth in metres as uint16 DEPTH_WIRE_UNIT_M; no return (NaN, inf, <= 0) as 0."""
+    d = np.asarray(depth_m, dtype=np.float64)
+    units = np.rint(np.where(np.isfinite(d) & (d > 0), d, 0.0) / DEPTH_WIRE_UNIT_M)
+    return np.minimum(units, DEPTH_WIRE_MAX).astype(np.uint16)
+
+
+def ids_to_wire(instance_ids: np.ndarray) -> np.ndarray:
+    """Instance ids as uint16 when all fit (ALFRED's scenes have a few hundred), else int32."""
+    ids = np.asarray(instance_ids)
+    if ids.size == 0 or (int(ids.min()) >= 0 and int(ids.max()) <= np.iinfo(np.uint16).max):
+        return ids.astype(np.uint16)
+    return ids.astype(np.int32)

@@ -3,6 +3,9 @@
 Every payload is an envelope `{"schema": SCHEMA_VERSION, "type": <registered name>, "body": ...}`
 so a receiver can refuse what it cannot read. numpy arrays travel as a msgpack extension
 (dtype, shape, raw bytes): camera frames and maps cross the bus without copies into lists.
+Schema 2 adds a second extension, the same array zstd-compressed (docs/robot.md measured the
+choice): a receiver checks the compressed frame's declared size against the array's shape and
+dtype before it decompresses anything, and decompresses no further than that size.
 """
 
 from __future__ import annotations
@@ -15,11 +18,18 @@ from typing import Any, TypeVar
 
 import msgpack
 import numpy as np
+import zstandard
 
 from .logs import clip
 
-SCHEMA_VERSION = 1
-_NDARRAY_EXT = 1
+SCHEMA_VERSION = 2  # what this build writes
+SCHEMA_VERSIONS_READ = (1, 2)  # a robot of the previous release still reaches this stack
+_NDARRAY_EXT = 1  # [dtype, shape, raw bytes]
+_ZSTD_NDARRAY_EXT = 2  # [dtype, shape, one zstd frame of the raw bytes] (schema 2)
+# zstd level 1: on camera frames of train episodes it came within 3% of level 3's size at half
+# its time, and 40% smaller than lz4 (docs/robot.md, `htnlift bench robot`)
+ZSTD_LEVEL = 1
+COMPRESS_MIN_BYTES = 1024  # smaller arrays (a pose, a class list) gain nothing worth the call
 # The largest array a message carries: a full map snapshot, (C+2) channels of 320 x 320 cells
 # (12.2 MB for ALFRED's 117 classes; room for 160 channels); a camera frame's are 0.36 MB each.
 MAX_ARRAY_BYTES = 16 * 1024 * 1024
@@ -86,7 +96,7 @@ def _budget(cls: type | None, _registered: int) -> int:
     return min(MAX_OBJECTS, 8 + max((_objects(t) for t in types_), default=0))
 
 
-def _default(obj: Any) -> Any:
+def _default(obj: Any, compress: bool = True) -> Any:
     """A numpy value on the wire; an array only as decode accepts one (its size, dims and dtype)."""
     if isinstance(obj, np.ndarray):
         arr = obj  # tobytes() writes C order whatever the layout (ascontiguousarray made a 0-d array 1-d)
@@ -98,14 +108,48 @@ def _default(obj: Any) -> Any:
                 f"an array of shape {arr.shape} ({arr.nbytes} bytes) cannot be sent: receivers take at most "
                 f"{MAX_ARRAY_DIMS} dimensions and {MAX_ARRAY_BYTES} bytes"
             )
-        return msgpack.ExtType(_NDARRAY_EXT, msgpack.packb([dt.str, list(arr.shape), arr.tobytes()]))
+        raw = arr.tobytes()
+        if compress and len(raw) >= COMPRESS_MIN_BYTES:
+            packed = _compressor().compress(raw)
+            if len(packed) < len(raw):
+                return msgpack.ExtType(_ZSTD_NDARRAY_EXT, msgpack.packb([dt.str, list(arr.shape), packed]))
+        return msgpack.ExtType(_NDARRAY_EXT, msgpack.packb([dt.str, list(arr.shape), raw]))
     if isinstance(obj, np.generic):
         return obj.item()
     raise TypeError(f"cannot encode {type(obj).__name__}")
 
 
+@functools.cache
+def _compressor() -> zstandard.ZstdCompressor:
+    return zstandard.ZstdCompressor(level=ZSTD_LEVEL)  # writes the content size, which decode requires
+
+
+def _decompressor() -> zstandard.ZstdDecompressor:
+    # one per call: a ZstdDecompressor is not safe to share between threads. Its window, the
+    # memory a frame may ask for, is bounded by the largest array.
+    return zstandard.ZstdDecompressor(max_window_size=MAX_ARRAY_BYTES)
+
+
+def _unzstd(packed: bytes, size: int) -> bytes:
+    """The one zstd frame in packed, which must declare exactly `size` bytes of content."""
+    try:
+        declared = zstandard.frame_content_size(packed)
+    except zstandard.ZstdError:
+        raise CodecError("a compressed array is not a zstd frame") from None
+    if declared != size:  # -1: a frame that does not say its size, refused before it is read
+        raise CodecError(f"a compressed array declares {declared} bytes, its shape and dtype make {size}")
+    reader = _decompressor().decompressobj()
+    try:
+        raw = reader.decompress(packed)  # libzstd stops at the declared size: no more is written
+    except zstandard.ZstdError as exc:
+        raise CodecError(f"a compressed array is corrupt: {clip(exc, 80)}") from None
+    if len(raw) != size or not reader.eof or reader.unused_data:
+        raise CodecError("a compressed array is not exactly one whole zstd frame")
+    return raw
+
+
 def _ext_hook(code: int, data: bytes) -> Any:
-    if code != _NDARRAY_EXT:
+    if code not in (_NDARRAY_EXT, _ZSTD_NDARRAY_EXT):
         raise CodecError(f"unknown extension type {code}")
     if len(data) > MAX_ARRAY_BYTES + 256:
         raise CodecError(f"an array of more than {MAX_ARRAY_BYTES} bytes")
@@ -140,7 +184,12 @@ def _ext_hook(code: int, data: bytes) -> Any:
         or not all(isinstance(n, int) and not isinstance(n, bool) and 0 <= n <= MAX_PAYLOAD_BYTES for n in shape)
     ):
         raise CodecError(f"array shape {str(shape)[:60]} is not allowed")
-    if int(np.prod(shape, dtype=np.int64)) * dt.itemsize != len(raw):  # checked before anything is sized by it
+    size = int(np.prod(shape, dtype=np.int64)) * dt.itemsize
+    if size > MAX_ARRAY_BYTES:
+        raise CodecError(f"an array of shape {shape} and dtype {dtype} is more than {MAX_ARRAY_BYTES} bytes")
+    if code == _ZSTD_NDARRAY_EXT:
+        raw = _unzstd(raw, size)
+    elif size != len(raw):  # checked before anything is sized by it
         raise CodecError(f"array of shape {shape} and dtype {dtype} does not match its {len(raw)} bytes")
     return np.frombuffer(raw, dtype=dt).reshape(shape)
 
@@ -284,12 +333,16 @@ def _from_wire(value: Any, typ: Any, where: str) -> Any:
     raise CodecError(f"{where}: no decoder for {typ}")  # a message type this codec cannot check
 
 
-def encode(msg: Any) -> bytes:
+def encode(msg: Any, schema: int = SCHEMA_VERSION) -> bytes:
+    """msg as a payload of `schema` (1: arrays raw, as the previous release wrote and reads)."""
     name = type(msg).__name__
     if _REGISTRY.get(name) is not type(msg):
         raise CodecError(f"{name} is not a registered bus message")
-    envelope = {"schema": SCHEMA_VERSION, "type": name, "body": _to_wire(msg)}
-    payload = msgpack.packb(envelope, default=_default, use_bin_type=True)
+    if schema not in SCHEMA_VERSIONS_READ:
+        raise CodecError(f"schema {schema} cannot be written (this build writes {SCHEMA_VERSIONS_READ})")
+    envelope = {"schema": schema, "type": name, "body": _to_wire(msg)}
+    default = _default if schema >= 2 else functools.partial(_default, compress=False)
+    payload = msgpack.packb(envelope, default=default, use_bin_type=True)
     # what every receiver's decode would refuse is refused here, where the sender learns of it
     # (a lossless publisher would otherwise send it, and every receiver drop it silently)
     if len(payload) > MAX_PAYLOAD_BYTES:
@@ -336,8 +389,11 @@ def decode(payload: bytes, expect: type[T] | None = None) -> T:
     if not isinstance(envelope["type"], str):
         raise CodecError("payload is not an htnlift envelope")
     schema = envelope["schema"]
-    if type(schema) is not int or schema != SCHEMA_VERSION:  # exactly 1: not true, not 1.0
-        raise CodecError(f"schema version {clip(repr(schema), 40)} not supported (this build reads {SCHEMA_VERSION})")
+    if type(schema) is not int or schema not in SCHEMA_VERSIONS_READ:  # an int: not true, not 1.0
+        raise CodecError(
+            f"schema version {clip(repr(schema), 40)} not supported (this build reads "
+            f"{', '.join(map(str, SCHEMA_VERSIONS_READ))})"
+        )
     cls = _REGISTRY.get(envelope["type"])
     if cls is None:
         raise CodecError(f"unknown message type {clip(repr(envelope['type']), 60)}")

@@ -28,10 +28,11 @@ class CameraFrame:
     episode_id: str
     step: int
     pose: AgentPose
-    depth: np.ndarray  # float32 (H, W), metres
-    instance_ids: np.ndarray  # int32 (H, W), 0 = nothing
+    depth: np.ndarray  # (H, W): float metres, or uint16 in depth_unit_m (camera.depth_to_wire)
+    instance_ids: np.ndarray  # (H, W) integers, 0 = nothing (camera.ids_to_wire)
     classes: dict[int, str]  # instance id -> ALFRED class
     stamp: float = 0.0
+    depth_unit_m: float = 1.0  # metres per unit of an integer depth; 1.0 with float depth
 
 
 @bus_message

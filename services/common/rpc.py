@@ -674,6 +674,18 @@ def registration(pb2, pb2_grpc, service: str, servicer: object | None = None) ->
 RETRY_FIRST_S, RETRY_MAX_S = 0.1, 2.0  # backoff between tries: doubling, jittered, capped
 
 
+def _given_up(error: ServiceError, timeout_s: float, retry_s: float) -> ServiceError:
+    """The error an episode reports, saying how long it waited: gRPC's own words for a call
+    that ran out its time ("Deadline Exceeded") name no time, and a cut link gives nothing else."""
+    if error.code == "DEADLINE_EXCEEDED":
+        return ServiceError(error.service, error.code, f"no answer within the call's {timeout_s:g} s")
+    if error.transient and retry_s > 0:
+        return ServiceError(
+            error.service, error.code, f"{error.details} (still failing after {retry_s:g} s of retries)"
+        )
+    return error
+
+
 def call(
     service: str,
     method: Callable,
@@ -699,6 +711,6 @@ def call(
             error = ServiceError(service, exc.code().name, exc.details() or "")
             left = give_up - time.monotonic()
             if not error.transient or left <= 0:
-                raise error from None
+                raise _given_up(error, timeout_s, retry_s) from None
             time.sleep(min(left, pause * random.uniform(0.5, 1.5)))
             pause = min(pause * 2, RETRY_MAX_S)

@@ -20,6 +20,7 @@ COMMAND = "htnlift bench reliability --out docs/reliability.md"
 TESTS = [
     "tests/reliability",
     "tests/test_codec.py",
+    "tests/test_codec_compressed.py",  # issue 41: compressed arrays bounded before they are decompressed
     "tests/test_logs.py",
     "tests/test_properties.py",
     # issue 37: PANDA's resource limits, plans deeper than Python's recursion or cyclic, the plan's spelling
@@ -36,6 +37,7 @@ TESTS = [
     "tests/test_supervisor.py",
     "tests/test_stack_episode.py::test_killing_the_planner_mid_stack_gives_a_clear_failure",
     "tests/test_stack_episode.py::test_a_service_killed_mid_episode_ends_it_with_a_report",
+    "tests/test_two_host.py",  # issue 41: a stranger's namespace, the robot's link cut (root only)
 ]
 NOT_COVERED = [
     "The long soak through the stack is a bench of its own (`htnlift bench soak`, docs/soak.md): "

@@ -14,7 +14,8 @@ from ..common.alfred import load_ontology
 from ..sim.knowledge import load_split
 from ..sim.render import Renderer
 from ..sim.world import World
-from ..vision.mapping import MapSpec, SemanticMap
+from ..vision.mapping import SemanticMap
+from ..vision.spec import MapSpec
 from .reports import Headline, publish
 
 COMMAND = "htnlift bench vision --out docs/vision.md"

@@ -199,7 +199,7 @@ def _bench_parser(sub) -> None:
         "target",
         choices=[
             *("world", "planner", "learner", "vision", "language", "language-selection", "hddl"),
-            *("reliability", "soak", "llm", "perception", "start-states", "results"),
+            *("reliability", "soak", "llm", "perception", "start-states", "robot", "results"),
         ],
         help="world: expert replay and simulator speed; planner: plan-eval and scaling; "
         "soak: --episodes N through the running stack (htnlift up first), memory and file descriptors sampled; "
@@ -212,6 +212,8 @@ def _bench_parser(sub) -> None:
         "language-selection: the learned parser's parts, measured on held-out parts of the train split; "
         "perception: the noisy perception's parameters and what it does to frames; "
         "start-states: plan-eval on the floor-plan holdout from start states no demonstration recorded; "
+        "robot: a robot's bytes per frame before and after compression, and its map fed from the wire "
+        "(with deploy/two-host.sh bench's rows, if written); "
         "results: the README's results table from every report's summary (--check: exit 1 when the README "
         "differs from it, and list the reports whose measured code changed since they were generated)",
     )
@@ -419,6 +421,10 @@ def bench(args, config) -> int:
         from .bench_perception import bench_perception
 
         bench_perception(config, out)
+    elif args.target == "robot":
+        from .bench_robot import bench_robot
+
+        bench_robot(config, out)
     elif args.target == "vision":
         from .bench_vision import bench_vision
 

@@ -6,18 +6,23 @@ from __future__ import annotations
 
 import logging
 import time
+from typing import TYPE_CHECKING
 
 import grpc
 import numpy as np
 
 from ..common.bus import camera_key
+from ..common.camera import DEPTH_WIRE_UNIT_M, depth_to_wire, ids_to_wire
 from ..common.contracts import SceneObject, ServiceError
 from ..common.grid import GridFrame
 from ..common.logs import clip
 from ..common.messages import AgentPose, CameraFrame
 from ..common.pb import vision_pb2, vision_pb2_grpc
 from ..common.rpc import call, channel
-from .mapping import CONFIRMED, MapFeed, MapSpec, SemanticMap
+from .spec import CONFIRMED, MapSpec
+
+if TYPE_CHECKING:
+    from .mapping import MapFeed
 
 log = logging.getLogger("htnlift.vision.client")
 RESET_RETRY_S = 5.0  # a map reset at an episode's end is tried again this long at most
@@ -27,6 +32,8 @@ def local_map(
     classes, start_xz: tuple[float, float], receptacles: frozenset[str], placeable: frozenset[str]
 ) -> MapFeed:
     """A map of one episode, centred on where the agent starts."""
+    from .mapping import MapFeed, SemanticMap  # torch: only where the map is built in this process
+
     return MapFeed(SemanticMap(classes, start_xz), receptacles=receptacles, placeable=placeable)
 
 
@@ -55,6 +62,21 @@ class RemoteMap:
         self.sent = 0
         self.seen = 0  # the most frames the service has said it took in
         self.sync_timeout_s, self.retry_s = sync_timeout_s, retry_s
+        self._wait_for_route()
+
+    def _wait_for_route(self) -> None:
+        """Wait (retry_s at most) until vision is reachable on the bus: a frame published while
+        this process's bus session is reconnecting (a robot's link just back) is lost, and an
+        episode whose first frames are lost waits for them until it fails."""
+        deadline = time.monotonic() + self.retry_s
+        while not any(a.name == "vision" for a in self.bus.alive(timeout_s=1.0)):
+            if time.monotonic() > deadline:
+                raise ServiceError(
+                    "vision",
+                    "UNAVAILABLE",
+                    f"not reachable on the bus within {self.retry_s:g} s (no route to its frames)",
+                )
+            time.sleep(0.25)
 
     def update(self, obs) -> None:
         if obs.depth is None:
@@ -67,10 +89,11 @@ class RemoteMap:
                 self.episode_id,
                 obs.step,
                 AgentPose(p.x, p.y, p.z, p.rotation, p.horizon),
-                obs.depth.astype(np.float32),
-                obs.instance_ids.astype(np.int32),
+                depth_to_wire(obs.depth),  # a tenth of float32's bytes before compression (docs/robot.md)
+                ids_to_wire(obs.instance_ids),
                 dict(obs.classes),
                 time.time(),
+                DEPTH_WIRE_UNIT_M,
             ),
         )
         self.sent += 1

@@ -22,11 +22,12 @@ from ..common.config import MAX_CLASS_NAME_CHARS, NAME_PATTERN
 from ..common.messages import CameraFrame
 
 NAME = re.compile(NAME_PATTERN)  # robot and episode names
-MAX_INSTANCE_ID = 1 << 20  # far above any ALFRED scene's object count
+MAX_INSTANCE_ID = 1 << 21  # far above any scene's ids and the noisy perception's split ids (2^20 + id)
 MAX_CLASSES_PER_FRAME = MAX_CONTAINER_LEN  # the bus's longest map: its decoder refuses more anyway
 MAX_CLASS_NAME = MAX_CLASS_NAME_CHARS
 MAX_DEPTH_M = 100.0
-DEPTH_DTYPES = (np.float16, np.float32, np.float64)
+DEPTH_DTYPES = (np.float16, np.float32, np.float64, np.uint16)  # uint16: in the frame's depth_unit_m
+MAX_DEPTH_UNIT_M = 0.01  # an integer depth in units coarser than a centimetre is not a camera's
 ID_DTYPES = (np.uint8, np.uint16, np.uint32, np.int16, np.int32, np.int64)
 
 
@@ -57,6 +58,12 @@ def check_frame(frame: CameraFrame, key: str, width: int, height: int) -> None:
             raise FrameRejected("bad_dtype", f"{name} must be an array of {', '.join(d.__name__ for d in dtypes)}")
         if arr.shape != (height, width):
             raise FrameRejected("bad_shape", f"{name} is {arr.shape}, the camera's frames are {(height, width)}")
+    unit = frame.depth_unit_m
+    if frame.depth.dtype == np.uint16:
+        if not isinstance(unit, float) or not 0 < unit <= MAX_DEPTH_UNIT_M:
+            raise FrameRejected("bad_depth_unit", f"a uint16 depth's unit must be in (0, {MAX_DEPTH_UNIT_M}] m")
+    elif unit != 1.0:
+        raise FrameRejected("bad_depth_unit", "a float depth is in metres: its unit must be 1.0")
     ids = frame.instance_ids
     if ids.size and (int(ids.min()) < 0 or int(ids.max()) >= MAX_INSTANCE_ID):
         raise FrameRejected("bad_id", f"instance ids must be in [0, {MAX_INSTANCE_ID})")
@@ -70,9 +77,12 @@ def check_frame(frame: CameraFrame, key: str, width: int, height: int) -> None:
             raise FrameRejected("bad_classes", "class names are short strings")
 
 
-def clean_depth(depth: np.ndarray) -> np.ndarray:
-    """float32 depth with missing (NaN, inf, negative or beyond range) read as no return (0)."""
+def clean_depth(depth: np.ndarray, unit_m: float = 1.0) -> np.ndarray:
+    """float32 depth in metres with missing (NaN, inf, negative or beyond range) read as no
+    return (0); an integer depth (a checked frame's uint16) is scaled by its unit first."""
     d = depth.astype(np.float32, copy=True)
+    if unit_m != 1.0:
+        d *= np.float32(unit_m)
     d[~np.isfinite(d) | (d < 0) | (d > MAX_DEPTH_M)] = 0.0
     return d
 

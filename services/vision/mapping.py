@@ -13,12 +13,19 @@ import numpy as np
 import torch
 
 from ..common.alfred.confusable import alike
-from ..common.camera import CAMERA_HEIGHT_ABOVE_AGENT_M, MIN_DEPTH_M, Intrinsics, camera_axes
+from ..common.camera import (
+    CAMERA_HEIGHT_ABOVE_AGENT_M,
+    DEPTH_WIRE_UNIT_M,
+    MIN_DEPTH_M,
+    Intrinsics,
+    camera_axes,
+    depth_to_wire,
+)
 from ..common.contracts import SceneObject
 from ..common.grid import GridFrame
+from .frames import clean_depth
+from .spec import EXPLORED, OBSTACLE, MapSpec
 
-OBSTACLE, EXPLORED = "obstacle", "explored"
-CONFIRMED = "confirmed:"  # GetMap's channel "confirmed:<class>": SemanticMap.confirmed(<class>)
 MAX_RANGE_M = 5.0  # depth beyond this is too coarse to map
 # a region mapped as a class that was seen as an alike class (common/alfred/confusable.py) far
 # more often is the detector's confusion: under this share of the two, it is no object
@@ -34,18 +41,6 @@ OBSTACLE_BAND_M = (0.15, 1.9)  # heights that block the agent (above the floor, 
 # the band at random (Neural SLAM and FILM threshold their point counts per cell the same way)
 OBSTACLE_MIN_POINTS = 2
 OBSTACLE_MIN_SHARE = 0.2
-
-
-@dataclass(frozen=True)
-class MapSpec:
-    # M cells per side: 16 m at 5 cm, centred on the start pose. 12 m (FILM's 240) left objects
-    # of 18 of 324 train trajectories (a living room's lamp, 6.6 m from the start) off the map
-    size: int = 320
-    cell_m: float = 0.05
-
-    @property
-    def extent_m(self) -> float:
-        return self.size * self.cell_m
 
 
 @dataclass(frozen=True)
@@ -256,7 +251,9 @@ class MapFeed:
         t0 = time.perf_counter()
         ids, classes = self.segmenter.segment(None, obs.instance_ids, obs.classes)
         p = obs.pose
-        self.map.update(obs.depth, ids, classes, (p.x, p.y, p.z, p.rotation, p.horizon))
+        # the depth the vision service reads off the bus: an episode maps the same in-process
+        depth = clean_depth(depth_to_wire(obs.depth), DEPTH_WIRE_UNIT_M)
+        self.map.update(depth, ids, classes, (p.x, p.y, p.z, p.rotation, p.horizon))
         self.update_ms.append((time.perf_counter() - t0) * 1000)
 
     def layers(self) -> tuple[np.ndarray, np.ndarray]:

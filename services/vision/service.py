@@ -23,7 +23,8 @@ from ..common.pb import vision_pb2, vision_pb2_grpc
 from ..common.rpc import registration
 from ..common.service import ServiceContext, ServiceSpec
 from .frames import NAME, FrameRejected, MapTable, TimeBudget, check_frame, clean_depth
-from .mapping import CONFIRMED, SemanticMap
+from .mapping import SemanticMap
+from .spec import CONFIRMED
 
 SNAPSHOT_PERIOD_S = 1.0
 ENDED_KEPT = 1024  # reset episodes remembered (a few dozen bytes each)
@@ -115,7 +116,7 @@ class VisionServicer(vision_pb2_grpc.VisionServicer):
             self.maps.put(k, ep)
         m = ep.map
         m.update(
-            clean_depth(f.depth),
+            clean_depth(f.depth, f.depth_unit_m),
             f.instance_ids,
             f.classes,
             (f.pose.x, f.pose.y, f.pose.z, f.pose.rotation, f.pose.horizon),

@@ -1,0 +1,187 @@
+"""Two hosts on one machine, driven through `deploy/two-host.sh` (from a checkout, as root): the
+stack's namespace, the robot's, a stranger's; used by `htnlift bench robot` and by
+tests/test_two_host.py. Every process it starts runs inside a namespace, and `close` kills them
+all with the namespaces, whatever happened before."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+
+def project_root() -> Path:
+    return Path(__file__).resolve().parents[2]  # the checkout (deploy/ is not installed)
+
+
+PROXY_ADDRESS = "198.18.0.11"  # the stack host's second address, where the delay proxy listens
+STACK_ADDRESS = "198.18.0.1"
+PROXIED_PORTS = "7447,50051,50052,50053"  # the router and the three services the robot calls
+
+
+class LabError(RuntimeError):
+    pass
+
+
+def usable() -> str:
+    """'' when this machine can make the lab, else why not."""
+    if os.geteuid() != 0:
+        return "network namespaces need root"
+    if shutil.which("ip") is None:
+        return "iproute2 (ip) is not installed"
+    if not (project_root() / "deploy" / "two-host.sh").exists():
+        return "deploy/two-host.sh is not here (run from a checkout)"
+    return ""
+
+
+class TwoHostLab:
+    def __init__(self, root: Path, alfred_root: Path, prefix: str | None = None) -> None:
+        self.root = Path(root)
+        self.script = project_root() / "deploy" / "two-host.sh"
+        self.prefix = prefix or f"h{os.getpid() % 100000}-"  # two runs on one machine do not meet
+        self.env = {
+            **os.environ,
+            "TWO_HOST_PREFIX": self.prefix,
+            "PYTHON": sys.executable,
+            "ALFRED_ROOT": str(alfred_root),
+        }
+        self.proxy: subprocess.Popen | None = None
+
+    def sh(self, *args: str, timeout_s: float = 300, check: bool = True) -> subprocess.CompletedProcess:
+        p = subprocess.run(
+            [str(self.script), *args],
+            env=self.env,
+            capture_output=True,
+            text=True,
+            timeout=timeout_s,
+            cwd=project_root(),
+        )
+        if check and p.returncode:
+            raise LabError(f"two-host.sh {args[0]} exited {p.returncode}: {p.stderr[-1500:] or p.stdout[-1500:]}")
+        return p
+
+    def open(self) -> TwoHostLab:
+        self.sh("up", str(self.root))
+        self.sh("stack", str(self.root), timeout_s=400)
+        self.start_robot()
+        return self
+
+    def start_robot(self, timeout_s: float = 120) -> None:
+        self.sh("robot", str(self.root))
+        deadline = time.monotonic() + timeout_s
+        while self.operator("health", "controller", check=False, timeout_s=60).returncode:
+            if time.monotonic() > deadline:
+                log = (self.root / "robot-controller.log").read_text()[-3000:]
+                raise LabError(f"the robot's controller never served:\n{log}")
+            time.sleep(2)
+
+    def operator(self, *args: str, check: bool = False, timeout_s: float = 900) -> subprocess.CompletedProcess:
+        """`htnlift ARGS` as the operator on the robot's host (its environment file, its loopback)."""
+        return self.sh(*self.operator_command(*args), check=check, timeout_s=timeout_s)
+
+    def operator_command(self, *args: str) -> list[str]:
+        env = [line for line in (self.root / "operator.env").read_text().splitlines() if line]
+        return ["exec", "robot", "env", *env, sys.executable, "-m", "htnlift.cli", *args]
+
+    def robot_tx_bytes(self) -> int:
+        """Bytes the robot's host has sent on its link."""
+        p = self.sh("exec", "robot", "cat", "/sys/class/net/eth0/statistics/tx_bytes")
+        return int(p.stdout.strip())
+
+    def cut_mid_episode(self, run_args: tuple[str, ...], after_bytes: int = 30_000) -> tuple[dict, float, str]:
+        """Start `htnlift run` as the operator, cut the robot's link once it has sent after_bytes
+        (frames are flowing: the episode is under way), restore the link when the episode ends.
+        Returns the run's JSON, the seconds from the cut to the report, and its stderr."""
+        cmd = [str(self.script), *self.operator_command(*run_args)]
+        base = self.robot_tx_bytes()
+        episode = subprocess.Popen(cmd, env=self.env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            deadline = time.monotonic() + 300
+            while self.robot_tx_bytes() - base < after_bytes:
+                if episode.poll() is not None or time.monotonic() > deadline:
+                    out = episode.stdout.read() if episode.stdout and episode.poll() is not None else ""
+                    raise LabError(
+                        f"the episode ended (or stalled) before it had sent {after_bytes} bytes: {out[-800:]}"
+                    )
+                time.sleep(0.1)
+            self.sh("link", "robot", "down")
+            cut = time.monotonic()
+            out, err = episode.communicate(timeout=300)
+            ended = time.monotonic() - cut
+        finally:
+            episode.kill()
+            self.sh("link", "robot", "up", check=False)
+        if "{" not in out:
+            raise LabError(f"the cut episode printed no report: {err[-1500:]}")
+        return json.loads(out[out.index("{") :]), ended, err
+
+    def robot_process(self) -> dict:
+        """The robot host's controller: its RSS and whether torch is loaded in it."""
+        pids = subprocess.run(
+            ["ip", "netns", "pids", f"{self.prefix}robot"], capture_output=True, text=True, timeout=30
+        ).stdout.split()
+        for pid in pids:
+            try:
+                cmdline = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+                if b"controller" not in cmdline or b"serve" not in cmdline:
+                    continue
+                status = Path(f"/proc/{pid}/status").read_text()
+                maps = Path(f"/proc/{pid}/maps").read_text()
+            except OSError:
+                continue
+            rss_kb = int(next(line.split()[1] for line in status.splitlines() if line.startswith("VmRSS:")))
+            return {"pid": int(pid), "rss_mb": rss_kb / 1024, "torch": "libtorch" in maps}
+        raise LabError("no controller runs on the robot's host")
+
+    def through_proxy(self, delay_ms: float, loss: float = 0.0) -> None:
+        """The robot reaches the stack through a proxy adding delay_ms of round trip (0: directly);
+        its controller is restarted, so every connection goes the new way."""
+        self.sh("stop", "robot")
+        if self.proxy is not None:
+            self.proxy.terminate()
+            self.proxy.wait(10)
+            self.proxy = None
+        if delay_ms or loss:
+            cmd = [str(self.script), "exec", "stack", sys.executable, str(project_root() / "deploy" / "delay_proxy.py")]
+            cmd += ["--listen", PROXY_ADDRESS, "--target", STACK_ADDRESS, "--ports", PROXIED_PORTS]
+            cmd += ["--delay-ms", str(delay_ms), "--loss", str(loss)]
+            self.proxy = subprocess.Popen(
+                cmd, env=self.env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+            )
+            line = self.proxy.stdout.readline() if self.proxy.stdout else ""
+            if not line.startswith("delay_proxy:"):
+                self.proxy.kill()
+                rest = self.proxy.communicate(timeout=10)[0]
+                raise LabError(f"the delay proxy did not start: {line}{rest[-1500:]}")
+        self.sh("via", "robot", PROXY_ADDRESS if (delay_ms or loss) else STACK_ADDRESS)
+        self.start_robot()
+
+    def eval_through_robot(self, data: Path, limit: int, out: Path) -> dict:
+        """`htnlift eval --through-stack` as the operator on the robot's host."""
+        p = self.operator("eval", "--data", str(data), "--limit", str(limit), "--through-stack", "--json", str(out))
+        if not out.exists():
+            raise LabError(f"eval through the robot wrote nothing: {p.stderr[-1500:]}")
+        return json.loads(out.read_text())
+
+    def namespaces(self) -> list[str]:
+        out = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
+        return [line.split()[0] for line in out.splitlines() if line.startswith(self.prefix)]
+
+    def close(self) -> None:
+        if self.proxy is not None:
+            self.proxy.kill()
+        self.sh("down", str(self.root), check=False)
+
+    def __enter__(self) -> TwoHostLab:
+        try:
+            return self.open()
+        except BaseException:
+            self.close()
+            raise
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -1,0 +1,102 @@
+"""The robot on its own host (deploy/two-host.sh): the stack in one network namespace, the
+robot's controller in another, joined by veth pairs on a bridge, secured as docs/security.md
+says and configured, on the robot's side, by its environment only. An episode through it ends
+as the same episode in-process; a namespace with no certificate reaches nothing; a cut link
+ends an episode with a report naming what could not be reached, and once the link is back the
+next episode succeeds with nothing restarted."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from htnlift.evaluation.two_host import TwoHostLab, usable
+
+from .alfred import ALFRED_ROOT, VALID_SEEN, needs_alfred
+from .helpers import PROJECT_ROOT, ensure_trained_parser, learned_domains, run_cli
+
+SCENE = VALID_SEEN / "pick_and_place_simple-Book-None-SideTable-329" / "trial_T20190908_050633_745514"
+INSTRUCTION = "Place book on right bedside table"
+RUN = ("run", "--scene", str(SCENE), "--json", INSTRUCTION)
+
+if usable() and os.environ.get("CI"):  # CI runs as root from a checkout: a skip there would hide the test
+    raise RuntimeError(f"the two-host test cannot run on CI: {usable()}")
+pytestmark = [
+    needs_alfred,
+    pytest.mark.skipif(bool(usable()), reason=usable() or "usable"),
+    pytest.mark.timeout(1200),
+    pytest.mark.xdist_group("two_host"),
+]
+
+
+def _run_json(p: subprocess.CompletedProcess) -> dict:
+    assert "{" in p.stdout, (p.stdout[-2000:], p.stderr[-2000:])
+    out = json.loads(p.stdout[p.stdout.index("{") :])
+    out.pop("png")
+    return out
+
+
+@pytest.fixture(scope="module")
+def lab(tmp_path_factory):
+    ensure_trained_parser()
+    learned_domains()
+    lab = TwoHostLab(tmp_path_factory.mktemp("two-host"), ALFRED_ROOT)
+    try:
+        lab.open()
+        yield lab
+    finally:
+        lab.close()
+        assert lab.namespaces() == [], "two-host.sh down left namespaces"
+        assert not list(Path("/etc/netns").glob(f"{lab.prefix}*")), "two-host.sh down left hosts files"
+
+
+def test_an_episode_across_two_hosts_secured_ends_as_in_process(lab, measured):
+    t0 = time.monotonic()
+    there = _run_json(lab.operator(*RUN))
+    took = time.monotonic() - t0
+    p = run_cli(["run", INSTRUCTION, "--scene", str(SCENE), "--in-process", "--json"], 600)
+    here = _run_json(p)
+    assert there == here
+    assert there["success"], there
+    robot = lab.robot_process()
+    assert not robot["torch"], "the robot's controller loaded torch: it reads the map over the bus"
+    measured(
+        "an episode from the robot's namespace through the secured stack's",
+        f"{len(there['actions'])} actions as in-process, {took:.1f} s",
+    )
+
+
+def test_a_host_without_a_certificate_reaches_nothing(lab, measured):
+    probe = PROJECT_ROOT / "tests" / "two_host" / "probe.py"
+    p = lab.sh(
+        "exec", "stranger", sys.executable, str(probe), str(lab.root / "stranger-certs" / "ca.pem"), timeout_s=120
+    )
+    attempts = json.loads(p.stdout.strip().splitlines()[-1])
+    reached = [what for what, outcome in attempts.items() if not outcome.startswith("refused")]
+    assert reached == [], attempts
+    measured("a third namespace with the CA's certificate and none of its own", f"{len(attempts)} ways in, all refused")
+
+
+def test_a_cut_link_ends_the_episode_with_a_report_and_the_next_one_succeeds(lab, measured):
+    # noisy perception: its frames are the largest and its episodes the longest, so the cut,
+    # once 30 kB have gone out, lands mid-episode
+    report, ended, err = lab.cut_mid_episode((*RUN[:-1], "--perception", "noisy", INSTRUCTION))
+    assert not report["success"], report
+    assert re.match(r"(llm|vision|planner) service: ", report["reason"]), report["reason"]  # what it could not reach
+    assert "Traceback" not in err
+    assert ended < 90, f"the cut-link episode took {ended:.0f} s to report"
+    t0 = time.monotonic()
+    again = _run_json(lab.operator(*RUN))
+    assert again["success"], again
+    measured(
+        "the robot's link cut mid-episode (30 kB of frames sent), then restored",
+        f"reported {ended:.1f} s after the cut ('{report['reason'][:80]}'); the next episode succeeded in "
+        f"{time.monotonic() - t0:.1f} s, nothing restarted",
+    )
