@@ -62,7 +62,6 @@ class RemoteMap:
         self.sent = 0
         self.seen = 0  # the most frames the service has said it took in
         self.sync_timeout_s, self.retry_s = sync_timeout_s, retry_s
-        self._wait_for_route()
 
     def _wait_for_route(self) -> None:
         """Wait (retry_s at most) until vision is reachable on the bus: a frame published while
@@ -81,6 +80,8 @@ class RemoteMap:
     def update(self, obs) -> None:
         if obs.depth is None:
             return
+        if not self.sent:  # the episode's first frame: not before the bus can carry it to vision
+            self._wait_for_route()
         p = obs.pose
         self.bus.publish(
             camera_key(self.robot),
