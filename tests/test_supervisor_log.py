@@ -69,3 +69,28 @@ def test_a_failed_write_drops_and_is_noted_and_a_final_traceback_reaches_the_log
     text = log.read_text()
     assert "before" in text and "later" in text and "bytes of log dropped" in text
     assert "RuntimeError: the supervisor fell over" in text  # written at exit, after the pump's last read
+
+
+def test_a_log_rotates_only_at_line_ends_whatever_the_chunks(tmp_path):
+    """The pump reads the pipe in chunks that end anywhere; a rotation in the middle of a line
+    once split "during 2999 ..." across two files (the test above failed on CI for it)."""
+    from htnlift.stack.supervisor import RotatingLog
+
+    path = tmp_path / "child.log"
+    sink = RotatingLog(path, 1000, 50)
+    lines = b"".join(b"line %04d %s\n" % (i, b"z" * (i % 37)) for i in range(400))
+    endless = b"unended " * 500  # a line that never ends still rotates, at twice max_bytes
+    stream = lines + endless
+    for start in range(0, len(stream), 97):  # chunks of 97 bytes: almost every one ends mid-line
+        sink.write(stream[start : start + 97])
+    sink.close()
+
+    def age(p):  # child.log.12 is the oldest of these, child.log the newest
+        return int(p.suffix[1:]) if p.suffix[1:].isdigit() else 0
+
+    files = sorted(tmp_path.iterdir(), key=age, reverse=True)
+    assert len(files) > 10 and all(p.stat().st_size < 2000 + 97 for p in files)
+    assert b"".join(p.read_bytes() for p in files) == stream  # nothing lost, nothing doubled
+    with_lines = [p for p in files if b"line " in p.read_bytes()]
+    for p in with_lines[:-1]:  # the last holds the first bytes of the endless line as well
+        assert p.read_bytes().endswith(b"\n"), p.name

@@ -111,26 +111,55 @@ class RotatingLog:
 
     def write(self, data: bytes) -> None:
         with self._lock:
-            try:
-                if self._fh is None:
-                    self._fh = self.path.open("ab")
-                if self._unreported:
-                    note = f"[htnlift: {self._unreported} bytes of log dropped: {self._error}]\n"
-                    self._fh.write(note.encode())
-                    self._unreported = 0
-                self._fh.write(data)
-                self._fh.flush()
-            except (OSError, ValueError) as exc:
-                self.dropped += len(data)
-                self._unreported += len(data)
-                self._error = f"{type(exc).__name__}: {exc}"[:200]
-                self._close_quietly()
+            cut = self._rotation_cut(data)
+            if cut is None:
+                self._append(data)
                 return
-            if self.max_bytes and self._fh.tell() >= self.max_bytes:
-                try:
-                    self._rotate()
-                except (OSError, ValueError):  # kept as it is (it grows past max_bytes); tried again next write
-                    self._close_quietly()
+            # rotated at a line end, so no line is split across two files
+            if not self._append(data[:cut]):
+                return
+            try:
+                self._rotate()
+            except (OSError, ValueError):  # kept as it is (it grows past max_bytes); tried again next write
+                self._close_quietly()
+            if cut < len(data):
+                self._append(data[cut:])
+
+    def _rotation_cut(self, data: bytes) -> int | None:
+        """Where in data the file is due to rotate: after its last newline once the file would
+        reach max_bytes; None when it is not due or the line is still open (a line that never
+        ends is cut once the file reaches twice max_bytes, so the file stays bounded)."""
+        if not self.max_bytes:
+            return None
+        try:
+            size = self._fh.tell() if self._fh is not None else self.path.stat().st_size
+        except (OSError, ValueError):
+            size = 0
+        if size + len(data) < self.max_bytes:
+            return None
+        cut = data.rfind(b"\n") + 1
+        if cut:
+            return cut
+        return len(data) if size + len(data) >= 2 * self.max_bytes else None
+
+    def _append(self, data: bytes) -> bool:
+        """data at the file's end; False (and counted as dropped) when it could not be written."""
+        try:
+            if self._fh is None:
+                self._fh = self.path.open("ab")
+            if self._unreported:
+                note = f"[htnlift: {self._unreported} bytes of log dropped: {self._error}]\n"
+                self._fh.write(note.encode())
+                self._unreported = 0
+            self._fh.write(data)
+            self._fh.flush()
+        except (OSError, ValueError) as exc:
+            self.dropped += len(data)
+            self._unreported += len(data)
+            self._error = f"{type(exc).__name__}: {exc}"[:200]
+            self._close_quietly()
+            return False
+        return True
 
     def _close_quietly(self) -> None:
         try:
