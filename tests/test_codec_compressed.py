@@ -131,3 +131,52 @@ def test_a_noisy_frame_with_a_split_instance_is_taken(measured):
     check_frame(frame, "htnlift/r1/camera/frame", 300, 300)
     np.testing.assert_array_equal(frame.instance_ids, ids)
     measured("a noisy frame holding a split instance's id (2^20 + 37)", f"taken, ids sent as {wire.dtype}")
+
+
+def _ext_code(payload: bytes, field: str = "depth") -> int:
+    wire = msgpack.unpackb(payload, ext_hook=lambda c, d: c, strict_map_key=False)
+    return wire["body"][field]
+
+
+def test_a_noisy_depth_goes_shuffled_in_its_sensors_unit_and_decodes_within_half_of_it(measured):
+    """An estimated depth (the noisy perception: 2 cm + 4% of the range) goes in centimetres, its
+    bytes shuffled (high bytes, then low); a depth camera's smooth planes in millimetres, unshuffled."""
+    from htnlift.sim.perception import NoisyPerception
+
+    sensor = NoisyPerception(seed=4)
+    assert sensor.depth_unit_m == 0.01 and NoisyPerception(depth_sigma_m=0.0).depth_unit_m == DEPTH_WIRE_UNIT_M
+    depth, ids = _room(np.random.default_rng(4))
+    noisy, _, _ = sensor.sense(1, depth, ids, {37 * k: "Apple" for k in range(1, 6)})
+    unit = sensor.depth_unit_m
+    mm = codec.encode(_frame(depth_to_wire(noisy), ids_to_wire(ids), DEPTH_WIRE_UNIT_M))
+    cm = codec.encode(_frame(depth_to_wire(noisy, unit), ids_to_wire(ids), unit))
+    assert _ext_code(cm) == codec._SHUFFLED_ZSTD_NDARRAY_EXT and len(cm) < 0.85 * len(mm)
+    back = codec.decode(cm, CameraFrame)
+    check_frame(back, "htnlift/r1/camera/frame", 300, 300)
+    sent = noisy > 0
+    assert np.abs(clean_depth(back.depth, back.depth_unit_m) - noisy)[sent].max() <= unit / 2 + 1e-6
+    plain = codec.encode(_frame(depth_to_wire(depth), ids_to_wire(ids), DEPTH_WIRE_UNIT_M))
+    assert _ext_code(plain) == codec._ZSTD_NDARRAY_EXT  # a smooth depth codes smaller unshuffled
+    measured("a noisy 300 x 300 depth", f"{len(mm)} bytes in mm, {len(cm)} in cm shuffled")
+
+
+@pytest.mark.parametrize("dtype", ["<u2", "<i4", "<f4", "<f8"])
+def test_every_wide_array_round_trips_shuffled(dtype):
+    a = (np.random.default_rng(5).normal(0, 50, (40, 30))).astype(dtype)
+    body = codec._unzstd(codec._compressor().compress(codec._shuffle(a.tobytes(), a.itemsize)), a.nbytes)
+    assert codec._unshuffle(body, a.itemsize) == a.tobytes()
+    packed = zstandard.ZstdCompressor().compress(codec._shuffle(a.tobytes(), a.itemsize))
+    np.testing.assert_array_equal(codec.decode(_with_array(3, [dtype, [1, 40, 30], packed]), MapSnapshot).data[0], a)
+
+
+def test_a_hostile_shuffled_array_is_refused():
+    with pytest.raises(codec.CodecError, match="one-byte elements"):
+        codec.decode(_with_array(3, ["|u1", [1, 2, 2], zstandard.ZstdCompressor().compress(b"\0" * 4)]), MapSnapshot)
+    with pytest.raises(codec.CodecError, match="declares 6 bytes"):
+        codec.decode(_with_array(3, ["<u2", [1, 2, 2], zstandard.ZstdCompressor().compress(b"\0" * 6)]), MapSnapshot)
+
+
+def test_a_depth_unit_no_camera_has_is_refused_before_it_is_sent():
+    for unit in (0.0, 0.02, float("nan")):
+        with pytest.raises(ValueError, match="depth unit"):
+            depth_to_wire(np.ones((2, 2)), unit)

@@ -62,17 +62,33 @@ def depth_to_points(depth: np.ndarray, eye: np.ndarray, axes: np.ndarray, intr: 
     return eye + (intr.rays * depth[..., None]) @ axes
 
 
-# A frame on the bus (CameraFrame, schema 2): depth as uint16 in DEPTH_WIRE_UNIT_M, instance ids
-# as uint16 when they fit. Mapping reads depth only between MIN_DEPTH_M and vision's 5 m range, so
-# what the unit rounds away is below the map's 5 cm cells (docs/robot.md: the maps, bit for bit).
+# A frame on the bus (CameraFrame, schema 2): depth as uint16 in the sensor's unit, instance ids
+# as uint16 when they fit. The unit is what the depth is worth (Observation.depth_unit_m): a depth
+# camera's millimetre; an estimate whose error is centimetres, a centimetre. What it rounds away is
+# below the map's 5 cm cells and the sensor's own error (docs/robot.md: the maps compared).
 DEPTH_WIRE_UNIT_M = 0.001  # a depth camera's own unit (millimetres)
-DEPTH_WIRE_MAX = np.iinfo(np.uint16).max  # 65.535 m: farther saturates, far beyond mapping's range
+MAX_DEPTH_WIRE_UNIT_M = 0.01  # vision refuses a coarser one: it is no camera's
+DEPTH_WIRE_MAX = np.iinfo(np.uint16).max  # 65,535 units: farther saturates, far beyond mapping's range
 
 
-def depth_to_wire(depth_m: np.ndarray) -> np.ndarray:
-    """z-depth in metres as uint16 DEPTH_WIRE_UNIT_M; no return (NaN, inf, <= 0) as 0."""
+def depth_wire_unit(error_m: float) -> float:
+    """The unit to send a depth in whose smallest error (one sigma) is error_m: half of it, in
+    whole millimetres, between DEPTH_WIRE_UNIT_M and MAX_DEPTH_WIRE_UNIT_M. Rounding then adds at
+    most a quarter of the error, and a 48th of its variance (uniform rounding: unit^2 / 12)."""
+    if not (math.isfinite(error_m) and error_m > 0):
+        return DEPTH_WIRE_UNIT_M
+    mm = math.floor(error_m / 2 / DEPTH_WIRE_UNIT_M)
+    return min(round(max(mm, 1) * DEPTH_WIRE_UNIT_M, 6), MAX_DEPTH_WIRE_UNIT_M)
+
+
+def depth_to_wire(depth_m: np.ndarray, unit_m: float = DEPTH_WIRE_UNIT_M) -> np.ndarray:
+    """z-depth in metres as uint16 in unit_m; no return (NaN, inf, <= 0) as 0."""
+    if not (DEPTH_WIRE_UNIT_M / 10 <= unit_m <= MAX_DEPTH_WIRE_UNIT_M):
+        raise ValueError(
+            f"a depth unit of {unit_m} m: it must be in [{DEPTH_WIRE_UNIT_M / 10}, {MAX_DEPTH_WIRE_UNIT_M}]"
+        )
     d = np.asarray(depth_m, dtype=np.float64)
-    units = np.rint(np.where(np.isfinite(d) & (d > 0), d, 0.0) / DEPTH_WIRE_UNIT_M)
+    units = np.rint(np.where(np.isfinite(d) & (d > 0), d, 0.0) / unit_m)
     return np.minimum(units, DEPTH_WIRE_MAX).astype(np.uint16)
 
 

@@ -26,6 +26,10 @@ SCHEMA_VERSION = 2  # what this build writes
 SCHEMA_VERSIONS_READ = (1, 2)  # a robot of the previous release still reaches this stack
 _NDARRAY_EXT = 1  # [dtype, shape, raw bytes]
 _ZSTD_NDARRAY_EXT = 2  # [dtype, shape, one zstd frame of the raw bytes] (schema 2)
+# [dtype, shape, one zstd frame of the bytes shuffled: every element's first byte, then every
+# second byte, ...] (schema 2): a noisy depth's high bytes are few values and its low bytes
+# noise, so apart they code 18% smaller (docs/robot.md); a smooth depth codes better unshuffled
+_SHUFFLED_ZSTD_NDARRAY_EXT = 3
 # zstd level 1: on camera frames of train episodes it came within 3% of level 3's size at half
 # its time, and 40% smaller than lz4 (docs/robot.md, `htnlift bench robot`)
 ZSTD_LEVEL = 1
@@ -109,14 +113,29 @@ def _default(obj: Any, compress: bool = True) -> Any:
                 f"{MAX_ARRAY_DIMS} dimensions and {MAX_ARRAY_BYTES} bytes"
             )
         raw = arr.tobytes()
+        code, body = _NDARRAY_EXT, raw
         if compress and len(raw) >= COMPRESS_MIN_BYTES:
-            packed = _compressor().compress(raw)
-            if len(packed) < len(raw):
-                return msgpack.ExtType(_ZSTD_NDARRAY_EXT, msgpack.packb([dt.str, list(arr.shape), packed]))
-        return msgpack.ExtType(_NDARRAY_EXT, msgpack.packb([dt.str, list(arr.shape), raw]))
+            for way, data in ((_ZSTD_NDARRAY_EXT, raw), (_SHUFFLED_ZSTD_NDARRAY_EXT, _shuffle(raw, dt.itemsize))):
+                if data is None:
+                    continue
+                packed = _compressor().compress(data)
+                if len(packed) < len(body):  # the smallest of the three
+                    code, body = way, packed
+        return msgpack.ExtType(code, msgpack.packb([dt.str, list(arr.shape), body]))
     if isinstance(obj, np.generic):
         return obj.item()
     raise TypeError(f"cannot encode {type(obj).__name__}")
+
+
+def _shuffle(raw: bytes, itemsize: int) -> bytes | None:
+    """Each element's k-th byte together, k = 0, 1, ...; None for one-byte elements (no change)."""
+    if itemsize == 1:
+        return None
+    return np.frombuffer(raw, dtype=np.uint8).reshape(-1, itemsize).T.tobytes()
+
+
+def _unshuffle(data: bytes, itemsize: int) -> bytes:
+    return np.frombuffer(data, dtype=np.uint8).reshape(itemsize, -1).T.tobytes()
 
 
 @functools.cache
@@ -149,7 +168,7 @@ def _unzstd(packed: bytes, size: int) -> bytes:
 
 
 def _ext_hook(code: int, data: bytes) -> Any:
-    if code not in (_NDARRAY_EXT, _ZSTD_NDARRAY_EXT):
+    if code not in (_NDARRAY_EXT, _ZSTD_NDARRAY_EXT, _SHUFFLED_ZSTD_NDARRAY_EXT):
         raise CodecError(f"unknown extension type {code}")
     if len(data) > MAX_ARRAY_BYTES + 256:
         raise CodecError(f"an array of more than {MAX_ARRAY_BYTES} bytes")
@@ -189,6 +208,10 @@ def _ext_hook(code: int, data: bytes) -> Any:
         raise CodecError(f"an array of shape {shape} and dtype {dtype} is more than {MAX_ARRAY_BYTES} bytes")
     if code == _ZSTD_NDARRAY_EXT:
         raw = _unzstd(raw, size)
+    elif code == _SHUFFLED_ZSTD_NDARRAY_EXT:
+        if dt.itemsize == 1:  # no writer shuffles single bytes
+            raise CodecError("a shuffled array of one-byte elements")
+        raw = _unshuffle(_unzstd(raw, size), dt.itemsize)
     elif size != len(raw):  # checked before anything is sized by it
         raise CodecError(f"array of shape {shape} and dtype {dtype} does not match its {len(raw)} bytes")
     return np.frombuffer(raw, dtype=dt).reshape(shape)

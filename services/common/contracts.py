@@ -11,7 +11,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from .camera import CAMERA_HEIGHT_ABOVE_AGENT_M, Intrinsics
+from .camera import CAMERA_HEIGHT_ABOVE_AGENT_M, DEPTH_WIRE_UNIT_M, Intrinsics
 from .goal import FormalGoal
 from .grid import GridFrame
 
@@ -140,6 +140,9 @@ class Observation:
     success: bool = True
     reason: str = ""  # why the last action failed
     holding: bool = False  # whether something is in hand (the gripper knows)
+    # the step this depth is worth sending in (camera.depth_wire_unit): a depth camera's
+    # millimetre; an estimated depth, whose error is centimetres, a coarser one
+    depth_unit_m: float = DEPTH_WIRE_UNIT_M
 
 
 class Agent(Protocol):

@@ -18,6 +18,7 @@ import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import msgpack
 import numpy as np
 
 from ..common import codec
@@ -46,6 +47,7 @@ CUT_CYCLES = 3
 @dataclass
 class _Run:
     frames: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)  # depth, ids as perceived
+    depth_unit_m: float = DEPTH_WIRE_UNIT_M  # the sensor's (Observation.depth_unit_m)
     v1_bytes: list[int] = field(default_factory=list)
     v2_bytes: list[int] = field(default_factory=list)
     identical_maps: int = 0
@@ -79,7 +81,8 @@ class _SideBySide(MapFeed):
         v1 = codec.encode(_frame(obs, obs.depth.astype(np.float32), obs.instance_ids.astype(np.int32), 1.0), schema=1)
         self.run.v1_bytes.append(len(v1))
         self.float_map.update(clean_depth(codec.decode(v1, CameraFrame).depth), obs.instance_ids, obs.classes, pose)
-        v2 = codec.encode(_frame(obs, depth_to_wire(obs.depth), ids_to_wire(obs.instance_ids), DEPTH_WIRE_UNIT_M))
+        unit = self.run.depth_unit_m = obs.depth_unit_m
+        v2 = codec.encode(_frame(obs, depth_to_wire(obs.depth, unit), ids_to_wire(obs.instance_ids), unit))
         self.run.v2_bytes.append(len(v2))
         f = codec.decode(v2, CameraFrame)
         self.wire_map.update(clean_depth(f.depth, f.depth_unit_m), f.instance_ids, f.classes, pose)
@@ -135,15 +138,33 @@ def _compressors() -> dict:
     }
 
 
-def _compressor_rows(frames: list[tuple[np.ndarray, np.ndarray]]) -> list[tuple[str, float, float]]:
-    """(compressor, bytes per frame, ms per frame) on depth_to_wire and ids_to_wire's arrays."""
+def _codec_bytes(array: np.ndarray) -> int:
+    return len(msgpack.packb(codec._default(array)))  # the array as the codec writes it
+
+
+def _compressor_rows(frames: list[tuple[np.ndarray, np.ndarray]], unit: float) -> list[tuple[str, float, float]]:
+    """(compressor, bytes per frame, ms per frame) on depth_to_wire and ids_to_wire's arrays, as
+    they are and with their bytes shuffled, and the codec's own choice (the smaller of the two)."""
     rows = []
-    wire = [(depth_to_wire(d).tobytes(), ids_to_wire(i).tobytes()) for d, i in frames]
+    wire = [(depth_to_wire(d, unit), ids_to_wire(i)) for d, i in frames]
+    plain = [(d.tobytes(), i.tobytes()) for d, i in wire]
     for name, compress in _compressors().items():
         t0 = time.perf_counter()
-        size = sum(len(compress(d)) + len(compress(i)) for d, i in wire)
+        size = sum(len(compress(d)) + len(compress(i)) for d, i in plain)
         ms = (time.perf_counter() - t0) * 1000 / len(wire)
         rows.append((name, size / len(wire), ms))
+    zstd1 = _compressors()["zstd 1"]
+    t0 = time.perf_counter()
+    size = sum(
+        len(zstd1(codec._shuffle(d.tobytes(), 2))) + len(zstd1(codec._shuffle(i.tobytes(), i.itemsize)))
+        for d, i in wire
+    )
+    rows.append(("zstd 1, bytes shuffled", size / len(wire), (time.perf_counter() - t0) * 1000 / len(wire)))
+    t0 = time.perf_counter()
+    size = sum(_codec_bytes(d) + _codec_bytes(i) for d, i in wire)
+    rows.append(
+        ("the codec: zstd 1, the smaller of the two", size / len(wire), (time.perf_counter() - t0) * 1000 / len(wire))
+    )
     return rows
 
 
@@ -187,9 +208,11 @@ def bench_robot(config, out: Path, episodes: int = EPISODES) -> None:
         "## Bytes from the robot",
         "",
         "Schema 1 sent each frame's depth as float32 metres and its instance ids as int32, raw. Schema 2 "
-        "(`common/codec.py`) sends depth as uint16 millimetres (`camera.depth_to_wire`) and ids as uint16 when they fit "
-        "(`camera.ids_to_wire`), each array as one zstd frame that the receiver bounds by the array's shape and dtype "
-        "before decompressing.",
+        "(`common/codec.py`) sends depth as uint16 in the sensor's unit (`camera.depth_to_wire`; half the depth's "
+        "smallest error, `camera.depth_wire_unit`: 1 mm from the simulator's depth camera, 1 cm from the noisy "
+        "estimate, whose error is at least 2 cm) and ids as uint16 when they fit (`camera.ids_to_wire`), each array "
+        "as one zstd frame, of its bytes as they are or shuffled (every element's high byte, then its low byte), "
+        "whichever is smaller, that the receiver bounds by the array's shape and dtype before decompressing.",
         "",
         "| perception | frames | schema 1 bytes / frame | schema 2 bytes / frame | schema 1 MB / episode | "
         "schema 2 MB / episode | fold |",
@@ -209,7 +232,8 @@ def bench_robot(config, out: Path, episodes: int = EPISODES) -> None:
         "",
         "Noisy perception's depth carries the modelled estimator's error (sigma 2 cm + 4% of the range, "
         "docs/perception.md) in every pixel: noise is what no lossless coder removes, so its frames shrink far less "
-        "than a depth camera's.",
+        "than a depth camera's. In millimetres they would carry the noise to a twentieth of its smallest sigma; "
+        "in centimetres rounding adds at most 0.5 cm, a 48th of the noise's smallest variance.",
         "",
         f"## The compressor, chosen on these frames ({SAMPLED_FRAMES} per perception)",
         "",
@@ -218,7 +242,7 @@ def bench_robot(config, out: Path, episodes: int = EPISODES) -> None:
     ]
     for name, run in runs.items():
         frames = run.frames[:: max(len(run.frames) // SAMPLED_FRAMES, 1)][:SAMPLED_FRAMES]
-        for comp, size, ms in _compressor_rows(frames):
+        for comp, size, ms in _compressor_rows(frames, run.depth_unit_m):
             lines.append(f"| {name} | {comp} | {size:,.0f} | {ms:.2f} |")
     lines += [
         "",

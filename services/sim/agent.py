@@ -7,7 +7,7 @@ the way a robot would point at what it sees."""
 
 from __future__ import annotations
 
-from ..common.camera import Intrinsics
+from ..common.camera import DEPTH_WIRE_UNIT_M, Intrinsics
 from ..common.contracts import Observation, Pose
 from .perception import NoisyPerception
 from .render import Renderer
@@ -42,6 +42,7 @@ class AgentInterface:
             success=success,
             reason=reason,
             holding=st.holding is not None,
+            depth_unit_m=self.__perception.depth_unit_m if self.__perception is not None else DEPTH_WIRE_UNIT_M,
         )
 
     @property

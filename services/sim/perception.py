@@ -18,6 +18,7 @@ from dataclasses import dataclass, fields, replace
 import numpy as np
 
 from ..common.alfred.confusable import alike
+from ..common.camera import depth_wire_unit
 
 PERCEPTIONS = ("gt", "noisy")
 SPLIT_ID_OFFSET = 1 << 20  # ids of the second halves of split instances: clear of the scene's ids
@@ -77,6 +78,11 @@ class NoisyPerception:
                     f"perception parameter {key} needs {kind}, got {value!r}; the parameters are {', '.join(valid)}"
                 ) from None
         return replace(self, **changes)
+
+    @property
+    def depth_unit_m(self) -> float:
+        """The unit its depth is sent in: half its smallest error (2 cm by default: 1 cm)."""
+        return depth_wire_unit(self.depth_sigma_m)
 
     def recall(self, pixels: int) -> float:
         return self.max_recall * (1.0 - math.exp(-pixels / self.size_px)) if self.size_px > 0 else self.max_recall

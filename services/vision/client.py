@@ -12,7 +12,7 @@ import grpc
 import numpy as np
 
 from ..common.bus import camera_key
-from ..common.camera import DEPTH_WIRE_UNIT_M, depth_to_wire, ids_to_wire
+from ..common.camera import depth_to_wire, ids_to_wire
 from ..common.contracts import SceneObject, ServiceError
 from ..common.grid import GridFrame
 from ..common.logs import clip
@@ -90,11 +90,11 @@ class RemoteMap:
                 self.episode_id,
                 obs.step,
                 AgentPose(p.x, p.y, p.z, p.rotation, p.horizon),
-                depth_to_wire(obs.depth),  # a tenth of float32's bytes before compression (docs/robot.md)
+                depth_to_wire(obs.depth, obs.depth_unit_m),  # the sensor's unit: docs/robot.md
                 ids_to_wire(obs.instance_ids),
                 dict(obs.classes),
                 time.time(),
-                DEPTH_WIRE_UNIT_M,
+                obs.depth_unit_m,
             ),
         )
         self.sent += 1

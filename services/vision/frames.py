@@ -17,6 +17,7 @@ from typing import Generic, TypeVar
 
 import numpy as np
 
+from ..common.camera import MAX_DEPTH_WIRE_UNIT_M
 from ..common.codec import MAX_CONTAINER_LEN
 from ..common.config import MAX_CLASS_NAME_CHARS, NAME_PATTERN
 from ..common.messages import CameraFrame
@@ -27,7 +28,7 @@ MAX_CLASSES_PER_FRAME = MAX_CONTAINER_LEN  # the bus's longest map: its decoder 
 MAX_CLASS_NAME = MAX_CLASS_NAME_CHARS
 MAX_DEPTH_M = 100.0
 DEPTH_DTYPES = (np.float16, np.float32, np.float64, np.uint16)  # uint16: in the frame's depth_unit_m
-MAX_DEPTH_UNIT_M = 0.01  # an integer depth in units coarser than a centimetre is not a camera's
+
 ID_DTYPES = (np.uint8, np.uint16, np.uint32, np.int16, np.int32, np.int64)
 
 
@@ -60,8 +61,8 @@ def check_frame(frame: CameraFrame, key: str, width: int, height: int) -> None:
             raise FrameRejected("bad_shape", f"{name} is {arr.shape}, the camera's frames are {(height, width)}")
     unit = frame.depth_unit_m
     if frame.depth.dtype == np.uint16:
-        if not isinstance(unit, float) or not 0 < unit <= MAX_DEPTH_UNIT_M:
-            raise FrameRejected("bad_depth_unit", f"a uint16 depth's unit must be in (0, {MAX_DEPTH_UNIT_M}] m")
+        if not isinstance(unit, float) or not 0 < unit <= MAX_DEPTH_WIRE_UNIT_M:
+            raise FrameRejected("bad_depth_unit", f"a uint16 depth's unit must be in (0, {MAX_DEPTH_WIRE_UNIT_M}] m")
     elif unit != 1.0:
         raise FrameRejected("bad_depth_unit", "a float depth is in metres: its unit must be 1.0")
     ids = frame.instance_ids

@@ -15,7 +15,6 @@ import torch
 from ..common.alfred.confusable import alike
 from ..common.camera import (
     CAMERA_HEIGHT_ABOVE_AGENT_M,
-    DEPTH_WIRE_UNIT_M,
     MIN_DEPTH_M,
     Intrinsics,
     camera_axes,
@@ -252,7 +251,7 @@ class MapFeed:
         ids, classes = self.segmenter.segment(None, obs.instance_ids, obs.classes)
         p = obs.pose
         # the depth the vision service reads off the bus: an episode maps the same in-process
-        depth = clean_depth(depth_to_wire(obs.depth), DEPTH_WIRE_UNIT_M)
+        depth = clean_depth(depth_to_wire(obs.depth, obs.depth_unit_m), obs.depth_unit_m)
         self.map.update(depth, ids, classes, (p.x, p.y, p.z, p.rotation, p.horizon))
         self.update_ms.append((time.perf_counter() - t0) * 1000)
 
