@@ -252,7 +252,7 @@ def bench_robot(config, out: Path, episodes: int = EPISODES) -> None:
         "",
         "Each episode feeds two maps from the same frames: the in-process float depth, and what vision decodes off "
         "the bus. Grids are compared cell for cell (every class channel, obstacles, explored); the figures are "
-        "map-eval's per episode (targets found, targets located, mapped instances).",
+        "map-eval's per episode (targets found, targets located), and the instances the map holds at the end.",
         "",
         "| perception | episodes | identical grids | cells differing | targets found (float / wire) | "
         "located (float / wire) | instances (float / wire) |",
