@@ -316,7 +316,10 @@ def test_64_stalled_uploads_at_every_service_hold_no_health_check_no_episode_and
                 status = health_status(cfg.service(name).health_target, timeout_s=1.0)
                 took = time.perf_counter() - t0
                 worst[name] = max(worst[name], took)
-                if status != "SERVING" or took > 1.0:
+                # SERVING is an answer within the check's 1 s deadline; `took` adds this process's
+                # own delays (channel setup and close, its flood threads' turn at the GIL): on
+                # CI one check answered SERVING and took 1.46 s here
+                if status != "SERVING":
                     unhealthy.append((name, status, took))
             time.sleep(0.2)
 
