@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import threading
 import types
 import typing
 from typing import Any, TypeVar
@@ -138,9 +139,16 @@ def _unshuffle(data: bytes, itemsize: int) -> bytes:
     return np.frombuffer(data, dtype=np.uint8).reshape(itemsize, -1).T.tobytes()
 
 
-@functools.cache
+_local = threading.local()
+
+
 def _compressor() -> zstandard.ZstdCompressor:
-    return zstandard.ZstdCompressor(level=ZSTD_LEVEL)  # writes the content size, which decode requires
+    """This thread's compressor: a ZstdCompressor is not safe to share between threads (gRPC
+    handlers and bus callbacks encode at once). It writes the content size, which decode requires."""
+    comp = getattr(_local, "compressor", None)
+    if comp is None:
+        comp = _local.compressor = zstandard.ZstdCompressor(level=ZSTD_LEVEL)
+    return comp
 
 
 def _decompressor() -> zstandard.ZstdDecompressor:
