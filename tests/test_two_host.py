@@ -17,6 +17,7 @@ from pathlib import Path
 
 import pytest
 
+from htnlift.common.config import load_config
 from htnlift.evaluation.two_host import TwoHostLab, usable
 
 from .alfred import ALFRED_ROOT, VALID_SEEN, needs_alfred
@@ -91,7 +92,8 @@ def test_a_cut_link_ends_the_episode_with_a_report_and_the_next_one_succeeds(lab
     assert not report["success"], report
     assert re.match(r"(llm|vision|planner) service: ", report["reason"]), report["reason"]  # what it could not reach
     assert "Traceback" not in err
-    assert ended < 90, f"the cut-link episode took {ended:.0f} s to report"
+    budget = load_config(None).vision.retry_s  # the robot's, as robot.env leaves it
+    assert ended < budget, f"the cut-link episode took {ended:.0f} s to report; the retry budget is {budget:g} s"
     t0 = time.monotonic()
     again = _run_json(lab.operator(*RUN))
     assert again["success"], again

@@ -26,6 +26,9 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("htnlift.vision.client")
 RESET_RETRY_S = 5.0  # a map reset at an episode's end is tried again this long at most
+# and waits this long for each answer: a reset is a dictionary delete, and on a dead link a read's
+# 10 s added to the read that ended the episode took its report past the retry budget (21 s)
+RESET_TIMEOUT_S = 2.0
 
 
 def local_map(
@@ -202,7 +205,7 @@ class RemoteMap:
                 "vision",
                 self.stub.Reset,
                 vision_pb2.ResetRequest(key=self.key),
-                10.0,
+                RESET_TIMEOUT_S,
                 retry_s=min(getattr(self, "retry_s", 0.0), RESET_RETRY_S),
             )
         except ServiceError as exc:
