@@ -126,3 +126,17 @@ def test_a_session_keeps_a_bounded_number_of_publishers_and_the_recent_ones_stil
         bus.publish("htnlift/r0/map/snapshot", EpisodeEvent("r0", "e", "mapped"))
         wait_until(lambda: len(got) == MAX_PUBLISHERS + 51, 10, "every message delivered")
     assert got[-1] == "htnlift/r0/map/snapshot" and len(set(got)) == MAX_PUBLISHERS + 50
+
+
+def test_a_session_knows_when_a_put_has_somewhere_to_go(stack_config, router):
+    """What the controller waits for before an episode's first frame (RemoteMap._wait_for_route):
+    a subscriber in another session, known through the router, and not once it is gone."""
+    _, cfg = stack_config
+    key = camera_key("r9")
+    with Bus(cfg.bus) as robot, Bus(cfg.bus) as vision:
+        assert not robot.has_subscribers(key)
+        sub = vision.subscribe("htnlift/*/camera/frame", lambda msg, k: None, expect=CameraFrame)
+        wait_until(lambda: robot.has_subscribers(key), 10, "the subscriber known to the publishing session")
+        assert not robot.has_subscribers(camera_key("r9").replace("camera/frame", "episode/event"))
+        sub.undeclare()
+        wait_until(lambda: not robot.has_subscribers(key), 10, "the subscriber gone")

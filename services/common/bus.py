@@ -216,11 +216,7 @@ class Bus:
         self._publishers: OrderedDict[str, Any] = OrderedDict()  # least recently used first
         self._handles: list[Any] = []
 
-    def publish(self, key: str, msg: Any, lossless: bool = True) -> None:
-        """Put msg on key. lossless (the default): when the link is congested, wait rather than
-        drop (Zenoh's default is to drop): the controller counts on every camera frame reaching
-        vision, and a dropped frame made episodes stall or differ. Map snapshots, superseded by
-        the next one, pass lossless=False."""
+    def _publisher(self, key: str, lossless: bool) -> Any:
         pub = self._publishers.get(key)
         if pub is None:
             congestion = zenoh.CongestionControl.BLOCK if lossless else zenoh.CongestionControl.DROP
@@ -230,7 +226,20 @@ class Bus:
                 old.undeclare()
         else:
             self._publishers.move_to_end(key)
-        pub.put(codec.encode(msg))
+        return pub
+
+    def publish(self, key: str, msg: Any, lossless: bool = True) -> None:
+        """Put msg on key. lossless (the default): when the link is congested, wait rather than
+        drop (Zenoh's default is to drop): the controller counts on every camera frame reaching
+        vision, and a dropped frame made episodes stall or differ. Map snapshots, superseded by
+        the next one, pass lossless=False."""
+        self._publisher(key, lossless).put(codec.encode(msg))
+
+    def has_subscribers(self, key: str, lossless: bool = True) -> bool:
+        """Whether this session knows a subscriber of key: what a put needs to go anywhere. A
+        session reconnecting (a robot's link just back) learns the subscribers a moment after it
+        can already answer liveliness queries, and a put before that is dropped on this side."""
+        return bool(self._publisher(key, lossless).matching_status.matching)
 
     def subscribe(self, key: str, callback: Callable[[Any, str], None], expect: type | None = None) -> Any:
         def on_sample(sample: zenoh.Sample) -> None:

@@ -33,13 +33,20 @@ MESSAGE_OPTIONS = [
     ("grpc.max_send_message_length", GRPC_MAX_MESSAGE_BYTES),
     ("grpc.max_receive_message_length", GRPC_MAX_MESSAGE_BYTES),
 ]
-KEEPALIVE_MS = 30000  # channels ping an idle or long-waiting connection this often
+KEEPALIVE_MS = 30000  # the servers' scale of pings (below): rare, a busy host answers late
 # a channel whose server went away tries again at most this long apart: gRPC's default grows to
 # 120 s, so a controller that kept calling a planner while it restarted (a minute on a loaded
 # machine) waited out its next call's deadline for a reconnect the restarted planner was ready for
 MAX_RECONNECT_BACKOFF_MS = 2000
-# a server takes those pings: by default it allows one per 5 minutes without data and answers a
-# third early one with GOAWAY ("too many pings"), which ends every call longer than a minute.
+# while a call waits, its channel pings this often and gives the connection up this long after an
+# unanswered ping: a link cut mid-call (a robot's) then fails the call within 10 s, not at its
+# deadline (an LLM call's is 300 s) or the kernel's own TCP timeout (a cut episode reported 53 s
+# after the cut). Pings only during calls, as often as they must; servers take them without strikes
+CALL_KEEPALIVE_MS = 4000
+CALL_KEEPALIVE_TIMEOUT_MS = 6000
+# a server takes clients' pings (CALL_KEEPALIVE_MS): by default it allows one per 5 minutes
+# without data and answers a third early one with GOAWAY ("too many pings"), which ends every
+# call longer than a minute.
 # No strikes at all: while vLLM compiled on both cores for four minutes, the llm server sent
 # GOAWAY to a client pinging every 30 s and ended its first generation (pings read late on a
 # busy machine look early); answering a ping allocates nothing
@@ -569,7 +576,9 @@ def _server_options(streams_per_connection: int, max_request_bytes: int, idle_s:
 def channel(target: str) -> grpc.Channel:
     options = [
         ("grpc.enable_retries", 1),
-        ("grpc.keepalive_time_ms", KEEPALIVE_MS),
+        ("grpc.keepalive_time_ms", CALL_KEEPALIVE_MS),
+        ("grpc.keepalive_timeout_ms", CALL_KEEPALIVE_TIMEOUT_MS),
+        ("grpc.http2.max_pings_without_data", 0),  # a long call sends no data: ping it all the same
         ("grpc.max_reconnect_backoff_ms", MAX_RECONNECT_BACKOFF_MS),
         *MESSAGE_OPTIONS,
     ]

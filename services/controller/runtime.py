@@ -13,6 +13,10 @@ from ..vision.client import RemoteMap, local_map
 from .episode import Runtime
 from .policy.search import load_search_prior
 
+# maps whose reset did not reach vision (a link cut), freed before the next episode: the oldest
+# past this many are left to idle out
+MAX_UNFREED_MAPS = 8
+
 
 class LocalStack:
     """In-process language engine, planner and maps."""
@@ -59,9 +63,14 @@ class RemoteStack:
         self.planner = RemotePlanner(config.planner.target, retry_s=config.planner.retry_s)
         self.prior = load_search_prior(config.training_split, config.cache_path)
         self.maps: list[RemoteMap] = []
+        self.unfreed: list[RemoteMap] = []  # reset tried and not reached: tried again, bounded
 
     def make_runtime(self, agent, episode_id: str) -> Runtime:
         start = agent.last.pose
+        # an episode cut off with its map still in vision: that map still counts as the robot's,
+        # in use, and two such refused the next episode's frames (robot_busy) until they idled out
+        while self.unfreed and self.unfreed[0].reset():  # one still not reached: so would the rest
+            self.unfreed.pop(0)
         view = RemoteMap(
             self.bus,
             self.config.vision.target,
@@ -83,8 +92,8 @@ class RemoteStack:
         )
 
     def release(self) -> None:
-        for m in self.maps:
-            m.reset()
+        self.unfreed += [m for m in self.maps if not m.reset()]
+        del self.unfreed[:-MAX_UNFREED_MAPS]
         self.maps.clear()
 
     def close(self) -> None:

@@ -348,24 +348,39 @@ def _two_host_section(config) -> list[str]:
 def _cut_link(lab, data: Path, cycles: int = CUT_CYCLES) -> list[str]:
     import json
 
+    from ..common.config import load_config
+    from ..common.rpc import CALL_KEEPALIVE_MS, CALL_KEEPALIVE_TIMEOUT_MS
+
+    retry_s = load_config(None).vision.retry_s  # the robot's, as robot.env leaves it
+    dead_link_s = (CALL_KEEPALIVE_MS + CALL_KEEPALIVE_TIMEOUT_MS) / 1000
     lab.through_proxy(0)
     run = ("run", "--scene", str(data / CUT_SCENE), "--json", CUT_INSTRUCTION)
     lines = [
-        f"**The link cut**, {cycles} times: `ip link set eth0 down` on the robot's host once a noisy-perception episode "
-        "has sent 30 kB, the link restored when the episode has reported, then the next episode (ground truth) at "
-        "once, nothing restarted.",
+        f"**The link cut**, {cycles} times two episodes in a row: `ip link set eth0 down` on the robot's host once a "
+        "noisy-perception episode has sent 30 kB, the link restored when the episode has reported; after the second, "
+        "the next episode (ground truth) at once, nothing restarted. A cut episode's map stays in vision (its reset "
+        "cannot reach it) and two are a robot's quota: the controller frees them before its next episode. A report "
+        f"is due once the retry budget ({retry_s:g} s, `vision.retry_s`) is spent on the first call that found the "
+        f"link dead, at most a channel's keepalive ({dead_link_s:g} s, `rpc.CALL_KEEPALIVE_MS` and its timeout) after "
+        "the cut.",
         "",
         "| cut | the cut episode reported after | its stage and reason | the next episode | its time (the command's) |",
         "|---|---|---|---|---|",
     ]
     for k in range(cycles):
-        report, ended, _ = lab.cut_mid_episode((*run[:-1], "--perception", "noisy", CUT_INSTRUCTION))
+        for j in range(2):
+            report, ended, _ = lab.cut_mid_episode((*run[:-1], "--perception", "noisy", CUT_INSTRUCTION))
+            if j == 0:
+                lines.append(
+                    f"| {2 * k + 1} | {ended:.1f} s | `{report.get('failure_stage', '?')}`: "
+                    f"{str(report.get('reason', ''))[:100]} | (cut again) | |"
+                )
         t0 = time.monotonic()
         again = lab.operator(*run)
         second = json.loads(again.stdout[again.stdout.index("{") :]) if "{" in again.stdout else {}
         outcome = "succeeded" if second.get("success") else f"FAILED: {str(second.get('reason', ''))[:80]}"
         lines.append(
-            f"| {k + 1} | {ended:.1f} s | `{report.get('failure_stage', '?')}`: {str(report.get('reason', ''))[:100]} | "
+            f"| {2 * k + 2} | {ended:.1f} s | `{report.get('failure_stage', '?')}`: {str(report.get('reason', ''))[:100]} | "
             f"{outcome} | {time.monotonic() - t0:.1f} s |"
         )
     return lines

@@ -25,10 +25,13 @@ if TYPE_CHECKING:
     from .mapping import MapFeed
 
 log = logging.getLogger("htnlift.vision.client")
-RESET_RETRY_S = 5.0  # a map reset at an episode's end is tried again this long at most
-# and waits this long for each answer: a reset is a dictionary delete, and on a dead link a read's
-# 10 s added to the read that ended the episode took its report past the retry budget (21 s)
+# a map reset at an episode's end waits this long, once: a reset is a dictionary delete, and on a
+# dead link a read's 10 s (and retries) added to the read that ended the episode took its report
+# past the retry budget (21 s). One not reached is tried again before the next episode
 RESET_TIMEOUT_S = 2.0
+# a reset failing so did not reach vision: the map is still there, and (a robot's own maps in
+# use, vision.max_episodes_per_robot) it refused the robot's next episodes until it idled out
+UNREACHED = frozenset({"UNAVAILABLE", "DEADLINE_EXCEEDED"})
 
 
 def local_map(
@@ -67,18 +70,21 @@ class RemoteMap:
         self.sync_timeout_s, self.retry_s = sync_timeout_s, retry_s
 
     def _wait_for_route(self) -> None:
-        """Wait (retry_s at most) until vision is reachable on the bus: a frame published while
-        this process's bus session is reconnecting (a robot's link just back) is lost, and an
-        episode whose first frames are lost waits for them until it fails."""
+        """Wait (retry_s at most) until this bus session knows a subscriber of the frames: a
+        frame published before (the session reconnecting, a robot's link just back) goes
+        nowhere, and an episode whose first frames are lost waits for them until it fails. The
+        session's own knowledge, which a put goes by, rather than a liveliness query of the
+        services (1 s a query, and a service alive is not its subscription known here)."""
         deadline = time.monotonic() + self.retry_s
-        while not any(a.name == "vision" for a in self.bus.alive(timeout_s=1.0)):
+        key = camera_key(self.robot)
+        while not self.bus.has_subscribers(key):
             if time.monotonic() > deadline:
                 raise ServiceError(
                     "vision",
                     "UNAVAILABLE",
                     f"not reachable on the bus within {self.retry_s:g} s (no route to its frames)",
                 )
-            time.sleep(0.25)
+            time.sleep(0.05)
 
     def update(self, obs) -> None:
         if obs.depth is None:
@@ -195,22 +201,23 @@ class RemoteMap:
                     },  # fmt: skip
                 )
 
-    def reset(self) -> None:
-        """Free this episode's map. A failure ends no episode (the map goes when idle), but it is
-        logged: a refused reset (PERMISSION_DENIED: this certificate is in neither auth.reset
-        nor fleet.hosts) leaves every map until map_idle_s, and new episodes then find no room.
-        A transient failure (a restart, a connection closed while idle) is tried again a while."""
+    def reset(self) -> bool:
+        """Free this episode's map; False when vision was not reached (RemoteStack tries again
+        before its next episode). A failure ends no episode, but it is logged: a refused reset
+        (PERMISSION_DENIED: this certificate is in neither auth.reset nor fleet.hosts) leaves
+        every map until map_idle_s, and new episodes then find no room. A transient failure (a
+        restart, a connection closed while idle, a cut link) returns False."""
         try:
             call(
                 "vision",
                 self.stub.Reset,
                 vision_pb2.ResetRequest(key=self.key),
                 RESET_TIMEOUT_S,
-                retry_s=min(getattr(self, "retry_s", 0.0), RESET_RETRY_S),
             )
+            return True
         except ServiceError as exc:
             log.warning(
-                "vision map reset failed; the map stays until idle",
+                "vision map reset failed",
                 extra={
                     "robot": clip(self.key.robot),
                     "episode": clip(self.key.episode_id),
@@ -218,6 +225,7 @@ class RemoteMap:
                     "error": clip(exc.details),
                 },
             )
+            return exc.code not in UNREACHED
 
 
 class _NoMapYet(Exception):
