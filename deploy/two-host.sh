@@ -82,6 +82,7 @@ HTNLIFT_BUS__TLS_MUTUAL=true
 HTNLIFT_LLM__ADDRESS=stack.lan:50051
 HTNLIFT_VISION__ADDRESS=stack.lan:50052
 HTNLIFT_PLANNER__ADDRESS=stack.lan:50053
+HTNLIFT_CALL_KEEPALIVE_S=4
 EOF
   # the operator, on the robot host: it calls the controller on the robot's loopback
   cat >"$dir/operator.env" <<EOF

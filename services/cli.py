@@ -72,10 +72,12 @@ def main(argv: list[str] | None = None) -> int:
         config.alfred_root = args.alfred_root
     try:
         # commands that open no channel need no certificates: `certs` makes them, `config` shows them
-        if config.tls.enabled and args.command not in NO_CHANNEL_COMMANDS:
-            from .common.rpc import configure_tls
+        if args.command not in NO_CHANNEL_COMMANDS:
+            from .common.rpc import configure_channels, configure_tls
 
-            configure_tls(config.tls)  # every server and channel of this process
+            configure_channels(config.call_keepalive_s)
+            if config.tls.enabled:
+                configure_tls(config.tls)  # every server and channel of this process
     except ConfigError as exc:
         print(f"htnlift: configuration error: {exc}", file=sys.stderr)
         return 2

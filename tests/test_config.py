@@ -65,3 +65,11 @@ def test_overriding_one_key_keeps_the_section_defaults():
     cfg = load_config(None, env={"HTNLIFT_PLANNER__TIMEOUT_S": "2.5", "HTNLIFT_LLM__ADDRESS": "gpu-box:50051"})
     assert cfg.planner.timeout_s == 2.5 and cfg.planner.grpc_port == 50053 and cfg.planner.metrics_port == 9103
     assert cfg.llm.target == "gpu-box:50051" and cfg.llm.metrics_port == 9101
+
+
+def test_a_call_keepalive_is_off_or_a_sane_period():
+    assert load_config(None, env={}).call_keepalive_s == 0.0
+    assert load_config(None, env={"HTNLIFT_CALL_KEEPALIVE_S": "4"}).call_keepalive_s == 4.0
+    for bad in ("0.2", "-1", "1e6", "nan"):
+        with pytest.raises(ConfigError, match="call_keepalive_s"):
+            load_config(None, env={"HTNLIFT_CALL_KEEPALIVE_S": bad})

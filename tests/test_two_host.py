@@ -17,8 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from htnlift.common.config import load_config
-from htnlift.common.rpc import CALL_KEEPALIVE_MS, CALL_KEEPALIVE_TIMEOUT_MS
+from htnlift.common.rpc import dead_link_s
 from htnlift.evaluation.two_host import TwoHostLab, usable
 
 from .alfred import ALFRED_ROOT, VALID_SEEN, needs_alfred
@@ -87,15 +86,17 @@ def test_a_host_without_a_certificate_reaches_nothing(lab, measured):
 
 
 def test_a_cut_link_ends_the_episode_with_a_report_and_the_next_one_succeeds(lab, measured):
-    # noisy perception: its frames are the largest and its episodes the longest, so the cut,
-    # once 30 kB have gone out, lands mid-episode. Twice: each cut episode's map stays in vision
+    # noisy perception: its frames are the largest and its episodes the longest; the cut, once
+    # 8 kB have gone out (the connections' handshakes, the first frames), lands mid-episode (at
+    # 30 kB, a warm episode two seconds long had once all it needed before the cut). Twice: each cut episode's map stays in vision
     # (its reset cannot reach it), and two such, a robot's quota, refused the next episode's
     # frames until the controller freed them before it
-    # the report comes once the retry budget (the robot's, as robot.env leaves it) is spent, on
-    # the first call that found the link dead: at most a channel's keepalive after the cut. Not
-    # at a call's own deadline (an LLM call's 300 s: a cut during it reported after 53 s)
-    dead_link_s = (CALL_KEEPALIVE_MS + CALL_KEEPALIVE_TIMEOUT_MS) / 1000
-    budget = load_config(None).vision.retry_s + dead_link_s
+    # the report comes once the retry budget (the robot's) is spent, on the first call that found
+    # the link dead: at most the robot's call keepalive after the cut. Not at a call's own
+    # deadline (an LLM call's 300 s: a cut during it reported after 53 s)
+    robot = lab.robot_config()
+    assert robot.call_keepalive_s, "robot.env sets no call keepalive"
+    budget = robot.vision.retry_s + dead_link_s(robot.call_keepalive_s)
     took = []
     for _ in range(2):
         report, ended, err = lab.cut_mid_episode((*RUN[:-1], "--perception", "noisy", INSTRUCTION))
@@ -112,7 +113,7 @@ def test_a_cut_link_ends_the_episode_with_a_report_and_the_next_one_succeeds(lab
     again = _run_json(lab.operator(*RUN))
     assert again["success"], again
     measured(
-        "the robot's link cut mid-episode (30 kB of frames sent), twice, then restored",
+        "the robot's link cut mid-episode (8 kB sent), twice, then restored",
         f"reported {took[0]:.1f} s and {took[1]:.1f} s after the cuts ('{report['reason'][:80]}'); the next "
         f"episode succeeded in {time.monotonic() - t0:.1f} s, nothing restarted",
     )

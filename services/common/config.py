@@ -294,6 +294,12 @@ class Config:
     # floor plans of the train split that no learned part trains on (the parser, the search
     # prior, the receptacle priors): the floor-plan holdout of `htnlift eval --holdout-floorplans`
     held_out_floor_plans: list[str] = field(default_factory=list)
+    # while a call waits, its channel pings the server this often (seconds) and gives the
+    # connection up 1.5 times this after an unanswered ping: a link cut mid-call then fails the
+    # call within 2.5 times this, not at its deadline (an LLM call's is 300 s). For a process
+    # across a link (a robot's controller: 4). 0: gRPC's own, for a loaded host whose server
+    # may read a ping late (pings 30 s apart, two a call, 20 s for the ack)
+    call_keepalive_s: float = 0.0
     bus: BusConfig = field(default_factory=BusConfig)
     tls: TlsConfig = field(default_factory=TlsConfig)
     fleet: FleetConfig = field(default_factory=FleetConfig)
@@ -447,6 +453,8 @@ def load_config(path: str | os.PathLike[str] | None = None, env: Mapping[str, st
         cfg = _build(Config, data, "")
         _derive_health_ports(cfg, data)
         _check_names(cfg)
+        if cfg.call_keepalive_s and not 1.0 <= cfg.call_keepalive_s <= 300.0:
+            raise ConfigError(f"call_keepalive_s: {cfg.call_keepalive_s!r} is neither 0 nor 1 to 300 seconds")
         return cfg
     except ConfigError as exc:
         raise ConfigError(f"{exc} (from {path or 'environment'})") from None

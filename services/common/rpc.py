@@ -38,13 +38,11 @@ KEEPALIVE_MS = 30000  # the servers' scale of pings (below): rare, a busy host a
 # 120 s, so a controller that kept calling a planner while it restarted (a minute on a loaded
 # machine) waited out its next call's deadline for a reconnect the restarted planner was ready for
 MAX_RECONNECT_BACKOFF_MS = 2000
-# while a call waits, its channel pings this often and gives the connection up this long after an
-# unanswered ping: a link cut mid-call (a robot's) then fails the call within 10 s, not at its
-# deadline (an LLM call's is 300 s) or the kernel's own TCP timeout (a cut episode reported 53 s
-# after the cut). Pings only during calls, as often as they must; servers take them without strikes
-CALL_KEEPALIVE_MS = 4000
-CALL_KEEPALIVE_TIMEOUT_MS = 6000
-# a server takes clients' pings (CALL_KEEPALIVE_MS): by default it allows one per 5 minutes
+# config.call_keepalive_s (0: the default): a robot's controller pings its calls' connections
+# and gives a dead one up within 2.5 times it, not at a call's deadline or the kernel's TCP
+# timeout (a cut during an LLM call reported 53 s after the cut). Servers take pings without strikes
+_call_keepalive_s = 0.0
+# a server takes clients' pings (call_keepalive_s): by default it allows one per 5 minutes
 # without data and answers a third early one with GOAWAY ("too many pings"), which ends every
 # call longer than a minute.
 # No strikes at all: while vLLM compiled on both cores for four minutes, the llm server sent
@@ -576,9 +574,7 @@ def _server_options(streams_per_connection: int, max_request_bytes: int, idle_s:
 def channel(target: str) -> grpc.Channel:
     options = [
         ("grpc.enable_retries", 1),
-        ("grpc.keepalive_time_ms", CALL_KEEPALIVE_MS),
-        ("grpc.keepalive_timeout_ms", CALL_KEEPALIVE_TIMEOUT_MS),
-        ("grpc.http2.max_pings_without_data", 0),  # a long call sends no data: ping it all the same
+        *_keepalive_options(_call_keepalive_s),
         ("grpc.max_reconnect_backoff_ms", MAX_RECONNECT_BACKOFF_MS),
         *MESSAGE_OPTIONS,
     ]
@@ -609,6 +605,28 @@ def own_names() -> frozenset[str]:
     """The common names of the certificate this process presents (with TLS): the stack's own
     identity, which the authorisation policy admits like fleet.hosts."""
     return _TLS.names if _TLS is not None else frozenset()
+
+
+def _keepalive_options(call_keepalive_s: float) -> list[tuple[str, int]]:
+    if not call_keepalive_s:
+        return [("grpc.keepalive_time_ms", KEEPALIVE_MS)]
+    return [
+        ("grpc.keepalive_time_ms", int(call_keepalive_s * 1000)),
+        ("grpc.keepalive_timeout_ms", int(call_keepalive_s * 1500)),
+        ("grpc.http2.max_pings_without_data", 0),  # a long call sends no data: ping it all the same
+    ]
+
+
+def configure_channels(call_keepalive_s: float) -> None:
+    """Every channel this process opens from now on pings its calls' connection every
+    call_keepalive_s (0: gRPC's own keepalive). Called once, when a process has read its config."""
+    global _call_keepalive_s
+    _call_keepalive_s = call_keepalive_s
+
+
+def dead_link_s(call_keepalive_s: float) -> float:
+    """The longest a call waits on a connection that died, with this keepalive (0: none)."""
+    return 2.5 * call_keepalive_s
 
 
 _TLS: _Credentials | None = None

@@ -16,6 +16,9 @@ from .policy.search import load_search_prior
 # maps whose reset did not reach vision (a link cut), freed before the next episode: the oldest
 # past this many are left to idle out
 MAX_UNFREED_MAPS = 8
+# and tried this long each then: a link just back takes a reconnect (up to 2 s of backoff) before
+# a call gets through, and nobody waits on a report
+UNFREED_RETRY_S = 5.0
 
 
 class LocalStack:
@@ -69,8 +72,7 @@ class RemoteStack:
         start = agent.last.pose
         # an episode cut off with its map still in vision: that map still counts as the robot's,
         # in use, and two such refused the next episode's frames (robot_busy) until they idled out
-        while self.unfreed and self.unfreed[0].reset():  # one still not reached: so would the rest
-            self.unfreed.pop(0)
+        self._free_unfreed()
         view = RemoteMap(
             self.bus,
             self.config.vision.target,
@@ -91,6 +93,10 @@ class RemoteStack:
             self.config.planner.timeout_s,
         )
 
+    def _free_unfreed(self) -> None:
+        while self.unfreed and self.unfreed[0].reset(UNFREED_RETRY_S):  # one not reached: nor the rest
+            self.unfreed.pop(0)
+
     def release(self) -> None:
         self.unfreed += [m for m in self.maps if not m.reset()]
         del self.unfreed[:-MAX_UNFREED_MAPS]
@@ -98,4 +104,5 @@ class RemoteStack:
 
     def close(self) -> None:
         self.release()
+        self._free_unfreed()
         self.planner.close()

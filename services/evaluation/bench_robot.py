@@ -348,21 +348,21 @@ def _two_host_section(config) -> list[str]:
 def _cut_link(lab, data: Path, cycles: int = CUT_CYCLES) -> list[str]:
     import json
 
-    from ..common.config import load_config
-    from ..common.rpc import CALL_KEEPALIVE_MS, CALL_KEEPALIVE_TIMEOUT_MS
+    from ..common.rpc import dead_link_s
 
-    retry_s = load_config(None).vision.retry_s  # the robot's, as robot.env leaves it
-    dead_link_s = (CALL_KEEPALIVE_MS + CALL_KEEPALIVE_TIMEOUT_MS) / 1000
+    robot = lab.robot_config()
+    retry_s, keepalive_s = robot.vision.retry_s, robot.call_keepalive_s
     lab.through_proxy(0)
     run = ("run", "--scene", str(data / CUT_SCENE), "--json", CUT_INSTRUCTION)
     lines = [
         f"**The link cut**, {cycles} times two episodes in a row: `ip link set eth0 down` on the robot's host once a "
-        "noisy-perception episode has sent 30 kB, the link restored when the episode has reported; after the second, "
+        "noisy-perception episode has sent 8 kB, the link restored when the episode has reported; after the second, "
         "the next episode (ground truth) at once, nothing restarted. A cut episode's map stays in vision (its reset "
         "cannot reach it) and two are a robot's quota: the controller frees them before its next episode. A report "
         f"is due once the retry budget ({retry_s:g} s, `vision.retry_s`) is spent on the first call that found the "
-        f"link dead, at most a channel's keepalive ({dead_link_s:g} s, `rpc.CALL_KEEPALIVE_MS` and its timeout) after "
-        "the cut.",
+        f"link dead, at most {dead_link_s(keepalive_s):g} s after the cut (the robot's `call_keepalive_s` of "
+        f"{keepalive_s:g} s: a ping every {keepalive_s:g} s during a call, the connection given up "
+        f"{1.5 * keepalive_s:g} s after an unanswered one).",
         "",
         "| cut | the cut episode reported after | its stage and reason | the next episode | its time (the command's) |",
         "|---|---|---|---|---|",

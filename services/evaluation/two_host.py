@@ -83,6 +83,13 @@ class TwoHostLab:
         """`htnlift ARGS` as the operator on the robot's host (its environment file, its loopback)."""
         return self.sh(*self.operator_command(*args), check=check, timeout_s=timeout_s)
 
+    def robot_config(self):
+        """The robot's controller's configuration, from its environment (robot.env) alone."""
+        from ..common.config import load_config
+
+        lines = (self.root / "robot.env").read_text().splitlines()
+        return load_config(None, env=dict(line.split("=", 1) for line in lines if "=" in line))
+
     def operator_command(self, *args: str) -> list[str]:
         env = [line for line in (self.root / "operator.env").read_text().splitlines() if line]
         return ["exec", "robot", "env", *env, sys.executable, "-m", "htnlift.cli", *args]
@@ -92,9 +99,9 @@ class TwoHostLab:
         p = self.sh("exec", "robot", "cat", "/sys/class/net/eth0/statistics/tx_bytes")
         return int(p.stdout.strip())
 
-    def cut_mid_episode(self, run_args: tuple[str, ...], after_bytes: int = 30_000) -> tuple[dict, float, str]:
+    def cut_mid_episode(self, run_args: tuple[str, ...], after_bytes: int = 8_000) -> tuple[dict, float, str]:
         """Start `htnlift run` as the operator, cut the robot's link once it has sent after_bytes
-        (frames are flowing: the episode is under way), restore the link when the episode ends.
+        (its connections made, its first frames going: the episode is under way), restore the link when the episode ends.
         Returns the run's JSON, the seconds from the cut to the report, and its stderr."""
         cmd = [str(self.script), *self.operator_command(*run_args)]
         base = self.robot_tx_bytes()

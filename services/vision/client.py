@@ -29,9 +29,12 @@ log = logging.getLogger("htnlift.vision.client")
 # dead link a read's 10 s (and retries) added to the read that ended the episode took its report
 # past the retry budget (21 s). One not reached is tried again before the next episode
 RESET_TIMEOUT_S = 2.0
-# a reset failing so did not reach vision: the map is still there, and (a robot's own maps in
-# use, vision.max_episodes_per_robot) it refused the robot's next episodes until it idled out
-UNREACHED = frozenset({"UNAVAILABLE", "DEADLINE_EXCEEDED"})
+# a reset failing so is final (the map is gone, or this caller may not reset it); any other
+# failure may have left the map in vision, where (a robot's own maps in use,
+# vision.max_episodes_per_robot) it refused the robot's next episodes until it idled out
+RESET_FINAL = frozenset(
+    {"NOT_FOUND", "PERMISSION_DENIED", "UNAUTHENTICATED", "INVALID_ARGUMENT", "UNIMPLEMENTED", "FAILED_PRECONDITION"}
+)
 
 
 def local_map(
@@ -68,6 +71,7 @@ class RemoteMap:
         self.sent = 0
         self.seen = 0  # the most frames the service has said it took in
         self.sync_timeout_s, self.retry_s = sync_timeout_s, retry_s
+        self.unreached: ServiceError | None = None  # Begin's failure to reach vision
 
     def _wait_for_route(self) -> None:
         """Wait (retry_s at most) until this bus session knows a subscriber of the frames: a
@@ -90,6 +94,8 @@ class RemoteMap:
         if obs.depth is None:
             return
         if not self.sent:  # the episode's first frame: not before the bus can carry it to vision
+            if self.unreached is not None:
+                raise self.unreached
             self._wait_for_route()
         p = obs.pose
         self.bus.publish(
@@ -180,7 +186,9 @@ class RemoteMap:
     def begin(self, start_xz: tuple[float, float]) -> None:
         """Make this episode's map before its first frame (Vision.Begin): a vision that makes maps
         only so (vision.maps_need_begin) refuses frames of an episode nobody began. A vision
-        without Begin (an older one) makes it from the first frame; any other failure is logged."""
+        without Begin (an older one) makes it from the first frame; any other failure is logged,
+        and one that never reached vision (its retry budget spent) ends the episode at its first
+        frame: waiting out the bus route's budget too took the cut episode's report to 32 s."""
         try:
             call(
                 "vision",
@@ -190,7 +198,9 @@ class RemoteMap:
                 retry_s=self.retry_s,
             )
         except ServiceError as exc:
-            if exc.code != "UNIMPLEMENTED":
+            if exc.code in ("UNAVAILABLE", "DEADLINE_EXCEEDED"):
+                self.unreached = exc
+            elif exc.code != "UNIMPLEMENTED":
                 log.warning(
                     "vision map not begun; its first frame may make it",
                     extra={
@@ -201,19 +211,14 @@ class RemoteMap:
                     },  # fmt: skip
                 )
 
-    def reset(self) -> bool:
-        """Free this episode's map; False when vision was not reached (RemoteStack tries again
-        before its next episode). A failure ends no episode, but it is logged: a refused reset
-        (PERMISSION_DENIED: this certificate is in neither auth.reset nor fleet.hosts) leaves
-        every map until map_idle_s, and new episodes then find no room. A transient failure (a
-        restart, a connection closed while idle, a cut link) returns False."""
+    def reset(self, retry_s: float = 0.0) -> bool:
+        """Free this episode's map; False when the map may still be there (vision not reached:
+        a restart, a cut link; RemoteStack tries again before its next episode). A failure ends
+        no episode, but it is logged: a refused reset (PERMISSION_DENIED: this certificate is in
+        neither auth.reset nor fleet.hosts) leaves every map until map_idle_s, and new episodes
+        then find no room."""
         try:
-            call(
-                "vision",
-                self.stub.Reset,
-                vision_pb2.ResetRequest(key=self.key),
-                RESET_TIMEOUT_S,
-            )
+            call("vision", self.stub.Reset, vision_pb2.ResetRequest(key=self.key), RESET_TIMEOUT_S, retry_s=retry_s)
             return True
         except ServiceError as exc:
             log.warning(
@@ -225,7 +230,7 @@ class RemoteMap:
                     "error": clip(exc.details),
                 },
             )
-            return exc.code not in UNREACHED
+            return exc.code in RESET_FINAL
 
 
 class _NoMapYet(Exception):
