@@ -85,6 +85,18 @@ def _return_large_frees_to_the_system() -> None:
         pass
 
 
+def return_free_heap_to_the_system() -> None:
+    """Give the pages of the heap's free chunks back (glibc's malloc_trim). Freed memory inside
+    the heap otherwise stays with the process: the controller's RSS climbed 13 MB per 100
+    episodes with its Python objects flat and the heap's free space growing (docs/soak.md)."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):  # not glibc
+        pass
+
+
 def run_service(spec: ServiceSpec, config: Config) -> int:
     _return_large_frees_to_the_system()
     log = setup_logging(spec.name, config.log_level, config.log_format)

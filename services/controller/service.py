@@ -25,7 +25,7 @@ from ..common.messages import EpisodeEvent
 from ..common.paths import PathRefused, confine
 from ..common.pb import controller_pb2, controller_pb2_grpc
 from ..common.rpc import registration
-from ..common.service import ServiceContext, ServiceSpec
+from ..common.service import ServiceContext, ServiceSpec, return_free_heap_to_the_system
 from ..sim.agent import AgentInterface
 from ..sim.knowledge import KnowledgeBase, load_split
 from ..sim.perception import PERCEPTIONS, perception_of
@@ -155,6 +155,7 @@ class ControllerServicer(controller_pb2_grpc.ControllerServicer):
                 seconds = time.perf_counter() - t0
             finally:
                 self.stack.release()
+                return_free_heap_to_the_system()  # an episode's frames and maps, freed: not kept
             publish("end", {"plan_completed": out.plan_completed, "stage": out.stage, "reason": out.reason})
         report = score_episode(traj, request.annotation, world, agent, out, seconds, own_goal)
         resp = controller_pb2.RunEpisodeResponse(
