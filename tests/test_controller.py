@@ -689,6 +689,23 @@ def test_a_parse_the_searched_map_cannot_serve_gives_way_to_one_it_can(stack):
     assert report.success and report.reparsed_from["object"] == "Cup"
 
 
+def test_a_confident_parse_naming_what_is_not_mapped_yet_is_searched_for_before_grounding(stack):
+    """Eight exploring steps in a kitchen map no microwave. Grounded in what they mapped, "put an
+    egg in the microwave" would become another receptacle; the parse without the scene is
+    confident and names the microwave, so the episode searches for it first, finds it, grounds
+    the parse again, and puts the egg in the microwave."""
+    from htnlift.controller.scoring import score_episode
+
+    traj = next(t for t in valid_seen() if "pick_and_place_simple-Egg-None-Microwave-4" in t.path)
+    world = world_of(traj)
+    agent = AgentInterface(world)
+    runner = EpisodeRunner(agent, stack.make_runtime(agent, "t"), EpisodeLimits(explore_steps=8))
+    out = runner.run("Put an egg in the microwave.")
+    # "searched, found": the grounded parse differed, and the free one's microwave was not mapped
+    assert out.grounding == "searched, found" and out.goal.parent == "Microwave"
+    assert score_episode(traj, 0, world, agent, out, 1.0).success
+
+
 def test_a_right_first_parse_replaced_for_want_of_its_classes_is_a_vision_failure():
     """The map bent a right parse (the lamp it names was never mapped): the first stage that
     went wrong is vision, not the language the replacement parse was scored on."""

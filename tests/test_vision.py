@@ -19,7 +19,7 @@ from htnlift.sim.render import Renderer
 from htnlift.vision.mapping import SemanticMap
 from htnlift.vision.spec import MapSpec
 
-from .alfred import ALFRED_ROOT, first_of, needs_alfred, valid_seen, world_of
+from .alfred import ALFRED_ROOT, by_class, first_of, needs_alfred, valid_seen, world_of
 from .helpers import publish_until_mapped, spawn, stop, wait_serving, write_stack_config
 
 pytestmark = needs_alfred
@@ -70,6 +70,38 @@ def test_maps_accumulate_over_poses():
     assert second[explored].sum() > first[explored].sum() * 1.3  # the view behind adds cells
     assert np.all(second >= first)  # nothing seen is forgotten
     assert m.steps == 2
+
+
+def test_two_things_of_a_class_side_by_side_are_two_instances_not_one_region():
+    """Two of a class touching on the map (two candles on a toilet tank) make one connected
+    region of their channel; the frame's instance masks tell them apart, so Pick Two finds its
+    two. One of them alone stays one instance."""
+    import cv2
+
+    traj = first_of("pick_two_obj_and_place", lambda t: len(by_class(world_of(t), t.pddl_params.object_target)) >= 2)
+    w = world_of(traj)
+    a = w.state.agent
+    a.horizon = 0
+    first, second = by_class(w, traj.pddl_params.object_target)[:2]
+    forward, right = camera_axes(a.rotation, 0)[2], camera_axes(a.rotation, 0)[0]
+    for obj, side in ((first, -1), (second, 1)):
+        obj.pos = a.eye + forward * 1.0 + right * side * (obj.size[0] / 2 + 0.01)
+        obj.parent = None
+    frame = Renderer(w).render()
+    m = SemanticMap(CLASSES, (a.x, a.z))
+    m.update(frame.depth, frame.instance_ids, frame.classes, _pose(a))
+    channel = m.array()[m.index[first.cls]]
+    assert cv2.connectedComponents(channel, connectivity=8)[0] - 1 == 1  # one region on the map
+    found = [o for o in m.objects(ONT.receptacles, PLACEABLE) if o.object_class == first.cls]
+    assert len(found) == 2
+    for obj in (first, second):  # each mapped instance where one of them stands
+        assert min(np.hypot(o.x - obj.pos[0], o.z - obj.pos[2]) for o in found) < 0.06
+
+    second.pos = second.pos + np.array([0.0, -10.0, 0.0])  # gone from view: one instance left
+    frame = Renderer(w).render()
+    m = SemanticMap(CLASSES, (a.x, a.z))
+    m.update(frame.depth, frame.instance_ids, frame.classes, _pose(a))
+    assert len([o for o in m.objects(ONT.receptacles, PLACEABLE) if o.object_class == first.cls]) == 1
 
 
 def test_inventory_in_on_relation():

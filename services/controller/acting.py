@@ -61,6 +61,11 @@ class EpisodeOutcome:
     # the first parse's fields, when it needed what the searched map lacks and the parse
     # grounded in what is mapped replaced it (empty when the first parse stood)
     reparsed_from: dict[str, object] = field(default_factory=dict)
+    # how the goal was grounded in the map: "agreed" (the parse with the map's classes is the
+    # one without), "grounded" (it differs; the one without was doubtful or had what it needs),
+    # "searched, found" / "searched, not found" (a confident parse without the map named what it
+    # lacked, and the search for it found it or did not); "" before language ran
+    grounding: str = ""
     # (given up, taken instead): plan targets that kept failing, swapped for another mapped
     # instance of their class
     retargeted: list[tuple[str, str]] = field(default_factory=list)

@@ -35,6 +35,9 @@ from .policy.search import SearchPrior
 
 PARSES_KEPT = 32  # an episode's parses remembered, by instruction and scene
 MAPPED_CHECK_STEPS = 20  # how often exploration asks whether the goal's classes are all mapped
+# an ungrounded parse at least this confident, naming what the map lacks, is searched for before
+# the parse grounded in the map may replace it (chosen on the floor-plan holdout)
+SEARCH_FIRST_CONFIDENCE = 0.5
 
 __all__ = [
     "ActionRecord",
@@ -112,7 +115,7 @@ class EpisodeRunner:
             t = time.perf_counter()
             inventory = self.inventory()
             out.stage = "language"
-            out.goal = self._parse(instruction, steps, grounding_classes(inventory, self.rt.pickupable))
+            out.goal = self._ground(instruction, steps, inventory)
             out.seconds["language"] = round(time.perf_counter() - t, 2)
             self.on_event(
                 "goal", {"task_type": out.goal.task_type, "object": out.goal.object, "parent": out.goal.parent}
@@ -173,6 +176,27 @@ class EpisodeRunner:
                 raise ExplorationStopped(f"what the goal needs is mapped after {trace.steps} steps")
 
         return check
+
+    def _ground(self, instruction: str, steps: tuple[str, ...], inventory: list) -> FormalGoal:
+        """The goal grounded in the mapped scene, unless the sentence plainly names what the map
+        has not got yet: when the parse without the scene is confident, differs from the grounded
+        one and needs classes the map lacks, those are searched for first (where the prior says
+        they stand) and the parse grounded again in what the search mapped. A microwave not mapped
+        yet must send the robot to find it, not turn "put it in the microwave" into the garbage can."""
+        grounded = self._parse(instruction, steps, grounding_classes(inventory, self.rt.pickupable))
+        free = self._parse(instruction, steps, ())
+        if grounded.fields() == free.fields():
+            self.out.grounding = "agreed"
+            return grounded
+        if free.confidence < SEARCH_FIRST_CONFIDENCE or self._mapped_for(free):
+            self.out.grounding = "grounded"
+            return grounded
+        self.out.stage = "vision"
+        self.search.search_missing(free)
+        inventory = self.inventory()
+        self.out.stage = "language"
+        self.out.grounding = "searched, found" if self._mapped_for(free) else "searched, not found"
+        return self._parse(instruction, steps, grounding_classes(inventory, self.rt.pickupable))
 
     def _reparse_if_unmapped(self, instruction: str, steps: tuple[str, ...], goal: FormalGoal) -> FormalGoal:
         """Language that recovers: when the map, searched, still lacks what the parse needs, the

@@ -53,6 +53,7 @@ class EpisodeReport:
     scored_against: str = "trajectory"
     perception: str = "gt"  # what the robot's perception made of its frames (sim/perception.py)
     reparsed_from: dict = field(default_factory=dict)  # the first parse, when the map replaced it
+    grounding: str = ""  # how the goal was grounded in the map (EpisodeOutcome.grounding)
     retargeted: list = field(default_factory=list)  # [given up, taken instead]: targets that kept failing
 
 
@@ -132,6 +133,7 @@ def score_episode(
         path=out.path,
         plan_objects={k: list(v) for k, v in out.plan_objects.items()},
         reparsed_from=dict(out.reparsed_from),
+        grounding=out.grounding,
         retargeted=[list(pair) for pair in out.retargeted],
         scored_against="instruction" if goal_of_instruction else "trajectory",
     )

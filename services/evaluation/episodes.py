@@ -48,9 +48,7 @@ def cause_of(r: EpisodeReport) -> str:
 
 def summarize(reports: list[EpisodeReport], seconds: float) -> dict:
     n = len(reports)
-    by_type: dict[str, list[EpisodeReport]] = defaultdict(list)
-    for r in reports:
-        by_type[r.task_type].append(r)
+    by_type = _by(reports, lambda r: r.task_type)
 
     def mean(xs) -> float:
         xs = list(xs)
@@ -85,8 +83,21 @@ def summarize(reports: list[EpisodeReport], seconds: float) -> dict:
             "episodes": sum(1 for r in reports if r.retargeted),
             "succeeded": sum(1 for r in reports if r.retargeted and r.success),
         },
+        # how each goal was grounded in the map (EpisodeOutcome.grounding), and how those ended
+        "grounding": {
+            path: {"episodes": len(rs), "succeeded": sum(r.success for r in rs)}
+            for path, rs in sorted(_by(reports, lambda r: r.grounding).items())
+            if path
+        },
         "seconds": round(seconds, 1),
     }
+
+
+def _by(reports, key) -> dict[str, list[EpisodeReport]]:
+    groups: dict[str, list[EpisodeReport]] = defaultdict(list)
+    for r in reports:
+        groups[key(r)].append(r)
+    return groups
 
 
 PUBLISHED = [  # the dissertation's table 5.10 and the systems it compares with, ALFRED test splits (AI2-THOR)
@@ -95,6 +106,14 @@ PUBLISHED = [  # the dissertation's table 5.10 and the systems it compares with,
     ("Prompter (unseen test)", 45.7, 58.8),
     ("EPO (unseen test)", 62.4, None),
 ]
+
+
+GROUNDING_NOTE = (
+    "*agreed*: the parse grounded in the mapped classes is the parse without them; *grounded*: it "
+    "differs, and the parse without them was doubtful or had its classes mapped; *searched, found* "
+    "and *searched, not found*: a confident parse without the map named what the map lacked, which "
+    "was searched for before grounding again."
+)
 
 
 def write_report(report_dir: Path, summary: dict, reports: list[EpisodeReport], label: str, command: str = "") -> None:
@@ -168,6 +187,18 @@ def write_report(report_dir: Path, summary: dict, reports: list[EpisodeReport], 
             )
             + ".",
         ]
+    if any(rows[p].get("grounding") for p in names):
+        lines += ["", "## How goals were grounded in the map", ""]
+        lines += [GROUNDING_NOTE, ""]
+        lines += ["| path | " + " | ".join(f"{p} episodes | {p} succeeded" for p in names) + " |"]
+        lines += ["| --- |" + " ---: | ---: |" * len(names)]
+        paths = sorted({k for p in names for k in rows[p].get("grounding", {})})
+        for path in paths:
+            cells = []
+            for p in names:
+                g = rows[p].get("grounding", {}).get(path, {"episodes": 0, "succeeded": 0})
+                cells.append(f"{g['episodes']} | {g['succeeded']}")
+            lines.append(f"| {path} | " + " | ".join(cells) + " |")
     for p in names:
         causes = rows[p].get("failure_causes", {})
         if causes:

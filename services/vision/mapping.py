@@ -6,6 +6,7 @@ explored channel. Maps accumulate over an episode. torch, on the GPU when there 
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 
 import cv2
@@ -34,6 +35,14 @@ MIN_CLASS_SHARE = 0.3
 # group became an instance (a one-off look at 40 train episodes: most noisy instances lay far from
 # any true object of their class). What the rule does end to end is in docs/eval-holdout
 MIN_INSTANCE_POINTS = 20
+# Touching things of one class (two CDs side by side, candles on a toilet tank) make one connected
+# region; the frames' instance masks tell them apart. A region is split in as many instances as
+# one frame showed of its class inside it: an instance seen with at least this many pixels, at
+# least MIN_SPLIT_M from the others seen with it, at most MAX_SPLIT of them
+MIN_SIGHTING_PIXELS = 30
+MIN_SPLIT_M = 0.1
+MAX_SPLIT = 4
+SIGHTINGS_KEPT = 4096  # per class: the newest frames' sightings, a bound on the map's memory
 OBSTACLE_BAND_M = (0.15, 1.9)  # heights that block the agent (above the floor, below the camera)
 # a cell is an obstacle once this many of its points lay in the band and they are at least this
 # share of its points on the floor or in the band: an estimated depth puts a few floor points in
@@ -85,6 +94,8 @@ class SemanticMap:
         self.floor_n = torch.zeros((M, M), dtype=torch.int32, device=self.device)
         self._rays = torch.as_tensor(intrinsics.rays, dtype=torch.float32, device=self.device)
         self.steps = 0
+        # class index -> (frame, row, col) of each instance mask's mean cell (MIN_SIGHTING_PIXELS)
+        self.sightings: dict[int, deque[tuple[int, float, float]]] = {}
 
     def update(
         self,
@@ -129,7 +140,24 @@ class SemanticMap:
         self.grid.view(-1)[at] = 1
         self.height_sum.view(-1).index_put_((at,), h[seen], accumulate=True)
         self.height_n.view(-1).index_put_((at,), torch.ones_like(h[seen]), accumulate=True)
+        self._sight(ids[seen], ch[seen], cells[seen])
         self.steps += 1
+
+    def _sight(self, ids: torch.Tensor, ch: torch.Tensor, cells: torch.Tensor) -> None:
+        """Each instance mask of the frame, as its class and the mean cell of its pixels."""
+        if not ids.numel():
+            return
+        inst, inverse, n = torch.unique(ids, return_inverse=True, return_counts=True)
+        M = self.spec.size
+        r = torch.zeros(len(inst), dtype=torch.float64, device=self.device).index_add_(
+            0, inverse, (cells // M).double()
+        )
+        q = torch.zeros(len(inst), dtype=torch.float64, device=self.device).index_add_(0, inverse, (cells % M).double())
+        cls = torch.zeros(len(inst), dtype=torch.long, device=self.device).scatter_(0, inverse, ch)
+        for k in torch.nonzero(n >= MIN_SIGHTING_PIXELS).flatten().tolist():
+            c, count = int(cls[k]), float(n[k])
+            kept = self.sightings.setdefault(c, deque(maxlen=SIGHTINGS_KEPT))
+            kept.append((self.steps, float(r[k]) / count, float(q[k]) / count))
 
     def cell_to_world(self, r: float, q: float) -> tuple[float, float]:
         return self.origin[0] + (q + 0.5) * self.spec.cell_m, self.origin[1] + (r + 0.5) * self.spec.cell_m
@@ -159,9 +187,12 @@ class SemanticMap:
                     continue  # speckle
                 if rivals and _outvoted(hn, c, rivals, rr, qq):
                     continue  # seen as an alike class far more often: the detector's confusion, not an object
-                wx, wz = self.cell_to_world(rr.mean(), qq.mean())
-                wy = float(hs[c, rr, qq].sum() / max(hn[c, rr, qq].sum(), 1.0))
-                found.append((MappedObject(f"{cls}_{len(found)}", cls, wx, wy, wz, len(rr)), np.stack([rr, qq], 1)))
+                parts = self._split(c, labels, k, rr, qq) if cls in placeable else [(rr, qq)]
+                for rr, qq in parts:
+                    wx, wz = self.cell_to_world(rr.mean(), qq.mean())
+                    wy = float(hs[c, rr, qq].sum() / max(hn[c, rr, qq].sum(), 1.0))
+                    obj = MappedObject(f"{cls}_{len(found)}", cls, wx, wy, wz, len(rr))
+                    found.append((obj, np.stack([rr, qq], 1)))
         recs = [(o, cells) for o, cells in found if o.object_class in receptacles]
         out = []
         for o, cells in found:
@@ -192,6 +223,29 @@ class SemanticMap:
                     best, dist = r.id, gap
             out.append(MappedObject(o.id, o.object_class, o.x, o.y, o.z, o.cells, best))
         return out
+
+    def _split(self, c: int, labels: np.ndarray, k: int, rr: np.ndarray, qq: np.ndarray) -> list:
+        """The region's cells as the instances one frame saw in it (the frame that saw the most,
+        the latest of those): each cell to the nearest of their mean cells. One part when no
+        frame saw more than one instance there."""
+        by_frame: dict[int, list[tuple[float, float]]] = {}
+        M = labels.shape[0]
+        for frame, r, q in self.sightings.get(c, ()):
+            r0, q0 = min(max(round(r), 1), M - 2), min(max(round(q), 1), M - 2)
+            if not (labels[r0 - 1 : r0 + 2, q0 - 1 : q0 + 2] == k).any():
+                continue  # a mask's mean cell may miss its own region's cells by one
+            seeds = by_frame.setdefault(frame, [])
+            apart = MIN_SPLIT_M / self.spec.cell_m
+            if len(seeds) < MAX_SPLIT and all(math.hypot(r - a, q - b) >= apart for a, b in seeds):
+                seeds.append((r, q))
+        if not by_frame:
+            return [(rr, qq)]
+        frame = max(by_frame, key=lambda f: (len(by_frame[f]), f))
+        seeds = np.asarray(by_frame[frame])
+        if len(seeds) < 2:
+            return [(rr, qq)]
+        nearest = np.argmin((rr[:, None] - seeds[None, :, 0]) ** 2 + (qq[:, None] - seeds[None, :, 1]) ** 2, axis=1)
+        return [(rr[nearest == i], qq[nearest == i]) for i in range(len(seeds)) if (nearest == i).any()]
 
     def confirmed(self, cls: str) -> np.ndarray:
         """(M, M) bool: the cells where cls is not outvoted by an alike class (its sightings
