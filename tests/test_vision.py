@@ -97,6 +97,15 @@ def test_two_things_of_a_class_side_by_side_are_two_instances_not_one_region():
     for obj in (first, second):  # each mapped instance where one of them stands
         assert min(np.hypot(o.x - obj.pos[0], o.z - obj.pos[2]) for o in found) < 0.06
 
+    # a segmenter that now and then halves a mask: one frame of five shows two where the other
+    # four show one (the same pixels under one id) is one instance, not two
+    keep, merged = sorted(i for i, c in frame.classes.items() if c == first.cls)
+    one_id = np.where(frame.instance_ids == merged, keep, frame.instance_ids)
+    m = SemanticMap(CLASSES, (a.x, a.z))
+    for ids in (frame.instance_ids, one_id, one_id, one_id, one_id):
+        m.update(frame.depth, ids, frame.classes, _pose(a))
+    assert len([o for o in m.objects(ONT.receptacles, PLACEABLE) if o.object_class == first.cls]) == 1
+
     second.pos = second.pos + np.array([0.0, -10.0, 0.0])  # gone from view: one instance left
     frame = Renderer(w).render()
     m = SemanticMap(CLASSES, (a.x, a.z))

@@ -94,7 +94,16 @@ def _parse_eval_parser(sub) -> None:
         "the formal goal with the trajectory's task_type and pddl_params. The parser sees "
         "the scene's classes (instances and fixed receptacles) unless --no-scene.",
     )
-    ev.add_argument("--data", required=True, help="directory searched for traj_data.json at any depth")
+    ev.add_argument("--data", help="directory searched for traj_data.json at any depth")
+    ev.add_argument(
+        "--never-paired",
+        type=int,
+        metavar="N",
+        help="instead of --data: N goal sentences made of train's pick-and-place sentences, their "
+        "object and parent swapped for a pair of classes no training goal has (the ontology allowing "
+        "it); goal only, no scene. A parser that learned which classes go together fails them",
+    )
+    ev.add_argument("--seed", type=int, default=0, help="which sentences --never-paired makes (default 0)")
     ev.add_argument("--parser", default="", help="learned (default), llm, or dissertation")
     ev.add_argument("--inputs", default="goal+steps", choices=["goal", "goal+steps"])
     ev.add_argument("--no-scene", action="store_true", help="do not give the parser the scene's classes")
@@ -198,7 +207,7 @@ def _bench_parser(sub) -> None:
     bp.add_argument(
         "target",
         choices=[
-            *("world", "planner", "learner", "vision", "language", "language-selection", "hddl"),
+            *("world", "planner", "learner", "vision", "language", "language-selection", "language-roles", "hddl"),
             *("reliability", "soak", "llm", "perception", "start-states", "robot", "results"),
         ],
         help="world: expert replay and simulator speed; planner: plan-eval and scaling; "
@@ -210,6 +219,8 @@ def _bench_parser(sub) -> None:
         "every valid_seen annotation, and the learner with LLM names and keyphrases on the train split (from the venv "
         "with vLLM: make vllm); "
         "language-selection: the learned parser's parts, measured on held-out parts of the train split; "
+        "language-roles: each role's accuracy where the sentence names it plainly and where not, and sentences "
+        "of class pairs train never has, on the floor-plan holdout; "
         "perception: the noisy perception's parameters and what it does to frames; "
         "start-states: plan-eval on the floor-plan holdout from start states no demonstration recorded; "
         "robot: a robot's bytes per frame before and after compression, and its map fed from the wire "
@@ -305,21 +316,39 @@ def plan_eval(args, config) -> int:
 
 
 def parse_eval(args, config) -> int:
+    from ..common.alfred import load_ontology
     from ..llm.commands import language_for
+    from ..llm.lexicon import learn_lexicon
+    from .parses import never_paired, training_goals
     from .parses import parse_eval as evaluate
 
+    if bool(args.data) == bool(args.never_paired):
+        raise ValueError("give --data DIR or --never-paired N (one of them)")
+    if args.never_paired is not None and not 1 <= args.never_paired <= 100_000:
+        raise ValueError(f"--never-paired is 1 to 100000 sentences, not {args.never_paired}")
+    split = config.training_split
+    goals, labels, touched = training_goals(split)
+    lexicon = learn_lexicon(goals, touched)
+    items = None
+    if args.never_paired:
+        ont = load_ontology(config.alfred_path)
+        items = never_paired(split, ont.accepts, args.never_paired, args.seed)
     engine = language_for(args, config)
     name = args.parser or config.llm.parser
     report = evaluate(
         lambda ins: engine.parse(ins, name),
         name,
-        Path(args.data),
+        Path(args.data) if args.data else None,
         config.alfred_path,
-        inputs=args.inputs,
-        with_scene=not args.no_scene,
+        inputs="goal" if items else args.inputs,
+        with_scene=not args.no_scene and not items,
         limit=args.limit,
         concurrency=args.concurrency,
+        items=items,
+        lexicon=lexicon,
     )
+    if items:
+        report["data"] = f"{len(items)} never-paired sentences from {split.directory} (seed {args.seed})"
     report["through_stack"] = bool(args.through_stack)
     report["concurrency"] = args.concurrency
     write_json(args.json, report)
@@ -395,6 +424,10 @@ def bench(args, config) -> int:
         from .parser_selection import bench_language_selection
 
         bench_language_selection(config, out)
+    elif args.target == "language-roles":
+        from .bench_language_roles import bench_language_roles
+
+        bench_language_roles(config, out)
     elif args.target == "hddl":
         from .bench_hddl import bench_hddl
 

@@ -15,6 +15,7 @@ from ..common.alfred.layouts import scene_classes
 from ..common.alfred.loader import iter_trajectories
 from ..common.contracts import Instruction, InstructionError, ParseResult
 from ..common.goal import FIELDS, FormalGoal
+from ..llm.lexicon import ROLES, Lexicon, learn_lexicon, never_paired_sentences, touched_classes
 
 ParseFn = Callable[[Instruction], ParseResult]
 
@@ -35,21 +36,54 @@ def annotations(data_dir: Path, alfred_root: Path, with_steps: bool, with_scene:
     return out
 
 
+def training_goals(split) -> tuple[list[str], list[dict], list[set[str]]]:
+    """The training split's goal sentences, their goals' fields and the classes their
+    demonstrations touched (llm.lexicon.touched_classes), for the lexicon."""
+    goals, labels, touched = [], [], []
+    for traj in split.trajectories():
+        truth, classes = FormalGoal.from_trajectory(traj).fields(), touched_classes(traj)
+        for a in traj.annotations:
+            goals.append(a.task_desc)
+            labels.append(truth)
+            touched.append(classes)
+    if not goals:
+        raise FileNotFoundError(f"no training annotations in {split.directory}")
+    return goals, labels, touched
+
+
+def never_paired(split, accepts, n: int, seed: int = 0) -> list[tuple[Instruction, dict]]:
+    """(Instruction, truth) of n goal sentences whose object-parent pair train never has
+    (llm.lexicon.never_paired_sentences), with no steps and no scene."""
+    goals, labels, touched = training_goals(split)
+    sentences = never_paired_sentences(goals, labels, learn_lexicon(goals, touched), accepts, n, seed)
+    return [(Instruction(text, (), ()), truth) for text, truth in sentences]
+
+
 def parse_eval(
     parse: ParseFn,
     parser_name: str,
-    data_dir: Path,
+    data_dir: Path | None,
     alfred_root: Path,
     inputs: str = "goal+steps",
     with_scene: bool = True,
     limit: int | None = None,
     progress: bool = True,
     concurrency: int = 1,
+    items: list[tuple[Instruction, dict]] | None = None,
+    lexicon: Lexicon | None = None,
 ) -> dict:
+    """The parses of every annotation under data_dir (or of the given items) against their truth;
+    with a lexicon, each role's accuracy where the sentence names the true class plainly and
+    where it does not."""
     if inputs not in ("goal", "goal+steps"):
         raise ValueError(f"inputs are goal or goal+steps, not {inputs!r}")
-    items = annotations(data_dir, alfred_root, inputs == "goal+steps", with_scene, limit)
+    if items is None:
+        if data_dir is None:
+            raise ValueError("parse-eval needs the annotations' directory or its own sentences")
+        items = annotations(data_dir, alfred_root, inputs == "goal+steps", with_scene, limit)
     from tqdm import tqdm
+
+    by_naming: dict[tuple[str, str], list[bool]] = defaultdict(list)  # (role, named|unnamed) -> right?
 
     field_right = Counter()
     by_type: dict[str, list[bool]] = defaultdict(list)
@@ -71,8 +105,13 @@ def parse_eval(
     with ThreadPoolExecutor(concurrency) as pool:
         results = pool.map(attempt, [ins for ins, _ in items])
         bar = tqdm(total=len(items), desc=f"parse-eval {parser_name}", unit="ann", disable=not progress)
-        for result, (_ins, truth) in zip(results, items):
+        for result, (ins, truth) in zip(results, items):
             bar.update()
+            named = lexicon.named(ins.goal) if lexicon is not None else set()
+            for role in ROLES if lexicon is not None else ():
+                if truth[role]:
+                    got_role = "" if isinstance(result, InstructionError) else result.goal.fields()[role]
+                    by_naming[(role, "named" if truth[role] in named else "unnamed")].append(got_role == truth[role])
             if isinstance(result, InstructionError):
                 rejected[result.code] += 1
                 by_type[truth["task_type"]].append(False)
@@ -95,7 +134,7 @@ def parse_eval(
         "parser": parser_name,
         "inputs": inputs,
         "scene_grounding": with_scene,
-        "data": str(data_dir),
+        "data": str(data_dir) if data_dir is not None else "",
         "exact_match": round(sum(sum(v) for v in by_type.values()) / n, 4),
         "by_field": {f: round(field_right[f] / n, 4) for f in FIELDS},
         "by_task_type": {
@@ -106,6 +145,17 @@ def parse_eval(
             {"field": f, "truth": a, "predicted": b, "count": c} for (f, a, b), c in confusion.most_common(15)
         ],
         "low_confidence": low,
+        # per role, over the annotations whose goal has one: accuracy where the sentence names the
+        # true class plainly (by the lexicon learned from train) and where it does not
+        "by_naming": {
+            role: {
+                kind: {"annotations": len(v), "accuracy": round(sum(v) / len(v), 4)}
+                for (r, kind), v in sorted(by_naming.items())
+                if r == role
+            }
+            for role in ROLES
+            if any(r == role for r, _ in by_naming)
+        },
         "rejected": dict(rejected),
         "seconds": round(seconds, 1),
     }

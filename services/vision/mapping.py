@@ -37,11 +37,12 @@ MIN_CLASS_SHARE = 0.3
 MIN_INSTANCE_POINTS = 20
 # Touching things of one class (two CDs side by side, candles on a toilet tank) make one connected
 # region; the frames' instance masks tell them apart. A region is split in as many instances as
-# one frame showed of its class inside it: an instance seen with at least this many pixels, at
-# least MIN_SPLIT_M from the others seen with it, at most MAX_SPLIT of them
+# enough frames showed of its class inside it: an instance seen with at least this many pixels,
+# at least MIN_SPLIT_M from the others seen with it, at most MAX_SPLIT of them
 MIN_SIGHTING_PIXELS = 30
 MIN_SPLIT_M = 0.1
 MAX_SPLIT = 4
+SPLIT_SHARE = 0.3  # of the frames that saw the region, those that must show the instances apart
 SIGHTINGS_KEPT = 4096  # per class: the newest frames' sightings, a bound on the map's memory
 OBSTACLE_BAND_M = (0.15, 1.9)  # heights that block the agent (above the floor, below the camera)
 # a cell is an obstacle once this many of its points lay in the band and they are at least this
@@ -225,27 +226,28 @@ class SemanticMap:
         return out
 
     def _split(self, c: int, labels: np.ndarray, k: int, rr: np.ndarray, qq: np.ndarray) -> list:
-        """The region's cells as the instances one frame saw in it (the frame that saw the most,
-        the latest of those): each cell to the nearest of their mean cells. One part when no
-        frame saw more than one instance there."""
+        """The region's cells as the instances the frames saw in it: the most instances that at
+        least SPLIT_SHARE of the frames seeing the region showed inside it, each cell to the
+        nearest mask centre of the latest frame that showed that many. One part when no such
+        count is above one. Why the share: a segmenter that halves one mask now and then (a long
+        knife, once in 30 views) must not make two knives of it."""
         by_frame: dict[int, list[tuple[float, float]]] = {}
-        M = labels.shape[0]
+        M, apart = labels.shape[0], MIN_SPLIT_M / self.spec.cell_m
         for frame, r, q in self.sightings.get(c, ()):
             r0, q0 = min(max(round(r), 1), M - 2), min(max(round(q), 1), M - 2)
             if not (labels[r0 - 1 : r0 + 2, q0 - 1 : q0 + 2] == k).any():
                 continue  # a mask's mean cell may miss its own region's cells by one
             seeds = by_frame.setdefault(frame, [])
-            apart = MIN_SPLIT_M / self.spec.cell_m
             if len(seeds) < MAX_SPLIT and all(math.hypot(r - a, q - b) >= apart for a, b in seeds):
                 seeds.append((r, q))
-        if not by_frame:
+        counts = sorted((len(s) for s in by_frame.values()), reverse=True)
+        n = next((n for n in range(MAX_SPLIT, 1, -1) if sum(x >= n for x in counts) >= SPLIT_SHARE * len(counts)), 1)
+        if n < 2:
             return [(rr, qq)]
-        frame = max(by_frame, key=lambda f: (len(by_frame[f]), f))
-        seeds = np.asarray(by_frame[frame])
-        if len(seeds) < 2:
-            return [(rr, qq)]
+        frame = max(f for f, s in by_frame.items() if len(s) >= n)
+        seeds = np.asarray(by_frame[frame][:n])
         nearest = np.argmin((rr[:, None] - seeds[None, :, 0]) ** 2 + (qq[:, None] - seeds[None, :, 1]) ** 2, axis=1)
-        return [(rr[nearest == i], qq[nearest == i]) for i in range(len(seeds)) if (nearest == i).any()]
+        return [(rr[nearest == i], qq[nearest == i]) for i in range(n) if (nearest == i).any()]
 
     def confirmed(self, cls: str) -> np.ndarray:
         """(M, M) bool: the cells where cls is not outvoted by an alike class (its sightings
