@@ -241,7 +241,8 @@ class SemanticMap:
             if len(seeds) < MAX_SPLIT and all(math.hypot(r - a, q - b) >= apart for a, b in seeds):
                 seeds.append((r, q))
         counts = sorted((len(s) for s in by_frame.values()), reverse=True)
-        n = next((n for n in range(MAX_SPLIT, 1, -1) if sum(x >= n for x in counts) >= SPLIT_SHARE * len(counts)), 1)
+        shown = lambda n: sum(x >= n for x in counts)  # noqa: E731 - frames that showed n apart
+        n = next((n for n in range(MAX_SPLIT, 1, -1) if shown(n) and shown(n) >= SPLIT_SHARE * len(counts)), 1)
         if n < 2:
             return [(rr, qq)]
         frame = max(f for f, s in by_frame.items() if len(s) >= n)
