@@ -80,8 +80,9 @@ def bench_language_roles(config, out: Path) -> None:
         f"Regenerate with `{COMMAND}`. The learned parser (goal sentence and steps, the default) "
         f"trained on the train split less {HELD_FLOOR_PLANS} floor plans held out with seed {SEED} "
         f"({', '.join(sorted(held))}); the lexicon (llm/lexicon.py) learned from the same annotations: a "
-        "phrase names a class when that class fills a role of the goal in at least 90% of the at least "
-        f"5 training sentences holding it ({len(lexicon.names)} phrases).",
+        "phrase names a class when, in at least 90% of the at least 5 training sentences holding it, the "
+        "demonstration touched that class (a role of its goal, or what the expert picked up from or acted "
+        f"on) and no other that often ({len(lexicon.names)} phrases).",
         "",
         "## The held-out floor plans' annotations",
         "",
