@@ -116,6 +116,22 @@ GROUNDING_NOTE = (
 )
 
 
+def _grounding_lines(rows: dict[str, dict], names: list[str]) -> list[str]:
+    """The report's table of grounding paths, a column pair per perception (none without them)."""
+    if not any(rows[p].get("grounding") for p in names):
+        return []
+    lines = ["", "## How goals were grounded in the map", "", GROUNDING_NOTE, ""]
+    lines += ["| path | " + " | ".join(f"{p} episodes | {p} succeeded" for p in names) + " |"]
+    lines += ["| --- |" + " ---: | ---: |" * len(names)]
+    for path in sorted({k for p in names for k in rows[p].get("grounding", {})}):
+        cells = []
+        for p in names:
+            g = rows[p].get("grounding", {}).get(path, {"episodes": 0, "succeeded": 0})
+            cells.append(f"{g['episodes']} | {g['succeeded']}")
+        lines.append(f"| {path} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def write_report(report_dir: Path, summary: dict, reports: list[EpisodeReport], label: str, command: str = "") -> None:
     """report.md in the dissertation's table 5.10 shape: a row per perception the episodes ran
     under (ground truth and noisy, as FILM reports both), then by task type, by the stage that
@@ -187,18 +203,7 @@ def write_report(report_dir: Path, summary: dict, reports: list[EpisodeReport], 
             )
             + ".",
         ]
-    if any(rows[p].get("grounding") for p in names):
-        lines += ["", "## How goals were grounded in the map", ""]
-        lines += [GROUNDING_NOTE, ""]
-        lines += ["| path | " + " | ".join(f"{p} episodes | {p} succeeded" for p in names) + " |"]
-        lines += ["| --- |" + " ---: | ---: |" * len(names)]
-        paths = sorted({k for p in names for k in rows[p].get("grounding", {})})
-        for path in paths:
-            cells = []
-            for p in names:
-                g = rows[p].get("grounding", {}).get(path, {"episodes": 0, "succeeded": 0})
-                cells.append(f"{g['episodes']} | {g['succeeded']}")
-            lines.append(f"| {path} | " + " | ".join(cells) + " |")
+    lines += _grounding_lines(rows, names)
     for p in names:
         causes = rows[p].get("failure_causes", {})
         if causes:
