@@ -14,7 +14,9 @@ from __future__ import annotations
 
 import logging
 import math
+import threading
 from collections import defaultdict
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -286,8 +288,32 @@ class FloorPlanKnowledge:
     interaction_poses: dict[str, tuple[float, float, int, int]] = field(default_factory=dict)
 
 
+class FloorPlans(Mapping[str, FloorPlanKnowledge]):
+    """Each floor plan's knowledge, built from its trajectories the first time it is asked for and
+    kept: an eval of a few episodes, or one episode the controller runs, needs a few floor plans
+    of a split, and building all of a train holdout's (100 of them) took 34 s."""
+
+    def __init__(self, trajectories: dict[str, list[Trajectory]], build: Callable[[str, list], FloorPlanKnowledge]):
+        self._trajectories, self._build = trajectories, build
+        self._built: dict[str, FloorPlanKnowledge] = {}
+        self._lock = threading.Lock()  # a controller's episodes may ask from more than one thread
+
+    def __getitem__(self, floor_plan: str) -> FloorPlanKnowledge:
+        with self._lock:
+            if floor_plan not in self._built:
+                self._built[floor_plan] = self._build(floor_plan, self._trajectories[floor_plan])
+            return self._built[floor_plan]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._trajectories)
+
+    def __len__(self) -> int:
+        return len(self._trajectories)
+
+
 class KnowledgeBase:
-    """Floor-plan knowledge for every floor plan of a data directory, built once."""
+    """Floor-plan knowledge for every floor plan of a data directory, each built once, when first
+    needed (FloorPlans)."""
 
     def __init__(
         self,
@@ -308,7 +334,7 @@ class KnowledgeBase:
         by_fp: dict[str, list[Trajectory]] = defaultdict(list)
         for t in trajs:
             by_fp[t.floor_plan].append(t)
-        self.floor_plans = {fp: self._build(fp, ts) for fp, ts in sorted(by_fp.items())}
+        self.floor_plans = FloorPlans(dict(sorted(by_fp.items())), self._build)
 
     def prior(self, cls: str) -> ReceptaclePrior:
         if cls in self.ontology.movable_receptacles:

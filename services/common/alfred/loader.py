@@ -58,12 +58,27 @@ def iter_trajectories(data_dir: Path | str, limit: int | None = None) -> Iterato
         yield load_trajectory(path)
 
 
+# data_hash's answers in this process, keyed by the files' names, sizes and modification times:
+# a command asks for a split's hash several times (each cache key), and reading every file took a
+# second each time. A file rewritten in place keeps neither its size nor its mtime_ns.
+_HASHES: dict[tuple, str] = {}
+_HASHES_KEPT = 16
+
+
 def data_hash(data_dir: Path | str) -> str:
     """A content hash of every trajectory under data_dir (paths relative, bytes): the cache
     key of anything trained or derived from it."""
     root = Path(data_dir)
+    paths = find_trajectories(root)
+    stats = [p.stat() for p in paths]
+    seen = (str(root.resolve()), tuple((str(p), st.st_size, st.st_mtime_ns) for p, st in zip(paths, stats)))
+    if seen in _HASHES:
+        return _HASHES[seen]
     h = hashlib.sha256()
-    for path in find_trajectories(root):
+    for path in paths:
         h.update(str(path.relative_to(root)).encode())
         h.update(hashlib.sha256(path.read_bytes()).digest())
-    return h.hexdigest()
+    if len(_HASHES) >= _HASHES_KEPT:
+        _HASHES.pop(next(iter(_HASHES)))
+    _HASHES[seen] = h.hexdigest()
+    return _HASHES[seen]
