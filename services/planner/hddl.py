@@ -18,7 +18,6 @@ import os
 import re
 import signal
 import subprocess
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -61,14 +60,13 @@ def read_up(domain_text: str, problem_text: str):
     import unified_planning.shortcuts as ups
 
     ups.get_environment().error_used_name = False  # HDDL allows a type and an object of one name
-    with tempfile.TemporaryDirectory(prefix="htnlift-hddl-") as tmp:
-        d, p = Path(tmp) / "domain.hddl", Path(tmp) / "problem.hddl"
-        d.write_text(domain_text)
-        p.write_text(problem_text)
-        try:
-            return PDDLReader().parse_problem(str(d), str(p))
-        except Exception as exc:  # the reader's own words name the construct
-            raise Unsupported(f"unified-planning's HDDL reader refuses it: {type(exc).__name__}: {exc}") from None
+    # from the texts, not from files: a child killed at its deadline mid-read left its temporary
+    # directory behind. A byte-order mark goes as the reader's own file reading drops it.
+    try:
+        bom = "\ufeff"
+        return PDDLReader().parse_problem_string(domain_text.removeprefix(bom), problem_text.removeprefix(bom))
+    except Exception as exc:  # the reader's own words name the construct
+        raise Unsupported(f"unified-planning's HDDL reader refuses it: {type(exc).__name__}: {exc}") from None
 
 
 @dataclass
