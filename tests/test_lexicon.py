@@ -55,9 +55,28 @@ def test_parse_eval_scores_each_role_where_the_sentence_names_it_and_where_it_do
     from .helpers import PROJECT_CACHE
 
     parser = LearnedParser(learned.load_learned_parser(TRAIN, PROJECT_CACHE), ONT.world_classes)
-    items = never_paired(TRAIN, ONT.accepts, 40, seed=0)
-    report = parse_eval(parser.parse, "learned", None, ALFRED_ROOT, "goal", False, items=items, lexicon=train()[2])
+    goals, labels, lex = train()
+    items = never_paired(goals, labels, lex, ONT.accepts, 40, seed=0)
+    report = parse_eval(parser.parse, "learned", None, ALFRED_ROOT, "goal", False, items=items, lexicon=lex)
     assert report["annotations"] == 40
     assert report["by_naming"]["object"]["named"]["annotations"] == 40  # every object named: made so
     assert "unnamed" not in report["by_naming"]["parent"]
     assert 0.0 <= report["exact_match"] <= 1.0
+
+
+def test_parse_eval_refuses_a_never_paired_count_it_cannot_make_before_reading_train(capsys):
+    import pytest
+
+    from htnlift.cli import main
+
+    for argv, says in (
+        (["--never-paired", "0"], "1 to 100000"),
+        (["--never-paired", "-3"], "1 to 100000"),
+        (["--never-paired", "100001"], "1 to 100000"),
+        ([], "one of them"),
+        (["--never-paired", "5", "--data", str(ALFRED_ROOT)], "one of them"),
+    ):
+        assert main(["parse-eval", *argv]) == 2, argv
+        assert says in capsys.readouterr().err, argv
+    with pytest.raises(SystemExit):  # not a number: argparse's own usage error
+        main(["parse-eval", "--never-paired", "many"])

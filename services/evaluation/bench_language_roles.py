@@ -18,9 +18,9 @@ from ..common.alfred.training import TrainingSplit, floor_plans_to_hold_out
 from ..common.contracts import Instruction
 from ..common.goal import FormalGoal
 from ..llm.learned import load_learned_parser
-from ..llm.lexicon import ROLES, learn_lexicon, never_paired_sentences
+from ..llm.lexicon import ROLES, learn_lexicon
 from ..llm.parsers import LearnedParser
-from .parses import parse_eval, training_goals
+from .parses import never_paired, parse_eval, training_goals
 from .reports import Headline, publish
 
 COMMAND = "htnlift bench language-roles"
@@ -67,12 +67,9 @@ def bench_language_roles(config, out: Path) -> None:
             parser.parse, "learned", None, config.alfred_path, "goal+steps" if steps else "goal", scene,
             items=items, lexicon=lexicon,
         )  # fmt: skip
-    made = never_paired_sentences(goals, labels, lexicon, ont.accepts, NEVER_PAIRED, SEED)
+    made = never_paired(goals, labels, lexicon, ont.accepts, NEVER_PAIRED, SEED)
     pairs = len({(t["object"], t["parent"]) for _, t in made})
-    never = parse_eval(
-        parser.parse, "learned", None, config.alfred_path, "goal", False,
-        items=[(Instruction(text, (), ()), truth) for text, truth in made], lexicon=lexicon,
-    )  # fmt: skip
+    never = parse_eval(parser.parse, "learned", None, config.alfred_path, "goal", False, items=made, lexicon=lexicon)
     role_cols = " | ".join(f"{r} named | {r} unnamed" for r in ROLES)
     lines = [
         "# Language: does the parser read each role from the words that name it",

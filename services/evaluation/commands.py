@@ -322,7 +322,7 @@ def parse_eval(args, config) -> int:
     from .parses import never_paired, training_goals
     from .parses import parse_eval as evaluate
 
-    if bool(args.data) == bool(args.never_paired):
+    if bool(args.data) == (args.never_paired is not None):
         raise ValueError("give --data DIR or --never-paired N (one of them)")
     if args.never_paired is not None and not 1 <= args.never_paired <= 100_000:
         raise ValueError(f"--never-paired is 1 to 100000 sentences, not {args.never_paired}")
@@ -330,9 +330,9 @@ def parse_eval(args, config) -> int:
     goals, labels, touched = training_goals(split)
     lexicon = learn_lexicon(goals, touched)
     items = None
-    if args.never_paired:
+    if args.never_paired is not None:
         ont = load_ontology(config.alfred_path)
-        items = never_paired(split, ont.accepts, args.never_paired, args.seed)
+        items = never_paired(goals, labels, lexicon, ont.accepts, args.never_paired, args.seed)
     engine = language_for(args, config)
     name = args.parser or config.llm.parser
     report = evaluate(

@@ -15,7 +15,7 @@ from ..common.alfred.layouts import scene_classes
 from ..common.alfred.loader import iter_trajectories
 from ..common.contracts import Instruction, InstructionError, ParseResult
 from ..common.goal import FIELDS, FormalGoal
-from ..llm.lexicon import ROLES, Lexicon, learn_lexicon, never_paired_sentences, touched_classes
+from ..llm.lexicon import ROLES, Lexicon, never_paired_sentences, touched_classes
 
 ParseFn = Callable[[Instruction], ParseResult]
 
@@ -51,11 +51,12 @@ def training_goals(split) -> tuple[list[str], list[dict], list[set[str]]]:
     return goals, labels, touched
 
 
-def never_paired(split, accepts, n: int, seed: int = 0) -> list[tuple[Instruction, dict]]:
-    """(Instruction, truth) of n goal sentences whose object-parent pair train never has
-    (llm.lexicon.never_paired_sentences), with no steps and no scene."""
-    goals, labels, touched = training_goals(split)
-    sentences = never_paired_sentences(goals, labels, learn_lexicon(goals, touched), accepts, n, seed)
+def never_paired(
+    goals: list[str], labels: list[dict], lexicon: Lexicon, accepts, n: int, seed: int = 0
+) -> list[tuple[Instruction, dict]]:
+    """(Instruction, truth) of n goal sentences whose object-parent pair train (goals, labels:
+    training_goals) never has (llm.lexicon.never_paired_sentences), with no steps and no scene."""
+    sentences = never_paired_sentences(goals, labels, lexicon, accepts, n, seed)
     return [(Instruction(text, (), ()), truth) for text, truth in sentences]
 
 
