@@ -180,6 +180,7 @@ class SemanticMap:
                 continue
             rivals = [self.index[a] for a in sorted(alike(cls)) if a in self.index]
             n, labels, stats, _ = cv2.connectedComponentsWithStats(grid[c], connectivity=8)
+            sighted = self._sightings_by_region(c, labels) if cls in placeable else None
             for k in range(1, n):
                 q0, r0, w, h = stats[k, :4]  # the region's bounding box: its cells, found in it
                 rr, qq = np.nonzero(labels[r0 : r0 + h, q0 : q0 + w] == k)
@@ -188,7 +189,7 @@ class SemanticMap:
                     continue  # speckle
                 if rivals and _outvoted(hn, c, rivals, rr, qq):
                     continue  # seen as an alike class far more often: the detector's confusion, not an object
-                parts = self._split(c, labels, k, rr, qq) if cls in placeable else [(rr, qq)]
+                parts = self._split(sighted, k, rr, qq) if sighted is not None else [(rr, qq)]
                 for rr, qq in parts:
                     wx, wz = self.cell_to_world(rr.mean(), qq.mean())
                     wy = float(hs[c, rr, qq].sum() / max(hn[c, rr, qq].sum(), 1.0))
@@ -225,18 +226,30 @@ class SemanticMap:
             out.append(MappedObject(o.id, o.object_class, o.x, o.y, o.z, o.cells, best))
         return out
 
-    def _split(self, c: int, labels: np.ndarray, k: int, rr: np.ndarray, qq: np.ndarray) -> list:
-        """The region's cells as the instances the frames saw in it: the most instances that at
-        least SPLIT_SHARE of the frames seeing the region showed inside it, each cell to the
-        nearest mask centre of the latest frame that showed that many. One part when no such
+    def _sightings_by_region(self, c: int, labels: np.ndarray) -> tuple[list, np.ndarray]:
+        """Class c's sightings, in order, and for each the region labels of its mean cell's 3 x 3
+        neighbourhood (a mask's mean cell may miss its own region's cells by one): looked up once
+        per class, not once per region."""
+        kept = list(self.sightings.get(c, ()))
+        if not kept:
+            return kept, np.zeros((0, 9), dtype=labels.dtype)
+        M = labels.shape[0]
+        at = np.rint(np.asarray([(r, q) for _, r, q in kept])).astype(np.int64)
+        r0, q0 = np.clip(at[:, 0], 1, M - 2), np.clip(at[:, 1], 1, M - 2)
+        hits = np.stack([labels[r0 + dr, q0 + dq] for dr in (-1, 0, 1) for dq in (-1, 0, 1)], axis=1)
+        return kept, hits
+
+    def _split(self, sighted: tuple[list, np.ndarray], k: int, rr: np.ndarray, qq: np.ndarray) -> list:
+        """The region's (label k) cells as the instances the frames saw in it: the most instances
+        that at least SPLIT_SHARE of the frames seeing the region showed inside it, each cell to
+        the nearest mask centre of the latest frame that showed that many. One part when no such
         count is above one. Why the share: a segmenter that halves one mask now and then (a long
         knife, once in 30 views) must not make two knives of it."""
+        kept, hits = sighted
         by_frame: dict[int, list[tuple[float, float]]] = {}
-        M, apart = labels.shape[0], MIN_SPLIT_M / self.spec.cell_m
-        for frame, r, q in self.sightings.get(c, ()):
-            r0, q0 = min(max(round(r), 1), M - 2), min(max(round(q), 1), M - 2)
-            if not (labels[r0 - 1 : r0 + 2, q0 - 1 : q0 + 2] == k).any():
-                continue  # a mask's mean cell may miss its own region's cells by one
+        apart = MIN_SPLIT_M / self.spec.cell_m
+        for i in np.flatnonzero((hits == k).any(axis=1)).tolist():
+            frame, r, q = kept[i]
             seeds = by_frame.setdefault(frame, [])
             if len(seeds) < MAX_SPLIT and all(math.hypot(r - a, q - b) >= apart for a, b in seeds):
                 seeds.append((r, q))
