@@ -336,7 +336,7 @@ def _small_train(n: int = 400):
 @pytest.mark.parametrize("finetune", [False, True], ids=["encoder heads", "fine-tuned encoder"])
 def test_learned_parser_training_is_reproducible_from_a_seed(finetune):
     # three trainings; a fine-tuning's cost grows with its sentences, its reproducibility does not
-    ex = _small_train(40 if finetune else 150)
+    ex = _small_train(16 if finetune else 150)
     a = learned.train_learned_parser(None, seed=3, examples=ex, finetune_encoder=finetune)
     b = learned.train_learned_parser(None, seed=3, examples=ex, finetune_encoder=finetune)
     assert a.goal_encoder is not None and a.goal_encoder.finetuned == finetune  # the encoder is reproduced too
