@@ -26,6 +26,7 @@ from .helpers import PROJECT_ROOT, ensure_trained_parser, learned_domains, run_c
 SCENE = VALID_SEEN / "pick_and_place_simple-Book-None-SideTable-329" / "trial_T20190908_050633_745514"
 INSTRUCTION = "Place book on right bedside table"
 RUN = ("run", "--scene", str(SCENE), "--json", INSTRUCTION)
+OPERATOR_S = 3.0  # `htnlift run` printing a report it has and exiting, on a loaded machine
 
 if usable() and os.environ.get("CI"):  # CI runs as root from a checkout: a skip there would hide the test
     raise RuntimeError(f"the two-host test cannot run on CI: {usable()}")
@@ -91,15 +92,22 @@ def test_a_cut_link_ends_the_episode_with_a_report_and_the_next_one_succeeds(lab
     # 30 kB, a warm episode two seconds long had once all it needed before the cut). Twice: each cut episode's map stays in vision
     # (its reset cannot reach it), and two such, a robot's quota, refused the next episode's
     # frames until the controller freed them before it
-    # the report comes once the retry budget (the robot's) is spent, on the first call that found
-    # the link dead: at most the robot's call keepalive after the cut. Not at a call's own
-    # deadline (an LLM call's 300 s: a cut during it reported after 53 s)
+    # the report comes once the retry budget (the robot's) is spent, counted from the first request
+    # the link left unanswered, however many calls and services find it dead after it (the free-map
+    # retries, Begin and the reads had each spent a budget of their own: 21 s); that request began
+    # at most the robot's call keepalive after the cut. Not at a call's own deadline (an LLM call's
+    # 300 s: a cut during it reported after 53 s)
     robot = lab.robot_config()
     assert robot.call_keepalive_s, "robot.env sets no call keepalive"
     budget = robot.vision.retry_s + dead_link_s(robot.call_keepalive_s)
     took = []
     for _ in range(2):
         report, ended, err = lab.cut_mid_episode((*RUN[:-1], "--perception", "noisy", INSTRUCTION))
+        assert lab.last_outage_s is not None, "the robot's controller logged no outage after the cut"
+        # the operator's command then prints the report and exits: OPERATOR_S at most
+        assert lab.last_outage_s < robot.vision.retry_s + OPERATOR_S, (
+            f"reported {lab.last_outage_s:.1f} s after the first unanswered request; the budget is {robot.vision.retry_s:g} s"
+        )
         assert not report["success"], report
         assert re.match(r"(llm|vision|planner) service: ", report["reason"]), report[
             "reason"
@@ -114,6 +122,6 @@ def test_a_cut_link_ends_the_episode_with_a_report_and_the_next_one_succeeds(lab
     assert again["success"], again
     measured(
         "the robot's link cut mid-episode (8 kB sent), twice, then restored",
-        f"reported {took[0]:.1f} s and {took[1]:.1f} s after the cuts ('{report['reason'][:80]}'); the next "
+        f"reported {took[0]:.1f} s and {took[1]:.1f} s after the cuts ({lab.last_outage_s:.1f} s after the last one's first unanswered request) ('{report['reason'][:80]}'); the next "
         f"episode succeeded in {time.monotonic() - t0:.1f} s, nothing restarted",
     )

@@ -699,6 +699,89 @@ def registration(pb2, pb2_grpc, service: str, servicer: object | None = None) ->
 
 
 RETRY_FIRST_S, RETRY_MAX_S = 0.1, 2.0  # backoff between tries: doubling, jittered, capped
+# codes only a server that read the request sends: a link that carried them is up (DEADLINE_EXCEEDED,
+# CANCELLED and UNKNOWN may be the client's own, on a link that carried nothing)
+SERVER_CODES = frozenset(
+    {"INVALID_ARGUMENT", "NOT_FOUND", "ALREADY_EXISTS", "PERMISSION_DENIED", "FAILED_PRECONDITION", "OUT_OF_RANGE"}
+    | {"UNIMPLEMENTED", "UNAUTHENTICATED", "ABORTED", "DATA_LOSS", "RESOURCE_EXHAUSTED"}
+)
+MAX_LINKS = 64  # the hosts a process calls are its configuration's: a bound, not an expectation
+
+
+class Link:
+    """The outage clock of one host's link: started by the first call to it that found it
+    UNAVAILABLE since its last answer, stopped by any answer. Every call to the host while the
+    clock runs counts its retry budget from the clock's start, not from its own: on a cut link the
+    free-map retries before an episode, its Begin and its reads had each waited out a budget of
+    their own, and a cut episode reported 21 s after the cut with a 15 s budget. A clock older
+    than a call's budget no longer binds it (a link back after a long cut gets a fresh budget for
+    its reconnect), and it never lengthens one (another service answering on the host stops it)."""
+
+    def __init__(self, host: str) -> None:
+        self.host = host
+        self._lock = threading.Lock()
+        self._since: float | None = None  # monotonic: the failed call's start
+
+    def answered(self) -> None:
+        with self._lock:
+            if self._since is not None:
+                log.info(
+                    "link answers again", extra={"host": self.host, "after_s": round(time.monotonic() - self._since, 1)}
+                )
+            self._since = None
+
+    def failed(self, started: float, retry_s: float, error: ServiceError) -> float:
+        """The deadline of a call started at `started` that just found the host UNAVAILABLE: its own
+        budget, or what is left of the running outage's when that ends first."""
+        with self._lock:
+            if self._since is None:
+                log.warning(
+                    "link not answering",
+                    # since when: the failed call's start (a call on a dead connection fails only
+                    # once its keepalive gives the connection up)
+                    extra={
+                        "host": self.host,
+                        "service": error.service,
+                        "code": error.code,
+                        "unanswered_s": round(time.monotonic() - started, 3),
+                    },
+                )
+                self._since = started
+            elif retry_s > 0 and self._since + retry_s <= started:
+                self._since = started  # an outage older than this call's whole budget: a fresh one
+            return min(started, self._since) + retry_s
+
+
+_LINKS: collections.OrderedDict[str, Link] = collections.OrderedDict()
+_LINKS_LOCK = threading.Lock()
+
+
+def link_host(target: str) -> str:
+    """The host part of a gRPC target ("host:port", "ipv4:a:p,b:p", "dns:///name:port", "[v6]:port"):
+    the calls to every service on one host share its link."""
+    rest = target.split("///", 1)[-1] if "///" in target else target
+    if rest.startswith(("ipv4:", "ipv6:")):
+        rest = rest[5:]
+    if rest.startswith("unix:"):
+        return rest
+    hosts = []
+    for address in rest.split(","):
+        host = address.rsplit(":", 1)[0] if address.count(":") == 1 or address.startswith("[") else address
+        hosts.append(host.strip("[]"))
+    return ",".join(hosts)
+
+
+def link_of(target: str) -> Link:
+    """The process's one Link for target's host (bounded: the least recently asked goes first)."""
+    host = link_host(target)
+    with _LINKS_LOCK:
+        found = _LINKS.get(host)
+        if found is None:
+            found = _LINKS[host] = Link(host)
+            while len(_LINKS) > MAX_LINKS:
+                _LINKS.popitem(last=False)
+        _LINKS.move_to_end(host)
+        return found
 
 
 def _given_up(error: ServiceError, timeout_s: float, retry_s: float) -> ServiceError:
@@ -721,23 +804,34 @@ def call(
     *,
     retry_s: float = 0.0,
     passthrough: Callable[[grpc.RpcError], Exception | None] | None = None,
+    link: Link | None = None,
 ):
     """One unary RPC to `service`; every failure raised as a ServiceError naming it. A transient
     failure (UNAVAILABLE, RESOURCE_EXHAUSTED) is tried again with jittered, doubling backoff
-    until retry_s has passed, so a service that restarts within it is not an episode's end.
+    until retry_s has passed, so a service that restarts within it is not an episode's end; with
+    the service host's link (link_of), counted from the start of the link's outage when one runs.
     passthrough maps a failure that is the caller's own (a bad argument) to its exception."""
-    give_up = time.monotonic() + max(retry_s, 0.0)
+    started = time.monotonic()
+    give_up = started + max(retry_s, 0.0)
     pause = RETRY_FIRST_S
     while True:
         try:
-            return method(request, timeout=timeout_s)
+            answer = method(request, timeout=timeout_s)
         except grpc.RpcError as exc:
+            error = ServiceError(service, exc.code().name, exc.details() or "")
+            if link is not None and error.code in SERVER_CODES:
+                link.answered()  # the host answered, if not as asked
             mine = passthrough(exc) if passthrough else None
             if mine is not None:
                 raise mine from None
-            error = ServiceError(service, exc.code().name, exc.details() or "")
+            if link is not None and error.code == "UNAVAILABLE":  # RESOURCE_EXHAUSTED: busy, but answering
+                give_up = min(give_up, link.failed(started, max(retry_s, 0.0), error))
             left = give_up - time.monotonic()
             if not error.transient or left <= 0:
                 raise _given_up(error, timeout_s, retry_s) from None
             time.sleep(min(left, pause * random.uniform(0.5, 1.5)))
             pause = min(pause * 2, RETRY_MAX_S)
+        else:
+            if link is not None:
+                link.answered()
+            return answer

@@ -359,20 +359,24 @@ def _cut_link(lab, data: Path, cycles: int = CUT_CYCLES) -> list[str]:
         "noisy-perception episode has sent 8 kB, the link restored when the episode has reported; after the second, "
         "the next episode (ground truth) at once, nothing restarted. A cut episode's map stays in vision (its reset "
         "cannot reach it) and two are a robot's quota: the controller frees them before its next episode. A report "
-        f"is due once the retry budget ({retry_s:g} s, `vision.retry_s`) is spent on the first call that found the "
-        f"link dead, at most {dead_link_s(keepalive_s):g} s after the cut (the robot's `call_keepalive_s` of "
+        f"is due once the retry budget ({retry_s:g} s, `vision.retry_s`) is spent, counted from the first request the "
+        "link left unanswered, whichever calls and services find it dead after it (`common.rpc.Link`, the host's "
+        "outage clock; the robot's log says when that request began). A request on a connection the cut left "
+        f"open fails at most {dead_link_s(keepalive_s):g} s after it began (the robot's `call_keepalive_s` of "
         f"{keepalive_s:g} s: a ping every {keepalive_s:g} s during a call, the connection given up "
-        f"{1.5 * keepalive_s:g} s after an unanswered one).",
+        f"{1.5 * keepalive_s:g} s after an unanswered one); the operator's `htnlift run` then prints the report.",
         "",
-        "| cut | the cut episode reported after | its stage and reason | the next episode | its time (the command's) |",
-        "|---|---|---|---|---|",
+        "| cut | reported after the cut | after the first unanswered request | its stage and reason | the next episode "
+        "| its time (the command's) |",
+        "|---|---|---|---|---|---|",
     ]
     for k in range(cycles):
         for j in range(2):
             report, ended, _ = lab.cut_mid_episode((*run[:-1], "--perception", "noisy", CUT_INSTRUCTION))
+            outage = "not logged" if lab.last_outage_s is None else f"{lab.last_outage_s:.1f} s"
             if j == 0:
                 lines.append(
-                    f"| {2 * k + 1} | {ended:.1f} s | `{report.get('failure_stage', '?')}`: "
+                    f"| {2 * k + 1} | {ended:.1f} s | {outage} | `{report.get('failure_stage', '?')}`: "
                     f"{str(report.get('reason', ''))[:100]} | (cut again) | |"
                 )
         t0 = time.monotonic()
@@ -380,7 +384,8 @@ def _cut_link(lab, data: Path, cycles: int = CUT_CYCLES) -> list[str]:
         second = json.loads(again.stdout[again.stdout.index("{") :]) if "{" in again.stdout else {}
         outcome = "succeeded" if second.get("success") else f"FAILED: {str(second.get('reason', ''))[:80]}"
         lines.append(
-            f"| {2 * k + 2} | {ended:.1f} s | `{report.get('failure_stage', '?')}`: {str(report.get('reason', ''))[:100]} | "
+            f"| {2 * k + 2} | {ended:.1f} s | {outage} | `{report.get('failure_stage', '?')}`: "
+            f"{str(report.get('reason', ''))[:100]} | "
             f"{outcome} | {time.monotonic() - t0:.1f} s |"
         )
     return lines

@@ -50,6 +50,7 @@ class TwoHostLab:
             "ALFRED_ROOT": str(alfred_root),
         }
         self.proxy: subprocess.Popen | None = None
+        self.last_outage_s: float | None = None  # cut_mid_episode's: the first unanswered request to its report
 
     def sh(self, *args: str, timeout_s: float = 300, check: bool = True) -> subprocess.CompletedProcess:
         p = subprocess.run(
@@ -102,7 +103,9 @@ class TwoHostLab:
     def cut_mid_episode(self, run_args: tuple[str, ...], after_bytes: int = 8_000) -> tuple[dict, float, str]:
         """Start `htnlift run` as the operator, cut the robot's link once it has sent after_bytes
         (its connections made, its first frames going: the episode is under way), restore the link when the episode ends.
-        Returns the run's JSON, the seconds from the cut to the report, and its stderr."""
+        Returns the run's JSON, the seconds from the cut to the report, and its stderr; the
+        seconds from the first request the link left unanswered to the report are in
+        self.last_outage_s (None when the robot's log has no outage after the cut)."""
         cmd = [str(self.script), *self.operator_command(*run_args)]
         base = self.robot_tx_bytes()
         episode = subprocess.Popen(cmd, env=self.env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -116,15 +119,38 @@ class TwoHostLab:
                     )
                 time.sleep(0.1)
             self.sh("link", "robot", "down")
-            cut = time.monotonic()
+            cut, cut_wall = time.monotonic(), time.time()
             out, err = episode.communicate(timeout=300)
-            ended = time.monotonic() - cut
+            ended, ended_wall = time.monotonic() - cut, time.time()
         finally:
             episode.kill()
             self.sh("link", "robot", "up", check=False)
         if "{" not in out:
             raise LabError(f"the cut episode printed no report: {err[-1500:]}")
+        began = self.outage_began(cut_wall)
+        self.last_outage_s = None if began is None else ended_wall - began
         return json.loads(out[out.index("{") :]), ended, err
+
+    def outage_began(self, after_wall: float) -> float | None:
+        """When (wall clock) the request began that the robot's controller first found the stack's
+        host not answering with, logged after after_wall: its log's first "link not answering"
+        (common.rpc.Link), less how long that request had gone unanswered."""
+        from datetime import datetime
+
+        log = self.root / "robot-controller.log"
+        with open(log, encoding="utf-8", errors="replace") as f:
+            for line in f:
+                if '"link not answering"' not in line:
+                    continue
+                try:
+                    record = json.loads(line)
+                    logged = datetime.fromisoformat(record["ts"].replace("Z", "+00:00")).timestamp()
+                    began = logged - float(record.get("unanswered_s", 0.0))
+                except (ValueError, KeyError, TypeError):
+                    continue
+                if logged >= after_wall:
+                    return began
+        return None
 
     def robot_process(self) -> dict:
         """The robot host's controller: its RSS and whether torch is loaded in it."""

@@ -13,7 +13,7 @@ import numpy as np
 from ..common.contracts import Instruction, InstructionError, ParseResult, ServiceError
 from ..common.goal import FormalGoal
 from ..common.pb import llm_pb2, llm_pb2_grpc
-from ..common.rpc import call, channel
+from ..common.rpc import call, channel, link_of
 from .embed import EMBED_INSTRUCTION, instruct, minilm_encoder
 from .engine import LanguageEngine as local_language
 from .nl2fl import MethodName, name_method
@@ -52,10 +52,13 @@ class RemoteLanguage:
     def __init__(self, target: str, timeout_s: float = 300.0, retry_s: float = 15.0) -> None:
         self.target, self.timeout_s, self.retry_s = target, timeout_s, retry_s
         self.stub = llm_pb2_grpc.LlmStub(channel(target))
+        self.link = link_of(target)
 
     def _rpc(self, method: str, request):
         rpc = getattr(self.stub, method)
-        return call("llm", rpc, request, self.timeout_s, retry_s=self.retry_s, passthrough=_instruction_error)
+        return call(
+            "llm", rpc, request, self.timeout_s, retry_s=self.retry_s, passthrough=_instruction_error, link=self.link
+        )
 
     def generate(self, req: llm_pb2.GenerateRequest) -> llm_pb2.GenerateResponse:
         return self._rpc("Generate", req)

@@ -10,7 +10,7 @@ import grpc
 from ..common.contracts import PlannerBusy, PlanOutcome, Scene, ServiceError
 from ..common.goal import as_proto
 from ..common.pb import planner_pb2, planner_pb2_grpc
-from ..common.rpc import call, channel
+from ..common.rpc import call, channel, link_of
 from .backends.panda import parse_ipc_plan
 from .convert import from_response
 from .engine import HddlOutcome
@@ -26,6 +26,7 @@ class RemotePlanner:
     def __init__(self, target: str, rpc_margin_s: float = 2.0, retry_s: float = 15.0):
         self._channel = channel(target)
         self._stub = planner_pb2_grpc.PlannerStub(self._channel)
+        self.link = link_of(target)
         self.margin, self.retry_s = rpc_margin_s, retry_s
         self.registry = _RemoteRegistry(self._stub)
         self.default_backend = ""  # the backend the service last reported using
@@ -41,6 +42,7 @@ class RemotePlanner:
             req,
             (timeout_s or 30.0) + self.margin,
             retry_s=self.retry_s,
+            link=self.link,
         )
         out = from_response(resp)
         self.default_backend = out.backend or self.default_backend
@@ -56,6 +58,7 @@ class RemotePlanner:
             (timeout_s or 30.0) + self.margin,
             retry_s=self.retry_s,
             passthrough=_bad_request,
+            link=self.link,
         )
         out = HddlOutcome(planner_pb2.PlanOutcome.Name(resp.outcome), resp.reason, resp.backend, resp.plan)
         if resp.plan:

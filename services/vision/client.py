@@ -18,7 +18,7 @@ from ..common.grid import GridFrame
 from ..common.logs import clip
 from ..common.messages import AgentPose, CameraFrame
 from ..common.pb import vision_pb2, vision_pb2_grpc
-from ..common.rpc import call, channel
+from ..common.rpc import call, channel, link_of
 from .spec import CONFIRMED, MapSpec
 
 if TYPE_CHECKING:
@@ -64,6 +64,7 @@ class RemoteMap:
     ) -> None:
         self.bus, self.robot, self.episode_id = bus, robot, episode_id
         self.stub = vision_pb2_grpc.VisionStub(channel(vision_target))
+        self.link = link_of(vision_target)  # one outage clock with the other services on its host
         self.key = vision_pb2.MapKey(robot=robot, episode_id=episode_id)
         spec = MapSpec()
         half = spec.extent_m / 2
@@ -125,6 +126,7 @@ class RemoteMap:
                     10.0,
                     retry_s=self.retry_s,
                     passthrough=_no_map_yet,
+                    link=self.link,
                 )
                 if resp.step < self.seen:
                     raise self._lost()
@@ -180,6 +182,7 @@ class RemoteMap:
             vision_pb2.GetInventoryRequest(key=self.key, on_threshold_m=on_threshold_m),
             30.0,
             retry_s=self.retry_s,
+            link=self.link,
         )
         return [SceneObject.from_proto(o) for o in resp.scene.objects]
 
@@ -196,6 +199,7 @@ class RemoteMap:
                 vision_pb2.BeginRequest(key=self.key, origin_x=start_xz[0], origin_z=start_xz[1]),
                 10.0,
                 retry_s=self.retry_s,
+                link=self.link,
             )
         except ServiceError as exc:
             if exc.code in ("UNAVAILABLE", "DEADLINE_EXCEEDED"):
@@ -218,7 +222,8 @@ class RemoteMap:
         neither auth.reset nor fleet.hosts) leaves every map until map_idle_s, and new episodes
         then find no room."""
         try:
-            call("vision", self.stub.Reset, vision_pb2.ResetRequest(key=self.key), RESET_TIMEOUT_S, retry_s=retry_s)
+            request = vision_pb2.ResetRequest(key=self.key)
+            call("vision", self.stub.Reset, request, RESET_TIMEOUT_S, retry_s=retry_s, link=self.link)
             return True
         except ServiceError as exc:
             log.warning(
