@@ -734,21 +734,21 @@ class Link:
         """The deadline of a call started at `started` that just found the host UNAVAILABLE: its own
         budget, or what is left of the running outage's when that ends first."""
         with self._lock:
-            if self._since is None:
+            fresh = self._since is None or (retry_s > 0 and self._since + retry_s <= started)
+            if fresh:  # the first failure since an answer, or an outage older than this call's whole budget
                 log.warning(
                     "link not answering",
                     # since when: the failed call's start (a call on a dead connection fails only
-                    # once its keepalive gives the connection up)
+                    # once its keepalive gives the connection up); a budget counts from there
                     extra={
                         "host": self.host,
-                        "service": error.service,
+                        "asked": error.service,
                         "code": error.code,
                         "unanswered_s": round(time.monotonic() - started, 3),
+                        "outage_s": round(time.monotonic() - (self._since or started), 1),
                     },
                 )
                 self._since = started
-            elif retry_s > 0 and self._since + retry_s <= started:
-                self._since = started  # an outage older than this call's whole budget: a fresh one
             return min(started, self._since) + retry_s
 
 

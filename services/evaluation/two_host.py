@@ -118,8 +118,9 @@ class TwoHostLab:
                         f"the episode ended (or stalled) before it had sent {after_bytes} bytes: {out[-800:]}"
                     )
                 time.sleep(0.1)
+            cut_wall = time.time()  # before: calls fail the moment the link goes, within the command
             self.sh("link", "robot", "down")
-            cut, cut_wall = time.monotonic(), time.time()
+            cut = time.monotonic()
             out, err = episode.communicate(timeout=300)
             ended, ended_wall = time.monotonic() - cut, time.time()
         finally:
