@@ -104,8 +104,8 @@ class TwoHostLab:
         """Start `htnlift run` as the operator, cut the robot's link once it has sent after_bytes
         (its connections made, its first frames going: the episode is under way), restore the link when the episode ends.
         Returns the run's JSON, the seconds from the cut to the report, and its stderr; the
-        seconds from the first request the link left unanswered to the report are in
-        self.last_outage_s (None when the robot's log has no outage after the cut)."""
+        seconds from the start of the retry budget that ended the episode (the request the link
+        first left unanswered) to the report are in self.last_outage_s (None: none logged)."""
         cmd = [str(self.script), *self.operator_command(*run_args)]
         base = self.robot_tx_bytes()
         episode = subprocess.Popen(cmd, env=self.env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -128,18 +128,19 @@ class TwoHostLab:
             self.sh("link", "robot", "up", check=False)
         if "{" not in out:
             raise LabError(f"the cut episode printed no report: {err[-1500:]}")
-        began = self.outage_began(cut_wall)
+        began = self.outage_began(cut_wall - 300.0, ended_wall)
         self.last_outage_s = None if began is None else ended_wall - began
         return json.loads(out[out.index("{") :]), ended, err
 
-    def outage_began(self, after_wall: float) -> float | None:
-        """When (wall clock) the request began that the robot's controller first found the stack's
-        host not answering with, logged after after_wall: its log's first "link not answering"
-        (common.rpc.Link), less how long that request had gone unanswered."""
+    def outage_began(self, after_wall: float, before_wall: float) -> float | None:
+        """When (wall clock) the retry budget began that the robot's controller last counted
+        between the two times: its log's last "link not answering" (common.rpc.Link, once per
+        budget) less how long that request had then gone unanswered. A cut during an outage
+        already running (the link not answering again yet) is bound by that outage's budget."""
         from datetime import datetime
 
-        log = self.root / "robot-controller.log"
-        with open(log, encoding="utf-8", errors="replace") as f:
+        found = None
+        with open(self.root / "robot-controller.log", encoding="utf-8", errors="replace") as f:
             for line in f:
                 if '"link not answering"' not in line:
                     continue
@@ -149,9 +150,9 @@ class TwoHostLab:
                     began = logged - float(record.get("unanswered_s", 0.0))
                 except (ValueError, KeyError, TypeError):
                     continue
-                if logged >= after_wall:
-                    return began
-        return None
+                if after_wall <= logged <= before_wall:
+                    found = began
+        return found
 
     def robot_process(self) -> dict:
         """The robot host's controller: its RSS and whether torch is loaded in it."""
