@@ -749,7 +749,8 @@ class Link:
                     },
                 )
                 self._since = started
-            return min(started, self._since) + retry_s
+            since = self._since if self._since is not None else started
+            return min(started, since) + retry_s
 
 
 _LINKS: collections.OrderedDict[str, Link] = collections.OrderedDict()
