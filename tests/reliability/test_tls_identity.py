@@ -82,8 +82,8 @@ def test_the_stacks_own_certificate_may_call_the_mutating_rpcs_without_fleet_hos
         assert code("robot1", run_episode) == grpc.StatusCode.PERMISSION_DENIED
         assert code("robot1", reset) == grpc.StatusCode.PERMISSION_DENIED  # another robot's map
         # a reset the policy refuses (robot1 resetting robot2's map) is logged, not swallowed
-        view = RemoteMap.__new__(RemoteMap)  # only what reset uses: its stub and key
-        view.key = vision_pb2.MapKey(robot="robot2", episode_id="e")
+        view = RemoteMap.__new__(RemoteMap)  # only what reset uses: its stub, key and link (no outage clock)
+        view.key, view.link = vision_pb2.MapKey(robot="robot2", episode_id="e"), None
         with grpc.secure_channel(
             f"127.0.0.1:{srv.port}",
             grpc.ssl_channel_credentials(ca, (certs / "robot1.key").read_bytes(), (certs / "robot1.pem").read_bytes()),
