@@ -1,10 +1,12 @@
 """One retry budget per outage of a host's link (common.rpc.Link): calls to a host that stopped
-answering share the budget the first of them started, whichever service they ask; an answer
-from the host stops the clock; an outage older than a call's budget gives that call a fresh one.
-Real gRPC channels on 127.0.0.1: ports nothing listens on, and a real health server."""
+answering share the budget the first of them started, whichever service they ask, and so does
+the wait for a bus route to vision's frames; an answer from the host stops the clock; an outage
+older than a call's budget gives that call a fresh one. Real gRPC channels on 127.0.0.1: ports
+nothing listens on, and a real health server; a real Zenoh router with no vision on it."""
 
 from __future__ import annotations
 
+import threading
 import time
 from concurrent import futures
 
@@ -12,8 +14,10 @@ import grpc
 import pytest
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 
+from htnlift.common.bus import Bus
 from htnlift.common.contracts import ServiceError
 from htnlift.common.rpc import Link, call, link_host
+from htnlift.vision.client import RemoteMap
 
 from .helpers import free_port
 
@@ -62,6 +66,41 @@ def test_an_answer_from_the_host_stops_the_clock_and_no_call_loses_its_own_budge
         assert _failing_call("vision", dead, link) >= BUDGET_S - 0.05
     finally:
         server.stop(None)
+
+
+def test_a_missing_bus_route_to_vision_runs_on_the_links_outage_clock(stack_config, router):
+    _, cfg = stack_config
+    with Bus(cfg.bus) as robot:  # a router, and no vision subscribed to the robot's frames
+        view = RemoteMap(robot, f"127.0.0.1:{free_port()}", "r8", "ep-1", (0.0, 0.0), retry_s=BUDGET_S)
+        view.link = Link("127.0.0.1")
+        # the host stopped answering a call: the route's wait ends with that outage's budget
+        t0 = time.monotonic()
+        _failing_call("llm", free_port(), view.link, retry_s=0.5)
+        with pytest.raises(ServiceError) as failed:
+            view._wait_for_route()
+        assert failed.value.code == "UNAVAILABLE" and "no route" in failed.value.details
+        assert BUDGET_S - 0.05 <= time.monotonic() - t0 < BUDGET_S + 0.4
+        # a route missing with no outage running starts the clock: a call begun during the wait shares it
+        view.link = Link("127.0.0.1")
+        waited: list[float] = []
+
+        def wait() -> None:
+            t = time.monotonic()
+            with pytest.raises(ServiceError):
+                view._wait_for_route()
+            waited.append(time.monotonic() - t)
+
+        waiter = threading.Thread(target=wait)
+        t0 = time.monotonic()
+        waiter.start()
+        time.sleep(0.8)
+        _failing_call("planner", free_port(), view.link)
+        took = time.monotonic() - t0
+        waiter.join(timeout=10)
+        assert BUDGET_S - 0.05 <= waited[0] < BUDGET_S + 0.4
+        assert took < BUDGET_S + 0.4, (
+            f"a call begun 0.8 s into the route's wait ended {took:.1f} s after it: a budget of its own"
+        )
 
 
 def test_a_targets_host_is_what_its_services_share():

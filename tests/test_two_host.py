@@ -26,7 +26,7 @@ from .helpers import PROJECT_ROOT, ensure_trained_parser, learned_domains, run_c
 SCENE = VALID_SEEN / "pick_and_place_simple-Book-None-SideTable-329" / "trial_T20190908_050633_745514"
 INSTRUCTION = "Place book on right bedside table"
 RUN = ("run", "--scene", str(SCENE), "--json", INSTRUCTION)
-OPERATOR_S = 3.0  # `htnlift run` printing a report it has and exiting, on a loaded machine
+REPORT_S = 1.0  # the report: robot controller to operator terminal, over its loopback, on a loaded machine
 
 if usable() and os.environ.get("CI"):  # CI runs as root from a checkout: a skip there would hide the test
     raise RuntimeError(f"the two-host test cannot run on CI: {usable()}")
@@ -104,9 +104,11 @@ def test_a_cut_link_ends_the_episode_with_a_report_and_the_next_one_succeeds(lab
     for _ in range(2):
         report, ended, err = lab.cut_mid_episode((*RUN[:-1], "--perception", "noisy", INSTRUCTION))
         assert lab.last_outage_s is not None, "the robot's controller logged no outage after the cut"
-        # the operator's command then prints the report and exits: OPERATOR_S at most
-        assert lab.last_outage_s < robot.vision.retry_s + OPERATOR_S, (
-            f"reported {lab.last_outage_s:.1f} s after the first unanswered request; the budget is {robot.vision.retry_s:g} s"
+        # the report reaches the operator as the budget ends: printed before the picture is drawn
+        assert lab.last_outage_s < robot.vision.retry_s + REPORT_S, (
+            f"reported {lab.last_outage_s:.1f} s after the first unanswered request ({ended:.1f} s after the cut); "
+            f"the budget is {robot.vision.retry_s:g} s; the report: {report['reason']}; the robot logged:\n"
+            + "\n".join(lab.last_cut_log)
         )
         assert not report["success"], report
         assert re.match(r"(llm|vision|planner) service: ", report["reason"]), report[

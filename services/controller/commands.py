@@ -86,11 +86,13 @@ def run_command(args, config) -> int:
             stub, traj, 0, data, instruction=args.instruction, steps=tuple(args.step), perception=args.perception
         )
     png = Path(args.png) if args.png else config.run_path / f"run-{Path(traj.path).parent.name}.png"
-    _draw(traj, report, config, png)
+    # the outcome first: the picture (the scene loaded again, drawn, written) takes a second,
+    # and an operator waiting on a cut link's report should not wait for it
     if args.json:
-        print(json.dumps(run_record(report, png), indent=2))
+        print(json.dumps(run_record(report, png), indent=2), flush=True)
     else:
-        print(run_summary(report, png))
+        print(run_summary(report, png), flush=True)
+    _draw(traj, report, config, png)
     return 0 if report.success else 1
 
 

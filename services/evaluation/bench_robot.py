@@ -360,11 +360,13 @@ def _cut_link(lab, data: Path, cycles: int = CUT_CYCLES) -> list[str]:
         "the next episode (ground truth) at once, nothing restarted. A cut episode's map stays in vision (its reset "
         "cannot reach it) and two are a robot's quota: the controller frees them before its next episode. A report "
         f"is due once the retry budget ({retry_s:g} s, `vision.retry_s`) is spent, counted from the first request the "
-        "link left unanswered, whichever calls and services find it dead after it (`common.rpc.Link`, the host's "
-        "outage clock; the robot's log says when that request began). A request on a connection the cut left "
+        "link left unanswered, whichever calls and services find it dead after it, and the wait for a bus route "
+        "to vision's frames (`common.rpc.Link`, the host's outage clock; the robot's log says when that request "
+        "began). A request on a connection the cut left "
         f"open fails at most {dead_link_s(keepalive_s):g} s after it began (the robot's `call_keepalive_s` of "
         f"{keepalive_s:g} s: a ping every {keepalive_s:g} s during a call, the connection given up "
-        f"{1.5 * keepalive_s:g} s after an unanswered one); the operator's `htnlift run` then prints the report.",
+        f"{1.5 * keepalive_s:g} s after an unanswered one). Both times are to the report's printing by the "
+        "operator's `htnlift run`, which prints it as it arrives and draws its picture after.",
         "",
         "| cut | reported after the cut | after the first unanswered request | its stage and reason | the next episode "
         "| its time (the command's) |",
@@ -373,7 +375,7 @@ def _cut_link(lab, data: Path, cycles: int = CUT_CYCLES) -> list[str]:
     for k in range(cycles):
         for j in range(2):
             report, ended, _ = lab.cut_mid_episode((*run[:-1], "--perception", "noisy", CUT_INSTRUCTION))
-            outage = "not logged" if lab.last_outage_s is None else f"{lab.last_outage_s:.1f} s"
+            outage = "not logged" if lab.last_outage_s is None else f"{lab.last_outage_s:.2f} s"
             if j == 0:
                 lines.append(
                     f"| {2 * k + 1} | {ended:.1f} s | {outage} | `{report.get('failure_stage', '?')}`: "

@@ -10,6 +10,7 @@ import os
 import shutil
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -38,6 +39,41 @@ def usable() -> str:
     return ""
 
 
+class _Output:
+    """A running command's stdout and stderr, read as they come, with when (monotonic and wall
+    clock) its report began: the first line that opens a JSON object."""
+
+    def __init__(self, process: subprocess.Popen) -> None:
+        self.process = process
+        self.report_at: float | None = None
+        self.report_wall = 0.0
+        self._out: list[str] = []
+        self._err: list[str] = []
+        self._readers = [
+            threading.Thread(target=self._read_out, daemon=True),
+            threading.Thread(target=lambda: self._err.append(process.stderr.read()), daemon=True),
+        ]
+        for reader in self._readers:
+            reader.start()
+
+    def _read_out(self) -> None:
+        for line in self.process.stdout:
+            if self.report_at is None and line.startswith("{"):
+                self.report_at, self.report_wall = time.monotonic(), time.time()
+            self._out.append(line)
+
+    def wait(self, timeout_s: float) -> tuple[str, str]:
+        """Its stdout and stderr once it has exited (killed after timeout_s)."""
+        try:
+            self.process.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            self.process.kill()
+            self.process.wait(timeout=30)
+        for reader in self._readers:
+            reader.join(timeout=30)
+        return "".join(self._out), "".join(self._err)
+
+
 class TwoHostLab:
     def __init__(self, root: Path, alfred_root: Path, prefix: str | None = None) -> None:
         self.root = Path(root)
@@ -51,6 +87,7 @@ class TwoHostLab:
         }
         self.proxy: subprocess.Popen | None = None
         self.last_outage_s: float | None = None  # cut_mid_episode's: the first unanswered request to its report
+        self.last_cut_log: list[str] = []  # cut_mid_episode's: the robot's warnings from 30 s before the cut
 
     def sh(self, *args: str, timeout_s: float = 300, check: bool = True) -> subprocess.CompletedProcess:
         p = subprocess.run(
@@ -103,33 +140,36 @@ class TwoHostLab:
     def cut_mid_episode(self, run_args: tuple[str, ...], after_bytes: int = 8_000) -> tuple[dict, float, str]:
         """Start `htnlift run` as the operator, cut the robot's link once it has sent after_bytes
         (its connections made, its first frames going: the episode is under way), restore the link when the episode ends.
-        Returns the run's JSON, the seconds from the cut to the report, and its stderr; the
+        Returns the run's JSON, the seconds from the cut to the report (its printing, not the
+        command's exit: it draws its picture after), and its stderr; the
         seconds from the start of the retry budget that ended the episode (the request the link
         first left unanswered) to the report are in self.last_outage_s (None: none logged)."""
         cmd = [str(self.script), *self.operator_command(*run_args)]
         base = self.robot_tx_bytes()
         episode = subprocess.Popen(cmd, env=self.env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        run = _Output(episode)
         try:
             deadline = time.monotonic() + 300
             while self.robot_tx_bytes() - base < after_bytes:
                 if episode.poll() is not None or time.monotonic() > deadline:
-                    out = episode.stdout.read() if episode.stdout and episode.poll() is not None else ""
                     raise LabError(
-                        f"the episode ended (or stalled) before it had sent {after_bytes} bytes: {out[-800:]}"
+                        f"the episode ended (or stalled) before it had sent {after_bytes} bytes: {run.wait(10)[0][-800:]}"
                     )
                 time.sleep(0.1)
             cut_wall = time.time()  # before: calls fail the moment the link goes, within the command
             self.sh("link", "robot", "down")
             cut = time.monotonic()
-            out, err = episode.communicate(timeout=300)
-            ended, ended_wall = time.monotonic() - cut, time.time()
+            out, err = run.wait(300)
         finally:
             episode.kill()
             self.sh("link", "robot", "up", check=False)
-        if "{" not in out:
+        if run.report_at is None:
             raise LabError(f"the cut episode printed no report: {err[-1500:]}")
+        # when the operator had the report: the command prints it before it draws the picture
+        ended, ended_wall = run.report_at - cut, run.report_wall
         began = self.outage_began(cut_wall - 300.0, ended_wall)
         self.last_outage_s = None if began is None else ended_wall - began
+        self.last_cut_log = self.robot_log_since(cut_wall - 30.0)
         return json.loads(out[out.index("{") :]), ended, err
 
     def outage_began(self, after_wall: float, before_wall: float) -> float | None:
@@ -153,6 +193,23 @@ class TwoHostLab:
                 if after_wall <= logged <= before_wall:
                     found = began
         return found
+
+    def robot_log_since(self, after_wall: float, limit: int = 20) -> list[str]:
+        """The robot's controller's warnings and link records logged after a time: what a failed
+        assertion on a cut shows (the last `limit`)."""
+        from datetime import datetime
+
+        lines: list[str] = []
+        with open(self.root / "robot-controller.log", encoding="utf-8", errors="replace") as f:
+            for line in f:
+                try:
+                    record = json.loads(line)
+                    logged = datetime.fromisoformat(record["ts"].replace("Z", "+00:00")).timestamp()
+                except (ValueError, KeyError, TypeError, AttributeError):
+                    continue
+                if logged >= after_wall and (record.get("level") != "info" or "link" in str(record.get("msg"))):
+                    lines = [*lines[-(limit - 1) :], line.strip()[:400]]
+        return lines
 
     def robot_process(self) -> dict:
         """The robot host's controller: its RSS and whether torch is loaded in it."""

@@ -29,6 +29,8 @@ log = logging.getLogger("htnlift.vision.client")
 # dead link a read's 10 s (and retries) added to the read that ended the episode took its report
 # past the retry budget (21 s). One not reached is tried again before the next episode
 RESET_TIMEOUT_S = 2.0
+# a bus route to vision's frames missing this long is the link down, not a session reconnecting
+ROUTE_GRACE_S = 0.5
 # a reset failing so is final (the map is gone, or this caller may not reset it); any other
 # failure may have left the map in vision, where (a robot's own maps in use,
 # vision.max_episodes_per_robot) it refused the robot's next episodes until it idled out
@@ -79,17 +81,29 @@ class RemoteMap:
         frame published before (the session reconnecting, a robot's link just back) goes
         nowhere, and an episode whose first frames are lost waits for them until it fails. The
         session's own knowledge, which a put goes by, rather than a liveliness query of the
-        services (1 s a query, and a service alive is not its subscription known here)."""
-        deadline = time.monotonic() + self.retry_s
+        services (1 s a query, and a service alive is not its subscription known here). A route
+        missing past ROUTE_GRACE_S is the link not answering: the wait then runs on the link's
+        outage clock with the calls to vision's host (a link cut after Begin had reported after
+        this wait's own 15 s, 17 s after the cut, the link's clock never started)."""
+        started = time.monotonic()
+        deadline = started + self.retry_s
         key = camera_key(self.robot)
+        unanswered = False
         while not self.bus.has_subscribers(key):
-            if time.monotonic() > deadline:
+            now = time.monotonic()
+            if not unanswered and self.link is not None and now - started >= ROUTE_GRACE_S:
+                unanswered = True
+                missing = ServiceError("vision", "UNAVAILABLE", "no route on the bus to its frames")
+                deadline = min(deadline, self.link.failed(started, self.retry_s, missing))
+            if now > deadline:
                 raise ServiceError(
                     "vision",
                     "UNAVAILABLE",
-                    f"not reachable on the bus within {self.retry_s:g} s (no route to its frames)",
+                    f"not reachable on the bus (no route to its frames) within the link's {self.retry_s:g} s budget",
                 )
             time.sleep(0.05)
+        if unanswered:
+            self.link.answered()
 
     def update(self, obs) -> None:
         if obs.depth is None:
