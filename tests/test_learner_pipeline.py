@@ -110,7 +110,7 @@ def test_learned_domains_plan_and_execute(sample, tmp_path):
     ont = load_ontology(ALFRED_ROOT)
     reg = DomainRegistry(ont)
     reg.load(out)
-    assert not reg.errors
+    assert reg.check() == {}  # every domain of the version parses
     engine = PlannerEngine(
         ont, reg, {"aries": AriesBackend()}, max_concurrent=2, default_timeout_s=5.0, default_backend="aries"
     )

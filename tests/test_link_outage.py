@@ -103,6 +103,21 @@ def test_a_missing_bus_route_to_vision_runs_on_the_links_outage_clock(stack_conf
         )
 
 
+def test_an_episodes_map_is_not_freed_through_a_link_not_answering(stack_config, router, caplog):
+    _, cfg = stack_config
+    with Bus(cfg.bus) as robot:
+        view = RemoteMap(robot, f"127.0.0.1:{free_port()}", "r8", "ep-2", (0.0, 0.0), retry_s=BUDGET_S)
+        view.link = Link("127.0.0.1")
+        with caplog.at_level("WARNING", logger="htnlift.vision.client"):
+            assert not view.free()  # the link answering: a reset tried, and it failed
+            assert "vision map reset failed" in caplog.text
+            caplog.clear()
+            _failing_call("llm", free_port(), view.link, retry_s=0.2)  # the host stopped answering
+            assert not view.link.answering()
+            assert not view.free()  # left for before the next episode, no reset tried
+            assert "vision map reset failed" not in caplog.text
+
+
 def test_a_targets_host_is_what_its_services_share():
     assert link_host("stack.lan:50052") == link_host("stack.lan:50053") == "stack.lan"
     assert link_host("dns:///stack.lan:50052") == "stack.lan"

@@ -17,6 +17,7 @@ from htnlift.common.bus import DOMAINS_KEY, Bus
 from htnlift.common.goal import FormalGoal
 from htnlift.common.messages import DomainVersionAnnounced
 from htnlift.common.pb import planner_pb2, planner_pb2_grpc
+from htnlift.planner.domains import DomainRegistry
 from htnlift.sim.oracle import Oracle
 
 from .alfred import ALFRED_ROOT, first_of, needs_alfred, world_of
@@ -96,6 +97,21 @@ def test_each_outcome(planner):
     with pytest.raises(grpc.RpcError) as err:
         stub.Plan(planner_pb2.PlanRequest(), timeout=10)
     assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+
+
+def test_domains_are_parsed_when_first_asked_for_and_by_the_service_at_its_start(planner, tmp_path):
+    _, _, store, _ = planner
+    reg = DomainRegistry(ONT)
+    version = reg.load(store)
+    # nothing parsed yet: the broken domain is not known broken, every file is named
+    assert reg.errors == {} and len(reg.names()) == sum(len(version.domain_files(t)) for t in version.task_types)
+    assert reg.for_task("pick_clean_then_place_in_recep") == []
+    assert "does not parse" in reg.errors["pick_clean_then_place_in_recep"]
+    assert [d.info.task_type for d in reg.for_task("pick_and_place_simple")] == ["pick_and_place_simple"]
+    assert reg.check() == reg.errors and "pick_clean_then_place_in_recep" not in " ".join(reg.names())
+    # the service parsed every domain before it served: the broken one is in its log
+    log = tmp_path / "planner.log"
+    wait_until(lambda: "domain not loaded" in log.read_text(), 30, "the service's start-up check of its domains")
 
 
 def test_timeout_kills_the_search_and_others_are_served(planner):

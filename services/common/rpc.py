@@ -730,6 +730,11 @@ class Link:
                 )
             self._since = None
 
+    def answering(self) -> bool:
+        """False while an outage clock runs: the host left a request unanswered since its last answer."""
+        with self._lock:
+            return self._since is None
+
     def failed(self, started: float, retry_s: float, error: ServiceError) -> float:
         """The deadline of a call started at `started` that just found the host UNAVAILABLE: its own
         budget, or what is left of the running outage's when that ends first."""

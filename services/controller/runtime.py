@@ -98,7 +98,7 @@ class RemoteStack:
             self.unfreed.pop(0)
 
     def release(self) -> None:
-        self.unfreed += [m for m in self.maps if not m.reset()]
+        self.unfreed += [m for m in self.maps if not m.free()]
         del self.unfreed[:-MAX_UNFREED_MAPS]
         self.maps.clear()
 

@@ -90,49 +90,92 @@ def parse_domain(path: Path, task_type: str, ontology: Ontology) -> LoadedDomain
 
 
 class DomainRegistry:
-    """The domains in force, by task type; a new version replaces them without a restart."""
+    """The domains in force, by task type; a new version replaces them without a restart. Each
+    domain is parsed on its task type's first plan (unified-planning's HDDL reader takes about a
+    second a domain: a command planning a user's own HDDL, or a worker planning a few task types,
+    paid 8 s for all seven), and once per file hash for the process's life."""
 
     def __init__(self, ontology: Ontology):
         self.ontology = ontology
-        self._lock = threading.Lock()
+        self._lock = threading.Lock()  # the version in force, and every parse (one at a time)
         self._cache: dict[str, LoadedDomain] = {}
         self.version: DomainVersion | None = None
-        self._by_type: dict[str, list[LoadedDomain]] = {}
-        self.errors: dict[str, str] = {}  # task type -> why its domain could not be loaded
+        self._files: dict[str, list[tuple[str, Path]]] = {}  # task type -> (cache key, file), in order
+        self._by_type: dict[str, list[LoadedDomain]] = {}  # the task types parsed so far
+        self._errors: dict[str, str] = {}  # task type -> why its domain could not be loaded
         # the puts the version's demonstrations made beyond the ontology's lists: problems say so
         self.accepts: frozenset[tuple[str, str]] = frozenset()
 
-    def load(self, path: Path | str) -> DomainVersion:
-        """Load a version; a domain that fails to parse is reported for its task type while
-        the others load. Raises only when the version itself cannot be read."""
+    def load(self, path: Path | str, parse: bool = False) -> DomainVersion:
+        """Put a version in force (its files' hashes verified); its domains parsed first with
+        parse (the version in force meanwhile plans on: a running planner's update), else each on
+        its task type's first plan. A domain that fails to parse is reported for its task type
+        while the others plan. Raises only when the version itself cannot be read."""
         version = resolve(path)
-        by_type: dict[str, list[LoadedDomain]] = {}
-        errors: dict[str, str] = {}
+        files: dict[str, list[tuple[str, Path]]] = {}
         for task_type in version.task_types:
             for f in version.domain_files(task_type):
                 # resolve() verified the manifest's hashes: use them rather than reading each file again
                 key = f"{version.manifest.get('files', {}).get(f.name) or sha256_file(f)}:{task_type}"
-                dom = self._cache.get(key)
-                if dom is None:
-                    try:
-                        dom = self._cache[key] = parse_domain(f, task_type, self.ontology)
-                    except DomainError as exc:
-                        errors[task_type] = str(exc)
-                        continue
-                by_type.setdefault(task_type, []).append(dom)
+                files.setdefault(task_type, []).append((key, f))
+        by_type: dict[str, list[LoadedDomain]] = {}
+        errors: dict[str, str] = {}
+        if parse:
+            for task_type, listed in files.items():
+                by_type[task_type] = self._parse(task_type, listed, errors)
         with self._lock:
-            self.version, self._by_type, self.errors = version, by_type, errors
+            self.version, self._files, self._by_type, self._errors = version, files, by_type, errors
             self.accepts = version.accepts
-        log.info("domains loaded", extra={"version": version.version, "task_types": sorted(by_type), "errors": errors})
+        log.info("domains in force", extra={"version": version.version, "task_types": sorted(files)})
         return version
+
+    def _parse(self, task_type: str, listed: list[tuple[str, Path]], errors: dict[str, str]) -> list[LoadedDomain]:
+        loaded = []
+        for key, f in listed:
+            dom = self._cache.get(key)
+            if dom is None:
+                try:
+                    dom = self._cache[key] = parse_domain(f, task_type, self.ontology)
+                except DomainError as exc:
+                    errors[task_type] = str(exc)
+                    log.error("domain not loaded", extra={"task_type": task_type, "error": str(exc)})
+                    continue
+            loaded.append(dom)
+        return loaded
+
+    def _parsed(self, task_type: str) -> list[LoadedDomain]:
+        """The task type's domains, parsed now if not yet (under the lock)."""
+        if task_type not in self._by_type and task_type in self._files:
+            self._by_type[task_type] = self._parse(task_type, self._files[task_type], self._errors)
+        return self._by_type.get(task_type, [])
 
     def for_task(self, task_type: str) -> list[LoadedDomain]:
         with self._lock:
-            return list(self._by_type.get(task_type, []))
+            return list(self._parsed(task_type))
+
+    def check(self) -> dict[str, str]:
+        """Parse every domain of the version in force now: task type -> why its domain could not
+        be loaded (empty: all load). The planner service runs it before it serves."""
+        with self._lock:
+            for task_type in self._files:
+                self._parsed(task_type)
+            return dict(self._errors)
+
+    @property
+    def errors(self) -> dict[str, str]:
+        """Why each task type's domain could not be loaded, of those parsed so far (check(): all)."""
+        with self._lock:
+            return dict(self._errors)
 
     def names(self) -> list[str]:
+        """The version's domains: the files of every task type, less those found not to parse."""
         with self._lock:
-            return [d.info.name for ds in self._by_type.values() for d in ds]
+            return [
+                f.stem
+                for task_type, files in self._files.items()
+                for _, f in files
+                if task_type not in self._errors or any(d.path == f for d in self._by_type.get(task_type, []))
+            ]
 
 
 def announced_directory(

@@ -130,13 +130,31 @@ def _child(domain_text: str, problem_text: str, timeout_s: float, conn) -> None:
     conn.close()
 
 
+def _not_started(timeout_s: float, start: float) -> SearchResult:
+    why = f"no plan within {timeout_s:.3g} s: the search's process was still starting (the fork server's first start)"
+    return SearchResult(TIMEOUT, why, seconds=time.perf_counter() - start)
+
+
+def _end(proc, parent) -> None:
+    """The child's group killed if it still runs, the child reaped, the pipe closed."""
+    if proc.is_alive():
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+    if proc.pid is not None:  # None: its start failed
+        proc.join(timeout=1)
+    parent.close()
+
+
 def solve_inprocess(domain_text: str, problem_text: str, timeout_s: float, cancelled=None) -> SearchResult:
     start = time.perf_counter()
     ctx = workers.context()
     parent, child = ctx.Pipe(duplex=False)
     proc = ctx.Process(target=_child, args=(domain_text, problem_text, timeout_s, child), daemon=True)
-    proc.start()
-    child.close()
+    if not workers.start_by(proc, child, start + timeout_s + workers.GRACE_S):
+        parent.close()
+        return _not_started(timeout_s, start)
     deadline = start + timeout_s
     try:
         while True:
@@ -155,13 +173,7 @@ def solve_inprocess(domain_text: str, problem_text: str, timeout_s: float, cance
                 why = f"no plan within {timeout_s:.3g} s; search killed" if proc.is_alive() else "the search died"
                 return SearchResult(TIMEOUT if proc.is_alive() else ERROR, why, seconds=time.perf_counter() - start)
     finally:
-        if proc.is_alive():
-            try:
-                os.killpg(proc.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-        proc.join(timeout=1)
-        parent.close()
+        _end(proc, parent)
 
 
 def _up_child(domain_text: str, problem_text: str, conn) -> None:
@@ -229,8 +241,9 @@ def solve_up_text(backend, domain_text: str, problem_text: str, timeout_s: float
     ctx = workers.context()
     parent, child = ctx.Pipe(duplex=True)
     proc = ctx.Process(target=_up_child, args=(domain_text, problem_text, child), daemon=True)
-    proc.start()
-    child.close()
+    if not workers.start_by(proc, child, deadline):
+        parent.close()
+        return _not_started(timeout_s, start)
     whole = f"reading the problem took the whole {timeout_s:.3g} s; reader killed"
     try:
         msg = _reply(parent, proc, deadline, cancelled, start, whole)
@@ -254,13 +267,7 @@ def solve_up_text(backend, domain_text: str, problem_text: str, timeout_s: float
         nodes = [TreeNode(t, tuple(a), m, list(c)) for t, a, m, c in tree]
         return SearchResult(outcome, reason, [(n, tuple(a)) for n, a in actions], nodes, time.perf_counter() - start)
     finally:
-        if proc.is_alive():
-            try:
-                os.killpg(proc.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-        proc.join(timeout=1)
-        parent.close()
+        _end(proc, parent)
 
 
 def solve(backend, domain_text: str, problem_text: str, timeout_s: float, cancelled=None) -> SearchResult:

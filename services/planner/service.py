@@ -99,6 +99,10 @@ def build(ctx: ServiceContext):
         default.warm(min(2, ctx.config.planner.max_concurrent))
 
     configured = ctx.config.resolve(ctx.config.planner.domains)
+    # every domain parsed before serving (a second each): no plan waits for a parse, and a domain
+    # that does not parse is logged at start. Not in a thread beside the requests: parsing holds
+    # the interpreter, and a cancelled search's slot was freed late
+    engine.registry.check()
 
     def on_domains(msg: DomainVersionAnnounced, key: str) -> None:
         current = engine.registry.version.version if engine.registry.version else ""
@@ -107,7 +111,7 @@ def build(ctx: ServiceContext):
             if directory is None:
                 ANNOUNCEMENTS.labels("current").inc()
                 return
-            engine.registry.load(directory)
+            engine.registry.load(directory, parse=True)  # parsed before it replaces the version in force
             ANNOUNCEMENTS.labels("loaded").inc()
         except (DomainStoreError, DomainError) as exc:
             ANNOUNCEMENTS.labels("refused").inc()

@@ -229,6 +229,15 @@ class RemoteMap:
                     },  # fmt: skip
                 )
 
+    def free(self) -> bool:
+        """At the episode's end: reset, unless the link is not answering (the episode most likely
+        ended on it, and a reset on a connection the cut left open waited out its deadline before
+        the report went: 17 s after a 15 s budget's start). False: the map may still be there,
+        and it is reset before the next episode."""
+        if self.link is not None and not self.link.answering():
+            return False
+        return self.reset()
+
     def reset(self, retry_s: float = 0.0) -> bool:
         """Free this episode's map; False when the map may still be there (vision not reached:
         a restart, a cut link; RemoteStack tries again before its next episode). A failure ends

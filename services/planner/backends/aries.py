@@ -32,9 +32,14 @@ _STATUS = {
 
 
 def aries_executable() -> Path:
-    import up_aries
+    """The binary in the up-aries wheel, found without importing the package (which imports
+    unified-planning's engines: 1.5 s, for a process that may never ask Aries)."""
+    import importlib.util
 
-    exe = Path(up_aries.__file__).parent / "bin" / "up-aries_linux_amd64"
+    spec = importlib.util.find_spec("up_aries")
+    if spec is None or not spec.submodule_search_locations:
+        raise FileNotFoundError("the up-aries package is not installed")
+    exe = Path(list(spec.submodule_search_locations)[0]) / "bin" / "up-aries_linux_amd64"
     if not exe.is_file():
         raise FileNotFoundError(f"the Aries binary is missing from the up-aries wheel ({exe})")
     return exe
@@ -84,17 +89,25 @@ class AriesBackend:
     name = "aries"
 
     def __init__(self, slots: int = 2):
-        import unified_planning.engines  # noqa: F401  (proto_reader needs it imported first)
-        from unified_planning.grpc.proto_reader import ProtobufReader
-        from unified_planning.grpc.proto_writer import ProtobufWriter
-
         self.executable = aries_executable()
-        self._writer, self._reader = ProtobufWriter(), ProtobufReader()
+        self._codecs: tuple | None = None  # unified-planning's protocol writer and reader, on first use
         self._idle: queue.LifoQueue[AriesServer] = queue.LifoQueue()
         self._lock = threading.Lock()
         self._all: set[AriesServer] = set()
         self._closed = False
         self.slots = slots
+
+    def _protocol(self):
+        """(writer, reader) of unified-planning's protocol, made on the first search: importing
+        its engines takes 1.5 s, which a command planning with another backend never needs."""
+        with self._lock:
+            if self._codecs is None:
+                import unified_planning.engines  # noqa: F401  (proto_reader needs it imported first)
+                from unified_planning.grpc.proto_reader import ProtobufReader
+                from unified_planning.grpc.proto_writer import ProtobufWriter
+
+                self._codecs = (ProtobufWriter(), ProtobufReader())
+            return self._codecs
 
     def _take(self) -> AriesServer:
         try:
@@ -151,13 +164,14 @@ class AriesBackend:
         when the caller's clock started, default now)."""
         start = time.perf_counter() if start is None else start
         try:
-            problem = self._writer.convert(up_problem)
+            writer, reader = self._protocol()
+            problem = writer.convert(up_problem)
         except Exception as exc:  # a construct the protocol cannot carry
             return SearchResult(ERROR, f"cannot send the problem to Aries: {exc}", seconds=time.perf_counter() - start)
         answer = self.search(problem, timeout_s, cancelled, start)
         if isinstance(answer, SearchResult):
             return answer
-        return plan_of(answer, up_problem, time.perf_counter() - start, self._reader)
+        return plan_of(answer, up_problem, time.perf_counter() - start, reader)
 
     def search(self, problem, timeout_s: float, cancelled=None, start: float | None = None):
         """Aries's answer (a PlanGenerationResult message) to a problem in unified-planning's

@@ -56,6 +56,38 @@ def context():
         return _CONTEXT
 
 
+def start_by(proc, child_end, until: float) -> bool:
+    """Start `proc`, a child of the fork server, waiting until `until` (time.perf_counter) at
+    most, then close the parent's copy of the child's pipe end. The fork server's first start
+    imports the planner's modules (1.5 to 3 s), and a search with a 1 s deadline must not wait
+    that long for it: False when it has not started by then, and it is killed once it has."""
+    done = threading.Event()
+
+    def start() -> None:
+        try:
+            proc.start()
+        finally:
+            child_end.close()
+            done.set()
+
+    threading.Thread(target=start, name="search-start", daemon=True).start()
+    if done.wait(max(0.0, until - time.perf_counter())):
+        return True
+    threading.Thread(target=_kill_once_started, args=(proc, done), name="search-late", daemon=True).start()
+    return False
+
+
+def _kill_once_started(proc, started: threading.Event) -> None:
+    if not started.wait(START_TIMEOUT_S) or proc.pid is None:
+        return
+    try:
+        os.killpg(proc.pid, signal.SIGKILL)  # its group, once it has made one
+    except (ProcessLookupError, PermissionError):
+        pass
+    proc.kill()
+    proc.join(timeout=5)
+
+
 def _watch_parent(pid: int) -> None:
     """Exit as soon as the planner that uses this worker is gone, even in the middle of a search
     (which never reads the pipe that would tell): a killed planner leaves no search running."""
