@@ -176,6 +176,15 @@ def test_k8s_deployments_services_volumes_and_security():
     assert by_kind["Service"]["zenoh"]["spec"]["ports"][0]["port"] == ROUTER_PORT
     hpas = by_kind["HorizontalPodAutoscaler"]
     assert {h["spec"]["scaleTargetRef"]["name"] for h in hpas.values()} == {"planner", "llm"}
+    # what the autoscaler adds gets traffic: a headless Service (the name resolves to every pod),
+    # which each client names dns:/// and balances round-robin (common.rpc.channel)
+    for name in ("planner", "llm"):
+        assert by_kind["Service"][name]["spec"].get("clusterIP") == "None", name
+        for deployment in by_kind["Deployment"].values():
+            (container,) = deployment["spec"]["template"]["spec"]["containers"]
+            env = {e["name"]: e.get("value", "") for e in container.get("env", [])}
+            address = env.get(f"HTNLIFT_{name.upper()}__ADDRESS")
+            assert address is None or address.startswith("dns:///"), (deployment["metadata"]["name"], address)
 
 
 def test_k8s_network_policy_admits_only_htnlift_and_prometheus():

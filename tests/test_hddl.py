@@ -243,3 +243,18 @@ def test_plans_of_learned_alfred_domains_pass_the_verifier(engine, tmp_path):
             plan.write_text(out.plan)
             ok, said = hddl.verify(verifier, d, p, plan)
             assert ok, (task_type, backend, said[-1500:])
+
+
+@needs_ipc
+@needs_panda
+def test_the_plan_command_bench_sets_each_runs_wall_time_beside_its_search(tmp_path):
+    ipc = tmp_path / "ipc" / "Childsnack"
+    ipc.mkdir(parents=True)
+    for name in ("domain.hddl", "p01.hddl"):
+        (ipc / name).write_text((IPC / "Childsnack" / name).read_text())
+    out = tmp_path / "plan-command.md"
+    p = _cli("bench", "plan-command", "--ipc", str(ipc.parent), "--per-domain", "1", "--out", str(out), timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    row = next(line for line in out.read_text().splitlines() if line.startswith("| Childsnack | p01.hddl |"))
+    outcome, search, wall, beyond = (cell.strip().removesuffix(" s") for cell in row.split("|")[3:7])
+    assert outcome == "PLAN" and float(wall) > float(search) > 0 and float(beyond) > 0, row

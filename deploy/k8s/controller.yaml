@@ -23,9 +23,9 @@ spec:
           env:
             - {name: HTNLIFT_CONTROLLER__HOST, value: "0.0.0.0"}
             - {name: HTNLIFT_BUS__CONNECT, value: "tcp/zenoh:7447"}
-            - {name: HTNLIFT_LLM__ADDRESS, value: "llm:50051"}
+            - {name: HTNLIFT_LLM__ADDRESS, value: "dns:///llm:50051"}
             - {name: HTNLIFT_VISION__ADDRESS, value: "vision:50052"}
-            - {name: HTNLIFT_PLANNER__ADDRESS, value: "planner:50053"}
+            - {name: HTNLIFT_PLANNER__ADDRESS, value: "dns:///planner:50053"}
           ports:
             - {name: grpc, containerPort: 50054}
             - {name: metrics, containerPort: 9104}

@@ -23,7 +23,7 @@ spec:
           env:
             - {name: HTNLIFT_LEARNER__HOST, value: "0.0.0.0"}
             - {name: HTNLIFT_BUS__CONNECT, value: "tcp/zenoh:7447"}
-            - {name: HTNLIFT_LLM__ADDRESS, value: "llm:50051"}
+            - {name: HTNLIFT_LLM__ADDRESS, value: "dns:///llm:50051"}
           ports:
             - {name: grpc, containerPort: 50055}
             - {name: metrics, containerPort: 9105}

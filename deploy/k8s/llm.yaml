@@ -47,6 +47,9 @@ metadata:
   name: llm
   labels: {app.kubernetes.io/name: llm, app.kubernetes.io/part-of: htnlift}
 spec:
+  # headless: the name resolves to every ready pod, and clients (dns:///llm:50051) balance
+  # round-robin over them; a ClusterIP pinned each client's one HTTP/2 connection to one pod
+  clusterIP: None
   selector: {app.kubernetes.io/name: llm}
   ports:
     - {name: grpc, port: 50051, targetPort: grpc}

@@ -47,6 +47,9 @@ metadata:
   name: planner
   labels: {app.kubernetes.io/name: planner, app.kubernetes.io/part-of: htnlift}
 spec:
+  # headless: the name resolves to every ready pod, and clients (dns:///planner:50053) balance
+  # round-robin over them; a ClusterIP pinned each client's one HTTP/2 connection to one pod
+  clusterIP: None
   selector: {app.kubernetes.io/name: planner}
   ports:
     - {name: grpc, port: 50053, targetPort: grpc}

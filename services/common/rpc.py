@@ -559,10 +559,18 @@ class RpcServer:
             self.health_server.stop(0).wait(1)
 
 
+CONNECTION_AGE_MS = 5 * 60_000  # an autoscaler's new replica gets its share within minutes
+CONNECTION_AGE_GRACE_MS = 10 * 60_000  # longer than any call (an LLM call's 300 s)
+
+
 def _server_options(streams_per_connection: int, max_request_bytes: int, idle_s: float) -> list[tuple[str, int]]:
     return [
         ("grpc.so_reuseport", 0),
         ("grpc.max_connection_idle_ms", max(int(idle_s * 1000), 1000)),  # no call this long: closed
+        # a connection lives this long at most, its calls then given the grace to finish: a client
+        # resolves its target again when it reconnects, and so reaches replicas added since
+        ("grpc.max_connection_age_ms", CONNECTION_AGE_MS),
+        ("grpc.max_connection_age_grace_ms", CONNECTION_AGE_GRACE_MS),
         ("grpc.max_concurrent_streams", streams_per_connection),
         ("grpc.max_send_message_length", GRPC_MAX_MESSAGE_BYTES),
         ("grpc.max_receive_message_length", max_request_bytes),
@@ -572,7 +580,12 @@ def _server_options(streams_per_connection: int, max_request_bytes: int, idle_s:
 
 
 def channel(target: str) -> grpc.Channel:
+    """A client channel to one address or several ("ipv4:a:p,b:p", or a "dns:///" name with
+    many records, such as a headless Service): requests go round-robin over the replicas that
+    are up (gRPC's default, pick_first, pinned every client to the first it reached), and a
+    call's retry on UNAVAILABLE or RESOURCE_EXHAUSTED goes to the next."""
     options = [
+        ("grpc.lb_policy_name", "round_robin"),
         ("grpc.enable_retries", 1),
         *_keepalive_options(_call_keepalive_s),
         ("grpc.max_reconnect_backoff_ms", MAX_RECONNECT_BACKOFF_MS),

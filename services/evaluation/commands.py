@@ -208,12 +208,13 @@ def _bench_parser(sub) -> None:
         "target",
         choices=[
             *("world", "planner", "learner", "vision", "language", "language-selection", "language-roles", "hddl"),
-            *("reliability", "soak", "llm", "perception", "start-states", "robot", "results"),
+            *("reliability", "soak", "llm", "perception", "start-states", "robot", "plan-command", "results"),
         ],
         help="world: expert replay and simulator speed; planner: plan-eval and scaling; "
         "soak: --episodes N through the running stack (htnlift up first), memory and file descriptors sampled; "
         "reliability: hostile input, faults and load against the running processes (from a checkout); "
         "hddl: the IPC 2020 domains with every backend, plans verified by PANDA; "
+        "plan-command: `htnlift plan`'s wall time beside the search time it prints (--per-domain, default 4 here); "
         "learner: clustering tables; vision: map update time; language: parse-eval of every parser; "
         "llm: transformers against vLLM at 1, 4 and 16 requests in flight, and the dissertation's pipeline on "
         "every valid_seen annotation, and the learner with LLM names and keyphrases on the train split (from the venv "
@@ -231,8 +232,15 @@ def _bench_parser(sub) -> None:
     bp.add_argument("--domains", default="", help="planner: the learned domains (default: planner.domains)")
     bp.add_argument("--out", help="the Markdown report (default docs/<target>.md)")
     bp.add_argument("--ipc", default="../shared/ipc2020/total-order", help="hddl: the IPC 2020 domain folders")
-    bp.add_argument("--per-domain", type=int, default=5, help="hddl: an even sample of N problems per domain (0: all)")
-    bp.add_argument("--timeout", type=float, default=10.0, help="hddl: the hard timeout of every search (default 10)")
+    bp.add_argument(
+        "--per-domain",
+        type=int,
+        default=None,
+        help="hddl (default 5), plan-command (default 4): problems per domain (0: all)",
+    )
+    bp.add_argument(
+        "--timeout", type=float, default=10.0, help="hddl, plan-command: the hard timeout of every search (default 10)"
+    )
     bp.add_argument("--episodes", type=int, default=500, help="soak: how many episodes (default 500)")
     bp.add_argument("--data", default="", help="soak: the trajectories to cycle through (required for soak)")
     bp.add_argument("--check", action="store_true", help="results: check the README's table, write nothing")
@@ -431,7 +439,14 @@ def bench(args, config) -> int:
     elif args.target == "hddl":
         from .bench_hddl import bench_hddl
 
-        bench_hddl(Path(args.ipc), out, per_domain=args.per_domain, timeout_s=args.timeout)
+        bench_hddl(
+            Path(args.ipc), out, per_domain=5 if args.per_domain is None else args.per_domain, timeout_s=args.timeout
+        )
+    elif args.target == "plan-command":
+        from .bench_plan_command import bench_plan_command
+
+        per_domain = 4 if args.per_domain is None else args.per_domain
+        bench_plan_command(Path(args.ipc), out, per_domain=per_domain, timeout_s=args.timeout)
     elif args.target == "soak":
         from .bench_soak import bench_soak
 
