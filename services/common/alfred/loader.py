@@ -6,6 +6,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -63,6 +64,7 @@ def iter_trajectories(data_dir: Path | str, limit: int | None = None) -> Iterato
 # second each time. A file rewritten in place keeps neither its size nor its mtime_ns.
 _HASHES: dict[tuple, str] = {}
 _HASHES_KEPT = 16
+_HASHES_LOCK = threading.Lock()  # services ask from their request threads
 
 
 def data_hash(data_dir: Path | str) -> str:
@@ -72,13 +74,17 @@ def data_hash(data_dir: Path | str) -> str:
     paths = find_trajectories(root)
     stats = [p.stat() for p in paths]
     seen = (str(root.resolve()), tuple((str(p), st.st_size, st.st_mtime_ns) for p, st in zip(paths, stats)))
-    if seen in _HASHES:
-        return _HASHES[seen]
+    with _HASHES_LOCK:
+        known = _HASHES.get(seen)
+    if known is not None:
+        return known
     h = hashlib.sha256()
     for path in paths:
         h.update(str(path.relative_to(root)).encode())
         h.update(hashlib.sha256(path.read_bytes()).digest())
-    if len(_HASHES) >= _HASHES_KEPT:
-        _HASHES.pop(next(iter(_HASHES)))
-    _HASHES[seen] = h.hexdigest()
-    return _HASHES[seen]
+    digest = h.hexdigest()
+    with _HASHES_LOCK:
+        while len(_HASHES) >= _HASHES_KEPT:
+            _HASHES.pop(next(iter(_HASHES)))
+        _HASHES[seen] = digest
+    return digest
