@@ -36,16 +36,21 @@ def problems_of(folder: Path, per_domain: int) -> list[Path]:
     return [found[int(i * step)] for i in range(per_domain)]
 
 
+def ipc_jobs(ipc_dir: Path, per_domain: int) -> tuple[list[Path], list[tuple[Path, Path]]]:
+    """The IPC domain folders under ipc_dir and (domain folder, problem) for an even sample of each."""
+    domains = sorted(d for d in ipc_dir.iterdir() if (d / "domain.hddl").is_file())
+    if not domains:
+        raise FileNotFoundError(f"no IPC domains (folders with domain.hddl) under {ipc_dir}")
+    return domains, [(d, p) for d in domains for p in problems_of(d, per_domain)]
+
+
 def run_bench(ipc_dir: Path, per_domain: int = 5, timeout_s: float = 10.0, progress: bool = True) -> dict:
     panda = find_panda()
     if panda is None:
         raise FileNotFoundError("PANDA's binaries are missing (its verifier checks every plan): run `make panda`")
     backends = {"inprocess": InProcessBackend(), "aries": AriesBackend()}
     backends |= {name: PandaBackend(panda, args) for name, args in PANDA_VARIANTS.items()}
-    domains = sorted(d for d in ipc_dir.iterdir() if (d / "domain.hddl").is_file())
-    if not domains:
-        raise FileNotFoundError(f"no IPC domains (folders with domain.hddl) under {ipc_dir}")
-    jobs = [(d, p) for d in domains for p in problems_of(d, per_domain)]
+    domains, jobs = ipc_jobs(ipc_dir, per_domain)
     rows = []
     t0 = time.time()
     try:

@@ -15,7 +15,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from .bench_hddl import problems_of
+from .bench_hddl import ipc_jobs
 from .reports import Headline, publish
 
 COMMAND = "htnlift bench plan-command"
@@ -46,10 +46,7 @@ def _pct(xs: list[float], q: float) -> float:
 def bench_plan_command(
     ipc_dir: Path, out: Path, per_domain: int = 4, timeout_s: float = 10.0, backend: str = "panda"
 ) -> dict:
-    domains = sorted(d for d in ipc_dir.iterdir() if (d / "domain.hddl").is_file())
-    if not domains:
-        raise FileNotFoundError(f"no IPC domains (folders with domain.hddl) under {ipc_dir}")
-    jobs = [(d, p) for d in domains for p in problems_of(d, per_domain)]
+    domains, jobs = ipc_jobs(ipc_dir, per_domain)
     runs = []
     t0 = time.time()
     for d, p in tqdm(jobs, desc="bench plan-command", unit="run"):
