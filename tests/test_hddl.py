@@ -28,7 +28,7 @@ IPC = PROJECT_ROOT.parent / "shared" / "ipc2020" / "total-order"
 needs_ipc = pytest.mark.skipif(not IPC.is_dir(), reason=f"the IPC 2020 domains are not at {IPC}")
 needs_panda = pytest.mark.skipif(find_panda() is None, reason="PANDA's binaries are missing: run `make panda`")
 pytestmark = [needs_ipc, pytest.mark.timeout(600)]
-BACKENDS = ("inprocess", "aries", "panda")
+BACKENDS = ("inprocess", "aries", "panda", "portfolio")
 
 FORALL_DOMAIN = """(define (domain tiny) (:requirements :typing :hierarchy :universal-preconditions)
   (:types thing) (:predicates (done ?x - thing))
@@ -117,7 +117,7 @@ def test_constructs_a_backend_lacks_are_unsupported_and_named(engine, backend):
 
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_no_search_outlives_its_deadline(engine, backend):
-    if backend == "panda" and find_panda() is None:
+    if backend in ("panda", "portfolio") and find_panda() is None:
         pytest.skip("PANDA's binaries are missing: run `make panda`")
     d, p = _files("Hiking", "p01.hddl")  # the in-process planner and Aries find nothing here for minutes
     # This process holds gigabytes of earlier tests' objects: a full collection set off by reading

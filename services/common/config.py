@@ -164,7 +164,8 @@ class ServiceConfig:
 @dataclass
 class PlannerConfig(ServiceConfig):
     domains: str = ".htnlift/domains"  # a learner store (its LATEST version) or one version directory
-    backend: str = "inprocess"  # inprocess (measured fastest, docs/planner.md) | aries | panda
+    backend: str = "inprocess"  # inprocess (measured fastest, docs/planner.md) | aries | panda | portfolio
+    hddl_backend: str = ""  # PlanHDDL's and `htnlift plan`'s default; "" = backend
     timeout_s: float = 5.0  # default hard deadline of a search
     max_timeout_s: float = 120.0  # the longest deadline a request may ask for (larger ones are clamped)
     max_objects: int = 2000  # objects in a Plan request's scene; more are refused (an ALFRED scene has < 200)

@@ -65,6 +65,7 @@ class Language(Protocol):
 # planning ---------------------------------------------------------------------------------
 
 PLAN, UNSOLVABLE, TIMEOUT, ERROR = "PLAN", "UNSOLVABLE", "TIMEOUT", "ERROR"
+UNSUPPORTED = "UNSUPPORTED"  # a user's HDDL uses a construct the backend lacks (planner/hddl.py)
 
 
 class PlannerBusy(ServiceError):

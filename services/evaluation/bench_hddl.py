@@ -19,6 +19,7 @@ from ..planner import hddl
 from ..planner.backends.aries import AriesBackend
 from ..planner.backends.inprocess import InProcessBackend
 from ..planner.backends.panda import ENGINE_ARGS, PandaBackend, find_panda
+from ..planner.backends.portfolio import PortfolioBackend
 from .reports import Headline, publish
 
 COMMAND = "htnlift bench hddl"
@@ -50,6 +51,8 @@ def run_bench(ipc_dir: Path, per_domain: int = 5, timeout_s: float = 10.0, progr
         raise FileNotFoundError("PANDA's binaries are missing (its verifier checks every plan): run `make panda`")
     backends = {"inprocess": InProcessBackend(), "aries": AriesBackend()}
     backends |= {name: PandaBackend(panda, args) for name, args in PANDA_VARIANTS.items()}
+    # both at once, each on one of the two cores: the machine must be otherwise idle
+    backends["portfolio"] = PortfolioBackend([backends["inprocess"], backends["panda"]], panda["pandaPIparser"])
     domains, jobs = ipc_jobs(ipc_dir, per_domain)
     rows = []
     t0 = time.time()
@@ -182,6 +185,9 @@ def write_report(report: dict, out: Path) -> None:
         for (dom, b), n in sorted(Counter((r["domain"], r["backend"]) for r in unsupported).items()):
             why = next(r["reason"] for r in unsupported if r["domain"] == dom and r["backend"] == b)
             lines.append(f"- {dom}, {b} ({n}): {why[:200]}")
+    portfolio = _portfolio_check(report, by) if "portfolio" in backends else None
+    if portfolio is not None:
+        lines += portfolio.pop("lines")
     verified = {b: sum(bool(r["verified"]) for r in runs if r["backend"] == b) for b in backends}
     rejected = sum(r["verified"] is False for r in runs)
     headline = Headline(
@@ -190,7 +196,58 @@ def write_report(report: dict, out: Path) -> None:
         + f" verified plans within {report['timeout_s']:g} s; {rejected} returned plans rejected by PANDA's verifier",
         f"IPC 2020 total-order domains ({len(report['domains'])} domains, {report['per_domain']} problems each)",
     )
-    publish(out, lines, [headline], verified=verified, problems=report["problems"], timeout_s=report["timeout_s"])
+    publish(
+        out,
+        lines,
+        [headline],
+        verified=verified,
+        problems=report["problems"],
+        timeout_s=report["timeout_s"],
+        portfolio=portfolio,
+    )
+
+
+PORTFOLIO_MEMBERS = ("inprocess", "panda")
+PORTFOLIO_SLACK = 1.10  # the portfolio may take the faster member's time plus 10%
+
+
+def _portfolio_check(report: dict, by: dict) -> dict:
+    """Issue 40's rule for PlanHDDL's default: the portfolio covers, on every domain, at least what
+    each member covers alone, in at most the faster member's time plus 10% (a domain's time: the
+    wall time of all its runs, a timeout counted at its length, as a user waits for it)."""
+    lines = [
+        "",
+        "## The portfolio against its members",
+        "",
+        "`portfolio` runs `inprocess` and `panda` at once (one core each) under the one deadline and keeps "
+        "the first plan PANDA's verifier accepts. It is PlanHDDL's default if, on every domain, it verifies at "
+        f"least as many plans as each member alone in at most {PORTFOLIO_SLACK:.2f} times the faster member's "
+        "time (a domain's time: the wall time of all its runs, timeouts included).",
+        "",
+        "| domain | inprocess | panda | portfolio | inprocess time | panda time | portfolio time | holds |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
+    ]
+    failed = []
+    for dom in report["domains"]:
+        cov = {b: sum(bool(r["verified"]) for r in by[(dom, b)]) for b in (*PORTFOLIO_MEMBERS, "portfolio")}
+        took = {b: sum(r["seconds"] for r in by[(dom, b)]) for b in (*PORTFOLIO_MEMBERS, "portfolio")}
+        covers = all(cov["portfolio"] >= cov[b] for b in PORTFOLIO_MEMBERS)
+        fast = took["portfolio"] <= PORTFOLIO_SLACK * min(took[b] for b in PORTFOLIO_MEMBERS)
+        if not (covers and fast):
+            failed.append(dom)
+        verdict = "yes" if covers and fast else ("no: coverage" if not covers else "no: time")
+        lines.append(
+            f"| {dom} | {cov['inprocess']} | {cov['panda']} | {cov['portfolio']} | {took['inprocess']:.1f} s | "
+            f"{took['panda']:.1f} s | {took['portfolio']:.1f} s | {verdict} |"
+        )
+    holds = not failed
+    lines += [
+        "",
+        "The rule holds on every domain: the portfolio is PlanHDDL's default (`planner.hddl_backend`)."
+        if holds
+        else f"The rule fails on {', '.join(failed)}: the portfolio is not PlanHDDL's default.",
+    ]
+    return {"lines": lines, "holds": holds, "failed": failed}
 
 
 def bench_hddl(ipc_dir: Path, out: Path, per_domain: int = 5, timeout_s: float = 10.0) -> dict:

@@ -14,13 +14,14 @@ from prometheus_client import Counter, Gauge, Histogram
 from ..common.alfred import Ontology, load_ontology
 from ..common.alfred.hddl import EXECUTION
 from ..common.config import Config
-from ..common.contracts import ERROR, PLAN, TIMEOUT, UNSOLVABLE, PlannerBusy, PlanOutcome, Scene, TreeNode
+from ..common.contracts import ERROR, PLAN, TIMEOUT, UNSOLVABLE, UNSUPPORTED, PlannerBusy, PlanOutcome, Scene, TreeNode
 from ..common.domain_store import DomainStoreError
 from ..common.goal import FormalGoal
 from .backends import Backend, SearchResult
 from .backends.aries import AriesBackend
 from .backends.inprocess import InProcessBackend
 from .backends.panda import PandaBackend, find_panda
+from .backends.portfolio import PortfolioBackend
 from .domains import DomainError, DomainRegistry
 from .problem import ProblemError, build_problem
 
@@ -35,7 +36,8 @@ ERRORS = Counter("htnlift_planner_errors_total", "searches that ended in an erro
 OVERRUNS = Counter(
     "htnlift_planner_overruns_total", "searches that outlived their deadline by more than 1 s", ["backend"]
 )
-INFLIGHT = Gauge("htnlift_planner_inflight", "searches running now")
+INFLIGHT = Gauge("htnlift_planner_inflight", "search slots in use now (a portfolio search holds two)")
+PANDA_BACKENDS = ("panda", "portfolio")  # the backends PANDA's binaries make
 MAX_BINDINGS = 3  # alternative role bindings tried after an unsolvable one
 
 
@@ -74,11 +76,14 @@ class PlannerEngine:
         default_timeout_s: float,
         default_backend: str,
         max_timeout_s: float = 120.0,
+        default_hddl_backend: str = "",
     ):
         self.ontology = ontology
         self.registry = registry
         self.backends = backends
         self.default_backend = default_backend
+        self.default_hddl_backend = default_hddl_backend or default_backend  # PlanHDDL's
+        self.max_concurrent = max_concurrent
         self.default_timeout_s = default_timeout_s
         self.max_timeout_s = max_timeout_s
         self._slots = threading.BoundedSemaphore(max_concurrent)
@@ -90,6 +95,29 @@ class PlannerEngine:
             timeout_s = self.default_timeout_s
         return min(timeout_s, self.max_timeout_s)
 
+    def _take_slots(self, backend_name: str) -> int:
+        """The search slots a search by backend_name holds (a portfolio runs two searches, so
+        it holds two), taken at once or not at all: PlannerBusy when they are not free."""
+        need = getattr(self.backends.get(backend_name), "slots", 1)
+        if need > self.max_concurrent:
+            raise PlannerBusy(
+                f"a {backend_name} search holds {need} search slots; planner.max_concurrent is {self.max_concurrent}"
+            )
+        taken = 0
+        while taken < need and self._slots.acquire(blocking=False):
+            taken += 1
+        if taken < need:
+            for _ in range(taken):
+                self._slots.release()
+            raise PlannerBusy("every search slot is busy")
+        INFLIGHT.inc(taken)
+        return taken
+
+    def _give_slots(self, taken: int) -> None:
+        INFLIGHT.dec(taken)
+        for _ in range(taken):
+            self._slots.release()
+
     def plan(
         self,
         goal: FormalGoal,
@@ -98,14 +126,12 @@ class PlannerEngine:
         timeout_s: float = 0.0,
         cancelled: Callable[[], bool] | None = None,
     ) -> PlanOutcome:
-        if not self._slots.acquire(blocking=False):
-            raise PlannerBusy("every search slot is busy")
-        INFLIGHT.inc()
+        name = backend or self.default_backend
+        taken = self._take_slots(name)
         try:
-            return self._plan(goal, scene, backend or self.default_backend, self.deadline_s(timeout_s), cancelled)
+            return self._plan(goal, scene, name, self.deadline_s(timeout_s), cancelled)
         finally:
-            INFLIGHT.dec()
-            self._slots.release()
+            self._give_slots(taken)
 
     def _plan(self, goal, scene, backend_name, timeout_s, cancelled) -> PlanOutcome:
         version = self.registry.version.version if self.registry.version else ""
@@ -185,10 +211,8 @@ class PlannerEngine:
         `plan` (domain label "hddl": user text never becomes a label)."""
         from . import hddl
 
-        if not self._slots.acquire(blocking=False):
-            raise PlannerBusy("every search slot is busy")
-        INFLIGHT.inc()
-        name = backend or self.default_backend
+        name = backend or self.default_hddl_backend
+        taken = self._take_slots(name)
         timeout_s = self.deadline_s(timeout_s)
         start = time.perf_counter()
         try:
@@ -206,14 +230,13 @@ class PlannerEngine:
                     except ValueError as exc:
                         out = HddlOutcome(ERROR, f"{name}: {exc}", name)
         finally:
-            INFLIGHT.dec()
-            self._slots.release()
+            self._give_slots(taken)
         elapsed = time.perf_counter() - start
         out.search_seconds = elapsed
         SEARCH_SECONDS.labels(name, "hddl", out.outcome).observe(elapsed)
         if out.outcome == TIMEOUT:
             TIMEOUTS.labels(name, "hddl").inc()
-        elif out.outcome in (ERROR, "UNSUPPORTED"):
+        elif out.outcome in (ERROR, UNSUPPORTED):
             ERRORS.labels(name, "hddl").inc()
         if elapsed > timeout_s + 1.0:
             OVERRUNS.labels(name).inc()
@@ -252,6 +275,11 @@ def make_engine(config: Config, log=None, strict: bool = False) -> PlannerEngine
     panda = find_panda(pc.panda_bin_dir)
     if panda:
         backends["panda"] = PandaBackend(panda, memory_mib=pc.child_memory_mib, file_mib=pc.child_file_mib)
+        backends["portfolio"] = PortfolioBackend([backends["inprocess"], backends["panda"]], panda["pandaPIparser"])
+    for role, name in (("planner.backend", pc.backend), ("planner.hddl_backend", pc.hddl_backend)):
+        if name and name not in backends:
+            why = "PANDA's binaries are missing (`make panda`, planner.panda_bin_dir)" if name in PANDA_BACKENDS else ""
+            raise ValueError(f"{role} is {name!r}: {why or 'no such backend'}; have {', '.join(sorted(backends))}")
     return PlannerEngine(
         ontology,
         registry,
@@ -260,4 +288,5 @@ def make_engine(config: Config, log=None, strict: bool = False) -> PlannerEngine
         default_timeout_s=pc.timeout_s,
         default_backend=pc.backend,
         max_timeout_s=pc.max_timeout_s,
+        default_hddl_backend=pc.hddl_backend,
     )

@@ -7,7 +7,9 @@ that PANDA's verifier reads.
   fork server, killed at the deadline (pure Python cannot be interrupted from outside);
 - `aries`: unified-planning reads them in a killable child, and Aries searches in its own
   killable server;
-- `panda` reads the text itself (so it takes HDDL that unified-planning refuses).
+- `panda` reads the text itself (so it takes HDDL that unified-planning refuses);
+- `portfolio` races `inprocess` and `panda` (backends/portfolio.py) and returns a plan only
+  once PANDA's verifier accepts it.
 
 What a backend cannot take (a partial-order network, a `forall` goal, a name that is both a
 type and an object) is UNSUPPORTED with the construct named, never a crash."""
@@ -16,19 +18,18 @@ from __future__ import annotations
 
 import os
 import re
-import signal
 import subprocess
+import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 from ..common.config import HDDL_MAX_TEXT_BYTES
-from ..common.contracts import ERROR, TIMEOUT, TreeNode
+from ..common.contracts import ERROR, TIMEOUT, UNSUPPORTED, TreeNode
 from .backends import SearchResult, workers
 from .backends.inprocess import total_order
 
-UNSUPPORTED = "UNSUPPORTED"
-BACKENDS = ("inprocess", "aries", "panda")
+BACKENDS = ("inprocess", "aries", "panda", "portfolio")
 MAX_TEXT_BYTES = HDDL_MAX_TEXT_BYTES  # a domain or a problem (config.py)
 
 
@@ -136,14 +137,8 @@ def _not_started(timeout_s: float, start: float) -> SearchResult:
 
 
 def _end(proc, parent) -> None:
-    """The child's group killed if it still runs, the child reaped, the pipe closed."""
-    if proc.is_alive():
-        try:
-            os.killpg(proc.pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
-    if proc.pid is not None:  # None: its start failed
-        proc.join(timeout=1)
+    """The child killed with its group if it still runs and reaped, the pipe closed."""
+    workers.kill(proc)
     parent.close()
 
 
@@ -279,6 +274,14 @@ def solve(backend, domain_text: str, problem_text: str, timeout_s: float, cancel
             return backend.solve_text(domain_text, problem_text, timeout_s, cancelled)
         if backend.name == "inprocess":
             return solve_inprocess(domain_text, problem_text, timeout_s, cancelled)
+        if backend.name == "portfolio":
+            until = start + timeout_s
+            return backend.race(
+                lambda member, stop: solve(member, domain_text, problem_text, until - time.perf_counter(), stop),
+                timeout_s,
+                accept=lambda res: verified(backend.verifier_bin, domain_text, problem_text, res, until),
+                cancelled=cancelled,
+            )
         return solve_up_text(backend, domain_text, problem_text, timeout_s, cancelled)
     except Unsupported as exc:
         return SearchResult(UNSUPPORTED, str(exc), seconds=time.perf_counter() - start)
@@ -340,6 +343,23 @@ def ipc_plan(actions: list[tuple[str, tuple[str, ...]]], tree: list[TreeNode], s
         lines.append(" ".join([str(ids[i]), *head, *(str(ids[c]) for c in n.children)]))
     lines.append("<==")
     return "\n".join(lines) + "\n"
+
+
+def verified(parser_bin: str, domain_text: str, problem_text: str, res: SearchResult, until: float) -> tuple[bool, str]:
+    """PANDA's verifier on a search's plan for the texts, given until `until` (time.perf_counter)
+    and at least a second: (valid, what it said)."""
+    try:
+        spell = original_case(domain_text, problem_text, names=plan_names(res.actions, res.tree))
+        plan = ipc_plan(res.actions, res.tree, spell)
+    except (ValueError, IndexError) as exc:
+        return False, f"the plan cannot be written for the verifier: {exc}"
+    with tempfile.TemporaryDirectory(prefix="htnlift-verify-") as tmp:
+        work = Path(tmp)
+        (work / "domain.hddl").write_text(domain_text)
+        (work / "problem.hddl").write_text(problem_text)
+        (work / "plan.txt").write_text(plan)
+        left = max(until - time.perf_counter(), 1.0)
+        return verify(parser_bin, work / "domain.hddl", work / "problem.hddl", work / "plan.txt", left)
 
 
 def verify(parser_bin: str, domain: Path, problem: Path, plan: Path, timeout_s: float = 120.0) -> tuple[bool, str]:

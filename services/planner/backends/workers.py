@@ -78,14 +78,25 @@ def start_by(proc, child_end, until: float) -> bool:
 
 
 def _kill_once_started(proc, started: threading.Event) -> None:
-    if not started.wait(START_TIMEOUT_S) or proc.pid is None:
+    if started.wait(START_TIMEOUT_S):
+        kill(proc, join_s=5)
+
+
+def kill(proc, join_s: float = 1.0) -> None:
+    """A search child killed with its process group, then reaped. The child makes its group
+    (setpgid) first thing, but one killed before that has none: it is killed by pid as well,
+    or it would run on (a portfolio's loser, cancelled 40 ms after it started, ran for a second)."""
+    if proc.pid is None:  # its start failed: nothing runs
         return
     try:
-        os.killpg(proc.pid, signal.SIGKILL)  # its group, once it has made one
+        os.killpg(proc.pid, signal.SIGKILL)
     except (ProcessLookupError, PermissionError):
         pass
-    proc.kill()
-    proc.join(timeout=5)
+    try:
+        proc.kill()
+    except (ProcessLookupError, ValueError):  # reaped already, or closed
+        pass
+    proc.join(timeout=join_s)
 
 
 def _watch_parent(pid: int) -> None:
@@ -167,16 +178,7 @@ class SearchWorker:
         return self.proc.is_alive()
 
     def kill(self) -> None:
-        if self.proc.pid is not None:
-            try:
-                os.killpg(self.proc.pid, signal.SIGKILL)
-            except (ProcessLookupError, PermissionError):
-                pass
-            try:
-                self.proc.kill()  # before it reached setpgid
-            except (ProcessLookupError, ValueError):
-                pass
-            self.proc.join(timeout=2)
+        kill(self.proc, join_s=2)
         self.conn.close()
 
     def search(

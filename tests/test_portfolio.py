@@ -1,0 +1,137 @@
+"""The portfolio backend: the in-process search and PANDA at once under one deadline, the first
+definitive answer kept and the other search killed, two search slots held, and a plan for a
+user's HDDL returned only once PANDA's verifier accepts it."""
+
+from __future__ import annotations
+
+import multiprocessing
+import threading
+import time
+
+import pytest
+
+from htnlift.common.config import load_config
+from htnlift.common.contracts import PlannerBusy
+from htnlift.planner import hddl
+from htnlift.planner.backends import PLAN, SearchResult
+from htnlift.planner.backends.panda import find_panda
+from htnlift.planner.backends.portfolio import WINS, PortfolioBackend
+from htnlift.planner.engine import make_engine
+
+from .test_hddl import IPC, needs_ipc, needs_panda
+
+pytestmark = [needs_ipc, needs_panda, pytest.mark.timeout(300)]
+
+
+def _texts(domain: str, problem: str) -> tuple[str, str]:
+    return (IPC / domain / "domain.hddl").read_text(), (IPC / domain / problem).read_text()
+
+
+def _children() -> set[int]:
+    return {c.pid for c in multiprocessing.active_children() if c.is_alive()}
+
+
+@pytest.fixture(scope="module")
+def engine():
+    eng = make_engine(load_config(None, env={"HTNLIFT_PLANNER__MAX_CONCURRENT": "2"}))
+    yield eng
+    eng.close()
+
+
+def test_the_first_plan_wins_and_the_other_search_is_killed(engine):
+    """Hiking p01: PANDA plans it in a fraction of a second, the in-process search finds nothing
+    for minutes. The portfolio answers at PANDA's speed, and the in-process child is gone."""
+    dtext, ptext = _texts("Hiking", "p01.hddl")
+    before = _children()
+    wins = WINS.labels("panda", PLAN)._value.get()
+    t0 = time.perf_counter()
+    out = engine.plan_hddl(dtext, ptext, "portfolio", 20)
+    took = time.perf_counter() - t0
+    assert out.outcome == "PLAN" and out.backend == "portfolio", out.reason
+    assert out.plan.startswith("==>") and took < 5, took
+    assert WINS.labels("panda", PLAN)._value.get() == wins + 1
+    assert not _children() - before, "the in-process search outlived the race"
+    alone = engine.plan_hddl(dtext, ptext, "inprocess", 1)
+    assert alone.outcome == "TIMEOUT", alone.reason  # the race was won, not a problem both solve
+
+
+def test_a_plan_the_verifier_rejects_loses_the_race():
+    """A member that answers at once with a plan of another problem: the verifier rejects it,
+    the race goes on, and PANDA's plan for the problem is the answer."""
+    panda = hddl.solve  # the real searches, through the same entry as PlanHDDL
+    from htnlift.planner.backends.panda import PandaBackend
+
+    other_d, other_p = _texts("Transport", "pfile01.hddl")
+    backend = PandaBackend(find_panda())
+    wrong = panda(backend, other_d, other_p, 20)
+    assert wrong.outcome == PLAN, wrong.reason
+
+    class Replay:
+        name = "replay"
+
+    dtext, ptext = _texts("Transport", "pfile02.hddl")
+    verifier = find_panda()["pandaPIparser"]
+    portfolio = PortfolioBackend([Replay(), backend], verifier)
+    until = time.perf_counter() + 20
+
+    def run(member, stop) -> SearchResult:
+        if member.name == "replay":
+            return SearchResult(PLAN, "", list(wrong.actions), list(wrong.tree), 0.001)
+        time.sleep(0.2)  # the replayed plan is judged first
+        return panda(member, dtext, ptext, 20, stop)
+
+    def accept(res):
+        return hddl.verified(verifier, dtext, ptext, res, until)
+
+    assert not accept(SearchResult(PLAN, "", list(wrong.actions), list(wrong.tree)))[0]
+    out = portfolio.race(run, 20, accept=accept)
+    assert out.outcome == PLAN and out.reason.startswith("found by panda"), out.reason
+    assert accept(out)[0]
+
+
+def test_a_portfolio_search_holds_two_slots(engine):
+    """While a portfolio search runs, the engine's two slots are both taken; with one slot
+    configured the portfolio is refused with the reason."""
+    dtext, ptext = _texts("Hiking", "p01.hddl")
+    running = threading.Event()
+    seen = {}
+
+    def slow():  # PANDA takes ~0.1 s on Hiking p01: run a problem neither solves in 2 s
+        d, p = _texts("Factories-simple", "pfile19.hddl")
+        running.set()
+        seen["out"] = engine.plan_hddl(d, p, "portfolio", 2)
+
+    t = threading.Thread(target=slow)
+    t.start()
+    running.wait(5)
+    time.sleep(0.5)
+    with pytest.raises(PlannerBusy):
+        engine.plan_hddl(dtext, ptext, "inprocess", 5)
+    t.join(30)
+    assert seen["out"].outcome in ("TIMEOUT", "PLAN"), seen["out"].reason
+    assert engine.plan_hddl(dtext, ptext, "panda", 10).outcome == PLAN  # the slots came back
+    one = make_engine(load_config(None, env={"HTNLIFT_PLANNER__MAX_CONCURRENT": "1"}))
+    try:
+        with pytest.raises(PlannerBusy, match="holds 2 search slots"):
+            one.plan_hddl(dtext, ptext, "portfolio", 5)
+    finally:
+        one.close()
+
+
+def test_a_learned_alfred_domain_plans_alike_with_the_portfolio(engine):
+    """An episode's problem: the portfolio's plan is one of its members' plans, for the same goal."""
+    from htnlift.common.domain_store import resolve
+    from htnlift.common.goal import FormalGoal
+    from htnlift.sim.oracle import Oracle
+
+    from .alfred import first_of, world_of
+    from .helpers import learned_domains
+
+    engine.registry.load(resolve(learned_domains()).directory)
+    traj = first_of("pick_heat_then_place_in_recep")
+    goal = FormalGoal.from_trajectory(traj)
+    scene = Oracle(world_of(traj), goal).scene_description()
+    alone = {b: engine.plan(goal, scene, b, 30) for b in ("inprocess", "panda")}
+    out = engine.plan(goal, scene, "portfolio", 30)
+    assert out.outcome == PLAN and out.backend == "portfolio", out.reason
+    assert out.steps in [a.steps for a in alone.values() if a.outcome == PLAN]
