@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STUBS  := services/common/pb/common_pb2.py
 
-.PHONY: help setup protos panda up down status lint test clean base-image images compose-up compose-down test-compose monitoring vllm test-vllm
+.PHONY: help setup protos panda up down status lint test clean compose-tool base-image images compose-up compose-down test-compose monitoring vllm test-vllm
 .DEFAULT_GOAL := help
 
 help:
@@ -18,6 +18,7 @@ help:
 	@echo "make vllm    $(VLLM_VENV): htnlift with vLLM's CPU build (the llm service's vllm backend)"
 	@echo "make test-vllm    the vLLM backend's tests, in $(VLLM_VENV)"
 	@echo "make monitoring   Debian's prometheus and promtool (the monitoring tests use them; as root)"
+	@echo "make compose-tool Debian's docker-compose when no compose is present (the deploy tests check the files with it)"
 	@echo "make base-image   the images' Debian base from debootstrap, for machines with no image registry"
 	@echo "make images       every image (router, five services, prometheus) into the local engine"
 	@echo "make compose-up   start them with compose (host networking; HTNLIFT_COMPOSE=bridge for a bridge)"
@@ -89,6 +90,13 @@ monitoring:
 	  made=; [ -e /usr/sbin/policy-rc.d ] || { printf '#!/bin/sh\nexit 101\n' > /usr/sbin/policy-rc.d; chmod +x /usr/sbin/policy-rc.d; made=1; }; \
 	  apt-get update -q && DEBIAN_FRONTEND=noninteractive apt-get install -y -q --no-install-recommends prometheus; rc=$$?; \
 	  [ -z "$$made" ] || rm -f /usr/sbin/policy-rc.d; exit $$rc; }
+
+# Debian's docker-compose (v1) when no compose is present: the compose files are checked by its
+# `config` in the tests (tests/test_deploy.py), with no engine needed
+compose-tool:
+	@docker compose version >/dev/null 2>&1 || command -v docker-compose >/dev/null || { \
+	  echo "compose-tool: installing Debian's docker-compose"; \
+	  apt-get update -q && DEBIAN_FRONTEND=noninteractive apt-get install -y -q --no-install-recommends docker-compose; }
 
 base-image:
 	bash deploy/docker/base-image.sh

@@ -6,9 +6,11 @@ runs), Prometheus by test_prometheus.py."""
 from __future__ import annotations
 
 import json
+import os
 import re
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -131,6 +133,10 @@ def test_k8s_deployments_services_volumes_and_security():
     by_kind: dict = {}
     for d in _k8s_docs():
         by_kind.setdefault(d["kind"], {})[d["metadata"]["name"]] = d
+    # vision is sharded by robot (a StatefulSet, one shard per pod); the others are Deployments
+    vision = by_kind["StatefulSet"].pop("vision")
+    assert not by_kind["StatefulSet"]
+    by_kind["Deployment"]["vision"] = vision
     assert set(SERVICE_NAMES) | {"zenoh"} == set(by_kind["Deployment"]) == set(by_kind["Service"])
     claims = by_kind["PersistentVolumeClaim"]
     assert claims["htnlift-state"]["spec"]["accessModes"] == ["ReadWriteMany"]
@@ -156,7 +162,7 @@ def test_k8s_deployments_services_volumes_and_security():
         assert container["args"] == ["htnlift", "serve", name]
         ann = pod["metadata"]["annotations"]
         assert ann["prometheus.io/port"] == str(cfg.metrics_port) and ann["prometheus.io/path"] == "/metrics"
-        env = {e["name"]: e["value"] for e in container["env"]}
+        env = {e["name"]: e.get("value") for e in container["env"]}
         assert env["HTNLIFT_BUS__CONNECT"] == f"tcp/zenoh:{ROUTER_PORT}"
         # liveness and readiness ask the health server on the pod's loopback (`htnlift health`,
         # as the images' HEALTHCHECK does), never the gRPC port a flood of stalled calls can fill
@@ -185,6 +191,75 @@ def test_k8s_deployments_services_volumes_and_security():
             env = {e["name"]: e.get("value", "") for e in container.get("env", [])}
             address = env.get(f"HTNLIFT_{name.upper()}__ADDRESS")
             assert address is None or address.startswith("dns:///"), (deployment["metadata"]["name"], address)
+
+
+def test_k8s_vision_shards_are_the_pods_the_controller_names():
+    """Each vision pod maps shard <its index>/<replicas>, and the controller's vision.shards names
+    every pod in index order, through the headless Service's per-pod DNS names."""
+    docs = {(d["kind"], d["metadata"]["name"]): d for d in _k8s_docs()}
+    vision = docs[("StatefulSet", "vision")]["spec"]
+    replicas = vision["replicas"]
+    (container,) = vision["template"]["spec"]["containers"]
+    env = {e["name"]: e for e in container["env"]}
+    assert env["POD_INDEX"]["valueFrom"]["fieldRef"]["fieldPath"] == "metadata.labels['apps.kubernetes.io/pod-index']"
+    assert env["HTNLIFT_VISION__SHARD"]["value"] == f"$(POD_INDEX)/{replicas}"
+    assert vision["serviceName"] == "vision" and docs[("Service", "vision")]["spec"]["clusterIP"] == "None"
+    (controller,) = docs[("Deployment", "controller")]["spec"]["template"]["spec"]["containers"]
+    shards = next(e["value"] for e in controller["env"] if e["name"] == "HTNLIFT_VISION__SHARDS").split(",")
+    assert shards == [f"vision-{i}.vision:{CFG.vision.grpc_port}" for i in range(replicas)]
+    for i in range(replicas):  # the value Kubernetes expands is a shard the config accepts
+        assert load_config(None, env={"HTNLIFT_VISION__SHARD": f"{i}/{replicas}"}).vision.shard_range() == (i, replicas)
+
+
+K8S_VERSION = "1.31.0"  # pod-index labels (vision's shards) are 1.28+; the validator's schemas go to 1.37
+KUBERNETES_VALIDATE = shutil.which("kubernetes-validate", path=str(Path(sys.executable).parent))
+
+
+def _validate_k8s(*files: Path) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [KUBERNETES_VALIDATE, "--strict", "-k", K8S_VERSION, *map(str, files)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+
+
+@pytest.mark.skipif(KUBERNETES_VALIDATE is None, reason="kubernetes-validate missing: make setup installs it")
+def test_k8s_manifests_pass_kubernetes_own_schemas(tmp_path):
+    """kubernetes-validate (PyPI: the Kubernetes API's own JSON schemas, strict: an unknown field
+    is an error) on every manifest; a manifest the API would refuse fails it."""
+    files = sorted((DEPLOY / "k8s").glob("*.yaml"))
+    run = _validate_k8s(*files)
+    said = run.stdout + run.stderr
+    assert run.returncode == 0, said
+    assert said.count("passed for resource") == len(_k8s_docs()), said
+    broken = tmp_path / "vision.yaml"
+    broken.write_text((DEPLOY / "k8s" / "vision.yaml").read_text().replace("replicas: 2", "replicas: two", 1))
+    bad = _validate_k8s(broken)
+    assert bad.returncode != 0 and "spec.replicas" in bad.stdout + bad.stderr
+
+
+COMPOSE = (
+    ["docker", "compose"]
+    if subprocess.run(["docker", "compose", "version"], capture_output=True).returncode == 0
+    else ([shutil.which("docker-compose")] if shutil.which("docker-compose") else None)
+)
+
+
+@pytest.mark.skipif(COMPOSE is None and not os.environ.get("CI"), reason="no compose: make compose-tool")
+@pytest.mark.parametrize("name", ["compose.yaml", "compose.host.yaml"])
+def test_compose_files_pass_compose_config(name, tmp_path):
+    """`docker-compose config` (or compose v2's) reads each compose file as compose would: its
+    schema, its interpolation, its references between services. No engine is needed."""
+    assert COMPOSE is not None, "CI runs `make compose-tool` first"
+    run = subprocess.run(
+        [*COMPOSE, "-f", str(DEPLOY / name), "config", "-q"], capture_output=True, text=True, timeout=60
+    )
+    assert run.returncode == 0, run.stdout + run.stderr
+    broken = tmp_path / name
+    broken.write_text((DEPLOY / name).read_text().replace("depends_on:", "depends_onn:", 1))
+    bad = subprocess.run([*COMPOSE, "-f", str(broken), "config", "-q"], capture_output=True, text=True, timeout=60)
+    assert bad.returncode != 0 and "depends_onn" in bad.stdout + bad.stderr
 
 
 def test_k8s_network_policy_admits_only_htnlift_and_prometheus():

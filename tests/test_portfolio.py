@@ -10,7 +10,7 @@ import time
 
 import pytest
 
-from htnlift.common.config import load_config
+from htnlift.common.config import ConfigError, load_config
 from htnlift.common.contracts import PlannerBusy
 from htnlift.planner import hddl
 from htnlift.planner.backends import PLAN, SearchResult
@@ -21,6 +21,17 @@ from htnlift.planner.engine import make_engine
 from .test_hddl import IPC, needs_ipc, needs_panda
 
 pytestmark = [needs_ipc, needs_panda, pytest.mark.timeout(300)]
+
+
+# a method whose precondition no state has: no plan, and an exhaustive search shows it
+NEVER_READY_DOMAIN = """(define (domain tiny) (:requirements :typing :hierarchy :method-preconditions)
+  (:types thing) (:predicates (done ?x - thing) (ready ?x - thing))
+  (:task finish :parameters (?x - thing))
+  (:method finish-it :parameters (?x - thing) :task (finish ?x) :precondition (ready ?x)
+    :ordered-subtasks (and (mark ?x)))
+  (:action mark :parameters (?x - thing) :precondition () :effect (done ?x)))"""
+NEVER_READY_PROBLEM = """(define (problem p) (:domain tiny) (:objects a - thing)
+  (:htn :ordered-subtasks (and (finish a))) (:init))"""
 
 
 def _texts(domain: str, problem: str) -> tuple[str, str]:
@@ -116,6 +127,12 @@ def test_a_portfolio_search_holds_two_slots(engine):
             one.plan_hddl(dtext, ptext, "portfolio", 5)
     finally:
         one.close()
+    # as a default it is refused when the planner starts, with the reason
+    env = {"HTNLIFT_PLANNER__MAX_CONCURRENT": "1", "HTNLIFT_PLANNER__HDDL_BACKEND": "portfolio"}
+    with pytest.raises(ConfigError, match="planner.hddl_backend: a portfolio search holds 2 search slots"):
+        make_engine(load_config(None, env=env))
+    with pytest.raises(ConfigError, match="planner.backend: unknown backend 'fastest'"):
+        make_engine(load_config(None, env={"HTNLIFT_PLANNER__BACKEND": "fastest"}))
 
 
 def test_a_learned_alfred_domain_plans_alike_with_the_portfolio(engine):
@@ -135,3 +152,20 @@ def test_a_learned_alfred_domain_plans_alike_with_the_portfolio(engine):
     out = engine.plan(goal, scene, "portfolio", 30)
     assert out.outcome == PLAN and out.backend == "portfolio", out.reason
     assert out.steps in [a.steps for a in alone.values() if a.outcome == PLAN]
+
+
+def test_an_unsolvable_the_depth_bound_cut_short_is_no_proof(engine):
+    """Towers pfile_09 (nine discs) needs 511 moves: the in-process search, bounded at 400
+    task-network entries a branch, finds none and says it was bounded; the portfolio does not
+    take that as the answer and waits for PANDA's plan. An exhaustive UNSOLVABLE is no bound's."""
+    from htnlift.planner.backends.search import MAX_DEPTH
+
+    dtext, ptext = _texts("Towers", "pfile_09.hddl")
+    alone = hddl.solve(engine.backends["inprocess"], dtext, ptext, 30)
+    assert alone.outcome == "UNSOLVABLE" and alone.bounded and f"within {MAX_DEPTH}" in alone.reason, alone
+    out = engine.plan_hddl(dtext, ptext, "portfolio", 60)
+    assert out.outcome == PLAN and out.reason.startswith("found by panda"), out.reason
+    exhausted = hddl.solve(engine.backends["inprocess"], NEVER_READY_DOMAIN, NEVER_READY_PROBLEM, 30)
+    assert exhausted.outcome == "UNSOLVABLE" and not exhausted.bounded, exhausted
+    both = engine.plan_hddl(NEVER_READY_DOMAIN, NEVER_READY_PROBLEM, "portfolio", 30)
+    assert both.outcome == "UNSOLVABLE", both.reason

@@ -24,7 +24,7 @@ spec:
             - {name: HTNLIFT_CONTROLLER__HOST, value: "0.0.0.0"}
             - {name: HTNLIFT_BUS__CONNECT, value: "tcp/zenoh:7447"}
             - {name: HTNLIFT_LLM__ADDRESS, value: "dns:///llm:50051"}
-            - {name: HTNLIFT_VISION__ADDRESS, value: "vision:50052"}
+            - {name: HTNLIFT_VISION__SHARDS, value: "vision-0.vision:50052,vision-1.vision:50052"}  # in shard order
             - {name: HTNLIFT_PLANNER__ADDRESS, value: "dns:///planner:50053"}
           ports:
             - {name: grpc, containerPort: 50054}

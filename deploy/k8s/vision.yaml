@@ -1,13 +1,20 @@
-# htnlift vision: Deployment and Service. gRPC on 50052, Prometheus /metrics on 9102.
+# htnlift vision: a StatefulSet of shards and their headless Service. gRPC on 50052, Prometheus
+# /metrics on 9102. Vision is sharded by robot, not replicated: pod vision-<i> maps the robots
+# whose name hashes to shard i of 2 (vision.shard "<i>/2", its pod index from the label Kubernetes
+# 1.28+ sets), and each controller reaches its robot's shard by the pods' own DNS names
+# (vision.shards in controller.yaml). Scaling means changing replicas, the "/2" below and
+# vision.shards together.
 # Non-root (the image's uid 10001), read-only root filesystem; the shared state volume holds the
 # learner's domain store and the caches (storage.yaml).
 apiVersion: apps/v1
-kind: Deployment
+kind: StatefulSet
 metadata:
   name: vision
   labels: {app.kubernetes.io/name: vision, app.kubernetes.io/part-of: htnlift}
 spec:
-  replicas: 1
+  serviceName: vision
+  replicas: 2
+  podManagementPolicy: Parallel  # shards are independent: none waits for another to start
   selector:
     matchLabels: {app.kubernetes.io/name: vision}
   template:
@@ -22,6 +29,9 @@ spec:
           args: ["htnlift", "serve", "vision"]
           env:
             - {name: HTNLIFT_VISION__HOST, value: "0.0.0.0"}
+            - name: POD_INDEX
+              valueFrom: {fieldRef: {fieldPath: "metadata.labels['apps.kubernetes.io/pod-index']"}}
+            - {name: HTNLIFT_VISION__SHARD, value: "$(POD_INDEX)/2"}
             - {name: HTNLIFT_BUS__CONNECT, value: "tcp/zenoh:7447"}
           ports:
             - {name: grpc, containerPort: 50052}
@@ -47,6 +57,7 @@ metadata:
   name: vision
   labels: {app.kubernetes.io/name: vision, app.kubernetes.io/part-of: htnlift}
 spec:
+  clusterIP: None  # headless: vision-<i>.vision names each shard's pod
   selector: {app.kubernetes.io/name: vision}
   ports:
     - {name: grpc, port: 50052, targetPort: grpc}

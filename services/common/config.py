@@ -10,6 +10,7 @@ nesting levels, e.g. `HTNLIFT_BUS__MODE=client`, `HTNLIFT_PLANNER__GRPC_PORT=600
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import os
 import typing
 from collections.abc import Mapping
@@ -206,6 +207,44 @@ class VisionConfig(ServiceConfig):
     # frames of an episode nobody began are refused (not_begun). The close of spoofed and invented
     # frames without a bus ACL; needs every controller to call Begin (this version's do)
     maps_need_begin: bool = False
+    # sharding by robot: the robots this process maps, by name (robots) or by a hash range of
+    # names (shard "i/n": every robot whose name's shard_of is i of n); both empty: every robot.
+    # Others' frames are not subscribed to where their keys can be named (robots, or shard with
+    # fleet.robots), and their Begin, GetMap, GetInventory and Reset are refused (not_served)
+    robots: list[str] = field(default_factory=list)
+    shard: str = ""
+    # the addresses of the n shards, in shard order: a controller reaches robot r's vision at
+    # shards[shard_of(r, n)] (`target_for`); [] = the one vision at `target`
+    shards: list[str] = field(default_factory=list)
+
+    def shard_range(self) -> tuple[int, int] | None:
+        """(i, n) of `shard`, None when unset; ConfigError when malformed."""
+        if not self.shard:
+            return None
+        i, sep, n = self.shard.partition("/")
+        if not (sep and i.isdigit() and n.isdigit() and 0 <= int(i) < int(n) <= MAX_SHARDS):
+            raise ConfigError(f"vision.shard: {self.shard!r} is not i/n with 0 <= i < n <= {MAX_SHARDS}")
+        return int(i), int(n)
+
+    def serves(self, robot: str) -> bool:
+        """Whether this vision process maps robot's frames."""
+        rng = self.shard_range()
+        if not self.robots and rng is None:
+            return True
+        return robot in self.robots or (rng is not None and shard_of(robot, rng[1]) == rng[0])
+
+    def target_for(self, robot: str) -> str:
+        """Where a client reaches the vision that maps robot."""
+        return self.shards[shard_of(robot, len(self.shards))] if self.shards else self.target
+
+
+MAX_SHARDS = 1024
+
+
+def shard_of(robot: str, n: int) -> int:
+    """The shard (0 to n-1) of a robot's name: a hash every process computes alike (Python's
+    hash() is salted per process), so vision and controllers agree without talking."""
+    return int.from_bytes(hashlib.sha256(robot.encode()).digest()[:8], "big") % n
 
 
 @dataclass
@@ -454,6 +493,9 @@ def load_config(path: str | os.PathLike[str] | None = None, env: Mapping[str, st
         cfg = _build(Config, data, "")
         _derive_health_ports(cfg, data)
         _check_names(cfg)
+        cfg.vision.shard_range()  # a malformed shard refused at load, not at a first frame
+        if len(cfg.vision.shards) > MAX_SHARDS:
+            raise ConfigError(f"vision.shards: {len(cfg.vision.shards)} addresses; at most {MAX_SHARDS}")
         if cfg.call_keepalive_s and not 1.0 <= cfg.call_keepalive_s <= 300.0:
             raise ConfigError(f"call_keepalive_s: {cfg.call_keepalive_s!r} is neither 0 nor 1 to 300 seconds")
         return cfg
@@ -480,7 +522,8 @@ def _check_names(cfg: Config) -> None:
     router or service that crash-loops on them."""
     import re
 
-    for where, name in [("robot", cfg.robot), *(("fleet.robots", r) for r in cfg.fleet.robots)]:
+    robots = [("robot", cfg.robot), *(("fleet.robots", r) for r in cfg.fleet.robots)]
+    for where, name in [*robots, *(("vision.robots", r) for r in cfg.vision.robots)]:
         if not re.match(NAME_PATTERN, name) or name in RESERVED_ROBOT_NAMES:
             raise ConfigError(
                 f"{where}: {name!r} is not a robot name (letters, digits, _ . : -; at most 64; "

@@ -75,7 +75,7 @@ class RemoteStack:
         self._free_unfreed()
         view = RemoteMap(
             self.bus,
-            self.config.vision.target,
+            self.config.vision.target_for(self.config.robot),  # its robot's shard
             self.config.robot,
             episode_id,
             (start.x, start.z),

@@ -19,7 +19,7 @@ from sklearn.metrics import (
     silhouette_score,
 )
 
-from ..llm.client import EMBED_INSTRUCTION, instruct, minilm_encoder  # noqa: F401  (the encoders clustering offers)
+from ..llm.client import minilm_encoder as minilm_encoder  # the MiniLM encoder clustering offers
 
 ENCODERS = ("tfidf", "minilm", "embed")
 

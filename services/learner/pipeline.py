@@ -22,7 +22,7 @@ from ..common.alfred.loader import find_trajectories, load_trajectory
 from ..common.alfred.ontology import puts_beyond_lists
 from ..common.domain_store import DomainVersion, write_version
 from ..common.json_cache import fill_cache, read_json_cache
-from ..llm.client import MethodName, name_method
+from ..llm.client import EMBED_INSTRUCTION, MethodName, name_method
 from . import cluster as clu
 from .construct import HierarchicalMethod, hierarchical_methods
 from .generalize import GeneralMethod, generalize
@@ -139,7 +139,10 @@ def encode(sentences: list[str], opts: LearnOptions) -> np.ndarray:
     if opts.encoder == "embed":
         if opts.embed_fn is None:
             raise ValueError("encoder 'embed' needs an Embed backend")
-        return clu.embed(sentences, opts.embed_fn)
+        embed_fn = opts.embed_fn
+        # every method sentence with the dissertation's equation 2.4 task (an instruction-tuned
+        # encoder, SFR or e5-mistral, embeds the query under it; MiniLM takes none and ignores it)
+        return clu.embed(sentences, lambda texts: embed_fn(texts, EMBED_INSTRUCTION))
     raise ValueError(f"unknown encoder {opts.encoder!r}; encoders are {', '.join(clu.ENCODERS)}")
 
 

@@ -25,7 +25,12 @@ def _plan_parser(sub) -> None:
     )
     pl.add_argument("domain", help="the domain file (.hddl)")
     pl.add_argument("problem", help="the problem file (.hddl)")
-    pl.add_argument("--backend", default="", help="inprocess, aries or panda (default: planner.backend)")
+    pl.add_argument(
+        "--backend",
+        default="",
+        help="inprocess, aries, panda, or portfolio (inprocess and panda at once, the plan checked by PANDA's "
+        "verifier); default: planner.hddl_backend, else planner.backend",
+    )
     pl.add_argument("--timeout", type=float, help="hard deadline, seconds (default: planner.timeout_s, 5)")
     pl.add_argument("--out", help="write the plan here instead of printing it")
     pl.add_argument("--through-stack", action="store_true", help="ask the running planner service (PlanHDDL)")

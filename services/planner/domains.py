@@ -168,14 +168,14 @@ class DomainRegistry:
             return dict(self._errors)
 
     def names(self) -> list[str]:
-        """The version's domains: the files of every task type, less those found not to parse."""
+        """The version's domains: those that parsed of a task type parsed already, every file of
+        one not parsed yet."""
         with self._lock:
-            return [
-                f.stem
-                for task_type, files in self._files.items()
-                for _, f in files
-                if task_type not in self._errors or any(d.path == f for d in self._by_type.get(task_type, []))
-            ]
+            names = []
+            for task_type, files in self._files.items():
+                parsed = self._by_type.get(task_type)
+                names += [d.info.name for d in parsed] if parsed is not None else [f.stem for _, f in files]
+            return names
 
 
 def announced_directory(

@@ -13,7 +13,7 @@ from prometheus_client import Counter, Gauge, Histogram
 
 from ..common.alfred import Ontology, load_ontology
 from ..common.alfred.hddl import EXECUTION
-from ..common.config import Config
+from ..common.config import Config, ConfigError
 from ..common.contracts import ERROR, PLAN, TIMEOUT, UNSOLVABLE, UNSUPPORTED, PlannerBusy, PlanOutcome, Scene, TreeNode
 from ..common.domain_store import DomainStoreError
 from ..common.goal import FormalGoal
@@ -95,6 +95,10 @@ class PlannerEngine:
             timeout_s = self.default_timeout_s
         return min(timeout_s, self.max_timeout_s)
 
+    def _unknown(self, name: str) -> str:
+        why = ": PANDA's binaries are missing (`make panda`, planner.panda_bin_dir)" if name in PANDA_BACKENDS else ""
+        return f"unknown backend {name!r}{why}; have {', '.join(sorted(self.backends))}"
+
     def _take_slots(self, backend_name: str) -> int:
         """The search slots a search by backend_name holds (a portfolio runs two searches, so
         it holds two), taken at once or not at all: PlannerBusy when they are not free."""
@@ -139,7 +143,7 @@ class PlannerEngine:
         if backend is None:
             return PlanOutcome(
                 ERROR,
-                f"unknown backend {backend_name!r}; have {', '.join(sorted(self.backends))}",
+                self._unknown(backend_name),
                 backend=backend_name,
                 version=version,
             )
@@ -218,7 +222,7 @@ class PlannerEngine:
         try:
             chosen = self.backends.get(name)
             if chosen is None:
-                out = HddlOutcome(ERROR, f"unknown backend {name!r}; have {', '.join(sorted(self.backends))}", name)
+                out = HddlOutcome(ERROR, self._unknown(name), name)
             else:
                 res = hddl.solve(chosen, domain_text, problem_text, timeout_s, cancelled)
                 out = HddlOutcome(res.outcome, res.reason, name, actions=res.actions)
@@ -276,11 +280,7 @@ def make_engine(config: Config, log=None, strict: bool = False) -> PlannerEngine
     if panda:
         backends["panda"] = PandaBackend(panda, memory_mib=pc.child_memory_mib, file_mib=pc.child_file_mib)
         backends["portfolio"] = PortfolioBackend([backends["inprocess"], backends["panda"]], panda["pandaPIparser"])
-    for role, name in (("planner.backend", pc.backend), ("planner.hddl_backend", pc.hddl_backend)):
-        if name and name not in backends:
-            why = "PANDA's binaries are missing (`make panda`, planner.panda_bin_dir)" if name in PANDA_BACKENDS else ""
-            raise ValueError(f"{role} is {name!r}: {why or 'no such backend'}; have {', '.join(sorted(backends))}")
-    return PlannerEngine(
+    engine = PlannerEngine(
         ontology,
         registry,
         backends,
@@ -290,3 +290,13 @@ def make_engine(config: Config, log=None, strict: bool = False) -> PlannerEngine
         max_timeout_s=pc.max_timeout_s,
         default_hddl_backend=pc.hddl_backend,
     )
+    for key, name in (("planner.backend", pc.backend), ("planner.hddl_backend", pc.hddl_backend)):
+        # refused at start, not at every search
+        why = engine._unknown(name) if name and name not in backends else ""
+        if not why and getattr(backends.get(name), "slots", 1) > pc.max_concurrent:
+            slots = backends[name].slots  # type: ignore[attr-defined]
+            why = f"a {name} search holds {slots} search slots; planner.max_concurrent is {pc.max_concurrent}"
+        if why:
+            engine.close()
+            raise ConfigError(f"{key}: {why}")
+    return engine

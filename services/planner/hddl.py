@@ -106,7 +106,7 @@ def ground_problem(up) -> GroundProblem:
 
 
 def _inprocess(domain_text: str, problem_text: str, timeout_s: float, send) -> None:
-    """The child's work: read, compile and search, then send (outcome, reason, actions, tree)."""
+    """The child's work: read, compile and search, then send (outcome, reason, actions, tree, bounded)."""
     from .backends.inprocess import compile_domain, search_tasks
 
     start = time.perf_counter()
@@ -118,11 +118,12 @@ def _inprocess(domain_text: str, problem_text: str, timeout_s: float, send) -> N
             raise Unsupported(str(exc)) from None
         gp = ground_problem(up)
         res = search_tasks(comp, gp.objects, gp.init, gp.goals, gp.tasks, start + timeout_s)
-        send((res.outcome, res.reason, res.actions, [(n.task, n.args, n.method, n.children) for n in res.tree]))
+        tree = [(n.task, n.args, n.method, n.children) for n in res.tree]
+        send((res.outcome, res.reason, res.actions, tree, res.bounded))
     except Unsupported as exc:
-        send((UNSUPPORTED, str(exc), [], []))
+        send((UNSUPPORTED, str(exc), [], [], False))
     except Exception as exc:  # a bug or a malformed input: an answer, not a dead child
-        send((ERROR, f"in-process planner: {type(exc).__name__}: {exc}", [], []))
+        send((ERROR, f"in-process planner: {type(exc).__name__}: {exc}", [], [], False))
 
 
 def _child(domain_text: str, problem_text: str, timeout_s: float, conn) -> None:
@@ -155,13 +156,12 @@ def solve_inprocess(domain_text: str, problem_text: str, timeout_s: float, cance
         while True:
             if parent.poll(0.005):
                 try:
-                    outcome, reason, actions, tree = parent.recv()
+                    outcome, reason, actions, tree, bounded = parent.recv()
                 except EOFError:
                     return SearchResult(ERROR, "the in-process search died", seconds=time.perf_counter() - start)
                 nodes = [TreeNode(t, tuple(a), m, list(c)) for t, a, m, c in tree]
-                return SearchResult(
-                    outcome, reason, [(n, tuple(a)) for n, a in actions], nodes, time.perf_counter() - start
-                )
+                steps = [(n, tuple(a)) for n, a in actions]
+                return SearchResult(outcome, reason, steps, nodes, time.perf_counter() - start, bounded)
             if cancelled is not None and cancelled():
                 return SearchResult(ERROR, "cancelled by the caller", seconds=time.perf_counter() - start)
             if time.perf_counter() > deadline + workers.GRACE_S or not proc.is_alive() and not parent.poll(0):

@@ -49,7 +49,9 @@ class VisionServicer(vision_pb2_grpc.VisionServicer):
         # own robot, whose frames its controller publishes. Without fleet.robots, other robots
         # are mapped in a small quota of maps nothing protects (vision.max_unlisted_maps)
         fleet = ctx.config.fleet.robots
-        self.listed = frozenset([*fleet, ctx.config.robot])
+        self.listed = frozenset([*fleet, ctx.config.robot, *vc.robots])  # a shard's named robots too
+        self.serves = vc.serves  # this process's shard of the robots (vision.robots, vision.shard)
+        self.shard_text = ", ".join(filter(None, [", ".join(vc.robots[:8]), vc.shard and f"shard {vc.shard}"]))
         self.maps: MapTable[_Episode] = MapTable(
             vc.max_maps,
             vc.map_idle_s,
@@ -83,6 +85,9 @@ class VisionServicer(vision_pb2_grpc.VisionServicer):
         except FrameRejected as exc:  # validated before a map or a table is sized by it
             BUS_DROPPED.labels("vision", "camera_frame", exc.reason).inc()
             self.ctx.log.warning("camera frame refused", extra={"key": clip(key), "error": clip(exc)})
+            return
+        if not self.serves(f.robot):  # another shard's robot, on a wildcard subscription
+            BUS_DROPPED.labels("vision", "camera_frame", "not_served").inc()
             return
         k = (f.robot, f.episode_id)
         unlisted = f.robot not in self.listed and self.maps.max_unlisted > 0
@@ -129,7 +134,15 @@ class VisionServicer(vision_pb2_grpc.VisionServicer):
             f.robot, f.episode_id, m.steps, m.spec.cell_m, m.origin[0], m.origin[1], m.channels, m.array()
         )
 
+    def _served(self, robot: str, context) -> None:
+        if not self.serves(robot):
+            context.abort(
+                grpc.StatusCode.FAILED_PRECONDITION,
+                f"not_served: robot {robot[:64]!r} is mapped by another vision shard; this one maps {self.shard_text}",
+            )
+
     def _map(self, key, context) -> SemanticMap:
+        self._served(key.robot, context)
         with self._lock:
             ep = self.maps.get((key.robot, key.episode_id))
         if ep is None:
@@ -170,6 +183,7 @@ class VisionServicer(vision_pb2_grpc.VisionServicer):
             context.abort(grpc.StatusCode.INVALID_ARGUMENT, "bad_name: robot and episode names are short and plain")
         if not all(math.isfinite(v) and abs(v) < 1e4 for v in (request.origin_x, request.origin_z)):
             context.abort(grpc.StatusCode.INVALID_ARGUMENT, "bad_pose: the origin must be finite")
+        self._served(key.robot, context)
         k = (key.robot, key.episode_id)
         with self._lock:
             self._ended.pop(k, None)  # begun again: its frames are wanted
@@ -182,6 +196,7 @@ class VisionServicer(vision_pb2_grpc.VisionServicer):
         return vision_pb2.BeginResponse()
 
     def Reset(self, request, context):
+        self._served(request.key.robot, context)
         k = (request.key.robot, request.key.episode_id)
         with self._lock:
             self.maps.pop(k)
@@ -204,9 +219,21 @@ def _map_response(m: SemanticMap, channels: list[str], data: np.ndarray) -> visi
     )
 
 
+def frame_keys(config) -> list[str]:
+    """The bus keys of the camera frames this vision process maps: each served robot's own key
+    when they can be named (vision.robots, and fleet.robots and robot within vision.shard), else every
+    robot's (a shard of unnamed robots: others' frames are dropped on arrival, not_served)."""
+    vc = config.vision
+    if not (vc.robots or vc.shard) or (vc.shard and not config.fleet.robots):  # every robot, or unnamed ones
+        return [f"{ROOT}/*/camera/frame"]
+    named = [*vc.robots, *(r for r in [*config.fleet.robots, config.robot] if vc.serves(r))]
+    return [f"{ROOT}/{r}/camera/frame" for r in dict.fromkeys(named)]
+
+
 def build(ctx: ServiceContext):
     servicer = VisionServicer(ctx)
-    ctx.bus.subscribe(f"{ROOT}/*/camera/frame", servicer.on_frame, expect=CameraFrame)
+    for key in frame_keys(ctx.config):
+        ctx.bus.subscribe(key, servicer.on_frame, expect=CameraFrame)
     return [registration(vision_pb2, vision_pb2_grpc, "Vision", servicer)]
 
 

@@ -19,6 +19,8 @@ class SearchResult:
     actions: list[tuple[str, tuple[str, ...]]] = field(default_factory=list)  # primitive (name, HDDL args)
     tree: list[TreeNode] = field(default_factory=list)  # tree[0] is the root
     seconds: float = 0.0
+    # UNSOLVABLE within a bound of the search (its depth), not a proof that no plan exists
+    bounded: bool = False
 
 
 class Backend(Protocol):

@@ -1,6 +1,6 @@
 """The portfolio backend: the in-process search and PANDA on the same problem at once, within
-one deadline. The first definitive answer is kept (a plan, or a proof that there is none: each
-member's UNSOLVABLE is the end of an exhaustive search) and the other search is killed, through
+one deadline. The first definitive answer is kept (a plan, or a proof that there is none: an
+UNSOLVABLE no bound of the member's search cut short) and the other search is killed, through
 the same `cancelled` hook a caller's cancel uses. It holds two of the planner's search slots
 (`slots`): two searches run, and the slots say so.
 
@@ -87,7 +87,7 @@ class PortfolioBackend:
                 except queue.Empty:
                     break
                 ended[name] = res
-                if res.outcome in (PLAN, UNSOLVABLE):
+                if res.outcome == PLAN or res.outcome == UNSOLVABLE and not res.bounded:
                     winner = name
                     break
         finally:
@@ -108,7 +108,8 @@ class PortfolioBackend:
 
 
 def _combined(members, ended: dict[str, SearchResult], timeout_s: float, seconds: float, cancelled) -> SearchResult:
-    """No member answered definitively: TIMEOUT when any ran out of time (or never answered),
+    """No member answered definitively: UNSOLVABLE when one found none within its bound (and
+    no other found a plan), else TIMEOUT when any ran out of time (or never answered),
     UNSUPPORTED when every one lacks a construct, ERROR otherwise; the reason names each."""
     if cancelled is not None and cancelled():
         return SearchResult(ERROR, "cancelled by the caller", seconds=seconds)
@@ -122,7 +123,9 @@ def _combined(members, ended: dict[str, SearchResult], timeout_s: float, seconds
         else:
             outcomes.add(res.outcome)
             parts.append(f"{m.name}: {res.reason or res.outcome}")
-    if TIMEOUT in outcomes:
+    if UNSOLVABLE in outcomes:
+        outcome = UNSOLVABLE
+    elif TIMEOUT in outcomes:
         outcome = TIMEOUT
     elif outcomes == {UNSUPPORTED}:
         outcome = UNSUPPORTED

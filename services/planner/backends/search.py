@@ -190,6 +190,7 @@ class Search:
         self.goals = goals
         self.deadline = deadline
         self.expansions = 0
+        self.cut = False  # a branch reached MAX_DEPTH: exhausting the rest proves nothing
         self.state0 = _State.of(init)
 
     # -- bindings ----------------------------------------------------------------------------
@@ -306,6 +307,7 @@ class Search:
                 return plan, nodes, b
             return None
         if depth > MAX_DEPTH:
+            self.cut = True
             return None
         (name, args, parent), rest = network[0], network[1:]
         if name in self.c.actions:
@@ -386,13 +388,18 @@ def search_tasks(comp: Compiled, objects, init, goals, tasks, deadline: float) -
     """Any total-order problem: the initial tasks in order, goal facts (may be none) checked at
     the end."""
     start = time.perf_counter()
+    search = Search(comp, objects, set(init), list(goals), deadline)
     try:
-        found = Search(comp, objects, set(init), list(goals), deadline).run_network(tasks)
+        found = search.run_network(tasks)
     except _Deadline:
         return SearchResult(TIMEOUT, "no plan by the deadline; search stopped", seconds=time.perf_counter() - start)
     except RecursionError as exc:
         return SearchResult(ERROR, f"in-process planner: {exc}", seconds=time.perf_counter() - start)
     seconds = time.perf_counter() - start
+    if found is None and search.cut:
+        # not a proof: a plan may need a longer branch (Towers of Hanoi with 9 discs takes 511 moves)
+        why = f"in-process planner: no decomposition of the tasks within {MAX_DEPTH} task-network entries a branch"
+        return SearchResult(UNSOLVABLE, why, seconds=seconds, bounded=True)
     if found is None:
         return SearchResult(UNSOLVABLE, "in-process planner: no decomposition of the tasks", seconds=seconds)
     plan, nodes, _b = found
