@@ -102,7 +102,7 @@ class PlannerEngine:
     def _take_slots(self, backend_name: str) -> int:
         """The search slots a search by backend_name holds (a portfolio runs two searches, so
         it holds two), taken at once or not at all: PlannerBusy when they are not free."""
-        need = getattr(self.backends.get(backend_name), "slots", 1)
+        need = getattr(self.backends.get(backend_name), "search_slots", 1)
         if need > self.max_concurrent:
             raise PlannerBusy(
                 f"a {backend_name} search holds {need} search slots; planner.max_concurrent is {self.max_concurrent}"
@@ -293,8 +293,8 @@ def make_engine(config: Config, log=None, strict: bool = False) -> PlannerEngine
     for key, name in (("planner.backend", pc.backend), ("planner.hddl_backend", pc.hddl_backend)):
         # refused at start, not at every search
         why = engine._unknown(name) if name and name not in backends else ""
-        if not why and getattr(backends.get(name), "slots", 1) > pc.max_concurrent:
-            slots = backends[name].slots  # type: ignore[attr-defined]
+        slots = getattr(backends.get(name), "search_slots", 1)
+        if not why and slots > pc.max_concurrent:
             why = f"a {name} search holds {slots} search slots; planner.max_concurrent is {pc.max_concurrent}"
         if why:
             engine.close()

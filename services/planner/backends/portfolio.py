@@ -2,7 +2,7 @@
 one deadline. The first definitive answer is kept (a plan, or a proof that there is none: an
 UNSOLVABLE no bound of the member's search cut short) and the other search is killed, through
 the same `cancelled` hook a caller's cancel uses. It holds two of the planner's search slots
-(`slots`): two searches run, and the slots say so.
+(`search_slots`): two searches run, and the slots say so.
 
 A plan for a user's HDDL is returned only once PANDA's verifier accepts it (hddl.solve passes
 `accept`); a member's plan the verifier rejects counts as that member's failure, and the race
@@ -36,7 +36,7 @@ Accept = Callable[[SearchResult], tuple[bool, str]]
 
 class PortfolioBackend:
     name = "portfolio"
-    slots = 2
+    search_slots = 2  # of the engine's planner.max_concurrent: two searches run
 
     def __init__(self, members: list[Backend], verifier_bin: str):
         if len(members) < 2:
