@@ -307,3 +307,23 @@ def wait_map_settled(stub, key, timeout_s: float = 20, quiet_s: float = 1.0) -> 
         elif time.monotonic() - since >= quiet_s:
             return now
     raise AssertionError(f"the map was still changing after {timeout_s} s (step {last})")
+
+
+def start_prometheus(tmp: Path, config: dict) -> tuple[subprocess.Popen, int]:
+    """A real Prometheus (Debian's, on the PATH) with `config` as its configuration, its data and
+    log under tmp, listening on a free 127.0.0.1 port: (its process, that port)."""
+    import shutil
+
+    (tmp / "prometheus.yml").write_text(yaml.safe_dump(config))
+    port = free_port()
+    server = subprocess.Popen(
+        [
+            str(shutil.which("prometheus")),
+            f"--config.file={tmp / 'prometheus.yml'}",
+            f"--storage.tsdb.path={tmp / 'tsdb'}",
+            f"--web.listen-address=127.0.0.1:{port}",
+        ],
+        stdout=(tmp / "prometheus.log").open("wb"),
+        stderr=subprocess.STDOUT,
+    )
+    return server, port

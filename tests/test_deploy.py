@@ -239,11 +239,16 @@ def test_k8s_manifests_pass_kubernetes_own_schemas(tmp_path):
     assert bad.returncode != 0 and "spec.replicas" in bad.stdout + bad.stderr
 
 
-COMPOSE = (
-    ["docker", "compose"]
-    if subprocess.run(["docker", "compose", "version"], capture_output=True).returncode == 0
-    else ([shutil.which("docker-compose")] if shutil.which("docker-compose") else None)
-)
+def _compose_tool() -> list[str] | None:
+    """compose v2 (`docker compose`) where the docker client has it, else Debian's docker-compose."""
+    docker = shutil.which("docker")
+    if docker and subprocess.run([docker, "compose", "version"], capture_output=True).returncode == 0:
+        return [docker, "compose"]
+    v1 = shutil.which("docker-compose")
+    return [v1] if v1 else None
+
+
+COMPOSE = _compose_tool()
 
 
 @pytest.mark.skipif(COMPOSE is None and not os.environ.get("CI"), reason="no compose: make compose-tool")

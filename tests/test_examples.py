@@ -11,15 +11,14 @@ import urllib.request
 from pathlib import Path
 
 import pytest
-import yaml
 
 from .alfred import ALFRED_ROOT, first_of, needs_alfred
 from .helpers import (
     PROJECT_ROOT,
     clean_env,
     ensure_trained_parser,
-    free_port,
     spawn,
+    start_prometheus,
     stop,
     wait_serving,
     wait_until,
@@ -62,23 +61,12 @@ def stack(tmp_path_factory):
         procs[name] = spawn(["serve", name], path, log=tmp / f"{name}.log")
     prom_port = 0
     if PROMETHEUS:
-        prom_port = free_port()
         scrape = {
             "job_name": "htnlift-planner",
             "static_configs": [{"targets": [f"127.0.0.1:{cfg.planner.metrics_port}"]}],
         }
-        (tmp / "prometheus.yml").write_text(
-            yaml.safe_dump({"global": {"scrape_interval": "1s"}, "scrape_configs": [scrape]})
-        )
-        procs["prometheus"] = subprocess.Popen(
-            [
-                PROMETHEUS,
-                f"--config.file={tmp / 'prometheus.yml'}",
-                f"--storage.tsdb.path={tmp / 'tsdb'}",
-                f"--web.listen-address=127.0.0.1:{prom_port}",
-            ],
-            stdout=(tmp / "prometheus.log").open("wb"),
-            stderr=subprocess.STDOUT,
+        procs["prometheus"], prom_port = start_prometheus(
+            tmp, {"global": {"scrape_interval": "1s"}, "scrape_configs": [scrape]}
         )
     try:
         for name in ("llm", "vision", "planner", "controller"):

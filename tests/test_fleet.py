@@ -15,7 +15,6 @@ from pathlib import Path
 
 import grpc
 import pytest
-import yaml
 
 from htnlift.common.config import load_config
 from htnlift.common.pb import controller_pb2, controller_pb2_grpc
@@ -25,19 +24,9 @@ from htnlift.evaluation.episodes import episodes_of
 from htnlift.planner.backends.panda import find_panda
 from htnlift.sim.knowledge import load_split
 
+from . import helpers as h
 from .alfred import ALFRED_ROOT, VALID_SEEN, needs_alfred
-from .helpers import (
-    clean_env,
-    ensure_trained_parser,
-    free_port,
-    learned_domains,
-    spawn,
-    stop,
-    wait_serving,
-    wait_until,
-    write_stack_config,
-)
-from .test_prometheus import PROMETHEUS, _query, _ready, needs_prometheus
+from .test_prometheus import _query, _ready, needs_prometheus
 from .test_vision_shards import SHARDS, four_robots
 
 needs_panda = pytest.mark.skipif(find_panda() is None, reason="PANDA's binaries are missing: run `make panda`")
@@ -49,12 +38,12 @@ COMPARED = ("success", "goal_condition", "failure_stage", "goal", "plan", "steps
 
 
 def _ports() -> dict[str, int]:
-    return {"grpc": free_port(), "metrics": free_port(), "health": free_port()}
+    return {"grpc": h.free_port(), "metrics": h.free_port(), "health": h.free_port()}
 
 
 def _env(service: str, ports: dict[str, int], **extra: str) -> dict[str, str]:
     s = service.upper()
-    return clean_env(
+    return h.clean_env(
         **{f"HTNLIFT_{s}__{k.upper()}_PORT": str(v) for k, v in ports.items()},
         **extra,
     )
@@ -62,29 +51,16 @@ def _env(service: str, ports: dict[str, int], **extra: str) -> dict[str, str]:
 
 def _prometheus(tmp: Path, targets: dict[str, list[int]]) -> tuple[subprocess.Popen, int]:
     """Prometheus scraping each service's replicas (their metrics ports) every second."""
-    prom = {
-        "global": {"scrape_interval": "1s", "evaluation_interval": "1s"},
-        "scrape_configs": [
-            {
-                "job_name": f"htnlift-{name}",
-                "static_configs": [{"targets": [f"127.0.0.1:{p}" for p in ports], "labels": {"service": name}}],
-            }
-            for name, ports in targets.items()
-        ],
-    }
-    (tmp / "prometheus.yml").write_text(yaml.safe_dump(prom))
-    port = free_port()
-    server = subprocess.Popen(
-        [
-            PROMETHEUS,
-            f"--config.file={tmp / 'prometheus.yml'}",
-            f"--storage.tsdb.path={tmp / 'tsdb'}",
-            f"--web.listen-address=127.0.0.1:{port}",
-        ],
-        stdout=(tmp / "prometheus.log").open("wb"),
-        stderr=subprocess.STDOUT,
+    jobs = [
+        {
+            "job_name": f"htnlift-{name}",
+            "static_configs": [{"targets": [f"127.0.0.1:{p}" for p in ports], "labels": {"service": name}}],
+        }
+        for name, ports in targets.items()
+    ]
+    return h.start_prometheus(
+        tmp, {"global": {"scrape_interval": "1s", "evaluation_interval": "1s"}, "scrape_configs": jobs}
     )
-    return server, port
 
 
 def _by_instance(port: int, expr: str) -> dict[str, float]:
@@ -93,18 +69,18 @@ def _by_instance(port: int, expr: str) -> dict[str, float]:
 
 @pytest.fixture(scope="module")
 def fleet(tmp_path_factory):
-    ensure_trained_parser()
+    h.ensure_trained_parser()
     tmp = tmp_path_factory.mktemp("fleet")
     robots = four_robots()
     planners = [_ports() for _ in range(PLANNERS)]
     visions = [_ports() for _ in range(SHARDS)]
     controllers = {r: _ports() for r in robots}
-    path, cfg = write_stack_config(
+    path, cfg = h.write_stack_config(
         tmp,
         alfred_root=str(ALFRED_ROOT),
         fleet={"robots": robots},
         planner={
-            "domains": str(learned_domains()),
+            "domains": str(h.learned_domains()),
             "backend": "panda",
             # long enough that load never turns a plan into a timeout: outcomes must not hinge on it
             "timeout_s": PLAN_DEADLINE_S,
@@ -113,30 +89,30 @@ def fleet(tmp_path_factory):
         },
         vision={"shards": [f"127.0.0.1:{v['grpc']}" for v in visions]},
     )
-    procs: dict[str, subprocess.Popen] = {"router": spawn(["router"], path, log=tmp / "router.log")}
-    procs["llm"] = spawn(["serve", "llm"], path, log=tmp / "llm.log")
+    procs: dict[str, subprocess.Popen] = {"router": h.spawn(["router"], path, log=tmp / "router.log")}
+    procs["llm"] = h.spawn(["serve", "llm"], path, log=tmp / "llm.log")
     for i, ports in enumerate(planners):
-        procs[f"planner{i}"] = spawn(
+        procs[f"planner{i}"] = h.spawn(
             ["serve", "planner"], path, env=_env("planner", ports), log=tmp / f"planner{i}.log"
         )
     for i, ports in enumerate(visions):
         env = _env("vision", ports, HTNLIFT_VISION__SHARD=f"{i}/{SHARDS}")
-        procs[f"vision{i}"] = spawn(["serve", "vision"], path, env=env, log=tmp / f"vision{i}.log")
+        procs[f"vision{i}"] = h.spawn(["serve", "vision"], path, env=env, log=tmp / f"vision{i}.log")
     for robot, ports in controllers.items():
         env = _env("controller", ports, HTNLIFT_ROBOT=robot)
-        procs[robot] = spawn(["serve", "controller"], path, env=env, log=tmp / f"{robot}.log")
+        procs[robot] = h.spawn(["serve", "controller"], path, env=env, log=tmp / f"{robot}.log")
     server, prom_port = _prometheus(
         tmp, {"planner": [p["metrics"] for p in planners], "vision": [v["metrics"] for v in visions]}
     )
     try:
-        wait_serving(cfg.llm.target, procs["llm"], timeout_s=240)
+        h.wait_serving(cfg.llm.target, procs["llm"], timeout_s=240)
         for i, ports in enumerate(planners):
-            wait_serving(f"127.0.0.1:{ports['grpc']}", procs[f"planner{i}"], timeout_s=240)
+            h.wait_serving(f"127.0.0.1:{ports['grpc']}", procs[f"planner{i}"], timeout_s=240)
         for i, ports in enumerate(visions):
-            wait_serving(f"127.0.0.1:{ports['grpc']}", procs[f"vision{i}"], timeout_s=240)
+            h.wait_serving(f"127.0.0.1:{ports['grpc']}", procs[f"vision{i}"], timeout_s=240)
         for robot, ports in controllers.items():
-            wait_serving(f"127.0.0.1:{ports['grpc']}", procs[robot], timeout_s=240)
-        wait_until(lambda: _ready(prom_port), 30, "prometheus ready")
+            h.wait_serving(f"127.0.0.1:{ports['grpc']}", procs[robot], timeout_s=240)
+        h.wait_until(lambda: _ready(prom_port), 30, "prometheus ready")
         yield {
             "config": cfg,
             "procs": procs,
@@ -149,7 +125,7 @@ def fleet(tmp_path_factory):
         server.terminate()
         server.wait(10)
         for p in procs.values():
-            stop(p)
+            h.stop(p)
 
 
 def _run(target: str, traj, annotation: int) -> dict:
@@ -192,7 +168,7 @@ def test_four_robots_on_two_planners_and_two_vision_shards_end_as_in_process(fle
         seen = _by_instance(prom, searches)
         return all(seen.get(m, 0) >= 1 for m in metrics) or not any(t.is_alive() for t in threads)
 
-    wait_until(both_searched, 900, "a search on each planner replica")
+    h.wait_until(both_searched, 900, "a search on each planner replica")
     running = sum(t.is_alive() for t in threads)
     victim.kill()
     for t in threads:
@@ -202,7 +178,7 @@ def test_four_robots_on_two_planners_and_two_vision_shards_end_as_in_process(fle
     assert len(reports) == len(episodes)
 
     env = {"HTNLIFT_PLANNER__BACKEND": "panda", "HTNLIFT_PLANNER__TIMEOUT_S": str(PLAN_DEADLINE_S)}
-    local = LocalStack(load_config(None, env=env), learned_domains())
+    local = LocalStack(load_config(None, env=env), h.learned_domains())
     try:
         for run in reports.values():
             here = run_scored_episode(run["traj"], run["i"], kb, local.make_runtime)

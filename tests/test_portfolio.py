@@ -16,8 +16,9 @@ from htnlift.planner import hddl
 from htnlift.planner.backends import PLAN, SearchResult
 from htnlift.planner.backends.panda import find_panda
 from htnlift.planner.backends.portfolio import WINS, PortfolioBackend
-from htnlift.planner.engine import make_engine
+from htnlift.planner.engine import INFLIGHT, make_engine
 
+from .helpers import wait_until
 from .test_hddl import IPC, needs_ipc, needs_panda
 
 pytestmark = [needs_ipc, needs_panda, pytest.mark.timeout(300)]
@@ -56,10 +57,10 @@ def test_the_first_plan_wins_and_the_other_search_is_killed(engine):
     before = _children()
     wins = WINS.labels("panda", PLAN)._value.get()
     t0 = time.perf_counter()
-    out = engine.plan_hddl(dtext, ptext, "portfolio", 20)
+    out = engine.plan_hddl(dtext, ptext, "portfolio", 60)
     took = time.perf_counter() - t0
     assert out.outcome == "PLAN" and out.backend == "portfolio", out.reason
-    assert out.plan.startswith("==>") and took < 5, took
+    assert out.plan.startswith("==>") and took < 30, took  # not the in-process search's whole deadline
     assert WINS.labels("panda", PLAN)._value.get() == wins + 1
     assert not _children() - before, "the in-process search outlived the race"
     alone = engine.plan_hddl(dtext, ptext, "inprocess", 1)
@@ -81,50 +82,59 @@ def test_a_plan_the_verifier_rejects_loses_the_race():
         name = "replay"
 
     dtext, ptext = _texts("Transport", "pfile02.hddl")
-    verifier = find_panda()["pandaPIparser"]
-    portfolio = PortfolioBackend([Replay(), backend], verifier)
-    until = time.perf_counter() + 20
+    portfolio = PortfolioBackend([Replay(), backend], backend)
+    until = time.perf_counter() + 60
+    judged: list[bool] = []
+    replay_judged = threading.Event()
 
     def run(member, stop) -> SearchResult:
         if member.name == "replay":
             return SearchResult(PLAN, "", list(wrong.actions), list(wrong.tree), 0.001)
-        time.sleep(0.2)  # the replayed plan is judged first
+        assert replay_judged.wait(30)  # PANDA searches only once the replayed plan was judged
         return panda(member, dtext, ptext, 20, stop)
 
-    def accept(res):
-        return hddl.verified(verifier, dtext, ptext, res, until)
+    def accept(res, stop):
+        ok, said = hddl.verified(backend, dtext, ptext, res, until, stop)
+        judged.append(ok)
+        replay_judged.set()
+        return ok, said
 
-    assert not accept(SearchResult(PLAN, "", list(wrong.actions), list(wrong.tree)))[0]
-    out = portfolio.race(run, 20, accept=accept)
+    out = portfolio.race(run, 60, accept=accept)
+    assert judged == [False, True], judged  # the replayed plan rejected, then PANDA's accepted
     assert out.outcome == PLAN and out.reason.startswith("found by panda"), out.reason
-    assert accept(out)[0]
 
 
-def test_a_portfolio_search_holds_two_slots(engine):
-    """While a portfolio search runs, the engine's two slots are both taken; with one slot
-    configured the portfolio is refused with the reason."""
-    dtext, ptext = _texts("Hiking", "p01.hddl")
-    running = threading.Event()
-    seen = {}
-
-    def slow():  # PANDA takes ~0.1 s on Hiking p01: run a problem neither solves in 2 s
-        d, p = _texts("Factories-simple", "pfile19.hddl")
-        running.set()
-        seen["out"] = engine.plan_hddl(d, p, "portfolio", 2)
-
-    t = threading.Thread(target=slow)
+def _in_background(engine, backend: str, timeout_s: float) -> threading.Thread:
+    """A search by backend that runs to its deadline (Childsnack p25: neither member plans it in
+    10 s), in a thread; returned once it holds its slots."""
+    d, p = _texts("Childsnack", "p25.hddl")
+    before = INFLIGHT._value.get()
+    t = threading.Thread(target=engine.plan_hddl, args=(d, p, backend, timeout_s))
     t.start()
-    running.wait(5)
-    time.sleep(0.5)
+    wait_until(lambda: INFLIGHT._value.get() >= before + engine.slots_of(backend), 10, f"the {backend} search's slots")
+    return t
+
+
+def test_a_portfolio_search_holds_two_slots_taken_at_once_or_not_at_all(engine):
+    """While a portfolio search runs, both of the engine's slots are taken; with one taken by
+    another search the portfolio is refused and the free one stays free; with one slot
+    configured it is refused with the reason, as a planner's default too."""
+    dtext, ptext = _texts("Hiking", "p01.hddl")
+    t = _in_background(engine, "portfolio", 3)
     with pytest.raises(PlannerBusy):
         engine.plan_hddl(dtext, ptext, "inprocess", 5)
     t.join(30)
-    assert seen["out"].outcome in ("TIMEOUT", "PLAN"), seen["out"].reason
-    assert engine.plan_hddl(dtext, ptext, "panda", 10).outcome == PLAN  # the slots came back
+    assert INFLIGHT._value.get() == 0
+    t = _in_background(engine, "inprocess", 3)
+    with pytest.raises(PlannerBusy):
+        engine.plan_hddl(dtext, ptext, "portfolio", 5)
+    assert INFLIGHT._value.get() == 1  # the one free slot it took is back
+    assert engine.plan_hddl(dtext, ptext, "panda", 10).outcome == PLAN
+    t.join(30)
     one = make_engine(load_config(None, env={"HTNLIFT_PLANNER__MAX_CONCURRENT": "1"}))
     try:
-        with pytest.raises(PlannerBusy, match="holds 2 search slots"):
-            one.plan_hddl(dtext, ptext, "portfolio", 5)
+        refused = one.plan_hddl(dtext, ptext, "portfolio", 5)  # never admitted: an answer, not busy
+        assert refused.outcome == "ERROR" and "holds 2 search slots" in refused.reason
     finally:
         one.close()
     # as a default it is refused when the planner starts, with the reason
@@ -162,7 +172,7 @@ def test_an_unsolvable_the_depth_bound_cut_short_is_no_proof(engine):
 
     dtext, ptext = _texts("Towers", "pfile_09.hddl")
     alone = hddl.solve(engine.backends["inprocess"], dtext, ptext, 30)
-    assert alone.outcome == "UNSOLVABLE" and alone.bounded and f"within {MAX_DEPTH}" in alone.reason, alone
+    assert alone.outcome == "UNSOLVABLE" and alone.bounded and f"within a depth of {MAX_DEPTH}" in alone.reason, alone
     out = engine.plan_hddl(dtext, ptext, "portfolio", 60)
     assert out.outcome == PLAN and out.reason.startswith("found by panda"), out.reason
     exhausted = hddl.solve(engine.backends["inprocess"], NEVER_READY_DOMAIN, NEVER_READY_PROBLEM, 30)

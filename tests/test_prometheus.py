@@ -27,7 +27,7 @@ from htnlift.planner import engine
 from htnlift.sim.oracle import Oracle
 
 from .alfred import ALFRED_ROOT, first_of, needs_alfred, world_of
-from .helpers import free_port, spawn, stop, wait_serving, wait_until, write_stack_config
+from .helpers import spawn, start_prometheus, stop, wait_serving, wait_until, write_stack_config
 from .planner_domains import write_domains
 
 PROM_DIR = Path(__file__).resolve().parents[1] / "deploy" / "prometheus"
@@ -107,21 +107,9 @@ def planner_and_prometheus(tmp_path):
         for sc in job["static_configs"]:
             service = sc["labels"]["service"]
             sc["targets"] = [f"127.0.0.1:{cfg.service(service).metrics_port}"]
-    (tmp_path / "prometheus.yml").write_text(yaml.safe_dump(prom))
-    port = free_port()
     router = spawn(["router"], path, log=tmp_path / "router.log")
     planner = spawn(["serve", "planner"], path, log=tmp_path / "planner.log")
-    log = (tmp_path / "prometheus.log").open("wb")
-    server = subprocess.Popen(
-        [
-            PROMETHEUS,
-            f"--config.file={tmp_path / 'prometheus.yml'}",
-            f"--storage.tsdb.path={tmp_path / 'tsdb'}",
-            f"--web.listen-address=127.0.0.1:{port}",
-        ],
-        stdout=log,
-        stderr=subprocess.STDOUT,
-    )
+    server, port = start_prometheus(tmp_path, prom)
     try:
         wait_serving(cfg.planner.target, planner, timeout_s=60)
         wait_until(lambda: _ready(port), 30, "prometheus ready")
@@ -156,19 +144,7 @@ def test_prometheus_scrapes_metrics_over_mutual_tls_with_the_tls_configuration(t
     job["static_configs"][0]["targets"] = [f"127.0.0.1:{metrics_port}"]
     job["tls_config"] = {k: v.replace("/etc/htnlift-prometheus/tls", str(certs)) for k, v in job["tls_config"].items()}
     prom["scrape_configs"] = [job]
-    (tmp_path / "prometheus.yml").write_text(yaml.safe_dump(prom))
-    port = free_port()
-    log = (tmp_path / "prometheus.log").open("wb")
-    server = subprocess.Popen(
-        [
-            PROMETHEUS,
-            f"--config.file={tmp_path / 'prometheus.yml'}",
-            f"--storage.tsdb.path={tmp_path / 'tsdb'}",
-            f"--web.listen-address=127.0.0.1:{port}",
-        ],
-        stdout=log,
-        stderr=subprocess.STDOUT,
-    )
+    server, port = start_prometheus(tmp_path, prom)
     try:
         wait_until(lambda: _ready(port), 20, "prometheus ready")
         up = lambda: [r["value"][1] for r in _query(port, f'up{{job="{job["job_name"]}"}}')]  # noqa: E731

@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import os
+import re
 import typing
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -221,10 +222,10 @@ class VisionConfig(ServiceConfig):
         """(i, n) of `shard`, None when unset; ConfigError when malformed."""
         if not self.shard:
             return None
-        i, sep, n = self.shard.partition("/")
-        if not (sep and i.isdigit() and n.isdigit() and 0 <= int(i) < int(n) <= MAX_SHARDS):
-            raise ConfigError(f"vision.shard: {self.shard!r} is not i/n with 0 <= i < n <= {MAX_SHARDS}")
-        return int(i), int(n)
+        m = re.fullmatch(r"([0-9]{1,4})/([0-9]{1,4})", self.shard)
+        if not (m and 0 <= int(m[1]) < int(m[2]) <= MAX_SHARDS):
+            raise ConfigError(f"vision.shard: {self.shard[:32]!r} is not i/n with 0 <= i < n <= {MAX_SHARDS}")
+        return int(m[1]), int(m[2])
 
     def serves(self, robot: str) -> bool:
         """Whether this vision process maps robot's frames."""
@@ -520,8 +521,6 @@ def _derive_health_ports(cfg: Config, data: Mapping[str, Any]) -> None:
 def _check_names(cfg: Config) -> None:
     """Robot and host names the bus and the certificates can carry, found here rather than by a
     router or service that crash-loops on them."""
-    import re
-
     robots = [("robot", cfg.robot), *(("fleet.robots", r) for r in cfg.fleet.robots)]
     for where, name in [*robots, *(("vision.robots", r) for r in cfg.vision.robots)]:
         if not re.match(NAME_PATTERN, name) or name in RESERVED_ROBOT_NAMES:

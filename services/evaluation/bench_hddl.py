@@ -52,7 +52,7 @@ def run_bench(ipc_dir: Path, per_domain: int = 5, timeout_s: float = 10.0, progr
     backends = {"inprocess": InProcessBackend(), "aries": AriesBackend()}
     backends |= {name: PandaBackend(panda, args) for name, args in PANDA_VARIANTS.items()}
     # both at once, each on one of the two cores: the machine must be otherwise idle
-    backends["portfolio"] = PortfolioBackend([backends["inprocess"], backends["panda"]], panda["pandaPIparser"])
+    backends["portfolio"] = PortfolioBackend([backends["inprocess"], backends["panda"]], backends["panda"])
     domains, jobs = ipc_jobs(ipc_dir, per_domain)
     rows = []
     t0 = time.time()

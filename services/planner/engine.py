@@ -87,6 +87,7 @@ class PlannerEngine:
         self.default_timeout_s = default_timeout_s
         self.max_timeout_s = max_timeout_s
         self._slots = threading.BoundedSemaphore(max_concurrent)
+        self._taking = threading.Lock()
 
     def deadline_s(self, timeout_s: float) -> float:
         """The search's hard timeout: the default for 0, NaN or a negative value, never more than
@@ -99,21 +100,30 @@ class PlannerEngine:
         why = ": PANDA's binaries are missing (`make panda`, planner.panda_bin_dir)" if name in PANDA_BACKENDS else ""
         return f"unknown backend {name!r}{why}; have {', '.join(sorted(self.backends))}"
 
+    def slots_of(self, backend_name: str) -> int:
+        """The search slots a search by backend_name holds (a portfolio runs two searches)."""
+        return getattr(self.backends.get(backend_name), "search_slots", 1)
+
+    def _too_many_slots(self, backend_name: str) -> str:
+        """Why a search by backend_name can never be admitted here ("" when it can): an answer,
+        not PlannerBusy, which clients retry."""
+        need = self.slots_of(backend_name)
+        if need <= self.max_concurrent:
+            return ""
+        return f"a {backend_name} search holds {need} search slots; planner.max_concurrent is {self.max_concurrent}"
+
     def _take_slots(self, backend_name: str) -> int:
-        """The search slots a search by backend_name holds (a portfolio runs two searches, so
-        it holds two), taken at once or not at all: PlannerBusy when they are not free."""
-        need = getattr(self.backends.get(backend_name), "search_slots", 1)
-        if need > self.max_concurrent:
-            raise PlannerBusy(
-                f"a {backend_name} search holds {need} search slots; planner.max_concurrent is {self.max_concurrent}"
-            )
-        taken = 0
-        while taken < need and self._slots.acquire(blocking=False):
-            taken += 1
-        if taken < need:
-            for _ in range(taken):
-                self._slots.release()
-            raise PlannerBusy("every search slot is busy")
+        """backend_name's search slots, taken at once or not at all (under a lock: two portfolio
+        searches must not each take one and both be refused): PlannerBusy when they are not free."""
+        need = self.slots_of(backend_name)
+        with self._taking:
+            taken = 0
+            while taken < need and self._slots.acquire(blocking=False):
+                taken += 1
+            if taken < need:
+                for _ in range(taken):
+                    self._slots.release()
+                raise PlannerBusy("every search slot is busy")
         INFLIGHT.inc(taken)
         return taken
 
@@ -131,6 +141,8 @@ class PlannerEngine:
         cancelled: Callable[[], bool] | None = None,
     ) -> PlanOutcome:
         name = backend or self.default_backend
+        if why := self._too_many_slots(name):
+            return PlanOutcome(ERROR, why, backend=name)
         taken = self._take_slots(name)
         try:
             return self._plan(goal, scene, name, self.deadline_s(timeout_s), cancelled)
@@ -216,6 +228,8 @@ class PlannerEngine:
         from . import hddl
 
         name = backend or self.default_hddl_backend
+        if why := self._too_many_slots(name):
+            return HddlOutcome(ERROR, why, name)
         taken = self._take_slots(name)
         timeout_s = self.deadline_s(timeout_s)
         start = time.perf_counter()
@@ -279,7 +293,7 @@ def make_engine(config: Config, log=None, strict: bool = False) -> PlannerEngine
     panda = find_panda(pc.panda_bin_dir)
     if panda:
         backends["panda"] = PandaBackend(panda, memory_mib=pc.child_memory_mib, file_mib=pc.child_file_mib)
-        backends["portfolio"] = PortfolioBackend([backends["inprocess"], backends["panda"]], panda["pandaPIparser"])
+        backends["portfolio"] = PortfolioBackend([backends["inprocess"], backends["panda"]], backends["panda"])
     engine = PlannerEngine(
         ontology,
         registry,
@@ -292,10 +306,7 @@ def make_engine(config: Config, log=None, strict: bool = False) -> PlannerEngine
     )
     for key, name in (("planner.backend", pc.backend), ("planner.hddl_backend", pc.hddl_backend)):
         # refused at start, not at every search
-        why = engine._unknown(name) if name and name not in backends else ""
-        slots = getattr(backends.get(name), "search_slots", 1)
-        if not why and slots > pc.max_concurrent:
-            why = f"a {name} search holds {slots} search slots; planner.max_concurrent is {pc.max_concurrent}"
+        why = engine._unknown(name) if name and name not in backends else engine._too_many_slots(name)
         if why:
             engine.close()
             raise ConfigError(f"{key}: {why}")

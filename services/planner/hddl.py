@@ -19,7 +19,6 @@ from __future__ import annotations
 import os
 import re
 import subprocess
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,6 +27,7 @@ from ..common.config import HDDL_MAX_TEXT_BYTES
 from ..common.contracts import ERROR, TIMEOUT, UNSUPPORTED, TreeNode
 from .backends import SearchResult, workers
 from .backends.inprocess import total_order
+from .backends.panda import verdict
 
 BACKENDS = ("inprocess", "aries", "panda", "portfolio")
 MAX_TEXT_BYTES = HDDL_MAX_TEXT_BYTES  # a domain or a problem (config.py)
@@ -279,7 +279,7 @@ def solve(backend, domain_text: str, problem_text: str, timeout_s: float, cancel
             return backend.race(
                 lambda member, stop: solve(member, domain_text, problem_text, until - time.perf_counter(), stop),
                 timeout_s,
-                accept=lambda res: verified(backend.verifier_bin, domain_text, problem_text, res, until),
+                accept=lambda res, stop: verified(backend.verifier, domain_text, problem_text, res, until, stop),
                 cancelled=cancelled,
             )
         return solve_up_text(backend, domain_text, problem_text, timeout_s, cancelled)
@@ -345,21 +345,17 @@ def ipc_plan(actions: list[tuple[str, tuple[str, ...]]], tree: list[TreeNode], s
     return "\n".join(lines) + "\n"
 
 
-def verified(parser_bin: str, domain_text: str, problem_text: str, res: SearchResult, until: float) -> tuple[bool, str]:
-    """PANDA's verifier on a search's plan for the texts, given until `until` (time.perf_counter)
-    and at least a second: (valid, what it said)."""
+def verified(verifier, domain_text: str, problem_text: str, res: SearchResult, until: float, stop) -> tuple[bool, str]:
+    """PANDA's verifier (a PandaBackend's, confined as its searches are) on a search's plan for
+    the texts, given until `until` (time.perf_counter) and at least a second, stopped when
+    stop() turns true: (valid, what it said)."""
     try:
         spell = original_case(domain_text, problem_text, names=plan_names(res.actions, res.tree))
         plan = ipc_plan(res.actions, res.tree, spell)
     except (ValueError, IndexError) as exc:
         return False, f"the plan cannot be written for the verifier: {exc}"
-    with tempfile.TemporaryDirectory(prefix="htnlift-verify-") as tmp:
-        work = Path(tmp)
-        (work / "domain.hddl").write_text(domain_text)
-        (work / "problem.hddl").write_text(problem_text)
-        (work / "plan.txt").write_text(plan)
-        left = max(until - time.perf_counter(), 1.0)
-        return verify(parser_bin, work / "domain.hddl", work / "problem.hddl", work / "plan.txt", left)
+    left = max(until - time.perf_counter(), 1.0)
+    return verifier.verify_text(domain_text, problem_text, plan, left, stop)
 
 
 def verify(parser_bin: str, domain: Path, problem: Path, plan: Path, timeout_s: float = 120.0) -> tuple[bool, str]:
@@ -374,5 +370,4 @@ def verify(parser_bin: str, domain: Path, problem: Path, plan: Path, timeout_s: 
         )
     except subprocess.TimeoutExpired:
         return False, f"the verifier did not answer within {timeout_s:.0f} s"
-    said = re.sub(r"\x1b\[[0-9;]*m", "", (run.stdout + run.stderr)[-4000:])  # it colours its verdict
-    return "Plan verification result: true" in said, said.strip()
+    return verdict(run.stdout + run.stderr)

@@ -51,7 +51,10 @@ class VisionServicer(vision_pb2_grpc.VisionServicer):
         fleet = ctx.config.fleet.robots
         self.listed = frozenset([*fleet, ctx.config.robot, *vc.robots])  # a shard's named robots too
         self.serves = vc.serves  # this process's shard of the robots (vision.robots, vision.shard)
-        self.shard_text = ", ".join(filter(None, [", ".join(vc.robots[:8]), vc.shard and f"shard {vc.shard}"]))
+        # what a refusal says this process maps (never the names of the robots it serves)
+        self.shard_text = " and ".join(
+            filter(None, [vc.robots and "the robots vision.robots names", vc.shard and f"shard {vc.shard}"])
+        )
         self.maps: MapTable[_Episode] = MapTable(
             vc.max_maps,
             vc.map_idle_s,
@@ -232,7 +235,12 @@ def frame_keys(config) -> list[str]:
 
 def build(ctx: ServiceContext):
     servicer = VisionServicer(ctx)
-    for key in frame_keys(ctx.config):
+    keys = frame_keys(ctx.config)
+    if not keys:  # a shard none of fleet.robots falls in: it maps nothing, and says so once
+        ctx.log.warning(
+            "no robot to map: no robot of fleet.robots is in this shard", extra={"shard": ctx.config.vision.shard}
+        )
+    for key in keys:
         ctx.bus.subscribe(key, servicer.on_frame, expect=CameraFrame)
     return [registration(vision_pb2, vision_pb2_grpc, "Vision", servicer)]
 

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import resource
 import shutil
 import signal
@@ -192,38 +193,84 @@ class PandaBackend:
                 )
             (work / "domain.hddl").write_text(domain_text)
             (work / "problem.hddl").write_text(problem_text)
-            proc = subprocess.Popen(
-                dies_with_parent(self.command(cpu_s=math.ceil(timeout_s) + 5)),  # its deadline ends it first
-                cwd=work,
-                stdin=subprocess.DEVNULL,
-                stdout=subprocess.DEVNULL,
-                stderr=subprocess.DEVNULL,
-                start_new_session=True,  # its own process group: killed as one
-            )
-            deadline = start + timeout_s
-            try:
-                while proc.poll() is None:
-                    if cancelled is not None and cancelled():
-                        return SearchResult(ERROR, "cancelled by the caller", seconds=time.perf_counter() - start)
-                    if time.perf_counter() >= deadline:
-                        return SearchResult(
-                            TIMEOUT,
-                            f"no plan within {timeout_s:.3g} s; search killed",
-                            seconds=time.perf_counter() - start,
-                        )
-                    time.sleep(0.005)
-            finally:
-                if proc.poll() is None:
-                    os.killpg(proc.pid, signal.SIGKILL)
-                    proc.wait()
+            # its CPU limit is its deadline + 5: the deadline ends it first
+            stopped, returncode = _run(self.command(cpu_s=math.ceil(timeout_s) + 5), work, start + timeout_s, cancelled)
+            if stopped == "cancelled":
+                return SearchResult(ERROR, "cancelled by the caller", seconds=time.perf_counter() - start)
+            if stopped:
+                why = f"no plan within {timeout_s:.3g} s; search killed"
+                return SearchResult(TIMEOUT, why, seconds=time.perf_counter() - start)
             seconds = time.perf_counter() - start
             logs = {name: _read(work / f"{name}.log") for name in STEPS.values()}
             plan = _read(work / "plan.txt")
             status = _read(work / "status")
-        return interpret_run(proc.returncode, logs, plan, seconds, status)
+        return interpret_run(returncode, logs, plan, seconds, status)
+
+    def verify_text(
+        self, domain_text: str, problem_text: str, plan_text: str, timeout_s: float, cancelled=None
+    ) -> tuple[bool, str]:
+        """PANDA's verifier (`pandaPIparser -v`) on a plan of any HDDL texts, confined as a search
+        is (the same limits, its own process group killed at timeout_s or on cancel): a user's
+        text reaches it through the portfolio. (valid, what it said)."""
+        with tempfile.TemporaryDirectory(prefix="htnlift-verify-") as tmp:
+            work = Path(tmp)
+            free = shutil.disk_usage(work).free
+            if free < PANDA_FILES_PER_SEARCH * self.file_mib << 20:
+                return (
+                    False,
+                    f"not enough free space to verify a plan: {free >> 20} MiB free in its temporary directory",
+                )
+            for name, text in (("domain.hddl", domain_text), ("problem.hddl", problem_text), ("plan.txt", plan_text)):
+                (work / name).write_text(text)
+            w = " ".join(f"'{a}'" for a in dies_with_parent([]))
+            script = limits_prefix(self.memory_mib, math.ceil(timeout_s) + 5, self.file_mib) + (
+                f'{w} "{self.bin["pandaPIparser"]}" -v domain.hddl problem.hddl plan.txt > verify.log 2>&1\n'
+            )
+            stopped, _ = _run(["bash", "-c", script], work, time.perf_counter() + timeout_s, cancelled)
+            said = _read(work / "verify.log")
+        if stopped == "cancelled":
+            return False, "cancelled by the caller"
+        if stopped:
+            return False, f"the verifier did not answer within {timeout_s:.0f} s"
+        return verdict(said)
 
     def close(self) -> None:
         """Nothing outlives a search: each runs in its own process group, killed at its end."""
+
+
+def _run(argv: list[str], work: Path, deadline: float, cancelled) -> tuple[str, int | None]:
+    """argv run in work as its own process group (killed as one), dying with this thread; killed
+    at deadline (time.perf_counter) or when cancelled() turns true. (why it was stopped:
+    "deadline", "cancelled" or "" when it ended by itself; its exit status)."""
+    proc = subprocess.Popen(
+        dies_with_parent(argv),
+        cwd=work,
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    stopped = ""
+    try:
+        while proc.poll() is None:
+            if cancelled is not None and cancelled():
+                stopped = "cancelled"
+                break
+            if time.perf_counter() >= deadline:
+                stopped = "deadline"
+                break
+            time.sleep(0.005)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    return stopped, proc.returncode
+
+
+def verdict(said: str) -> tuple[bool, str]:
+    """The verifier's output read: (valid, what it said without its colours)."""
+    said = re.sub(r"\x1b\[[0-9;]*m", "", said[-4000:])
+    return "Plan verification result: true" in said, said.strip()
 
 
 def _read(path: Path) -> str:

@@ -10,6 +10,7 @@ goes on with the other."""
 
 from __future__ import annotations
 
+import logging
 import queue
 import threading
 import time
@@ -23,34 +24,36 @@ from . import ERROR, PLAN, TIMEOUT, UNSOLVABLE, Backend, SearchResult
 # past the deadline, how long a member may take to answer (its own grace, a verifier's run)
 # before the race gives up on it; a member polls `cancelled` every few milliseconds
 LATE_S = 5.0
+log = logging.getLogger(__name__)
 WINS = Counter(
     "htnlift_planner_portfolio_answers_total",
     "which member of the portfolio gave its definitive answer, by outcome",
     ["member", "outcome"],
 )
 
-# run(member, cancelled) -> SearchResult; accept(result) -> (accepted, what the verifier said)
+# run(member, stop) -> SearchResult; accept(result, stop) -> (accepted, what the verifier said)
 Run = Callable[[Backend, Callable[[], bool]], SearchResult]
-Accept = Callable[[SearchResult], tuple[bool, str]]
+Accept = Callable[[SearchResult, Callable[[], bool]], tuple[bool, str]]
 
 
 class PortfolioBackend:
     name = "portfolio"
     search_slots = 2  # of the engine's planner.max_concurrent: two searches run
 
-    def __init__(self, members: list[Backend], verifier_bin: str):
+    def __init__(self, members: list[Backend], verifier):
         if len(members) < 2:
             raise ValueError("a portfolio needs at least two backends")
         self.members = list(members)
-        self.verifier_bin = verifier_bin  # pandaPIparser, for the plans of a user's HDDL (hddl.solve)
+        self.verifier = verifier  # a PandaBackend: verify_text checks the plans of a user's HDDL (hddl.solve)
 
     def solve(self, domain, problem, timeout_s: float, cancelled=None) -> SearchResult:
         """A problem of a learned ALFRED domain, as every member reads it."""
         return self.race(lambda m, stop: m.solve(domain, problem, timeout_s, stop), timeout_s, cancelled=cancelled)
 
     def race(self, run: Run, timeout_s: float, accept: Accept | None = None, cancelled=None) -> SearchResult:
-        """Every member's run at once; the first accepted plan or UNSOLVABLE, else the members'
-        outcomes combined. Returns once every member's search has ended (the losers are killed)."""
+        """Every member's run at once; the first accepted plan or unbounded UNSOLVABLE, else the
+        members' outcomes combined. Returns once every member has ended (the losers' searches and
+        any verifier are stopped through `stop`, within milliseconds), or LATE_S after that."""
         start = time.perf_counter()
         decided = threading.Event()
         answers: queue.Queue[tuple[str, SearchResult]] = queue.Queue(maxsize=len(self.members))
@@ -62,7 +65,7 @@ class PortfolioBackend:
             try:
                 res = run(member, stop)
                 if res.outcome == PLAN and accept is not None and not decided.is_set():
-                    ok, said = accept(res)
+                    ok, said = accept(res, stop)
                     if not ok:
                         why = said.strip().splitlines()[-1] if said.strip() else "no verdict"
                         res = SearchResult(
@@ -94,6 +97,9 @@ class PortfolioBackend:
             decided.set()
             for t in threads:  # the losers see `stop` within milliseconds and kill their searches
                 t.join(timeout=LATE_S)
+            for t in threads:
+                if t.is_alive():  # a member that ignores `stop`: its slot is given back all the same
+                    log.error("a portfolio member outlived its race", extra={"member": t.name})
         seconds = time.perf_counter() - start
         if winner is not None:
             res = ended[winner]
@@ -108,9 +114,9 @@ class PortfolioBackend:
 
 
 def _combined(members, ended: dict[str, SearchResult], timeout_s: float, seconds: float, cancelled) -> SearchResult:
-    """No member answered definitively: UNSOLVABLE when one found none within its bound (and
-    no other found a plan), else TIMEOUT when any ran out of time (or never answered),
-    UNSUPPORTED when every one lacks a construct, ERROR otherwise; the reason names each."""
+    """No member answered definitively: TIMEOUT when any ran out of time (or never answered),
+    else UNSOLVABLE (bounded) when one found none within its search's bound, UNSUPPORTED when
+    every one lacks a construct, ERROR otherwise; the reason names each."""
     if cancelled is not None and cancelled():
         return SearchResult(ERROR, "cancelled by the caller", seconds=seconds)
     parts = []
@@ -123,10 +129,10 @@ def _combined(members, ended: dict[str, SearchResult], timeout_s: float, seconds
         else:
             outcomes.add(res.outcome)
             parts.append(f"{m.name}: {res.reason or res.outcome}")
-    if UNSOLVABLE in outcomes:
-        outcome = UNSOLVABLE
-    elif TIMEOUT in outcomes:
+    if TIMEOUT in outcomes:
         outcome = TIMEOUT
+    elif UNSOLVABLE in outcomes:  # only a bounded one reaches here: an unbounded one wins the race
+        return SearchResult(UNSOLVABLE, "; ".join(parts), seconds=seconds, bounded=True)
     elif outcomes == {UNSUPPORTED}:
         outcome = UNSUPPORTED
     else:

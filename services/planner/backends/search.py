@@ -398,7 +398,7 @@ def search_tasks(comp: Compiled, objects, init, goals, tasks, deadline: float) -
     seconds = time.perf_counter() - start
     if found is None and search.cut:
         # not a proof: a plan may need a longer branch (Towers of Hanoi with 9 discs takes 511 moves)
-        why = f"in-process planner: no decomposition of the tasks within {MAX_DEPTH} task-network entries a branch"
+        why = f"in-process planner: no decomposition of the tasks within a depth of {MAX_DEPTH} task-network entries"
         return SearchResult(UNSOLVABLE, why, seconds=seconds, bounded=True)
     if found is None:
         return SearchResult(UNSOLVABLE, "in-process planner: no decomposition of the tasks", seconds=seconds)

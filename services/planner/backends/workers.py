@@ -88,14 +88,15 @@ def kill(proc, join_s: float = 1.0) -> None:
     or it would run on (a portfolio's loser, cancelled 40 ms after it started, ran for a second)."""
     if proc.pid is None:  # its start failed: nothing runs
         return
-    try:
-        os.killpg(proc.pid, signal.SIGKILL)
-    except (ProcessLookupError, PermissionError):
-        pass
-    try:
-        proc.kill()
-    except (ProcessLookupError, ValueError):  # reaped already, or closed
-        pass
+    if proc.is_alive():  # once reaped, its pid (and group id) may be another process's
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except (ProcessLookupError, PermissionError):
+            pass
+        try:
+            proc.kill()
+        except (ProcessLookupError, ValueError):  # reaped already, or closed
+            pass
     proc.join(timeout=join_s)
 
 
