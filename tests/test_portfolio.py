@@ -179,3 +179,26 @@ def test_an_unsolvable_the_depth_bound_cut_short_is_no_proof(engine):
     assert exhausted.outcome == "UNSOLVABLE" and not exhausted.bounded, exhausted
     both = engine.plan_hddl(NEVER_READY_DOMAIN, NEVER_READY_PROBLEM, "portfolio", 30)
     assert both.outcome == "UNSOLVABLE", both.reason
+
+
+def test_the_verifier_on_a_users_text_is_confined_and_stops_when_told():
+    """The portfolio's verifier reads a user's text, as a PANDA search does: a plan it accepts is
+    accepted, a garbled or empty plan is refused with why (no verdict, how it ended), and a
+    cancel stops it at once."""
+    from htnlift.planner.backends.panda import PandaBackend
+
+    dtext, ptext = _texts("Transport", "pfile01.hddl")
+    roomy = PandaBackend(find_panda())
+    found = hddl.solve(roomy, dtext, ptext, 30)
+    assert found.outcome == PLAN, found.reason
+    plan = hddl.ipc_plan(found.actions, found.tree, hddl.original_case(dtext, ptext))
+    assert roomy.verify_text(dtext, ptext, plan, 30)[0]
+    for garbled in ("\x00\xff garbage" * 1000, ""):
+        ok, said = roomy.verify_text(dtext, ptext, garbled, 30)
+        assert not ok and said.startswith("the verifier gave no verdict: it ended by"), said
+    wrong = plan.replace("\nroot", "\n999 drive truck-0 city-loc-0 city-loc-1\nroot", 1)
+    ok, said = roomy.verify_text(dtext, ptext, wrong, 30)
+    assert not ok and said.endswith("Plan verification result: false"), said
+    t0 = time.perf_counter()
+    ok, said = roomy.verify_text(dtext, ptext, plan, 30, cancelled=lambda: True)
+    assert not ok and said == "cancelled by the caller" and time.perf_counter() - t0 < 5

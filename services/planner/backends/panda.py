@@ -226,13 +226,18 @@ class PandaBackend:
             script = limits_prefix(self.memory_mib, math.ceil(timeout_s) + 5, self.file_mib) + (
                 f'{w} "{self.bin["pandaPIparser"]}" -v domain.hddl problem.hddl plan.txt > verify.log 2>&1\n'
             )
-            stopped, _ = _run(["bash", "-c", script], work, time.perf_counter() + timeout_s, cancelled)
+            stopped, status = _run(["bash", "-c", script], work, time.perf_counter() + timeout_s, cancelled)
             said = _read(work / "verify.log")
         if stopped == "cancelled":
             return False, "cancelled by the caller"
         if stopped:
             return False, f"the verifier did not answer within {timeout_s:.0f} s"
-        return verdict(said)
+        valid, said = verdict(said)
+        if not valid and "Plan verification result" not in said:  # it ended without a verdict
+            sig = _signal(status or 0)
+            ended = LIMIT_SIGNALS.get(sig, sig.name) if sig else f"exit status {status}"
+            return False, f"the verifier gave no verdict: it ended by {ended}: {_tail(said)}"
+        return valid, said
 
     def close(self) -> None:
         """Nothing outlives a search: each runs in its own process group, killed at its end."""
