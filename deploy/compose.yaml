@@ -39,7 +39,8 @@ services:
   planner:
     <<: *service
     image: htnlift/planner:${HTNLIFT_VERSION:-0.1.0}
-    environment: {HTNLIFT_PLANNER__HOST: 0.0.0.0}
+    # the search: inprocess (the default), aries, panda (built into the image) or portfolio
+    environment: {HTNLIFT_PLANNER__HOST: 0.0.0.0, HTNLIFT_PLANNER__BACKEND: "${PLANNER_BACKEND:-inprocess}"}
     ports: ["127.0.0.1:50053:50053", "127.0.0.1:9103:9103"]
     healthcheck: {test: ["CMD", "htnlift", "health", "planner"], interval: 10s, timeout: 5s, retries: 3, start_period: 30s}
     mem_limit: 5g  # PANDA (planner.backend panda): 2 steps of planner.child_memory_mib

@@ -15,7 +15,13 @@
 #      undoes: measured on Docker 20.10 for always, unless-stopped and on-failure; the script
 #      checks that too, then brings it back with compose up.)
 #   5. Prometheus (in its container) has scraped the planner's search times
+#   6. the planner container switched to PANDA (PLANNER_BACKEND=panda, the binaries built into its
+#      image): a user's HDDL (an IPC 2020 problem) planned through PlanHDDL from the host, the same
+#      episodes through the containers ending as they did with the in-process search, and
+#      Prometheus holding the searches with backend="panda"
 # Environment: ALFRED_DATA (default ../shared/alfred), EPISODES (5), PYTHON (.venv/bin/python),
+#   IPC_PROBLEM: the user's HDDL of step 6 (default ../shared/ipc2020/total-order/Transport/pfile01.hddl,
+#   its domain.hddl beside it),
 #   REPORT: write what was measured to this Markdown file (make test-compose: docs/deploy.md),
 #   SEED_CACHE: a cache directory (the trained parser, converted models, priors) copied into the
 #   fresh state volume (default .htnlift/cache when it holds a trained parser; SEED_CACHE=none
@@ -197,12 +203,59 @@ EOF
   sleep 2
 done
 say "   $n searches in htnlift_planner_search_seconds (since the planner's restart)"
+
+say "6. the planner container with PANDA (PLANNER_BACKEND=panda)"
+problem=${IPC_PROBLEM:-../shared/ipc2020/total-order/Transport/pfile01.hddl}
+[ -f "$problem" ] && [ -f "$(dirname "$problem")/domain.hddl" ] || fail "no IPC problem at $problem (set IPC_PROBLEM)"
+PLANNER_BACKEND=panda "${compose[@]}" up -d planner >/dev/null 2>&1 || fail "compose up of the planner with PANDA"
+wait_healthy 180 planner
+backend=$(docker exec "$(id_of planner)" printenv HTNLIFT_PLANNER__BACKEND)
+[ "$backend" = panda ] || fail "the planner container's backend is '$backend', not panda"
+plan_start=$("$python" -c 'import time; print(time.time())')
+"$htnlift" plan --through-stack --timeout 30 "$(dirname "$problem")/domain.hddl" "$problem" >"$work/ipc.plan" 2>"$work/ipc.err" \
+  || { tail -5 "$work/ipc.err" >&2; fail "PlanHDDL with PANDA in the container on $problem"; }
+plan_s=$("$python" -c "import time; print(f'{time.time() - $plan_start:.2f}')")
+actions=$(grep -cE '^[0-9]+ ' "$work/ipc.plan" || true)
+grep -q '^==>' "$work/ipc.plan" || fail "PlanHDDL answered no IPC plan for $problem"
+ipc_name="$(basename "$(dirname "$problem")") $(basename "$problem" .hddl)"
+say "   PlanHDDL on $ipc_name: an IPC plan of $actions lines in ${plan_s} s from the host"
+docker exec "$(id_of controller)" htnlift eval --through-stack --data /data/alfred/json_2.1.0/valid_seen \
+  --limit "$episodes" --json /var/lib/htnlift/panda-eval.json >/dev/null 2>"$work/panda.err" \
+  || { tail -5 "$work/panda.err" >&2; fail "eval through the containers with PANDA"; }
+docker cp "$(id_of controller):/var/lib/htnlift/panda-eval.json" "$work/panda.json"
+"$python" - "$work/containers.json" "$work/panda.json" 2>"$work/panda.txt" <<'EOF' || { cat "$work/panda.txt" >&2; fail "the episodes with PANDA end otherwise than with the in-process search"; }
+import json, sys
+a, b = (json.load(open(p))["episodes_detail"] for p in sys.argv[1:3])
+assert [e["episode"] for e in a] == [e["episode"] for e in b], "not the same episodes"
+same = [(x["success"], x["failure_stage"]) == (y["success"], y["failure_stage"]) for x, y in zip(a, b)]
+print(f"test-compose:    with PANDA {sum(e['success'] for e in b)}/{len(b)} succeeded, with the in-process search "
+      f"{sum(e['success'] for e in a)}/{len(a)}; {sum(same)}/{len(b)} ended alike", file=sys.stderr)
+sys.exit(0 if all(same) else 1)
+EOF
+cat "$work/panda.txt" >&2
+query='sum(htnlift_planner_search_seconds_count{backend="panda"})'
+deadline=$(($(date +%s) + 60))
+until n_panda=$("$python" - "$query" <<'EOF'
+import json, sys, urllib.parse, urllib.request
+url = "http://127.0.0.1:9090/api/v1/query?query=" + urllib.parse.quote(sys.argv[1])
+r = json.load(urllib.request.urlopen(url, timeout=5))["data"]["result"]
+print(int(float(r[0]["value"][1])) if r else 0)
+EOF
+) && [ "${n_panda:-0}" -gt 0 ]; do
+  [ "$(date +%s)" -lt "$deadline" ] || fail "Prometheus has no htnlift_planner_search_seconds samples with backend=\"panda\""
+  sleep 2
+done
+say "   $n_panda searches in htnlift_planner_search_seconds{backend=\"panda\"}"
 sizes=""
 for t in "${services[@]}" prometheus; do
   mb=$(($(docker image inspect --format '{{.Size}}' "htnlift/$t:$version") / 1000000))
-  say "   image htnlift/$t:$version $mb MB"
-  sizes+="| htnlift/$t:$version | $mb MB |"$'\n'
+  torch=-  # whether the image's environment can import torch (Prometheus's has no Python environment)
+  [ "$t" = prometheus ] || torch=$(docker run --rm --network none --entrypoint python "htnlift/$t:$version" \
+    -c 'import importlib.util as u; print("yes" if u.find_spec("torch") else "no")')
+  say "   image htnlift/$t:$version $mb MB (torch: $torch)"
+  sizes+="| htnlift/$t:$version | $mb MB | $torch |"$'\n'
 done
+full_mb=$(($(docker image inspect --format '{{.Size}}' "htnlift/llm:$version") / 1000000))
 if [ -n "${REPORT:-}" ]; then
   base=$(docker image inspect --format '{{index .Config.Labels "htnlift.base"}}' "htnlift/planner:$version")
   engine=$(docker version --format '{{.Server.Version}}')
@@ -224,9 +277,16 @@ engine $engine, compose $composer; base image \`$base\`.
 | \`docker kill\` of the planner container | stopped and not restarted (the engine treats it as an explicit stop, whatever the restart policy); \`compose up\` brings it back |
 | SIGKILL of the planner container's process (a crash) | restarted by the engine (restart policy), healthy ${recovered_s} s after the kill; $(sed -n 's/^test-compose: *//p' "$work/after.txt" | tr '\n' ' ') |
 | Prometheus (its container) | $n planner searches in \`htnlift_planner_search_seconds\` |
+| the planner container with PANDA (\`PLANNER_BACKEND=panda\`, binaries built into the image) | \`htnlift plan --through-stack\` on IPC 2020 $ipc_name: an IPC plan of $actions lines in ${plan_s} s from the host; $episodes episodes through the containers: $(sed -n 's/^test-compose: *//p' "$work/panda.txt" | tr '\n' ' ') |
+| Prometheus, PANDA's searches | $n_panda in \`htnlift_planner_search_seconds{backend="panda"}\` |
 
-| image | size |
-| --- | ---: |
+Each service image carries its service's extra (pyproject.toml): the llm's, the controller's and
+the learner's every extra (torch among them), the planner's and the vision's their own alone, the
+planner's with PANDA's three binaries. Before the extras, every service image carried the full
+environment: the size of the llm's image here, ${full_mb} MB.
+
+| image | size | torch |
+| --- | ---: | --- |
 ${sizes}
 EOF
   "$python" -m htnlift.evaluation.reports "$REPORT" --area "deploy: the containers" \

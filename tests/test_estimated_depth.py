@@ -49,7 +49,7 @@ def test_a_noisy_floor_is_not_an_obstacle_though_some_of_its_points_lie_in_the_b
             m.update(depth, np.zeros(depth.shape, np.int64), {}, (0.0, AGENT_Y, 0.0, rotation, horizon))
             step += 1
     explored = m.array()[len(m.classes) + 1] > 0
-    strays = (m.obstacle_n.numpy() >= 1) & explored
+    strays = (m.obstacle_n >= 1) & explored
     assert strays.sum() > 200, strays.sum()  # the noise does put floor points in the band...
     assert obstacle_layer(m).sum() < 0.1 * strays.sum(), (obstacle_layer(m).sum(), strays.sum())  # ...not walls
 

@@ -119,7 +119,7 @@ def test_inventory_in_on_relation():
     m.grid[c, 100:110, 100:130] = 1  # a counter
     m.grid[a, 104:106, 112:114] = 1  # an apple on it
     m.grid[b, 200:202, 200:202] = 1  # a book far away
-    m.height_n[[c, a, b]] = m.grid[[c, a, b]].float() * 10  # each cell seen ten times
+    m.height_n[[c, a, b]] = m.grid[[c, a, b]].astype(np.float32) * 10  # each cell seen ten times
     objs = {o.object_class: o for o in m.objects(ONT.receptacles, PLACEABLE)}
     assert objs["Apple"].parent_id == objs["CounterTop"].id
     assert objs["Book"].parent_id == "" and objs["CounterTop"].parent_id == ""

@@ -23,6 +23,8 @@ spec:
           env:
             - {name: HTNLIFT_PLANNER__HOST, value: "0.0.0.0"}
             - {name: HTNLIFT_BUS__CONNECT, value: "tcp/zenoh:7447"}
+            # the search: inprocess, aries, panda (built into the image, /opt/panda) or portfolio
+            - {name: HTNLIFT_PLANNER__BACKEND, value: "inprocess"}
           ports:
             - {name: grpc, containerPort: 50053}
             - {name: metrics, containerPort: 9103}

@@ -36,7 +36,7 @@ cp -r "$src" "$work/src"  # the source may be read-only; the build writes beside
 chmod -R u+w "$work/src"
 jobs=$(nproc 2>/dev/null || echo 2)
 log="$work/build.log"
-echo "panda: building from $src ($hash) with $jobs jobs; about 20 minutes on two cores (log: $cache/build-$hash.log)"
+echo "panda: building from $src ($hash) with $jobs jobs; about 5 minutes on two cores (log: $cache/build-$hash.log)"
 mkdir -p "$cache"
 (
   set -e

@@ -117,14 +117,13 @@ def bench_vision(config, out: Path, episodes: int = 20) -> dict:
         "p50_ms": float(np.median(ms)),
         "p95_ms": float(np.percentile(ms, 95)),
         "max_ms": float(ms.max()),
-        "device": str(m.device),
     }
     accuracy, maps = map_accuracy(config, data)
     lines = [
         "# Vision: semantic-map frame updates",
         "",
         f"Regenerate with `{COMMAND}` (took {time.time() - t0:.0f} s). Machine: {platform.processor() or platform.machine()}, "
-        f"{os.cpu_count()} cores; torch on {result['device']}.",
+        f"{os.cpu_count()} cores; numpy on the CPU.",
         "",
         f"One update projects a 300x300 z-depth frame with its instance segmentation into the "
         f"{len(classes) + 2} x {MapSpec().size} x {MapSpec().size} map (5 cm cells). Frames rendered along the expert paths of {episodes} "

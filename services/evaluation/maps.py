@@ -65,7 +65,7 @@ def map_episode(
         return hits / max(len(reachable), 1)
 
     def seen_classes() -> set[str]:
-        grid = smap.grid[: len(classes)].flatten(1).amax(1).cpu().numpy()
+        grid = smap.grid[: len(classes)].reshape(len(classes), -1).max(axis=1)
         return {classes[i] for i in np.nonzero(grid)[0]}
 
     def on_step(trace) -> None:

@@ -96,21 +96,22 @@ class PlannerEngine:
             timeout_s = self.default_timeout_s
         return min(timeout_s, self.max_timeout_s)
 
-    def _unknown(self, name: str) -> str:
-        why = ": PANDA's binaries are missing (`make panda`, planner.panda_bin_dir)" if name in PANDA_BACKENDS else ""
-        return f"unknown backend {name!r}{why}; have {', '.join(sorted(self.backends))}"
-
-    def slots_of(self, backend_name: str) -> int:
-        """The search slots a search by backend_name holds (a portfolio runs two searches)."""
-        return getattr(self.backends.get(backend_name), "search_slots", 1)
-
-    def _too_many_slots(self, backend_name: str) -> str:
-        """Why a search by backend_name can never be admitted here ("" when it can): an answer,
-        not PlannerBusy, which clients retry."""
+    def refusal(self, backend_name: str) -> str:
+        """Why a search by backend_name can never run here ("" when it can): an unknown backend,
+        or one holding more slots than there are. An answer (ERROR), not PlannerBusy, which
+        clients retry; given before any metric, so a request's name never becomes a label."""
+        if backend_name not in self.backends:
+            missing = backend_name in PANDA_BACKENDS
+            why = ": PANDA's binaries are missing (`make panda`, planner.panda_bin_dir)" if missing else ""
+            return f"unknown backend {backend_name!r}{why}; have {', '.join(sorted(self.backends))}"
         need = self.slots_of(backend_name)
         if need <= self.max_concurrent:
             return ""
         return f"a {backend_name} search holds {need} search slots; planner.max_concurrent is {self.max_concurrent}"
+
+    def slots_of(self, backend_name: str) -> int:
+        """The search slots a search by backend_name holds (a portfolio runs two searches)."""
+        return getattr(self.backends.get(backend_name), "search_slots", 1)
 
     def _take_slots(self, backend_name: str) -> int:
         """backend_name's search slots, taken at once or not at all (under a lock: two portfolio
@@ -141,7 +142,7 @@ class PlannerEngine:
         cancelled: Callable[[], bool] | None = None,
     ) -> PlanOutcome:
         name = backend or self.default_backend
-        if why := self._too_many_slots(name):
+        if why := self.refusal(name):
             return PlanOutcome(ERROR, why, backend=name)
         taken = self._take_slots(name)
         try:
@@ -151,14 +152,7 @@ class PlannerEngine:
 
     def _plan(self, goal, scene, backend_name, timeout_s, cancelled) -> PlanOutcome:
         version = self.registry.version.version if self.registry.version else ""
-        backend = self.backends.get(backend_name)
-        if backend is None:
-            return PlanOutcome(
-                ERROR,
-                self._unknown(backend_name),
-                backend=backend_name,
-                version=version,
-            )
+        backend = self.backends[backend_name]  # plan() refused an unknown one
         domains = self.registry.for_task(goal.task_type)
         accepts = self.registry.accepts
         if not domains:
@@ -228,25 +222,19 @@ class PlannerEngine:
         from . import hddl
 
         name = backend or self.default_hddl_backend
-        if why := self._too_many_slots(name):
+        if why := self.refusal(name):
             return HddlOutcome(ERROR, why, name)
         taken = self._take_slots(name)
         timeout_s = self.deadline_s(timeout_s)
         start = time.perf_counter()
         try:
-            chosen = self.backends.get(name)
-            if chosen is None:
-                out = HddlOutcome(ERROR, self._unknown(name), name)
-            else:
-                res = hddl.solve(chosen, domain_text, problem_text, timeout_s, cancelled)
-                out = HddlOutcome(res.outcome, res.reason, name, actions=res.actions)
-                if res.outcome == PLAN:
-                    try:
-                        names = hddl.plan_names(res.actions, res.tree)
-                        spell = hddl.original_case(domain_text, problem_text, names=names)
-                        out.plan = hddl.ipc_plan(res.actions, res.tree, spell)
-                    except ValueError as exc:
-                        out = HddlOutcome(ERROR, f"{name}: {exc}", name)
+            res = hddl.solve(self.backends[name], domain_text, problem_text, timeout_s, cancelled)
+            out = HddlOutcome(res.outcome, res.reason, name, actions=res.actions)
+            if res.outcome == PLAN:
+                try:
+                    out.plan = res.plan_text or hddl.written_plan(res, domain_text, problem_text)
+                except ValueError as exc:
+                    out = HddlOutcome(ERROR, f"{name}: {exc}", name)
         finally:
             self._give_slots(taken)
         elapsed = time.perf_counter() - start
@@ -306,8 +294,7 @@ def make_engine(config: Config, log=None, strict: bool = False) -> PlannerEngine
     )
     for key, name in (("planner.backend", pc.backend), ("planner.hddl_backend", pc.hddl_backend)):
         # refused at start, not at every search
-        why = engine._unknown(name) if name and name not in backends else engine._too_many_slots(name)
-        if why:
+        if name and (why := engine.refusal(name)):
             engine.close()
             raise ConfigError(f"{key}: {why}")
     return engine

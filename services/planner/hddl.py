@@ -350,12 +350,24 @@ def verified(verifier, domain_text: str, problem_text: str, res: SearchResult, u
     the texts, given until `until` (time.perf_counter) and at least a second, stopped when
     stop() turns true: (valid, what it said)."""
     try:
-        spell = original_case(domain_text, problem_text, names=plan_names(res.actions, res.tree))
-        plan = ipc_plan(res.actions, res.tree, spell)
-    except (ValueError, IndexError) as exc:
+        plan = written_plan(res, domain_text, problem_text)
+    except ValueError as exc:
         return False, f"the plan cannot be written for the verifier: {exc}"
     left = max(until - time.perf_counter(), 1.0)
-    return verifier.verify_text(domain_text, problem_text, plan, left, stop)
+    valid, said = verifier.verify_text(domain_text, problem_text, plan, left, stop)
+    if valid:
+        res.plan_text = plan  # the answer's text: written once
+    return valid, said
+
+
+def written_plan(res: SearchResult, domain_text: str, problem_text: str) -> str:
+    """A search's plan in the IPC format, each name spelled as the texts write it; ValueError
+    when its tree is no decomposition of its actions."""
+    try:
+        spell = original_case(domain_text, problem_text, names=plan_names(res.actions, res.tree))
+        return ipc_plan(res.actions, res.tree, spell)
+    except IndexError as exc:  # a child index outside the tree
+        raise ValueError(f"the decomposition tree is malformed: {exc}") from exc
 
 
 def verify(parser_bin: str, domain: Path, problem: Path, plan: Path, timeout_s: float = 120.0) -> tuple[bool, str]:

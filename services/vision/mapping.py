@@ -1,7 +1,8 @@
 """FILM-style semantic mapping (dissertation 4.8.1): each frame's depth becomes a point cloud
 through the shared camera model, moves into the allocentric frame by the agent's pose, and is
 binned into an M x M grid of 5 cm cells with C class channels, an obstacle channel and an
-explored channel. Maps accumulate over an episode. torch, on the GPU when there is one."""
+explored channel. Maps accumulate over an episode. numpy: a 300 x 300 frame is one small matrix
+product and a few bincounts (docs/vision.md), and the vision image carries no torch."""
 
 from __future__ import annotations
 
@@ -11,7 +12,6 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-import torch
 
 from ..common.alfred.confusable import alike
 from ..common.camera import (
@@ -78,22 +78,20 @@ class SemanticMap:
         origin_xz: tuple[float, float],
         spec: MapSpec = MapSpec(),
         intrinsics: Intrinsics = Intrinsics(),
-        device: str | None = None,
     ):
         self.spec, self.intr = spec, intrinsics
         self.classes = list(classes)
         self.index = {c: i for i, c in enumerate(self.classes)}
         self.channels = self.classes + [OBSTACLE, EXPLORED]
-        self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
         half = spec.extent_m / 2
         self.origin = (origin_xz[0] - half, origin_xz[1] - half)  # world x, z of cell (0, 0)
         M, C = spec.size, len(self.classes)
-        self.grid = torch.zeros((C + 2, M, M), dtype=torch.uint8, device=self.device)
-        self.height_sum = torch.zeros((C, M, M), dtype=torch.float32, device=self.device)
-        self.height_n = torch.zeros((C, M, M), dtype=torch.float32, device=self.device)
-        self.obstacle_n = torch.zeros((M, M), dtype=torch.int32, device=self.device)
-        self.floor_n = torch.zeros((M, M), dtype=torch.int32, device=self.device)
-        self._rays = torch.as_tensor(intrinsics.rays, dtype=torch.float32, device=self.device)
+        self.grid = np.zeros((C + 2, M, M), dtype=np.uint8)
+        self.height_sum = np.zeros((C, M, M), dtype=np.float32)
+        self.height_n = np.zeros((C, M, M), dtype=np.float32)
+        self.obstacle_n = np.zeros((M, M), dtype=np.int32)
+        self.floor_n = np.zeros((M, M), dtype=np.int32)
+        self._rays = np.asarray(intrinsics.rays, dtype=np.float32).reshape(-1, 3)
         self.steps = 0
         # class index -> (frame, row, col) of each instance mask's mean cell (MIN_SIGHTING_PIXELS)
         self.sightings: dict[int, deque[tuple[int, float, float]]] = {}
@@ -108,54 +106,55 @@ class SemanticMap:
         """Add one frame: z-depth (metres), instance ids, id -> class, and the agent's pose
         (x, y, z, rotation, horizon) with y the agent's height (the camera sits above it)."""
         x, y, z, rot, hor = pose
-        eye = torch.tensor([x, y + CAMERA_HEIGHT_ABOVE_AGENT_M, z], dtype=torch.float32, device=self.device)
-        axes = torch.as_tensor(camera_axes(rot, hor), dtype=torch.float32, device=self.device)
-        d = torch.as_tensor(depth, dtype=torch.float32, device=self.device)
-        pts = eye + (self._rays * d[..., None]) @ axes  # (H, W, 3) world points
+        eye = np.array([x, y + CAMERA_HEIGHT_ABOVE_AGENT_M, z], dtype=np.float32)
+        axes = np.asarray(camera_axes(rot, hor), dtype=np.float32)
+        d = np.asarray(depth, dtype=np.float32)
+        # (H*W, 3) world points: one matrix product for the frame
+        pts = eye + (self._rays * d.reshape(-1, 1)) @ axes
+        d = d.reshape(-1)
         M, cell = self.spec.size, self.spec.cell_m
-        ix = torch.floor((pts[..., 0] - self.origin[0]) / cell).long()
-        iz = torch.floor((pts[..., 2] - self.origin[1]) / cell).long()
+        ix = np.floor((pts[:, 0] - np.float32(self.origin[0])) / np.float32(cell)).astype(np.int64)
+        iz = np.floor((pts[:, 2] - np.float32(self.origin[1])) / np.float32(cell)).astype(np.int64)
         valid = (d > MIN_DEPTH_M) & (d < MAX_RANGE_M) & (ix >= 0) & (ix < M) & (iz >= 0) & (iz < M)
         # every pixel that lands on the map, once, in row-major order: a flat cell index each
         cells = (iz * M + ix)[valid]
-        h = pts[..., 1][valid]
+        h = pts[:, 1][valid]
         C = len(self.classes)
-        self.grid[C + 1].view(-1)[cells] = 1
+        np.put(self.grid[C + 1], cells, 1)
         blocks = (h > OBSTACLE_BAND_M[0]) & (h < OBSTACLE_BAND_M[1])
         floor = h <= OBSTACLE_BAND_M[0]
         for counts, where in ((self.obstacle_n, blocks), (self.floor_n, floor)):  # counts: bincount is exact
-            counts += torch.bincount(cells[where], minlength=M * M).view(M, M).to(counts.dtype)
+            counts += np.bincount(cells[where], minlength=M * M).reshape(M, M).astype(counts.dtype)
         votes = self.obstacle_n
-        self.grid[C] = ((votes >= OBSTACLE_MIN_POINTS) & (votes >= OBSTACLE_MIN_SHARE * (votes + self.floor_n))).to(
-            torch.uint8
-        )
-        ids = torch.as_tensor(np.asarray(instance_ids), device=self.device)[valid].long()
-        top = int(ids.max().item()) if ids.numel() else 0
-        lut = torch.full((max(top, 0) + 1,), -1, dtype=torch.long, device=self.device)
+        share = np.float32(OBSTACLE_MIN_SHARE) * (votes + self.floor_n).astype(np.float32)
+        self.grid[C] = ((votes >= OBSTACLE_MIN_POINTS) & (votes >= share)).astype(np.uint8)
+        ids = np.asarray(instance_ids).reshape(-1)[valid].astype(np.int64)
+        top = int(ids.max()) if ids.size else 0
+        lut = np.full(max(top, 0) + 1, -1, dtype=np.int64)
         for inst, cls in classes.items():
-            if cls in self.index and 0 <= inst < lut.numel():
+            if cls in self.index and 0 <= inst < lut.size:
                 lut[inst] = self.index[cls]
-        ch = torch.where(ids >= 0, lut[ids.clamp(min=0)], -1)  # a negative id is no instance
+        ch = np.where(ids >= 0, lut[np.clip(ids, 0, None)], -1)  # a negative id is no instance
         seen = ch >= 0  # a pixel of a mapped class
         at = ch[seen] * (M * M) + cells[seen]  # flat index into (class, row, col)
-        self.grid.view(-1)[at] = 1
-        self.height_sum.view(-1).index_put_((at,), h[seen], accumulate=True)
-        self.height_n.view(-1).index_put_((at,), torch.ones_like(h[seen]), accumulate=True)
+        np.put(self.grid, at, 1)
+        # unbuffered adds: a cell hit by many pixels of a frame counts each of them
+        np.add.at(self.height_sum.reshape(-1), at, h[seen])
+        np.add.at(self.height_n.reshape(-1), at, np.float32(1))
         self._sight(ids[seen], ch[seen], cells[seen])
         self.steps += 1
 
-    def _sight(self, ids: torch.Tensor, ch: torch.Tensor, cells: torch.Tensor) -> None:
+    def _sight(self, ids: np.ndarray, ch: np.ndarray, cells: np.ndarray) -> None:
         """Each instance mask of the frame, as its class and the mean cell of its pixels."""
-        if not ids.numel():
+        if not ids.size:
             return
-        inst, inverse, n = torch.unique(ids, return_inverse=True, return_counts=True)
+        inst, inverse, n = np.unique(ids, return_inverse=True, return_counts=True)
         M = self.spec.size
-        r = torch.zeros(len(inst), dtype=torch.float64, device=self.device).index_add_(
-            0, inverse, (cells // M).double()
-        )
-        q = torch.zeros(len(inst), dtype=torch.float64, device=self.device).index_add_(0, inverse, (cells % M).double())
-        cls = torch.zeros(len(inst), dtype=torch.long, device=self.device).scatter_(0, inverse, ch)
-        for k in torch.nonzero(n >= MIN_SIGHTING_PIXELS).flatten().tolist():
+        r = np.bincount(inverse, weights=(cells // M).astype(np.float64), minlength=len(inst))
+        q = np.bincount(inverse, weights=(cells % M).astype(np.float64), minlength=len(inst))
+        cls = np.zeros(len(inst), dtype=np.int64)
+        cls[inverse] = ch
+        for k in np.flatnonzero(n >= MIN_SIGHTING_PIXELS).tolist():
             c, count = int(cls[k]), float(n[k])
             kept = self.sightings.setdefault(c, deque(maxlen=SIGHTINGS_KEPT))
             kept.append((self.steps, float(r[k]) / count, float(q[k]) / count))
@@ -164,7 +163,7 @@ class SemanticMap:
         return self.origin[0] + (q + 0.5) * self.spec.cell_m, self.origin[1] + (r + 0.5) * self.spec.cell_m
 
     def array(self) -> np.ndarray:
-        return self.grid.cpu().numpy()
+        return self.grid
 
     def objects(
         self, receptacles: frozenset[str], placeable: frozenset[str], on_threshold_m: float = 0.25
@@ -173,7 +172,7 @@ class SemanticMap:
         (placeable), the receptacle it lies in or on: the nearest receptacle region within
         on_threshold_m of it (the dissertation's rule). Furniture has no receptacle."""
         grid = self.array()
-        hs, hn = self.height_sum.cpu().numpy(), self.height_n.cpu().numpy()
+        hs, hn = self.height_sum, self.height_n
         found: list[tuple[MappedObject, np.ndarray]] = []
         for c, cls in enumerate(self.classes):
             if not grid[c].any():
@@ -275,7 +274,7 @@ class SemanticMap:
             return np.ones((M, M), dtype=bool)
 
         def near(k: int) -> np.ndarray:  # sightings in each cell's 3 x 3 neighbourhood
-            votes = self.height_n[k].cpu().numpy()
+            votes = self.height_n[k]
             return cv2.boxFilter(votes, -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT)
 
         own = near(c)
@@ -328,11 +327,11 @@ class MapFeed:
     def layers(self) -> tuple[np.ndarray, np.ndarray]:
         C = len(self.map.classes)
         g = self.map.grid
-        return g[C].cpu().numpy() > 0, g[C + 1].cpu().numpy() > 0
+        return g[C] > 0, g[C + 1] > 0
 
     def class_layer(self, cls: str) -> np.ndarray:
         i = self.map.index.get(cls)
-        return np.zeros((self.map.spec.size,) * 2, dtype=bool) if i is None else self.map.grid[i].cpu().numpy() > 0
+        return np.zeros((self.map.spec.size,) * 2, dtype=bool) if i is None else self.map.grid[i] > 0
 
     def confirmed_layer(self, cls: str) -> np.ndarray:
         return self.map.confirmed(cls)

@@ -47,7 +47,7 @@ def _dropped(cfg) -> dict[str, float]:
 
 def _map_mb(n_classes: int) -> float:
     m = SemanticMap(["c"] * n_classes, (0.0, 0.0))
-    return sum(t.numel() * t.element_size() for t in (m.grid, m.height_sum, m.height_n)) / 2**20
+    return sum(t.nbytes for t in (m.grid, m.height_sum, m.height_n)) / 2**20
 
 
 def _one_pixel(ids: np.ndarray, value: int) -> np.ndarray:

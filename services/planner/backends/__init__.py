@@ -21,6 +21,8 @@ class SearchResult:
     seconds: float = 0.0
     # UNSOLVABLE within a bound of the search (its depth), not a proof that no plan exists
     bounded: bool = False
+    # the plan in the IPC 2020 format, once written (a portfolio's verified plan: written once)
+    plan_text: str = ""
 
 
 class Backend(Protocol):
