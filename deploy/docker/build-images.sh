@@ -12,7 +12,7 @@ set -euo pipefail
 cd "$(dirname "$0")/../.."
 say() { echo "images: $*" >&2; }
 version=$(sed -n 's/^version = "\(.*\)"/\1/p' pyproject.toml | head -1)
-targets=${TARGETS:-router llm vision planner controller learner prometheus}
+targets=${TARGETS:-router prometheus llm controller learner vision planner}  # the Dockerfile's order
 python=${PYTHON:-python3}
 
 docker info >/dev/null 2>&1 || { say "no Docker engine answers (start one: dockerd --bridge=none --iptables=false --ip-masq=false)"; exit 2; }
