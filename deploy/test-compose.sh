@@ -215,10 +215,10 @@ plan_start=$("$python" -c 'import time; print(time.time())')
 "$htnlift" plan --through-stack --timeout 30 "$(dirname "$problem")/domain.hddl" "$problem" >"$work/ipc.plan" 2>"$work/ipc.err" \
   || { tail -5 "$work/ipc.err" >&2; fail "PlanHDDL with PANDA in the container on $problem"; }
 plan_s=$("$python" -c "import time; print(f'{time.time() - $plan_start:.2f}')")
-actions=$(grep -cE '^[0-9]+ ' "$work/ipc.plan" || true)
+actions=$(sed -n '/^==>/,/^root/p' "$work/ipc.plan" | grep -cE '^[0-9]+ ' || true)  # the primitives
 grep -q '^==>' "$work/ipc.plan" || fail "PlanHDDL answered no IPC plan for $problem"
 ipc_name="$(basename "$(dirname "$problem")") $(basename "$problem" .hddl)"
-say "   PlanHDDL on $ipc_name: an IPC plan of $actions lines in ${plan_s} s from the host"
+say "   PlanHDDL on $ipc_name: a plan of $actions actions in the IPC format in ${plan_s} s from the host"
 docker exec "$(id_of controller)" htnlift eval --through-stack --data /data/alfred/json_2.1.0/valid_seen \
   --limit "$episodes" --json /var/lib/htnlift/panda-eval.json >/dev/null 2>"$work/panda.err" \
   || { tail -5 "$work/panda.err" >&2; fail "eval through the containers with PANDA"; }
@@ -263,9 +263,9 @@ if [ -n "${REPORT:-}" ]; then
   cat >"$REPORT" <<EOF
 # The containers, proved
 
-Regenerate with \`make base-image images && make test-compose\` (deploy/test-compose.sh with
-REPORT=docs/deploy.md: it brings the host-network compose stack up with fresh volumes, proves
-it, and takes it down). Measured $(date -u +%Y-%m-%d) on $(uname -m), $(nproc) cores, Docker
+Regenerate with \`make base-image images && make test-compose\` (deploy/test-compose.sh with REPORT=docs/deploy.md: it brings the host-network compose stack up with fresh volumes, proves it, and takes it down).
+
+Measured $(date -u +%Y-%m-%d) on $(uname -m), $(nproc) cores, Docker
 engine $engine, compose $composer; base image \`$base\`.
 
 | step | measured |
@@ -277,7 +277,7 @@ engine $engine, compose $composer; base image \`$base\`.
 | \`docker kill\` of the planner container | stopped and not restarted (the engine treats it as an explicit stop, whatever the restart policy); \`compose up\` brings it back |
 | SIGKILL of the planner container's process (a crash) | restarted by the engine (restart policy), healthy ${recovered_s} s after the kill; $(sed -n 's/^test-compose: *//p' "$work/after.txt" | tr '\n' ' ') |
 | Prometheus (its container) | $n planner searches in \`htnlift_planner_search_seconds\` |
-| the planner container with PANDA (\`PLANNER_BACKEND=panda\`, binaries built into the image) | \`htnlift plan --through-stack\` on IPC 2020 $ipc_name: an IPC plan of $actions lines in ${plan_s} s from the host; $episodes episodes through the containers: $(sed -n 's/^test-compose: *//p' "$work/panda.txt" | tr '\n' ' ') |
+| the planner container with PANDA (\`PLANNER_BACKEND=panda\`, binaries built into the image) | \`htnlift plan --through-stack\` on IPC 2020 $ipc_name: a plan of $actions actions in the IPC format in ${plan_s} s from the host; $episodes episodes through the containers: $(sed -n 's/^test-compose: *//p' "$work/panda.txt" | tr '\n' ' ') |
 | Prometheus, PANDA's searches | $n_panda in \`htnlift_planner_search_seconds{backend="panda"}\` |
 
 Each service image carries its service's extra (pyproject.toml): the llm's, the controller's and
