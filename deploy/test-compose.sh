@@ -256,6 +256,8 @@ for t in "${services[@]}" prometheus; do
   sizes+="| htnlift/$t:$version | $mb MB | $torch |"$'\n'
 done
 full_mb=$(($(docker image inspect --format '{{.Size}}' "htnlift/llm:$version") / 1000000))
+planner_mb=$(($(docker image inspect --format '{{.Size}}' "htnlift/planner:$version") / 1000000))
+vision_mb=$(($(docker image inspect --format '{{.Size}}' "htnlift/vision:$version") / 1000000))
 if [ -n "${REPORT:-}" ]; then
   base=$(docker image inspect --format '{{index .Config.Labels "htnlift.base"}}' "htnlift/planner:$version")
   engine=$(docker version --format '{{.Server.Version}}')
@@ -290,8 +292,8 @@ environment: the size of the llm's image here, ${full_mb} MB.
 ${sizes}
 EOF
   "$python" -m htnlift.evaluation.reports "$REPORT" --area "deploy: the containers" \
-    --result "router, five services and Prometheus healthy ${healthy_s} s after compose up; a crashed planner back in ${recovered_s} s" \
-    --split "$episodes valid_seen episodes through the containerized controller"
+    --result "healthy ${healthy_s} s after compose up, a crashed planner back in ${recovered_s} s; PANDA in the planner image; planner ${planner_mb} MB, vision ${vision_mb} MB, no torch" \
+    --split "$episodes valid_seen episodes through the containers, in-process search and PANDA"
   say "wrote $REPORT"
 fi
 say "passed (healthy in ${healthy_s} s)"
