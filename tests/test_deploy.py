@@ -18,6 +18,8 @@ import yaml
 
 from htnlift.common.config import SERVICE_NAMES, load_config
 
+from .alfred import ALFRED_ROOT, needs_alfred
+
 ROOT = Path(__file__).resolve().parents[1]
 DEPLOY = ROOT / "deploy"
 CFG = load_config(None, env={})
@@ -154,6 +156,39 @@ def test_the_planner_and_vision_extras_hold_no_torch():
     for extra in ("planner", "vision"):
         assert not (core | closure(extra)) & heavy, extra
     assert "torch" in closure("all") and "unified-planning" in closure("planner")
+
+
+NO_TORCH = """
+import sys
+for name in ("torch", "transformers", "sentence_transformers", "accelerate", "sklearn"):
+    sys.modules[name] = None  # what the planner and vision images lack: importing it fails
+import numpy as np
+from htnlift.common.config import load_config
+from htnlift.planner import service as planner_service
+from htnlift.planner.engine import make_engine
+from htnlift.vision import service as vision_service
+from htnlift.vision.mapping import SemanticMap
+
+config = load_config(None)
+engine = make_engine(config)
+engine.close()
+m = SemanticMap(["Apple"], (0.0, 0.0))
+depth = np.full((300, 300), 1.5, np.float32)
+m.update(depth, np.ones((300, 300), np.int64), {1: "Apple"}, (0.0, 0.9, 0.0, 0.0, 30.0))
+assert m.grid[0].any() and m.objects(frozenset(), frozenset())
+print("ok")
+"""
+
+
+@needs_alfred
+def test_the_planner_and_vision_run_without_torch(tmp_path):
+    """What their images hold is enough: both services' modules, the planner's engine and a
+    map update, in a process where torch and the llm's packages cannot be imported."""
+    env = dict(os.environ, HTNLIFT_ALFRED_ROOT=str(ALFRED_ROOT))
+    run = subprocess.run(
+        [sys.executable, "-c", NO_TORCH], capture_output=True, text=True, timeout=300, env=env, cwd=tmp_path
+    )
+    assert run.returncode == 0 and run.stdout.strip().endswith("ok"), run.stderr[-3000:]
 
 
 def test_build_scripts_name_no_registry():
