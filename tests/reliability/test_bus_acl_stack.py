@@ -47,7 +47,10 @@ def test_a_robot_certificate_maps_only_under_its_own_name_through_htnlift_router
     proc = spawn(["serve", "vision"], path, log=tmp_path / "vision.log")
     try:
         wait_serving(cfg.vision.target, proc)
-        assert '"access_control": true' in (tmp_path / "router.log").read_text()  # generated from the config
+        # generated from the config; vision (no torch to import) can be serving before the router
+        # has written its start line
+        log = tmp_path / "router.log"
+        wait_until(lambda: '"access_control": true' in log.read_text(), 30, "the router's ACL line in its log")
         ont = load_ontology(ALFRED_ROOT)
         depth = np.ones((ont.frame_h, ont.frame_w), np.float32)
         ids = np.zeros((ont.frame_h, ont.frame_w), np.int32)
