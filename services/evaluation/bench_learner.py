@@ -140,9 +140,24 @@ class _Encoded:
     """The methods' sentences of each variation, encoded once per (variation, encoder), and
     k-means (k=7) on them scored against the true task types."""
 
-    def __init__(self, methods, truth: list[str]) -> None:
-        self.methods, self.truth = methods, truth
+    def __init__(self, methods, truth: list[str], cache_dir: Path | None = None) -> None:
+        self.methods, self.truth, self.cache_dir = methods, truth, cache_dir
         self.vecs: dict[tuple[str, str], np.ndarray] = {}
+        self.contrastive = None  # trained on first use (cached by its data and options)
+        self.train_seconds = 0.0
+
+    def _encoder(self, encoder: str):
+        if encoder == "minilm":
+            return clu.minilm_encoder
+        if encoder == "contrastive":
+            if self.contrastive is None:
+                from ..learner.contrastive import ContrastiveOptions, contrastive_encoder
+
+                t = time.time()
+                self.contrastive, _ = contrastive_encoder(self.methods, self.cache_dir, ContrastiveOptions())
+                self.train_seconds = time.time() - t
+            return self.contrastive
+        raise ValueError(f"unknown encoder {encoder!r}")
 
     def X(self, variation: str, encoder: str) -> np.ndarray:
         if (variation, encoder) not in self.vecs:
@@ -150,7 +165,7 @@ class _Encoded:
             self.vecs[variation, encoder] = (
                 clu.tfidf_encoder(S)
                 if encoder == "tfidf"
-                else clu.embed([s.replace("_", " ") for s in S], clu.minilm_encoder)
+                else clu.embed([s.replace("_", " ") for s in S], self._encoder(encoder))
             )
         return self.vecs[variation, encoder]
 
@@ -191,8 +206,8 @@ def _encoders_table(enc: _Encoded) -> list[str]:
         "",
         *HEADER,
     ]
-    for variation in ("neither", "relevant"):
-        for encoder in ("minilm", "tfidf"):
+    for variation in ("full", "neither", "relevant"):
+        for encoder in ("minilm", "tfidf", "contrastive"):
             lines.append(_row(f"{encoder}, {variation}", enc.km(variation, encoder)))
     return lines
 
@@ -234,7 +249,7 @@ def _variations_table(enc: _Encoded) -> list[str]:
         *HEADER,
     ]
     for variation in VARIATIONS:
-        for encoder in ("minilm", "tfidf"):
+        for encoder in ("minilm", "tfidf", "contrastive"):
             lines.append(_row(f"{variation}, {encoder}", enc.km(variation, encoder)))
     return lines
 
@@ -289,7 +304,7 @@ def bench_learner(config, out: Path) -> None:
     stages = Stages(False)
     _ont, trajs, methods = construct_all(train, config.alfred_path, cache, LearnOptions(progress=False), stages)
     truth = [m.task_type for m in methods]
-    enc = _Encoded(methods, truth)
+    enc = _Encoded(methods, truth, cache)
     lines = [
         "# The learner: clustering and generalization on the full train split",
         "",

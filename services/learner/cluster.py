@@ -21,7 +21,7 @@ from sklearn.metrics import (
 
 from ..llm.client import minilm_encoder as minilm_encoder  # the MiniLM encoder clustering offers
 
-ENCODERS = ("tfidf", "minilm", "embed")
+ENCODERS = ("tfidf", "minilm", "embed", "contrastive")
 
 
 def tfidf_encoder(sentences: Sequence[str], max_features: int = 5000) -> np.ndarray:

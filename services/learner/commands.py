@@ -34,7 +34,23 @@ def _learn_parser(sub) -> None:
         default="relevant",
         help="method sentences: full, no_arguments, no_subtasks, neither, structure, relevant",
     )
-    lp.add_argument("--encoder", default="tfidf", help="tfidf (default), minilm, or embed (the llm service's Embed)")
+    lp.add_argument(
+        "--encoder",
+        default="tfidf",
+        choices=["tfidf", "minilm", "embed", "contrastive"],
+        help="tfidf (default), minilm, embed (the llm service's Embed, with the dissertation's instruction), or "
+        "contrastive (MiniLM fine-tuned here with InfoNCE on pairs the demonstrations give; trained once per data "
+        "and options, then cached)",
+    )
+    lp.add_argument(
+        "--positives",
+        default="both",
+        choices=["variations", "annotators", "both"],
+        help="contrastive: a method's sentence and its relevant steps (variations), the methods other annotators' "
+        "sentences give the same demonstration (annotators), or both (default)",
+    )
+    lp.add_argument("--temperature", type=float, default=0.05, help="contrastive: InfoNCE's temperature (default 0.05)")
+    lp.add_argument("--steps", type=int, default=300, help="contrastive: training steps of a batch each (default 300)")
     lp.add_argument("--algorithm", default="kmeans", choices=["kmeans", "dbscan"])
     lp.add_argument("--k", type=int, default=7, help="k-means clusters (default 7)")
     lp.add_argument("--seed", type=int, default=0)
@@ -77,6 +93,7 @@ _PARSERS = {"learn": _learn_parser}
 
 
 def learn(args, config) -> int:
+    from .contrastive import ContrastiveOptions
     from .pipeline import LearnOptions
     from .pipeline import learn as learn_domains
 
@@ -90,6 +107,7 @@ def learn(args, config) -> int:
         faithful=args.faithful,
         namer=args.namer,
         llm_concurrency=args.concurrency,
+        contrastive=ContrastiveOptions(positives=args.positives, temperature=args.temperature, steps=args.steps),
     )
     if args.encoder == "embed" or args.keyphrases or args.namer == "llm":
         from ..llm.client import RemoteLanguage, local_language

@@ -11,7 +11,7 @@ import hashlib
 import json
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +25,7 @@ from ..common.json_cache import fill_cache, read_json_cache
 from ..llm.client import EMBED_INSTRUCTION, MethodName, name_method
 from . import cluster as clu
 from .construct import HierarchicalMethod, hierarchical_methods
+from .contrastive import ContrastiveOptions, contrastive_encoder
 from .generalize import GeneralMethod, generalize
 from .hddl_writer import all_classes, domain, learn_variants
 from .parameterize import parameterize
@@ -45,7 +46,11 @@ def outdated(version: DomainVersion) -> bool:
 @dataclass
 class LearnOptions:
     variation: str = "relevant"
-    encoder: str = "tfidf"  # tfidf | minilm | embed (an Embed backend, given as embed_fn)
+    encoder: str = "tfidf"  # tfidf | minilm | embed (an Embed backend, given as embed_fn) | contrastive
+    # contrastive: MiniLM fine-tuned on the demonstrations' own pairs (learner/contrastive.py),
+    # trained once per data and options into the cache; method_encoder is the trained one
+    contrastive: ContrastiveOptions = field(default_factory=ContrastiveOptions)
+    method_encoder: Callable | None = field(default=None, repr=False)
     algorithm: str = "kmeans"  # kmeans | dbscan
     k: int = 7
     eps: float = 0.3
@@ -143,6 +148,10 @@ def encode(sentences: list[str], opts: LearnOptions) -> np.ndarray:
         # every method sentence with the dissertation's equation 2.4 task (an instruction-tuned
         # encoder, SFR or e5-mistral, embeds the query under it; MiniLM takes none and ignores it)
         return clu.embed(sentences, lambda texts: embed_fn(texts, EMBED_INSTRUCTION))
+    if opts.encoder == "contrastive":
+        if opts.method_encoder is None:
+            raise ValueError("encoder 'contrastive' needs its trained encoder (learn() trains it)")
+        return clu.embed([s.replace("_", " ") for s in sentences], opts.method_encoder)
     raise ValueError(f"unknown encoder {opts.encoder!r}; encoders are {', '.join(clu.ENCODERS)}")
 
 
@@ -207,6 +216,10 @@ def learn(
     report = lambda stage, frac: on_progress(stage, frac) if on_progress else None  # noqa: E731
     report("construct", 0.0)
     ontology, trajs, methods = construct_all(data_dir, alfred_root, cache_dir, opts, stages)
+    if opts.encoder == "contrastive" and opts.method_encoder is None:
+        stages.start("train encoder")
+        opts.method_encoder, _ = contrastive_encoder(methods, cache_dir, opts.contrastive, opts.progress)
+        stages.done()
     report("cluster", 0.3)
     X, labels, sc, _sentences = cluster_methods(methods, opts, stages)
     mapping = clu.cluster_task_types(labels, [m.task_type for m in methods])
@@ -258,9 +271,11 @@ def learn(
             k: v
             for k, v in vars(opts).items()
             if k not in ("embed_fn", "keyphrases", "keyphrase_fn", "keyphrase_cache", "progress", "namer_fn")
+            and k not in ("method_encoder", "contrastive")
             and k not in ("namer_cache", "llm_concurrency")
         }
-        | {"keyphrases": bool(opts.keyphrases), "held_out_floor_plans": sorted(opts.held_out_floor_plans)},
+        | {"keyphrases": bool(opts.keyphrases), "held_out_floor_plans": sorted(opts.held_out_floor_plans)}
+        | ({"contrastive": asdict(opts.contrastive)} if opts.encoder == "contrastive" else {}),
         "clustering": sc.as_dict() | {"task_types": {str(k): v for k, v in mapping.items()}},
         "recipes": sum(len(g.recipes) for g in generals),
         "common_methods": sum(len(g.commons) for g in generals),

@@ -16,6 +16,7 @@ from ..common.pb import llm_pb2, llm_pb2_grpc
 from ..common.rpc import call, channel, link_of
 from .embed import EMBED_INSTRUCTION, instruct, minilm_encoder
 from .engine import LanguageEngine as local_language
+from .method_encoder import trained_encoder as trained_method_encoder
 from .nl2fl import MethodName, name_method
 from .parsers import TEMPLATE_EXAMPLE, TEMPLATE_EXAMPLE_ANSWER, TEMPLATE_SYSTEM, llm_method_name
 
@@ -34,6 +35,7 @@ __all__ = [
     "minilm_encoder",
     "name_method",
     "remote_embedder",
+    "trained_method_encoder",
 ]
 
 
