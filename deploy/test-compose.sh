@@ -74,6 +74,21 @@ wait_healthy() {  # wait_healthy SECONDS SERVICE...
   done
 }
 
+prometheus_count() {  # prometheus_count QUERY: its value once above 0 (within 60 s), else fails
+  local deadline=$(($(date +%s) + 60)) n
+  until n=$("$python" - "$1" <<'EOF'
+import json, sys, urllib.parse, urllib.request
+url = "http://127.0.0.1:9090/api/v1/query?query=" + urllib.parse.quote(sys.argv[1])
+r = json.load(urllib.request.urlopen(url, timeout=5))["data"]["result"]
+print(int(float(r[0]["value"][1])) if r else 0)
+EOF
+) && [ "${n:-0}" -gt 0 ]; do
+    [ "$(date +%s)" -lt "$deadline" ] || return 1
+    sleep 2
+  done
+  echo "$n"
+}
+
 # a stack started by `make compose-up` holds the same host ports: stopped here (its volumes
 # kept) and started again at the end
 if [ "${compose[0]}" = docker ]; then user_stack=(docker compose); else user_stack=(docker-compose); fi
@@ -190,18 +205,8 @@ EOF
 cat "$work/after.txt" >&2
 
 say "5. Prometheus scraped the planner's search times"
-query='sum(htnlift_planner_search_seconds_count)'
-deadline=$(($(date +%s) + 60))
-until n=$("$python" - "$query" <<'EOF'
-import json, sys, urllib.parse, urllib.request
-url = "http://127.0.0.1:9090/api/v1/query?query=" + urllib.parse.quote(sys.argv[1])
-r = json.load(urllib.request.urlopen(url, timeout=5))["data"]["result"]
-print(int(float(r[0]["value"][1])) if r else 0)
-EOF
-) && [ "${n:-0}" -gt 0 ]; do
-  [ "$(date +%s)" -lt "$deadline" ] || fail "Prometheus has no htnlift_planner_search_seconds samples"
-  sleep 2
-done
+n=$(prometheus_count 'sum(htnlift_planner_search_seconds_count)') \
+  || fail "Prometheus has no htnlift_planner_search_seconds samples"
 say "   $n searches in htnlift_planner_search_seconds (since the planner's restart)"
 
 say "6. the planner container with PANDA (PLANNER_BACKEND=panda)"
@@ -233,18 +238,8 @@ print(f"test-compose:    with PANDA {sum(e['success'] for e in b)}/{len(b)} succ
 sys.exit(0 if all(same) else 1)
 EOF
 cat "$work/panda.txt" >&2
-query='sum(htnlift_planner_search_seconds_count{backend="panda"})'
-deadline=$(($(date +%s) + 60))
-until n_panda=$("$python" - "$query" <<'EOF'
-import json, sys, urllib.parse, urllib.request
-url = "http://127.0.0.1:9090/api/v1/query?query=" + urllib.parse.quote(sys.argv[1])
-r = json.load(urllib.request.urlopen(url, timeout=5))["data"]["result"]
-print(int(float(r[0]["value"][1])) if r else 0)
-EOF
-) && [ "${n_panda:-0}" -gt 0 ]; do
-  [ "$(date +%s)" -lt "$deadline" ] || fail "Prometheus has no htnlift_planner_search_seconds samples with backend=\"panda\""
-  sleep 2
-done
+n_panda=$(prometheus_count 'sum(htnlift_planner_search_seconds_count{backend="panda"})') \
+  || fail "Prometheus has no htnlift_planner_search_seconds samples with backend=\"panda\""
 say "   $n_panda searches in htnlift_planner_search_seconds{backend=\"panda\"}"
 sizes=""
 for t in "${services[@]}" prometheus; do
