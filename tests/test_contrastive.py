@@ -5,13 +5,13 @@ and options and brings a method's sentences closer to their own relevant steps."
 from __future__ import annotations
 
 import shutil
-from collections import defaultdict
+from collections import Counter, defaultdict
 
 import numpy as np
 import pytest
 
 from htnlift.common.alfred import find_trajectories
-from htnlift.learner.contrastive import ContrastiveOptions, batches, contrastive_encoder, positive_pairs
+from htnlift.learner.contrastive import ContrastiveOptions, batches, capped, contrastive_encoder, positive_pairs
 from htnlift.learner.pipeline import LearnOptions, Stages, construct_all
 
 from .alfred import ALFRED_ROOT, needs_alfred
@@ -41,28 +41,47 @@ def test_pairs_come_from_one_demonstration_and_never_from_its_task_type(methods)
     from htnlift.learner.sentences import sentence
 
     relevant_of = {sentence(m, "relevant").replace("_", " "): m.trajectory for m in methods}
-    pairs = positive_pairs(methods, "both")
+    pairs = positive_pairs(methods)
     assert pairs and len({(p.anchor, p.positive) for p in pairs}) == len(pairs)
-    full = {sentence(m, "full").replace("_", " "): m.trajectory for m in methods}
+    assert {p.kind for p in pairs} == {"steps", "variations", "annotators"}
+    full: dict[str, set[str]] = defaultdict(set)  # two demonstrations can read alike
+    for m in methods:
+        full[sentence(m, "full").replace("_", " ")].add(m.trajectory)
     for p in pairs:
         assert p.key in relevant_of  # the key is a demonstration's own relevant steps
-        if p.positive in full:  # annotators: two methods of one demonstration
-            assert full[p.anchor] == full[p.positive] and p.anchor != p.positive
-        else:  # variations: a sentence of a method and that method's relevant steps
+        if p.kind == "annotators":  # two methods of one demonstration
+            assert full[p.anchor] & full[p.positive] and p.anchor != p.positive
+        elif p.kind == "variations":  # a sentence of a method and that method's relevant steps
             assert p.positive == p.key
+        else:  # its own steps, one left out
+            left = p.anchor.split(" ")
+            assert p.anchor == p.key and any(
+                p.positive.split(" ") == left[:i] + left[i + 1 :] for i in range(len(left))
+            )
     task_types = {m.task_type for m in methods}
     assert not any(t in p.anchor or t in p.positive for p in pairs for t in task_types)
     only = positive_pairs(methods, "variations")
-    assert only and all(p.positive == p.key for p in only)
-    with pytest.raises(ValueError, match="unknown positives"):
-        positive_pairs(methods, "labels")
+    assert only and all(p.positive == p.key and p.kind == "variations" for p in only)
+    assert {p.kind for p in positive_pairs(methods, "steps,annotators")} == {"steps", "annotators"}
+    for bad in ("labels", "", "steps,labels"):
+        with pytest.raises(ValueError, match="unknown positives"):
+            positive_pairs(methods, bad)
 
 
 def test_a_batch_holds_one_pair_per_key_and_the_same_seed_the_same_batches(methods):
-    pairs = positive_pairs(methods, "both")
+    pairs = positive_pairs(methods)
     bs = batches(pairs, steps=20, batch_size=8, seed=3)
-    assert len(bs) == 20 and all(len(b) == min(8, len({p.key for p in pairs})) for b in bs)
+    assert len(bs) == 20 and all(2 <= len(b) <= 8 for b in bs)
     assert all(len({p.key for p in b}) == len(b) for b in bs)
+    for b in bs:  # two keys one step apart (one is the other's positive) are never negatives
+        keys = {p.key for p in b}
+        for k in keys:
+            parts = k.split(" ")
+            assert not keys & {" ".join(parts[:i] + parts[i + 1 :]) for i in range(len(parts))}
+    kept = capped(pairs, 2, seed=1)
+    per_group = Counter((p.key, p.kind) for p in kept)
+    assert max(per_group.values()) == 2 and set(per_group) == {(p.key, p.kind) for p in pairs}
+    assert kept == capped(pairs, 2, seed=1) and set(kept) <= set(pairs)
     assert bs == batches(pairs, steps=20, batch_size=8, seed=3) and bs != batches(pairs, 20, 8, seed=4)
     with pytest.raises(ValueError, match="at least two kinds"):
         batches([p for p in pairs if p.key == pairs[0].key], 1, 8)
@@ -79,6 +98,8 @@ def test_a_batch_holds_one_pair_per_key_and_the_same_seed_the_same_batches(metho
         dict(steps=10**9),
         dict(batch_size=1),
         dict(positives="x"),
+        dict(heads=0),
+        dict(max_pairs=0),
     ],
 )
 def test_options_out_of_range_are_refused(bad):
@@ -89,11 +110,12 @@ def test_options_out_of_range_are_refused(bad):
 def test_training_brings_sentences_to_their_own_steps_and_is_cached(methods, tmp_path):
     """A short real training (InfoNCE, in-batch negatives): afterwards each method's `full`
     sentence is nearer its own relevant steps, against the other demonstrations' steps, than
-    MiniLM put it; the second call loads the cached model without training."""
+    MiniLM put it (the untrained pooling is MiniLM exactly); the second call loads the cached
+    model without training."""
     from htnlift.learner.sentences import sentence
     from htnlift.llm.client import minilm_encoder
 
-    opts = ContrastiveOptions(steps=40, batch_size=8, max_tokens=96, learning_rate=5e-5)
+    opts = ContrastiveOptions(steps=200, batch_size=16, max_tokens=96)
     encode, where = contrastive_encoder(methods, tmp_path, opts, progress=False)
     assert (where / "trained.json").is_file() and where.parent == tmp_path
     full = [sentence(m, "full").replace("_", " ") for m in methods]
@@ -113,3 +135,53 @@ def test_training_brings_sentences_to_their_own_steps_and_is_cached(methods, tmp
     assert np.allclose(again(full[:3]), encode(full[:3]), atol=1e-5)
     vecs = encode(full[:5])
     assert vecs.shape == (5, 384) and np.allclose(np.linalg.norm(vecs, axis=1), 1, atol=1e-4)
+
+
+def test_the_untrained_pooling_is_minilm_and_a_bad_saved_pooling_is_refused(tmp_path):
+    import torch
+
+    from htnlift.llm.client import minilm_encoder
+    from htnlift.llm.method_encoder import Pooling, token_states
+
+    texts = ["PickupObject A HeatObject A B PutObject A C", "put Apple CounterTop", "x"]
+    with torch.no_grad():
+        ours = Pooling()(token_states(texts, 128)).numpy()
+    assert np.allclose(ours, minilm_encoder(texts), atol=2e-3)
+    np.savez(tmp_path / "pooling.npz", score=np.zeros(3), linear=np.eye(3))
+    with pytest.raises(ValueError, match="not a trained pooling"):
+        Pooling.load(tmp_path / "pooling.npz")
+
+
+def test_learn_with_the_contrastive_encoder_writes_domains_and_keeps_its_options(methods, tmp_path):
+    """`htnlift learn --encoder contrastive` end to end on a small split: the encoder is trained,
+    its options recorded with the version, and the domains written."""
+    import json
+    import shutil as sh
+
+    from htnlift.learner.pipeline import learn
+
+    data = tmp_path / "data"
+    for i, m in enumerate(sorted({m.trajectory for m in methods})):
+        (data / f"t{i:03d}").mkdir(parents=True)
+        sh.copy(m, data / f"t{i:03d}" / "traj_data.json")
+    opts = LearnOptions(progress=False, encoder="contrastive", contrastive=ContrastiveOptions(steps=30, batch_size=8))
+    summary, version = learn(data, tmp_path / "domains", ALFRED_ROOT, tmp_path / "cache", opts)
+    assert list((tmp_path / "cache").glob("method-encoder-*/trained.json"))
+    assert len(list(version.directory.glob("*.hddl"))) == len(summary["domains"]) > 0
+    assert version.manifest["inputs"]["options"]["contrastive"]["steps"] == 30
+    assert json.loads(json.dumps(summary["options"]))["encoder"] == "contrastive"
+
+
+def test_the_learner_bench_rows_give_the_dissertations_figures_and_no_degenerate_dbscan(methods, tmp_path):
+    from htnlift.evaluation.bench_learner import HEADER, _dbscan_row, _Encoded, _row, projection_png
+
+    truth = [m.task_type for m in methods]
+    enc = _Encoded(methods, truth, tmp_path)
+    row = _row("k-means, full, minilm", enc.km("full", "minilm"), "kmeans")
+    assert row.endswith("| 0.13 / 2.34 / 213.77 |") and row.count("|") == HEADER[0].count("|")
+    dbscan = _dbscan_row(enc, "relevant", "tfidf")  # a few repeated sentences: single points or no clusters
+    assert "| 1.000 | 0.000 |" not in dbscan and dbscan.endswith("| 0.05 / 1.08 / 7.1 |")
+    assert dbscan.count("|") == HEADER[0].count("|")
+    png = tmp_path / "clusters.png"
+    projection_png([(enc.X("full", "minilm"), "a"), (enc.X("relevant", "tfidf"), "b")], truth, png)
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

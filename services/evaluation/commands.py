@@ -207,7 +207,8 @@ def _bench_parser(sub) -> None:
     bp.add_argument(
         "target",
         choices=[
-            *("world", "planner", "learner", "vision", "language", "language-selection", "language-roles", "hddl"),
+            *("world", "planner", "learner", "contrastive", "vision", "language", "language-selection"),
+            *("language-roles", "hddl"),
             *("reliability", "soak", "llm", "perception", "start-states", "robot", "plan-command", "results"),
         ],
         help="world: expert replay and simulator speed; planner: plan-eval and scaling; "
@@ -215,7 +216,8 @@ def _bench_parser(sub) -> None:
         "reliability: hostile input, faults and load against the running processes (from a checkout); "
         "hddl: the IPC 2020 domains with every backend, plans verified by PANDA; "
         "plan-command: `htnlift plan`'s wall time beside the search time it prints (--per-domain, default 4 here); "
-        "learner: clustering tables; vision: map update time; language: parse-eval of every parser; "
+        "learner: clustering tables; contrastive: the contrastive method encoder's settings on a floor-plan holdout; "
+        "vision: map update time; language: parse-eval of every parser; "
         "llm: transformers against vLLM at 1, 4 and 16 requests in flight, and the dissertation's pipeline on "
         "every valid_seen annotation, and the learner with LLM names and keyphrases on the train split (from the venv "
         "with vLLM: make vllm); "
@@ -473,6 +475,10 @@ def bench(args, config) -> int:
         from .bench_robot import bench_robot
 
         bench_robot(config, out)
+    elif args.target == "contrastive":
+        from .bench_contrastive import bench_contrastive
+
+        bench_contrastive(config, out)
     elif args.target == "vision":
         from .bench_vision import bench_vision
 

@@ -7,6 +7,9 @@ import json
 from pathlib import Path
 
 from ..common.output import write_json
+from .contrastive import ContrastiveOptions
+
+_CONTRASTIVE = ContrastiveOptions()  # the defaults the CLI shows (chosen in docs/contrastive.md)
 
 
 def add_commands(sub, names=None) -> None:
@@ -44,13 +47,23 @@ def _learn_parser(sub) -> None:
     )
     lp.add_argument(
         "--positives",
-        default="both",
-        choices=["variations", "annotators", "both"],
-        help="contrastive: a method's sentence and its relevant steps (variations), the methods other annotators' "
-        "sentences give the same demonstration (annotators), or both (default)",
+        default=_CONTRASTIVE.positives,
+        help="contrastive: which pairs are positives, any of (joined by commas): steps (a demonstration's relevant "
+        "steps and the same with one left out), variations (a method's sentence and its relevant steps), "
+        "annotators (the methods other annotators' sentences give the same demonstration); default all three",
     )
-    lp.add_argument("--temperature", type=float, default=0.05, help="contrastive: InfoNCE's temperature (default 0.05)")
-    lp.add_argument("--steps", type=int, default=300, help="contrastive: training steps of a batch each (default 300)")
+    lp.add_argument(
+        "--temperature",
+        type=float,
+        default=_CONTRASTIVE.temperature,
+        help=f"contrastive: InfoNCE's temperature (default {_CONTRASTIVE.temperature}; docs/contrastive.md)",
+    )
+    lp.add_argument(
+        "--steps",
+        type=int,
+        default=_CONTRASTIVE.steps,
+        help=f"contrastive: training steps of a batch each (default {_CONTRASTIVE.steps})",
+    )
     lp.add_argument("--algorithm", default="kmeans", choices=["kmeans", "dbscan"])
     lp.add_argument("--k", type=int, default=7, help="k-means clusters (default 7)")
     lp.add_argument("--seed", type=int, default=0)
@@ -93,7 +106,6 @@ _PARSERS = {"learn": _learn_parser}
 
 
 def learn(args, config) -> int:
-    from .contrastive import ContrastiveOptions
     from .pipeline import LearnOptions
     from .pipeline import learn as learn_domains
 
