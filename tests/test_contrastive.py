@@ -185,3 +185,17 @@ def test_the_learner_bench_rows_give_the_dissertations_figures_and_no_degenerate
     png = tmp_path / "clusters.png"
     projection_png([(enc.X("full", "minilm"), "a"), (enc.X("relevant", "tfidf"), "b")], truth, png)
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_the_learners_encoder_is_configuration_and_keys_the_holdouts_domains(tmp_path):
+    from htnlift.common.alfred.training import TrainingSplit
+    from htnlift.common.config import ConfigError, load_config
+    from htnlift.evaluation.episode_tools import holdout_domain_store
+
+    assert load_config(env={}).learner.encoder == "tfidf"
+    assert load_config(env={"HTNLIFT_LEARNER__ENCODER": "contrastive"}).learner.encoder == "contrastive"
+    with pytest.raises(ConfigError, match="learner.encoder"):
+        load_config(env={"HTNLIFT_LEARNER__ENCODER": "embed"})  # needs an endpoint: not a learner's own
+    split = TrainingSplit.of(ALFRED_ROOT, ["FloorPlan1"])
+    tfidf, contrastive = (holdout_domain_store(tmp_path, split, e) for e in ("tfidf", "contrastive"))
+    assert tfidf == holdout_domain_store(tmp_path, split) and contrastive != tfidf

@@ -319,6 +319,9 @@ class LearnerConfig(ServiceConfig):
     # train split) when it starts, so a fresh `make up` can plan without `htnlift learn`
     learn_on_empty_store: bool = True
     max_jobs: int = 64  # jobs Status remembers; the oldest finished ones go first
+    # the method encoder the learned domains are clustered by (`htnlift learn`, the service, the
+    # floor-plan holdout): tfidf | contrastive (docs/learner.md, docs/contrastive.md)
+    encoder: str = "tfidf"
 
 
 @dataclass
@@ -494,6 +497,7 @@ def load_config(path: str | os.PathLike[str] | None = None, env: Mapping[str, st
         cfg = _build(Config, data, "")
         _derive_health_ports(cfg, data)
         _check_names(cfg)
+        _check_learner(cfg)
         cfg.vision.shard_range()  # a malformed shard refused at load, not at a first frame
         if len(cfg.vision.shards) > MAX_SHARDS:
             raise ConfigError(f"vision.shards: {len(cfg.vision.shards)} addresses; at most {MAX_SHARDS}")
@@ -516,6 +520,14 @@ def _derive_health_ports(cfg: Config, data: Mapping[str, Any]) -> None:
         if isinstance(section, Mapping) and "grpc_port" in section and "health_port" not in section:
             svc = cfg.service(name)
             svc.health_port = svc.grpc_port + HEALTH_PORT_OFFSET if svc.grpc_port else 0
+
+
+LEARNER_ENCODERS = ("tfidf", "minilm", "contrastive")  # those a learner runs alone (embed needs an endpoint)
+
+
+def _check_learner(cfg: Config) -> None:
+    if cfg.learner.encoder not in LEARNER_ENCODERS:
+        raise ConfigError(f"learner.encoder: {cfg.learner.encoder!r} is not one of {', '.join(LEARNER_ENCODERS)}")
 
 
 def _check_names(cfg: Config) -> None:

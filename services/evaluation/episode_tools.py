@@ -191,12 +191,16 @@ def holdout_of(args, config, episodes: bool = True) -> dict | None:
     return holdout
 
 
-def holdout_domain_store(cache_path: Path, split) -> Path:
-    """Where a holdout's domains are learned: keyed by the learner's version too, so domains an
-    older learner wrote are not reused."""
+def holdout_domain_store(cache_path: Path, split, encoder: str = "tfidf") -> Path:
+    """Where a holdout's domains are learned: keyed by the learner's version and method encoder
+    too, so domains an older learner (or another encoder) wrote are not reused."""
     from ..learner.pipeline import LEARNER_VERSION
 
-    return Path(cache_path) / "holdout-domains" / f"{split.key()}-v{LEARNER_VERSION}"
+    return Path(cache_path) / "holdout-domains" / f"{split.key()}-v{LEARNER_VERSION}{_encoder_suffix(encoder)}"
+
+
+def _encoder_suffix(encoder: str) -> str:
+    return "" if encoder == "tfidf" else f"-{encoder}"  # tfidf's store keeps the name it always had
 
 
 def prepare_holdout(config, n: int, seed: int, episodes: bool = True) -> dict:
@@ -211,12 +215,13 @@ def prepare_holdout(config, n: int, seed: int, episodes: bool = True) -> dict:
     train = config.training_split.directory
     held = floor_plans_to_hold_out(train, n, seed)
     config.held_out_floor_plans = list(held)
-    domains = holdout_domain_store(config.cache_path, config.training_split)
+    domains = holdout_domain_store(config.cache_path, config.training_split, config.learner.encoder)
     try:
         resolve(domains)
     except DomainStoreError:  # none learned for this holdout yet
         print(f"learning the domains without the {n} held-out floor plans into {domains}", flush=True)
-        learn(train, domains, config.alfred_path, config.cache_path, LearnOptions(held_out_floor_plans=frozenset(held)))
+        opts = LearnOptions(held_out_floor_plans=frozenset(held), encoder=config.learner.encoder)
+        learn(train, domains, config.alfred_path, config.cache_path, opts)
     if episodes:
         train_shared_models(config)
     return {"floor_plans": list(held), "domains": domains}

@@ -39,11 +39,11 @@ def _learn_parser(sub) -> None:
     )
     lp.add_argument(
         "--encoder",
-        default="tfidf",
+        default=None,
         choices=["tfidf", "minilm", "embed", "contrastive"],
-        help="tfidf (default), minilm, embed (the llm service's Embed, with the dissertation's instruction), or "
-        "contrastive (MiniLM fine-tuned here with InfoNCE on pairs the demonstrations give; trained once per data "
-        "and options, then cached)",
+        help="tfidf, minilm, embed (the llm service's Embed, with the dissertation's instruction), or "
+        "contrastive (MiniLM's pooling trained here with InfoNCE on pairs the demonstrations give; trained once "
+        "per data and options, then cached); default: learner.encoder (tfidf)",
     )
     lp.add_argument(
         "--positives",
@@ -112,7 +112,7 @@ def learn(args, config) -> int:
     out = Path(args.out) if args.out else config.resolve(config.planner.domains)
     opts = LearnOptions(
         variation=args.variation,
-        encoder=args.encoder,
+        encoder=args.encoder or config.learner.encoder,
         algorithm=args.algorithm,
         k=args.k,
         seed=args.seed,
@@ -121,7 +121,7 @@ def learn(args, config) -> int:
         llm_concurrency=args.concurrency,
         contrastive=ContrastiveOptions(positives=args.positives, temperature=args.temperature, steps=args.steps),
     )
-    if args.encoder == "embed" or args.keyphrases or args.namer == "llm":
+    if opts.encoder == "embed" or args.keyphrases or args.namer == "llm":
         from ..llm.client import RemoteLanguage, local_language
 
         language = RemoteLanguage(config.llm.target) if args.through_stack else local_language(config)
@@ -132,7 +132,7 @@ def learn(args, config) -> int:
 
             opts.namer_fn = language.generate
             opts.namer_cache = names_cache_file(config.cache_path, "llm", config.llm.backend + config.llm.model)
-        if args.encoder == "embed":
+        if opts.encoder == "embed":
             opts.embed_fn = language.embed
         if args.keyphrases:
             from .keyphrases import cache_file_for

@@ -97,7 +97,7 @@ class LearnerServicer(learner_pb2_grpc.LearnerServicer):
                 out,
                 cfg.alfred_path,
                 cfg.cache_path,
-                LearnOptions(seed=seed, progress=False),
+                LearnOptions(seed=seed, progress=False, encoder=cfg.learner.encoder),
                 on_progress=progress,
             )
             job["version"] = version.version
