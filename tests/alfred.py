@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import shutil
+from collections import defaultdict
 from functools import lru_cache
 from pathlib import Path
 
@@ -51,3 +53,19 @@ def face(world, obj, max_range: float = 1.2) -> bool:
 
 def by_class(world, cls):
     return [o for o in world.state.objects.values() if o.cls == cls]
+
+
+def copy_train_sample(root: Path, per_type: int) -> Path:
+    """The first `per_type` train demonstrations of each task type, copied under opaque names
+    (d001/traj_data.json, ...) into root."""
+    counts: dict[str, int] = defaultdict(int)
+    for p in find_trajectories(ALFRED_ROOT / "json_2.1.0" / "train"):
+        t = p.parent.parent.name.split("-")[0]
+        if counts[t] < per_type:
+            counts[t] += 1
+            d = root / f"d{sum(counts.values()):03d}"
+            d.mkdir()
+            shutil.copy(p, d / "traj_data.json")
+        if len(counts) == 7 and all(v >= per_type for v in counts.values()):
+            break
+    return root

@@ -4,17 +4,15 @@ and options and brings a method's sentences closer to their own relevant steps."
 
 from __future__ import annotations
 
-import shutil
 from collections import Counter, defaultdict
 
 import numpy as np
 import pytest
 
-from htnlift.common.alfred import find_trajectories
 from htnlift.learner.contrastive import ContrastiveOptions, batches, capped, contrastive_encoder, positive_pairs
 from htnlift.learner.pipeline import LearnOptions, Stages, construct_all
 
-from .alfred import ALFRED_ROOT, needs_alfred
+from .alfred import ALFRED_ROOT, copy_train_sample, needs_alfred
 
 pytestmark = needs_alfred
 
@@ -22,17 +20,7 @@ pytestmark = needs_alfred
 @pytest.fixture(scope="module")
 def methods(tmp_path_factory):
     """The methods of three train demonstrations of each task type."""
-    root = tmp_path_factory.mktemp("contrastive_train")
-    per_type: dict[str, int] = defaultdict(int)
-    for p in find_trajectories(ALFRED_ROOT / "json_2.1.0" / "train"):
-        t = p.parent.parent.name.split("-")[0]
-        if per_type[t] < 3:
-            per_type[t] += 1
-            d = root / f"d{sum(per_type.values()):03d}"
-            d.mkdir()
-            shutil.copy(p, d / "traj_data.json")
-        if len(per_type) == 7 and all(v >= 3 for v in per_type.values()):
-            break
+    root = copy_train_sample(tmp_path_factory.mktemp("contrastive_train"), 3)
     _o, _t, ms = construct_all(root, ALFRED_ROOT, root, LearnOptions(progress=False), Stages(False))
     return ms
 

@@ -8,7 +8,6 @@ import shutil
 import subprocess
 import sys
 import time
-from collections import defaultdict
 
 import pytest
 
@@ -21,7 +20,7 @@ from htnlift.planner.domains import DomainRegistry
 from htnlift.planner.engine import PlannerEngine
 from htnlift.sim.oracle import Oracle
 
-from .alfred import ALFRED_ROOT, needs_alfred, valid_seen, world_of
+from .alfred import ALFRED_ROOT, copy_train_sample, needs_alfred, valid_seen, world_of
 from .helpers import PROJECT_ROOT
 
 pytestmark = needs_alfred
@@ -30,18 +29,7 @@ pytestmark = needs_alfred
 @pytest.fixture(scope="module")
 def sample(tmp_path_factory):
     """Eight train demonstrations of each task type, under opaque names."""
-    root = tmp_path_factory.mktemp("train_sample")
-    per_type = defaultdict(int)
-    for p in find_trajectories(ALFRED_ROOT / "json_2.1.0" / "train"):
-        t = p.parent.parent.name.split("-")[0]
-        if per_type[t] < 8:
-            per_type[t] += 1
-            d = root / f"d{sum(per_type.values()):03d}"
-            d.mkdir()
-            shutil.copy(p, d / "traj_data.json")
-        if len(per_type) == 7 and all(v >= 8 for v in per_type.values()):
-            break
-    return root
+    return copy_train_sample(tmp_path_factory.mktemp("train_sample"), 8)
 
 
 def _learn(sample, out, *extra):
