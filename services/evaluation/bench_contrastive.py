@@ -21,7 +21,7 @@ from ..common.alfred.training import floor_plans_to_hold_out
 from ..learner import cluster as clu
 from ..learner.contrastive import ContrastiveOptions, batches, capped, positive_pairs
 from ..learner.pipeline import LearnOptions, Stages, construct_all
-from ..learner.sentences import sentence
+from ..learner.sentences import as_words, sentence
 from ..llm import method_encoder
 from .reports import Headline, publish
 
@@ -57,7 +57,7 @@ def bench_contrastive(config, out: Path) -> dict:
     is_held = np.array([plan_of.get(m.trajectory) in held for m in methods])
     inside = [m for m, h in zip(methods, is_held) if not h]
     truth = np.array([m.task_type for m in methods])
-    texts = {v: [sentence(m, v).replace("_", " ") for m in methods] for v in VARIATIONS}
+    texts = {v: [as_words(sentence(m, v)) for m in methods] for v in VARIATIONS}
     pairs = {o.positives: positive_pairs(inside, o.positives) for _n, o in SETTINGS}
     every = sorted(
         {t for ps in pairs.values() for p in ps for t in (p.anchor, p.positive)} | set(itertools.chain(*texts.values()))

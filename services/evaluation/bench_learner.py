@@ -14,7 +14,7 @@ from sklearn.metrics import silhouette_score
 from ..common.alfred import TASK_TYPES
 from ..learner import cluster as clu
 from ..learner.pipeline import LearnOptions, Stages, construct_all, learn
-from ..learner.sentences import VARIATIONS, sentence
+from ..learner.sentences import VARIATIONS, as_words, sentence
 from ..sim.knowledge import load_split
 from .reports import Headline, publish
 
@@ -154,7 +154,7 @@ class _Encoded:
             self.vecs[variation, encoder] = (
                 clu.tfidf_encoder(S)
                 if encoder == "tfidf"
-                else clu.embed([s.replace("_", " ") for s in S], self._encoder(encoder))
+                else clu.embed([as_words(s) for s in S], self._encoder(encoder))
             )
         return self.vecs[variation, encoder]
 

@@ -27,6 +27,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from .construct import HierarchicalMethod
+from .sentences import as_words as _text
 from .sentences import sentence
 
 POSITIVES = ("steps", "variations", "annotators")
@@ -73,10 +74,6 @@ class Pair:
     positive: str
     key: str  # pairs sharing a key are each other's positives: never negatives in one batch
     kind: str = "variations"  # which of POSITIVES gave it
-
-
-def _text(s: str) -> str:
-    return s.replace("_", " ")  # as the MiniLM rows embed them: word pieces, not one token
 
 
 def _kinds(positives: str) -> tuple[str, ...]:

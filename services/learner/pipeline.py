@@ -29,7 +29,7 @@ from .contrastive import ContrastiveOptions, contrastive_encoder
 from .generalize import GeneralMethod, generalize
 from .hddl_writer import all_classes, domain, learn_variants
 from .parameterize import parameterize
-from .sentences import sentence
+from .sentences import as_words, sentence
 
 # raised whenever the domains it writes change (2: variants for steps already done; 3: recipes
 # that put the object in hand down first; 4: the puts the demonstrations made beyond the
@@ -47,7 +47,7 @@ def outdated(version: DomainVersion) -> bool:
 class LearnOptions:
     variation: str = "relevant"
     encoder: str = "tfidf"  # tfidf | minilm | embed (an Embed backend, given as embed_fn) | contrastive
-    # contrastive: MiniLM fine-tuned on the demonstrations' own pairs (learner/contrastive.py),
+    # contrastive: MiniLM's pooling trained on the demonstrations' own pairs (learner/contrastive.py),
     # trained once per data and options into the cache; method_encoder is the trained one
     contrastive: ContrastiveOptions = field(default_factory=ContrastiveOptions)
     method_encoder: Callable | None = field(default=None, repr=False)
@@ -151,7 +151,7 @@ def encode(sentences: list[str], opts: LearnOptions) -> np.ndarray:
     if opts.encoder == "contrastive":
         if opts.method_encoder is None:
             raise ValueError("encoder 'contrastive' needs its trained encoder (learn() trains it)")
-        return clu.embed([s.replace("_", " ") for s in sentences], opts.method_encoder)
+        return clu.embed([as_words(s) for s in sentences], opts.method_encoder)
     raise ValueError(f"unknown encoder {opts.encoder!r}; encoders are {', '.join(clu.ENCODERS)}")
 
 

@@ -11,6 +11,11 @@ from .construct import HierarchicalMethod
 VARIATIONS = ("full", "no_arguments", "no_subtasks", "neither", "structure", "relevant")
 
 
+def as_words(s: str) -> str:
+    """A sentence as a neural encoder reads it: `PickupObject_A` as two words, not one token."""
+    return s.replace("_", " ")
+
+
 def sentence(m: HierarchicalMethod, variation: str) -> str:
     head = [m.m_name]
     if variation in ("full", "no_subtasks"):
