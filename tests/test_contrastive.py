@@ -158,6 +158,32 @@ def test_learn_with_the_contrastive_encoder_writes_domains_and_keeps_its_options
     assert len(list(version.directory.glob("*.hddl"))) == len(summary["domains"]) > 0
     assert version.manifest["inputs"]["options"]["contrastive"]["steps"] == 30
     assert json.loads(json.dumps(summary["options"]))["encoder"] == "contrastive"
+    # the end-to-end report's unified hierarchy reads the merge's output back from the version
+    from htnlift.evaluation.bench_encoders import _hierarchy_lines, common_methods, shared_bodies
+
+    domains = common_methods(version.directory)
+    assert set(domains) == set(version.manifest["domains"])
+    assert sum(len(d["commons"]) for d in domains.values()) == summary["common_methods"]
+    for body, where in shared_bodies(domains).items():
+        assert len(where) > 1 and body in domains[where[0]]["commons"].values()
+    table = [line for line in _hierarchy_lines("contrastive", domains) if line.startswith("| ")]
+    assert len(table) == 2 + sum(max(1, len(d["commons"])) for d in domains.values())
+
+
+def test_the_end_to_end_verdict_keeps_tfidf_unless_the_contrastive_domains_are_as_good_everywhere():
+    from htnlift.evaluation.bench_encoders import verdict
+
+    def result(plans, gt, noisy):
+        return {
+            "plan_eval": {"success_rate": plans},
+            "eval": {"gt": {"success_rate": gt}, "noisy": {"success_rate": noisy}},
+        }
+
+    assert verdict({"tfidf": result(0.99, 0.83, 0.73), "contrastive": result(0.99, 0.83, 0.73)})[0] == "contrastive"
+    choice, why = verdict({"tfidf": result(0.99, 0.83, 0.73), "contrastive": result(0.995, 0.85, 0.72)})
+    assert choice == "tfidf" and "noisy task success 72.0% < 73.0%" in why
+    choice, why = verdict({"tfidf": result(0.99, 0.83, 0.73), "contrastive": result(0.98, 0.9, 0.8)})
+    assert choice == "tfidf" and why.endswith("plan-eval 98.0% < 99.0%")
 
 
 def test_the_learner_bench_rows_give_the_dissertations_figures_and_no_degenerate_dbscan(methods, tmp_path):

@@ -208,7 +208,7 @@ def _bench_parser(sub) -> None:
         "target",
         choices=[
             *("world", "planner", "learner", "contrastive", "vision", "language", "language-selection"),
-            *("language-roles", "hddl"),
+            *("language-roles", "hddl", "encoders"),
             *("reliability", "soak", "llm", "perception", "start-states", "robot", "plan-command", "results"),
         ],
         help="world: expert replay and simulator speed; planner: plan-eval and scaling; "
@@ -216,7 +216,8 @@ def _bench_parser(sub) -> None:
         "reliability: hostile input, faults and load against the running processes (from a checkout); "
         "hddl: the IPC 2020 domains with every backend, plans verified by PANDA; "
         "plan-command: `htnlift plan`'s wall time beside the search time it prints (--per-domain, default 4 here); "
-        "learner: clustering tables; contrastive: the contrastive method encoder's settings on a floor-plan holdout; "
+        "learner: clustering tables; encoders: the learned domains of each method encoder end to end (plan-eval "
+        "and eval, gt and noisy, on the floor-plan holdout) and their common methods; contrastive: the contrastive method encoder's settings on a floor-plan holdout; "
         "vision: map update time; language: parse-eval of every parser; "
         "llm: transformers against vLLM at 1, 4 and 16 requests in flight, and the dissertation's pipeline on "
         "every valid_seen annotation, and the learner with LLM names and keyphrases on the train split (from the venv "
@@ -479,6 +480,10 @@ def bench(args, config) -> int:
         from .bench_contrastive import bench_contrastive
 
         bench_contrastive(config, out)
+    elif args.target == "encoders":
+        from .bench_encoders import bench_encoders
+
+        bench_encoders(config, out)
     elif args.target == "vision":
         from .bench_vision import bench_vision
 

@@ -47,7 +47,7 @@ def _worker_episode(path: str, annotation: int) -> EpisodeReport:
     )
 
 
-def _run_in_workers(
+def run_in_workers(
     eps, workers: int, config, domains, data: Path, limits, perception: str, on_report
 ) -> list[EpisodeReport]:
     """The episodes in `workers` processes, each with its own stack; reports in the episodes'
@@ -144,7 +144,7 @@ def eval_command(args, config) -> int:
         try:
             if args.workers > 1:
                 domains = Path(args.domains).resolve() if args.domains else None
-                rows = _run_in_workers(eps, args.workers, config, domains, data, limits, perception, done)
+                rows = run_in_workers(eps, args.workers, config, domains, data, limits, perception, done)
             else:
                 rows = _run_here(eps, args, config, kb, data, limits, perception, done)
         finally:
