@@ -295,7 +295,8 @@ def _distance_table(enc: _Encoded) -> list[str]:
         "dissertation clustered under each distance (SFR, `full`): its silhouettes are 0.13 (Euclidean) and "
         "0.10 (cosine).",
         "",
-        "| | silhouette (Euclidean) | silhouette (cosine) | dissertation: Euclidean | dissertation: cosine |",
+        "| | silhouette (Euclidean) | silhouette (cosine) | dissertation: silhouette (Euclidean) | "
+        "dissertation: silhouette (cosine) |",
         "| --- | ---: | ---: | ---: | ---: |",
     ]
     for variation, encoder in (("full", "minilm"), ("full", "contrastive"), ("relevant", "tfidf")):
@@ -304,9 +305,8 @@ def _distance_table(enc: _Encoded) -> list[str]:
         t = time.time()
         euclid, cosine = silhouette_score(x, lab), silhouette_score(x, lab, metric="cosine")
         enc.scoring_s += time.time() - t
-        lines.append(
-            f"| {variation}, {encoder} | {euclid:.3f} | {cosine:.3f} | {_paper('euclidean')} | {_paper('cosine')} |"
-        )
+        theirs = [f"{DISSERTATION[d][0]:g}" if variation == "full" else "-" for d in ("euclidean", "cosine")]
+        lines.append(f"| {variation}, {encoder} | {euclid:.3f} | {cosine:.3f} | {' | '.join(theirs)} |")
     return lines
 
 
