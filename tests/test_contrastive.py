@@ -13,6 +13,7 @@ from htnlift.learner.contrastive import ContrastiveOptions, batches, capped, con
 from htnlift.learner.pipeline import LearnOptions, Stages, construct_all
 
 from .alfred import ALFRED_ROOT, copy_train_sample, needs_alfred
+from .helpers import run_cli
 
 pytestmark = needs_alfred
 
@@ -184,6 +185,13 @@ def test_the_end_to_end_verdict_keeps_tfidf_unless_the_contrastive_domains_are_a
     assert choice == "tfidf" and "noisy task success 72.0% < 73.0%" in why
     choice, why = verdict({"tfidf": result(0.99, 0.83, 0.73), "contrastive": result(0.98, 0.9, 0.8)})
     assert choice == "tfidf" and why.endswith("plan-eval 98.0% < 99.0%")
+
+
+def test_the_end_to_end_bench_refuses_an_episode_count_below_one_before_any_work(tmp_path):
+    out = tmp_path / "encoders.md"
+    p = run_cli(["bench", "encoders", "--episodes", "0", "--out", str(out)], 60)
+    assert p.returncode == 2 and "--episodes of at least 1 (got 0)" in p.stderr, p.stderr
+    assert not out.exists()
 
 
 def test_the_learner_bench_rows_give_the_dissertations_figures_and_no_degenerate_dbscan(methods, tmp_path):

@@ -174,7 +174,7 @@ def bench_encoders(config, out: Path, limit: int = EPISODES, workers: int = WORK
     lines = [
         "# The method encoder end to end: TF-IDF against the contrastive encoder",
         "",
-        f"Regenerate with `{COMMAND}` (took {time.time() - t0:.0f} s). Machine: {_machine()}, {workers} worker "
+        f"Regenerate with `{COMMAND}{'' if limit == EPISODES else f' --episodes {limit}'}` (took {time.time() - t0:.0f} s). Machine: {_machine()}, {workers} worker "
         "processes.",
         "",
         f"The floor-plan holdout: {HOLDOUT} train floor plans held out with seed {SEED} "

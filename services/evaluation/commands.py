@@ -244,7 +244,9 @@ def _bench_parser(sub) -> None:
     bp.add_argument(
         "--timeout", type=float, default=10.0, help="hddl, plan-command: the hard timeout of every search (default 10)"
     )
-    bp.add_argument("--episodes", type=int, default=500, help="soak: how many episodes (default 500)")
+    bp.add_argument(
+        "--episodes", type=int, default=None, help="soak (default 500), encoders (default 400): how many episodes"
+    )
     bp.add_argument("--data", default="", help="soak: the trajectories to cycle through (required for soak)")
     bp.add_argument("--check", action="store_true", help="results: check the README's table, write nothing")
     bp.add_argument(
@@ -455,7 +457,7 @@ def bench(args, config) -> int:
 
         if not args.data:
             raise ValueError("bench soak needs --data DIR (the trajectories to run)")
-        bench_soak(config, Path(args.data), args.episodes, out)
+        bench_soak(config, Path(args.data), 500 if args.episodes is None else args.episodes, out)
     elif args.target == "reliability":
         from .bench_reliability import bench_reliability
 
@@ -481,9 +483,12 @@ def bench(args, config) -> int:
 
         bench_contrastive(config, out)
     elif args.target == "encoders":
-        from .bench_encoders import bench_encoders
+        from .bench_encoders import EPISODES, bench_encoders
 
-        bench_encoders(config, out)
+        if args.episodes is not None and args.episodes < 1:
+            raise ValueError(f"bench encoders needs --episodes of at least 1 (got {args.episodes})")
+
+        bench_encoders(config, out, limit=EPISODES if args.episodes is None else args.episodes)
     elif args.target == "vision":
         from .bench_vision import bench_vision
 
