@@ -171,10 +171,11 @@ def bench_encoders(config, out: Path, limit: int = EPISODES, workers: int = WORK
     results = {e: measure_encoder(config, e, limit, workers) for e in ENCODERS}
     choice, why = verdict(results)
     first = results[ENCODERS[0]]
+    command = COMMAND if limit == EPISODES else f"{COMMAND} --episodes {limit}"
     lines = [
         "# The method encoder end to end: TF-IDF against the contrastive encoder",
         "",
-        f"Regenerate with `{COMMAND}{'' if limit == EPISODES else f' --episodes {limit}'}` (took {time.time() - t0:.0f} s). Machine: {_machine()}, {workers} worker "
+        f"Regenerate with `{command}` (took {time.time() - t0:.0f} s). Machine: {_machine()}, {workers} worker "
         "processes.",
         "",
         f"The floor-plan holdout: {HOLDOUT} train floor plans held out with seed {SEED} "
