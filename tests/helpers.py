@@ -98,6 +98,8 @@ def write_stack_config(tmp: Path, **extra) -> tuple[Path, Config]:
     for name in SERVICE_NAMES:
         data[name] = {"grpc_port": free_port(), "metrics_port": free_port(), "health_port": free_port()}
     data["learner"]["learn_on_empty_store"] = False  # a test that wants it says so
+    # the stacks' tests run the learner's jobs, not its encoder's training (tests/test_contrastive.py)
+    data["learner"]["encoder"] = "tfidf"
     for key, value in extra.items():
         data.setdefault(key, {}).update(value) if isinstance(value, dict) else data.__setitem__(key, value)
     path = tmp / "htnlift.yaml"
@@ -181,7 +183,10 @@ DEFAULT_DOMAINS = load_config(None, env={}).resolve(load_config(None, env={}).pl
 
 def learned_domains() -> Path:
     """The default domain store (planner.domains, what `make up` plans with), learned from the
-    train split into it once when it has no version this learner wrote."""
+    train split into it once when it has no version this learner wrote. Learned with TF-IDF, not
+    the default contrastive encoder: the two encoders' domains give the same episodes action for
+    action (docs/encoders.md), and TF-IDF learns them in seconds where the encoder's first training
+    takes minutes; the contrastive path is tested in tests/test_contrastive.py and by the holdout."""
     from htnlift.common.domain_store import DomainStoreError, resolve
     from htnlift.learner.pipeline import LearnOptions, learn, outdated
 
@@ -193,7 +198,11 @@ def learned_domains() -> Path:
             pass
         cfg = load_config(None, env={})
         learn(
-            cfg.training_split.directory, DEFAULT_DOMAINS, cfg.alfred_path, PROJECT_CACHE, LearnOptions(progress=False)
+            cfg.training_split.directory,
+            DEFAULT_DOMAINS,
+            cfg.alfred_path,
+            PROJECT_CACHE,
+            LearnOptions(progress=False, encoder="tfidf"),
         )
     return DEFAULT_DOMAINS
 

@@ -214,10 +214,10 @@ def test_the_learners_encoder_is_configuration_and_keys_the_holdouts_domains(tmp
     from htnlift.common.config import ConfigError, load_config
     from htnlift.evaluation.episode_tools import holdout_domain_store
 
-    assert load_config(env={}).learner.encoder == "tfidf"
-    assert load_config(env={"HTNLIFT_LEARNER__ENCODER": "contrastive"}).learner.encoder == "contrastive"
+    assert load_config(env={}).learner.encoder == "contrastive"  # docs/encoders.md: at least as good end to end
+    assert load_config(env={"HTNLIFT_LEARNER__ENCODER": "tfidf"}).learner.encoder == "tfidf"
     with pytest.raises(ConfigError, match="learner.encoder"):
         load_config(env={"HTNLIFT_LEARNER__ENCODER": "embed"})  # needs an endpoint: not a learner's own
     split = TrainingSplit.of(ALFRED_ROOT, ["FloorPlan1"])
     tfidf, contrastive = (holdout_domain_store(tmp_path, split, e) for e in ("tfidf", "contrastive"))
-    assert tfidf == holdout_domain_store(tmp_path, split) and contrastive != tfidf
+    assert contrastive != tfidf and tfidf.name.startswith(split.key())

@@ -11,6 +11,7 @@ import pytest
 
 from htnlift.common.alfred import load_ontology, load_trajectory
 from htnlift.common.alfred.training import TrainingSplit, floor_plans_to_hold_out
+from htnlift.common.config import load_config
 from htnlift.common.domain_store import resolve
 from htnlift.controller.policy.search import learn_search_prior
 from htnlift.evaluation.episode_tools import holdout_domain_store
@@ -71,7 +72,8 @@ def test_holdout_eval_runs_only_held_out_floor_plans_with_what_was_learned_witho
     plans = Counter(load_trajectory(e["trajectory"]).floor_plan for e in summary["episodes_detail"])
     assert set(plans) <= set(held)
     key = TrainingSplit.of(ALFRED_ROOT, held).key()
-    version = resolve(holdout_domain_store(PROJECT_CACHE, TrainingSplit.of(ALFRED_ROOT, held)))
+    encoder = load_config(None, env={}).learner.encoder  # what the eval above learned with
+    version = resolve(holdout_domain_store(PROJECT_CACHE, TrainingSplit.of(ALFRED_ROOT, held), encoder))
     assert version.manifest["inputs"]["options"]["held_out_floor_plans"] == list(held)
     assert any(PROJECT_CACHE.glob(f"parser-{key}-s0-*")), "the parser was not trained for the holdout"
 

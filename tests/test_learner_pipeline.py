@@ -45,6 +45,7 @@ def _learn(sample, out, *extra):
             str(out),
             "--json",
             str(out / "summary.json"),
+            *(() if "--encoder" in extra else ("--encoder", "tfidf")),  # the encoder: tests/test_contrastive.py
             *extra,
         ],
         cwd=PROJECT_ROOT,

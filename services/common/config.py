@@ -320,8 +320,9 @@ class LearnerConfig(ServiceConfig):
     learn_on_empty_store: bool = True
     max_jobs: int = 64  # jobs Status remembers; the oldest finished ones go first
     # the method encoder the learned domains are clustered by (`htnlift learn`, the service, the
-    # floor-plan holdout): tfidf | contrastive (docs/learner.md, docs/contrastive.md)
-    encoder: str = "tfidf"
+    # floor-plan holdout): tfidf | contrastive. Contrastive: its clusters are purer and its domains
+    # at least as good end to end (docs/encoders.md); its first training takes minutes, then cached
+    encoder: str = "contrastive"
 
 
 @dataclass

@@ -328,10 +328,10 @@ def _variations_table(enc: _Encoded) -> list[str]:
     return lines
 
 
-def _default_run_lines(summary: dict) -> list[str]:
+def _default_run_lines(summary: dict, encoder: str) -> list[str]:
     """`htnlift learn`'s stages and its clusters against the task types."""
     lines = [
-        "## The default run (`htnlift learn`: relevant sentences, TF-IDF, k-means k=7, seed 0)",
+        f"## The default run (`htnlift learn`: relevant sentences, {encoder} encoder, k-means k=7, seed 0)",
         "",
         "| stage | seconds |",
         "| --- | ---: |",
@@ -400,14 +400,18 @@ def bench_learner(config, out: Path) -> None:
     lines += _variations_table(enc)
     lines += keyphrase_table(config, methods, truth, enc)
     summary, version = learn(
-        train, config.run_path / "bench-learner-domains", config.alfred_path, cache, LearnOptions(progress=False)
+        train,
+        config.run_path / "bench-learner-domains",
+        config.alfred_path,
+        cache,
+        LearnOptions(progress=False, encoder=config.learner.encoder),
     )
-    lines += _default_run_lines(summary)
+    lines += _default_run_lines(summary, config.learner.encoder)
     png = out.parent / "learner-clusters.png"
     panels = [
         (enc.X("full", "contrastive"), "full sentences, contrastive encoder"),
         (enc.X("full", "minilm"), "full sentences, MiniLM (the dissertation's setting; SFR is not here)"),
-        (enc.X("relevant", "tfidf"), "relevant sentences, TF-IDF (the default run)"),
+        (enc.X("relevant", "tfidf"), "relevant sentences, TF-IDF"),
     ]
     projection_png(panels, truth, png)
     lines += _train_problems_lines(version, config, png.name)

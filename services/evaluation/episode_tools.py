@@ -191,7 +191,7 @@ def holdout_of(args, config, episodes: bool = True) -> dict | None:
     return holdout
 
 
-def holdout_domain_store(cache_path: Path, split, encoder: str = "tfidf") -> Path:
+def holdout_domain_store(cache_path: Path, split, encoder: str) -> Path:
     """Where a holdout's domains are learned: keyed by the learner's version and method encoder
     too, so domains an older learner (or another encoder) wrote are not reused."""
     from ..learner.pipeline import LEARNER_VERSION

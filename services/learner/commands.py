@@ -43,7 +43,7 @@ def _learn_parser(sub) -> None:
         choices=["tfidf", "minilm", "embed", "contrastive"],
         help="tfidf, minilm, embed (the llm service's Embed, with the dissertation's instruction), or "
         "contrastive (MiniLM's pooling trained here with InfoNCE on pairs the demonstrations give; trained once "
-        "per data and options, then cached); default: learner.encoder (tfidf)",
+        "per data and options, then cached); default: learner.encoder (contrastive)",
     )
     lp.add_argument(
         "--positives",
