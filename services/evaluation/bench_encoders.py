@@ -20,7 +20,7 @@ from ..sim.knowledge import load_split
 from .bench_world import _machine
 from .episode_tools import prepare_holdout, run_in_workers
 from .episodes import episodes_of, summarize
-from .plans import plan_eval
+from .plans import plan_eval_holdout
 from .reports import Headline, publish
 
 COMMAND = "htnlift bench encoders"
@@ -82,28 +82,13 @@ def _episodes(cfg, held: frozenset[str], domains: Path, perception: str, limit: 
 
 def measure_encoder(config, encoder: str, limit: int = EPISODES, workers: int = WORKERS) -> dict:
     """One encoder end to end on the floor-plan holdout: its domains, plan-eval and eval."""
-    from ..planner.client import local_planner
-
     cfg = copy.deepcopy(config)
     cfg.learner.encoder = encoder
     t0 = time.time()
     holdout = prepare_holdout(cfg, HOLDOUT, SEED)  # learns the domains with this encoder (cached)
     domains, held = Path(holdout["domains"]).resolve(), frozenset(holdout["floor_plans"])
     version = resolve(domains)
-    cfg.planner.domains = str(domains)
-    engine = local_planner(cfg, strict=True)
-    try:
-        plans = plan_eval(
-            engine,
-            cfg.training_split.directory,
-            cfg.alfred_path,
-            cfg.cache_path,
-            "",
-            cfg.planner.timeout_s,
-            held_out=held,
-        )
-    finally:
-        engine.close()
+    plans = plan_eval_holdout(cfg, holdout)
     result = {
         "floor_plans": holdout["floor_plans"],
         "clustering": version.manifest.get("metrics", {}).get("clustering", {}),

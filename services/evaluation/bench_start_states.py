@@ -11,7 +11,7 @@ from pathlib import Path
 
 from .bench_world import _machine
 from .episode_tools import prepare_holdout
-from .plans import plan_eval
+from .plans import plan_eval_holdout
 from .reports import Headline, publish
 from .start_states import RECORDED, START_STATES
 
@@ -20,25 +20,9 @@ HOLDOUT, SEED = 10, 0
 
 
 def bench_start_states(config, out: Path, timeout_s: float | None = None) -> dict:
-    from ..planner.client import local_planner
-
     t0 = time.time()
     holdout = prepare_holdout(config, HOLDOUT, SEED, episodes=False)
-    config.planner.domains = str(Path(holdout["domains"]).resolve())
-    engine = local_planner(config, strict=True)
-    try:
-        report = plan_eval(
-            engine,
-            config.training_split.directory,
-            config.alfred_path,
-            config.cache_path,
-            backend="",
-            timeout_s=timeout_s or config.planner.timeout_s,
-            start_states=True,
-            held_out=frozenset(holdout["floor_plans"]),
-        )
-    finally:
-        engine.close()
+    report = plan_eval_holdout(config, holdout, timeout_s, start_states=True)
     states = report["start_states"]
     types = sorted({t for s in states.values() for t in s["by_task_type"]})
     lines = [

@@ -233,3 +233,25 @@ def summarize(
         "failures": [failure_of(r) for r in results if not r.success][:200],
         "seconds": round(elapsed, 1),
     }
+
+
+def plan_eval_holdout(config, holdout: dict, timeout_s: float | None = None, start_states: bool = False) -> dict:
+    """plan-eval of a prepared floor-plan holdout (`prepare_holdout`): its held-out trajectories,
+    planned in-process with the domains learned without them (config.planner.domains set to them)."""
+    from ..planner.client import local_planner
+
+    config.planner.domains = str(Path(holdout["domains"]).resolve())
+    engine = local_planner(config, strict=True)
+    try:
+        return plan_eval(
+            engine,
+            config.training_split.directory,
+            config.alfred_path,
+            config.cache_path,
+            "",
+            timeout_s or config.planner.timeout_s,
+            start_states=start_states,
+            held_out=frozenset(holdout["floor_plans"]),
+        )
+    finally:
+        engine.close()
