@@ -16,6 +16,7 @@ from tqdm import tqdm
 
 from ..common.domain_store import resolve
 from ..controller.episode import EpisodeLimits
+from ..learner.sentences import as_words
 from ..sim.knowledge import load_split
 from .bench_world import _machine
 from .episode_tools import prepare_holdout, run_in_workers
@@ -70,10 +71,8 @@ def shared_bodies(domains: dict[str, dict]) -> dict[tuple, list[str]]:
     return where
 
 
-def _episodes(cfg, held: frozenset[str], domains: Path, perception: str, limit: int, workers: int) -> tuple:
+def _episodes(cfg, eps: list, domains: Path, perception: str, workers: int) -> tuple:
     data = cfg.training_split.directory
-    trajs, _kb = load_split(data, cfg.alfred_path, cfg.cache_path, held_out=held)
-    eps = episodes_of(trajs, limit)
     t0 = time.perf_counter()
     with tqdm(total=len(eps), desc=f"eval {cfg.learner.encoder} {perception}", unit="ep") as bar:
         rows = run_in_workers(eps, workers, cfg, domains, data, EpisodeLimits(), perception, lambda _r: bar.update(1))
@@ -97,8 +96,10 @@ def measure_encoder(config, encoder: str, limit: int = EPISODES, workers: int = 
         "eval": {},
         "actions": {},
     }
+    trajs, _kb = load_split(cfg.training_split.directory, cfg.alfred_path, cfg.cache_path, held_out=held)
+    eps = episodes_of(trajs, limit)  # loaded once: the same episodes under every perception
     for perception in PERCEPTIONS:
-        rows, summary = _episodes(cfg, held, domains, perception, limit, workers)
+        rows, summary = _episodes(cfg, eps, domains, perception, workers)
         result["eval"][perception] = summary
         result["actions"][perception] = [r.actions for r in rows]
     result["seconds"] = round(time.time() - t0, 1)
@@ -135,14 +136,12 @@ def _hierarchy_lines(name: str, domains: dict[str, dict]) -> list[str]:
     ]
     for task_type, d in domains.items():
         for k, (n, b) in enumerate(d["commons"].items()):
-            also = [t.replace("_", " ") for t in shared.get(b, []) if t != task_type]
-            head = [task_type.replace("_", " "), str(d["cluster"]), str(d["recipes"]), str(d["support"])]
+            also = [as_words(t) for t in shared.get(b, []) if t != task_type]
+            head = [as_words(task_type), str(d["cluster"]), str(d["recipes"]), str(d["support"])]
             cells = head if k == 0 else ["", "", "", ""]
             lines.append(f"| {' | '.join(cells)} | `{n}`: {', '.join(b)} | {', '.join(also) or '-'} |")
         if not d["commons"]:
-            lines.append(
-                f"| {task_type.replace('_', ' ')} | {d['cluster']} | {d['recipes']} | {d['support']} | - | - |"
-            )
+            lines.append(f"| {as_words(task_type)} | {d['cluster']} | {d['recipes']} | {d['support']} | - | - |")
     return [*lines, ""]
 
 
@@ -203,7 +202,7 @@ def bench_encoders(config, out: Path, limit: int = EPISODES, workers: int = WORK
         cells = [
             f"{results[e]['plan_eval']['by_task_type'].get(t, {}).get('success_rate', 0):.1%}" for e in ENCODERS
         ] + [f"{results[e]['eval'][p]['by_task_type'][t]['success_rate']:.1%}" for p in PERCEPTIONS for e in ENCODERS]
-        lines.append(f"| {t.replace('_', ' ')} | " + " | ".join(cells) + " |")
+        lines.append(f"| {as_words(t)} | " + " | ".join(cells) + " |")
     lines += [
         "",
         "## The unified hierarchy: each domain's common methods",
