@@ -95,3 +95,27 @@ def test_data_hash_changes_with_content(tmp_path):
     h1 = data_hash(tmp_path)
     (tmp_path / "t" / "traj_data.json").write_text(p.read_text().replace("Pick", "Take", 1))
     assert data_hash(tmp_path) != h1
+
+
+def test_a_floor_plan_is_read_alone_and_follows_the_file(tmp_path):
+    from htnlift.common.alfred.loader import floor_plan_of
+
+    paths = find_trajectories(VALID_SEEN)[:20]
+    assert [floor_plan_of(p) for p in paths] == [load_trajectory(p).floor_plan for p in paths]
+    copy = tmp_path / "t" / "traj_data.json"
+    copy.parent.mkdir()
+    data = json.loads(paths[0].read_text())
+    copy.write_text(json.dumps(data))
+    assert floor_plan_of(copy.parent) == data["scene"]["floor_plan"]
+    data["scene"]["floor_plan"] = "FloorPlan999"
+    copy.write_text(json.dumps(data) + " ")  # rewritten in place: a new size, a new answer
+    assert floor_plan_of(copy) == "FloorPlan999"
+    del data["scene"]["floor_plan"]
+    copy.write_text(json.dumps(data))
+    with pytest.raises(AlfredFormatError, match=r"traj_data.json: field scene.floor_plan"):
+        floor_plan_of(copy)
+    copy.write_text("{")
+    with pytest.raises(AlfredFormatError, match="not valid JSON"):
+        floor_plan_of(copy)
+    with pytest.raises(AlfredFormatError, match="file not found"):
+        floor_plan_of(tmp_path / "nowhere.json")

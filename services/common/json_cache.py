@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import time
 from pathlib import Path
 from typing import Any
 
@@ -48,13 +49,16 @@ def fill_cache(
     desc: str = "",
     progress: bool = False,
     save_every: int = 20,
+    save_interval_s: float = 2.0,
     valid=lambda value: True,
 ) -> int:
     """cache[k] = compute(k) for each distinct key not cached yet, `concurrency` calls in flight
-    (a batching backend such as vLLM serves them together), the file rewritten every
-    `save_every` answers and on any failure, so a crash loses at most that many. Returns how
-    many were computed. A cached value that is not `valid` (the file is input: anyone may have
-    written it) is computed again."""
+    (a batching backend such as vLLM serves them together), the file rewritten after every
+    `save_every` answers (but not within `save_interval_s` of the last write) and on any failure,
+    so a crash loses at most that many answers or that many seconds of them: answers that come in
+    milliseconds (the word rules) would otherwise rewrite a growing file thousands of times,
+    which took half a minute for train's goals. Returns how many were computed. A cached value
+    that is not `valid` (the file is input: anyone may have written it) is computed again."""
     from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 
     from tqdm import tqdm
@@ -62,11 +66,14 @@ def fill_cache(
     if concurrency < 1:
         raise ValueError(f"concurrency must be at least 1, not {concurrency}")
     todo = [k for k in dict.fromkeys(keys) if k not in cache or not valid(cache[k])]
-    done = 0
+    done = saved = 0
+    saved_at = time.monotonic()
 
     def save() -> None:
-        if cache_file is not None and done:
+        nonlocal saved, saved_at
+        if cache_file is not None and done > saved:
             write_json_cache(cache_file, cache)
+            saved, saved_at = done, time.monotonic()
 
     bar = tqdm(total=len(todo), desc=desc, unit="item", disable=not progress)
     pending: dict = {}
@@ -86,7 +93,7 @@ def fill_cache(
                     cache[pending.pop(f)] = f.result()
                     done += 1
                     bar.update(1)
-                    if done % save_every == 0:
+                    if done - saved >= save_every and time.monotonic() - saved_at >= save_interval_s:
                         save()
     finally:
         bar.close()

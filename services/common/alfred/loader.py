@@ -64,7 +64,7 @@ def iter_trajectories(data_dir: Path | str, limit: int | None = None) -> Iterato
 # second each time. A file rewritten in place keeps neither its size nor its mtime_ns.
 _HASHES: dict[tuple, str] = {}
 _HASHES_KEPT = 16
-_HASHES_LOCK = threading.Lock()  # services ask from their request threads
+_MEMO_LOCK = threading.Lock()  # data_hash and floor_plan_of: services ask from their request threads
 
 
 def data_hash(data_dir: Path | str) -> str:
@@ -74,7 +74,7 @@ def data_hash(data_dir: Path | str) -> str:
     paths = find_trajectories(root)
     stats = [p.stat() for p in paths]
     seen = (str(root.resolve()), tuple((str(p), st.st_size, st.st_mtime_ns) for p, st in zip(paths, stats)))
-    with _HASHES_LOCK:
+    with _MEMO_LOCK:
         known = _HASHES.get(seen)
     if known is not None:
         return known
@@ -83,8 +83,43 @@ def data_hash(data_dir: Path | str) -> str:
         h.update(str(path.relative_to(root)).encode())
         h.update(hashlib.sha256(path.read_bytes()).digest())
     digest = h.hexdigest()
-    with _HASHES_LOCK:
+    with _MEMO_LOCK:
         while len(_HASHES) >= _HASHES_KEPT:
             _HASHES.pop(next(iter(_HASHES)))
         _HASHES[seen] = digest
     return digest
+
+
+# floor_plan_of's answers in this process, keyed by a file's path, size and modification time: the
+# floor-plan holdout asks every train trajectory's floor plan several times per command
+_FLOOR_PLANS: dict[tuple, str] = {}
+_FLOOR_PLANS_KEPT = 1 << 16  # train has 6574; a bound, not a size
+
+
+def floor_plan_of(path: Path | str) -> str:
+    """A trajectory's floor plan (scene.floor_plan), read without parsing the rest of it."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / TRAJ_FILE
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        raise AlfredFormatError(path, "file not found") from None
+    seen = (str(path), st.st_size, st.st_mtime_ns)
+    with _MEMO_LOCK:
+        known = _FLOOR_PLANS.get(seen)
+    if known is not None:
+        return known
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise AlfredFormatError(path, f"not valid JSON ({exc.msg} at line {exc.lineno})") from None
+    scene = data.get("scene") if isinstance(data, dict) else None
+    plan = scene.get("floor_plan") if isinstance(scene, dict) else None
+    if not isinstance(plan, str):
+        raise AlfredFormatError(path, "field scene.floor_plan: missing or not a string", "scene.floor_plan")
+    with _MEMO_LOCK:
+        if len(_FLOOR_PLANS) >= _FLOOR_PLANS_KEPT:
+            _FLOOR_PLANS.clear()
+        _FLOOR_PLANS[seen] = plan
+    return plan

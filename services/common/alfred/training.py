@@ -13,7 +13,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .loader import data_hash, find_trajectories, load_trajectory
+from .loader import data_hash, find_trajectories, floor_plan_of, load_trajectory
 from .records import Trajectory
 
 TRAIN_SPLIT = Path("json_2.1.0") / "train"
@@ -31,6 +31,8 @@ class TrainingSplit:
     def trajectories(self) -> Iterator[Trajectory]:
         """Every trajectory of the split whose floor plan is not held out, in a stable order."""
         for path in find_trajectories(self.directory):
+            if self.held_out and floor_plan_of(path) in self.held_out:
+                continue  # not parsed: the holdout's 100 floor plans are most of train
             t = load_trajectory(path)
             if t.floor_plan not in self.held_out:
                 yield t
@@ -47,7 +49,7 @@ class TrainingSplit:
 def floor_plans_to_hold_out(directory: Path, n: int, seed: int) -> tuple[str, ...]:
     """N of the split's floor plans, chosen by seed alone (the same N and seed, the same floor
     plans), sorted."""
-    plans = sorted({load_trajectory(p).floor_plan for p in find_trajectories(directory)})
+    plans = sorted({floor_plan_of(p) for p in find_trajectories(directory)})
     if not 1 <= n < len(plans):
         raise ValueError(f"can hold out 1 to {len(plans) - 1} of the {len(plans)} floor plans, not {n}")
     random.Random(seed).shuffle(plans)
