@@ -108,12 +108,14 @@ def replay(
 ) -> dict:
     t0 = time.perf_counter()
     trajs, kb = load_split(data_dir, alfred_root, cache_dir, progress)
-    setup_s = time.perf_counter() - t0
     chosen = trajs
     if sample is not None and sample < len(trajs):
         chosen = random.Random(seed).sample(trajs, sample)
     if limit is not None:
         chosen = chosen[:limit]
+    for floor_plan in sorted({t.floor_plan for t in chosen}):
+        kb.floor_plans[floor_plan]  # built when first asked for: in the setup, not in the steps timed
+    setup_s = time.perf_counter() - t0
     episodes = []
     t0 = time.perf_counter()
     for traj in tqdm(chosen, desc="replay", unit="ep", disable=not progress):
