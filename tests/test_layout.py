@@ -15,6 +15,8 @@ from pathlib import Path
 
 import pytest
 
+from htnlift.common.source_digest import import_statements
+
 SOURCE = Path(__file__).resolve().parents[1] / "services"
 PACKAGE = "htnlift"
 SERVICES = ("llm", "vision", "planner", "controller", "learner")
@@ -29,23 +31,12 @@ def module_of(path: Path, root: Path) -> str:
 
 def imports_of(path: Path, root: Path) -> set[str]:
     """Absolute names of the project modules a file imports (at any depth, function-level too)."""
-    mod = module_of(path, root)
-    pkg = mod if path.name == "__init__.py" else mod.rsplit(".", 1)[0]
     out: set[str] = set()
-    for node in ast.walk(ast.parse(path.read_text(), str(path))):
-        if isinstance(node, ast.ImportFrom):
-            if node.level:
-                base = pkg.split(".")[: len(pkg.split(".")) - (node.level - 1)]
-                name = ".".join(base + ([node.module] if node.module else []))
-            else:
-                name = node.module or ""
-            if name == PACKAGE or name.startswith(PACKAGE + "."):
-                # `from pkg import submodule` names the submodule
-                out |= (
-                    {f"{name}.{a.name}" for a in node.names} if node.module is None or name.count(".") < 2 else {name}
-                )
-        elif isinstance(node, ast.Import):
-            out |= {a.name for a in node.names if a.name.startswith(PACKAGE + ".")}
+    for base, names, from_package in import_statements(path, module_of(path, root)):
+        if base == PACKAGE:
+            continue
+        # `from pkg import submodule` names the submodule
+        out |= {f"{base}.{n}" for n in names} if names and (from_package or base.count(".") < 2) else {base}
     return out
 
 

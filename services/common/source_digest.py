@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import ast
 import hashlib
+from collections.abc import Iterator
 from functools import lru_cache
 from importlib import metadata
 from pathlib import Path
@@ -25,10 +26,11 @@ def _module_file(module: str, root: Path = ROOT) -> Path | None:
     return None  # a name imported from a module (`from .x import name`), or not ours
 
 
-def _imported(path: Path, module: str) -> set[str]:
-    """The htnlift modules (and names, which _module_file drops) a source file imports."""
+def import_statements(path: Path, module: str) -> Iterator[tuple[str, tuple[str, ...], bool]]:
+    """Each htnlift import of a source file (module is its dotted name), at any depth, inside
+    functions too, resolved to an absolute name: (the module imported from, the names taken from
+    it, whether the statement names no module: `from . import x`). `import a.b` is (a.b, (), False)."""
     package = module if path.name == "__init__.py" else module.rpartition(".")[0]
-    found: set[str] = set()
     for node in ast.walk(ast.parse(path.read_text(), str(path))):
         if isinstance(node, ast.ImportFrom):
             if node.level:
@@ -37,10 +39,19 @@ def _imported(path: Path, module: str) -> set[str]:
             else:
                 base = node.module or ""
             if base == PACKAGE or base.startswith(PACKAGE + "."):
-                found.add(base)
-                found.update(f"{base}.{alias.name}" for alias in node.names)
+                yield base, tuple(a.name for a in node.names), node.module is None
         elif isinstance(node, ast.Import):
-            found.update(a.name for a in node.names if a.name == PACKAGE or a.name.startswith(PACKAGE + "."))
+            for a in node.names:
+                if a.name == PACKAGE or a.name.startswith(PACKAGE + "."):
+                    yield a.name, (), False
+
+
+def _imported(path: Path, module: str) -> set[str]:
+    """The htnlift modules (and names, which _module_file drops) a source file imports."""
+    found: set[str] = set()
+    for base, names, _ in import_statements(path, module):
+        found.add(base)
+        found.update(f"{base}.{name}" for name in names)
     return found
 
 
